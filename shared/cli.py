@@ -1,0 +1,198 @@
+"""The ``deictic`` command line: one console script, one subcommand per job.
+
+Bad usage (unknown tasks, bad numbers, missing or broken files) exits 2 with a
+one-line message on stderr, never a traceback. Heavy imports happen inside the
+subcommands so ``deictic tasks`` and ``--help`` stay fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from shared.tasks import TASKS, UnknownTaskError
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for; reported in one line, exit 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
+    return v
+
+
+def _task_name(text: str) -> str:
+    if text not in TASKS:
+        raise argparse.ArgumentTypeError(f"unknown task {text!r}; known tasks: {', '.join(TASKS)}")
+    return text
+
+
+def _existing_file(text: str) -> Path:
+    p = Path(text)
+    if not p.is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text}")
+    return p
+
+
+def _add_device(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="auto", help="auto (GPU if present), cpu or cuda")
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="deictic", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    t = sub.add_parser("train", help="train a policy and write metrics, checkpoint and curve")
+    t.add_argument("--task", type=_task_name, required=True)
+    t.add_argument("--algo", choices=("deictic", "dqn"), default="deictic")
+    t.add_argument("--episodes", type=_positive_int, default=1000)
+    t.add_argument("--seed", type=_non_negative_int, default=0)
+    t.add_argument("--out", type=Path, default=Path("runs/default"))
+    t.add_argument("--k", type=int, choices=(1, 2), default=1, help="abstract-state history (Eq. 3)")
+    t.add_argument("--eval-every", type=_non_negative_int, default=50, help="episodes between greedy evals")
+    t.add_argument("--eval-episodes", type=_positive_int, default=50)
+    t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_device(t)
+
+    e = sub.add_parser("eval", help="greedy rollouts; prints JSON")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", type=_existing_file)
+    src.add_argument("--policy", choices=("oracle",), help="a built-in policy instead of a checkpoint")
+    e.add_argument("--task", type=_task_name, help="defaults to the checkpoint's task")
+    e.add_argument("--episodes", type=_positive_int, default=100)
+    e.add_argument("--seed", type=_non_negative_int, default=0)
+    _add_device(e)
+
+    sub.add_parser("tasks", help="list the registered tasks")
+    return parser
+
+
+def _cmd_train(a: argparse.Namespace) -> int:
+    from workers.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        task=a.task,
+        algo=a.algo,
+        episodes=a.episodes,
+        seed=a.seed,
+        out=a.out,
+        k=a.k,
+        eval_every=a.eval_every,
+        eval_episodes=a.eval_episodes,
+        device=a.device,
+        threads=a.threads,
+        progress=not a.no_progress,
+    )
+    try:
+        res = train(cfg)
+    except ValueError as err:  # bad combinations, e.g. --algo dqn --k 2
+        raise UsageError(str(err)) from err
+    summary = {
+        "out": str(res.out),
+        "checkpoint": str(res.checkpoint),
+        **res.final_eval.to_dict(),
+        "env_steps": res.env_steps,
+        "updates": res.updates,
+        "wall_s": round(res.wall_s, 2),
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+def _cmd_eval(a: argparse.Namespace) -> int:
+    from shared.abstraction import HistoryTracker
+    from shared.tasks import make_task
+    from workers.evaluate import oracle_policy, rollout
+
+    if a.policy == "oracle":
+        if a.task is None:
+            raise UsageError("--policy oracle needs --task")
+        task = make_task(a.task)
+        result = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), a.episodes, a.seed)
+    else:
+        import torch
+
+        from shared.learning.checkpoint import CheckpointError, load_model
+        from shared.learning.device import resolve_device
+        from shared.learning.qmodels import ContractError, ImageSpec, retarget
+        from workers.evaluate import greedy_policy
+
+        try:
+            device = resolve_device(a.device)
+        except ValueError as err:
+            raise UsageError(str(err)) from err
+        if device.type == "cpu":
+            torch.set_num_threads(a.threads)
+        try:
+            model, meta = load_model(a.checkpoint, device)
+        except CheckpointError as err:
+            raise UsageError(str(err)) from err
+        task = make_task(a.task or meta.task)
+        hm = task.reset(seed=a.seed).heightmap
+        try:
+            model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
+        except ContractError as err:
+            raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
+        tracker = HistoryTracker(meta.k, meta.crop_size)
+        result = rollout(greedy_policy(model, device), task, tracker, a.episodes, a.seed)
+    print(json.dumps(result.to_dict()))
+    return 0
+
+
+def _cmd_tasks(a: argparse.Namespace) -> int:
+    width = max(len(n) for n in TASKS)
+    for name, spec in TASKS.items():
+        print(f"{name:<{width}}  {spec.summary}")
+    return 0
+
+
+COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "tasks": _cmd_tasks}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``deictic`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except (UsageError, UnknownTaskError) as err:
+        print(f"deictic {args.command}: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("deictic: interrupted", file=sys.stderr)
+        return 130
+
+
+def _exit() -> NoReturn:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    _exit()

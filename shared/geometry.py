@@ -1,0 +1,129 @@
+"""Rotated, zero-padded crops: the deictic action image crop(I, a_m) of Eq. 2.
+
+All functions are pure. A crop of side ``size`` centred on pixel (r0, c0) with
+orientation theta samples the image bilinearly at
+
+    p + R(theta) . d,     d = (u, v) for u, v in {-(size-1)/2, ..., (size-1)/2}
+
+where (u, v) are the patch's own axes: u along the pose's x axis (the jaws'
+closing direction), v along the pose's y axis. Patch row i runs along -v and
+patch column j along +u, so at theta = 0 a crop is a plain window of the image.
+Samples outside the image read 0 (Eq. 2's zero padding).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+class BilinearTaps(NamedTuple):
+    """Where and how much each patch pixel reads from a flattened image.
+
+    ``index`` points into ``image.ravel()`` extended by one trailing zero, so an
+    out-of-image tap reads index H*W (value 0) with weight 0.
+    """
+
+    index: NDArray[np.int64]
+    """(n, size, size, 4) flat pixel indices; H*W marks the zero pad."""
+    weight: NDArray[np.float64]
+    """(n, size, size, 4) bilinear weights, summing to 1 inside the image."""
+
+
+def rotation(theta: float) -> NDArray[np.float64]:
+    """The 2x2 counter-clockwise rotation matrix R(theta)."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def patch_offsets(size: int) -> NDArray[np.float64]:
+    """(size, size, 2) patch-frame offsets (u, v) in pixels of each patch pixel."""
+    if size < 1:
+        raise ValueError(f"crop size must be >= 1, got {size}")
+    half = (size - 1) / 2.0
+    j = np.arange(size, dtype=np.float64) - half
+    u = np.broadcast_to(j[None, :], (size, size))
+    v = np.broadcast_to(-j[:, None], (size, size))
+    return np.stack([u, v], axis=-1)
+
+
+def sample_points(
+    centers_rc: NDArray[np.floating], thetas: NDArray[np.floating], size: int
+) -> NDArray[np.float64]:
+    """(n, size, size, 2) fractional (row, col) image points sampled by n crops."""
+    centers = np.asarray(centers_rc, dtype=np.float64).reshape(-1, 2)
+    th = np.broadcast_to(np.asarray(thetas, dtype=np.float64), (centers.shape[0],))
+    d = patch_offsets(size)
+    u, v = d[..., 0], d[..., 1]
+    c = np.cos(th)[:, None, None]
+    s = np.sin(th)[:, None, None]
+    # Workspace offset R(theta) (u, v); rows run along -y, columns along +x.
+    dx = c * u - s * v
+    dy = s * u + c * v
+    rows = centers[:, 0, None, None] - dy
+    cols = centers[:, 1, None, None] + dx
+    return np.stack([rows, cols], axis=-1)
+
+
+def bilinear_taps(
+    points_rc: NDArray[np.floating], shape: tuple[int, int]
+) -> BilinearTaps:
+    """The four bilinear taps of each point in an image of ``shape``, zero outside."""
+    h, w = shape
+    pts = np.asarray(points_rc, dtype=np.float64)
+    r, c = pts[..., 0], pts[..., 1]
+    r0 = np.floor(r)
+    c0 = np.floor(c)
+    fr = r - r0
+    fc = c - c0
+    rows = np.stack([r0, r0, r0 + 1, r0 + 1], axis=-1).astype(np.int64)
+    cols = np.stack([c0, c0 + 1, c0, c0 + 1], axis=-1).astype(np.int64)
+    weight = np.stack(
+        [(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], axis=-1
+    )
+    inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    index = np.where(inside, rows * w + cols, h * w)
+    weight = np.where(inside, weight, 0.0)
+    return BilinearTaps(index=index, weight=weight)
+
+
+def crop_taps(
+    centers_rc: NDArray[np.floating],
+    thetas: NDArray[np.floating],
+    size: int,
+    shape: tuple[int, int],
+) -> BilinearTaps:
+    """Taps of n rotated crops of side ``size`` from an image of ``shape``."""
+    return bilinear_taps(sample_points(centers_rc, thetas, size), shape)
+
+
+def apply_taps(image: NDArray[np.floating], taps: BilinearTaps) -> NDArray[np.float32]:
+    """Read the patches that ``taps`` describe out of a 2-D image."""
+    flat = np.append(np.asarray(image, dtype=np.float64).ravel(), 0.0)
+    return (flat[taps.index] * taps.weight).sum(axis=-1).astype(np.float32)
+
+
+def crop(
+    image: NDArray[np.floating], center_rc: tuple[float, float], theta: float, size: int
+) -> NDArray[np.float32]:
+    """Eq. 2's crop(I, a_m): the (size, size) patch centred on and aligned with a pose."""
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise ValueError(f"crop needs a 2-D image, got shape {img.shape}")
+    taps = crop_taps(np.asarray([center_rc]), np.asarray([theta]), size, img.shape)
+    return apply_taps(img, taps)[0]
+
+
+def crop_many(
+    image: NDArray[np.floating],
+    centers_rc: NDArray[np.floating],
+    thetas: NDArray[np.floating],
+    size: int,
+) -> NDArray[np.float32]:
+    """(n, size, size) crops at n poses of one image."""
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise ValueError(f"crop needs a 2-D image, got shape {img.shape}")
+    return apply_taps(img, crop_taps(centers_rc, thetas, size, img.shape))

@@ -1,0 +1,102 @@
+"""The DQN update shared by the flat baseline and deictic DQN (paper §2.2, §3.3).
+
+For deictic DQN the target is r + gamma * max_a Q'(f(s'), g_{s'}(a)): the max
+runs over every lattice action of s', each seen through its own crop.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from shared.learning.qmodels import FlatQ, DeicticQ, StateBatch
+from shared.learning.replay import TransitionBatch
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Hyperparameters of the DQN update (defaults: the paper's §2.2 settings)."""
+
+    gamma: float = 0.9
+    """Discount factor."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    batch_size: int = 10
+    """Transitions per update."""
+    buffer_size: int = 10_000
+    """Replay capacity."""
+    learning_starts: int = 100
+    """Transitions collected before the first update."""
+    target_update_every: int = 100
+    """Updates between hard copies into the target network."""
+    double: bool = False
+    """Double DQN: the online network picks the target action."""
+    grad_clip: float = 10.0
+    """Max gradient norm."""
+
+
+def linear_epsilon(start: float, end: float, progress: float) -> float:
+    """Linear decay from ``start`` to ``end`` as progress goes from 0 to 1."""
+    p = min(max(progress, 0.0), 1.0)
+    return start + (end - start) * p
+
+
+class DQN:
+    """Online and target Q-functions, an Adam optimiser and the TD update."""
+
+    def __init__(self, model: FlatQ | DeicticQ, cfg: DQNConfig, device: torch.device) -> None:
+        self.cfg = cfg
+        self.device = device
+        self.online = model.to(device)
+        self.target = copy.deepcopy(self.online).requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
+        self.updates = 0
+
+    @torch.no_grad()
+    def q_values(self, states: StateBatch) -> Tensor:
+        """Online Q-values of every lattice action, (B, n_actions)."""
+        return self.online.all_q(states)
+
+    def act(self, states: StateBatch, epsilon: float, rng: np.random.Generator) -> int:
+        """epsilon-greedy action index for a batch of one state."""
+        n = self.online.lattice.size
+        if rng.random() < epsilon:
+            return int(rng.integers(n))
+        return int(self.q_values(states)[0].argmax())
+
+    def _states(self, b: TransitionBatch, nxt: bool) -> StateBatch:
+        def t(a: np.ndarray | None) -> Tensor | None:
+            return None if a is None else torch.from_numpy(a).to(self.device)
+
+        if nxt:
+            return StateBatch(t(b.next_image), t(b.next_hand), t(b.next_held))  # type: ignore[arg-type]
+        return StateBatch(t(b.image), t(b.hand), t(b.held))  # type: ignore[arg-type]
+
+    def update(self, b: TransitionBatch) -> float:
+        """One gradient step on a batch; returns the Huber TD loss."""
+        s, s2 = self._states(b, False), self._states(b, True)
+        actions = torch.from_numpy(b.action).to(self.device)
+        reward = torch.from_numpy(b.reward).to(self.device)
+        not_done = 1.0 - torch.from_numpy(b.terminated).to(self.device)
+        with torch.no_grad():
+            q_next = self.target.all_q(s2)
+            if self.cfg.double:
+                best = self.online.all_q(s2).argmax(dim=1, keepdim=True)
+                v_next = q_next.gather(1, best).squeeze(1)
+            else:
+                v_next = q_next.max(dim=1).values
+            target = reward + self.cfg.gamma * not_done * v_next
+        q = self.online.taken_q(s, actions)
+        loss = nn.functional.smooth_l1_loss(q, target)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.grad_clip)
+        self.optimizer.step()
+        self.updates += 1
+        if self.updates % self.cfg.target_update_every == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return float(loss.item())

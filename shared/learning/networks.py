@@ -1,0 +1,123 @@
+"""The paper's Q-networks (§2.2, §3.3).
+
+Both use "two convolutional+relu+pooling layers of 16 and 32 units respectively
+with a stride of 3 followed by one fully connected layer with 48 units". We read
+the stride as the pooling window and stride (3 x 3 convolutions with same
+padding, then 3 x 3 max-pooling of stride 3), which on grid-disk pools exactly
+one cell per output.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class ConvConfig:
+    """Shape of the convolutional Q-networks."""
+
+    channels: tuple[int, ...] = (16, 32)
+    """Output channels of each conv+relu+pool layer."""
+    kernel: int = 3
+    """Convolution kernel side (same padding)."""
+    pool: int = 3
+    """Max-pool window and stride after each convolution."""
+    hidden: int = 48
+    """Units of the fully connected layer."""
+    height_scale: float = 20.0
+    """Multiplies heights in metres before the first layer (1 / 5 cm)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["channels"] = list(self.channels)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ConvConfig:
+        return cls(**{**d, "channels": tuple(d["channels"])})
+
+
+def conv_trunk(in_channels: int, cfg: ConvConfig) -> nn.Sequential:
+    """conv -> relu -> pool, once per entry of ``cfg.channels``, then flatten."""
+    layers: list[nn.Module] = []
+    c = in_channels
+    for out in cfg.channels:
+        layers += [
+            nn.Conv2d(c, out, cfg.kernel, padding=cfg.kernel // 2),
+            nn.ReLU(),
+            nn.MaxPool2d(cfg.pool, stride=cfg.pool, ceil_mode=True),
+        ]
+        c = out
+    layers.append(nn.Flatten())
+    return nn.Sequential(*layers)
+
+
+def trunk_features(in_channels: int, shape: tuple[int, int], cfg: ConvConfig) -> int:
+    """Flattened feature count of :func:`conv_trunk` for an input of ``shape``."""
+    with torch.no_grad():
+        out = conv_trunk(in_channels, cfg)(torch.zeros(1, in_channels, *shape))
+    return int(out.shape[1])
+
+
+class FlatDuelingQNet(nn.Module):
+    """Flat DQN baseline: the whole image and the hand bit in, Q of every action out.
+
+    A dueling head (Wang et al. 2015): Q = V + A - mean(A).
+    """
+
+    def __init__(self, image_shape: tuple[int, int], n_actions: int, cfg: ConvConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.trunk = conv_trunk(1, cfg)
+        feats = trunk_features(1, image_shape, cfg)
+        self.fc = nn.Sequential(nn.Linear(feats + 1, cfg.hidden), nn.ReLU())
+        self.value = nn.Linear(cfg.hidden, 1)
+        self.advantage = nn.Linear(cfg.hidden, n_actions)
+
+    def forward(self, image: Tensor, hand: Tensor) -> Tensor:
+        """(B, H, W) heights and (B,) hand bits -> (B, n_actions)."""
+        x = self.trunk(image.unsqueeze(1) * self.cfg.height_scale)
+        h = self.fc(torch.cat([x, hand.unsqueeze(1)], dim=1))
+        adv = self.advantage(h)
+        return self.value(h) + adv - adv.mean(dim=1, keepdim=True)
+
+
+class DeicticQNet(nn.Module):
+    """Q'(f(s), g_s(a)): abstract state + abstract action in, one value out.
+
+    The action patch (and, for k = 2, the held-object patch as a second channel)
+    goes through the conv trunk; the gripper state joins before the fully
+    connected layer. One linear output per effector shares the trunk, so
+    :meth:`forward` returns the value of the given effector and
+    :meth:`all_effectors` scores pick and place of a patch in one pass.
+    """
+
+    def __init__(self, crop_size: int, k: int, n_effectors: int, cfg: ConvConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.k = k
+        self.trunk = conv_trunk(k, cfg)
+        feats = trunk_features(k, (crop_size, crop_size), cfg)
+        self.fc = nn.Sequential(nn.Linear(feats + 1, cfg.hidden), nn.ReLU())
+        self.out = nn.Linear(cfg.hidden, n_effectors)
+
+    def all_effectors(self, patch: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
+        """(B, S, S) action patches, (B,) hand, (B, S, S) held -> (B, n_effectors)."""
+        x = patch.unsqueeze(1)
+        if self.k == 2:
+            if held is None:
+                raise ValueError("k = 2 needs the held-object patch")
+            x = torch.cat([x, held.unsqueeze(1)], dim=1)
+        z = self.trunk(x * self.cfg.height_scale)
+        return self.out(self.fc(torch.cat([z, hand.unsqueeze(1)], dim=1)))
+
+    def forward(
+        self, patch: Tensor, effector: Tensor, hand: Tensor, held: Tensor | None
+    ) -> Tensor:
+        """Q' of each (patch, effector) row: (B,)."""
+        q = self.all_effectors(patch, hand, held)
+        return q.gather(1, effector.long().unsqueeze(1)).squeeze(1)

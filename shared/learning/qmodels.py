@@ -1,0 +1,198 @@
+"""Q-functions over the lattice: what the DQN update and every policy call.
+
+A :class:`QModel` maps a batch of states to the Q-values of every lattice
+action (``all_q``) or of given actions (``taken_q``). :class:`FlatQ` is the
+flat dueling baseline; :class:`DeicticQ` evaluates Q'(f(s), g_s(a)) for all
+candidate actions of a state in one batched forward pass (paper §4, "passing
+multiple actions as a batch").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from shared.abstraction import AbstractState, lattice_taps
+from shared.lattice import Lattice
+from shared.learning.networks import ConvConfig, DeicticQNet, FlatDuelingQNet
+from shared.tasks.base import Observation
+
+ALGOS = ("deictic", "dqn")
+
+
+class StateBatch(NamedTuple):
+    """A batch of abstract states with their images."""
+
+    image: Tensor
+    """(B, H, W) heightmaps in metres."""
+    hand: Tensor
+    """(B,) gripper state theta."""
+    held: Tensor | None
+    """(B, S, S) held-object patches (k = 2) or None."""
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    """The heightmap contract a model was built for."""
+
+    shape: tuple[int, int]
+    pixel_size: float
+    origin: tuple[float, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"shape": list(self.shape), "pixel_size": self.pixel_size, "origin": list(self.origin)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ImageSpec:
+        h, w = d["shape"]
+        ox, oy = d["origin"]
+        return cls((int(h), int(w)), float(d["pixel_size"]), (float(ox), float(oy)))
+
+
+class ContractError(ValueError):
+    """A lattice or heightmap grid that a model cannot act on."""
+
+
+class QModel(Protocol):
+    """What the DQN update and the policies need from a Q-function."""
+
+    lattice: Lattice
+
+    def all_q(self, states: StateBatch) -> Tensor:
+        """(B, lattice.size) Q-values of every action."""
+        ...
+
+    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
+        """(B,) Q-values of the given action indices."""
+        ...
+
+    def parameters(self) -> Any: ...
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+
+class FlatQ(nn.Module):
+    """The flat DQN baseline over a fixed lattice."""
+
+    def __init__(self, lattice: Lattice, image: ImageSpec, cfg: ConvConfig) -> None:
+        super().__init__()
+        self.lattice = lattice
+        self.image = image
+        self.net = FlatDuelingQNet(image.shape, lattice.size, cfg)
+
+    def all_q(self, states: StateBatch) -> Tensor:
+        return self.net(states.image, states.hand)
+
+    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
+        return self.all_q(states).gather(1, actions.long().unsqueeze(1)).squeeze(1)
+
+
+class DeicticQ(nn.Module):
+    """Q'(f(s), g_s(a)) over a lattice, cropping patches from the state's image.
+
+    The crop taps depend only on the lattice and the heightmap grid, so they
+    are computed once (not saved: the weights of ``net`` are lattice-free and
+    can be moved to another lattice or grid with :meth:`on_lattice`).
+    """
+
+    index: Tensor
+    weight: Tensor
+
+    def __init__(
+        self, net: DeicticQNet, lattice: Lattice, image: ImageSpec, crop_size: int
+    ) -> None:
+        super().__init__()
+        self.net = net
+        self.lattice = lattice
+        self.image = image
+        self.crop_size = crop_size
+        taps = lattice_taps(lattice, image.shape, image.pixel_size, image.origin, crop_size)
+        self.register_buffer("index", torch.from_numpy(taps.index), persistent=False)
+        self.register_buffer(
+            "weight", torch.from_numpy(taps.weight.astype(np.float32)), persistent=False
+        )
+
+    def on_lattice(self, lattice: Lattice, image: ImageSpec) -> DeicticQ:
+        """The same Q' network acting over another lattice or heightmap grid."""
+        return DeicticQ(self.net, lattice, image, self.crop_size).to(self.index.device)
+
+    def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
+        """Crops of a (B, H, W) batch: all poses (B, P, S, S), or one pose each (B, S, S)."""
+        b = image.shape[0]
+        flat = torch.cat([image.reshape(b, -1), image.new_zeros(b, 1)], dim=1)
+        if poses is None:
+            idx = self.index.reshape(1, -1).expand(b, -1)
+            vals = flat.gather(1, idx).reshape(b, *self.index.shape)
+            return (vals * self.weight).sum(-1)
+        idx = self.index[poses].reshape(b, -1)
+        vals = flat.gather(1, idx).reshape(b, *self.index.shape[1:])
+        return (vals * self.weight[poses]).sum(-1)
+
+    def all_q(self, states: StateBatch) -> Tensor:
+        b = states.image.shape[0]
+        p = self.lattice.n_poses
+        patches = self.patches(states.image).reshape(b * p, self.crop_size, self.crop_size)
+        hand = states.hand.repeat_interleave(p)
+        held = None if states.held is None else states.held.repeat_interleave(p, dim=0)
+        q = self.net.all_effectors(patches, hand, held)  # (B*P, E)
+        # Lattice order is effector-major: index = e * P + pose.
+        return q.reshape(b, p, -1).transpose(1, 2).reshape(b, -1)
+
+    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
+        effector, pose = torch.div(actions, self.lattice.n_poses, rounding_mode="floor"), (
+            actions % self.lattice.n_poses
+        )
+        patch = self.patches(states.image, pose)
+        return self.net(patch, effector, states.hand, states.held)
+
+
+def retarget(model: FlatQ | DeicticQ, lattice: Lattice, image: ImageSpec) -> FlatQ | DeicticQ:
+    """The same weights acting on another lattice or heightmap grid, where possible.
+
+    Deictic Q' sees only patches, so it moves to any lattice and grid of the
+    same pixel size; heightmaps are never resampled. The flat baseline's
+    outputs are tied to the lattice and image it was trained on.
+    """
+    if model.lattice.same_as(lattice) and model.image == image:
+        return model
+    if isinstance(model, DeicticQ):
+        if abs(model.image.pixel_size - image.pixel_size) > 1e-12:
+            raise ContractError(
+                f"model pixel size {model.image.pixel_size} m differs from the input's "
+                f"{image.pixel_size} m; heightmaps are never resampled"
+            )
+        return model.on_lattice(lattice, image)
+    raise ContractError(
+        f"a flat DQN model with {model.lattice.size} actions on a {model.image.shape} image "
+        f"cannot act on {lattice.size} actions on a {image.shape} image"
+    )
+
+
+def build_qmodel(
+    algo: str, lattice: Lattice, image: ImageSpec, crop_size: int, k: int, cfg: ConvConfig
+) -> FlatQ | DeicticQ:
+    """A fresh Q-function for ``algo`` ('deictic' or 'dqn')."""
+    if algo == "deictic":
+        net = DeicticQNet(crop_size, k, len(lattice.effectors), cfg)
+        return DeicticQ(net, lattice, image, crop_size)
+    if algo == "dqn":
+        if k != 1:
+            raise ValueError("the flat DQN baseline sees the whole image; use k = 1")
+        return FlatQ(lattice, image, cfg)
+    raise ValueError(f"unknown algo {algo!r}; choose from {ALGOS}")
+
+
+def state_batch(
+    observations: list[Observation], states: list[AbstractState], device: torch.device
+) -> StateBatch:
+    """Stack observations and their abstract states into a :class:`StateBatch`."""
+    image = torch.from_numpy(np.stack([o.heightmap.data for o in observations])).to(device)
+    hand = torch.tensor([s.hand for s in states], dtype=torch.float32, device=device)
+    held = None
+    if states and states[0].held is not None:
+        held = torch.from_numpy(np.stack([s.held for s in states])).to(device)  # type: ignore[misc]
+    return StateBatch(image, hand, held)

@@ -1,0 +1,1 @@
+"""Rollout and training processes: the single-process trainer and greedy evaluation."""
