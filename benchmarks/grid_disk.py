@@ -108,7 +108,15 @@ def main() -> None:
     t0 = time.perf_counter()
     a.out.mkdir(parents=True, exist_ok=True)
     runs = [
-        Run(algo, n, seed, a.episodes, a.eval_every, a.eval_episodes, a.out / "runs" / f"{algo}-{n}-s{seed}")
+        Run(
+            algo,
+            n,
+            seed,
+            a.episodes,
+            a.eval_every,
+            a.eval_episodes,
+            a.out / "runs" / f"{algo}-{n}-s{seed}",
+        )
         for algo, n in CURVES
         for seed in range(a.seeds)
     ]
@@ -132,7 +140,9 @@ def main() -> None:
         w.writerow(["curve", "seed", "episodes_to_90", "final_greedy_success", "wall_s"])
         for r in results:
             hit = episodes_to(r.episode, r.success, TARGET)
-            w.writerow([r.curve, r.seed, "" if hit is None else hit, r.success[-1], round(r.wall_s, 1)])
+            w.writerow(
+                [r.curve, r.seed, "" if hit is None else hit, r.success[-1], round(r.wall_s, 1)]
+            )
             hits.setdefault(r.curve, []).append(a.episodes if hit is None else hit)
             misses[r.curve] = misses.get(r.curve, 0) + (hit is None)
 

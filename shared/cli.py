@@ -76,8 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--episodes", type=_positive_int, default=1000)
     t.add_argument("--seed", type=_non_negative_int, default=0)
     t.add_argument("--out", type=Path, default=Path("runs/default"))
-    t.add_argument("--k", type=int, choices=(1, 2), default=1, help="abstract-state history (Eq. 3)")
-    t.add_argument("--eval-every", type=_non_negative_int, default=50, help="episodes between greedy evals")
+    t.add_argument(
+        "--k", type=int, choices=(1, 2), default=1, help="abstract-state history (Eq. 3)"
+    )
+    t.add_argument(
+        "--eval-every", type=_non_negative_int, default=50, help="episodes between greedy evals"
+    )
     t.add_argument("--eval-episodes", type=_positive_int, default=50)
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_device(t)
@@ -85,7 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("eval", help="greedy rollouts; prints JSON")
     src = e.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", type=_existing_file)
-    src.add_argument("--policy", choices=("oracle",), help="a built-in policy instead of a checkpoint")
+    src.add_argument(
+        "--policy", choices=("oracle",), help="a built-in policy instead of a checkpoint"
+    )
     e.add_argument("--task", type=_task_name, help="defaults to the checkpoint's task")
     e.add_argument("--episodes", type=_positive_int, default=100)
     e.add_argument("--seed", type=_non_negative_int, default=0)
@@ -136,7 +142,9 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         if a.task is None:
             raise UsageError("--policy oracle needs --task")
         task = make_task(a.task)
-        result = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), a.episodes, a.seed)
+        result = rollout(
+            oracle_policy(task), task, HistoryTracker(1, task.crop_size), a.episodes, a.seed
+        )
     else:
         import torch
 

@@ -18,15 +18,18 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+SNAP = 1e-9
+"""Pixels: sample points this close to a pixel centre snap onto it."""
+
 
 class BilinearTaps(NamedTuple):
     """Where and how much each patch pixel reads from a flattened image.
 
-    ``index`` points into ``image.ravel()`` extended by one trailing zero, so an
+    ``pixel`` points into ``image.ravel()`` extended by one trailing zero, so an
     out-of-image tap reads index H*W (value 0) with weight 0.
     """
 
-    index: NDArray[np.int64]
+    pixel: NDArray[np.int64]
     """(n, size, size, 4) flat pixel indices; H*W marks the zero pad."""
     weight: NDArray[np.float64]
     """(n, size, size, 4) bilinear weights, summing to 1 inside the image."""
@@ -67,12 +70,16 @@ def sample_points(
     return np.stack([rows, cols], axis=-1)
 
 
-def bilinear_taps(
-    points_rc: NDArray[np.floating], shape: tuple[int, int]
-) -> BilinearTaps:
-    """The four bilinear taps of each point in an image of ``shape``, zero outside."""
+def bilinear_taps(points_rc: NDArray[np.floating], shape: tuple[int, int]) -> BilinearTaps:
+    """The four bilinear taps of each point in an image of ``shape``, zero outside.
+
+    Points within ``SNAP`` pixels of a pixel centre read that pixel alone, so
+    round-off in world <-> pixel maps cannot leak weight into its neighbours.
+    """
     h, w = shape
     pts = np.asarray(points_rc, dtype=np.float64)
+    near = np.round(pts)
+    pts = np.where(np.abs(pts - near) < SNAP, near, pts)
     r, c = pts[..., 0], pts[..., 1]
     r0 = np.floor(r)
     c0 = np.floor(c)
@@ -80,13 +87,11 @@ def bilinear_taps(
     fc = c - c0
     rows = np.stack([r0, r0, r0 + 1, r0 + 1], axis=-1).astype(np.int64)
     cols = np.stack([c0, c0 + 1, c0, c0 + 1], axis=-1).astype(np.int64)
-    weight = np.stack(
-        [(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], axis=-1
-    )
+    weight = np.stack([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc], axis=-1)
     inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
     index = np.where(inside, rows * w + cols, h * w)
     weight = np.where(inside, weight, 0.0)
-    return BilinearTaps(index=index, weight=weight)
+    return BilinearTaps(pixel=index, weight=weight)
 
 
 def crop_taps(
@@ -102,7 +107,7 @@ def crop_taps(
 def apply_taps(image: NDArray[np.floating], taps: BilinearTaps) -> NDArray[np.float32]:
     """Read the patches that ``taps`` describe out of a 2-D image."""
     flat = np.append(np.asarray(image, dtype=np.float64).ravel(), 0.0)
-    return (flat[taps.index] * taps.weight).sum(axis=-1).astype(np.float32)
+    return (flat[taps.pixel] * taps.weight).sum(axis=-1).astype(np.float32)
 
 
 def crop(

@@ -178,9 +178,7 @@ def action_to_index(
         raise ValueError(f"effector {action.effector!r} not in lattice {lattice.effectors}")
     gaps = [_angle_gap(action.theta, float(t), period) for t in lattice.thetas]
     o = int(np.argmin(gaps))
-    d = np.hypot(
-        lattice.positions[o, :, 0] - action.x, lattice.positions[o, :, 1] - action.y
-    )
+    d = np.hypot(lattice.positions[o, :, 0] - action.x, lattice.positions[o, :, 1] - action.y)
     p = int(np.argmin(d))
     if gaps[o] > tol or d[p] > tol:
         raise ValueError(f"{action} is not on the lattice (tolerance {tol})")

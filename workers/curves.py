@@ -34,7 +34,9 @@ def plot_training_curve(
 ) -> None:
     """Training success (moving average) and greedy evaluation success vs episode."""
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(episodes, moving_average(success, window), label=f"training (ε-greedy, {window}-ep mean)")
+    ax.plot(
+        episodes, moving_average(success, window), label=f"training (ε-greedy, {window}-ep mean)"
+    )
     if eval_episodes:
         ax.plot(eval_episodes, eval_success, marker="o", ms=3, label="greedy evaluation")
     ax.axhline(0.9, color="grey", lw=0.8, ls="--")

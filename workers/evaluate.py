@@ -61,14 +61,14 @@ def rollout(
             obs = task.reset()
         state = tracker.reset(obs.hand)
         solved = False
-        for t in range(1, task.max_steps + 1):
+        while True:
             action = policy(obs, state)
             res = task.step(action)
+            steps += 1
             state = tracker.step(obs.heightmap, action, res.observation.hand)
             obs = res.observation
             solved = solved or is_success(res)
             if res.terminated or res.truncated:
                 break
         successes += solved
-        steps += t
     return EvalResult(successes / episodes, steps / episodes, episodes)

@@ -109,7 +109,9 @@ def train(cfg: TrainConfig) -> TrainResult:
     greedy = greedy_policy(dqn.online, device)
 
     def evaluate(episode: int) -> EvalResult:
-        res = rollout(greedy, eval_task, HistoryTracker(cfg.k, task.crop_size), cfg.eval_episodes, eval_seed)
+        res = rollout(
+            greedy, eval_task, HistoryTracker(cfg.k, task.crop_size), cfg.eval_episodes, eval_seed
+        )
         eval_rows.append(
             {
                 "episode": episode,
@@ -122,7 +124,9 @@ def train(cfg: TrainConfig) -> TrainResult:
         )
         return res
 
-    bar = tqdm(range(cfg.episodes), desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, unit="ep")
+    bar = tqdm(
+        range(cfg.episodes), desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, unit="ep"
+    )
     last_eval: EvalResult | None = None
     for ep in bar:
         if ep:
@@ -205,7 +209,11 @@ def train(cfg: TrainConfig) -> TrainResult:
     return TrainResult(out, ckpt, last_eval, env_steps, dqn.updates, time.perf_counter() - t0)
 
 
-def _write_csv(path: Path, fields: tuple[str, ...], rows: list[dict[str, float | int | str]] | list[dict[str, float | int]]) -> None:
+def _write_csv(
+    path: Path,
+    fields: tuple[str, ...],
+    rows: list[dict[str, float | int | str]] | list[dict[str, float | int]],
+) -> None:
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from shared import __version__
@@ -85,8 +85,6 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], Checkpoi
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        from safetensors import safe_open
-
         with safe_open(str(path), framework="pt") as f:
             header = f.metadata() or {}
         tensors = load_file(str(path))
@@ -101,7 +99,9 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], Checkpoi
     return tensors, meta
 
 
-def load_model(path: str | Path, device: torch.device | str = "cpu") -> tuple[FlatQ | DeicticQ, CheckpointMeta]:
+def load_model(
+    path: str | Path, device: torch.device | str = "cpu"
+) -> tuple[FlatQ | DeicticQ, CheckpointMeta]:
     """Rebuild the Q-function a checkpoint holds, with its weights loaded."""
     tensors, meta = read_checkpoint(path)
     try:

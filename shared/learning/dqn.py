@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from shared.learning.qmodels import FlatQ, DeicticQ, StateBatch
+from shared.learning.qmodels import DeicticQ, FlatQ, StateBatch
 from shared.learning.replay import TransitionBatch
 
 

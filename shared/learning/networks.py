@@ -115,9 +115,7 @@ class DeicticQNet(nn.Module):
         z = self.trunk(x * self.cfg.height_scale)
         return self.out(self.fc(torch.cat([z, hand.unsqueeze(1)], dim=1)))
 
-    def forward(
-        self, patch: Tensor, effector: Tensor, hand: Tensor, held: Tensor | None
-    ) -> Tensor:
+    def forward(self, patch: Tensor, effector: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
         """Q' of each (patch, effector) row: (B,)."""
         q = self.all_effectors(patch, hand, held)
         return q.gather(1, effector.long().unsqueeze(1)).squeeze(1)

@@ -44,7 +44,11 @@ class ImageSpec:
     origin: tuple[float, float]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"shape": list(self.shape), "pixel_size": self.pixel_size, "origin": list(self.origin)}
+        return {
+            "shape": list(self.shape),
+            "pixel_size": self.pixel_size,
+            "origin": list(self.origin),
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ImageSpec:
@@ -111,7 +115,7 @@ class DeicticQ(nn.Module):
         self.image = image
         self.crop_size = crop_size
         taps = lattice_taps(lattice, image.shape, image.pixel_size, image.origin, crop_size)
-        self.register_buffer("index", torch.from_numpy(taps.index), persistent=False)
+        self.register_buffer("index", torch.from_numpy(taps.pixel), persistent=False)
         self.register_buffer(
             "weight", torch.from_numpy(taps.weight.astype(np.float32)), persistent=False
         )
@@ -143,8 +147,9 @@ class DeicticQ(nn.Module):
         return q.reshape(b, p, -1).transpose(1, 2).reshape(b, -1)
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
-        effector, pose = torch.div(actions, self.lattice.n_poses, rounding_mode="floor"), (
-            actions % self.lattice.n_poses
+        effector, pose = (
+            torch.div(actions, self.lattice.n_poses, rounding_mode="floor"),
+            (actions % self.lattice.n_poses),
         )
         patch = self.patches(states.image, pose)
         return self.net(patch, effector, states.hand, states.held)

@@ -47,4 +47,12 @@ def make_task(name: str, **options: object) -> Task:
     return spec.factory(**options)
 
 
-__all__ = ["TASKS", "Observation", "StepResult", "Task", "TaskSpec", "UnknownTaskError", "make_task"]
+__all__ = [
+    "TASKS",
+    "Observation",
+    "StepResult",
+    "Task",
+    "TaskSpec",
+    "UnknownTaskError",
+    "make_task",
+]

@@ -1,0 +1,139 @@
+"""The ``deictic`` console script, run as a real process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+DEICTIC = str(Path(sys.executable).parent / "deictic")
+
+
+def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([DEICTIC, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_tasks_lists_grid_disk() -> None:
+    p = run("tasks")
+    assert p.returncode == 0
+    names = [line.split()[0] for line in p.stdout.splitlines()]
+    assert names == ["grid-disk-3", "grid-disk-4", "grid-disk-5"]
+
+
+def test_train_then_eval_round_trip(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = run(
+        "train",
+        "--task",
+        "grid-disk-3",
+        "--algo",
+        "deictic",
+        "--episodes",
+        "150",
+        "--seed",
+        "0",
+        "--out",
+        str(out),
+        "--eval-every",
+        "50",
+    )
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["checkpoint"] == str(out / "checkpoint.safetensors")
+    assert "success" in p.stderr  # the progress bar shows the running success rate
+    for name in ("metrics.csv", "eval.csv", "checkpoint.safetensors", "curve.png"):
+        assert (out / name).is_file()
+    p = run("eval", "--checkpoint", str(out / "checkpoint.safetensors"), "--episodes", "20")
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout)
+    assert set(res) == {"success_rate", "mean_steps", "episodes"} and res["episodes"] == 20
+    # Deictic Q' transfers to a bigger grid; the flat baseline cannot.
+    p = run(
+        "eval",
+        "--checkpoint",
+        str(out / "checkpoint.safetensors"),
+        "--task",
+        "grid-disk-5",
+        "--episodes",
+        "5",
+    )
+    assert p.returncode == 0, p.stderr
+
+
+def test_oracle_eval() -> None:
+    p = run("eval", "--policy", "oracle", "--task", "grid-disk-5", "--episodes", "30")
+    assert p.returncode == 0
+    assert json.loads(p.stdout) == {"success_rate": 1.0, "mean_steps": 2.0, "episodes": 30}
+
+
+@pytest.fixture(scope="module")
+def flat_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("flat")
+    p = run(
+        "train",
+        "--task",
+        "grid-disk-3",
+        "--algo",
+        "dqn",
+        "--episodes",
+        "3",
+        "--out",
+        str(out),
+        "--no-progress",
+    )
+    assert p.returncode == 0, p.stderr
+    return out / "checkpoint.safetensors"
+
+
+def _bad(tmp_path: Path, flat: Path) -> list[list[str]]:
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\x00not a checkpoint")
+    return [
+        ["train", "--task", "grid-disk-9"],
+        ["train", "--task", "grid-disk-3", "--episodes", "0"],
+        ["train", "--task", "grid-disk-3", "--episodes", "ten"],
+        ["train", "--task", "grid-disk-3", "--seed", "-1"],
+        [
+            "train",
+            "--task",
+            "grid-disk-3",
+            "--algo",
+            "dqn",
+            "--k",
+            "2",
+            "--episodes",
+            "1",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        [
+            "train",
+            "--task",
+            "grid-disk-3",
+            "--device",
+            "cuda:7",
+            "--episodes",
+            "1",
+            "--out",
+            str(tmp_path / "y"),
+        ],
+        ["eval", "--checkpoint", str(tmp_path / "missing.safetensors")],
+        ["eval", "--checkpoint", str(junk)],
+        ["eval", "--checkpoint", str(flat), "--task", "grid-disk-5"],
+        ["eval", "--policy", "oracle"],
+        ["eval"],
+        ["frobnicate"],
+        [],
+    ]
+
+
+def test_bad_usage_exits_2_with_one_line(tmp_path: Path, flat_checkpoint: Path) -> None:
+    for args in _bad(tmp_path, flat_checkpoint):
+        p = run(*args)
+        assert p.returncode == 2, (args, p.stderr)
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1, (args, p.stderr)
+        assert "Traceback" not in p.stderr and "error" in lines[0]

@@ -1,0 +1,90 @@
+"""Toy problems that must be learned to a threshold (tiny budgets)."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from workers.train import TrainConfig, train
+
+
+def test_deictic_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
+    res = train(
+        TrainConfig(
+            task="grid-disk-3",
+            algo="deictic",
+            episodes=250,
+            seed=1,
+            out=tmp_path,
+            eval_every=50,
+            eval_episodes=50,
+            device="cpu",
+            progress=False,
+        )
+    )
+    assert res.final_eval.success_rate >= 0.9
+    assert res.final_eval.mean_steps <= 2.5  # pick, then place
+
+
+def test_deictic_k2_learns_grid_disk_3(tmp_path: Path) -> None:
+    res = train(
+        TrainConfig(
+            task="grid-disk-3",
+            algo="deictic",
+            k=2,
+            episodes=250,
+            seed=2,
+            out=tmp_path,
+            eval_every=0,
+            eval_episodes=50,
+            device="cpu",
+            progress=False,
+        )
+    )
+    assert res.final_eval.success_rate >= 0.9
+
+
+def test_flat_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
+    res = train(
+        TrainConfig(
+            task="grid-disk-3",
+            algo="dqn",
+            episodes=1200,
+            seed=0,
+            out=tmp_path,
+            eval_every=200,
+            eval_episodes=50,
+            device="cpu",
+            progress=False,
+        )
+    )
+    assert res.final_eval.success_rate >= 0.8
+
+
+@pytest.mark.parametrize("algo", ["deictic", "dqn"])
+def test_outputs(tmp_path: Path, algo: str) -> None:
+    res = train(
+        TrainConfig(
+            task="grid-disk-4",
+            algo=algo,
+            episodes=12,
+            seed=0,
+            out=tmp_path,
+            eval_every=5,
+            eval_episodes=3,
+            device="cpu",
+            progress=False,
+        )
+    )
+    with open(tmp_path / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 12
+    assert list(rows[0]) == ["episode", "reward", "success", "epsilon", "loss", "steps"]
+    assert float(rows[0]["epsilon"]) == 1.0 and float(rows[-1]["epsilon"]) == pytest.approx(0.1)
+    with open(tmp_path / "eval.csv") as f:
+        evals = [int(r["episode"]) for r in csv.DictReader(f)]
+    assert evals == [5, 10, 12]
+    assert res.checkpoint.is_file() and (tmp_path / "curve.png").stat().st_size > 1000
+    assert res.env_steps == sum(int(r["steps"]) for r in rows)

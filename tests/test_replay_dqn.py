@@ -1,0 +1,90 @@
+"""Replay buffer and the DQN update."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
+from shared.learning.networks import ConvConfig
+from shared.learning.qmodels import ImageSpec, build_qmodel
+from shared.learning.replay import ReplayBuffer, Transition, TransitionBatch
+from shared.tasks.grid_disk import GridDisk, GridDiskConfig
+
+
+def _t(i: int, held: bool = False) -> Transition:
+    img = np.full((9, 9), i, np.float32)
+    h = np.full((9, 9), i, np.float32) if held else None
+    return Transition(img, 0.0, h, i, float(i), img + 1, 1.0, h, i % 2 == 0)
+
+
+def test_ring_buffer_overwrites_oldest() -> None:
+    buf = ReplayBuffer(3, (9, 9), None)
+    for i in range(5):
+        buf.add(_t(i))
+    assert len(buf) == 3
+    b = buf.sample(200, np.random.default_rng(0))
+    assert set(b.action.tolist()) == {2, 3, 4}
+    np.testing.assert_array_equal(b.image[:, 0, 0], b.action.astype(np.float32))
+    np.testing.assert_array_equal(b.terminated, (b.action % 2 == 0).astype(np.float32))
+
+
+def test_k2_buffer_needs_held_patches() -> None:
+    buf = ReplayBuffer(4, (9, 9), (9, 9))
+    buf.add(_t(1, held=True))
+    assert buf.sample(2, np.random.default_rng(0)).held.shape == (2, 9, 9)  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="held"):
+        buf.add(_t(1))
+    with pytest.raises(ValueError, match="empty"):
+        ReplayBuffer(2, (9, 9), None).sample(1, np.random.default_rng(0))
+
+
+def test_linear_epsilon() -> None:
+    assert linear_epsilon(1.0, 0.1, 0.0) == 1.0
+    assert linear_epsilon(1.0, 0.1, 1.0) == pytest.approx(0.1)
+    assert linear_epsilon(1.0, 0.1, 0.5) == pytest.approx(0.55)
+    assert linear_epsilon(0.5, 0.1, 7.0) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("algo,double", [("deictic", False), ("deictic", True), ("dqn", False)])
+def test_updates_fit_a_fixed_batch_and_sync_the_target(algo: str, double: bool) -> None:
+    torch.manual_seed(0)
+    env = GridDisk(GridDiskConfig(size=3))
+    obs = env.reset(seed=0)
+    hm = obs.heightmap
+    model = build_qmodel(
+        algo, env.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin), 9, 1, ConvConfig()
+    )
+    dqn = DQN(model, DQNConfig(target_update_every=5, double=double, lr=1e-3), torch.device("cpu"))
+    img = np.stack([hm.data] * 4)
+    batch = TransitionBatch(
+        img,
+        np.zeros(4, np.float32),
+        None,
+        np.array([0, 3, 10, 17]),
+        np.array([1, 0, 1, 0], np.float32),
+        img,
+        np.ones(4, np.float32),
+        None,
+        np.ones(4, np.float32),
+    )
+    first = dqn.update(batch)
+    for _ in range(200):
+        last = dqn.update(batch)
+    assert last < first * 0.1
+    assert dqn.updates == 201
+
+    def same() -> bool:
+        pairs = zip(dqn.online.parameters(), dqn.target.parameters(), strict=True)
+        return all(torch.equal(p, q) for p, q in pairs)
+
+    assert not same()  # last copied at update 200
+    for _ in range(4):
+        dqn.update(batch)
+    assert same()  # copied at update 205
+    assert not any(q.requires_grad for q in dqn.target.parameters())
+    # Terminal targets are the rewards themselves.
+    states = dqn._states(batch, nxt=False)
+    q = dqn.online.taken_q(states, torch.from_numpy(batch.action)).detach().numpy()
+    np.testing.assert_allclose(q, batch.reward, atol=0.05)
