@@ -198,9 +198,5 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
 
 
-def _exit() -> NoReturn:
-    sys.exit(main())
-
-
 if __name__ == "__main__":
-    _exit()
+    sys.exit(main())

@@ -69,12 +69,14 @@ class DQN:
         return int(self.q_values(states)[0].argmax())
 
     def _states(self, b: TransitionBatch, nxt: bool) -> StateBatch:
-        def t(a: np.ndarray | None) -> Tensor | None:
-            return None if a is None else torch.from_numpy(a).to(self.device)
-
-        if nxt:
-            return StateBatch(t(b.next_image), t(b.next_hand), t(b.next_held))  # type: ignore[arg-type]
-        return StateBatch(t(b.image), t(b.hand), t(b.held))  # type: ignore[arg-type]
+        image, hand, held = (
+            (b.next_image, b.next_hand, b.next_held) if nxt else (b.image, b.hand, b.held)
+        )
+        return StateBatch(
+            torch.from_numpy(image).to(self.device),
+            torch.from_numpy(hand).to(self.device),
+            None if held is None else torch.from_numpy(held).to(self.device),
+        )
 
     def update(self, b: TransitionBatch) -> float:
         """One gradient step on a batch; returns the Huber TD loss."""
