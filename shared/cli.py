@@ -61,6 +61,23 @@ def _existing_file(text: str) -> Path:
     return p
 
 
+def _add_task_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--split",
+        choices=("train", "test", "pose-train", "pose-test"),
+        help="generalisation split (simulated tasks; default train)",
+    )
+    p.add_argument("--stage", type=_positive_int, help="curriculum stage (block-align: 1-8)")
+
+
+def _task_options(a: argparse.Namespace) -> dict[str, object]:
+    """Options for make_task from --split/--stage; refused for tasks that lack them."""
+    opts = {k: v for k, v in (("split", a.split), ("stage", a.stage)) if v is not None}
+    if opts and a.task is not None and not TASKS[a.task].simulated:
+        raise UsageError(f"{a.task} takes no {' or '.join('--' + k for k in opts)}")
+    return opts
+
+
 def _add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto (GPU if present), cpu or cuda")
     p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads")
@@ -84,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--eval-episodes", type=_positive_int, default=50)
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_task_options(t)
     _add_device(t)
 
     e = sub.add_parser("eval", help="greedy rollouts; prints JSON")
@@ -95,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--task", type=_task_name, help="defaults to the checkpoint's task")
     e.add_argument("--episodes", type=_positive_int, default=100)
     e.add_argument("--seed", type=_non_negative_int, default=0)
+    _add_task_options(e)
     _add_device(e)
 
     sub.add_parser("tasks", help="list the registered tasks")
@@ -116,6 +135,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         device=a.device,
         threads=a.threads,
         progress=not a.no_progress,
+        task_options=_task_options(a),
     )
     try:
         res = train(cfg)
@@ -163,14 +183,18 @@ def _cmd_eval(a: argparse.Namespace) -> int:
             model, meta = load_model(a.checkpoint, device)
         except CheckpointError as err:
             raise UsageError(str(err)) from err
-        task = make_task(a.task or meta.task)
-        hm = task.reset(seed=a.seed).heightmap
+        a.task = a.task or meta.task
+        task = make_task(a.task, **_task_options(a))
         try:
-            model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
-        except ContractError as err:
-            raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
-        tracker = HistoryTracker(meta.k, meta.crop_size)
-        result = rollout(greedy_policy(model, device), task, tracker, a.episodes, a.seed)
+            hm = task.reset(seed=a.seed).heightmap
+            try:
+                model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
+            except ContractError as err:
+                raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
+            tracker = HistoryTracker(meta.k, meta.crop_size)
+            result = rollout(greedy_policy(model, device), task, tracker, a.episodes, a.seed)
+        finally:
+            task.close()
     print(json.dumps(result.to_dict()))
     return 0
 

@@ -20,7 +20,8 @@ def test_tasks_lists_grid_disk() -> None:
     p = run("tasks")
     assert p.returncode == 0
     names = [line.split()[0] for line in p.stdout.splitlines()]
-    assert names == ["grid-disk-3", "grid-disk-4", "grid-disk-5"]
+    assert names[:3] == ["grid-disk-3", "grid-disk-4", "grid-disk-5"]
+    assert "block-align" in names
 
 
 def test_train_then_eval_round_trip(tmp_path: Path) -> None:

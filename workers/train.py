@@ -9,8 +9,10 @@ from __future__ import annotations
 import csv
 import time
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,7 +26,7 @@ from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
 from shared.learning.qmodels import ImageSpec, build_qmodel, state_batch
 from shared.learning.replay import ReplayBuffer, Transition
-from shared.tasks import make_task
+from shared.tasks import Task, make_task
 from workers.curves import plot_training_curve
 from workers.evaluate import EvalResult, greedy_policy, is_success, rollout
 
@@ -62,6 +64,8 @@ class TrainConfig:
     """torch intra-op threads on the CPU."""
     progress: bool = True
     """Show a progress bar."""
+    task_options: Mapping[str, Any] = field(default_factory=dict)
+    """Task config overrides, e.g. split and stage of a simulated task."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
     conv: ConvConfig = field(default_factory=ConvConfig)
 
@@ -88,8 +92,23 @@ def train(cfg: TrainConfig) -> TrainResult:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    task = make_task(cfg.task)
-    eval_task = make_task(cfg.task)
+    task = make_task(cfg.task, **cfg.task_options)
+    eval_task = make_task(cfg.task, **cfg.task_options)
+    try:
+        return _train(cfg, task, eval_task, device, rng, t0)
+    finally:
+        task.close()
+        eval_task.close()
+
+
+def _train(
+    cfg: TrainConfig,
+    task: Task,
+    eval_task: Task,
+    device: torch.device,
+    rng: np.random.Generator,
+    t0: float,
+) -> TrainResult:
     obs = task.reset(seed=cfg.seed)
     hm = obs.heightmap
     image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)

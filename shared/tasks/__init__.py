@@ -1,16 +1,18 @@
 """The task registry: names from docs/contracts.md mapped to task factories.
 
-A new task is one new module plus one entry here.
+A new task is one new module plus one entry here. Factories are named as
+``module:function`` and imported on first use, so listing the tasks (or using
+grid-disk) never imports pybullet.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import importlib
+from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import partial
 from types import MappingProxyType
+from typing import Any
 
-from shared.tasks import grid_disk
 from shared.tasks.base import Observation, StepResult, Task
 
 
@@ -20,23 +22,41 @@ class TaskSpec:
 
     name: str
     summary: str
-    factory: Callable[..., Task]
+    factory: str
+    """``module:function`` returning the task; keyword options override its config."""
+    defaults: tuple[tuple[str, Any], ...] = ()
+    """Options this name fixes (e.g. the grid size)."""
+    simulated: bool = False
+    """Runs in pybullet (takes ``split``, ``stage`` and other sim options)."""
+
+    def make(self, **options: Any) -> Task:
+        module, func = self.factory.split(":")
+        return getattr(importlib.import_module(module), func)(**dict(self.defaults), **options)
 
 
 class UnknownTaskError(ValueError):
     """Raised for a task name that is not registered."""
 
 
-TASKS: Mapping[str, TaskSpec] = MappingProxyType(
-    {
-        f"grid-disk-{n}": TaskSpec(
+_SPECS = [
+    *(
+        TaskSpec(
             f"grid-disk-{n}",
             f"paper §2.2: place one disk beside the other on a {n}x{n} grid",
-            partial(grid_disk.make, n),
+            "shared.tasks.grid_disk:make",
+            (("size", n),),
         )
         for n in (3, 4, 5)
-    }
-)
+    ),
+    TaskSpec(
+        "block-align",
+        "paper §5.1: pick one block, place it in line with the other (Table 1 stages 1-8)",
+        "shared.tasks.block_align:make",
+        simulated=True,
+    ),
+]
+
+TASKS: Mapping[str, TaskSpec] = MappingProxyType({s.name: s for s in _SPECS})
 
 
 def make_task(name: str, **options: object) -> Task:
@@ -44,7 +64,7 @@ def make_task(name: str, **options: object) -> Task:
     spec = TASKS.get(name)
     if spec is None:
         raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
-    return spec.factory(**options)
+    return spec.make(**options)
 
 
 __all__ = [

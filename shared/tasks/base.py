@@ -50,6 +50,10 @@ class Task(Protocol):
         """An optimal next action computed from the true scene state."""
         ...
 
+    def close(self) -> None:
+        """Release what the task holds (a physics client, for simulated tasks)."""
+        ...
+
 
 def check_finite_action(action: Action) -> None:
     """Raise ValueError for a NaN or infinite pose."""

@@ -12,7 +12,7 @@ pixels wide and a disk is a raised disk stamp, plus the hand bit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -175,6 +175,9 @@ class GridDisk:
         (other,) = s.disks
         return self._action("place", self._free_neighbours(other)[0])
 
+    def close(self) -> None:
+        """Nothing to release: grid-disk holds no external resources."""
+
     def _free_neighbours(self, cell: Cell) -> list[Cell]:
         r, c = cell
         cand = [(r, c - 1), (r, c + 1)]
@@ -198,6 +201,6 @@ class GridDisk:
         return Observation(heightmap=hm, hand=1.0 if self._state.holding else 0.0)
 
 
-def make(size: int, **options: object) -> GridDisk:
-    """Build grid-disk-``size`` with optional :class:`GridDiskConfig` overrides."""
-    return GridDisk(replace(GridDiskConfig(size=size), **options))  # type: ignore[arg-type]
+def make(**options: object) -> GridDisk:
+    """Build grid-disk with :class:`GridDiskConfig` overrides (``size`` picks N)."""
+    return GridDisk(GridDiskConfig(**options))  # type: ignore[arg-type]

@@ -1,0 +1,79 @@
+"""Grasp and release heights from the heightmap under the gripper's footprint.
+
+The robot and the simulation both decide how low to go from what the
+heightmap shows between and under the finger pads, so the policy server can
+return z and the client never needs object models.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.geometry import apply_taps, bilinear_taps
+from shared.heightmap import Heightmap, world_to_pixel
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """The parallel-jaw gripper's shadow on the table, and how deep it grasps."""
+
+    stroke: float = 0.085
+    """Opening between the finger pads in metres (2F-85)."""
+    pad_thickness: float = 0.01
+    """Pad size along the jaw axis."""
+    pad_width: float = 0.022
+    """Pad size across the jaw axis."""
+    grasp_depth: float = 0.02
+    """How far below the top of what lies between the pads to close."""
+    min_z: float = 0.005
+    """Lowest TCP height: the fingertips stay this far above the table."""
+    clearance: float = 0.005
+    """Gap left under a released object."""
+
+
+def rectangle_heights(
+    hm: Heightmap, x: float, y: float, theta: float, along: float, across: float
+) -> NDArray[np.float32]:
+    """Heights sampled every pixel over a rectangle centred at (x, y), long side at theta."""
+    ps = hm.pixel_size
+    nu = max(1, int(np.ceil(along / ps)))
+    nv = max(1, int(np.ceil(across / ps)))
+    u = (np.arange(nu) - (nu - 1) / 2) * (along / nu)
+    v = (np.arange(nv) - (nv - 1) / 2) * (across / nv)
+    uu, vv = np.meshgrid(u, v)
+    c, s = np.cos(theta), np.sin(theta)
+    pts = np.stack([x + c * uu - s * vv, y + s * uu + c * vv], axis=-1)
+    rc = world_to_pixel(pts, hm.origin, hm.pixel_size)
+    return apply_taps(hm.data, bilinear_taps(rc, hm.shape)).ravel()
+
+
+def pick_height(
+    hm: Heightmap, x: float, y: float, theta: float, fp: Footprint = Footprint()
+) -> float:
+    """TCP height at which to close: ``grasp_depth`` below the top between the pads."""
+    top = float(rectangle_heights(hm, x, y, theta, fp.stroke, fp.pad_width).max())
+    return max(top - fp.grasp_depth, fp.min_z)
+
+
+def support_height(
+    hm: Heightmap, x: float, y: float, theta: float, fp: Footprint = Footprint()
+) -> float:
+    """Height of what an object grasped here stands on: the lowest point under the jaws."""
+    span = fp.stroke + 2 * fp.pad_thickness
+    return float(rectangle_heights(hm, x, y, theta, span, fp.pad_width).min())
+
+
+def place_height(
+    hm: Heightmap, x: float, y: float, theta: float, held_below: float, fp: Footprint = Footprint()
+) -> float:
+    """TCP height at which to open so the held object just clears what is below.
+
+    ``held_below`` is how far the held object reaches below the TCP (grasp
+    height minus support height at pick time).
+    """
+    span = fp.stroke + 2 * fp.pad_thickness
+    under = float(rectangle_heights(hm, x, y, theta, span, fp.pad_width).max())
+    return max(under + held_below + fp.clearance, fp.min_z)

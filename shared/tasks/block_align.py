@@ -1,0 +1,186 @@
+"""block-align (paper §5.1, Figure 4): pick one block and place it in line with the other.
+
+Two objects (disks in curriculum stages 1-2, blocks after) lie at poses drawn
+from the stage's own lattice (Table 1, ``curricula/block_align.json``), and
+the action lattice is that stage's. The episode succeeds (+1, ends) when,
+after a step, nothing is held and the two objects are aligned:
+
+- disks: touching or nearly (centre distance within 2r - 5 mm .. 2r + 20 mm);
+- blocks: parallel within 15 degrees and either side by side (offset along the
+  other's short axis of w - 5 mm .. w + 20 mm, lateral < 15 mm) or end to end
+  (along its long axis, L - 5 mm .. L + 20 mm, lateral < 15 mm).
+
+A scene is infeasible when no aligned pose for either object lies inside the
+workspace (two blocks diagonal in a corner, as the paper notes); reset records
+it in ``self.feasible``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from shared.lattice import Action
+from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.sim_task import SimTask, SimTaskConfig
+
+STAGES: tuple[Stage, ...] = load_stages("block_align")
+
+GAP = 0.008
+"""Metres the oracle leaves between objects placed end to end."""
+SIDE_GAP = 0.014
+"""Side by side the jaws close across the gap, so a finger pad must fit in it."""
+SLACK_IN, SLACK_OUT, LATERAL = 0.005, 0.02, 0.015
+PARALLEL = math.radians(15)
+
+
+@dataclass(frozen=True)
+class BlockAlignConfig(SimTaskConfig):
+    """block-align: curriculum stage and object sizes."""
+
+    stage: int = 8
+    """Curriculum stage 1-8 of Table 1."""
+    block: tuple[float, float, float] = (0.025, 0.05, 0.025)
+    """Block size (short side, long side, height) in metres."""
+    disk_radius: float = 0.02
+    disk_height: float = 0.025
+
+
+def _wrap_pi(a: float) -> float:
+    """Angle difference folded into [-pi/2, pi/2) (blocks are symmetric under pi)."""
+    return (a + math.pi / 2) % math.pi - math.pi / 2
+
+
+class BlockAlign(SimTask):
+    """The block alignment task at one curriculum stage."""
+
+    name = "block-align"
+
+    def __init__(self, cfg: BlockAlignConfig | None = None) -> None:
+        cfg = cfg or BlockAlignConfig()
+        if not 1 <= cfg.stage <= len(STAGES):
+            raise ValueError(f"block-align has stages 1-{len(STAGES)}, got {cfg.stage}")
+        self.stage = STAGES[cfg.stage - 1]
+        cfg = replace(cfg, positions=self.stage.side, orientations=self.stage.orientations)
+        self.bcfg = cfg
+        super().__init__(cfg)
+        self.feasible = True
+        self._rel_yaw = 0.0
+
+    @property
+    def disks(self) -> bool:
+        return self.stage.objects == "disks"
+
+    # -- scene --------------------------------------------------------------------
+
+    def spawn(self, rng: np.random.Generator) -> None:
+        positions = self.lattice.positions[0]
+        thetas = self.lattice.thetas
+        min_dist = 0.09
+        for _ in range(10_000):
+            i, j = rng.choice(len(positions), size=2, replace=False)
+            yaws = rng.choice(thetas, size=2)
+            (xa, ya), (xb, yb) = positions[i], positions[j]
+            if math.hypot(xa - xb, ya - yb) < min_dist:
+                continue
+            if all(
+                self.accepts_pose(x, y, t)
+                for (x, y), t in zip((positions[i], positions[j]), yaws, strict=True)
+            ):
+                break
+        else:
+            raise RuntimeError("could not sample a block-align scene for this split")
+        for (x, y), yaw in zip((positions[i], positions[j]), yaws, strict=True):
+            self.objects.append(self._add(float(x), float(y), float(yaw)))
+        self.feasible = bool(self._targets(0, 1) or self._targets(1, 0))
+
+    def _add(self, x: float, y: float, yaw: float) -> int:
+        c = self.bcfg
+        if self.disks:
+            return self.scene.add_cylinder(c.disk_radius, c.disk_height, x, y)
+        w, length, h = c.block
+        return self.scene.add_box((w / 2, length / 2, h / 2), x, y, yaw)
+
+    # -- success ------------------------------------------------------------------
+
+    def aligned(self, a: int, b: int) -> bool:
+        """Whether object ``a`` sits in line with object ``b`` (module docstring)."""
+        if self.scene.tilt(a) > 0.2 or self.scene.tilt(b) > 0.2:
+            return False
+        (pa, ya), (pb, yb) = self.scene.pose(a), self.scene.pose(b)
+        d = pa[:2] - pb[:2]
+        if self.disks:
+            r2 = 2 * self.bcfg.disk_radius
+            return r2 - SLACK_IN <= float(np.hypot(*d)) <= r2 + SLACK_OUT
+        if abs(_wrap_pi(ya - yb)) > PARALLEL:
+            return False
+        c, s = math.cos(yb), math.sin(yb)
+        u, v = abs(c * d[0] + s * d[1]), abs(-s * d[0] + c * d[1])
+        w, length, _ = self.bcfg.block
+        side = w - SLACK_IN <= u <= w + SLACK_OUT and v < LATERAL
+        end = length - SLACK_IN <= v <= length + SLACK_OUT and u < LATERAL
+        return side or end
+
+    def reward(self) -> tuple[float, bool]:
+        if self.held is None and len(self.objects) == 2:
+            a, b = self.objects
+            if self.aligned(a, b) or self.aligned(b, a):
+                return 1.0, True
+        return 0.0, False
+
+    # -- oracle ---------------------------------------------------------------------
+
+    def _targets(self, mover: int, anchor: int) -> list[tuple[float, float, float]]:
+        """Aligned poses (x, y, yaw) for ``mover`` beside ``anchor`` inside the workspace."""
+        pb, yb = self.scene.pose(self.objects[anchor])
+        half = self.cfg.workspace.size / 2 - 0.03
+        if self.disks:
+            # Beside the other disk, jaws closing across the line between them.
+            r2 = 2 * self.bcfg.disk_radius + GAP
+            dirs = [k * math.pi / 2 for k in range(4)]
+            cands = [
+                (pb[0] + r2 * math.cos(t), pb[1] + r2 * math.sin(t), (t + math.pi / 2) % math.pi)
+                for t in dirs
+            ]
+        else:
+            w, length, _ = self.bcfg.block
+            c, s = math.cos(yb), math.sin(yb)
+            cands = []
+            for dist, (ux, uy) in ((length + GAP, (-s, c)), (w + SIDE_GAP, (c, s))):
+                for sign in (1, -1):
+                    cands.append((pb[0] + sign * dist * ux, pb[1] + sign * dist * uy, yb))
+        pm, _ = self.scene.pose(self.objects[mover])
+        inside = [t for t in cands if abs(t[0]) <= half and abs(t[1]) <= half]
+        # Targets where the mover lies now are no good; keep the rest in order.
+        return [t for t in inside if math.hypot(t[0] - pm[0], t[1] - pm[1]) > 0.06]
+
+    def oracle(self) -> Action:
+        if self.held is None:
+            for mover, anchor in ((0, 1), (1, 0)):
+                targets = self._targets(mover, anchor)
+                if targets:
+                    p, yaw = self.scene.pose(self.objects[mover])
+                    # Blocks: close across the short side (the block's x axis). Disks
+                    # are round, so grasp already turned the way the place needs.
+                    theta = targets[0][2] if self.disks else yaw % math.pi
+                    self._rel_yaw = 0.0 if self.disks else yaw - theta
+                    return Action("pick", float(p[0]), float(p[1]), theta)
+            p, yaw = self.scene.pose(self.objects[0])
+            return Action("pick", float(p[0]), float(p[1]), yaw % math.pi)
+        mover = self.objects.index(self.held)
+        anchor = 1 - mover
+        targets = self._targets(mover, anchor)
+        if not targets:
+            p, _ = self.scene.pose(self.objects[anchor])
+            return Action("place", float(-p[0] / 2), float(-p[1] / 2), 0.0)
+        x, y, yaw = targets[0]
+        if self.disks:
+            return Action("place", x, y, self.gripper.tcp_pose().theta % math.pi)
+        return Action("place", x, y, (yaw - self._rel_yaw) % math.pi)
+
+
+def make(**options: object) -> BlockAlign:
+    """block-align with :class:`BlockAlignConfig` overrides (e.g. ``stage=3``)."""
+    return BlockAlign(BlockAlignConfig(**options))  # type: ignore[arg-type]

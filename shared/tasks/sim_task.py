@@ -1,0 +1,220 @@
+"""The common machinery of the pybullet tasks: scene, gripper, primitives, splits.
+
+A task subclass says what to spawn (:meth:`SimTask.spawn`), when it is solved
+(:meth:`SimTask.reward`) and how to solve it from ground truth
+(:meth:`SimTask.oracle`); this base runs the pick/place primitives with the
+floating gripper, heights taken from the heightmap under the footprint as on
+the robot.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from shared.footprint import Footprint, pick_height, place_height, support_height
+from shared.heightmap import Heightmap
+from shared.lattice import Action, Lattice
+from shared.primitives import PrimitiveConfig, pick, place
+from shared.robot import ToolPose
+from shared.tasks.base import Observation, StepResult, check_finite_action
+from workers.sim.gripper import FloatingGripper, GripperConfig
+from workers.sim.scene import PARK_Z, Scene, WorkspaceConfig
+
+SPLITS = ("train", "test", "pose-train", "pose-test")
+"""Generalisation splits every task offers (docs/contracts.md)."""
+
+
+@dataclass(frozen=True)
+class SimTaskConfig:
+    """What every pybullet task shares."""
+
+    split: str = "train"
+    """One of SPLITS."""
+    max_steps: int = 10
+    """Episode step limit."""
+    workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
+    """The table region the heightmap covers."""
+    crop_size: int = 24
+    """Deictic patch side in pixels (12 cm at 5 mm/px)."""
+    lattice_margin: float = 0.04
+    """Distance from the workspace edge to the outermost lattice positions."""
+    positions: int = 29
+    """Lattice positions per side."""
+    orientations: int = 16
+    """Lattice orientations over [0, pi)."""
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    primitive: PrimitiveConfig = field(
+        default_factory=lambda: PrimitiveConfig(approach=0.06, travel_z=0.0)
+    )
+    """Free-space moves are jumps in simulation, so only the last 6 cm are driven."""
+
+    def __post_init__(self) -> None:
+        if self.split not in SPLITS:
+            raise ValueError(f"unknown split {self.split!r}; choose from {', '.join(SPLITS)}")
+
+
+def pose_train_region(x: float, y: float, theta: float) -> bool:
+    """The pose-train split: left half of the workspace, yaw in [0, 45) degrees (mod 180)."""
+    return x < 0 and (theta % math.pi) < math.pi / 4
+
+
+class SimTask:
+    """Base of the pybullet pick-and-place tasks (see module docstring)."""
+
+    name = "sim"
+
+    def __init__(self, cfg: SimTaskConfig) -> None:
+        self.cfg = cfg
+        self.max_steps = cfg.max_steps
+        self.crop_size = cfg.crop_size
+        span = cfg.workspace.size - 2 * cfg.lattice_margin
+        n = cfg.positions
+        self.lattice = Lattice.grid(n, n, span / max(n - 1, 1), n_orientations=cfg.orientations)
+        self.footprint = Footprint(
+            stroke=cfg.gripper.stroke,
+            pad_thickness=cfg.gripper.pad_thickness,
+            pad_width=cfg.gripper.pad_width,
+        )
+        self.scene = Scene(cfg.workspace)
+        self.gripper = FloatingGripper(self.scene.client, cfg.gripper)
+        self.objects: list[int] = []
+        self.held: int | None = None
+        self._held_below = 0.0
+        self._rng = np.random.default_rng()
+        self._steps = 0
+        self.scene_hash = ""
+        self._park()
+        self._last = self._observe()
+
+    # -- what subclasses provide ----------------------------------------------------
+
+    def spawn(self, rng: np.random.Generator) -> None:
+        """Create the episode's objects (append their ids to ``self.objects``)."""
+        raise NotImplementedError
+
+    def reward(self) -> tuple[float, bool]:
+        """(reward, terminated) for the current scene after a step."""
+        raise NotImplementedError
+
+    def oracle(self) -> Action:
+        """An action that makes progress, computed from the true object poses."""
+        raise NotImplementedError
+
+    # -- episode ------------------------------------------------------------------
+
+    def seed_for(self, seed: int) -> np.random.Generator:
+        """The split's own random stream: the test split never shares seeds with train."""
+        salt = SPLITS.index(self.cfg.split) if self.cfg.split == "test" else 0
+        return np.random.default_rng(np.random.SeedSequence([seed, salt]))
+
+    def accepts_pose(self, x: float, y: float, theta: float) -> bool:
+        """Whether an object pose belongs to this task's split."""
+        if self.cfg.split == "pose-train":
+            return pose_train_region(x, y, theta)
+        if self.cfg.split == "pose-test":
+            return not pose_train_region(x, y, theta)
+        return True
+
+    def reset(self, seed: int | None = None) -> Observation:
+        if seed is not None:
+            self._rng = self.seed_for(seed)
+        self._clear()
+        self.spawn(self._rng)
+        self.scene.settle(self.objects)
+        self._steps = 0
+        self.scene_hash = self._hash_scene()
+        return self._observe()
+
+    def step(self, action: Action) -> StepResult:
+        check_finite_action(action)
+        self._steps += 1
+        info: dict[str, Any] = {
+            "invalid_action": False,
+            "noop": False,
+            "scene_hash": self.scene_hash,
+        }
+        hm = self._last.heightmap  # what the agent saw; nothing moved since
+        if not self.cfg.workspace.contains(action.x, action.y):
+            info["invalid_action"] = True
+        elif action.effector == "pick" and self.held is None:
+            self._pick(hm, action)
+        elif action.effector == "place" and self.held is not None:
+            self._place(hm, action)
+        else:
+            info["noop"] = True
+        self._park()
+        r, done = self.reward()
+        info["success"] = done and r > 0
+        truncated = not done and self._steps >= self.max_steps
+        return StepResult(self._observe(), r, done, truncated, info)
+
+    def close(self) -> None:
+        self.scene.close()
+
+    # -- mechanics ------------------------------------------------------------------
+
+    def _pick(self, hm: Heightmap, a: Action) -> None:
+        z = pick_height(hm, a.x, a.y, a.theta, self.footprint)
+        self.gripper.teleport(ToolPose(a.x, a.y, z + self.cfg.primitive.approach, a.theta))
+        if pick(self.gripper, ToolPose(a.x, a.y, z, a.theta), self.cfg.primitive):
+            touching = [b for b in self.objects if self.gripper.contacts(b)]
+            if touching:
+                self.held = touching[0]
+                self._held_below = z - support_height(hm, a.x, a.y, a.theta, self.footprint)
+                return
+        self.gripper.open()
+
+    def _place(self, hm: Heightmap, a: Action) -> None:
+        z = place_height(hm, a.x, a.y, a.theta, self._held_below, self.footprint)
+        self._carry_to(ToolPose(a.x, a.y, z + self.cfg.primitive.approach, a.theta))
+        place(self.gripper, ToolPose(a.x, a.y, z, a.theta), self.cfg.primitive)
+        self.held = None
+        self.scene.settle(self.objects, max_steps=240)
+
+    def _carry_to(self, pose: ToolPose) -> None:
+        """Jump the gripper, and what it holds, keeping their relative pose (sim shortcut)."""
+        c = self.scene.client
+        if self.held is None:
+            self.gripper.teleport(pose)
+            return
+        gp, gq = c.getBasePositionAndOrientation(self.gripper.body)
+        op, oq = c.getBasePositionAndOrientation(self.held)
+        inv_p, inv_q = c.invertTransform(gp, gq)
+        rel_p, rel_q = c.multiplyTransforms(inv_p, inv_q, op, oq)
+        self.gripper.teleport(pose)
+        gp2, gq2 = c.getBasePositionAndOrientation(self.gripper.body)
+        new_p, new_q = c.multiplyTransforms(gp2, gq2, rel_p, rel_q)
+        c.resetBasePositionAndOrientation(self.held, new_p, new_q)
+        c.resetBaseVelocity(self.held, [0, 0, 0], [0, 0, 0])
+        self.gripper.step(5)
+
+    def _park(self) -> None:
+        """Lift the gripper (and anything held) out of the camera's view volume."""
+        tcp = self.gripper.tcp_pose()
+        self._carry_to(ToolPose(tcp.x, tcp.y, PARK_Z, tcp.theta))
+        if self.held is not None and not self.gripper.contacts(self.held):
+            self.held = None  # it slipped out on the way
+
+    def _clear(self) -> None:
+        for b in self.objects:
+            self.scene.remove(b)
+        self.objects = []
+        self.held = None
+        self.gripper.open()
+        self._park()
+
+    def _observe(self) -> Observation:
+        self._last = Observation(self.scene.heightmap(), 1.0 if self.held is not None else 0.0)
+        return self._last
+
+    def _hash_scene(self) -> str:
+        h = hashlib.sha256(f"{self.name}/{self.cfg.split}".encode())
+        for b in self.objects:
+            pos, yaw = self.scene.pose(b)
+            h.update(np.round([*pos, yaw], 4).tobytes())
+        return h.hexdigest()[:16]

@@ -1,0 +1,1 @@
+"""Pybullet simulation for the rollout workers, each on its own BulletClient."""

@@ -1,0 +1,85 @@
+"""Render metric depth images with pybullet from shared.camera intrinsics and poses.
+
+pybullet takes OpenGL matrices: the OpenGL camera looks down -z with y up,
+while shared.camera uses OpenCV axes (z forward, y down), so the view matrix
+flips y and z of the camera frame. Both matrices travel as 16 floats in
+column-major order, as OpenGL stores them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet
+from numpy.typing import NDArray
+from pybullet_utils.bullet_client import BulletClient
+
+from shared.camera import Intrinsics, Pose3
+
+DEFAULT_NEAR = 0.01
+"""Metres: near clip plane; nearer surfaces are not drawn."""
+DEFAULT_FAR = 10.0
+"""Metres: far clip plane; farther surfaces read as no hit (depth 0)."""
+
+GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
+"""OpenGL camera frame from OpenCV camera frame: flip y and z."""
+
+
+def view_matrix(pose: Pose3) -> NDArray[np.float64]:
+    """The 4x4 OpenGL view matrix (gl_camera_from_world) of world_from_camera ``pose``."""
+    return GL_FROM_CV @ pose.inverse().matrix()
+
+
+def projection_matrix(intrinsics: Intrinsics, near: float, far: float) -> NDArray[np.float64]:
+    """The 4x4 OpenGL projection under which TinyRenderer's pixels match ``intrinsics``.
+
+    TinyRenderer samples pixel u at normalised x = 2 u / W - 1 and, as pybullet
+    returns row 0 at the top, row v at normalised y = 1 - 2 (v + 1) / H: integer
+    window coordinates rather than OpenGL's pixel centres (u + 1/2). Equating
+    those with the pinhole model gives the off-centre terms below; without them
+    the image is half a pixel off along each axis (measured in the tests).
+    """
+    if not 0.0 < near < far:
+        raise ValueError(f"need 0 < near < far, got near={near}, far={far}")
+    w, h = intrinsics.width, intrinsics.height
+    m = np.zeros((4, 4))
+    m[0, 0] = 2.0 * intrinsics.fx / w
+    m[0, 2] = 1.0 - 2.0 * intrinsics.cx / w
+    m[1, 1] = 2.0 * intrinsics.fy / h
+    m[1, 2] = 2.0 * (intrinsics.cy + 1.0) / h - 1.0
+    m[2, 2] = -(far + near) / (far - near)
+    m[2, 3] = -2.0 * far * near / (far - near)
+    m[3, 2] = -1.0
+    return m
+
+
+def zbuffer_to_depth(zbuf: NDArray[np.floating], near: float, far: float) -> NDArray[np.float32]:
+    """Metric z-depth of an OpenGL [0, 1] depth buffer; no hit (zbuf = 1) reads 0."""
+    z = np.asarray(zbuf, dtype=np.float64)
+    depth = far * near / (far - (far - near) * z)
+    return np.where(z < 1.0, depth, 0.0).astype(np.float32)
+
+
+def render_depth(
+    client: BulletClient,
+    intrinsics: Intrinsics,
+    pose: Pose3,
+    near: float = DEFAULT_NEAR,
+    far: float = DEFAULT_FAR,
+) -> NDArray[np.float32]:
+    """(H, W) float32 metric z-depth seen by the camera at world_from_camera ``pose``.
+
+    Uses the CPU TinyRenderer, so it runs in DIRECT mode on machines without a GPU.
+    """
+    view = view_matrix(pose).flatten(order="F")
+    proj = projection_matrix(intrinsics, near, far).flatten(order="F")
+    _, _, _, zbuf, _ = client.getCameraImage(
+        intrinsics.width,
+        intrinsics.height,
+        viewMatrix=view.tolist(),
+        projectionMatrix=proj.tolist(),
+        shadow=0,
+        flags=pybullet.ER_NO_SEGMENTATION_MASK,
+        renderer=pybullet.ER_TINY_RENDERER,
+    )
+    zb = np.asarray(zbuf, dtype=np.float64).reshape(intrinsics.height, intrinsics.width)
+    return zbuffer_to_depth(zb, near, far)

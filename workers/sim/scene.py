@@ -1,0 +1,228 @@
+"""A pybullet world for tabletop pick and place: table, workspace, objects.
+
+Each :class:`Scene` owns its own ``BulletClient`` in DIRECT mode (no global
+client), so many scenes can live in one process. The fast heightmap renders
+the workspace once with an orthographic camera looking straight down; the
+stitched path (several perspective depth views) lives in
+``workers.sim.camera`` and ``shared.stitching``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet
+from numpy.typing import NDArray
+from pybullet_utils.bullet_client import BulletClient
+
+from shared.heightmap import Heightmap, centred_origin
+
+CAMERA_HEIGHT = 1.0
+"""Metres above the table of the orthographic camera."""
+NEAR, FAR = 0.5, 1.5
+"""Clip planes of the orthographic camera: it sees z in (-0.5, 0.5] m."""
+PARK_Z = 0.8
+"""A gripper parked above this height is outside the camera's view volume."""
+
+
+@dataclass(frozen=True)
+class WorkspaceConfig:
+    """The square table region the heightmap covers."""
+
+    size: float = 0.5
+    """Side of the workspace in metres (the paper's 50 x 50 cm)."""
+    pixel_size: float = 0.005
+    """Heightmap metres per pixel."""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        n = int(round(self.size / self.pixel_size))
+        return (n, n)
+
+    @property
+    def origin(self) -> tuple[float, float]:
+        return centred_origin(self.shape, self.pixel_size)
+
+    def contains(self, x: float, y: float) -> bool:
+        half = self.size / 2
+        return -half <= x <= half and -half <= y <= half
+
+
+def _ortho_projection(half_w: float, half_h: float, shift_x: float, shift_y: float) -> list[float]:
+    """OpenGL orthographic projection of a window shifted by (shift_x, shift_y), column-major."""
+    m = np.array(
+        [
+            [1 / half_w, 0, 0, 0],
+            [0, 1 / half_h, 0, 0],
+            [0, 0, -2 / (FAR - NEAR), 0],
+            [-shift_x / half_w, -shift_y / half_h, -(FAR + NEAR) / (FAR - NEAR), 1],
+        ]
+    )
+    return [float(v) for v in m.ravel()]
+
+
+def ortho_depth_to_distance(zbuf: NDArray[np.floating]) -> NDArray[np.float64]:
+    """Camera distance from TinyRenderer's z-buffer under our orthographic projection.
+
+    TinyRenderer divides clip z by the eye distance even for an orthographic
+    matrix, so the buffer is d = (2/(f-n) - (f+n)/((f-n) dist) + 1) / 2; this
+    inverts it (checked against ray casts in the tests).
+    """
+    z = np.asarray(zbuf, dtype=np.float64)
+    return (FAR + NEAR) / (2.0 + (FAR - NEAR) * (1.0 - 2.0 * z))
+
+
+class Scene:
+    """One simulated table with its own physics client."""
+
+    def __init__(self, ws: WorkspaceConfig | None = None, time_step: float = 1 / 240) -> None:
+        self.ws = ws or WorkspaceConfig()
+        self.client = BulletClient(connection_mode=pybullet.DIRECT)
+        self.client.setGravity(0, 0, -9.81)
+        self.client.setTimeStep(time_step)
+        self.client.setPhysicsEngineParameter(numSolverIterations=50)
+        half = 1.0
+        table_col = self.client.createCollisionShape(
+            pybullet.GEOM_BOX, halfExtents=[half, half, 0.01]
+        )
+        table_vis = self.client.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=[half, half, 0.01], rgbaColor=[0.8, 0.8, 0.8, 1]
+        )
+        self.table = self.client.createMultiBody(0, table_col, table_vis, [0, 0, -0.01])
+        self.client.changeDynamics(self.table, -1, lateralFriction=0.8)
+        self._view = self.client.computeViewMatrix([0, 0, CAMERA_HEIGHT], [0, 0, 0], [0, 1, 0])
+        h, w = self.ws.shape
+        ps = self.ws.pixel_size
+        # TinyRenderer samples pixel corners; a half-pixel shift puts the samples
+        # on the pixel centres that the heightmap contract names.
+        self._proj = _ortho_projection(w * ps / 2, h * ps / 2, ps / 2, ps / 2)
+        self._closed = False
+
+    # -- objects -----------------------------------------------------------------
+
+    def add_box(
+        self,
+        half_extents: tuple[float, float, float],
+        x: float,
+        y: float,
+        theta: float = 0.0,
+        mass: float = 0.05,
+        color: tuple[float, float, float, float] = (0.9, 0.3, 0.2, 1.0),
+        friction: float = 1.0,
+        z: float | None = None,
+    ) -> int:
+        """A box resting on the table (or at ``z``) at yaw ``theta``."""
+        c = self.client
+        col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half_extents))
+        vis = c.createVisualShape(
+            pybullet.GEOM_BOX, halfExtents=list(half_extents), rgbaColor=list(color)
+        )
+        zc = half_extents[2] if z is None else z
+        body = c.createMultiBody(
+            mass, col, vis, [x, y, zc], c.getQuaternionFromEuler([0, 0, theta])
+        )
+        c.changeDynamics(
+            body, -1, lateralFriction=friction, spinningFriction=0.001, rollingFriction=0.0
+        )
+        return int(body)
+
+    def add_cylinder(
+        self,
+        radius: float,
+        height: float,
+        x: float,
+        y: float,
+        mass: float = 0.05,
+        color: tuple[float, float, float, float] = (0.2, 0.4, 0.9, 1.0),
+        friction: float = 1.0,
+    ) -> int:
+        """An upright cylinder (a disk) resting on the table."""
+        c = self.client
+        col = c.createCollisionShape(pybullet.GEOM_CYLINDER, radius=radius, height=height)
+        vis = c.createVisualShape(
+            pybullet.GEOM_CYLINDER, radius=radius, length=height, rgbaColor=list(color)
+        )
+        body = c.createMultiBody(mass, col, vis, [x, y, height / 2])
+        c.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.001)
+        return int(body)
+
+    def remove(self, body: int) -> None:
+        self.client.removeBody(body)
+
+    def pose(self, body: int) -> tuple[NDArray[np.float64], float]:
+        """(x, y, z) position and yaw of a body."""
+        pos, quat = self.client.getBasePositionAndOrientation(body)
+        yaw = self.client.getEulerFromQuaternion(quat)[2]
+        return np.asarray(pos, dtype=np.float64), float(yaw)
+
+    def tilt(self, body: int) -> float:
+        """Angle in radians between a body's z axis and the world's."""
+        _, quat = self.client.getBasePositionAndOrientation(body)
+        m = np.asarray(self.client.getMatrixFromQuaternion(quat)).reshape(3, 3)
+        return float(math.acos(max(-1.0, min(1.0, m[2, 2]))))
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.client.stepSimulation()
+
+    def settle(self, bodies: list[int], max_steps: int = 480, tol: float = 1e-3) -> None:
+        """Step until every listed body is nearly still (or ``max_steps`` pass)."""
+        for i in range(max_steps):
+            self.client.stepSimulation()
+            if i % 12 == 11 and all(
+                np.linalg.norm(self.client.getBaseVelocity(b)[0]) < tol for b in bodies
+            ):
+                return
+
+    # -- observation ---------------------------------------------------------------
+
+    def heightmap(self) -> Heightmap:
+        """Fast path: an orthographic top-down depth render of the workspace."""
+        h, w = self.ws.shape
+        _, _, _, zbuf, _ = self.client.getCameraImage(
+            w,
+            h,
+            viewMatrix=self._view,
+            projectionMatrix=self._proj,
+            renderer=pybullet.ER_TINY_RENDERER,
+            flags=pybullet.ER_NO_SEGMENTATION_MASK,
+        )
+        dist = ortho_depth_to_distance(np.asarray(zbuf).reshape(h, w))
+        height = np.clip(CAMERA_HEIGHT - dist, 0.0, None).astype(np.float32)
+        height[height < 1e-4] = 0.0
+        return Heightmap(height, self.ws.pixel_size, self.ws.origin)
+
+    def raycast_heightmap(self) -> Heightmap:
+        """Reference path: one vertical ray per pixel centre (slow, exact)."""
+        h, w = self.ws.shape
+        ps = self.ws.pixel_size
+        ox, oy = self.ws.origin
+        xs = ox + np.arange(w) * ps
+        ys = oy - np.arange(h) * ps
+        gx, gy = np.meshgrid(xs, ys)
+        start = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, CAMERA_HEIGHT - NEAR)], 1)
+        end = start.copy()
+        end[:, 2] = -0.005
+        out = np.zeros(gx.size, np.float32)
+        batch = 16_000
+        for i in range(0, gx.size, batch):
+            hits = self.client.rayTestBatch(
+                start[i : i + batch].tolist(), end[i : i + batch].tolist()
+            )
+            out[i : i + batch] = [max(hit[3][2], 0.0) if hit[0] >= 0 else 0.0 for hit in hits]
+        out[out < 1e-4] = 0.0
+        return Heightmap(out.reshape(h, w), ps, self.ws.origin)
+
+    def close(self) -> None:
+        """Disconnect the physics client (idempotent)."""
+        if not self._closed:
+            self.client.disconnect()
+            self._closed = True
+
+    def __enter__(self) -> Scene:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

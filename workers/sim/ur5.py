@@ -1,0 +1,490 @@
+"""A pybullet twin of the UR5 arm carrying the floating gripper on its flange.
+
+The arm is built from Universal Robots' published Denavit-Hartenberg table
+(standard DH, ``T_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``) as one
+``createMultiBody`` of primitive shapes, so no URDF or mesh files are needed
+and the pure-numpy :func:`forward_kinematics` describes exactly the same arm.
+Pybullet link ``i`` (joint ``i``) has its frame where DH frame ``i-1`` is once
+rotated by ``q_i``, so every joint turns about its link's z axis; a fixed link
+``FLANGE_LINK`` carries DH frame 6, the tool flange, with z out of the flange.
+
+:class:`UR5Twin` implements :class:`shared.robot.Robot`, so the pick and place
+primitives that drive the floating gripper drive the arm unchanged:
+``move_to`` solves damped-least-squares IK on the DH model along a straight
+Cartesian line of the TCP, then tracks the joint path with position control,
+stepping through ``FloatingGripper.step`` so the finger coupling keeps working.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import pybullet
+from numpy.typing import ArrayLike, NDArray
+from pybullet_utils.bullet_client import BulletClient
+
+from shared.robot import ToolPose
+from workers.sim.gripper import FloatingGripper
+
+DH_D = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
+"""UR5 DH link offsets d_i in metres (Universal Robots)."""
+DH_A = (0.0, -0.425, -0.39225, 0.0, 0.0, 0.0)
+"""UR5 DH link lengths a_i in metres."""
+DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
+"""UR5 DH link twists alpha_i in radians."""
+N_JOINTS = 6
+FLANGE_LINK = 6
+"""Pybullet link index of the tool flange (DH frame 6), fixed to wrist 3."""
+
+_MASSES = (3.7, 8.393, 2.275, 1.219, 1.219, 0.1879)
+"""Link masses in kg (shoulder ... wrist 3), as in UR's published URDF."""
+_BASE_HEIGHT = 0.05
+"""Height of the fixed base cylinder; the shoulder link starts above it, clear of the table."""
+
+Mat = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class UR5Config:
+    """Placement, limits and motion settings of the UR5 twin."""
+
+    base_position: tuple[float, float, float] = (0.0, -0.45, 0.0)
+    """Workspace-frame origin of the robot base frame: behind the near (-y) edge, on the table."""
+    base_yaw: float = 0.0
+    """Rotation of the base frame about z from the workspace frame; at 0 the workspace is along
+    the base's +y, reached with the shoulder pan near -pi/2."""
+    home: tuple[float, float, float, float, float, float] = (
+        -math.pi / 2,
+        -2.0,
+        1.0,
+        -math.pi / 2 + 1.0,
+        -math.pi / 2,
+        0.0,
+    )
+    """Joint angles (rad) to start and park at: tool straight down, jaw theta 0, TCP at about
+    (-0.11, -0.32, 0.63), so arm and gripper stay above z = 0.5 or behind the workspace,
+    out of the orthographic camera's view."""
+    joint_speed: tuple[float, float, float, float, float, float] = (math.pi,) * 6
+    """Joint speed limits in rad/s (UR5: 180 deg/s on every joint)."""
+    joint_force: tuple[float, float, float, float, float, float] = (
+        150.0,
+        150.0,
+        150.0,
+        28.0,
+        28.0,
+        28.0,
+    )
+    """Joint torque limits in N m (UR5 data sheet)."""
+    tcp_speed: float = 0.5
+    """Peak TCP speed of a straight-line move in m/s."""
+    tcp_accel: float = 3.0
+    """Peak TCP acceleration of a straight-line move in m/s^2."""
+    rot_speed: float = 2.0
+    """Peak tool rotation speed in rad/s."""
+    rot_accel: float = 12.0
+    """Peak tool angular acceleration in rad/s^2."""
+    ik_tolerance: float = 1e-3
+    """Largest IK position residual in metres; a pose needing more is unreachable."""
+    ik_rot_tolerance: float = 0.01
+    """Largest IK orientation residual in radians."""
+    path_resolution: float = 0.002
+    """Metres between IK waypoints along a line (radians / 0.05 m for rotation)."""
+    settle_steps: int = 120
+    """Most simulation steps to wait after a move for the joints to reach the goal."""
+
+
+# -- kinematics (pure numpy) -------------------------------------------------------
+
+
+def _dh(q: float, d: float, a: float, alpha: float) -> Mat:
+    cq, sq, ca, sa = math.cos(q), math.sin(q), math.cos(alpha), math.sin(alpha)
+    return np.array(
+        [
+            [cq, -sq * ca, sq * sa, a * cq],
+            [sq, cq * ca, -cq * sa, a * sq],
+            [0.0, sa, ca, d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def dh_frames(q: ArrayLike) -> list[Mat]:
+    """DH frames 0..6 in the base frame (frame 0 is the base, frame 6 the flange)."""
+    qs = np.asarray(q, dtype=np.float64).reshape(N_JOINTS)
+    frames = [np.eye(4)]
+    for i in range(N_JOINTS):
+        frames.append(frames[-1] @ _dh(float(qs[i]), DH_D[i], DH_A[i], DH_ALPHA[i]))
+    return frames
+
+
+def forward_kinematics(q: ArrayLike) -> Mat:
+    """4x4 pose of the tool flange in the robot base frame for joint angles ``q``."""
+    return dh_frames(q)[-1]
+
+
+def jacobian(q: ArrayLike) -> Mat:
+    """6x6 geometric Jacobian of the flange (linear rows first) in the base frame."""
+    frames = dh_frames(q)
+    p_end = frames[-1][:3, 3]
+    jac = np.zeros((6, N_JOINTS))
+    for i in range(N_JOINTS):
+        z, p = frames[i][:3, 2], frames[i][:3, 3]
+        jac[:3, i] = np.cross(z, p_end - p)
+        jac[3:, i] = z
+    return jac
+
+
+def _skew(w: Mat) -> Mat:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def rot_exp(w: ArrayLike) -> Mat:
+    """Rotation matrix of the rotation vector ``w`` (Rodrigues)."""
+    v = np.asarray(w, dtype=np.float64)
+    angle = float(np.linalg.norm(v))
+    if angle < 1e-12:
+        return np.eye(3) + _skew(v)
+    k = _skew(v / angle)
+    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+
+
+def rot_log(r: ArrayLike) -> Mat:
+    """Rotation vector of the rotation matrix ``r`` (inverse of :func:`rot_exp`)."""
+    m = np.asarray(r, dtype=np.float64)
+    cos = min(1.0, max(-1.0, (float(np.trace(m)) - 1.0) / 2.0))
+    angle = math.acos(cos)
+    vee = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    if angle < 1e-6:
+        return vee / 2.0
+    if angle > math.pi - 1e-4:
+        # sin(angle) ~ 0: read the axis off the symmetric part, R + I = 2 k k^T.
+        b = (m + np.eye(3)) / 2.0
+        i = int(np.argmax(np.diag(b)))
+        axis = b[:, i] / math.sqrt(max(b[i, i], 1e-12))
+        if float(axis @ vee) < 0:
+            axis = -axis
+        return axis * angle
+    return vee * (angle / (2.0 * math.sin(angle)))
+
+
+def inverse_kinematics(
+    target: ArrayLike, seed: ArrayLike, max_iter: int = 100, damping: float = 1e-3
+) -> tuple[Mat, float, float]:
+    """Damped-least-squares IK of the flange pose ``target`` (4x4, base frame) from ``seed``.
+
+    Returns the joint angles and the remaining position (m) and orientation (rad)
+    residuals; the caller decides whether they are small enough. Seeded close to
+    the answer (as along a path) it converges in one or two Newton steps and stays
+    on the seed's branch.
+    """
+    t = np.asarray(target, dtype=np.float64)
+    q = np.asarray(seed, dtype=np.float64).reshape(N_JOINTS).copy()
+    lam2 = damping**2
+    for _ in range(max_iter):
+        frames = dh_frames(q)
+        cur = frames[-1]
+        err = np.concatenate([t[:3, 3] - cur[:3, 3], rot_log(t[:3, :3] @ cur[:3, :3].T)])
+        if np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-7:
+            break
+        jac = jacobian(q)
+        dq = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), err)
+        # Cap the step so a far seed cannot fling the solution onto another branch.
+        q += dq * min(1.0, 0.5 / max(float(np.abs(dq).max()), 1e-12))
+    cur = forward_kinematics(q)
+    pos_err = float(np.linalg.norm(t[:3, 3] - cur[:3, 3]))
+    rot_err = float(np.linalg.norm(rot_log(t[:3, :3] @ cur[:3, :3].T)))
+    return q, pos_err, rot_err
+
+
+def top_down_rotation(theta: float) -> Mat:
+    """Tool rotation pointing straight down with the jaw axis (tool x) at angle ``theta``."""
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _transform(rot: Mat, pos: ArrayLike) -> Mat:
+    m = np.eye(4)
+    m[:3, :3] = rot
+    m[:3, 3] = np.asarray(pos, dtype=np.float64)
+    return m
+
+
+def _smoothstep(u: Mat) -> Mat:
+    """Rest-to-rest time profile s(u) = 3u^2 - 2u^3: peak rate 1.5, peak accel 6."""
+    return u * u * (3.0 - 2.0 * u)
+
+
+# -- the pybullet body -------------------------------------------------------------
+
+
+def _cylinder_along(p0: tuple[float, float, float], p1: tuple[float, float, float]) -> tuple:
+    """Centre, length and orientation of a cylinder whose axis runs from p0 to p1."""
+    a, b = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
+    axis = b - a
+    length = float(np.linalg.norm(axis))
+    z = axis / length
+    w = np.cross([0.0, 0.0, 1.0], z)
+    angle = math.atan2(float(np.linalg.norm(w)), float(z[2]))
+    if np.linalg.norm(w) < 1e-9:
+        w = np.array([1.0, 0.0, 0.0])
+    half = angle / 2
+    w = w / np.linalg.norm(w) * math.sin(half)
+    quat = [float(w[0]), float(w[1]), float(w[2]), math.cos(half)]
+    return ((a + b) / 2).tolist(), length, quat
+
+
+def _link_shapes(client: BulletClient, parts: list[tuple], rgba: list[float]) -> tuple[int, int]:
+    """Compound collision and visual shapes of cylinders given as (p0, p1, radius)."""
+    pos, lengths, orns, radii = [], [], [], []
+    for p0, p1, r in parts:
+        centre, length, quat = _cylinder_along(p0, p1)
+        pos.append(centre)
+        lengths.append(length)
+        orns.append(quat)
+        radii.append(r)
+    n = len(parts)
+    col = client.createCollisionShapeArray(
+        shapeTypes=[pybullet.GEOM_CYLINDER] * n,
+        radii=radii,
+        lengths=lengths,
+        collisionFramePositions=pos,
+        collisionFrameOrientations=orns,
+    )
+    vis = client.createVisualShapeArray(
+        shapeTypes=[pybullet.GEOM_CYLINDER] * n,
+        radii=radii,
+        lengths=lengths,
+        rgbaColors=[rgba] * n,
+        visualFramePositions=pos,
+        visualFrameOrientations=orns,
+    )
+    return int(col), int(vis)
+
+
+def _build_arm(client: BulletClient, cfg: UR5Config) -> int:
+    """The UR5 as a fixed-base multibody of cylinders sized roughly like the real arm."""
+    d1, a2, a3, d4, d5, d6 = DH_D[0], DH_A[1], DH_A[2], DH_D[3], DH_D[4], DH_D[5]
+    grey, blue = [0.7, 0.7, 0.72, 1.0], [0.35, 0.55, 0.75, 1.0]
+    # Each link in its own frame (z = its joint axis), from joint i towards joint i+1.
+    links: list[tuple[list[tuple], list[float], tuple[float, float, float]]] = [
+        ([((0, 0, _BASE_HEIGHT), (0, 0, d1 - 0.01), 0.06)], blue, (0, 0, 0.07)),
+        (
+            [((0, 0, -0.065), (0, 0, 0.065), 0.06), ((-0.05, 0, 0), (a2 + 0.05, 0, 0), 0.045)],
+            grey,
+            (a2 / 2, 0, 0),
+        ),
+        (
+            [((0, 0, -0.055), (0, 0, 0.055), 0.05), ((-0.04, 0, 0), (a3 + 0.03, 0, 0), 0.038)],
+            grey,
+            (a3 / 2, 0, 0),
+        ),
+        ([((0, 0, -0.045), (0, 0, d4), 0.045)], blue, (0, 0, d4 / 2)),
+        ([((0, 0, -0.045), (0, 0, d5), 0.045)], blue, (0, 0, d5 / 2)),
+        ([((0, 0, 0.0), (0, 0, d6 - 0.002), 0.04)], grey, (0, 0, d6 / 2)),
+    ]
+    cols, viss = [], []
+    for parts, rgba, _ in links:
+        col, vis = _link_shapes(client, parts, rgba)
+        cols.append(col)
+        viss.append(vis)
+    base_col, base_vis = _link_shapes(client, [((0, 0, 0), (0, 0, _BASE_HEIGHT), 0.075)], blue)
+    # Joint i's frame, at q_i = 0, in link i-1's frame: the rest of DH transform i-1.
+    joint_pos: list[list[float]] = [[0.0, 0.0, 0.0]]
+    joint_orn: list[list[float]] = [[0.0, 0.0, 0.0, 1.0]]
+    for i in range(N_JOINTS):
+        joint_pos.append([DH_A[i], 0.0, DH_D[i]])
+        joint_orn.append(list(client.getQuaternionFromEuler([DH_ALPHA[i], 0.0, 0.0])))
+    body = client.createMultiBody(
+        baseMass=0.0,
+        baseCollisionShapeIndex=base_col,
+        baseVisualShapeIndex=base_vis,
+        basePosition=list(cfg.base_position),
+        baseOrientation=client.getQuaternionFromEuler([0.0, 0.0, cfg.base_yaw]),
+        linkMasses=[*_MASSES, 0.01],
+        linkCollisionShapeIndices=[*cols, -1],
+        linkVisualShapeIndices=[*viss, -1],
+        linkPositions=joint_pos,
+        linkOrientations=joint_orn,
+        linkInertialFramePositions=[list(com) for *_, com in links] + [[0.0, 0.0, 0.0]],
+        linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * (N_JOINTS + 1),
+        linkParentIndices=[0, 1, 2, 3, 4, 5, 6],
+        linkJointTypes=[pybullet.JOINT_REVOLUTE] * N_JOINTS + [pybullet.JOINT_FIXED],
+        linkJointAxis=[[0.0, 0.0, 1.0]] * (N_JOINTS + 1),
+    )
+    return int(body)
+
+
+# -- the twin ------------------------------------------------------------------------
+
+
+class LinePlan(NamedTuple):
+    """IK waypoints of a straight TCP line."""
+
+    s: Mat
+    """Path parameter of each waypoint, 0 (start) to 1 (goal)."""
+    joints: Mat
+    """Joint angles at each waypoint, shape (len(s), 6)."""
+    length: float
+    """TCP travel in metres."""
+    angle: float
+    """Tool rotation in radians."""
+
+
+class UR5Twin:
+    """A simulated UR5 with the 2F-85-sized gripper mounted on its flange (a ``Robot``)."""
+
+    def __init__(
+        self,
+        client: BulletClient,
+        cfg: UR5Config | None = None,
+        gripper: FloatingGripper | None = None,
+    ) -> None:
+        self.c = client
+        self.cfg = cfg or UR5Config()
+        self.gripper = gripper or FloatingGripper(client)
+        self.body = _build_arm(client, self.cfg)
+        self._joints = list(range(N_JOINTS))
+        self._dt = float(client.getPhysicsEngineParameters()["fixedTimeStep"])
+        cy, sy = math.cos(self.cfg.base_yaw), math.sin(self.cfg.base_yaw)
+        self._base = _transform(
+            np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]), self.cfg.base_position
+        )
+        self._base_inv = np.linalg.inv(self._base)
+        g = self.gripper.cfg
+        # The palm sits on the flange and the TCP is at the fingertips below it.
+        self.tool_length = g.palm_size[2] + g.finger_length
+        self._tool = np.eye(4)
+        self._tool[2, 3] = self.tool_length
+        self._tool_inv = np.linalg.inv(self._tool)
+        for j, q in zip(self._joints, self.cfg.home, strict=True):
+            client.resetJointState(self.body, j, q, 0.0)
+        # The gripper is rigidly attached; contacts between it and the wrist mean nothing.
+        for link in range(-1, FLANGE_LINK + 1):
+            for glink in (-1, 0, 1):
+                client.setCollisionFilterPair(self.body, self.gripper.body, link, glink, 0)
+        self.gripper.mount(self.body, FLANGE_LINK, (0.0, 0.0, self.tool_length))
+        self._settle(np.asarray(self.cfg.home, dtype=np.float64))
+
+    # -- state ------------------------------------------------------------------------
+
+    def joints(self) -> Mat:
+        """Current joint angles in radians."""
+        return np.array([s[0] for s in self.c.getJointStates(self.body, self._joints)])
+
+    def tcp_matrix(self, q: ArrayLike) -> Mat:
+        """4x4 workspace-frame pose of the TCP for joint angles ``q`` (DH model)."""
+        return self._base @ forward_kinematics(q) @ self._tool
+
+    def tcp_pose(self) -> ToolPose:
+        """The TCP of the gripper body as it actually is, not as commanded."""
+        pos, quat = self.c.getBasePositionAndOrientation(self.gripper.body)
+        rot = np.asarray(self.c.getMatrixFromQuaternion(quat)).reshape(3, 3)
+        tcp = np.asarray(pos) - rot[:, 2] * self.gripper.tcp_offset
+        yaw = math.atan2(rot[1, 0], rot[0, 0])
+        return ToolPose(float(tcp[0]), float(tcp[1]), float(tcp[2]), yaw)
+
+    def holding(self) -> bool:
+        return self.gripper.holding()
+
+    # -- motion -----------------------------------------------------------------------
+
+    def open(self) -> None:
+        self.gripper.open()
+
+    def close(self) -> None:
+        self.gripper.close()
+
+    def plan_line(self, pose: ToolPose) -> LinePlan:
+        """IK waypoints of a straight TCP line from the current joints to ``pose``.
+
+        Position and tool rotation are interpolated together; the yaw turns the
+        short way modulo pi, since the jaws are symmetric. Raises ValueError for
+        a non-finite pose or one the arm cannot reach, before anything moves.
+        """
+        if not all(math.isfinite(v) for v in pose):
+            raise ValueError(f"UR5Twin: pose must be finite, got {pose}")
+        cfg = self.cfg
+        q = self.joints()
+        start = self.tcp_matrix(q)
+        r0, p0 = start[:3, :3], start[:3, 3]
+        th0 = math.atan2(r0[1, 0], r0[0, 0])
+        th1 = th0 + (pose.theta - th0 + math.pi / 2) % math.pi - math.pi / 2
+        r1, p1 = top_down_rotation(th1), np.array([pose.x, pose.y, pose.z])
+        w = rot_log(r0.T @ r1)
+        length, angle = float(np.linalg.norm(p1 - p0)), float(np.linalg.norm(w))
+        m = max(1, math.ceil(max(length, 0.05 * angle) / cfg.path_resolution))
+        s = np.linspace(0.0, 1.0, m + 1)
+        path = np.empty((m + 1, N_JOINTS))
+        path[0] = q
+        for k in range(1, m + 1):
+            tcp = _transform(r0 @ rot_exp(s[k] * w), p0 + s[k] * (p1 - p0))
+            q, pos_err, rot_err = inverse_kinematics(self._base_inv @ tcp @ self._tool_inv, q)
+            if pos_err > cfg.ik_tolerance or rot_err > cfg.ik_rot_tolerance:
+                raise ValueError(
+                    f"UR5Twin: pose {tuple(pose)} is out of reach (IK residual "
+                    f"{pos_err * 1e3:.1f} mm, {rot_err:.3f} rad at {s[k]:.0%} of the line)"
+                )
+            path[k] = q
+        return LinePlan(s, path, length, angle)
+
+    def move_to(self, pose: ToolPose) -> None:
+        """Move the TCP to ``pose`` along a straight line (blocking)."""
+        plan = self.plan_line(pose)
+        cfg = self.cfg
+        # A smoothstep profile has peak rate 1.5/T and peak acceleration 6/T^2; take
+        # the shortest duration within the TCP's and every joint's limits.
+        dq_ds = np.abs(np.diff(plan.joints, axis=0)).max(axis=0) * (len(plan.s) - 1)
+        duration = max(
+            1.5 * plan.length / cfg.tcp_speed,
+            math.sqrt(6.0 * plan.length / cfg.tcp_accel),
+            1.5 * plan.angle / cfg.rot_speed,
+            math.sqrt(6.0 * plan.angle / cfg.rot_accel),
+            float(np.max(1.5 * dq_ds / np.asarray(cfg.joint_speed))),
+        )
+        self._track(plan.s, plan.joints, duration)
+
+    def move_joints(self, q: ArrayLike) -> None:
+        """Move to joint angles ``q`` by joint interpolation (not a straight TCP line)."""
+        goal = np.asarray(q, dtype=np.float64).reshape(N_JOINTS)
+        if not np.all(np.isfinite(goal)):
+            raise ValueError(f"UR5Twin: joint angles must be finite, got {goal}")
+        path = np.stack([self.joints(), goal])
+        dq = np.abs(path[1] - path[0])
+        duration = float(np.max(1.5 * dq / np.asarray(self.cfg.joint_speed)))
+        self._track(np.array([0.0, 1.0]), path, duration)
+
+    def home(self) -> None:
+        """Return to the configured home joints, out of the camera's view."""
+        self.move_joints(self.cfg.home)
+
+    def _track(self, s: Mat, path: Mat, duration: float) -> None:
+        """Follow the joint path ``path(s)`` in ``duration`` seconds, then settle at its end."""
+        n = max(1, math.ceil(duration / self._dt))
+        st = _smoothstep(np.arange(1, n + 1) / n)
+        targets = np.stack([np.interp(st, s, path[:, j]) for j in range(N_JOINTS)], axis=1)
+        velocities = np.diff(np.vstack([path[:1], targets]), axis=0) / self._dt
+        for k in range(n):
+            self._command(targets[k], velocities[k])
+            self.gripper.step()
+        self._settle(path[-1])
+
+    def _settle(self, goal: Mat, tol: float = 1e-4) -> None:
+        """Hold ``goal`` until every joint is within ``tol`` rad (or settle_steps pass)."""
+        self._command(goal, np.zeros(N_JOINTS))
+        for _ in range(self.cfg.settle_steps):
+            self.gripper.step()
+            if float(np.abs(self.joints() - goal).max()) < tol:
+                return
+
+    def _command(self, q: Mat, qd: Mat) -> None:
+        self.c.setJointMotorControlArray(
+            self.body,
+            self._joints,
+            pybullet.POSITION_CONTROL,
+            targetPositions=q.tolist(),
+            targetVelocities=qd.tolist(),
+            forces=list(self.cfg.joint_force),
+        )
