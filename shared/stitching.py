@@ -67,8 +67,19 @@ class StitchResult:
     """(H, W) True where at least one point landed (or, with fill_holes, was filled)."""
 
 
-def stitch(views: Sequence[View], grid: HeightmapGrid, fill_holes: bool = False) -> StitchResult:
+def stitch(
+    views: Sequence[View],
+    grid: HeightmapGrid,
+    fill_holes: bool = False,
+    max_jump: float | None = 0.005,
+) -> StitchResult:
     """Max-z fusion of ``views`` into ``grid``.
+
+    Pixels whose depth differs from a 4-neighbour by more than ``max_jump``
+    metres are dropped first (None keeps all): they lie on surfaces seen edge
+    on, such as the sides of objects, or are a sensor's flying pixels, and
+    under max fusion they would raise the cells just outside an object to its
+    full height.
 
     With ``fill_holes``, an unobserved cell whose four edge neighbours are all
     observed takes the highest of their heights and becomes valid. Such single
@@ -79,7 +90,7 @@ def stitch(views: Sequence[View], grid: HeightmapGrid, fill_holes: bool = False)
     h, w = grid.shape
     best = np.full(h * w, -np.inf, dtype=np.float32)
     for view in views:
-        cell, z = _cells_and_heights(view, grid)
+        cell, z = _cells_and_heights(view, grid, max_jump)
         np.maximum.at(best, cell, z)
     top = best.reshape(h, w)
     valid = np.isfinite(top)
@@ -89,8 +100,20 @@ def stitch(views: Sequence[View], grid: HeightmapGrid, fill_holes: bool = False)
     return StitchResult(Heightmap(data, grid.pixel_size, grid.origin), valid)
 
 
+def _edge_pixels(depth: NDArray[np.float32], max_jump: float) -> NDArray[np.bool_]:
+    """Pixels with a 4-neighbour whose depth differs by more than ``max_jump``."""
+    out = np.zeros(depth.shape, dtype=bool)
+    jump_x = np.abs(np.diff(depth, axis=1)) > max_jump
+    jump_y = np.abs(np.diff(depth, axis=0)) > max_jump
+    out[:, 1:] |= jump_x
+    out[:, :-1] |= jump_x
+    out[1:, :] |= jump_y
+    out[:-1, :] |= jump_y
+    return out
+
+
 def _cells_and_heights(
-    view: View, grid: HeightmapGrid
+    view: View, grid: HeightmapGrid, max_jump: float | None
 ) -> tuple[NDArray[np.intp], NDArray[np.float32]]:
     """Flat grid cell and world z of each valid pixel of ``view`` that lands in ``grid``.
 
@@ -108,6 +131,8 @@ def _cells_and_heights(
     xn = (np.arange(intr.width, dtype=f32) - f32(intr.cx)) / f32(intr.fx)
     yn = (np.arange(intr.height, dtype=f32) - f32(intr.cy)) / f32(intr.fy)
     d = np.where(np.isfinite(depth) & (depth > 0), depth, f32(np.nan))
+    if max_jump is not None:
+        d = np.where(_edge_pixels(d, max_jump), f32(np.nan), d)
 
     def world(i: int) -> NDArray[np.float32]:
         return t[i] + d * (r[i, 0] * xn[None, :] + (r[i, 1] * yn + r[i, 2])[:, None])

@@ -94,6 +94,7 @@ class BlockAlign(SimTask):
             raise RuntimeError("could not sample a block-align scene for this split")
         for (x, y), yaw in zip((positions[i], positions[j]), yaws, strict=True):
             self.objects.append(self._add(float(x), float(y), float(yaw)))
+            self.initial_poses.append((float(x), float(y), float(yaw)))
         self.feasible = bool(self._targets(0, 1) or self._targets(1, 0))
 
     def _add(self, x: float, y: float, yaw: float) -> int:

@@ -27,6 +27,7 @@ from workers.sim.scene import PARK_Z, Scene, WorkspaceConfig
 
 SPLITS = ("train", "test", "pose-train", "pose-test")
 """Generalisation splits every task offers (docs/contracts.md)."""
+OBSERVATIONS = ("fast", "stitched")
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,8 @@ class SimTaskConfig:
     """Lattice positions per side."""
     orientations: int = 16
     """Lattice orientations over [0, pi)."""
+    observation: str = "fast"
+    """'fast' (orthographic render) or 'stitched' (four perspective depth views)."""
     gripper: GripperConfig = field(default_factory=GripperConfig)
     primitive: PrimitiveConfig = field(
         default_factory=lambda: PrimitiveConfig(approach=0.06, travel_z=0.0)
@@ -56,6 +59,8 @@ class SimTaskConfig:
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
             raise ValueError(f"unknown split {self.split!r}; choose from {', '.join(SPLITS)}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
 
 
 def pose_train_region(x: float, y: float, theta: float) -> bool:
@@ -83,6 +88,8 @@ class SimTask:
         self.scene = Scene(cfg.workspace)
         self.gripper = FloatingGripper(self.scene.client, cfg.gripper)
         self.objects: list[int] = []
+        self.initial_poses: list[tuple[float, float, float]] = []
+        """(x, y, yaw) each object was spawned at, this episode."""
         self.held: int | None = None
         self._held_below = 0.0
         self._rng = np.random.default_rng()
@@ -204,12 +211,17 @@ class SimTask:
         for b in self.objects:
             self.scene.remove(b)
         self.objects = []
+        self.initial_poses = []
         self.held = None
         self.gripper.open()
         self._park()
 
     def _observe(self) -> Observation:
-        self._last = Observation(self.scene.heightmap(), 1.0 if self.held is not None else 0.0)
+        if self.cfg.observation == "stitched":
+            hm = self.scene.stitched_heightmap().heightmap
+        else:
+            hm = self.scene.heightmap()
+        self._last = Observation(hm, 1.0 if self.held is not None else 0.0)
         return self._last
 
     def _hash_scene(self) -> str:

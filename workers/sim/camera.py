@@ -8,12 +8,15 @@ column-major order, as OpenGL stores them.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pybullet
 from numpy.typing import NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from shared.camera import Intrinsics, Pose3
+from shared.stitching import View
 
 DEFAULT_NEAR = 0.01
 """Metres: near clip plane; nearer surfaces are not drawn."""
@@ -83,3 +86,36 @@ def render_depth(
     )
     zb = np.asarray(zbuf, dtype=np.float64).reshape(intrinsics.height, intrinsics.width)
     return zbuffer_to_depth(zb, near, far)
+
+
+@dataclass(frozen=True, eq=False)
+class CameraRig:
+    """Where the (wrist) depth camera takes its views each step, and its intrinsics."""
+
+    intrinsics: Intrinsics
+    poses: tuple[Pose3, ...]
+    """world_from_camera of each view."""
+
+
+def quadrant_rig(
+    workspace_size: float,
+    height: float = 0.45,
+    resolution: tuple[int, int] = (320, 240),
+    fov_y_deg: float = 45.0,
+) -> CameraRig:
+    """Four straight-down views, one above each quadrant, as the paper's robot took."""
+    w, h = resolution
+    q = workspace_size / 4
+    poses = tuple(
+        Pose3.look_at((sx * q, sy * q, height), (sx * q, sy * q, 0.0), up=(0.0, 1.0, 0.0))
+        for sy in (1, -1)
+        for sx in (-1, 1)
+    )
+    return CameraRig(Intrinsics.from_fov(w, h, fov_y_deg), poses)
+
+
+def capture(client: BulletClient, rig: CameraRig) -> list[View]:
+    """Render every view of the rig."""
+    return [
+        View(render_depth(client, rig.intrinsics, pose), rig.intrinsics, pose) for pose in rig.poses
+    ]

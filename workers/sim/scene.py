@@ -18,6 +18,8 @@ from numpy.typing import NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from shared.heightmap import Heightmap, centred_origin
+from shared.stitching import HeightmapGrid, StitchResult, stitch
+from workers.sim.camera import CameraRig, capture, quadrant_rig
 
 CAMERA_HEIGHT = 1.0
 """Metres above the table of the orthographic camera."""
@@ -35,6 +37,9 @@ class WorkspaceConfig:
     """Side of the workspace in metres (the paper's 50 x 50 cm)."""
     pixel_size: float = 0.005
     """Heightmap metres per pixel."""
+    supersample: int = 2
+    """The fast path renders k x k samples per pixel and keeps their max, so a
+    pixel partly covered by an object reads its height, as stitched maps do."""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -94,10 +99,12 @@ class Scene:
         self.client.changeDynamics(self.table, -1, lateralFriction=0.8)
         self._view = self.client.computeViewMatrix([0, 0, CAMERA_HEIGHT], [0, 0, 0], [0, 1, 0])
         h, w = self.ws.shape
-        ps = self.ws.pixel_size
-        # TinyRenderer samples pixel corners; a half-pixel shift puts the samples
-        # on the pixel centres that the heightmap contract names.
-        self._proj = _ortho_projection(w * ps / 2, h * ps / 2, ps / 2, ps / 2)
+        sub = self.ws.pixel_size / self.ws.supersample
+        # TinyRenderer samples pixel corners; a half-sample shift puts the samples
+        # on the centres of the sub-pixels that tile each heightmap pixel.
+        self._proj = _ortho_projection(
+            w * self.ws.pixel_size / 2, h * self.ws.pixel_size / 2, sub / 2, sub / 2
+        )
         self._closed = False
 
     # -- objects -----------------------------------------------------------------
@@ -181,18 +188,25 @@ class Scene:
     def heightmap(self) -> Heightmap:
         """Fast path: an orthographic top-down depth render of the workspace."""
         h, w = self.ws.shape
+        k = self.ws.supersample
         _, _, _, zbuf, _ = self.client.getCameraImage(
-            w,
-            h,
+            w * k,
+            h * k,
             viewMatrix=self._view,
             projectionMatrix=self._proj,
             renderer=pybullet.ER_TINY_RENDERER,
             flags=pybullet.ER_NO_SEGMENTATION_MASK,
         )
-        dist = ortho_depth_to_distance(np.asarray(zbuf).reshape(h, w))
+        dist = ortho_depth_to_distance(np.asarray(zbuf).reshape(h, k, w, k).min(axis=(1, 3)))
         height = np.clip(CAMERA_HEIGHT - dist, 0.0, None).astype(np.float32)
         height[height < 1e-4] = 0.0
         return Heightmap(height, self.ws.pixel_size, self.ws.origin)
+
+    def stitched_heightmap(self, rig: CameraRig | None = None) -> StitchResult:
+        """The robot's path: perspective depth views stitched into a heightmap."""
+        rig = rig or quadrant_rig(self.ws.size)
+        grid = HeightmapGrid(self.ws.shape, self.ws.pixel_size, self.ws.origin)
+        return stitch(capture(self.client, rig), grid)
 
     def raycast_heightmap(self) -> Heightmap:
         """Reference path: one vertical ray per pixel centre (slow, exact)."""

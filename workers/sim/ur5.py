@@ -86,6 +86,8 @@ class UR5Config:
     """Peak tool rotation speed in rad/s."""
     rot_accel: float = 12.0
     """Peak tool angular acceleration in rad/s^2."""
+    joint_limit: float = 2 * math.pi
+    """Largest |angle| of any joint in radians (UR5: +-360 deg)."""
     ik_tolerance: float = 1e-3
     """Largest IK position residual in metres; a pose needing more is unreachable."""
     ik_rot_tolerance: float = 0.01
@@ -220,37 +222,50 @@ def _smoothstep(u: Mat) -> Mat:
 # -- the pybullet body -------------------------------------------------------------
 
 
-def _cylinder_along(p0: tuple[float, float, float], p1: tuple[float, float, float]) -> tuple:
-    """Centre, length and orientation of a cylinder whose axis runs from p0 to p1."""
-    a, b = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
-    axis = b - a
-    length = float(np.linalg.norm(axis))
-    z = axis / length
+class _Cylinder(NamedTuple):
+    """A cylinder of a link's shape, its axis from p0 to p1 in the link frame."""
+
+    p0: tuple[float, float, float]
+    p1: tuple[float, float, float]
+    radius: float
+
+
+class _Link(NamedTuple):
+    parts: list[_Cylinder]
+    rgba: list[float]
+    com: tuple[float, float, float]
+    """Centre of mass in the link frame."""
+
+
+def _cylinder_pose(cyl: _Cylinder) -> tuple[list[float], float, list[float]]:
+    """Centre, length and orientation (quaternion) of a cylinder in its link frame."""
+    a, b = np.asarray(cyl.p0, dtype=np.float64), np.asarray(cyl.p1, dtype=np.float64)
+    length = float(np.linalg.norm(b - a))
+    z = (b - a) / length
+    # Rotate pybullet's cylinder axis (local z) onto z.
     w = np.cross([0.0, 0.0, 1.0], z)
     angle = math.atan2(float(np.linalg.norm(w)), float(z[2]))
-    if np.linalg.norm(w) < 1e-9:
-        w = np.array([1.0, 0.0, 0.0])
-    half = angle / 2
-    w = w / np.linalg.norm(w) * math.sin(half)
-    quat = [float(w[0]), float(w[1]), float(w[2]), math.cos(half)]
-    return ((a + b) / 2).tolist(), length, quat
+    axis = w / np.linalg.norm(w) if np.linalg.norm(w) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    xyz = axis * math.sin(angle / 2)
+    quat = [float(xyz[0]), float(xyz[1]), float(xyz[2]), math.cos(angle / 2)]
+    return [float(v) for v in (a + b) / 2], length, quat
 
 
-def _link_shapes(client: BulletClient, parts: list[tuple], rgba: list[float]) -> tuple[int, int]:
-    """Compound collision and visual shapes of cylinders given as (p0, p1, radius)."""
-    pos, lengths, orns, radii = [], [], [], []
-    for p0, p1, r in parts:
-        centre, length, quat = _cylinder_along(p0, p1)
-        pos.append(centre)
-        lengths.append(length)
-        orns.append(quat)
-        radii.append(r)
+def _link_shapes(
+    client: BulletClient, parts: list[_Cylinder], rgba: list[float]
+) -> tuple[int, int]:
+    """Compound collision and visual shapes of a link's cylinders."""
+    poses = [_cylinder_pose(cyl) for cyl in parts]
     n = len(parts)
+    radii = [cyl.radius for cyl in parts]
+    lengths = [length for _, length, _ in poses]
+    centres = [centre for centre, _, _ in poses]
+    orns = [quat for _, _, quat in poses]
     col = client.createCollisionShapeArray(
         shapeTypes=[pybullet.GEOM_CYLINDER] * n,
         radii=radii,
         lengths=lengths,
-        collisionFramePositions=pos,
+        collisionFramePositions=centres,
         collisionFrameOrientations=orns,
     )
     vis = client.createVisualShapeArray(
@@ -258,7 +273,7 @@ def _link_shapes(client: BulletClient, parts: list[tuple], rgba: list[float]) ->
         radii=radii,
         lengths=lengths,
         rgbaColors=[rgba] * n,
-        visualFramePositions=pos,
+        visualFramePositions=centres,
         visualFrameOrientations=orns,
     )
     return int(col), int(vis)
@@ -268,29 +283,38 @@ def _build_arm(client: BulletClient, cfg: UR5Config) -> int:
     """The UR5 as a fixed-base multibody of cylinders sized roughly like the real arm."""
     d1, a2, a3, d4, d5, d6 = DH_D[0], DH_A[1], DH_A[2], DH_D[3], DH_D[4], DH_D[5]
     grey, blue = [0.7, 0.7, 0.72, 1.0], [0.35, 0.55, 0.75, 1.0]
-    # Each link in its own frame (z = its joint axis), from joint i towards joint i+1.
-    links: list[tuple[list[tuple], list[float], tuple[float, float, float]]] = [
-        ([((0, 0, _BASE_HEIGHT), (0, 0, d1 - 0.01), 0.06)], blue, (0, 0, 0.07)),
-        (
-            [((0, 0, -0.065), (0, 0, 0.065), 0.06), ((-0.05, 0, 0), (a2 + 0.05, 0, 0), 0.045)],
+    # Each link in its own frame (z = its joint axis): a housing around the joint
+    # and a tube towards the next joint.
+    links = [
+        _Link([_Cylinder((0, 0, _BASE_HEIGHT), (0, 0, d1 - 0.01), 0.06)], blue, (0, 0, 0.07)),
+        _Link(
+            [
+                _Cylinder((0, 0, -0.065), (0, 0, 0.065), 0.06),
+                _Cylinder((-0.05, 0, 0), (a2 + 0.05, 0, 0), 0.045),
+            ],
             grey,
             (a2 / 2, 0, 0),
         ),
-        (
-            [((0, 0, -0.055), (0, 0, 0.055), 0.05), ((-0.04, 0, 0), (a3 + 0.03, 0, 0), 0.038)],
+        _Link(
+            [
+                _Cylinder((0, 0, -0.055), (0, 0, 0.055), 0.05),
+                _Cylinder((-0.04, 0, 0), (a3 + 0.03, 0, 0), 0.038),
+            ],
             grey,
             (a3 / 2, 0, 0),
         ),
-        ([((0, 0, -0.045), (0, 0, d4), 0.045)], blue, (0, 0, d4 / 2)),
-        ([((0, 0, -0.045), (0, 0, d5), 0.045)], blue, (0, 0, d5 / 2)),
-        ([((0, 0, 0.0), (0, 0, d6 - 0.002), 0.04)], grey, (0, 0, d6 / 2)),
+        _Link([_Cylinder((0, 0, -0.045), (0, 0, d4), 0.045)], blue, (0, 0, d4 / 2)),
+        _Link([_Cylinder((0, 0, -0.045), (0, 0, d5), 0.045)], blue, (0, 0, d5 / 2)),
+        _Link([_Cylinder((0, 0, 0.0), (0, 0, d6 - 0.002), 0.04)], grey, (0, 0, d6 / 2)),
     ]
     cols, viss = [], []
-    for parts, rgba, _ in links:
-        col, vis = _link_shapes(client, parts, rgba)
+    for link in links:
+        col, vis = _link_shapes(client, link.parts, link.rgba)
         cols.append(col)
         viss.append(vis)
-    base_col, base_vis = _link_shapes(client, [((0, 0, 0), (0, 0, _BASE_HEIGHT), 0.075)], blue)
+    base_col, base_vis = _link_shapes(
+        client, [_Cylinder((0, 0, 0), (0, 0, _BASE_HEIGHT), 0.075)], blue
+    )
     # Joint i's frame, at q_i = 0, in link i-1's frame: the rest of DH transform i-1.
     joint_pos: list[list[float]] = [[0.0, 0.0, 0.0]]
     joint_orn: list[list[float]] = [[0.0, 0.0, 0.0, 1.0]]
@@ -308,7 +332,7 @@ def _build_arm(client: BulletClient, cfg: UR5Config) -> int:
         linkVisualShapeIndices=[*viss, -1],
         linkPositions=joint_pos,
         linkOrientations=joint_orn,
-        linkInertialFramePositions=[list(com) for *_, com in links] + [[0.0, 0.0, 0.0]],
+        linkInertialFramePositions=[list(link.com) for link in links] + [[0.0, 0.0, 0.0]],
         linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * (N_JOINTS + 1),
         linkParentIndices=[0, 1, 2, 3, 4, 5, 6],
         linkJointTypes=[pybullet.JOINT_REVOLUTE] * N_JOINTS + [pybullet.JOINT_FIXED],
@@ -374,9 +398,13 @@ class UR5Twin:
         """Current joint angles in radians."""
         return np.array([s[0] for s in self.c.getJointStates(self.body, self._joints)])
 
+    def flange_matrix(self, q: ArrayLike) -> Mat:
+        """4x4 workspace-frame pose of the flange for joint angles ``q`` (DH model)."""
+        return self._base @ forward_kinematics(q)
+
     def tcp_matrix(self, q: ArrayLike) -> Mat:
         """4x4 workspace-frame pose of the TCP for joint angles ``q`` (DH model)."""
-        return self._base @ forward_kinematics(q) @ self._tool
+        return self.flange_matrix(q) @ self._tool
 
     def tcp_pose(self) -> ToolPose:
         """The TCP of the gripper body as it actually is, not as commanded."""
@@ -400,25 +428,35 @@ class UR5Twin:
     def plan_line(self, pose: ToolPose) -> LinePlan:
         """IK waypoints of a straight TCP line from the current joints to ``pose``.
 
-        Position and tool rotation are interpolated together; the yaw turns the
-        short way modulo pi, since the jaws are symmetric. Raises ValueError for
-        a non-finite pose or one the arm cannot reach, before anything moves.
+        Position and tool rotation are interpolated together. The jaws are
+        symmetric, so the yaw turns the short way modulo pi, or the long way when
+        the short one would wind wrist 3 past its limit. Raises ValueError for a
+        non-finite pose or one the arm cannot reach, before anything moves.
         """
         if not all(math.isfinite(v) for v in pose):
             raise ValueError(f"UR5Twin: pose must be finite, got {pose}")
-        cfg = self.cfg
-        q = self.joints()
-        start = self.tcp_matrix(q)
-        r0, p0 = start[:3, :3], start[:3, 3]
+        q0 = self.joints()
+        r0 = self.tcp_matrix(q0)[:3, :3]
         th0 = math.atan2(r0[1, 0], r0[0, 0])
-        th1 = th0 + (pose.theta - th0 + math.pi / 2) % math.pi - math.pi / 2
-        r1, p1 = top_down_rotation(th1), np.array([pose.x, pose.y, pose.z])
+        short = (pose.theta - th0 + math.pi / 2) % math.pi - math.pi / 2
+        turns = (short, short - math.copysign(math.pi, short))
+        for turn in turns:
+            plan = self._plan(pose, q0, top_down_rotation(th0 + turn))
+            if float(np.abs(plan.joints).max()) <= self.cfg.joint_limit:
+                return plan
+        raise ValueError(f"UR5Twin: pose {tuple(pose)} is beyond the joint limits")
+
+    def _plan(self, pose: ToolPose, q0: Mat, r1: Mat) -> LinePlan:
+        cfg = self.cfg
+        start = self.tcp_matrix(q0)
+        r0, p0 = start[:3, :3], start[:3, 3]
+        p1 = np.array([pose.x, pose.y, pose.z])
         w = rot_log(r0.T @ r1)
         length, angle = float(np.linalg.norm(p1 - p0)), float(np.linalg.norm(w))
         m = max(1, math.ceil(max(length, 0.05 * angle) / cfg.path_resolution))
         s = np.linspace(0.0, 1.0, m + 1)
         path = np.empty((m + 1, N_JOINTS))
-        path[0] = q
+        path[0] = q = q0
         for k in range(1, m + 1):
             tcp = _transform(r0 @ rot_exp(s[k] * w), p0 + s[k] * (p1 - p0))
             q, pos_err, rot_err = inverse_kinematics(self._base_inv @ tcp @ self._tool_inv, q)

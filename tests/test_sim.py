@@ -1,0 +1,169 @@
+"""The pybullet suite: heightmap paths, gripper physics, block-align and its oracle."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet
+import pytest
+
+from shared.lattice import Action, index_to_action
+from shared.primitives import PrimitiveConfig, pick, place
+from shared.robot import ToolPose
+from shared.tasks import make_task
+from shared.tasks.block_align import STAGES, BlockAlign
+from shared.tasks.curriculum import load_stages
+from workers.evaluate import oracle_policy, rollout
+from shared.abstraction import HistoryTracker
+from workers.sim.gripper import FloatingGripper
+from workers.sim.scene import Scene
+
+
+def _random_scene(scene: Scene, rng: np.random.Generator, n: int = 6) -> list[int]:
+    bodies = []
+    for _ in range(n):
+        x, y = rng.uniform(-0.2, 0.2, 2)
+        if rng.random() < 0.5:
+            he = tuple(rng.uniform(0.01, 0.04, 3))
+            bodies.append(scene.add_box(he, x, y, rng.uniform(0, math.pi)))  # type: ignore[arg-type]
+        else:
+            bodies.append(scene.add_cylinder(rng.uniform(0.01, 0.03), rng.uniform(0.01, 0.06), x, y))
+    scene.settle(bodies)
+    return bodies
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fast_stitched_and_raycast_heightmaps_agree(seed: int) -> None:
+    with Scene() as scene:
+        _random_scene(scene, np.random.default_rng(seed))
+        fast = scene.heightmap()
+        ray = scene.raycast_heightmap()
+        st = scene.stitched_heightmap()
+        assert fast.shape == ray.shape == st.heightmap.shape == (100, 100)
+        assert fast.data.dtype == np.float32 and fast.data.max() > 0.01
+        assert (np.abs(fast.data - ray.data) < 0.003).mean() >= 0.99
+        both = st.valid
+        assert both.mean() > 0.9
+        assert (np.abs(fast.data - st.heightmap.data)[both] < 0.003).mean() >= 0.99
+
+
+def test_heightmap_frame_convention() -> None:
+    with Scene() as scene:
+        scene.add_box((0.01, 0.01, 0.02), 0.1, -0.15)
+        hm = scene.heightmap()
+        r, c = np.unravel_index(np.argmax(hm.data), hm.shape)
+        x = hm.origin[0] + c * hm.pixel_size
+        y = hm.origin[1] - r * hm.pixel_size
+        assert abs(x - 0.1) < 0.011 and abs(y + 0.15) < 0.011
+        assert abs(float(hm.data.max()) - 0.04) < 0.002
+
+
+def test_grasp_is_physical() -> None:
+    with Scene() as scene:
+        g = FloatingGripper(scene.client)
+        cube = scene.add_box((0.02, 0.02, 0.02), 0.05, 0.0, 0.3)
+        heavy = scene.add_box((0.06, 0.06, 0.02), -0.15, 0.0, mass=50.0)
+        scene.settle([cube, heavy])
+        cfg = PrimitiveConfig(approach=0.06, travel_z=0.2)
+        g.teleport(ToolPose(0.05, 0.0, 0.2, 0.3))
+        assert pick(g, ToolPose(0.05, 0.0, 0.02, 0.3), cfg)
+        assert scene.pose(cube)[0][2] > 0.15  # it came up with the fingers
+        place(g, ToolPose(-0.15, 0.0, 0.065, 0.0), cfg)
+        scene.settle([cube])
+        pos, _ = scene.pose(cube)
+        assert abs(pos[2] - 0.06) < 0.005 and scene.tilt(cube) < 0.1  # stacked on the slab
+        # Closing on empty table: nothing held.
+        g.teleport(ToolPose(0.15, 0.15, 0.2, 0.0))
+        assert not pick(g, ToolPose(0.15, 0.15, 0.01, 0.0), cfg)
+        # Too wide for the 85 mm stroke: the jaws cannot close around it.
+        g.teleport(ToolPose(-0.15, 0.0, 0.2, 0.0))
+        assert not pick(g, ToolPose(-0.15, 0.0, 0.03, 0.0), cfg) or scene.pose(heavy)[0][2] < 0.03
+
+
+def test_table_1_is_data() -> None:
+    stages = load_stages("block_align")
+    assert [s.positions for s in stages] == [25, 25, 25, 25, 81, 289, 841, 841]
+    assert [s.orientations for s in stages] == [2, 8, 2, 4, 8, 8, 8, 16]
+    assert [s.objects for s in stages] == ["disks"] * 2 + ["blocks"] * 6
+    assert stages[-1].actions == 26_912
+    assert STAGES == stages
+
+
+@pytest.mark.parametrize("stage", [1, 2, 4, 8])
+def test_block_align_lattice_follows_the_stage(stage: int) -> None:
+    task = make_task("block-align", stage=stage)
+    try:
+        assert task.lattice.size == STAGES[stage - 1].actions
+        obs = task.reset(seed=3)
+        assert obs.heightmap.shape == (100, 100) and obs.hand == 0.0
+    finally:
+        task.close()
+
+
+@pytest.mark.parametrize("stage", [1, 3, 8])
+def test_block_align_oracle(stage: int) -> None:
+    task = make_task("block-align", stage=stage)
+    try:
+        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 12, seed=stage)
+    finally:
+        task.close()
+    assert res.success_rate >= 0.9
+    assert res.mean_steps <= 3.0
+
+
+def test_same_seed_same_scene_and_split_streams() -> None:
+    a, b = BlockAlign(), BlockAlign()
+    try:
+        ha = a.reset(seed=11).heightmap.data
+        hb = b.reset(seed=11).heightmap.data
+        np.testing.assert_array_equal(ha, hb)
+        assert a.scene_hash == b.scene_hash
+        a.reset(seed=12)
+        assert a.scene_hash != b.scene_hash
+    finally:
+        a.close()
+        b.close()
+
+
+@pytest.mark.parametrize("split", ["pose-train", "pose-test"])
+def test_pose_splits_partition_object_poses(split: str) -> None:
+    task = make_task("block-align", stage=5, split=split)
+    try:
+        for seed in range(6):
+            task.reset(seed=seed)
+            assert len(task.initial_poses) == 2  # type: ignore[attr-defined]
+            for x, _, yaw in task.initial_poses:  # type: ignore[attr-defined]
+                inside = x < 0 and (yaw % math.pi) < math.pi / 4
+                assert inside == (split == "pose-train")
+    finally:
+        task.close()
+
+
+def test_bad_actions() -> None:
+    task = make_task("block-align", stage=1)
+    try:
+        task.reset(seed=0)
+        with pytest.raises(ValueError, match="finite"):
+            task.step(Action("pick", math.inf, 0.0, 0.0))
+        r = task.step(Action("pick", 2.0, 0.0, 0.0))
+        assert r.info["invalid_action"] and not r.terminated
+        r = task.step(index_to_action(task.lattice, task.lattice.n_poses))  # place, empty hand
+        assert r.info["noop"]
+    finally:
+        task.close()
+
+
+def test_many_environments_do_not_leak_clients() -> None:
+    before = _connected()
+    for i in range(200):
+        t = BlockAlign()
+        if i % 50 == 0:
+            t.reset(seed=i)
+        t.close()
+    assert _connected() == before
+
+
+def _connected() -> int:
+    """Live pybullet physics clients in this process."""
+    return sum(pybullet.getConnectionInfo(i)["isConnected"] for i in range(64))
