@@ -8,6 +8,7 @@ import numpy as np
 import pybullet
 import pytest
 
+from shared.abstraction import HistoryTracker
 from shared.lattice import Action, index_to_action
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
@@ -15,7 +16,6 @@ from shared.tasks import make_task
 from shared.tasks.block_align import STAGES, BlockAlign
 from shared.tasks.curriculum import load_stages
 from workers.evaluate import oracle_policy, rollout
-from shared.abstraction import HistoryTracker
 from workers.sim.gripper import FloatingGripper
 from workers.sim.scene import Scene
 
@@ -28,7 +28,9 @@ def _random_scene(scene: Scene, rng: np.random.Generator, n: int = 6) -> list[in
             he = tuple(rng.uniform(0.01, 0.04, 3))
             bodies.append(scene.add_box(he, x, y, rng.uniform(0, math.pi)))  # type: ignore[arg-type]
         else:
-            bodies.append(scene.add_cylinder(rng.uniform(0.01, 0.03), rng.uniform(0.01, 0.06), x, y))
+            bodies.append(
+                scene.add_cylinder(rng.uniform(0.01, 0.03), rng.uniform(0.01, 0.06), x, y)
+            )
     scene.settle(bodies)
     return bodies
 
@@ -87,7 +89,7 @@ def test_table_1_is_data() -> None:
     assert [s.orientations for s in stages] == [2, 8, 2, 4, 8, 8, 8, 16]
     assert [s.objects for s in stages] == ["disks"] * 2 + ["blocks"] * 6
     assert stages[-1].actions == 26_912
-    assert STAGES == stages
+    assert stages == STAGES
 
 
 @pytest.mark.parametrize("stage", [1, 2, 4, 8])
