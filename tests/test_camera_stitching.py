@@ -17,8 +17,8 @@ from pybullet_utils.bullet_client import BulletClient
 
 from shared.camera import Intrinsics, Pose3, deproject, pixel_grid, project, to_world
 from shared.heightmap import pixel_to_world, world_to_pixel
+from shared.sim.camera import render_depth, view_matrix, zbuffer_to_depth
 from shared.stitching import HeightmapGrid, View, stitch
-from workers.sim.camera import render_depth, view_matrix, zbuffer_to_depth
 
 GRID = HeightmapGrid.centred((80, 80), 0.004)
 """A 0.32 m square workspace at 4 mm per cell."""

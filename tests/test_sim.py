@@ -12,12 +12,12 @@ from shared.abstraction import HistoryTracker
 from shared.lattice import Action, index_to_action
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
+from shared.sim.gripper import FloatingGripper
+from shared.sim.scene import Scene
 from shared.tasks import make_task
 from shared.tasks.block_align import STAGES, BlockAlign
 from shared.tasks.curriculum import load_stages
 from workers.evaluate import oracle_policy, rollout
-from workers.sim.gripper import FloatingGripper
-from workers.sim.scene import Scene
 
 
 def _random_scene(scene: Scene, rng: np.random.Generator, n: int = 6) -> list[int]:
@@ -169,3 +169,30 @@ def test_many_environments_do_not_leak_clients() -> None:
 def _connected() -> int:
     """Live pybullet physics clients in this process."""
     return sum(pybullet.getConnectionInfo(i)["isConnected"] for i in range(64))
+
+
+@pytest.mark.parametrize(
+    "name,opts,k",
+    [
+        ("grid-disk-3", {}, 1),
+        ("grid-disk-4", {}, 2),
+        ("block-align", {"stage": 1}, 1),
+        ("block-align", {"stage": 8}, 2),
+    ],
+)
+def test_gymnasium_env_checker(name: str, opts: dict, k: int) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    from shared.tasks.gym_env import DeicticEnv
+
+    env = DeicticEnv(name, k=k, **opts)
+    try:
+        check_env(env, skip_render_check=True)
+        for i in (0, 5, env.task.lattice.size - 1):
+            assert env.index_from_action(env.action_from_index(i)) == i
+        obs, info = env.reset(seed=4)
+        again, _ = env.reset(seed=4)
+        np.testing.assert_array_equal(obs["heightmap"], again["heightmap"])
+        assert ("held" in obs) == (k == 2)
+    finally:
+        env.close()

@@ -10,8 +10,8 @@ import pytest
 
 from shared.primitives import pick, place
 from shared.robot import Robot, ToolPose
-from workers.sim.scene import Scene
-from workers.sim.ur5 import (
+from shared.sim.scene import Scene
+from shared.sim.ur5 import (
     FLANGE_LINK,
     UR5Config,
     UR5Twin,

@@ -21,9 +21,9 @@ from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
+from shared.sim.gripper import FloatingGripper, GripperConfig
+from shared.sim.scene import PARK_Z, Scene, WorkspaceConfig
 from shared.tasks.base import Observation, StepResult, check_finite_action
-from workers.sim.gripper import FloatingGripper, GripperConfig
-from workers.sim.scene import PARK_Z, Scene, WorkspaceConfig
 
 SPLITS = ("train", "test", "pose-train", "pose-test")
 """Generalisation splits every task offers (docs/contracts.md)."""

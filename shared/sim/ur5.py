@@ -7,6 +7,9 @@ and the pure-numpy :func:`forward_kinematics` describes exactly the same arm.
 Pybullet link ``i`` (joint ``i``) has its frame where DH frame ``i-1`` is once
 rotated by ``q_i``, so every joint turns about its link's z axis; a fixed link
 ``FLANGE_LINK`` carries DH frame 6, the tool flange, with z out of the flange.
+The gripper's palm sits on the flange: the TCP is ``tool_length`` along flange
+z and the jaws close along flange x, so a top-down pose at jaw angle theta is
+the flange rotation :func:`top_down_rotation` ``(theta)``.
 
 :class:`UR5Twin` implements :class:`shared.robot.Robot`, so the pick and place
 primitives that drive the floating gripper drive the arm unchanged:
@@ -27,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from shared.robot import ToolPose
-from workers.sim.gripper import FloatingGripper
+from shared.sim.gripper import FloatingGripper
 
 DH_D = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
 """UR5 DH link offsets d_i in metres (Universal Robots)."""

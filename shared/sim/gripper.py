@@ -35,8 +35,8 @@ class GripperConfig:
     """Finger length below the palm."""
     palm_size: tuple[float, float, float] = (0.12, 0.06, 0.04)
     """Palm box (along jaw, across jaw, height)."""
-    grip_force: float = 15.0
-    """Finger force limit in newtons."""
+    grip_force: float = 20.0
+    """Finger force limit in newtons (the 2F-85 range is 20-235 N)."""
     finger_speed: float = 0.15
     """Finger closing speed in m/s."""
     arm_force: float = 300.0
@@ -98,6 +98,14 @@ class FloatingGripper:
         self._theta = 0.0
         self._finger_target = 0.0
         self.mounted = False
+        # Two independently force-limited fingers balance at any position, so a
+        # held object would drift along the jaw axis; the 2F-85's linkage keeps
+        # the fingers symmetric, which a gear constraint (q1 = q0) reproduces.
+        self.c.setJointMotorControl2(self.body, 1, pybullet.VELOCITY_CONTROL, force=0)
+        gear = self.c.createConstraint(
+            self.body, 0, self.body, 1, pybullet.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0]
+        )
+        self.c.changeConstraint(gear, gearRatio=-1, maxForce=10 * self.cfg.grip_force, erp=0.2)
         self._drive_fingers(0.0)
 
     # -- state ---------------------------------------------------------------------
@@ -207,23 +215,8 @@ class FloatingGripper:
         self.step(settle)
 
     def step(self, n: int = 1) -> None:
-        """Step the simulation with the fingers coupled.
-
-        Two independently force-limited fingers balance at any position, so a
-        held object could drift along the jaw axis; the 2F-85's linkage keeps
-        the fingers symmetric, which we mimic by making finger 1 track finger 0.
-        """
+        """Step the simulation (the gear constraint keeps the fingers symmetric)."""
         for _ in range(n):
-            # While opening both fingers simply retract; coupling only holds a grasp.
-            q1 = self.c.getJointState(self.body, 0)[0] if self._finger_target > 0 else 0.0
-            self.c.setJointMotorControl2(
-                self.body,
-                1,
-                pybullet.POSITION_CONTROL,
-                targetPosition=q1,
-                force=self.cfg.grip_force,
-                maxVelocity=2 * self.cfg.finger_speed,
-            )
             self.c.stepSimulation()
 
     def _drive_fingers(self, q: float) -> None:

@@ -4,7 +4,7 @@ Each :class:`Scene` owns its own ``BulletClient`` in DIRECT mode (no global
 client), so many scenes can live in one process. The fast heightmap renders
 the workspace once with an orthographic camera looking straight down; the
 stitched path (several perspective depth views) lives in
-``workers.sim.camera`` and ``shared.stitching``.
+``shared.sim.camera`` and ``shared.stitching``.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from shared.heightmap import Heightmap, centred_origin
+from shared.sim.camera import CameraRig, capture, quadrant_rig
 from shared.stitching import HeightmapGrid, StitchResult, stitch
-from workers.sim.camera import CameraRig, capture, quadrant_rig
 
 CAMERA_HEIGHT = 1.0
 """Metres above the table of the orthographic camera."""

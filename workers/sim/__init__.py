@@ -1,1 +1,0 @@
-"""Pybullet simulation for the rollout workers, each on its own BulletClient."""
