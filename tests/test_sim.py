@@ -196,3 +196,30 @@ def test_gymnasium_env_checker(name: str, opts: dict, k: int) -> None:
         assert ("held" in obs) == (k == 2)
     finally:
         env.close()
+
+
+def test_depth_noise_and_randomisation() -> None:
+    from shared.camera import Intrinsics
+    from shared.sim.depth_noise import DepthNoise, apply_depth_noise
+
+    intr = Intrinsics.from_fov(64, 48, 45.0)
+    depth = np.full((48, 64), 0.45, np.float32)
+    depth[10:20, 10:30] = 0.40
+    noisy = apply_depth_noise(depth, intr, DepthNoise(), np.random.default_rng(0))
+    valid = noisy > 0
+    assert 0.7 < valid.mean() < 1.0  # holes and edge dropout
+    err = np.abs(noisy - depth)[valid]
+    assert 0 < err.mean() < 0.003 and err.max() < 0.02
+    again = apply_depth_noise(depth, intr, DepthNoise(), np.random.default_rng(0))
+    np.testing.assert_array_equal(noisy, again)
+
+    task = make_task(
+        "block-align", stage=3, observation="stitched", depth_noise=DepthNoise(), randomize=True
+    )
+    try:
+        obs = task.reset(seed=5)
+        assert obs.heightmap.data.max() > 0.02
+        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 3, seed=5)
+        assert res.success_rate >= 2 / 3
+    finally:
+        task.close()

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from shared.camera import Intrinsics, Pose3
+from shared.sim.depth_noise import DepthNoise, apply_depth_noise
 from shared.stitching import View
 
 DEFAULT_NEAR = 0.01
@@ -114,8 +115,17 @@ def quadrant_rig(
     return CameraRig(Intrinsics.from_fov(w, h, fov_y_deg), poses)
 
 
-def capture(client: BulletClient, rig: CameraRig) -> list[View]:
-    """Render every view of the rig."""
-    return [
-        View(render_depth(client, rig.intrinsics, pose), rig.intrinsics, pose) for pose in rig.poses
-    ]
+def capture(
+    client: BulletClient,
+    rig: CameraRig,
+    noise: DepthNoise | None = None,
+    rng: np.random.Generator | None = None,
+) -> list[View]:
+    """Render every view of the rig, through the sensor noise model if one is given."""
+    views = []
+    for pose in rig.poses:
+        depth = render_depth(client, rig.intrinsics, pose)
+        if noise is not None:
+            depth = apply_depth_noise(depth, rig.intrinsics, noise, rng or np.random.default_rng())
+        views.append(View(depth, rig.intrinsics, pose))
+    return views

@@ -19,6 +19,7 @@ from pybullet_utils.bullet_client import BulletClient
 
 from shared.heightmap import Heightmap, centred_origin
 from shared.sim.camera import CameraRig, capture, quadrant_rig
+from shared.sim.depth_noise import DepthNoise
 from shared.stitching import HeightmapGrid, StitchResult, stitch
 
 CAMERA_HEIGHT = 1.0
@@ -202,11 +203,16 @@ class Scene:
         height[height < 1e-4] = 0.0
         return Heightmap(height, self.ws.pixel_size, self.ws.origin)
 
-    def stitched_heightmap(self, rig: CameraRig | None = None) -> StitchResult:
-        """The robot's path: perspective depth views stitched into a heightmap."""
+    def stitched_heightmap(
+        self,
+        rig: CameraRig | None = None,
+        noise: DepthNoise | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> StitchResult:
+        """The robot's path: depth views (noisy if asked) stitched into a heightmap."""
         rig = rig or quadrant_rig(self.ws.size)
         grid = HeightmapGrid(self.ws.shape, self.ws.pixel_size, self.ws.origin)
-        return stitch(capture(self.client, rig), grid)
+        return stitch(capture(self.client, rig, noise, rng), grid)
 
     def raycast_heightmap(self) -> Heightmap:
         """Reference path: one vertical ray per pixel centre (slow, exact)."""

@@ -93,16 +93,16 @@ class BlockAlign(SimTask):
         else:
             raise RuntimeError("could not sample a block-align scene for this split")
         for (x, y), yaw in zip((positions[i], positions[j]), yaws, strict=True):
-            self.objects.append(self._add(float(x), float(y), float(yaw)))
+            self.objects.append(self._add(float(x), float(y), float(yaw), self.size_factor(rng)))
             self.initial_poses.append((float(x), float(y), float(yaw)))
         self.feasible = bool(self._targets(0, 1) or self._targets(1, 0))
 
-    def _add(self, x: float, y: float, yaw: float) -> int:
+    def _add(self, x: float, y: float, yaw: float, scale: float) -> int:
         c = self.bcfg
         if self.disks:
-            return self.scene.add_cylinder(c.disk_radius, c.disk_height, x, y)
-        w, length, h = c.block
-        return self.scene.add_box((w / 2, length / 2, h / 2), x, y, yaw)
+            return self.scene.add_cylinder(c.disk_radius * scale, c.disk_height * scale, x, y)
+        w, length, h = (v * scale / 2 for v in c.block)
+        return self.scene.add_box((w, length, h), x, y, yaw)
 
     # -- success ------------------------------------------------------------------
 

@@ -21,6 +21,7 @@ from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
+from shared.sim.depth_noise import DepthNoise
 from shared.sim.gripper import FloatingGripper, GripperConfig
 from shared.sim.scene import PARK_Z, Scene, WorkspaceConfig
 from shared.tasks.base import Observation, StepResult, check_finite_action
@@ -50,6 +51,15 @@ class SimTaskConfig:
     """Lattice orientations over [0, pi)."""
     observation: str = "fast"
     """'fast' (orthographic render) or 'stitched' (four perspective depth views)."""
+    depth_noise: DepthNoise | None = None
+    """Structured-light sensor noise on the stitched path's depth images."""
+    randomize: bool = False
+    """Domain randomisation: friction and mass of every object drawn per episode."""
+    friction_range: tuple[float, float] = (0.6, 1.2)
+    mass_range: tuple[float, float] = (0.5, 2.0)
+    """Multipliers of each object's mass under ``randomize``."""
+    size_range: tuple[float, float] = (0.9, 1.1)
+    """Multipliers of object sizes under ``randomize`` (tasks apply them via size_factor)."""
     gripper: GripperConfig = field(default_factory=GripperConfig)
     primitive: PrimitiveConfig = field(
         default_factory=lambda: PrimitiveConfig(approach=0.06, travel_z=0.0)
@@ -93,6 +103,7 @@ class SimTask:
         self.held: int | None = None
         self._held_below = 0.0
         self._rng = np.random.default_rng()
+        self._noise_rng = np.random.default_rng()
         self._steps = 0
         self.scene_hash = ""
         self._park()
@@ -130,8 +141,11 @@ class SimTask:
     def reset(self, seed: int | None = None) -> Observation:
         if seed is not None:
             self._rng = self.seed_for(seed)
+            self._noise_rng = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
         self._clear()
         self.spawn(self._rng)
+        if self.cfg.randomize:
+            self._randomize(self._rng)
         self.scene.settle(self.objects)
         self._steps = 0
         self.scene_hash = self._hash_scene()
@@ -207,6 +221,21 @@ class SimTask:
         if self.held is not None and not self.gripper.contacts(self.held):
             self.held = None  # it slipped out on the way
 
+    def size_factor(self, rng: np.random.Generator) -> float:
+        """A size multiplier for a new object: 1 unless domain randomisation is on."""
+        return float(rng.uniform(*self.cfg.size_range)) if self.cfg.randomize else 1.0
+
+    def _randomize(self, rng: np.random.Generator) -> None:
+        c = self.scene.client
+        for b in self.objects:
+            mass = c.getDynamicsInfo(b, -1)[0]
+            c.changeDynamics(
+                b,
+                -1,
+                mass=mass * rng.uniform(*self.cfg.mass_range),
+                lateralFriction=rng.uniform(*self.cfg.friction_range),
+            )
+
     def _clear(self) -> None:
         for b in self.objects:
             self.scene.remove(b)
@@ -218,7 +247,9 @@ class SimTask:
 
     def _observe(self) -> Observation:
         if self.cfg.observation == "stitched":
-            hm = self.scene.stitched_heightmap().heightmap
+            hm = self.scene.stitched_heightmap(
+                noise=self.cfg.depth_noise, rng=self._noise_rng
+            ).heightmap
         else:
             hm = self.scene.heightmap()
         self._last = Observation(hm, 1.0 if self.held is not None else 0.0)
