@@ -12,9 +12,13 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
-from shared.tasks import TASKS, UnknownTaskError
+from shared.tasks import TASKS, TaskConfigError
+
+if TYPE_CHECKING:
+    from shared.tasks.base import Task
+    from workers.evaluate import PolicyFn
 
 EXIT_USAGE = 2
 
@@ -116,6 +120,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_task_options(e)
     _add_device(e)
 
+    r = sub.add_parser("render", help="write an episode GIF: scene beside the agent's heightmap")
+    r.add_argument("--task", type=_task_name, required=True)
+    r.add_argument("--seed", type=_non_negative_int, default=0)
+    rsrc = r.add_mutually_exclusive_group()
+    rsrc.add_argument("--policy", choices=("oracle",), default="oracle")
+    rsrc.add_argument("--checkpoint", type=_existing_file, help="act greedily with a checkpoint")
+    r.add_argument("--out", type=Path, required=True, help="the .gif to write")
+    _add_task_options(r)
+    _add_device(r)
+
     sub.add_parser("tasks", help="list the registered tasks")
     return parser
 
@@ -153,6 +167,58 @@ def _cmd_train(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_render(a: argparse.Namespace) -> int:
+    from shared.abstraction import HistoryTracker
+    from shared.tasks import make_task
+    from workers.evaluate import oracle_policy
+    from workers.render import render_episode
+
+    if a.out.suffix.lower() != ".gif":
+        raise UsageError(f"--out must name a .gif file, got {a.out}")
+    task = make_task(a.task, **_task_options(a))
+    try:
+        if a.checkpoint is None:
+            policy, k = oracle_policy(task), 1
+        else:
+            policy, k = _checkpoint_policy(a, task)
+        res = render_episode(task, policy, HistoryTracker(k, task.crop_size), a.seed, a.out)
+    finally:
+        task.close()
+    print(
+        json.dumps(
+            {"out": str(res.path), "frames": res.frames, "steps": res.steps, "success": res.success}
+        )
+    )
+    return 0
+
+
+def _checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int]:
+    """The greedy policy of ``--checkpoint``, fitted to ``task``; and its k."""
+    import torch
+
+    from shared.learning.checkpoint import CheckpointError, load_model
+    from shared.learning.device import resolve_device
+    from shared.learning.qmodels import ContractError, ImageSpec, retarget
+    from workers.evaluate import greedy_policy
+
+    try:
+        device = resolve_device(a.device)
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    if device.type == "cpu":
+        torch.set_num_threads(a.threads)
+    try:
+        model, meta = load_model(a.checkpoint, device)
+    except CheckpointError as err:
+        raise UsageError(str(err)) from err
+    hm = task.reset(seed=a.seed).heightmap
+    try:
+        model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
+    except ContractError as err:
+        raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
+    return greedy_policy(model, device), meta.k
+
+
 def _cmd_eval(a: argparse.Namespace) -> int:
     from shared.abstraction import HistoryTracker
     from shared.tasks import make_task
@@ -161,38 +227,26 @@ def _cmd_eval(a: argparse.Namespace) -> int:
     if a.policy == "oracle":
         if a.task is None:
             raise UsageError("--policy oracle needs --task")
-        task = make_task(a.task)
-        result = rollout(
-            oracle_policy(task), task, HistoryTracker(1, task.crop_size), a.episodes, a.seed
-        )
-    else:
-        import torch
-
-        from shared.learning.checkpoint import CheckpointError, load_model
-        from shared.learning.device import resolve_device
-        from shared.learning.qmodels import ContractError, ImageSpec, retarget
-        from workers.evaluate import greedy_policy
-
-        try:
-            device = resolve_device(a.device)
-        except ValueError as err:
-            raise UsageError(str(err)) from err
-        if device.type == "cpu":
-            torch.set_num_threads(a.threads)
-        try:
-            model, meta = load_model(a.checkpoint, device)
-        except CheckpointError as err:
-            raise UsageError(str(err)) from err
-        a.task = a.task or meta.task
         task = make_task(a.task, **_task_options(a))
         try:
-            hm = task.reset(seed=a.seed).heightmap
+            tracker = HistoryTracker(1, task.crop_size)
+            result = rollout(oracle_policy(task), task, tracker, a.episodes, a.seed)
+        finally:
+            task.close()
+    else:
+        if a.task is None:
+            from shared.learning.checkpoint import CheckpointError, read_checkpoint
+
             try:
-                model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
-            except ContractError as err:
-                raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
-            tracker = HistoryTracker(meta.k, meta.crop_size)
-            result = rollout(greedy_policy(model, device), task, tracker, a.episodes, a.seed)
+                a.task = read_checkpoint(a.checkpoint)[1].task
+            except CheckpointError as err:
+                raise UsageError(str(err)) from err
+            if a.task not in TASKS:
+                raise UsageError(f"checkpoint task {a.task!r} is not registered here")
+        task = make_task(a.task, **_task_options(a))
+        try:
+            policy, k = _checkpoint_policy(a, task)
+            result = rollout(policy, task, HistoryTracker(k, task.crop_size), a.episodes, a.seed)
         finally:
             task.close()
     print(json.dumps(result.to_dict()))
@@ -206,7 +260,7 @@ def _cmd_tasks(a: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "tasks": _cmd_tasks}
+COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "render": _cmd_render, "tasks": _cmd_tasks}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -214,7 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return COMMANDS[args.command](args)
-    except (UsageError, UnknownTaskError) as err:
+    except (UsageError, TaskConfigError) as err:
         print(f"deictic {args.command}: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -138,3 +138,41 @@ def test_bad_usage_exits_2_with_one_line(tmp_path: Path, flat_checkpoint: Path) 
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1, (args, p.stderr)
         assert "Traceback" not in p.stderr and "error" in lines[0]
+
+
+def test_render_writes_a_gif(tmp_path: Path) -> None:
+    from PIL import Image
+
+    out = tmp_path / "ep.gif"
+    p = run("render", "--task", "block-align", "--stage", "1", "--seed", "2", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert res["success"] and res["frames"] == res["steps"] + 1
+    with Image.open(out) as im:
+        assert im.n_frames == res["frames"] and im.size == (640, 320)  # scene | heightmap
+    p = run("render", "--task", "grid-disk-3", "--out", str(tmp_path / "x.png"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_sim_oracle_eval_with_split_and_stage() -> None:
+    p = run(
+        "eval",
+        "--policy",
+        "oracle",
+        "--task",
+        "block-align",
+        "--stage",
+        "3",
+        "--split",
+        "pose-test",
+        "--episodes",
+        "5",
+        "--seed",
+        "1",
+    )
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout.strip().splitlines()[-1])["success_rate"] >= 0.8
+    p = run("eval", "--policy", "oracle", "--task", "block-align", "--stage", "9")
+    assert p.returncode == 2 and "stages 1-8" in p.stderr
+    p = run("eval", "--policy", "oracle", "--task", "grid-disk-3", "--split", "test")
+    assert p.returncode == 2 and "takes no" in p.stderr

@@ -129,3 +129,19 @@ def capture(
             depth = apply_depth_noise(depth, rig.intrinsics, noise, rng or np.random.default_rng())
         views.append(View(depth, rig.intrinsics, pose))
     return views
+
+
+def render_rgb(
+    client: BulletClient,
+    width: int = 320,
+    height: int = 320,
+    eye: tuple[float, float, float] = (0.0, -0.55, 0.55),
+    target: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> NDArray[np.uint8]:
+    """An (H, W, 3) colour picture of the scene for people to look at."""
+    view = client.computeViewMatrix(list(eye), list(target), [0, 0, 1])
+    proj = client.computeProjectionMatrixFOV(50.0, width / height, 0.05, 5.0)
+    _, _, rgba, _, _ = client.getCameraImage(
+        width, height, viewMatrix=view, projectionMatrix=proj, renderer=pybullet.ER_TINY_RENDERER
+    )
+    return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]

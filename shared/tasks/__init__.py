@@ -34,7 +34,11 @@ class TaskSpec:
         return getattr(importlib.import_module(module), func)(**dict(self.defaults), **options)
 
 
-class UnknownTaskError(ValueError):
+class TaskConfigError(ValueError):
+    """A task name or option that cannot build a task."""
+
+
+class UnknownTaskError(TaskConfigError):
     """Raised for a task name that is not registered."""
 
 
@@ -64,7 +68,10 @@ def make_task(name: str, **options: object) -> Task:
     spec = TASKS.get(name)
     if spec is None:
         raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
-    return spec.make(**options)
+    try:
+        return spec.make(**options)
+    except (TypeError, ValueError) as err:  # bad option names or values
+        raise TaskConfigError(f"{name}: {err}") from err
 
 
 __all__ = [
