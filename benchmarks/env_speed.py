@@ -17,6 +17,7 @@ import csv
 import json
 import platform
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import matplotlib
@@ -26,6 +27,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from shared.tasks import TASKS, make_task  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Row:
+    """Speeds of one task."""
+
+    task: str
+    fast_steps_per_s: float
+    stitched_steps_per_s: float
 
 
 def steps_per_second(name: str, observation: str, steps: int, seed: int) -> float:
@@ -59,33 +69,29 @@ def main() -> None:
     for name in names:
         fast = steps_per_second(name, "fast", a.steps, a.seed)
         stitched = steps_per_second(name, "stitched", max(a.steps // 3, 5), a.seed)
-        rows.append({"task": name, "fast_steps_per_s": fast, "stitched_steps_per_s": stitched})
+        rows.append(Row(name, fast, stitched))
         print(f"{name:14s} fast {fast:6.1f} steps/s   stitched {stitched:6.1f} steps/s")
     with open(a.out / "env_speed.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w = csv.DictWriter(f, fieldnames=list(asdict(rows[0])))
         w.writeheader()
-        w.writerows(rows)
+        w.writerows(asdict(r) for r in rows)
     x = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.bar(x - 0.2, [r["fast_steps_per_s"] for r in rows], 0.4, label="fast (orthographic)")
-    ax.bar(
-        x + 0.2, [r["stitched_steps_per_s"] for r in rows], 0.4, label="stitched (4 depth views)"
-    )
+    ax.bar(x - 0.2, [r.fast_steps_per_s for r in rows], 0.4, label="fast (orthographic)")
+    ax.bar(x + 0.2, [r.stitched_steps_per_s for r in rows], 0.4, label="stitched (4 depth views)")
     ax.axhline(30, color="grey", ls="--", lw=0.8)
-    ax.set_xticks(x, [r["task"] for r in rows], rotation=20)
+    ax.set_xticks(x, [r.task for r in rows], rotation=20)
     ax.set_ylabel("steps / s (one process)")
     ax.legend()
     fig.tight_layout()
     fig.savefig(a.out / "env_speed.png", dpi=120)
-    fast_all = [r["fast_steps_per_s"] for r in rows]
-    stitched_all = [r["stitched_steps_per_s"] for r in rows]
+    fast_all = [r.fast_steps_per_s for r in rows]
+    stitched_all = [r.stitched_steps_per_s for r in rows]
     print(
         json.dumps(
             {
-                "fast_steps_per_s": {r["task"]: round(r["fast_steps_per_s"], 1) for r in rows},
-                "stitched_steps_per_s": {
-                    r["task"]: round(r["stitched_steps_per_s"], 1) for r in rows
-                },
+                "fast_steps_per_s": {r.task: round(r.fast_steps_per_s, 1) for r in rows},
+                "stitched_steps_per_s": {r.task: round(r.stitched_steps_per_s, 1) for r in rows},
                 "fast_min": round(min(fast_all), 1),
                 "stitched_min": round(min(stitched_all), 1),
                 "fast_over_stitched": round(float(np.mean(fast_all) / np.mean(stitched_all)), 2),
