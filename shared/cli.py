@@ -234,16 +234,20 @@ def _cmd_eval(a: argparse.Namespace) -> int:
         finally:
             task.close()
     else:
-        if a.task is None:
-            from shared.learning.checkpoint import CheckpointError, read_checkpoint
+        from shared.learning.checkpoint import CheckpointError, read_checkpoint
 
-            try:
-                a.task = read_checkpoint(a.checkpoint)[1].task
-            except CheckpointError as err:
-                raise UsageError(str(err)) from err
+        try:
+            meta = read_checkpoint(a.checkpoint)[1]
+        except CheckpointError as err:
+            raise UsageError(str(err)) from err
+        options = _task_options(a)
+        if a.task is None:
+            # Same task as in training, unless told otherwise.
+            a.task = meta.task
             if a.task not in TASKS:
                 raise UsageError(f"checkpoint task {a.task!r} is not registered here")
-        task = make_task(a.task, **_task_options(a))
+            options = {**meta.task_options, **options}
+        task = make_task(a.task, **options)
         try:
             policy, k = _checkpoint_policy(a, task)
             result = rollout(policy, task, HistoryTracker(k, task.crop_size), a.episodes, a.seed)

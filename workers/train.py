@@ -215,6 +215,7 @@ def _train(
         heightmap=image.to_dict(),
         step=dqn.updates,
         episodes=cfg.episodes,
+        task_options=dict(cfg.task_options),
     )
     save_checkpoint(ckpt, dqn.online, meta)
     plot_training_curve(

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,8 @@ class CheckpointMeta:
     """Gradient updates performed."""
     episodes: int
     """Training episodes run."""
+    task_options: dict[str, Any] = field(default_factory=dict)
+    """Options the task was built with (e.g. its curriculum stage)."""
     code_version: str = __version__
     format_version: int = FORMAT_VERSION
 
