@@ -132,3 +132,23 @@ def crop_many(
     if img.ndim != 2:
         raise ValueError(f"crop needs a 2-D image, got shape {img.shape}")
     return apply_taps(img, crop_taps(centers_rc, thetas, size, img.shape))
+
+
+def held_tcp_xy(
+    tcp_xy: tuple[float, float],
+    tcp_theta: float,
+    held_xy: tuple[float, float],
+    target_xy: tuple[float, float],
+    theta: float,
+) -> tuple[float, float]:
+    """TCP (x, y) that, with the jaws turned to ``theta``, puts a held object's centre on target.
+
+    A held object moves rigidly with the jaws, so its offset in the jaws' frame
+    (measured with the TCP at ``tcp_xy``, jaws at ``tcp_theta``, object centre at
+    ``held_xy``) turns with them.
+    """
+    c, s = np.cos(tcp_theta), np.sin(tcp_theta)
+    dx, dy = held_xy[0] - tcp_xy[0], held_xy[1] - tcp_xy[1]
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    c, s = np.cos(theta), np.sin(theta)
+    return float(target_xy[0] - (c * u - s * v)), float(target_xy[1] - (s * u + c * v))

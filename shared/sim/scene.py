@@ -10,7 +10,9 @@ stitched path (several perspective depth views) lives in
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pybullet
@@ -28,6 +30,23 @@ NEAR, FAR = 0.5, 1.5
 """Clip planes of the orthographic camera: it sees z in (-0.5, 0.5] m."""
 PARK_Z = 0.8
 """A gripper parked above this height is outside the camera's view volume."""
+
+
+MAX_PARTS = 16
+"""Children pybullet keeps of a shape array (it drops the rest without a word)."""
+
+Quaternion = tuple[float, float, float, float]
+IDENTITY: Quaternion = (0.0, 0.0, 0.0, 1.0)
+
+
+class Part(NamedTuple):
+    """One primitive of a compound body, placed in the body's frame."""
+
+    half_extents: tuple[float, float, float]
+    """Box half sizes; for a cylinder (radius, radius, half length)."""
+    position: tuple[float, float, float]
+    orientation: Quaternion = IDENTITY
+    cylinder: bool = False
 
 
 @dataclass(frozen=True)
@@ -107,8 +126,21 @@ class Scene:
             w * self.ws.pixel_size / 2, h * self.ws.pixel_size / 2, sub / 2, sub / 2
         )
         self._closed = False
+        self._shapes: dict[tuple[object, ...], tuple[int, int]] = {}
 
-    # -- objects -----------------------------------------------------------------
+    # -- objects ---------------------------------------------------------------------
+
+    def _shape(
+        self, key: tuple[object, ...], make: Callable[[], tuple[int, int]]
+    ) -> tuple[int, int]:
+        """(collision, visual) shape ids, made once per geometry.
+
+        pybullet never frees a shape when its body is removed, so making new
+        shapes every episode would grow the client's memory without bound.
+        """
+        if key not in self._shapes:
+            self._shapes[key] = make()
+        return self._shapes[key]
 
     def add_box(
         self,
@@ -123,14 +155,19 @@ class Scene:
     ) -> int:
         """A box resting on the table (or at ``z``) at yaw ``theta``."""
         c = self.client
-        col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=list(half_extents))
-        vis = c.createVisualShape(
-            pybullet.GEOM_BOX, halfExtents=list(half_extents), rgbaColor=list(color)
+        he = [round(float(v), 6) for v in half_extents]
+        col, vis = self._shape(
+            ("box", *he),
+            lambda: (
+                c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=he),
+                c.createVisualShape(pybullet.GEOM_BOX, halfExtents=he),
+            ),
         )
         zc = half_extents[2] if z is None else z
         body = c.createMultiBody(
             mass, col, vis, [x, y, zc], c.getQuaternionFromEuler([0, 0, theta])
         )
+        c.changeVisualShape(body, -1, rgbaColor=list(color))
         c.changeDynamics(
             body, -1, lateralFriction=friction, spinningFriction=0.001, rollingFriction=0.0
         )
@@ -148,11 +185,66 @@ class Scene:
     ) -> int:
         """An upright cylinder (a disk) resting on the table."""
         c = self.client
-        col = c.createCollisionShape(pybullet.GEOM_CYLINDER, radius=radius, height=height)
-        vis = c.createVisualShape(
-            pybullet.GEOM_CYLINDER, radius=radius, length=height, rgbaColor=list(color)
+        r, h = round(float(radius), 6), round(float(height), 6)
+        col, vis = self._shape(
+            ("cylinder", r, h),
+            lambda: (
+                c.createCollisionShape(pybullet.GEOM_CYLINDER, radius=r, height=h),
+                c.createVisualShape(pybullet.GEOM_CYLINDER, radius=r, length=h),
+            ),
         )
         body = c.createMultiBody(mass, col, vis, [x, y, height / 2])
+        c.changeVisualShape(body, -1, rgbaColor=list(color))
+        c.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.001)
+        return int(body)
+
+    def add_compound(
+        self,
+        parts: Sequence[Part],
+        x: float,
+        y: float,
+        z: float,
+        yaw: float,
+        mass: float,
+        color: tuple[float, float, float, float],
+        friction: float = 0.8,
+    ) -> int:
+        """A body made of boxes and cylinders, the same parts for collision and rendering.
+
+        The body frame is its centre of mass; ``z`` is that frame's height.
+        """
+        if len(parts) > MAX_PARTS:
+            raise ValueError(f"{len(parts)} parts; pybullet keeps only {MAX_PARTS} in one body")
+        c = self.client
+        types = [pybullet.GEOM_CYLINDER if p.cylinder else pybullet.GEOM_BOX for p in parts]
+        radii = [p.half_extents[0] for p in parts]
+        lengths = [2 * p.half_extents[2] for p in parts]
+        halves = [list(p.half_extents) for p in parts]
+        positions = [list(p.position) for p in parts]
+        orientations = [list(p.orientation) for p in parts]
+        col, vis = self._shape(
+            ("compound", *parts),
+            lambda: (
+                c.createCollisionShapeArray(
+                    shapeTypes=types,
+                    radii=radii,
+                    halfExtents=halves,
+                    lengths=lengths,
+                    collisionFramePositions=positions,
+                    collisionFrameOrientations=orientations,
+                ),
+                c.createVisualShapeArray(
+                    shapeTypes=types,
+                    radii=radii,
+                    halfExtents=halves,
+                    lengths=lengths,
+                    visualFramePositions=positions,
+                    visualFrameOrientations=orientations,
+                ),
+            ),
+        )
+        body = c.createMultiBody(mass, col, vis, [x, y, z], c.getQuaternionFromEuler([0, 0, yaw]))
+        c.changeVisualShape(body, -1, rgbaColor=list(color))
         c.changeDynamics(body, -1, lateralFriction=friction, spinningFriction=0.001)
         return int(body)
 

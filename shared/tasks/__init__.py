@@ -58,6 +58,18 @@ _SPECS = [
         "shared.tasks.block_align:make",
         simulated=True,
     ),
+    TaskSpec(
+        "cube-in-mug",
+        "paper §5.2: drop a cube into a mug; test split uses 8 unseen mug shapes",
+        "shared.tasks.cube_in_mug:make",
+        simulated=True,
+    ),
+    TaskSpec(
+        "peg-in-hole",
+        "paper Figure 1: insert a square peg; train with the hole at pose A, test at B",
+        "shared.tasks.peg_in_hole:make",
+        simulated=True,
+    ),
 ]
 
 TASKS: Mapping[str, TaskSpec] = MappingProxyType({s.name: s for s in _SPECS})

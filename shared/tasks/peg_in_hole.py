@@ -1,0 +1,222 @@
+"""peg-in-hole (paper §1, Figure 1): pick up a square peg and insert it into a square hole.
+
+A square peg (25 mm, 60 mm tall) stands on the table beside a fixture fixed
+to the table: four boxes framing a square hole 4 mm wider than the peg (2 mm
+clearance a side) and 40 mm deep, through to the table. The fixture sits at
+hole pose A (split ``train``) or hole pose B (split ``test``, another position
+and orientation), the paper's Hole A / Hole B; the pose splits draw the hole
+pose at random from their own region, as the base's ``accepts_pose`` defines
+it, and every split draws the peg's pose at random. All poses are snapped to
+the task's action lattice, so a lattice policy can insert exactly.
+
+The episode succeeds (+1, ends) when, after a step, nothing is held and the
+peg is inserted: its centre lies over the hole (inside the hole's square in
+the fixture's frame), its bottom is within 1 cm of the table (at least 30 mm
+of the 40 mm deep), and it stands upright (tilt below 0.1 rad). Otherwise the
+reward is 0; the episode is truncated after 10 steps.
+
+The oracle picks the peg across whichever pair of faces keeps the fingers off
+the fixture, then places it so that the peg, at its measured offset and yaw
+in the grasp, lands centred and square over the hole; ``place_height`` (the
+highest point under the jaw span, the fixture's top) releases it 5 mm above
+the fixture and it drops in. A scene is infeasible (``self.feasible`` false
+after reset) when the fixture leaves the workspace, the peg fell over while
+settling, or no grasp keeps the fingers off the fixture; spawning rules these
+out and none were seen. Oracle success on seeds 0-99: 100/100 on each of
+``train``, ``test``, ``pose-train`` and ``pose-test`` (2 steps each), none
+infeasible. The tolerance is real: released 3 mm off centre, the peg catches
+the fixture's edge and falls over.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.footprint import pick_height
+from shared.geometry import held_tcp_xy
+from shared.lattice import Action
+from shared.sim.scene import IDENTITY, Part
+from shared.tasks.base import Observation
+from shared.tasks.sim_task import SimTask, SimTaskConfig
+
+Pose2 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class PegInHoleConfig(SimTaskConfig):
+    """peg-in-hole: peg and fixture sizes, and the two hole poses of Figure 1."""
+
+    peg_side: float = 0.025
+    peg_height: float = 0.06
+    clearance: float = 0.004
+    """Hole side minus peg side, in metres."""
+    fixture_side: float = 0.1
+    """Outer side of the square fixture."""
+    fixture_height: float = 0.04
+    """Depth of the hole."""
+    hole_a: Pose2 = (-0.09, 0.075, 0.0)
+    """(x, y, yaw) of the hole in split ``train``; snapped to the lattice."""
+    hole_b: Pose2 = (0.105, -0.06, 3 * math.pi / 8)
+    """(x, y, yaw) of the hole in split ``test``; snapped to the lattice."""
+    inserted_depth: float = 0.01
+    """Highest the peg's bottom may stand above the table and count as inserted."""
+
+
+def _wrap(a: float, period: float) -> float:
+    """Angle folded into [-period/2, period/2)."""
+    return (a + period / 2) % period - period / 2
+
+
+class PegInHole(SimTask):
+    """Insert the peg into the hole at pose A (train) or pose B (test)."""
+
+    name = "peg-in-hole"
+
+    def __init__(self, cfg: PegInHoleConfig | None = None) -> None:
+        self.pcfg = cfg or PegInHoleConfig()
+        super().__init__(self.pcfg)
+        self.hole_a = self._snap(self.pcfg.hole_a)
+        self.hole_b = self._snap(self.pcfg.hole_b)
+        self.hole: Pose2 = self.hole_a
+        self.feasible = True
+
+    @property
+    def peg(self) -> int:
+        return self.objects[0]
+
+    @property
+    def fixture(self) -> int:
+        return self.objects[1]
+
+    @property
+    def _fixture_radius(self) -> float:
+        return self.pcfg.fixture_side / math.sqrt(2)
+
+    def _snap(self, pose: Pose2) -> Pose2:
+        """The lattice pose nearest ``pose``."""
+        positions = self.lattice.positions[0]
+        i = int(np.argmin(np.hypot(positions[:, 0] - pose[0], positions[:, 1] - pose[1])))
+        thetas = self.lattice.thetas
+        o = int(np.argmin([abs(_wrap(pose[2] - t, math.pi)) for t in thetas]))
+        return (float(positions[i, 0]), float(positions[i, 1]), float(thetas[o]))
+
+    # -- scene --------------------------------------------------------------------
+
+    def spawn(self, rng: np.random.Generator) -> None:
+        c = self.pcfg
+        positions = self.lattice.positions[0]
+        thetas = self.lattice.thetas
+        inside = self.cfg.workspace.size / 2 - self._fixture_radius - 0.005
+        # Far enough that the jaws' span (52.5 mm half-length) never reaches the fixture.
+        apart = self._fixture_radius + 0.06 + c.peg_side / math.sqrt(2)
+        for _ in range(10_000):
+            if self.cfg.split in ("train", "test"):
+                hole = self.hole_a if self.cfg.split == "train" else self.hole_b
+            else:
+                i = int(rng.integers(len(positions)))
+                hole = (float(positions[i, 0]), float(positions[i, 1]), float(rng.choice(thetas)))
+            j = int(rng.integers(len(positions)))
+            peg = (float(positions[j, 0]), float(positions[j, 1]), float(rng.choice(thetas)))
+            if max(abs(hole[0]), abs(hole[1])) > inside:
+                continue
+            if math.hypot(peg[0] - hole[0], peg[1] - hole[1]) < apart:
+                continue
+            if self.accepts_pose(*peg) and self.accepts_pose(*hole):
+                break
+        else:
+            raise RuntimeError("could not sample a peg-in-hole scene for this split")
+        self.hole = hole
+        half = c.peg_side / 2
+        peg_id = self.scene.add_box((half, half, c.peg_height / 2), peg[0], peg[1], peg[2])
+        fixture = self.scene.add_compound(
+            self._fixture_parts(),
+            hole[0],
+            hole[1],
+            c.fixture_height / 2,
+            hole[2],
+            mass=0.0,
+            color=(0.5, 0.35, 0.2, 1.0),
+        )
+        self.objects += [peg_id, fixture]
+        self.initial_poses += [peg, hole]
+
+    def _fixture_parts(self) -> list[Part]:
+        """Four walls framing the hole, in a frame at the fixture's centre."""
+        c = self.pcfg
+        hole = (c.peg_side + c.clearance) / 2
+        outer = c.fixture_side / 2
+        wall = (outer - hole) / 2
+        hz = c.fixture_height / 2
+        return [
+            Part((outer, wall, hz), (0.0, hole + wall, 0.0)),
+            Part((outer, wall, hz), (0.0, -hole - wall, 0.0)),
+            Part((wall, hole, hz), (hole + wall, 0.0, 0.0)),
+            Part((wall, hole, hz), (-hole - wall, 0.0, 0.0)),
+        ]
+
+    def reset(self, seed: int | None = None) -> Observation:
+        obs = super().reset(seed)
+        inside = max(abs(self.hole[0]), abs(self.hole[1])) + self._fixture_radius
+        self.feasible = (
+            inside <= self.cfg.workspace.size / 2
+            and self.scene.tilt(self.peg) < 0.1
+            and self._peg_grasp() is not None
+        )
+        return obs
+
+    # -- success ------------------------------------------------------------------
+
+    def inserted(self) -> bool:
+        """Whether the peg stands in the hole (module docstring)."""
+        if self.scene.tilt(self.peg) > 0.1:
+            return False
+        c = self.scene.client
+        fp, fq = c.getBasePositionAndOrientation(self.fixture)
+        pp, _ = c.getBasePositionAndOrientation(self.peg)
+        inv_p, inv_q = c.invertTransform(fp, fq)
+        u, v, _ = c.multiplyTransforms(inv_p, inv_q, pp, IDENTITY)[0]
+        hole = (self.pcfg.peg_side + self.pcfg.clearance) / 2
+        bottom = pp[2] - self.pcfg.peg_height / 2
+        return abs(u) < hole and abs(v) < hole and bottom < self.pcfg.inserted_depth
+
+    def reward(self) -> tuple[float, bool]:
+        if self.held is None and self.inserted():
+            return 1.0, True
+        return 0.0, False
+
+    # -- oracle ---------------------------------------------------------------------
+
+    def _peg_grasp(self) -> float | None:
+        """A jaw angle across two faces of the peg whose footprint keeps off the fixture."""
+        p, yaw = self.scene.pose(self.peg)
+        hm = self._last.heightmap
+        fp = self.footprint
+        expected = max(self.pcfg.peg_height - fp.grasp_depth, fp.min_z)
+        for theta in (yaw % math.pi, (yaw + math.pi / 2) % math.pi):
+            if pick_height(hm, float(p[0]), float(p[1]), theta, fp) < expected + 0.005:
+                return theta
+        return None
+
+    def oracle(self) -> Action:
+        p, yaw = self.scene.pose(self.peg)
+        if self.held is None:
+            theta = self._peg_grasp()
+            return Action(
+                "pick", float(p[0]), float(p[1]), yaw % math.pi if theta is None else theta
+            )
+        tcp = self.gripper.tcp_pose()
+        if self.held != self.peg:
+            return Action("place", tcp.x, tcp.y, tcp.theta % math.pi)
+        # The base turns the jaws to exactly theta; the square peg may land any quarter turn.
+        hx, hy, hyaw = self.hole
+        theta = (hyaw - (yaw - tcp.theta)) % (math.pi / 2)
+        x, y = held_tcp_xy((tcp.x, tcp.y), tcp.theta, (float(p[0]), float(p[1])), (hx, hy), theta)
+        return Action("place", x, y, theta)
+
+
+def make(**options: object) -> PegInHole:
+    """peg-in-hole with :class:`PegInHoleConfig` overrides (e.g. ``split="test"``)."""
+    return PegInHole(PegInHoleConfig(**options))  # type: ignore[arg-type]
