@@ -59,6 +59,28 @@ _SPECS = [
         simulated=True,
     ),
     TaskSpec(
+        "cubes-in-row",
+        "paper §5.2: arrange three cubes at a fixed orientation in a row",
+        "shared.tasks.cubes_in_row:make",
+        simulated=True,
+    ),
+    *(
+        TaskSpec(
+            f"stack-{n}",
+            f"paper §5.2: stack {n} cubes",
+            "shared.tasks.stack_cubes:make",
+            (("n_cubes", n),),
+            simulated=True,
+        )
+        for n in (3, 4)
+    ),
+    TaskSpec(
+        "stack-rect",
+        "paper §5.2: stack rectangular blocks (16 orientations); each stack scores, then clears",
+        "shared.tasks.stack_rect:make",
+        simulated=True,
+    ),
+    TaskSpec(
         "cube-in-mug",
         "paper §5.2: drop a cube into a mug; test split uses 8 unseen mug shapes",
         "shared.tasks.cube_in_mug:make",

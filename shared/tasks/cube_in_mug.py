@@ -392,7 +392,11 @@ class CubeInMug(SimTask):
             mug, _ = self.scene.pose(self.mug)
             target = (float(mug[0]), float(mug[1]))
         x, y = held_tcp_xy(
-            (tcp.x, tcp.y), tcp.theta, (float(held[0]), float(held[1])), target, theta
+            (tcp.x, tcp.y),
+            tcp.theta,
+            (float(held[0]), float(held[1])),
+            target,
+            self.carry_angle(theta),
         )
         return Action("place", x, y, theta)
 

@@ -210,10 +210,12 @@ class PegInHole(SimTask):
         tcp = self.gripper.tcp_pose()
         if self.held != self.peg:
             return Action("place", tcp.x, tcp.y, tcp.theta % math.pi)
-        # The base turns the jaws to exactly theta; the square peg may land any quarter turn.
+        # The jaws turn the short way (carry_angle); the square peg may land any quarter turn.
         hx, hy, hyaw = self.hole
         theta = (hyaw - (yaw - tcp.theta)) % (math.pi / 2)
-        x, y = held_tcp_xy((tcp.x, tcp.y), tcp.theta, (float(p[0]), float(p[1])), (hx, hy), theta)
+        x, y = held_tcp_xy(
+            (tcp.x, tcp.y), tcp.theta, (float(p[0]), float(p[1])), (hx, hy), self.carry_angle(theta)
+        )
         return Action("place", x, y, theta)
 
 

@@ -197,9 +197,25 @@ class SimTask:
         self.held = None
         self.scene.settle(self.objects, max_steps=240)
 
+    def carry_angle(self, theta: float) -> float:
+        """The jaw angle a commanded ``theta`` ends at: its equal mod pi nearest the current one.
+
+        The jaws are symmetric under pi, so turning the short way gives the same
+        grasp; what the gripper holds turns by the same amount, which an oracle
+        placing an off-centre object must use.
+        """
+        cur = self.gripper.tcp_pose().theta
+        return cur + (theta - cur + math.pi / 2) % math.pi - math.pi / 2
+
     def _carry_to(self, pose: ToolPose) -> None:
-        """Jump the gripper, and what it holds, keeping their relative pose (sim shortcut)."""
+        """Jump the gripper, and what it holds, keeping their relative pose (sim shortcut).
+
+        Turning the short way matters: after a jump of nearly half a turn the
+        solver keeps finger contacts pointing the old way and the fingers can
+        stall when they open.
+        """
         c = self.scene.client
+        pose = pose._replace(theta=self.carry_angle(pose.theta))
         if self.held is None:
             self.gripper.teleport(pose)
             return
@@ -212,6 +228,7 @@ class SimTask:
         new_p, new_q = c.multiplyTransforms(gp2, gq2, rel_p, rel_q)
         c.resetBasePositionAndOrientation(self.held, new_p, new_q)
         c.resetBaseVelocity(self.held, [0, 0, 0], [0, 0, 0])
+        c.performCollisionDetection()
         self.gripper.step(5)
 
     def _park(self) -> None:

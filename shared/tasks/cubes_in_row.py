@@ -1,0 +1,238 @@
+"""cubes-in-row (paper §5.2): arrange three cubes in a row within ten steps.
+
+The paper's cubes were "dumped onto a table and then re-oriented manually so
+that each block had a fixed orientation with respect to the robot", so every
+cube spawns at yaw 0 on a lattice position, at least ``min_separation`` from
+the others (the open jaws then fit around each one). The action lattice has
+one orientation (jaws closing along x) at a 1 cm step, the last stage of the
+paper's 10 cm to 1 cm curriculum.
+
+The episode succeeds (+1, ends) when, after a step, nothing is held and all
+cubes stand level on the table (tilt < 0.2 rad, centre within 5 mm of the
+resting height) in a line along x or along y: sorted along that axis, each
+neighbour's centre is s - 5 mm .. s + 20 mm further on (s the cube side), and
+all centres lie within a 15 mm band across it. Episodes are cut at 10 steps.
+
+The oracle builds the row along y (with the jaws along x, a neighbour along y
+is clear of the finger pads; along x it would sit under them): it keeps one
+cube as the anchor and fills the slots at multiples of s + 8 mm from it that
+lie inside the lattice, choosing the plan with the fewest moves. A scene with
+no such plan is infeasible; reset records it in ``self.feasible`` (none occur
+at the default sizes: some anchor always has room on one side).
+
+:class:`CubeTask` is the scene the cube tasks share; ``stack-3`` and
+``stack-4`` (``shared.tasks.stack_cubes``) are the same task with another
+reward, as in the paper.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.lattice import Action
+from shared.tasks.sim_task import SimTask, SimTaskConfig
+
+GAP = 0.008
+"""Metres the oracle leaves between neighbours in the row."""
+SLACK_IN, SLACK_OUT, LATERAL = 0.005, 0.02, 0.015
+"""Row tolerances: spacing s - SLACK_IN .. s + SLACK_OUT, lateral band LATERAL."""
+LEVEL_TILT = 0.2
+"""Radians of tilt beyond which a cube no longer counts as standing level."""
+AT_SLOT = 0.006
+"""Metres within which the oracle counts a cube as already in its slot."""
+
+
+@dataclass(frozen=True)
+class CubeTaskConfig(SimTaskConfig):
+    """Cubes at one fixed orientation (paper §5.2)."""
+
+    n_cubes: int = 3
+    """Number of cubes."""
+    cube: float = 0.04
+    """Cube side in metres."""
+    min_separation: float = 0.09
+    """Least centre distance at spawn: clears the open jaws (85 mm + pads) of neighbours."""
+    positions: int = 43
+    """Lattice positions per side: a 1 cm step over the 42 cm lattice."""
+    orientations: int = 1
+    """The cubes keep yaw 0, so one jaw orientation (along x) suffices."""
+
+
+class CubeTask(SimTask):
+    """Cubes at yaw 0 on lattice positions; subclasses say what to build."""
+
+    name = "cubes"
+
+    def __init__(self, cfg: CubeTaskConfig) -> None:
+        if cfg.n_cubes < 2:
+            raise ValueError(f"n_cubes must be at least 2, got {cfg.n_cubes}")
+        self.ccfg = cfg
+        super().__init__(cfg)
+        self.feasible = True
+
+    def spawn(self, rng: np.random.Generator) -> None:
+        c = self.ccfg
+        free = np.array(
+            [p for p in self.lattice.positions[0] if self.accepts_pose(float(p[0]), float(p[1]), 0)]
+        )
+        for _ in range(10_000):
+            chosen = free[rng.choice(len(free), size=c.n_cubes, replace=False)]
+            d = np.linalg.norm(chosen[:, None] - chosen[None], axis=-1)
+            if d[np.triu_indices(c.n_cubes, 1)].min() >= c.min_separation:
+                break
+        else:
+            raise RuntimeError(f"could not sample a {self.name} scene for this split")
+        half = c.cube / 2
+        for x, y in chosen:
+            self.objects.append(self.scene.add_box((half, half, half), float(x), float(y), 0.0))
+            self.initial_poses.append((float(x), float(y), 0.0))
+        self.feasible = self.check_feasible()
+
+    def check_feasible(self) -> bool:
+        """Whether the oracle has a plan for the freshly spawned scene."""
+        return True
+
+    # -- ground truth ---------------------------------------------------------------
+
+    def xy(self, body: int) -> NDArray[np.float64]:
+        return self.scene.pose(body)[0][:2]
+
+    def on_table(self, body: int) -> bool:
+        """Standing level on the table (not stacked, not tipped)."""
+        z = self.scene.pose(body)[0][2]
+        return abs(z - self.ccfg.cube / 2) < 0.005 and self.scene.tilt(body) < LEVEL_TILT
+
+    def place_clear(self, target: NDArray[np.float64], others: list[NDArray[np.float64]]) -> bool:
+        """No cube centred at ``others`` overlaps one at ``target`` or lies under the open jaws."""
+        s = self.ccfg.cube
+        g = self.cfg.gripper
+        jaw = g.stroke / 2 + g.pad_thickness + s / 2  # along x, the jaw axis
+        across = g.pad_width / 2 + s / 2
+        for p in others:
+            dx, dy = np.abs(p - target)
+            if (dx < s + 0.005 and dy < s + 0.005) or (dx < jaw and dy < across):
+                return False
+        return True
+
+    def pick_action(self, body: int) -> Action:
+        x, y = self.xy(body)
+        return Action("pick", float(x), float(y), 0.0)
+
+
+def in_row(centres: NDArray[np.float64], side: float) -> bool:
+    """Whether (n, 2) cube centres form one row along x or y (module docstring)."""
+    for axis in (0, 1):
+        steps = np.diff(np.sort(centres[:, axis]))
+        spread = np.ptp(centres[:, 1 - axis])
+        if (
+            spread < LATERAL
+            and np.all(steps >= side - SLACK_IN)
+            and np.all(steps <= side + SLACK_OUT)
+        ):
+            return True
+    return False
+
+
+Move = tuple[int, NDArray[np.float64]]
+"""A cube and the slot it goes to."""
+
+
+class CubesInRow(CubeTask):
+    """Three (``n_cubes``) cubes to be lined up."""
+
+    name = "cubes-in-row"
+
+    def reward(self) -> tuple[float, bool]:
+        solved = (
+            self.held is None
+            and all(self.on_table(b) for b in self.objects)
+            and in_row(np.array([self.xy(b) for b in self.objects]), self.ccfg.cube)
+        )
+        return (1.0, True) if solved else (0.0, False)
+
+    # -- oracle ---------------------------------------------------------------------
+
+    def _order(self, moves: list[Move]) -> list[Move] | None:
+        """The moves in an order where each slot is free when its turn comes, or None."""
+        where = {b: self.xy(b) for b in self.objects if b != self.held}
+        done: list[Move] = []
+        todo = list(moves)
+        while todo:
+            for m in todo:
+                body, slot = m
+                if self.place_clear(slot, [p for b, p in where.items() if b != body]):
+                    done.append(m)
+                    todo.remove(m)
+                    where[body] = slot
+                    break
+            else:
+                return None
+        return done
+
+    def plans(self) -> list[list[Move]]:
+        """Every ordered plan that completes a row along y, fewest moves first."""
+        c = self.ccfg
+        pitch = c.cube + GAP
+        reach = c.workspace.size / 2 - c.lattice_margin
+        found: list[tuple[tuple[int, float], list[Move]]] = []
+        for anchor in self.objects:
+            if anchor == self.held or not self.on_table(anchor):
+                continue
+            base = self.xy(anchor)
+            others = [b for b in self.objects if b != anchor]
+            for j in range(c.n_cubes):
+                slots = [base + (k - j) * pitch * np.array([0.0, 1.0]) for k in range(c.n_cubes)]
+                del slots[j]
+                if any(abs(s[1]) > reach + 1e-9 for s in slots):
+                    continue
+                for perm in itertools.permutations(others):
+                    moves = [
+                        (b, s)
+                        for b, s in zip(perm, slots, strict=True)
+                        if b == self.held
+                        or not self.on_table(b)
+                        or np.abs(self.xy(b) - s).max() > AT_SLOT
+                    ]
+                    order = self._order(moves)
+                    if not order:
+                        continue
+                    if self.held is not None and order[0][0] != self.held:
+                        continue
+                    travel = sum(
+                        float(np.linalg.norm(self.xy(b) - s)) for b, s in order if b != self.held
+                    )
+                    found.append(((len(order), travel), order))
+        found.sort(key=lambda f: f[0])
+        return [plan for _, plan in found]
+
+    def check_feasible(self) -> bool:
+        return bool(self.plans())
+
+    def oracle(self) -> Action:
+        plans = self.plans()
+        if plans:
+            body, slot = plans[0][0]
+            if self.held is None:
+                return self.pick_action(body)
+            return Action("place", float(slot[0]), float(slot[1]), 0.0)
+        return self.make_room()
+
+    def make_room(self) -> Action:
+        """No plan: carry the outermost cube to the free lattice position nearest the centre."""
+        if self.held is None:
+            body = max(self.objects, key=lambda b: float(np.abs(self.xy(b)).max()))
+            return self.pick_action(body)
+        others = [self.xy(b) for b in self.objects if b != self.held]
+        for p in sorted(self.lattice.positions[0], key=lambda p: float(np.abs(p).max())):
+            if self.place_clear(p, others):
+                return Action("place", float(p[0]), float(p[1]), 0.0)
+        return Action("place", 0.0, 0.0, 0.0)
+
+
+def make(**options: object) -> CubesInRow:
+    """cubes-in-row with :class:`CubeTaskConfig` overrides (e.g. ``split="pose-test"``)."""
+    return CubesInRow(CubeTaskConfig(**options))  # type: ignore[arg-type]
