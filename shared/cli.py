@@ -72,11 +72,17 @@ def _add_task_options(p: argparse.ArgumentParser) -> None:
         help="generalisation split (simulated tasks; default train)",
     )
     p.add_argument("--stage", type=_positive_int, help="curriculum stage (block-align: 1-8)")
+    p.add_argument(
+        "--robot",
+        choices=("floating", "ur5"),
+        help="simulated tasks: floating gripper (default) or the UR5 twin, as on the robot",
+    )
 
 
 def _task_options(a: argparse.Namespace) -> dict[str, object]:
     """Options for make_task from --split/--stage; refused for tasks that lack them."""
-    opts = {k: v for k, v in (("split", a.split), ("stage", a.stage)) if v is not None}
+    pairs = (("split", a.split), ("stage", a.stage), ("robot", a.robot))
+    opts = {k: v for k, v in pairs if v is not None}
     if opts and a.task is not None and not TASKS[a.task].simulated:
         raise UsageError(f"{a.task} takes no {' or '.join('--' + k for k in opts)}")
     return opts

@@ -178,6 +178,12 @@ def _connected() -> int:
         ("grid-disk-4", {}, 2),
         ("block-align", {"stage": 1}, 1),
         ("block-align", {"stage": 8}, 2),
+        ("cubes-in-row", {}, 1),
+        ("stack-3", {}, 2),
+        ("stack-4", {}, 1),
+        ("stack-rect", {}, 2),
+        ("cube-in-mug", {"split": "test"}, 2),
+        ("peg-in-hole", {"split": "test"}, 1),
     ],
 )
 def test_gymnasium_env_checker(name: str, opts: dict, k: int) -> None:
@@ -223,3 +229,15 @@ def test_depth_noise_and_randomisation() -> None:
         assert res.success_rate >= 2 / 3
     finally:
         task.close()
+
+
+@pytest.mark.parametrize("name,opts", [("block-align", {"stage": 5}), ("stack-3", {})])
+def test_ur5_twin_runs_the_same_tasks(name: str, opts: dict) -> None:
+    """Evaluation as on the robot: the UR5 twin drives every path of the same primitives."""
+    task = make_task(name, robot="ur5", **opts)
+    try:
+        assert task.arm is not None  # type: ignore[attr-defined]
+        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 3, seed=1)
+    finally:
+        task.close()
+    assert res.success_rate == 1.0

@@ -20,15 +20,17 @@ from shared.footprint import Footprint, pick_height, place_height, support_heigh
 from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice
 from shared.primitives import PrimitiveConfig, pick, place
-from shared.robot import ToolPose
+from shared.robot import Robot, ToolPose
 from shared.sim.depth_noise import DepthNoise
 from shared.sim.gripper import FloatingGripper, GripperConfig
 from shared.sim.scene import PARK_Z, Scene, WorkspaceConfig
+from shared.sim.ur5 import UR5Twin
 from shared.tasks.base import Observation, StepResult, check_finite_action
 
 SPLITS = ("train", "test", "pose-train", "pose-test")
 """Generalisation splits every task offers (docs/contracts.md)."""
 OBSERVATIONS = ("fast", "stitched")
+ROBOTS = ("floating", "ur5")
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,9 @@ class SimTaskConfig:
     """Lattice positions per side."""
     orientations: int = 16
     """Lattice orientations over [0, pi)."""
+    robot: str = "floating"
+    """'floating' (training: the gripper alone, free-space moves are jumps) or 'ur5'
+    (evaluation as on the robot: the UR5 twin moves every path through IK)."""
     observation: str = "fast"
     """'fast' (orthographic render) or 'stitched' (four perspective depth views)."""
     depth_noise: DepthNoise | None = None
@@ -69,6 +74,8 @@ class SimTaskConfig:
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
             raise ValueError(f"unknown split {self.split!r}; choose from {', '.join(SPLITS)}")
+        if self.robot not in ROBOTS:
+            raise ValueError(f"robot must be one of {ROBOTS}, got {self.robot!r}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
 
@@ -97,6 +104,10 @@ class SimTask:
         )
         self.scene = Scene(cfg.workspace)
         self.gripper = FloatingGripper(self.scene.client, cfg.gripper)
+        self.arm = UR5Twin(self.scene.client, gripper=self.gripper) if cfg.robot == "ur5" else None
+        self.robot: Robot = self.arm if self.arm is not None else self.gripper
+        # On the arm every move is driven, so the primitives start from travel height.
+        self.primitive = cfg.primitive if self.arm is None else PrimitiveConfig()
         self.objects: list[int] = []
         self.initial_poses: list[tuple[float, float, float]] = []
         """(x, y, yaw) each object was spawned at, this episode."""
@@ -181,8 +192,9 @@ class SimTask:
 
     def _pick(self, hm: Heightmap, a: Action) -> None:
         z = pick_height(hm, a.x, a.y, a.theta, self.footprint)
-        self.gripper.teleport(ToolPose(a.x, a.y, z + self.cfg.primitive.approach, a.theta))
-        if pick(self.gripper, ToolPose(a.x, a.y, z, a.theta), self.cfg.primitive):
+        if self.arm is None:
+            self.gripper.teleport(ToolPose(a.x, a.y, z + self.primitive.approach, a.theta))
+        if pick(self.robot, ToolPose(a.x, a.y, z, a.theta), self.primitive):
             touching = [b for b in self.objects if self.gripper.contacts(b)]
             if touching:
                 self.held = touching[0]
@@ -192,8 +204,10 @@ class SimTask:
 
     def _place(self, hm: Heightmap, a: Action) -> None:
         z = place_height(hm, a.x, a.y, a.theta, self._held_below, self.footprint)
-        self._carry_to(ToolPose(a.x, a.y, z + self.cfg.primitive.approach, a.theta))
-        place(self.gripper, ToolPose(a.x, a.y, z, a.theta), self.cfg.primitive)
+        theta = self.carry_angle(a.theta)
+        if self.arm is None:
+            self._carry_to(ToolPose(a.x, a.y, z + self.primitive.approach, theta))
+        place(self.robot, ToolPose(a.x, a.y, z, theta), self.primitive)
         self.held = None
         self.scene.settle(self.objects, max_steps=240)
 
@@ -233,6 +247,11 @@ class SimTask:
 
     def _park(self) -> None:
         """Lift the gripper (and anything held) out of the camera's view volume."""
+        if self.arm is not None:
+            self.arm.home()
+            if self.held is not None and not self.gripper.contacts(self.held):
+                self.held = None
+            return
         tcp = self.gripper.tcp_pose()
         self._carry_to(ToolPose(tcp.x, tcp.y, PARK_Z, tcp.theta))
         if self.held is not None and not self.gripper.contacts(self.held):
