@@ -100,7 +100,7 @@ def stitch(
     return StitchResult(Heightmap(data, grid.pixel_size, grid.origin), valid)
 
 
-def _edge_pixels(depth: NDArray[np.float32], max_jump: float) -> NDArray[np.bool_]:
+def depth_edges(depth: NDArray[np.floating], max_jump: float) -> NDArray[np.bool_]:
     """Pixels with a 4-neighbour whose depth differs by more than ``max_jump``."""
     out = np.zeros(depth.shape, dtype=bool)
     jump_x = np.abs(np.diff(depth, axis=1)) > max_jump
@@ -132,7 +132,7 @@ def _cells_and_heights(
     yn = (np.arange(intr.height, dtype=f32) - f32(intr.cy)) / f32(intr.fy)
     d = np.where(np.isfinite(depth) & (depth > 0), depth, f32(np.nan))
     if max_jump is not None:
-        d = np.where(_edge_pixels(d, max_jump), f32(np.nan), d)
+        d = np.where(depth_edges(d, max_jump), f32(np.nan), d)
 
     def world(i: int) -> NDArray[np.float32]:
         return t[i] + d * (r[i, 0] * xn[None, :] + (r[i, 1] * yn + r[i, 2])[:, None])

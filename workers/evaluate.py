@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import torch
 
@@ -50,25 +51,39 @@ def oracle_policy(task: Task) -> PolicyFn:
     return lambda obs, state: task.oracle()
 
 
+class Step(NamedTuple):
+    """One step of an episode, as :func:`episode` yields it."""
+
+    action: Action
+    result: StepResult
+
+
+def episode(
+    policy: PolicyFn, task: Task, tracker: HistoryTracker, first: Observation
+) -> Iterator[Step]:
+    """Act with ``policy`` from observation ``first`` until the episode ends."""
+    obs = first
+    state = tracker.reset(obs.hand)
+    while True:
+        action = policy(obs, state)
+        res = task.step(action)
+        state = tracker.step(obs.heightmap, action, res.observation.hand)
+        obs = res.observation
+        yield Step(action, res)
+        if res.terminated or res.truncated:
+            return
+
+
 def rollout(
     policy: PolicyFn, task: Task, tracker: HistoryTracker, episodes: int, seed: int
 ) -> EvalResult:
     """Run ``episodes`` episodes from the seeded start states; count successes."""
     successes, steps = 0, 0
-    obs = task.reset(seed=seed)
     for ep in range(episodes):
-        if ep:
-            obs = task.reset()
-        state = tracker.reset(obs.hand)
+        first = task.reset(seed=seed) if ep == 0 else task.reset()
         solved = False
-        while True:
-            action = policy(obs, state)
-            res = task.step(action)
+        for step in episode(policy, task, tracker, first):
             steps += 1
-            state = tracker.step(obs.heightmap, action, res.observation.hand)
-            obs = res.observation
-            solved = solved or is_success(res)
-            if res.terminated or res.truncated:
-                break
+            solved = solved or is_success(step.result)
         successes += solved
     return EvalResult(successes / episodes, steps / episodes, episodes)

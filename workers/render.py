@@ -16,7 +16,7 @@ from PIL import Image, ImageDraw  # noqa: E402
 from shared.abstraction import HistoryTracker  # noqa: E402
 from shared.heightmap import Heightmap  # noqa: E402
 from shared.tasks.base import Task  # noqa: E402
-from workers.evaluate import PolicyFn, is_success  # noqa: E402
+from workers.evaluate import PolicyFn, episode, is_success  # noqa: E402
 
 SIDE = 320
 """Pixel height of each panel."""
@@ -67,24 +67,17 @@ def render_episode(
 ) -> RenderResult:
     """Run one episode and write it as a GIF: scene (if simulated) | heightmap per step."""
     obs = task.reset(seed=seed)
-    state = tracker.reset(obs.hand)
     vmax = max(float(obs.heightmap.data.max()), 0.01)
     frames = [_frame(task, obs.heightmap, vmax, f"{task.name} seed {seed}: start")]
     solved, steps = False, 0
-    while True:
-        action = policy(obs, state)
-        res = task.step(action)
+    for action, res in episode(policy, task, tracker, obs):
         steps += 1
-        state = tracker.step(obs.heightmap, action, res.observation.hand)
-        obs = res.observation
         solved = solved or is_success(res)
         caption = (
             f"step {steps}: {action.effector} x={action.x:+.3f} y={action.y:+.3f} "
             f"th={np.degrees(action.theta):.0f}deg r={res.reward:g}"
         )
-        frames.append(_frame(task, obs.heightmap, vmax, caption))
-        if res.terminated or res.truncated:
-            break
+        frames.append(_frame(task, res.observation.heightmap, vmax, caption))
     out.parent.mkdir(parents=True, exist_ok=True)
     frames[0].save(out, save_all=True, append_images=frames[1:], duration=ms_per_frame, loop=0)
     return RenderResult(out, len(frames), solved, steps)

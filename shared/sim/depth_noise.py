@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.camera import Intrinsics
+from shared.stitching import depth_edges
 
 
 @dataclass(frozen=True)
@@ -47,13 +48,7 @@ def apply_depth_noise(
     disp = disp + rng.normal(0.0, noise.disparity_sigma, z.shape)
     disp = np.round(disp / noise.disparity_step) * noise.disparity_step
     out = np.where(valid & (disp > 0), fb / np.where(disp > 0, disp, 1.0), 0.0)
-    edge = np.zeros(z.shape, dtype=bool)
-    jx = np.abs(np.diff(z, axis=1)) > noise.edge_jump
-    jy = np.abs(np.diff(z, axis=0)) > noise.edge_jump
-    edge[:, 1:] |= jx
-    edge[:, :-1] |= jx
-    edge[1:, :] |= jy
-    edge[:-1, :] |= jy
+    edge = depth_edges(z, noise.edge_jump)
     out[edge & (rng.random(z.shape) < noise.edge_dropout)] = 0.0
     h, w = z.shape
     rows, cols = np.mgrid[0:h, 0:w]
