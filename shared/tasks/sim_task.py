@@ -208,7 +208,9 @@ class SimTask:
         if self.arm is None:
             self._carry_to(ToolPose(a.x, a.y, z + self.primitive.approach, theta))
         place(self.robot, ToolPose(a.x, a.y, z, theta), self.primitive)
-        self.held = None
+        if self.held is not None and not self.gripper.contacts(self.held):
+            self.held = None
+        # else the fingers stalled on it and it is still in the hand; _park carries it.
         self.scene.settle(self.objects, max_steps=240)
 
     def carry_angle(self, theta: float) -> float:
