@@ -52,6 +52,26 @@ def _non_negative_int(text: str) -> int:
     return v
 
 
+def _unit_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {v}")
+    return v
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not v >= 0.0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {v}")
+    return v
+
+
 def _task_name(text: str) -> str:
     if text not in TASKS:
         raise argparse.ArgumentTypeError(f"unknown task {text!r}; known tasks: {', '.join(TASKS)}")
@@ -110,6 +130,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-every", type=_non_negative_int, default=50, help="episodes between greedy evals"
     )
     t.add_argument("--eval-episodes", type=_positive_int, default=50)
+    t.add_argument("--eps-start", type=_unit_float, default=1.0, help="initial exploration rate")
+    t.add_argument("--prioritized", action="store_true", help="prioritized replay (0.6, 0.4, 1e-6)")
+    t.add_argument("--double", action="store_true", help="double DQN targets")
+    t.add_argument(
+        "--min-patch-height",
+        type=_non_negative_float,
+        default=0.0,
+        help="height heuristic: skip poses whose patch is below this (m); 0 is off",
+    )
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_task_options(t)
     _add_device(t)
@@ -141,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_train(a: argparse.Namespace) -> int:
+    from shared.learning.dqn import DQNConfig
     from workers.train import TrainConfig, train
 
     cfg = TrainConfig(
@@ -155,6 +185,9 @@ def _cmd_train(a: argparse.Namespace) -> int:
         device=a.device,
         threads=a.threads,
         progress=not a.no_progress,
+        eps_start=a.eps_start,
+        min_patch_height=a.min_patch_height,
+        dqn=DQNConfig(prioritized=a.prioritized, double=a.double),
         task_options=_task_options(a),
     )
     try:

@@ -69,9 +69,9 @@ def test_updates_fit_a_fixed_batch_and_sync_the_target(algo: str, double: bool) 
         None,
         np.ones(4, np.float32),
     )
-    first = dqn.update(batch)
+    first = dqn.update(batch).loss
     for _ in range(200):
-        last = dqn.update(batch)
+        last = dqn.update(batch).loss
     assert last < first * 0.1
     assert dqn.updates == 201
 

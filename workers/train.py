@@ -24,6 +24,7 @@ from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
 from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
+from shared.learning.prioritized import PrioritizedReplay
 from shared.learning.qmodels import ImageSpec, build_qmodel, state_batch
 from shared.learning.replay import ReplayBuffer, Transition
 from shared.tasks import Task, make_task
@@ -64,6 +65,8 @@ class TrainConfig:
     """torch intra-op threads on the CPU."""
     progress: bool = True
     """Show a progress bar."""
+    min_patch_height: float = 0.0
+    """Height heuristic (§4): skip poses whose patch is lower than this everywhere; 0 is off."""
     task_options: Mapping[str, Any] = field(default_factory=dict)
     """Task config overrides, e.g. split and stage of a simulated task."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
@@ -112,10 +115,19 @@ def _train(
     obs = task.reset(seed=cfg.seed)
     hm = obs.heightmap
     image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
-    model = build_qmodel(cfg.algo, task.lattice, image, task.crop_size, cfg.k, cfg.conv)
+    model = build_qmodel(
+        cfg.algo, task.lattice, image, task.crop_size, cfg.k, cfg.conv, cfg.min_patch_height
+    )
     dqn = DQN(model, cfg.dqn, device)
     held_shape = (task.crop_size, task.crop_size) if cfg.k == 2 else None
-    replay = ReplayBuffer(cfg.dqn.buffer_size, hm.shape, held_shape)
+    replay: ReplayBuffer
+    if cfg.dqn.prioritized:
+        d = cfg.dqn
+        replay = PrioritizedReplay(
+            d.buffer_size, hm.shape, held_shape, d.per_alpha, d.per_beta, d.per_eps
+        )
+    else:
+        replay = ReplayBuffer(cfg.dqn.buffer_size, hm.shape, held_shape)
     tracker = HistoryTracker(cfg.k, task.crop_size)
     eval_seed = cfg.seed + 1_000_003
 
@@ -174,7 +186,7 @@ def _train(
             env_steps += 1
             steps += 1
             if len(replay) >= max(cfg.dqn.learning_starts, cfg.dqn.batch_size):
-                losses.append(dqn.update(replay.sample(cfg.dqn.batch_size, rng)))
+                losses.append(_learn(dqn, replay, cfg.dqn.batch_size, rng))
             total += res.reward
             solved = solved or is_success(res)
             obs, state = res.observation, nxt
@@ -216,6 +228,7 @@ def _train(
         step=dqn.updates,
         episodes=cfg.episodes,
         task_options=dict(cfg.task_options),
+        min_patch_height=cfg.min_patch_height,
     )
     save_checkpoint(ckpt, dqn.online, meta)
     plot_training_curve(
@@ -227,6 +240,16 @@ def _train(
         [float(r["greedy_success"]) for r in eval_rows],
     )
     return TrainResult(out, ckpt, last_eval, env_steps, dqn.updates, time.perf_counter() - t0)
+
+
+def _learn(dqn: DQN, replay: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> float:
+    """One update from replay (prioritized when the buffer is); returns the loss."""
+    if isinstance(replay, PrioritizedReplay):
+        sample = replay.sample_prioritized(batch_size, rng)
+        res = dqn.update(sample.batch, sample.weight)
+        replay.update_priorities(sample.index, res.td_error)
+        return res.loss
+    return dqn.update(replay.sample(batch_size, rng)).loss
 
 
 def _write_csv(

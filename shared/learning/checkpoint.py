@@ -50,6 +50,8 @@ class CheckpointMeta:
     """Training episodes run."""
     task_options: dict[str, Any] = field(default_factory=dict)
     """Options the task was built with (e.g. its curriculum stage)."""
+    min_patch_height: float = 0.0
+    """Height heuristic threshold in metres (0: off)."""
     code_version: str = __version__
     format_version: int = FORMAT_VERSION
 
@@ -114,6 +116,7 @@ def load_model(
             meta.crop_size,
             meta.k,
             ConvConfig.from_dict(meta.network),
+            meta.min_patch_height,
         )
         model.load_state_dict(tensors, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:

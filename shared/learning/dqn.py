@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from shared.learning.qmodels import DeicticQ, FlatQ, StateBatch
@@ -37,6 +39,23 @@ class DQNConfig:
     """Double DQN: the online network picks the target action."""
     grad_clip: float = 10.0
     """Max gradient norm."""
+    prioritized: bool = False
+    """Prioritized replay (the paper's deictic runs in §5.1 use it)."""
+    per_alpha: float = 0.6
+    """Priority exponent."""
+    per_beta: float = 0.4
+    """Importance-sampling exponent."""
+    per_eps: float = 1e-6
+    """Added to |TD error| so no transition's priority is zero."""
+
+
+class UpdateResult(NamedTuple):
+    """What one gradient step reports."""
+
+    loss: float
+    """Weighted Huber TD loss of the batch."""
+    td_error: NDArray[np.float32]
+    """(B,) TD errors, for new replay priorities."""
 
 
 def linear_epsilon(start: float, end: float, progress: float) -> float:
@@ -62,10 +81,17 @@ class DQN:
         return self.online.all_q(states)
 
     def act(self, states: StateBatch, epsilon: float, rng: np.random.Generator) -> int:
-        """epsilon-greedy action index for a batch of one state."""
-        n = self.online.lattice.size
+        """epsilon-greedy action index for a batch of one state.
+
+        Exploration draws among the actions the model allows (all of them unless
+        the height heuristic is on).
+        """
         if rng.random() < epsilon:
-            return int(rng.integers(n))
+            mask = self.online.action_mask(states)
+            if mask is None:
+                return int(rng.integers(self.online.lattice.size))
+            allowed = np.flatnonzero(mask[0].cpu().numpy())
+            return int(rng.choice(allowed))
         return int(self.q_values(states)[0].argmax())
 
     def _states(self, b: TransitionBatch, nxt: bool) -> StateBatch:
@@ -78,8 +104,8 @@ class DQN:
             None if held is None else torch.from_numpy(held).to(self.device),
         )
 
-    def update(self, b: TransitionBatch) -> float:
-        """One gradient step on a batch; returns the Huber TD loss."""
+    def update(self, b: TransitionBatch, weight: NDArray[np.float32] | None = None) -> UpdateResult:
+        """One gradient step on a batch, each sample's loss scaled by ``weight`` if given."""
         s, s2 = self._states(b, False), self._states(b, True)
         actions = torch.from_numpy(b.action).to(self.device)
         reward = torch.from_numpy(b.reward).to(self.device)
@@ -93,7 +119,10 @@ class DQN:
                 v_next = q_next.max(dim=1).values
             target = reward + self.cfg.gamma * not_done * v_next
         q = self.online.taken_q(s, actions)
-        loss = nn.functional.smooth_l1_loss(q, target)
+        per_sample = nn.functional.smooth_l1_loss(q, target, reduction="none")
+        if weight is not None:
+            per_sample = per_sample * torch.from_numpy(weight).to(self.device)
+        loss = per_sample.mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.grad_clip)
@@ -101,4 +130,5 @@ class DQN:
         self.updates += 1
         if self.updates % self.cfg.target_update_every == 0:
             self.target.load_state_dict(self.online.state_dict())
-        return float(loss.item())
+        td = (target - q).detach().cpu().numpy().astype(np.float32)
+        return UpdateResult(float(loss.item()), td)

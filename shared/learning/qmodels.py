@@ -74,6 +74,10 @@ class QModel(Protocol):
         """(B,) Q-values of the given action indices."""
         ...
 
+    def action_mask(self, states: StateBatch) -> Tensor | None:
+        """(B, n_actions) allowed actions, or None when every action is allowed."""
+        ...
+
     def parameters(self) -> Any: ...
 
     def state_dict(self) -> dict[str, Any]: ...
@@ -94,6 +98,10 @@ class FlatQ(nn.Module):
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         return self.all_q(states).gather(1, actions.long().unsqueeze(1)).squeeze(1)
 
+    def action_mask(self, states: StateBatch) -> Tensor | None:
+        """The flat baseline scores every action."""
+        return None
+
 
 class DeicticQ(nn.Module):
     """Q'(f(s), g_s(a)) over a lattice, cropping patches from the state's image.
@@ -107,13 +115,19 @@ class DeicticQ(nn.Module):
     weight: Tensor
 
     def __init__(
-        self, net: DeicticQNet, lattice: Lattice, image: ImageSpec, crop_size: int
+        self,
+        net: DeicticQNet,
+        lattice: Lattice,
+        image: ImageSpec,
+        crop_size: int,
+        min_patch_height: float = 0.0,
     ) -> None:
         super().__init__()
         self.net = net
         self.lattice = lattice
         self.image = image
         self.crop_size = crop_size
+        self.min_patch_height = min_patch_height
         taps = lattice_taps(lattice, image.shape, image.pixel_size, image.origin, crop_size)
         self.register_buffer("index", torch.from_numpy(taps.pixel), persistent=False)
         self.register_buffer(
@@ -122,7 +136,9 @@ class DeicticQ(nn.Module):
 
     def on_lattice(self, lattice: Lattice, image: ImageSpec) -> DeicticQ:
         """The same Q' network acting over another lattice or heightmap grid."""
-        return DeicticQ(self.net, lattice, image, self.crop_size).to(self.index.device)
+        return DeicticQ(self.net, lattice, image, self.crop_size, self.min_patch_height).to(
+            self.index.device
+        )
 
     def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
         """Crops of a (B, H, W) batch: all poses (B, P, S, S), or one pose each (B, S, S)."""
@@ -139,12 +155,30 @@ class DeicticQ(nn.Module):
     def all_q(self, states: StateBatch) -> Tensor:
         b = states.image.shape[0]
         p = self.lattice.n_poses
-        patches = self.patches(states.image).reshape(b * p, self.crop_size, self.crop_size)
+        patches = self.patches(states.image)
         hand = states.hand.repeat_interleave(p)
         held = None if states.held is None else states.held.repeat_interleave(p, dim=0)
-        q = self.net.all_effectors(patches, hand, held)  # (B*P, E)
+        flat = patches.reshape(b * p, self.crop_size, self.crop_size)
+        q = self.net.all_effectors(flat, hand, held)  # (B*P, E)
         # Lattice order is effector-major: index = e * P + pose.
-        return q.reshape(b, p, -1).transpose(1, 2).reshape(b, -1)
+        q = q.reshape(b, p, -1).transpose(1, 2).reshape(b, -1)
+        mask = self._mask(patches)
+        return q if mask is None else q.masked_fill(~mask, float("-inf"))
+
+    def action_mask(self, states: StateBatch) -> Tensor | None:
+        """(B, n_actions) True for the actions the height heuristic keeps, or None if off."""
+        return self._mask(self.patches(states.image))
+
+    def _mask(self, patches: Tensor) -> Tensor | None:
+        """§4's heuristic: drop poses whose patch shows nothing above ``min_patch_height``.
+
+        A state whose every patch is empty keeps all its actions.
+        """
+        if self.min_patch_height <= 0:
+            return None
+        keep = patches.flatten(2).amax(dim=2) > self.min_patch_height  # (B, P)
+        keep = keep | ~keep.any(dim=1, keepdim=True)
+        return keep.repeat(1, len(self.lattice.effectors))
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         effector, pose = (
@@ -178,15 +212,26 @@ def retarget(model: FlatQ | DeicticQ, lattice: Lattice, image: ImageSpec) -> Fla
 
 
 def build_qmodel(
-    algo: str, lattice: Lattice, image: ImageSpec, crop_size: int, k: int, cfg: ConvConfig
+    algo: str,
+    lattice: Lattice,
+    image: ImageSpec,
+    crop_size: int,
+    k: int,
+    cfg: ConvConfig,
+    min_patch_height: float = 0.0,
 ) -> FlatQ | DeicticQ:
-    """A fresh Q-function for ``algo`` ('deictic' or 'dqn')."""
+    """A fresh Q-function for ``algo`` ('deictic' or 'dqn').
+
+    ``min_patch_height`` > 0 turns on the height heuristic (deictic only).
+    """
     if algo == "deictic":
         net = DeicticQNet(crop_size, k, len(lattice.effectors), cfg)
-        return DeicticQ(net, lattice, image, crop_size)
+        return DeicticQ(net, lattice, image, crop_size, min_patch_height)
     if algo == "dqn":
         if k != 1:
             raise ValueError("the flat DQN baseline sees the whole image; use k = 1")
+        if min_patch_height > 0:
+            raise ValueError("the height heuristic needs deictic patches; the flat DQN has none")
         return FlatQ(lattice, image, cfg)
     raise ValueError(f"unknown algo {algo!r}; choose from {ALGOS}")
 

@@ -87,7 +87,10 @@ class ReplayBuffer:
     def sample(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = rng.integers(0, self._size, size=batch_size)
+        return self.gather(rng.integers(0, self._size, size=batch_size))
+
+    def gather(self, idx: NDArray[np.int64]) -> TransitionBatch:
+        """The transitions stored at ``idx``."""
         return TransitionBatch(
             image=self._image[idx],
             hand=self._hand[idx],

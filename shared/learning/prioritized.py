@@ -1,0 +1,110 @@
+"""Prioritized experience replay (Schaul et al. 2015), proportional variant.
+
+Transition i is sampled with probability p_i^alpha / sum_j p_j^alpha, where
+p_i = |TD error| + eps, and its loss is weighted by (N P(i))^-beta normalised
+by the largest weight. The paper's deictic runs use alpha = 0.6, beta = 0.4,
+eps = 1e-6 (§5.1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from shared.learning.replay import ReplayBuffer, Transition, TransitionBatch
+
+
+class SumTree:
+    """A binary tree of non-negative leaves whose nodes hold the sums below them."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._size = 1
+        while self._size < capacity:
+            self._size *= 2
+        self._tree = np.zeros(2 * self._size, dtype=np.float64)
+
+    @property
+    def total(self) -> float:
+        return float(self._tree[1])
+
+    def get(self, index: NDArray[np.int64]) -> NDArray[np.float64]:
+        return self._tree[self._size + np.asarray(index)]
+
+    def set(self, index: int, value: float) -> None:
+        if not value >= 0:
+            raise ValueError(f"priorities must be >= 0, got {value}")
+        i = self._size + index
+        self._tree[i] = value
+        i //= 2
+        while i >= 1:
+            self._tree[i] = self._tree[2 * i] + self._tree[2 * i + 1]
+            i //= 2
+
+    def find(self, mass: float) -> int:
+        """The leaf where the running sum of leaves first exceeds ``mass``."""
+        i = 1
+        while i < self._size:
+            left = self._tree[2 * i]
+            if mass < left:
+                i = 2 * i
+            else:
+                mass -= left
+                i = 2 * i + 1
+        return min(i - self._size, self.capacity - 1)
+
+
+@dataclass(frozen=True, eq=False)
+class PrioritizedSample:
+    """A prioritized batch: the transitions, where they sit, and their IS weights."""
+
+    batch: TransitionBatch
+    index: NDArray[np.int64]
+    weight: NDArray[np.float32]
+
+
+class PrioritizedReplay(ReplayBuffer):
+    """A replay ring whose sampling follows stored priorities."""
+
+    def __init__(
+        self,
+        capacity: int,
+        image_shape: tuple[int, int],
+        held_shape: tuple[int, int] | None,
+        alpha: float = 0.6,
+        beta: float = 0.4,
+        eps: float = 1e-6,
+    ) -> None:
+        super().__init__(capacity, image_shape, held_shape)
+        self.alpha, self.beta, self.eps = alpha, beta, eps
+        self._tree = SumTree(capacity)
+        self._max_priority = 1.0
+
+    def add(self, t: Transition, priority: float | None = None) -> None:
+        """Store ``t``; a new transition gets the largest priority seen unless one is given."""
+        i = self._next
+        super().add(t)
+        p = self._max_priority if priority is None else abs(priority) + self.eps
+        self._max_priority = max(self._max_priority, p)
+        self._tree.set(i, p**self.alpha)
+
+    def sample_prioritized(self, batch_size: int, rng: np.random.Generator) -> PrioritizedSample:
+        if len(self) == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        total = self._tree.total
+        # Stratified: one draw from each of batch_size equal slices of the mass.
+        marks = (np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size)
+        index = np.array([self._tree.find(float(m)) for m in marks], dtype=np.int64)
+        probs = self._tree.get(index) / total
+        weight = (len(self) * probs) ** (-self.beta)
+        weight /= weight.max()
+        return PrioritizedSample(self.gather(index), index, weight.astype(np.float32))
+
+    def update_priorities(self, index: NDArray[np.int64], td_error: NDArray[np.floating]) -> None:
+        """New priorities |td_error| + eps for the transitions at ``index``."""
+        for i, e in zip(index.tolist(), np.abs(td_error).tolist(), strict=True):
+            p = e + self.eps
+            self._max_priority = max(self._max_priority, p)
+            self._tree.set(i, p**self.alpha)

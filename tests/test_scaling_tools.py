@@ -1,0 +1,136 @@
+"""The paper's scaling tools (§4): prioritized replay and the height heuristic."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from shared.abstraction import AbstractState
+from shared.learning.dqn import DQN, DQNConfig
+from shared.learning.networks import ConvConfig
+from shared.learning.prioritized import PrioritizedReplay, SumTree
+from shared.learning.qmodels import ImageSpec, build_qmodel, state_batch
+from shared.learning.replay import Transition
+from shared.tasks.grid_disk import GridDisk, GridDiskConfig, GridState
+from workers.train import TrainConfig, train
+
+CPU = torch.device("cpu")
+
+
+def test_sum_tree_sums_and_finds() -> None:
+    t = SumTree(5)
+    for i, v in enumerate([1.0, 0.0, 3.0, 2.0, 4.0]):
+        t.set(i, v)
+    assert t.total == 10.0
+    assert [t.find(m) for m in (0.0, 0.99, 1.0, 3.99, 4.0, 5.99, 6.0, 9.99)] == [
+        0,
+        0,
+        2,
+        2,
+        3,
+        3,
+        4,
+        4,
+    ]
+    with pytest.raises(ValueError):
+        t.set(0, -1.0)
+
+
+def _t(i: int) -> Transition:
+    img = np.full((9, 9), i, np.float32)
+    return Transition(img, 0.0, None, i, 0.0, img, 0.0, None, False)
+
+
+def test_sampling_follows_priorities_with_is_weights() -> None:
+    buf = PrioritizedReplay(8, (9, 9), None, alpha=1.0, beta=1.0, eps=0.0)
+    for i in range(4):
+        buf.add(_t(i), priority=float(i + 1))  # priorities 1, 2, 3, 4
+    rng = np.random.default_rng(0)
+    counts = np.zeros(4)
+    for _ in range(2000):
+        s = buf.sample_prioritized(4, rng)
+        np.add.at(counts, s.batch.action, 1)
+    np.testing.assert_allclose(counts / counts.sum(), [0.1, 0.2, 0.3, 0.4], atol=0.02)
+    s = buf.sample_prioritized(4, rng)
+    # w_i = (N P(i))^-beta, normalised by the batch's largest weight.
+    raw = 1.0 / (4 * (s.batch.action + 1) / 10.0)
+    np.testing.assert_allclose(s.weight, raw / raw.max(), rtol=1e-5)
+
+
+def test_new_transitions_get_the_max_priority_and_updates_apply() -> None:
+    buf = PrioritizedReplay(4, (9, 9), None, alpha=0.6, beta=0.4, eps=1e-6)
+    buf.add(_t(0), priority=5.0)
+    buf.add(_t(1))  # unseen: the largest priority so far
+    rng = np.random.default_rng(1)
+    buf.update_priorities(np.array([0]), np.array([0.0]))
+    picks = [int(buf.sample_prioritized(1, rng).batch.action[0]) for _ in range(200)]
+    assert sum(picks) > 190  # transition 0 now has priority eps only
+
+
+def _height_setup(threshold: float) -> tuple[GridDisk, DQN]:
+    torch.manual_seed(0)
+    env = GridDisk(GridDiskConfig(size=5))
+    hm = env.reset(seed=0).heightmap
+    image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+    model = build_qmodel("deictic", env.lattice, image, 9, 1, ConvConfig(), threshold)
+    return env, DQN(model, DQNConfig(), CPU)
+
+
+def test_height_heuristic_keeps_only_poses_near_objects() -> None:
+    env, dqn = _height_setup(0.01)
+    obs = env.set_state(GridState(((0, 0), (4, 4)), False))
+    batch = state_batch([obs], [AbstractState(0.0, None)], CPU)
+    mask = dqn.online.action_mask(batch)
+    assert mask is not None
+    keep = mask[0, :25].reshape(5, 5).numpy()
+    expected = np.zeros((5, 5), bool)
+    expected[:2, :2] = True
+    expected[3:, 3:] = True
+    np.testing.assert_array_equal(keep, expected)  # 3x3 crops that see a disk
+    q = dqn.q_values(batch)[0].numpy()
+    assert np.isneginf(q[~mask[0].numpy()]).all() and np.isfinite(q[mask[0].numpy()]).all()
+    rng = np.random.default_rng(0)
+    for _ in range(100):  # exploration stays within the kept actions
+        assert mask[0, dqn.act(batch, 1.0, rng)]
+    empty = env.set_state(GridState((), True))
+    assert dqn.online.action_mask(state_batch([empty], [AbstractState(1.0, None)], CPU)).all()  # type: ignore[union-attr]
+
+
+def test_heuristic_off_and_flat_refuses_it() -> None:
+    _, dqn = _height_setup(0.0)
+    env = GridDisk(GridDiskConfig(size=5))
+    obs = env.reset(seed=1)
+    assert dqn.online.action_mask(state_batch([obs], [AbstractState(0.0, None)], CPU)) is None
+    with pytest.raises(ValueError, match="height heuristic"):
+        build_qmodel(
+            "dqn",
+            env.lattice,
+            ImageSpec(obs.heightmap.shape, 0.1, (0, 0)),
+            9,
+            1,
+            ConvConfig(),
+            0.01,
+        )
+
+
+def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
+    res = train(
+        TrainConfig(
+            task="grid-disk-4",
+            algo="deictic",
+            episodes=250,
+            seed=0,
+            out=tmp_path,
+            eps_start=0.5,
+            eval_every=0,
+            eval_episodes=50,
+            device="cpu",
+            progress=False,
+            min_patch_height=0.01,
+            dqn=DQNConfig(prioritized=True, double=True),
+        )
+    )
+    assert res.final_eval.success_rate >= 0.9
