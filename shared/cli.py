@@ -139,6 +139,20 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="height heuristic: skip poses whose patch is below this (m); 0 is off",
     )
+    t.add_argument(
+        "--curriculum",
+        action="store_true",
+        help="advance through the task's stages (from --stage, default 1) as each is solved",
+    )
+    t.add_argument(
+        "--stage-threshold",
+        type=_unit_float,
+        default=0.8,
+        help="training success over the window that ends a stage",
+    )
+    t.add_argument(
+        "--stage-window", type=_positive_int, default=100, help="episodes in that window"
+    )
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_task_options(t)
     _add_device(t)
@@ -171,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _cmd_train(a: argparse.Namespace) -> int:
     from shared.learning.dqn import DQNConfig
+    from workers.curriculum import CurriculumConfig
     from workers.train import TrainConfig, train
 
     cfg = TrainConfig(
@@ -188,6 +203,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         eps_start=a.eps_start,
         min_patch_height=a.min_patch_height,
         dqn=DQNConfig(prioritized=a.prioritized, double=a.double),
+        curriculum=(CurriculumConfig(a.stage_threshold, a.stage_window) if a.curriculum else None),
         task_options=_task_options(a),
     )
     try:

@@ -98,6 +98,16 @@ def _bad(tmp_path: Path, flat: Path) -> list[list[str]]:
         ["train", "--task", "grid-disk-3", "--episodes", "ten"],
         ["train", "--task", "grid-disk-3", "--seed", "-1"],
         ["train", "--task", "grid-disk-3", "--eps-start", "1.5"],
+        [
+            "train",
+            "--task",
+            "grid-disk-3",
+            "--curriculum",
+            "--episodes",
+            "1",
+            "--out",
+            str(tmp_path / "c"),
+        ],
         ["train", "--task", "grid-disk-3", "--min-patch-height", "nan"],
         [
             "train",

@@ -81,7 +81,7 @@ def test_outputs(tmp_path: Path, algo: str) -> None:
     with open(tmp_path / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 12
-    assert list(rows[0]) == ["episode", "reward", "success", "epsilon", "loss", "steps"]
+    assert list(rows[0]) == ["episode", "reward", "success", "epsilon", "loss", "steps", "stage"]
     assert float(rows[0]["epsilon"]) == 1.0 and float(rows[-1]["epsilon"]) == pytest.approx(0.1)
     with open(tmp_path / "eval.csv") as f:
         evals = [int(r["episode"]) for r in csv.DictReader(f)]

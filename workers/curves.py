@@ -31,9 +31,15 @@ def plot_training_curve(
     eval_episodes: Sequence[int],
     eval_success: Sequence[float],
     window: int = 100,
+    switches: Sequence[int] = (),
 ) -> None:
-    """Training success (moving average) and greedy evaluation success vs episode."""
+    """Training success (moving average) and greedy evaluation success vs episode.
+
+    ``switches`` marks the episodes where a curriculum moved to its next stage.
+    """
     fig, ax = plt.subplots(figsize=(6, 4))
+    for i, e in enumerate(switches):
+        ax.axvline(e, color="tab:red", lw=0.8, ls=":", label="stage switch" if i == 0 else None)
     ax.plot(
         episodes, moving_average(success, window), label=f"training (ε-greedy, {window}-ep mean)"
     )

@@ -9,8 +9,8 @@ from __future__ import annotations
 import csv
 import time
 from collections import deque
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,14 +25,15 @@ from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
 from shared.learning.prioritized import PrioritizedReplay
-from shared.learning.qmodels import ImageSpec, build_qmodel, state_batch
+from shared.learning.qmodels import FlatQ, ImageSpec, build_qmodel, retarget, state_batch
 from shared.learning.replay import ReplayBuffer, Transition
-from shared.tasks import Task, make_task
+from shared.tasks import Observation, Task, make_task
+from workers.curriculum import Curriculum, CurriculumConfig
 from workers.curves import plot_training_curve
 from workers.evaluate import EvalResult, greedy_policy, is_success, rollout
 
-METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps")
-EVAL_FIELDS = ("episode", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
+METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps", "stage")
+EVAL_FIELDS = ("episode", "stage", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,8 @@ class TrainConfig:
     """Show a progress bar."""
     min_patch_height: float = 0.0
     """Height heuristic (§4): skip poses whose patch is lower than this everywhere; 0 is off."""
+    curriculum: CurriculumConfig | None = None
+    """Advance through the task's stage table (from ``stage``, default 1) as stages are solved."""
     task_options: Mapping[str, Any] = field(default_factory=dict)
     """Task config overrides, e.g. split and stage of a simulated task."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
@@ -89,88 +92,120 @@ def train(cfg: TrainConfig) -> TrainResult:
     """Train ``cfg.algo`` on ``cfg.task`` and write metrics, checkpoint and curve."""
     if cfg.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
-    t0 = time.perf_counter()
-    device = resolve_device(cfg.device)
-    if device.type == "cpu":
-        torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    task = make_task(cfg.task, **cfg.task_options)
-    eval_task = make_task(cfg.task, **cfg.task_options)
+    run = _Run(cfg)
     try:
-        return _train(cfg, task, eval_task, device, rng, t0)
+        return run.train()
     finally:
-        task.close()
-        eval_task.close()
+        run.close()
 
 
-def _train(
-    cfg: TrainConfig,
-    task: Task,
-    eval_task: Task,
-    device: torch.device,
-    rng: np.random.Generator,
-    t0: float,
-) -> TrainResult:
-    obs = task.reset(seed=cfg.seed)
-    hm = obs.heightmap
-    image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
-    model = build_qmodel(
-        cfg.algo, task.lattice, image, task.crop_size, cfg.k, cfg.conv, cfg.min_patch_height
-    )
-    dqn = DQN(model, cfg.dqn, device)
-    held_shape = (task.crop_size, task.crop_size) if cfg.k == 2 else None
-    replay: ReplayBuffer
-    if cfg.dqn.prioritized:
-        d = cfg.dqn
-        replay = PrioritizedReplay(
-            d.buffer_size, hm.shape, held_shape, d.per_alpha, d.per_beta, d.per_eps
+class _Run:
+    """The state of one training run: tasks, learner, replay, logs, curriculum stage."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        self.t0 = time.perf_counter()
+        self.device = resolve_device(cfg.device)
+        if self.device.type == "cpu":
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.options = dict(cfg.task_options)
+        self.task: Task | None = None
+        self.eval_task: Task | None = None
+        self.curriculum: Curriculum | None = None
+        self._open_tasks()
+        assert self.task is not None
+        if cfg.curriculum is not None:
+            stages = getattr(self.task, "stages", None)
+            if stages is None:
+                raise ValueError(f"{cfg.task} has no curriculum stages to advance through")
+            if "stage" not in self.options:
+                self.options["stage"] = 1
+                self._open_tasks()
+            self.curriculum = Curriculum(int(self.options["stage"]), len(stages), cfg.curriculum)
+        assert self.task is not None
+        self.obs: Observation = self.task.reset(seed=cfg.seed)
+        hm = self.obs.heightmap
+        self.image: ImageSpec = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+        model = build_qmodel(
+            cfg.algo,
+            self.task.lattice,
+            self.image,
+            self.task.crop_size,
+            cfg.k,
+            cfg.conv,
+            cfg.min_patch_height,
         )
-    else:
-        replay = ReplayBuffer(cfg.dqn.buffer_size, hm.shape, held_shape)
-    tracker = HistoryTracker(cfg.k, task.crop_size)
-    eval_seed = cfg.seed + 1_000_003
+        self.dqn: DQN = DQN(model, cfg.dqn, self.device)
+        self.replay: ReplayBuffer = self._new_replay()
+        self.tracker: HistoryTracker = HistoryTracker(cfg.k, self.task.crop_size)
+        self.ep_rows: list[dict[str, float | int | str]] = []
+        self.eval_rows: list[dict[str, float | int | str]] = []
+        self.env_steps: int = 0
 
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    ep_rows: list[dict[str, float | int | str]] = []
-    eval_rows: list[dict[str, float | int]] = []
-    recent: deque[float] = deque(maxlen=100)
-    env_steps = 0
-    greedy = greedy_policy(dqn.online, device)
+    def _open_tasks(self) -> None:
+        self.close()
+        self.task = make_task(self.cfg.task, **self.options)
+        self.eval_task = make_task(self.cfg.task, **self.options)
 
-    def evaluate(episode: int) -> EvalResult:
+    def close(self) -> None:
+        for t in (self.task, self.eval_task):
+            if t is not None:
+                t.close()
+        self.task = self.eval_task = None
+
+    def _new_replay(self) -> ReplayBuffer:
+        d, hm_shape = self.cfg.dqn, self.image.shape
+        assert self.task is not None
+        held = (self.task.crop_size, self.task.crop_size) if self.cfg.k == 2 else None
+        if d.prioritized:
+            return PrioritizedReplay(
+                d.buffer_size, hm_shape, held, d.per_alpha, d.per_beta, d.per_eps
+            )
+        return ReplayBuffer(d.buffer_size, hm_shape, held)
+
+    @property
+    def stage(self) -> int | str:
+        return (
+            self.curriculum.stage if self.curriculum is not None else self.options.get("stage", "")
+        )
+
+    def evaluate(self, episode: int) -> EvalResult:
+        assert self.eval_task is not None
         res = rollout(
-            greedy, eval_task, HistoryTracker(cfg.k, task.crop_size), cfg.eval_episodes, eval_seed
+            greedy_policy(self.dqn.online, self.device),
+            self.eval_task,
+            HistoryTracker(self.cfg.k, self.eval_task.crop_size),
+            self.cfg.eval_episodes,
+            self.cfg.seed + 1_000_003,
         )
-        eval_rows.append(
+        self.eval_rows.append(
             {
                 "episode": episode,
+                "stage": self.stage,
                 "greedy_success": res.success_rate,
                 "mean_steps": res.mean_steps,
-                "env_steps": env_steps,
-                "updates": dqn.updates,
-                "wall_s": round(time.perf_counter() - t0, 3),
+                "env_steps": self.env_steps,
+                "updates": self.dqn.updates,
+                "wall_s": round(time.perf_counter() - self.t0, 3),
             }
         )
         return res
 
-    bar = tqdm(
-        range(cfg.episodes), desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, unit="ep"
-    )
-    last_eval: EvalResult | None = None
-    for ep in bar:
-        if ep:
-            obs = task.reset()
-        eps = linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
-        state = tracker.reset(obs.hand)
+    def episode(self, eps: float) -> tuple[float, bool, list[float], int]:
+        """One epsilon-greedy training episode; returns (return, solved, losses, steps)."""
+        task, dqn, cfg = self.task, self.dqn, self.cfg
+        assert task is not None
+        obs = self.obs
+        state = self.tracker.reset(obs.hand)
         total, solved, losses, steps = 0.0, False, [], 0
         while True:
-            a = dqn.act(state_batch([obs], [state], device), eps, rng)
+            a = dqn.act(state_batch([obs], [state], self.device), eps, self.rng)
             action = index_to_action(task.lattice, a)
             res = task.step(action)
-            nxt = tracker.step(obs.heightmap, action, res.observation.hand)
-            replay.add(
+            nxt = self.tracker.step(obs.heightmap, action, res.observation.hand)
+            self.replay.add(
                 Transition(
                     image=obs.heightmap.data,
                     hand=state.hand,
@@ -183,63 +218,125 @@ def _train(
                     terminated=res.terminated,
                 )
             )
-            env_steps += 1
+            self.env_steps += 1
             steps += 1
-            if len(replay) >= max(cfg.dqn.learning_starts, cfg.dqn.batch_size):
-                losses.append(_learn(dqn, replay, cfg.dqn.batch_size, rng))
+            if len(self.replay) >= max(cfg.dqn.learning_starts, cfg.dqn.batch_size):
+                losses.append(_learn(dqn, self.replay, cfg.dqn.batch_size, self.rng))
             total += res.reward
             solved = solved or is_success(res)
             obs, state = res.observation, nxt
             if res.terminated or res.truncated:
                 break
-        recent.append(float(solved))
-        ep_rows.append(
-            {
-                "episode": ep + 1,
-                "reward": total,
-                "success": int(solved),
-                "epsilon": round(eps, 5),
-                "loss": f"{np.mean(losses):.6g}" if losses else "",
-                "steps": steps,
-            }
-        )
-        if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
-            last_eval = evaluate(ep + 1)
-        postfix = {"success": f"{np.mean(recent):.2f}", "eps": f"{eps:.2f}"}
-        if last_eval is not None:
-            postfix["greedy"] = f"{last_eval.success_rate:.2f}"
-        bar.set_postfix(postfix, refresh=False)
-    bar.close()
-    if not eval_rows or eval_rows[-1]["episode"] != cfg.episodes:
-        last_eval = evaluate(cfg.episodes)
-    assert last_eval is not None
+        self.obs = task.reset()
+        return total, solved, losses, steps
 
-    _write_csv(out / "metrics.csv", METRICS_FIELDS, ep_rows)
-    _write_csv(out / "eval.csv", EVAL_FIELDS, eval_rows)
-    ckpt = out / "checkpoint.safetensors"
-    meta = CheckpointMeta(
-        algo=cfg.algo,
-        task=cfg.task,
-        k=cfg.k,
-        crop_size=task.crop_size,
-        network=cfg.conv.to_dict(),
-        lattice=task.lattice.to_dict(),
-        heightmap=image.to_dict(),
-        step=dqn.updates,
-        episodes=cfg.episodes,
-        task_options=dict(cfg.task_options),
-        min_patch_height=cfg.min_patch_height,
-    )
-    save_checkpoint(ckpt, dqn.online, meta)
-    plot_training_curve(
-        out / "curve.png",
-        f"{cfg.algo} on {cfg.task} (seed {cfg.seed})",
-        [int(r["episode"]) for r in ep_rows],
-        [float(r["success"]) for r in ep_rows],
-        [int(r["episode"]) for r in eval_rows],
-        [float(r["greedy_success"]) for r in eval_rows],
-    )
-    return TrainResult(out, ckpt, last_eval, env_steps, dqn.updates, time.perf_counter() - t0)
+    def advance(self, stage: int) -> None:
+        """Move to curriculum ``stage``: new lattice, same Q' weights, fresh replay.
+
+        Replay is emptied because stored action indices belong to the old lattice.
+        """
+        self.options["stage"] = stage
+        self._open_tasks()
+        assert self.task is not None
+        self.obs = self.task.reset()
+        hm = self.obs.heightmap
+        self.image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+        online = self.dqn.online
+        model = (
+            online.with_new_head(self.task.lattice)
+            if isinstance(online, FlatQ)
+            else retarget(online, self.task.lattice, self.image)
+        )
+        updates = self.dqn.updates
+        self.dqn = DQN(model, self.cfg.dqn, self.device)
+        self.dqn.updates = updates
+        self.replay = self._new_replay()
+
+    def train(self) -> TrainResult:
+        cfg = self.cfg
+        recent: deque[float] = deque(maxlen=100)
+        bar = tqdm(
+            range(cfg.episodes), desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, unit="ep"
+        )
+        last_eval: EvalResult | None = None
+        for ep in bar:
+            eps = linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
+            stage = self.stage
+            total, solved, losses, steps = self.episode(eps)
+            recent.append(float(solved))
+            self.ep_rows.append(
+                {
+                    "episode": ep + 1,
+                    "reward": total,
+                    "success": int(solved),
+                    "epsilon": round(eps, 5),
+                    "loss": f"{np.mean(losses):.6g}" if losses else "",
+                    "steps": steps,
+                    "stage": stage,
+                }
+            )
+            if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
+                last_eval = self.evaluate(ep + 1)
+            if self.curriculum is not None:
+                switch = self.curriculum.record(ep + 1, solved)
+                if switch is not None:
+                    bar.write(
+                        f"stage {switch.from_stage} -> {switch.to_stage} after episode "
+                        f"{switch.episode} (window success {switch.window_success:.2f})"
+                    )
+                    self.advance(switch.to_stage)
+            postfix = {"success": f"{np.mean(recent):.2f}", "eps": f"{eps:.2f}"}
+            if self.curriculum is not None:
+                postfix["stage"] = str(self.curriculum.stage)
+            if last_eval is not None:
+                postfix["greedy"] = f"{last_eval.success_rate:.2f}"
+            bar.set_postfix(postfix, refresh=False)
+        bar.close()
+        if not self.eval_rows or self.eval_rows[-1]["episode"] != cfg.episodes:
+            last_eval = self.evaluate(cfg.episodes)
+        assert last_eval is not None
+        return self._write(last_eval)
+
+    def _write(self, last_eval: EvalResult) -> TrainResult:
+        cfg, task = self.cfg, self.task
+        assert task is not None
+        out = Path(cfg.out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_csv(out / "metrics.csv", METRICS_FIELDS, self.ep_rows)
+        _write_csv(out / "eval.csv", EVAL_FIELDS, self.eval_rows)
+        switches = [] if self.curriculum is None else self.curriculum.switches
+        if self.curriculum is not None:
+            _write_csv(
+                out / "stages.csv",
+                ("episode", "from_stage", "to_stage", "window_success"),
+                [asdict(s) for s in switches],
+            )
+        ckpt = out / "checkpoint.safetensors"
+        meta = CheckpointMeta(
+            algo=cfg.algo,
+            task=cfg.task,
+            k=cfg.k,
+            crop_size=task.crop_size,
+            network=cfg.conv.to_dict(),
+            lattice=task.lattice.to_dict(),
+            heightmap=self.image.to_dict(),
+            step=self.dqn.updates,
+            episodes=cfg.episodes,
+            task_options=dict(self.options),
+            min_patch_height=cfg.min_patch_height,
+        )
+        save_checkpoint(ckpt, self.dqn.online, meta)
+        plot_training_curve(
+            out / "curve.png",
+            f"{cfg.algo} on {cfg.task} (seed {cfg.seed})",
+            [int(r["episode"]) for r in self.ep_rows],
+            [float(r["success"]) for r in self.ep_rows],
+            [int(r["episode"]) for r in self.eval_rows],
+            [float(r["greedy_success"]) for r in self.eval_rows],
+            switches=[s.episode for s in switches],
+        )
+        wall = time.perf_counter() - self.t0
+        return TrainResult(out, ckpt, last_eval, self.env_steps, self.dqn.updates, wall)
 
 
 def _learn(dqn: DQN, replay: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> float:
@@ -252,11 +349,7 @@ def _learn(dqn: DQN, replay: ReplayBuffer, batch_size: int, rng: np.random.Gener
     return dqn.update(replay.sample(batch_size, rng)).loss
 
 
-def _write_csv(
-    path: Path,
-    fields: tuple[str, ...],
-    rows: list[dict[str, float | int | str]] | list[dict[str, float | int]],
-) -> None:
+def _write_csv(path: Path, fields: tuple[str, ...], rows: Sequence[Mapping[str, object]]) -> None:
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()

@@ -102,6 +102,17 @@ class FlatQ(nn.Module):
         """The flat baseline scores every action."""
         return None
 
+    def with_new_head(self, lattice: Lattice) -> FlatQ:
+        """The same trunk and value stream with a fresh advantage head for ``lattice``.
+
+        A flat Q-network's outputs are its lattice, so moving to a curriculum's
+        next stage keeps what can carry over and starts the advantages anew.
+        """
+        moved = FlatQ(lattice, self.image, self.net.cfg)
+        own = {k: v for k, v in self.net.state_dict().items() if not k.startswith("advantage.")}
+        moved.net.load_state_dict(own, strict=False)
+        return moved.to(next(self.parameters()).device)
+
 
 class DeicticQ(nn.Module):
     """Q'(f(s), g_s(a)) over a lattice, cropping patches from the state's image.

@@ -62,6 +62,8 @@ class BlockAlign(SimTask):
         cfg = cfg or BlockAlignConfig()
         if not 1 <= cfg.stage <= len(STAGES):
             raise ValueError(f"block-align has stages 1-{len(STAGES)}, got {cfg.stage}")
+        self.stages = STAGES
+        """The curriculum this task's stages come from (the trainer advances through it)."""
         self.stage = STAGES[cfg.stage - 1]
         cfg = replace(cfg, positions=self.stage.side, orientations=self.stage.orientations)
         self.bcfg = cfg

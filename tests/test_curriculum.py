@@ -1,0 +1,76 @@
+"""The curriculum manager and stage switches in the trainer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from shared.learning.qmodels import DeicticQ, FlatQ
+from workers.curriculum import Curriculum, CurriculumConfig
+from workers.train import TrainConfig, _Run, train
+
+
+def test_advances_only_when_the_window_is_solved() -> None:
+    c = Curriculum(1, 3, CurriculumConfig(threshold=0.75, window=4))
+    assert [c.record(i, s) for i, s in enumerate([True, True, True], 1)] == [None] * 3
+    switch = c.record(4, False)  # 3/4 = 0.75 over a full window
+    assert switch is not None and (switch.from_stage, switch.to_stage) == (1, 2)
+    assert c.stage == 2
+    # The window restarts with the new stage.
+    assert [c.record(i, True) for i in range(5, 8)] == [None] * 3
+    assert c.record(8, True) is not None and c.stage == 3
+    assert all(c.record(i, True) is None for i in range(9, 20))  # last stage: stays
+    assert [s.episode for s in c.switches] == [4, 8]
+    with pytest.raises(ValueError):
+        Curriculum(4, 3, CurriculumConfig())
+
+
+@pytest.mark.parametrize("algo", ["deictic", "dqn"])
+def test_stage_switch_moves_the_policy_to_the_next_lattice(tmp_path: Path, algo: str) -> None:
+    cfg = TrainConfig(
+        task="block-align",
+        algo=algo,
+        episodes=2,
+        out=tmp_path,
+        device="cpu",
+        progress=False,
+        curriculum=CurriculumConfig(),
+        eval_episodes=1,
+    )
+    run = _Run(cfg)
+    try:
+        assert run.curriculum is not None and run.curriculum.stage == 1
+        assert run.task is not None and run.task.lattice.size == 100
+        run.episode(1.0)
+        assert len(run.replay) > 0
+        before = {k: v.clone() for k, v in run.dqn.online.state_dict().items()}
+        run.advance(2)
+        assert run.task.lattice.size == 400 and run.dqn.online.lattice.size == 400
+        assert len(run.replay) == 0
+        after = run.dqn.online.state_dict()
+        if algo == "deictic":
+            assert isinstance(run.dqn.online, DeicticQ)
+            assert all(torch.equal(before[k], after[k]) for k in before)
+        else:
+            assert isinstance(run.dqn.online, FlatQ)
+            kept = [k for k in before if not k.startswith("net.advantage.")]
+            assert kept and all(torch.equal(before[k], after[k]) for k in kept)
+            assert after["net.advantage.weight"].shape[0] == 400
+        run.episode(1.0)  # acts and learns on the new lattice
+    finally:
+        run.close()
+
+
+def test_curriculum_needs_a_staged_task(tmp_path: Path) -> None:
+    with pytest.raises(ValueError):
+        train(
+            TrainConfig(
+                task="grid-disk-3",
+                episodes=1,
+                out=tmp_path,
+                progress=False,
+                curriculum=CurriculumConfig(),
+            )
+        )

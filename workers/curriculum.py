@@ -1,0 +1,64 @@
+"""The curriculum manager (paper §4): train a stage until it is solved, then advance.
+
+It watches the success of training episodes; when the success rate over the
+last ``window`` episodes of the current stage reaches ``threshold`` (after at
+least ``window`` episodes there), it moves to the next stage and logs the
+switch. The stage table itself is the task's (block-align: Table 1).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """When a stage counts as solved."""
+
+    threshold: float = 0.8
+    """Training success rate over the window that ends a stage."""
+    window: int = 100
+    """Episodes in the moving window (also the fewest a stage gets)."""
+
+
+@dataclass(frozen=True)
+class StageSwitch:
+    """One advance of the curriculum."""
+
+    episode: int
+    """Training episodes completed when the switch happened."""
+    from_stage: int
+    to_stage: int
+    window_success: float
+
+
+class Curriculum:
+    """Tracks the current stage and decides when to move on."""
+
+    def __init__(self, first: int, last: int, cfg: CurriculumConfig) -> None:
+        if not 1 <= first <= last:
+            raise ValueError(
+                f"curriculum stages must satisfy 1 <= first <= last, got {first}, {last}"
+            )
+        if not 0 < cfg.threshold <= 1 or cfg.window < 1:
+            raise ValueError(f"bad curriculum config {cfg}")
+        self.cfg = cfg
+        self.stage = first
+        self.last = last
+        self.switches: list[StageSwitch] = []
+        self._recent: deque[float] = deque(maxlen=cfg.window)
+
+    def record(self, episode: int, success: bool) -> StageSwitch | None:
+        """Log one finished training episode; returns the switch if the stage changes."""
+        self._recent.append(float(success))
+        if self.stage >= self.last or len(self._recent) < self.cfg.window:
+            return None
+        rate = sum(self._recent) / len(self._recent)
+        if rate < self.cfg.threshold:
+            return None
+        switch = StageSwitch(episode, self.stage, self.stage + 1, rate)
+        self.switches.append(switch)
+        self.stage += 1
+        self._recent.clear()
+        return switch
