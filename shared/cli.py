@@ -134,6 +134,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--prioritized", action="store_true", help="prioritized replay (0.6, 0.4, 1e-6)")
     t.add_argument("--double", action="store_true", help="double DQN targets")
     t.add_argument(
+        "--value-target",
+        action="store_true",
+        help="targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima",
+    )
+    t.add_argument(
         "--min-patch-height",
         type=_non_negative_float,
         default=0.0,
@@ -202,7 +207,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         progress=not a.no_progress,
         eps_start=a.eps_start,
         min_patch_height=a.min_patch_height,
-        dqn=DQNConfig(prioritized=a.prioritized, double=a.double),
+        dqn=DQNConfig(prioritized=a.prioritized, double=a.double, value_target=a.value_target),
         curriculum=(CurriculumConfig(a.stage_threshold, a.stage_window) if a.curriculum else None),
         task_options=_task_options(a),
     )

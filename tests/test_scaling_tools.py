@@ -134,3 +134,47 @@ def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
         )
     )
     assert res.final_eval.success_rate >= 0.9
+
+
+@pytest.mark.parametrize("k", [1, 2])
+def test_value_target_learns_and_v_matches_the_optimal_values(tmp_path: Path, k: int) -> None:
+    from workers.train import _Run
+
+    cfg = TrainConfig(
+        task="grid-disk-3",
+        algo="deictic",
+        k=k,
+        episodes=300,
+        seed=3,
+        out=tmp_path,
+        eval_every=0,
+        eval_episodes=50,
+        device="cpu",
+        progress=False,
+        dqn=DQNConfig(value_target=True),
+    )
+    run = _Run(cfg)
+    try:
+        res = run.train()
+        assert res.final_eval.success_rate >= 0.9
+        value = run.dqn.value
+        assert value is not None and len(value) > 0
+        held = None if k == 1 else torch.zeros(2, 9, 9)
+        v = value.value(torch.tensor([0.0, 1.0]), held).numpy()
+    finally:
+        run.close()
+    # V*(empty hand) = gamma (pick, then place); V*(holding) = 1. With k = 2 a
+    # zero held patch only occurs with an empty hand, so check the empty case there.
+    assert abs(v[0] - 0.9) < 0.15
+    if k == 1:
+        assert abs(v[1] - 1.0) < 0.15
+
+
+def test_value_target_needs_a_value_net() -> None:
+    env = GridDisk(GridDiskConfig(size=3))
+    hm = env.reset(seed=0).heightmap
+    model = build_qmodel(
+        "deictic", env.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin), 9, 1, ConvConfig()
+    )
+    with pytest.raises(ValueError, match="V'"):
+        DQN(model, DQNConfig(value_target=True), CPU)

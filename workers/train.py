@@ -27,6 +27,7 @@ from shared.learning.networks import ConvConfig
 from shared.learning.prioritized import PrioritizedReplay
 from shared.learning.qmodels import FlatQ, ImageSpec, build_qmodel, retarget, state_batch
 from shared.learning.replay import ReplayBuffer, Transition
+from shared.learning.value import ValueNet
 from shared.tasks import Observation, Task, make_task
 from workers.curriculum import Curriculum, CurriculumConfig
 from workers.curves import plot_training_curve
@@ -137,7 +138,8 @@ class _Run:
             cfg.conv,
             cfg.min_patch_height,
         )
-        self.dqn: DQN = DQN(model, cfg.dqn, self.device)
+        value = ValueNet(cfg.k, self.task.crop_size, cfg.conv) if cfg.dqn.value_target else None
+        self.dqn: DQN = DQN(model, cfg.dqn, self.device, value)
         self.replay: ReplayBuffer = self._new_replay()
         self.tracker: HistoryTracker = HistoryTracker(cfg.k, self.task.crop_size)
         self.ep_rows: list[dict[str, float | int | str]] = []
@@ -248,7 +250,8 @@ class _Run:
             else retarget(online, self.task.lattice, self.image)
         )
         updates = self.dqn.updates
-        self.dqn = DQN(model, self.cfg.dqn, self.device)
+        value = None if self.dqn.value is None else self.dqn.value.net  # V' is lattice-free
+        self.dqn = DQN(model, self.cfg.dqn, self.device, value)
         self.dqn.updates = updates
         self.replay = self._new_replay()
 

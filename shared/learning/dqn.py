@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from shared.learning.qmodels import DeicticQ, FlatQ, StateBatch
 from shared.learning.replay import TransitionBatch
+from shared.learning.value import ValueLearner, ValueNet
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,10 @@ class DQNConfig:
     """Importance-sampling exponent."""
     per_eps: float = 1e-6
     """Added to |TD error| so no transition's priority is zero."""
+    value_target: bool = False
+    """Targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima (§4)."""
+    value_buffer: int = 200
+    """Most recent action-selection maxima V' trains on (older ones are stale)."""
 
 
 class UpdateResult(NamedTuple):
@@ -67,13 +72,25 @@ def linear_epsilon(start: float, end: float, progress: float) -> float:
 class DQN:
     """Online and target Q-functions, an Adam optimiser and the TD update."""
 
-    def __init__(self, model: FlatQ | DeicticQ, cfg: DQNConfig, device: torch.device) -> None:
+    def __init__(
+        self,
+        model: FlatQ | DeicticQ,
+        cfg: DQNConfig,
+        device: torch.device,
+        value: ValueNet | None = None,
+    ) -> None:
+        """``value`` is V' (required when ``cfg.value_target``)."""
         self.cfg = cfg
         self.device = device
         self.online = model.to(device)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
         self.updates = 0
+        self.value: ValueLearner | None = None
+        if cfg.value_target:
+            if value is None:
+                raise ValueError("value_target needs a V' network")
+            self.value = ValueLearner(value, cfg.lr, cfg.value_buffer, cfg.batch_size, device)
 
     @torch.no_grad()
     def q_values(self, states: StateBatch) -> Tensor:
@@ -86,13 +103,30 @@ class DQN:
         Exploration draws among the actions the model allows (all of them unless
         the height heuristic is on).
         """
-        if rng.random() < epsilon:
-            mask = self.online.action_mask(states)
-            if mask is None:
-                return int(rng.integers(self.online.lattice.size))
-            allowed = np.flatnonzero(mask[0].cpu().numpy())
-            return int(rng.choice(allowed))
-        return int(self.q_values(states)[0].argmax())
+        if self.value is not None:
+            # V' learns from every action selection's max, greedy or not.
+            q = self.q_values(states)[0]
+            held = None if states.held is None else states.held[0].cpu().numpy()
+            self.value.record(float(states.hand[0]), held, float(q.max()))
+            if len(self.value) >= self.cfg.batch_size:
+                self.value.update(rng)
+            if rng.random() >= epsilon:
+                return int(q.argmax())
+        elif rng.random() >= epsilon:
+            return int(self.q_values(states)[0].argmax())
+        mask = self.online.action_mask(states)
+        if mask is None:
+            return int(rng.integers(self.online.lattice.size))
+        allowed = np.flatnonzero(mask[0].cpu().numpy())
+        return int(rng.choice(allowed))
+
+    def _max_next(self, s2: StateBatch) -> Tensor:
+        """max_a Q_target(f(s'), g_s'(a)) over every lattice action (§3.3), or double DQN's."""
+        q_next = self.target.all_q(s2)
+        if self.cfg.double:
+            best = self.online.all_q(s2).argmax(dim=1, keepdim=True)
+            return q_next.gather(1, best).squeeze(1)
+        return q_next.max(dim=1).values
 
     def _states(self, b: TransitionBatch, nxt: bool) -> StateBatch:
         image, hand, held = (
@@ -111,12 +145,10 @@ class DQN:
         reward = torch.from_numpy(b.reward).to(self.device)
         not_done = 1.0 - torch.from_numpy(b.terminated).to(self.device)
         with torch.no_grad():
-            q_next = self.target.all_q(s2)
-            if self.cfg.double:
-                best = self.online.all_q(s2).argmax(dim=1, keepdim=True)
-                v_next = q_next.gather(1, best).squeeze(1)
+            if self.value is not None:
+                v_next = self.value.value(s2.hand, s2.held)
             else:
-                v_next = q_next.max(dim=1).values
+                v_next = self._max_next(s2)
             target = reward + self.cfg.gamma * not_done * v_next
         q = self.online.taken_q(s, actions)
         per_sample = nn.functional.smooth_l1_loss(q, target, reduction="none")
