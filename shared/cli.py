@@ -207,6 +207,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         progress=not a.no_progress,
         eps_start=a.eps_start,
         min_patch_height=a.min_patch_height,
+        hierarchy_eta=a.eta,
         dqn=DQNConfig(prioritized=a.prioritized, double=a.double, value_target=a.value_target),
         curriculum=(CurriculumConfig(a.stage_threshold, a.stage_window) if a.curriculum else None),
         task_options=_task_options(a),

@@ -23,14 +23,14 @@ from shared.learning.qmodels import ImageSpec, build_qmodel, state_batch
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig
 
 
-def _model_and_meta(algo: str, k: int = 1):  # type: ignore[no-untyped-def]
+def _model_and_meta(algo: str, k: int = 1, eta: float = 0.0):  # type: ignore[no-untyped-def]
     torch.manual_seed(3)
     env = GridDisk(GridDiskConfig(size=4))
     obs = env.reset(seed=1)
     hm = obs.heightmap
     image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
     cfg = ConvConfig()
-    model = build_qmodel(algo, env.lattice, image, env.crop_size, k, cfg)
+    model = build_qmodel(algo, env.lattice, image, env.crop_size, k, cfg, 0.0, eta)
     meta = CheckpointMeta(
         algo=algo,
         task=env.name,
@@ -41,13 +41,16 @@ def _model_and_meta(algo: str, k: int = 1):  # type: ignore[no-untyped-def]
         heightmap=image.to_dict(),
         step=12,
         episodes=3,
+        hierarchy_eta=eta,
     )
     return env, obs, model, meta
 
 
-@pytest.mark.parametrize("algo,k", [("deictic", 1), ("deictic", 2), ("dqn", 1)])
-def test_round_trip_gives_identical_q(tmp_path: Path, algo: str, k: int) -> None:
-    env, obs, model, meta = _model_and_meta(algo, k)
+@pytest.mark.parametrize(
+    "algo,k,eta", [("deictic", 1, 0.0), ("deictic", 2, 0.0), ("dqn", 1, 0.0), ("deictic", 1, 0.3)]
+)
+def test_round_trip_gives_identical_q(tmp_path: Path, algo: str, k: int, eta: float) -> None:
+    env, obs, model, meta = _model_and_meta(algo, k, eta)
     path = tmp_path / "c.safetensors"
     save_checkpoint(path, model, meta)
     assert [p.name for p in tmp_path.iterdir()] == ["c.safetensors"]  # no temp file left

@@ -178,3 +178,88 @@ def test_value_target_needs_a_value_net() -> None:
     )
     with pytest.raises(ValueError, match="V'"):
         DQN(model, DQNConfig(value_target=True), CPU)
+
+
+def _hier(eta: float, n_o: int = 4):  # type: ignore[no-untyped-def]
+    from shared.lattice import Lattice
+    from shared.learning.qmodels import HierarchicalQ
+
+    torch.manual_seed(1)
+    lat = Lattice.grid(5, 5, 0.05, n_orientations=n_o)
+    image = ImageSpec((15, 15), 1 / 60, (-7 / 60, 7 / 60))
+    model = build_qmodel("deictic", lat, image, 9, 1, ConvConfig(), 0.0, eta)
+    assert isinstance(model, HierarchicalQ)
+    env = GridDisk(GridDiskConfig(size=5))
+    obs = [env.reset(seed=s) for s in range(3)]
+    batch = state_batch(obs, [AbstractState(float(s % 2), None) for s in range(3)], CPU)
+    return model, batch
+
+
+def test_hierarchy_examines_the_top_eta_positions_over_all_orientations() -> None:
+    model, batch = _hier(0.2)
+    with torch.no_grad():
+        q = model.all_q(batch)
+        full = model.q2.all_q(batch)  # Q2' over every action
+        q1 = model.q1.all_q(batch)
+    lat = model.lattice
+    k = model.top_k()
+    assert k == 10  # 20% of 25 positions x 2 effectors
+    for b in range(3):
+        finite = torch.isfinite(q[b])
+        assert int(finite.sum()) == k * lat.n_orientations
+        torch.testing.assert_close(q[b][finite], full[b][finite])
+        chosen = set(q1[b].topk(k).indices.tolist())
+        for a in torch.nonzero(finite).flatten().tolist():
+            e, rest = divmod(a, lat.n_poses)
+            assert e * lat.n_positions + rest % lat.n_positions in chosen
+
+
+def test_hierarchy_with_eta_one_is_the_full_max() -> None:
+    model, batch = _hier(1.0)
+    with torch.no_grad():
+        torch.testing.assert_close(model.all_q(batch), model.q2.all_q(batch))
+
+
+def test_q1_is_trained_on_the_same_targets(tmp_path: Path) -> None:
+    model, batch = _hier(0.3)
+    dqn = DQN(model, DQNConfig(lr=3e-3), CPU)
+    from shared.learning.replay import TransitionBatch
+
+    img = batch.image.numpy()
+    b = TransitionBatch(
+        img,
+        batch.hand.numpy(),
+        None,
+        np.array([3, 60, 140]),
+        np.ones(3, np.float32),
+        img,
+        batch.hand.numpy(),
+        None,
+        np.ones(3, np.float32),
+    )
+    fixed = torch.tensor([3, 10, 40])  # Fix(a): same effector and position, orientation 0
+    with torch.no_grad():
+        before = model.q1.taken_q(batch, fixed)
+    for _ in range(150):
+        dqn.update(b)
+    with torch.no_grad():
+        after = model.q1.taken_q(batch, fixed)
+    assert (after - 1).abs().max() < 0.1 < (before - 1).abs().max()
+
+
+def test_deictic_with_hierarchy_learns(tmp_path: Path) -> None:
+    res = train(
+        TrainConfig(
+            task="grid-disk-4",
+            algo="deictic",
+            episodes=300,
+            seed=0,
+            out=tmp_path,
+            eval_every=0,
+            eval_episodes=50,
+            device="cpu",
+            progress=False,
+            hierarchy_eta=0.2,
+        )
+    )
+    assert res.final_eval.success_rate >= 0.9

@@ -69,6 +69,8 @@ class TrainConfig:
     """Show a progress bar."""
     min_patch_height: float = 0.0
     """Height heuristic (§4): skip poses whose patch is lower than this everywhere; 0 is off."""
+    hierarchy_eta: float = 0.0
+    """Q1'/Q2' hierarchy (§4): fraction of positions Q2' examines; 0 is off."""
     curriculum: CurriculumConfig | None = None
     """Advance through the task's stage table (from ``stage``, default 1) as stages are solved."""
     task_options: Mapping[str, Any] = field(default_factory=dict)
@@ -137,6 +139,7 @@ class _Run:
             cfg.k,
             cfg.conv,
             cfg.min_patch_height,
+            cfg.hierarchy_eta,
         )
         value = ValueNet(cfg.k, self.task.crop_size, cfg.conv) if cfg.dqn.value_target else None
         self.dqn: DQN = DQN(model, cfg.dqn, self.device, value)
@@ -327,6 +330,7 @@ class _Run:
             episodes=cfg.episodes,
             task_options=dict(self.options),
             min_patch_height=cfg.min_patch_height,
+            hierarchy_eta=cfg.hierarchy_eta,
         )
         save_checkpoint(ckpt, self.dqn.online, meta)
         plot_training_curve(

@@ -23,7 +23,7 @@ from safetensors.torch import load_file, save_file
 from shared import __version__
 from shared.lattice import Lattice
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import DeicticQ, FlatQ, ImageSpec, build_qmodel
+from shared.learning.qmodels import ImageSpec, QFunction, build_qmodel
 
 FORMAT_VERSION = 1
 META_KEY = "deictic"
@@ -52,6 +52,8 @@ class CheckpointMeta:
     """Options the task was built with (e.g. its curriculum stage)."""
     min_patch_height: float = 0.0
     """Height heuristic threshold in metres (0: off)."""
+    hierarchy_eta: float = 0.0
+    """Fraction of positions the Q1'/Q2' hierarchy examines (0: no hierarchy)."""
     code_version: str = __version__
     format_version: int = FORMAT_VERSION
 
@@ -68,7 +70,7 @@ class CheckpointMeta:
         return cls(**d)
 
 
-def save_checkpoint(path: str | Path, model: FlatQ | DeicticQ, meta: CheckpointMeta) -> None:
+def save_checkpoint(path: str | Path, model: QFunction, meta: CheckpointMeta) -> None:
     """Write weights and metadata atomically: a reader never sees half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -105,7 +107,7 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], Checkpoi
 
 def load_model(
     path: str | Path, device: torch.device | str = "cpu"
-) -> tuple[FlatQ | DeicticQ, CheckpointMeta]:
+) -> tuple[QFunction, CheckpointMeta]:
     """Rebuild the Q-function a checkpoint holds, with its weights loaded."""
     tensors, meta = read_checkpoint(path)
     try:
@@ -117,6 +119,7 @@ def load_model(
             meta.k,
             ConvConfig.from_dict(meta.network),
             meta.min_patch_height,
+            meta.hierarchy_eta,
         )
         model.load_state_dict(tensors, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:

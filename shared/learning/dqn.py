@@ -15,7 +15,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from shared.learning.qmodels import DeicticQ, FlatQ, StateBatch
+from shared.learning.qmodels import QFunction, StateBatch
 from shared.learning.replay import TransitionBatch
 from shared.learning.value import ValueLearner, ValueNet
 
@@ -74,7 +74,7 @@ class DQN:
 
     def __init__(
         self,
-        model: FlatQ | DeicticQ,
+        model: QFunction,
         cfg: DQNConfig,
         device: torch.device,
         value: ValueNet | None = None,
@@ -152,6 +152,9 @@ class DQN:
             target = reward + self.cfg.gamma * not_done * v_next
         q = self.online.taken_q(s, actions)
         per_sample = nn.functional.smooth_l1_loss(q, target, reduction="none")
+        aux = self.online.aux_loss(s, actions, target)  # Q1' of the hierarchy, if any
+        if aux is not None:
+            per_sample = per_sample + aux
         if weight is not None:
             per_sample = per_sample * torch.from_numpy(weight).to(self.device)
         loss = per_sample.mean()

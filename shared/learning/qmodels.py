@@ -9,6 +9,7 @@ multiple actions as a batch").
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
@@ -78,6 +79,10 @@ class QModel(Protocol):
         """(B, n_actions) allowed actions, or None when every action is allowed."""
         ...
 
+    def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
+        """(B,) loss of any auxiliary network trained on the same TD targets, or None."""
+        ...
+
     def parameters(self) -> Any: ...
 
     def state_dict(self) -> dict[str, Any]: ...
@@ -100,6 +105,10 @@ class FlatQ(nn.Module):
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
         """The flat baseline scores every action."""
+        return None
+
+    def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
+        """No auxiliary network to train."""
         return None
 
     def with_new_head(self, lattice: Lattice) -> FlatQ:
@@ -152,7 +161,7 @@ class DeicticQ(nn.Module):
         )
 
     def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
-        """Crops of a (B, H, W) batch: all poses (B, P, S, S), or one pose each (B, S, S)."""
+        """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M) poses."""
         b = image.shape[0]
         flat = torch.cat([image.reshape(b, -1), image.new_zeros(b, 1)], dim=1)
         if poses is None:
@@ -160,7 +169,7 @@ class DeicticQ(nn.Module):
             vals = flat.gather(1, idx).reshape(b, *self.index.shape)
             return (vals * self.weight).sum(-1)
         idx = self.index[poses].reshape(b, -1)
-        vals = flat.gather(1, idx).reshape(b, *self.index.shape[1:])
+        vals = flat.gather(1, idx).reshape(*poses.shape, *self.index.shape[1:])
         return (vals * self.weight[poses]).sum(-1)
 
     def all_q(self, states: StateBatch) -> Tensor:
@@ -179,6 +188,10 @@ class DeicticQ(nn.Module):
     def action_mask(self, states: StateBatch) -> Tensor | None:
         """(B, n_actions) True for the actions the height heuristic keeps, or None if off."""
         return self._mask(self.patches(states.image))
+
+    def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
+        """No auxiliary network to train."""
+        return None
 
     def _mask(self, patches: Tensor) -> Tensor | None:
         """§4's heuristic: drop poses whose patch shows nothing above ``min_patch_height``.
@@ -200,7 +213,84 @@ class DeicticQ(nn.Module):
         return self.net(patch, effector, states.hand, states.held)
 
 
-def retarget(model: FlatQ | DeicticQ, lattice: Lattice, image: ImageSpec) -> FlatQ | DeicticQ:
+class HierarchicalQ(nn.Module):
+    """The Q1'/Q2' value hierarchy (paper §4).
+
+    Q1' scores every position with the orientation fixed (Fix(a): same
+    position, theta = the lattice's first orientation); Q2' is then evaluated
+    only at the top ``eta`` fraction of (position, effector) pairs, over all
+    their orientations. Actions outside that set read -inf, so the DQN's max
+    and argmax run over the hierarchy's choice. Q1' trains on the same TD
+    targets as Q2' (:meth:`aux_loss`).
+    """
+
+    def __init__(self, q2: DeicticQ, q1_net: DeicticQNet, eta: float) -> None:
+        super().__init__()
+        if not 0 < eta <= 1:
+            raise ValueError(f"eta must be in (0, 1], got {eta}")
+        lat = q2.lattice
+        if not np.allclose(lat.positions, lat.positions[:1]):
+            raise ValueError("the hierarchy needs the same positions for every orientation")
+        self.q2 = q2
+        self.lattice = lat
+        self.image = q2.image
+        self.crop_size = q2.crop_size
+        self.eta = eta
+        fixed = Lattice(lat.positions[:1], lat.thetas[:1], lat.effectors)
+        self.q1 = DeicticQ(q1_net, fixed, q2.image, q2.crop_size, q2.min_patch_height)
+
+    @property
+    def net(self) -> DeicticQNet:
+        return self.q2.net
+
+    def on_lattice(self, lattice: Lattice, image: ImageSpec) -> HierarchicalQ:
+        return HierarchicalQ(self.q2.on_lattice(lattice, image), self.q1.net, self.eta)
+
+    def top_k(self) -> int:
+        """How many (position, effector) pairs Q2' examines."""
+        return max(1, math.ceil(self.eta * self.q1.lattice.size))
+
+    def all_q(self, states: StateBatch) -> Tensor:
+        b = states.image.shape[0]
+        lat = self.lattice
+        n_pos, n_o = lat.n_positions, lat.n_orientations
+        top = self.q1.all_q(states).topk(self.top_k(), dim=1).indices  # (B, K) = e * P + p
+        eff = torch.div(top, n_pos, rounding_mode="floor")
+        pos = top % n_pos
+        orient = torch.arange(n_o, device=top.device)
+        poses = (orient.view(1, 1, -1) * n_pos + pos.unsqueeze(2)).reshape(b, -1)  # (B, K*O)
+        eff = eff.repeat_interleave(n_o, dim=1)
+        m = poses.shape[1]
+        patches = self.q2.patches(states.image, poses).reshape(
+            b * m, self.crop_size, self.crop_size
+        )
+        hand = states.hand.repeat_interleave(m)
+        held = None if states.held is None else states.held.repeat_interleave(m, dim=0)
+        vals = self.q2.net.all_effectors(patches, hand, held).reshape(b, m, -1)
+        vals = vals.gather(2, eff.unsqueeze(2)).squeeze(2)
+        out = vals.new_full((b, lat.size), float("-inf"))
+        return out.scatter(1, eff * lat.n_poses + poses, vals)
+
+    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
+        return self.q2.taken_q(states, actions)
+
+    def action_mask(self, states: StateBatch) -> Tensor | None:
+        return self.q2.action_mask(states)
+
+    def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
+        """Q1'(f(s), g_s(Fix(a))) regressed on the same targets."""
+        n_poses, n_pos = self.lattice.n_poses, self.lattice.n_positions
+        eff = torch.div(actions, n_poses, rounding_mode="floor")
+        fixed = eff * n_pos + (actions % n_poses) % n_pos
+        q1 = self.q1.taken_q(states, fixed)
+        return nn.functional.smooth_l1_loss(q1, target, reduction="none")
+
+
+QFunction = FlatQ | DeicticQ | HierarchicalQ
+"""Every Q-function a DQN, a policy or a checkpoint can hold."""
+
+
+def retarget(model: QFunction, lattice: Lattice, image: ImageSpec) -> QFunction:
     """The same weights acting on another lattice or heightmap grid, where possible.
 
     Deictic Q' sees only patches, so it moves to any lattice and grid of the
@@ -209,7 +299,7 @@ def retarget(model: FlatQ | DeicticQ, lattice: Lattice, image: ImageSpec) -> Fla
     """
     if model.lattice.same_as(lattice) and model.image == image:
         return model
-    if isinstance(model, DeicticQ):
+    if isinstance(model, DeicticQ | HierarchicalQ):
         if abs(model.image.pixel_size - image.pixel_size) > 1e-12:
             raise ContractError(
                 f"model pixel size {model.image.pixel_size} m differs from the input's "
@@ -230,19 +320,28 @@ def build_qmodel(
     k: int,
     cfg: ConvConfig,
     min_patch_height: float = 0.0,
-) -> FlatQ | DeicticQ:
+    hierarchy_eta: float = 0.0,
+) -> QFunction:
     """A fresh Q-function for ``algo`` ('deictic' or 'dqn').
 
-    ``min_patch_height`` > 0 turns on the height heuristic (deictic only).
+    ``min_patch_height`` > 0 turns on the height heuristic and ``hierarchy_eta`` > 0
+    the Q1'/Q2' hierarchy (deictic only).
     """
     if algo == "deictic":
         net = DeicticQNet(crop_size, k, len(lattice.effectors), cfg)
-        return DeicticQ(net, lattice, image, crop_size, min_patch_height)
+        q = DeicticQ(net, lattice, image, crop_size, min_patch_height)
+        if hierarchy_eta > 0:
+            return HierarchicalQ(
+                q, DeicticQNet(crop_size, k, len(lattice.effectors), cfg), hierarchy_eta
+            )
+        return q
     if algo == "dqn":
         if k != 1:
             raise ValueError("the flat DQN baseline sees the whole image; use k = 1")
-        if min_patch_height > 0:
-            raise ValueError("the height heuristic needs deictic patches; the flat DQN has none")
+        if min_patch_height > 0 or hierarchy_eta > 0:
+            raise ValueError(
+                "the height heuristic and the hierarchy need deictic patches; the flat DQN has none"
+            )
         return FlatQ(lattice, image, cfg)
     raise ValueError(f"unknown algo {algo!r}; choose from {ALGOS}")
 
