@@ -108,6 +108,32 @@ class Lattice:
         positions = np.broadcast_to(xy, (n_orientations, *xy.shape)).copy()
         return cls(positions=positions, thetas=thetas, effectors=effectors)
 
+    @classmethod
+    def rotated_grid(
+        cls,
+        rows: int,
+        cols: int,
+        step: float,
+        n_orientations: int,
+        center: tuple[float, float] = (0.0, 0.0),
+        angle_range: float = math.pi,
+        effectors: tuple[str, ...] = EFFECTORS,
+    ) -> Lattice:
+        """A rows x cols grid per orientation, rotated with it about ``center``.
+
+        Orientation theta's positions are center + R(theta) g for the offsets g of
+        :meth:`grid`. When the image grid is aligned with each rotated lattice, every
+        crop of an orientation is a window of one rotated image, which is what lets
+        ``shared.learning.dense`` score all actions with convolutions.
+        """
+        base = cls.grid(rows, cols, step, 1, (0.0, 0.0), angle_range, effectors)
+        thetas = np.arange(n_orientations, dtype=np.float64) * angle_range / n_orientations
+        g = base.positions[0]
+        c, s = np.cos(thetas)[:, None], np.sin(thetas)[:, None]
+        x = center[0] + c * g[None, :, 0] - s * g[None, :, 1]
+        y = center[1] + s * g[None, :, 0] + c * g[None, :, 1]
+        return cls(positions=np.stack([x, y], axis=-1), thetas=thetas, effectors=effectors)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready description (checkpoint metadata)."""
         return {

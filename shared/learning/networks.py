@@ -30,6 +30,9 @@ class ConvConfig:
     """Units of the fully connected layer."""
     height_scale: float = 20.0
     """Multiplies heights in metres before the first layer (1 / 5 cm)."""
+    valid: bool = False
+    """Unpadded convolutions and floor pooling: what exact dense evaluation of every
+    action needs (shared.learning.dense). Same padding suits tiny patches (grid-disk)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -47,9 +50,9 @@ def conv_trunk(in_channels: int, cfg: ConvConfig) -> nn.Sequential:
     c = in_channels
     for out in cfg.channels:
         layers += [
-            nn.Conv2d(c, out, cfg.kernel, padding=cfg.kernel // 2),
+            nn.Conv2d(c, out, cfg.kernel, padding=0 if cfg.valid else cfg.kernel // 2),
             nn.ReLU(),
-            nn.MaxPool2d(cfg.pool, stride=cfg.pool, ceil_mode=True),
+            nn.MaxPool2d(cfg.pool, stride=cfg.pool, ceil_mode=not cfg.valid),
         ]
         c = out
     layers.append(nn.Flatten())
@@ -89,9 +92,11 @@ class FlatDuelingQNet(nn.Module):
 class DeicticQNet(nn.Module):
     """Q'(f(s), g_s(a)): abstract state + abstract action in, one value out.
 
-    The action patch (and, for k = 2, the held-object patch as a second channel)
-    goes through the conv trunk; the gripper state joins before the fully
-    connected layer. One linear output per effector shares the trunk, so
+    The action patch goes through the conv trunk; the abstract state (the
+    gripper state and, for k = 2, the held-object patch through a trunk of its
+    own) joins before the fully connected layer. The state enters only there,
+    as a per-state offset, which keeps the action path fully convolutional for
+    dense evaluation. One linear output per effector shares the trunk, so
     :meth:`forward` returns the value of the given effector and
     :meth:`all_effectors` scores pick and place of a patch in one pass.
     """
@@ -100,20 +105,27 @@ class DeicticQNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.k = k
-        self.trunk = conv_trunk(k, cfg)
-        feats = trunk_features(k, (crop_size, crop_size), cfg)
-        self.fc = nn.Sequential(nn.Linear(feats + 1, cfg.hidden), nn.ReLU())
+        self.trunk = conv_trunk(1, cfg)
+        feats = trunk_features(1, (crop_size, crop_size), cfg)
+        self.held_trunk = conv_trunk(1, cfg) if k == 2 else None
+        self.action_features = feats
+        self.fc = nn.Linear(feats + (feats if k == 2 else 0) + 1, cfg.hidden)
         self.out = nn.Linear(cfg.hidden, n_effectors)
+
+    def state_features(self, hand: Tensor, held: Tensor | None) -> Tensor:
+        """(B, F_state): the held patch's features (k = 2) and the gripper state."""
+        parts = [hand.unsqueeze(1)]
+        if self.held_trunk is not None:
+            if held is None:
+                raise ValueError("k = 2 needs the held-object patch")
+            parts.insert(0, self.held_trunk(held.unsqueeze(1) * self.cfg.height_scale))
+        return torch.cat(parts, dim=1)
 
     def all_effectors(self, patch: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
         """(B, S, S) action patches, (B,) hand, (B, S, S) held -> (B, n_effectors)."""
-        x = patch.unsqueeze(1)
-        if self.k == 2:
-            if held is None:
-                raise ValueError("k = 2 needs the held-object patch")
-            x = torch.cat([x, held.unsqueeze(1)], dim=1)
-        z = self.trunk(x * self.cfg.height_scale)
-        return self.out(self.fc(torch.cat([z, hand.unsqueeze(1)], dim=1)))
+        z = self.trunk(patch.unsqueeze(1) * self.cfg.height_scale)
+        h = torch.relu(self.fc(torch.cat([z, self.state_features(hand, held)], dim=1)))
+        return self.out(h)
 
     def forward(self, patch: Tensor, effector: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
         """Q' of each (patch, effector) row: (B,)."""

@@ -1,0 +1,168 @@
+"""Exact dense evaluation of Q' for every action of a rotated-grid lattice.
+
+For a lattice whose positions at orientation theta are a square grid rotated
+by theta about a centre (``Lattice.rotated_grid``) with a whole number of
+pixels between positions, every crop of that orientation is a window of one
+image: the crop, taken at the centre with angle theta, large enough to hold
+all of them. So, once per orientation, we sample that rotated image (the same
+bilinear taps as the crops) and run the action-patch network as a fully
+convolutional network. Pooling keeps its stride while it divides the lattice
+step; after that it runs at stride 1 and later layers are dilated instead, so
+each output is exactly the patch network on one window. The fully connected
+layer becomes a (dilated) convolution over the last feature map, plus a
+per-state offset from the abstract state. This needs valid (unpadded)
+convolutions and floor pooling (``ConvConfig(valid=True)``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from shared.geometry import crop_taps
+from shared.heightmap import world_to_pixel
+from shared.lattice import Lattice
+from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch
+
+
+def grid_of(lattice: Lattice, pixel_size: float) -> tuple[int, int, tuple[float, float]]:
+    """(side, step in pixels, centre) of a square rotated-grid lattice; ValueError otherwise."""
+    n = math.isqrt(lattice.n_positions)
+    if n * n != lattice.n_positions:
+        raise ValueError("dense evaluation needs a square grid of positions")
+    pos = lattice.positions
+    cx, cy = (float(v) for v in pos[0].mean(axis=0))
+    center = (cx, cy)
+    step = float(np.linalg.norm(pos[0, 1] - pos[0, 0])) if n > 1 else pixel_size
+    step_px = round(step / pixel_size)
+    rebuilt = Lattice.rotated_grid(
+        n, n, step_px * pixel_size, lattice.n_orientations, center, effectors=lattice.effectors
+    )
+    if (
+        step_px < 1
+        or not rebuilt.same_as(lattice, atol=1e-7)
+        or not np.allclose(rebuilt.thetas, lattice.thetas)
+    ):
+        raise ValueError(
+            "dense evaluation needs Lattice.rotated_grid positions a whole number of pixels apart"
+        )
+    return n, step_px, center
+
+
+class DenseDeicticQ(nn.Module):
+    """A :class:`DeicticQ` whose ``all_q`` runs convolutionally over rotated images."""
+
+    index: Tensor
+    weight: Tensor
+
+    def __init__(self, q: DeicticQ) -> None:
+        super().__init__()
+        if not q.net.cfg.valid:
+            raise ValueError("dense evaluation needs ConvConfig(valid=True)")
+        self.q = q
+        self.lattice = q.lattice
+        self.image = q.image
+        self.crop_size = q.crop_size
+        n, step, center = grid_of(q.lattice, q.image.pixel_size)
+        self.side, self.step = n, step
+        self.big = q.crop_size + step * (n - 1)
+        rc = world_to_pixel(np.asarray([center]), q.image.origin, q.image.pixel_size)
+        rcs = np.repeat(rc, q.lattice.n_orientations, axis=0)
+        taps = crop_taps(rcs, q.lattice.thetas, self.big, q.image.shape)
+        self.register_buffer("index", torch.from_numpy(taps.pixel), persistent=False)
+        self.register_buffer(
+            "weight", torch.from_numpy(taps.weight.astype(np.float32)), persistent=False
+        )
+        self._plan = self._layer_plan()
+
+    @property
+    def net(self) -> nn.Module:
+        return self.q.net
+
+    def _layer_plan(self) -> list[tuple[str, nn.Module, int, int, int]]:
+        """(kind, module, kernel, stride, dilation) for each trunk layer, run densely."""
+        plan: list[tuple[str, nn.Module, int, int, int]] = []
+        real, dil = 1, 1
+        for m in self.q.net.trunk:
+            if isinstance(m, nn.Conv2d):
+                plan.append(("conv", m, 0, 1, dil))
+            elif isinstance(m, nn.ReLU):
+                plan.append(("relu", m, 0, 1, 1))
+            elif isinstance(m, nn.MaxPool2d):
+                ks = m.kernel_size
+                k = int(ks) if isinstance(ks, int) else int(ks[0])
+                if dil == 1 and self.step % (real * k) == 0:
+                    plan.append(("pool", m, k, k, 1))
+                    real *= k
+                else:
+                    plan.append(("pool", m, k, 1, dil))
+                    dil *= k
+        self._real, self._dil = real, dil
+        return plan
+
+    def rotated_images(self, image: Tensor) -> Tensor:
+        """(B, O, L, L): for each orientation, the big crop holding all its windows."""
+        b = image.shape[0]
+        flat = torch.cat([image.reshape(b, -1), image.new_zeros(b, 1)], dim=1)
+        vals = flat.gather(1, self.index.reshape(1, -1).expand(b, -1)).reshape(b, *self.index.shape)
+        return (vals * self.weight).sum(-1)
+
+    def all_q(self, states: StateBatch) -> Tensor:
+        net = self.q.net
+        b, o_n, n = states.image.shape[0], self.lattice.n_orientations, self.side
+        x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
+        z = x * net.cfg.height_scale
+        for kind, m, k, stride, dil in self._plan:
+            if kind == "conv":
+                assert isinstance(m, nn.Conv2d)
+                z = F.conv2d(z, m.weight, m.bias, stride=1, dilation=dil)
+            elif kind == "relu":
+                z = torch.relu(z)
+            else:
+                z = F.max_pool2d(z, k, stride=stride, dilation=dil)
+        # The fully connected layer over each window's C x f x f features, as a conv.
+        c = z.shape[1]
+        f = math.isqrt(net.action_features // c)
+        w_action = net.fc.weight[:, : net.action_features].reshape(-1, c, f, f)
+        h = F.conv2d(z, w_action, dilation=self._dil)  # (B*O, hidden, G, G)
+        state = net.state_features(states.hand, states.held)
+        offset = state @ net.fc.weight[:, net.action_features :].T + net.fc.bias  # (B, hidden)
+        h = h.reshape(b, o_n, *h.shape[1:]) + offset[:, None, :, None, None]
+        q = F.conv2d(
+            torch.relu(h).reshape(b * o_n, *h.shape[2:]),
+            net.out.weight[:, :, None, None],
+            net.out.bias,
+        )  # (B*O, E, G, G)
+        stride = self.step // self._real
+        q = q[:, :, : (n - 1) * stride + 1 : stride, : (n - 1) * stride + 1 : stride]
+        if q.shape[-1] != n or q.shape[-2] != n:
+            raise RuntimeError(f"dense output grid {tuple(q.shape[-2:])} does not cover {n}x{n}")
+        e_n = q.shape[1]
+        # Lattice order: index = e * (O * P) + o * P + p, with p row-major.
+        q = q.reshape(b, o_n, e_n, n * n).permute(0, 2, 1, 3).reshape(b, -1)
+        mask = self.action_mask(states)
+        return q if mask is None else q.masked_fill(~mask, float("-inf"))
+
+    def action_mask(self, states: StateBatch) -> Tensor | None:
+        """The height heuristic from window maxima of the rotated images (as exact as crops)."""
+        if self.q.min_patch_height <= 0:
+            return None
+        b, o_n = states.image.shape[0], self.lattice.n_orientations
+        x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
+        peak = F.max_pool2d(x, self.crop_size, stride=self.step).reshape(b, -1)  # (B, O*P)
+        keep = peak > self.q.min_patch_height
+        keep = keep | ~keep.any(dim=1, keepdim=True)
+        return keep.repeat(1, len(self.lattice.effectors))
+
+    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
+        return self.q.taken_q(states, actions)
+
+    def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
+        return None
+
+    def on_lattice(self, lattice: Lattice, image: ImageSpec) -> DenseDeicticQ:
+        return DenseDeicticQ(self.q.on_lattice(lattice, image))

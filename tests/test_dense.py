@@ -1,0 +1,81 @@
+"""Dense evaluation of every action equals crop-and-batch on the same weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from shared.heightmap import centred_origin
+from shared.lattice import Lattice
+from shared.learning.dense import DenseDeicticQ, grid_of
+from shared.learning.networks import ConvConfig, DeicticQNet
+from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch
+
+PS = 0.005
+IMAGE = ImageSpec((100, 100), PS, centred_origin((100, 100), PS))
+
+
+def _models(n: int, step_px: int, n_o: int, k: int, crop: int, seed: int, height: float = 0.0):  # type: ignore[no-untyped-def]
+    torch.manual_seed(seed)
+    lat = Lattice.rotated_grid(n, n, step_px * PS, n_o, center=(0.01, -0.02))
+    net = DeicticQNet(crop, k, 2, ConvConfig(valid=True)).double()
+    q = DeicticQ(net, lat, IMAGE, crop, height).double()
+    return q, DenseDeicticQ(q).double()
+
+
+def _states(k: int, crop: int, seed: int) -> StateBatch:
+    g = torch.Generator().manual_seed(seed)
+    img = torch.rand(3, 100, 100, generator=g, dtype=torch.float64) * 0.08
+    img[0, :40] = 0.0  # an empty region, and one empty-ish map, for the heuristic
+    held = torch.rand(3, crop, crop, generator=g, dtype=torch.float64) * 0.05 if k == 2 else None
+    return StateBatch(img, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), held)
+
+
+@pytest.mark.parametrize(
+    "n,step,n_o,k,crop",
+    [(29, 3, 16, 1, 24), (5, 21, 2, 1, 24), (17, 6, 8, 2, 24), (9, 12, 4, 1, 24), (7, 9, 3, 2, 18)],
+)
+def test_dense_equals_crop_and_batch(n: int, step: int, n_o: int, k: int, crop: int) -> None:
+    q, dense = _models(n, step, n_o, k, crop, seed=n)
+    states = _states(k, crop, seed=n)
+    with torch.no_grad():
+        ref, got = q.all_q(states), dense.all_q(states)
+    assert got.shape == (3, 2 * n_o * n * n)
+    rel = ((got - ref).abs() / ref.abs().clamp_min(1e-12)).max().item()
+    assert rel <= 1e-5, rel
+
+
+def test_dense_height_heuristic_matches_crops() -> None:
+    q, dense = _models(9, 6, 4, 1, 24, seed=1, height=0.079)
+    states = _states(1, 24, seed=2)
+    with torch.no_grad():
+        m_ref, m_dense = q.action_mask(states), dense.action_mask(states)
+        assert m_ref is not None and m_dense is not None
+        assert torch.equal(m_ref, m_dense) and not m_ref.all()
+        torch.testing.assert_close(dense.all_q(states), q.all_q(states), rtol=1e-9, atol=0)
+
+
+def test_float32_agrees_too() -> None:
+    torch.manual_seed(0)
+    lat = Lattice.rotated_grid(29, 29, 3 * PS, 16)
+    q = DeicticQ(DeicticQNet(24, 1, 2, ConvConfig(valid=True)), lat, IMAGE, 24)
+    states = StateBatch(torch.rand(1, 100, 100) * 0.08, torch.zeros(1), None)
+    with torch.no_grad():
+        ref, got = q.all_q(states), DenseDeicticQ(q).all_q(states)
+    assert ref.shape == (1, 26_912)
+    np.testing.assert_allclose(got.numpy(), ref.numpy(), rtol=1e-4, atol=1e-6)
+
+
+def test_what_dense_refuses() -> None:
+    lat = Lattice.rotated_grid(5, 5, 3 * PS, 2)
+    same = DeicticQ(DeicticQNet(24, 1, 2, ConvConfig()), lat, IMAGE, 24)
+    with pytest.raises(ValueError, match="valid"):
+        DenseDeicticQ(same)
+    net = DeicticQNet(24, 1, 2, ConvConfig(valid=True))
+    with pytest.raises(ValueError, match="rotated_grid"):
+        DenseDeicticQ(DeicticQ(net, Lattice.grid(5, 5, 3 * PS, 2), IMAGE, 24))
+    with pytest.raises(ValueError, match="whole number"):
+        DenseDeicticQ(DeicticQ(net, Lattice.rotated_grid(5, 5, 2.5 * PS, 2), IMAGE, 24))
+    n, step, center = grid_of(lat, PS)
+    assert (n, step) == (5, 3) and np.allclose(center, (0.0, 0.0), atol=1e-12)
