@@ -145,6 +145,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="height heuristic: skip poses whose patch is below this (m); 0 is off",
     )
     t.add_argument(
+        "--eta",
+        type=_unit_float,
+        default=0.0,
+        help="Q1'/Q2' hierarchy: fraction of positions Q2' examines; 0 is off",
+    )
+    t.add_argument(
         "--curriculum",
         action="store_true",
         help="advance through the task's stages (from --stage, default 1) as each is solved",

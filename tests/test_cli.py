@@ -201,3 +201,34 @@ def test_sim_oracle_eval_with_split_and_stage() -> None:
     assert p.returncode == 2 and "stages 1-8" in p.stderr
     p = run("eval", "--policy", "oracle", "--task", "grid-disk-3", "--split", "test")
     assert p.returncode == 2 and "takes no" in p.stderr
+
+
+def test_train_with_every_scaling_tool_and_reload(tmp_path: Path) -> None:
+    out = tmp_path / "tools"
+    p = run(
+        "train",
+        "--task",
+        "grid-disk-4",
+        "--episodes",
+        "8",
+        "--out",
+        str(out),
+        "--no-progress",
+        "--eval-episodes",
+        "3",
+        "--eps-start",
+        "0.5",
+        "--prioritized",
+        "--double",
+        "--value-target",
+        "--eta",
+        "0.3",
+        "--min-patch-height",
+        "0.01",
+        "--k",
+        "2",
+    )
+    assert p.returncode == 0, p.stderr
+    p = run("eval", "--checkpoint", str(out / "checkpoint.safetensors"), "--episodes", "3")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["episodes"] == 3
