@@ -9,7 +9,7 @@ import torch
 
 from shared.learning.qmodels import DeicticQ, FlatQ
 from workers.curriculum import Curriculum, CurriculumConfig
-from workers.train import TrainConfig, _Run, train
+from workers.train import TrainConfig, Trainer, train
 
 
 def test_advances_only_when_the_window_is_solved() -> None:
@@ -39,7 +39,7 @@ def test_stage_switch_moves_the_policy_to_the_next_lattice(tmp_path: Path, algo:
         curriculum=CurriculumConfig(),
         eval_episodes=1,
     )
-    run = _Run(cfg)
+    run = Trainer(cfg)
     try:
         assert run.curriculum is not None and run.curriculum.stage == 1
         assert run.task is not None and run.task.lattice.size == 100

@@ -138,7 +138,7 @@ def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("k", [1, 2])
 def test_value_target_learns_and_v_matches_the_optimal_values(tmp_path: Path, k: int) -> None:
-    from workers.train import _Run
+    from workers.train import Trainer
 
     cfg = TrainConfig(
         task="grid-disk-3",
@@ -153,7 +153,7 @@ def test_value_target_learns_and_v_matches_the_optimal_values(tmp_path: Path, k:
         progress=False,
         dqn=DQNConfig(value_target=True),
     )
-    run = _Run(cfg)
+    run = Trainer(cfg)
     try:
         res = run.train()
         assert res.final_eval.success_rate >= 0.9

@@ -95,14 +95,14 @@ def train(cfg: TrainConfig) -> TrainResult:
     """Train ``cfg.algo`` on ``cfg.task`` and write metrics, checkpoint and curve."""
     if cfg.episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
-    run = _Run(cfg)
+    run = Trainer(cfg)
     try:
         return run.train()
     finally:
         run.close()
 
 
-class _Run:
+class Trainer:
     """The state of one training run: tasks, learner, replay, logs, curriculum stage."""
 
     def __init__(self, cfg: TrainConfig) -> None:
