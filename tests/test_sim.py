@@ -241,3 +241,38 @@ def test_ur5_twin_runs_the_same_tasks(name: str, opts: dict) -> None:
     finally:
         task.close()
     assert res.success_rate == 1.0
+
+
+@pytest.mark.parametrize("stage", [1, 3])
+def test_coarse_stages_are_solvable_on_their_own_lattice(stage: int) -> None:
+    """A policy restricted to the stage's lattice can align: a neighbour one step away counts."""
+    from shared.lattice import action_to_index
+
+    task = make_task("block-align", stage=stage)
+    try:
+        solved = tried = 0
+        for seed in range(4):
+            task.reset(seed=seed)
+            (xa, ya, yaw_a), (xb, yb, yaw_b) = task.initial_poses  # type: ignore[attr-defined]
+            step = task.lattice_step  # type: ignore[attr-defined]
+            lat = task.lattice
+            pts = {tuple(np.round(p, 6)) for p in lat.positions[0]}
+            # Blocks side by side need the jaws across the short side, as the oracle grasps.
+            theta_a, theta_b = yaw_a % math.pi, yaw_b % math.pi
+            c, s = math.cos(yaw_b), math.sin(yaw_b)
+            for dx, dy in ((c * step, s * step), (-c * step, -s * step)):
+                target = (round(xb + dx, 6), round(yb + dy, 6))
+                if target in pts and math.dist(target, (xa, ya)) > 1e-6:
+                    break
+            else:
+                continue
+            pick = Action("pick", xa, ya, theta_a)
+            place = Action("place", target[0], target[1], theta_b)
+            action_to_index(lat, pick, tol=1e-5)
+            action_to_index(lat, place, tol=1e-5)
+            task.step(pick)
+            tried += 1
+            solved += task.step(place).reward > 0
+    finally:
+        task.close()
+    assert tried >= 2 and solved == tried

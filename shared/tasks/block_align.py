@@ -5,10 +5,15 @@ from the stage's own lattice (Table 1, ``curricula/block_align.json``), and
 the action lattice is that stage's. The episode succeeds (+1, ends) when,
 after a step, nothing is held and the two objects are aligned:
 
-- disks: touching or nearly (centre distance within 2r - 5 mm .. 2r + 20 mm);
+- disks: touching or nearly (centre distance within 2r - 5 mm .. far);
 - blocks: parallel within 15 degrees and either side by side (offset along the
-  other's short axis of w - 5 mm .. w + 20 mm, lateral < 15 mm) or end to end
-  (along its long axis, L - 5 mm .. L + 20 mm, lateral < 15 mm).
+  other's short axis of w - 5 mm .. far, lateral < 15 mm) or end to end
+  (along its long axis, L - 5 mm .. far, lateral < 15 mm);
+
+where far is the size (2r, w or L) + 20 mm, or one lattice step + 10 mm when
+that is larger: on the coarse early stages (10.5 cm between positions) the
+nearest place a lattice policy can put an object is a whole step away, as in
+grid-disk, and the task must be solvable on its own lattice.
 
 A scene is infeasible when no aligned pose for either object lies inside the
 workspace (two blocks diagonal in a corner, as the paper notes); reset records
@@ -34,6 +39,9 @@ SIDE_GAP = 0.014
 """Side by side the jaws close across the gap, so a finger pad must fit in it."""
 SLACK_IN, SLACK_OUT, LATERAL = 0.005, 0.02, 0.015
 PARALLEL = math.radians(15)
+STEP_SLACK = 0.01
+"""On a coarse stage the nearest lattice neighbour is a whole step away; "beside"
+then reaches one lattice step plus this, so every stage is solvable on its lattice."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +78,9 @@ class BlockAlign(SimTask):
         super().__init__(cfg)
         self.feasible = True
         self._rel_yaw = 0.0
+        pos = self.lattice.positions[0]
+        self.lattice_step = float(np.linalg.norm(pos[1] - pos[0])) if len(pos) > 1 else 0.0
+        """Distance between neighbouring lattice positions."""
 
     @property
     def disks(self) -> bool:
@@ -116,15 +127,19 @@ class BlockAlign(SimTask):
         d = pa[:2] - pb[:2]
         if self.disks:
             r2 = 2 * self.bcfg.disk_radius
-            return r2 - SLACK_IN <= float(np.hypot(*d)) <= r2 + SLACK_OUT
+            return r2 - SLACK_IN <= float(np.hypot(*d)) <= self._far(r2)
         if abs(_wrap_pi(ya - yb)) > PARALLEL:
             return False
         c, s = math.cos(yb), math.sin(yb)
         u, v = abs(c * d[0] + s * d[1]), abs(-s * d[0] + c * d[1])
         w, length, _ = self.bcfg.block
-        side = w - SLACK_IN <= u <= w + SLACK_OUT and v < LATERAL
-        end = length - SLACK_IN <= v <= length + SLACK_OUT and u < LATERAL
+        side = w - SLACK_IN <= u <= self._far(w) and v < LATERAL
+        end = length - SLACK_IN <= v <= self._far(length) and u < LATERAL
         return side or end
+
+    def _far(self, size: float) -> float:
+        """The farthest centre distance that still counts as beside: size + 2 cm, or a step."""
+        return max(size + SLACK_OUT, self.lattice_step + STEP_SLACK)
 
     def reward(self) -> tuple[float, bool]:
         if self.held is None and len(self.objects) == 2:
