@@ -135,6 +135,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="Q1'/Q2' hierarchy: fraction of positions Q2' examines; 0 is off",
     )
     t.add_argument(
+        "--dense",
+        action="store_true",
+        help="exact dense evaluation of every action (rotated lattice, valid convolutions)",
+    )
+    t.add_argument(
         "--curriculum",
         action="store_true",
         help="advance through the task's stages (from --stage, default 1) as each is solved",
@@ -198,6 +203,7 @@ def _cmd_train(a: argparse.Namespace) -> int:
         eps_start=a.eps_start,
         min_patch_height=a.min_patch_height,
         hierarchy_eta=a.eta,
+        dense=a.dense,
         dqn=DQNConfig(prioritized=a.prioritized, double=a.double, value_target=a.value_target),
         curriculum=(CurriculumConfig(a.stage_threshold, a.stage_window) if a.curriculum else None),
         task_options=_task_options(a),
@@ -248,8 +254,9 @@ def _checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int
     import torch
 
     from shared.learning.checkpoint import CheckpointError, load_model
+    from shared.learning.dense import DenseDeicticQ
     from shared.learning.device import resolve_device
-    from shared.learning.qmodels import ContractError, ImageSpec, retarget
+    from shared.learning.qmodels import ContractError, DeicticQ, ImageSpec, retarget
     from workers.evaluate import greedy_policy
 
     try:
@@ -267,6 +274,11 @@ def _checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int
         model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
     except ContractError as err:
         raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
+    if isinstance(model, DeicticQ) and model.net.cfg.valid:
+        try:
+            return greedy_policy(DenseDeicticQ(model), device), meta.k  # same values, faster
+        except ValueError:
+            pass  # not a rotated-grid lattice: crop-and-batch it is
     return greedy_policy(model, device), meta.k
 
 

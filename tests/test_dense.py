@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -79,3 +81,46 @@ def test_what_dense_refuses() -> None:
         DenseDeicticQ(DeicticQ(net, Lattice.rotated_grid(5, 5, 2.5 * PS, 2), IMAGE, 24))
     n, step, center = grid_of(lat, PS)
     assert (n, step) == (5, 3) and np.allclose(center, (0.0, 0.0), atol=1e-12)
+
+
+def test_trainer_runs_dense_through_a_stage_switch(tmp_path: Path) -> None:
+    from shared.abstraction import AbstractState
+    from shared.learning.checkpoint import load_model
+    from shared.learning.qmodels import state_batch
+    from workers.curriculum import CurriculumConfig
+    from workers.train import TrainConfig, Trainer
+
+    cfg = TrainConfig(
+        task="block-align",
+        episodes=2,
+        out=tmp_path,
+        device="cpu",
+        progress=False,
+        dense=True,
+        curriculum=CurriculumConfig(),
+        eval_episodes=1,
+        eps_start=0.0,
+        eps_end=0.0,
+    )
+    run = Trainer(cfg)
+    try:
+        assert isinstance(run.dqn.online, DenseDeicticQ)
+        run.episode(0.0)  # greedy: every action chosen by the dense max
+        run.advance(2)
+        online = run.dqn.online
+        assert isinstance(online, DenseDeicticQ) and online.lattice.size == 400
+        assert run.task is not None
+        obs = run.task.reset(seed=3)
+        batch = state_batch([obs], [AbstractState(0.0, None)], torch.device("cpu"))
+        with torch.no_grad():
+            torch.testing.assert_close(
+                online.all_q(batch), online.q.all_q(batch), rtol=1e-4, atol=1e-6
+            )
+        res = run.train()
+        assert res.checkpoint.is_file()
+    finally:
+        run.close()
+    model, meta = load_model(res.checkpoint)
+    assert isinstance(model, DeicticQ) and meta.network["valid"]
+    assert meta.task_options["rotated_lattice"] is True
+    DenseDeicticQ(model)  # the saved lattice still admits dense evaluation

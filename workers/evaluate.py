@@ -10,6 +10,7 @@ import torch
 
 from shared.abstraction import AbstractState, HistoryTracker
 from shared.lattice import Action, index_to_action
+from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, state_batch
 from shared.tasks.base import Observation, StepResult, Task
 
@@ -35,7 +36,7 @@ def is_success(result: StepResult) -> bool:
     return bool(result.info.get("success", result.terminated and result.reward > 0))
 
 
-def greedy_policy(model: QFunction, device: torch.device) -> PolicyFn:
+def greedy_policy(model: QFunction | DenseDeicticQ, device: torch.device) -> PolicyFn:
     """The argmax-Q policy of a Q-function over its lattice."""
 
     @torch.no_grad()

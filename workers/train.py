@@ -10,7 +10,7 @@ import csv
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,11 +21,20 @@ from tqdm import tqdm
 from shared.abstraction import HistoryTracker
 from shared.lattice import index_to_action
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
+from shared.learning.dense import DenseDeicticQ
 from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
 from shared.learning.prioritized import PrioritizedReplay
-from shared.learning.qmodels import FlatQ, ImageSpec, build_qmodel, retarget, state_batch
+from shared.learning.qmodels import (
+    DeicticQ,
+    FlatQ,
+    ImageSpec,
+    QFunction,
+    build_qmodel,
+    retarget,
+    state_batch,
+)
 from shared.learning.replay import ReplayBuffer, Transition
 from shared.learning.value import ValueNet
 from shared.tasks import Observation, Task, make_task
@@ -71,6 +80,9 @@ class TrainConfig:
     """Height heuristic (§4): skip poses whose patch is lower than this everywhere; 0 is off."""
     hierarchy_eta: float = 0.0
     """Q1'/Q2' hierarchy (§4): fraction of positions Q2' examines; 0 is off."""
+    dense: bool = False
+    """Score every action with exact dense evaluation (deictic on a simulated task): the
+    task gets a rotated lattice and Q' valid convolutions (shared.learning.dense)."""
     curriculum: CurriculumConfig | None = None
     """Advance through the task's stage table (from ``stage``, default 1) as stages are solved."""
     task_options: Mapping[str, Any] = field(default_factory=dict)
@@ -114,6 +126,12 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.options = dict(cfg.task_options)
+        self.conv = cfg.conv
+        if cfg.dense:
+            if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
+                raise ValueError("dense evaluation is for deictic Q' without the hierarchy")
+            self.options["rotated_lattice"] = True
+            self.conv = replace(cfg.conv, valid=True)
         self.task: Task | None = None
         self.eval_task: Task | None = None
         self.curriculum: Curriculum | None = None
@@ -131,16 +149,19 @@ class Trainer:
         self.obs: Observation = self.task.reset(seed=cfg.seed)
         hm = self.obs.heightmap
         self.image: ImageSpec = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
-        model = build_qmodel(
+        model: QFunction | DenseDeicticQ = build_qmodel(
             cfg.algo,
             self.task.lattice,
             self.image,
             self.task.crop_size,
             cfg.k,
-            cfg.conv,
+            self.conv,
             cfg.min_patch_height,
             cfg.hierarchy_eta,
         )
+        if cfg.dense:
+            assert isinstance(model, DeicticQ)
+            model = DenseDeicticQ(model)
         value = ValueNet(cfg.k, self.task.crop_size, cfg.conv) if cfg.dqn.value_target else None
         self.dqn: DQN = DQN(model, cfg.dqn, self.device, value)
         self.replay: ReplayBuffer = self._new_replay()
@@ -247,11 +268,13 @@ class Trainer:
         hm = self.obs.heightmap
         self.image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
         online = self.dqn.online
-        model = (
-            online.with_new_head(self.task.lattice)
-            if isinstance(online, FlatQ)
-            else retarget(online, self.task.lattice, self.image)
-        )
+        model: QFunction | DenseDeicticQ
+        if isinstance(online, FlatQ):
+            model = online.with_new_head(self.task.lattice)
+        elif isinstance(online, DenseDeicticQ):
+            model = online.on_lattice(self.task.lattice, self.image)
+        else:
+            model = retarget(online, self.task.lattice, self.image)
         updates = self.dqn.updates
         value = None if self.dqn.value is None else self.dqn.value.net  # V' is lattice-free
         self.dqn = DQN(model, self.cfg.dqn, self.device, value)
@@ -323,7 +346,7 @@ class Trainer:
             task=cfg.task,
             k=cfg.k,
             crop_size=task.crop_size,
-            network=cfg.conv.to_dict(),
+            network=self.conv.to_dict(),
             lattice=task.lattice.to_dict(),
             heightmap=self.image.to_dict(),
             step=self.dqn.updates,
@@ -332,7 +355,8 @@ class Trainer:
             min_patch_height=cfg.min_patch_height,
             hierarchy_eta=cfg.hierarchy_eta,
         )
-        save_checkpoint(ckpt, self.dqn.online, meta)
+        online = self.dqn.online
+        save_checkpoint(ckpt, online.q if isinstance(online, DenseDeicticQ) else online, meta)
         plot_training_curve(
             out / "curve.png",
             f"{cfg.algo} on {cfg.task} (seed {cfg.seed})",

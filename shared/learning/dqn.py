@@ -15,6 +15,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, StateBatch
 from shared.learning.replay import TransitionBatch
 from shared.learning.value import ValueLearner, ValueNet
@@ -74,7 +75,7 @@ class DQN:
 
     def __init__(
         self,
-        model: QFunction,
+        model: QFunction | DenseDeicticQ,
         cfg: DQNConfig,
         device: torch.device,
         value: ValueNet | None = None,

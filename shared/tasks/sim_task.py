@@ -51,6 +51,10 @@ class SimTaskConfig:
     """Lattice positions per side."""
     orientations: int = 16
     """Lattice orientations over [0, pi)."""
+    rotated_lattice: bool = False
+    """Positions rotate with each orientation, a whole number of pixels apart: the action
+    set that dense evaluation of every action needs (shared.learning.dense). Corner
+    positions of turned orientations can fall outside the workspace (no-op steps)."""
     robot: str = "floating"
     """'floating' (training: the gripper alone, free-space moves are jumps) or 'ur5'
     (evaluation as on the robot: the UR5 twin moves every path through IK)."""
@@ -96,7 +100,13 @@ class SimTask:
         self.crop_size = cfg.crop_size
         span = cfg.workspace.size - 2 * cfg.lattice_margin
         n = cfg.positions
-        self.lattice = Lattice.grid(n, n, span / max(n - 1, 1), n_orientations=cfg.orientations)
+        step = span / max(n - 1, 1)
+        if cfg.rotated_lattice:
+            ps = cfg.workspace.pixel_size
+            step = max(1, round(step / ps)) * ps
+            self.lattice = Lattice.rotated_grid(n, n, step, n_orientations=cfg.orientations)
+        else:
+            self.lattice = Lattice.grid(n, n, step, n_orientations=cfg.orientations)
         self.footprint = Footprint(
             stroke=cfg.gripper.stroke,
             pad_thickness=cfg.gripper.pad_thickness,
