@@ -276,3 +276,14 @@ def test_coarse_stages_are_solvable_on_their_own_lattice(stage: int) -> None:
     finally:
         task.close()
     assert tried >= 2 and solved == tried
+
+
+@pytest.mark.parametrize("stage", [1, 3, 8])
+def test_no_scene_starts_solved(stage: int) -> None:
+    task = make_task("block-align", stage=stage)
+    try:
+        for seed in range(15):
+            task.reset(seed=seed)
+            assert task.reward() == (0.0, False), seed  # type: ignore[attr-defined]
+    finally:
+        task.close()

@@ -98,6 +98,9 @@ class BlockAlign(SimTask):
             (xa, ya), (xb, yb) = positions[i], positions[j]
             if math.hypot(xa - xb, ya - yb) < min_dist:
                 continue
+            a, b = (float(xa), float(ya), float(yaws[0])), (float(xb), float(yb), float(yaws[1]))
+            if self.in_line(a, b) or self.in_line(b, a):
+                continue  # already solved before the first step
             if all(
                 self.accepts_pose(x, y, t)
                 for (x, y), t in zip((positions[i], positions[j]), yaws, strict=True)
@@ -124,13 +127,17 @@ class BlockAlign(SimTask):
         if self.scene.tilt(a) > 0.2 or self.scene.tilt(b) > 0.2:
             return False
         (pa, ya), (pb, yb) = self.scene.pose(a), self.scene.pose(b)
-        d = pa[:2] - pb[:2]
+        return self.in_line((float(pa[0]), float(pa[1]), ya), (float(pb[0]), float(pb[1]), yb))
+
+    def in_line(self, a: tuple[float, float, float], b: tuple[float, float, float]) -> bool:
+        """The alignment rule on planar poses (x, y, yaw) of ``a`` relative to ``b``."""
+        d = np.array([a[0] - b[0], a[1] - b[1]])
         if self.disks:
             r2 = 2 * self.bcfg.disk_radius
             return r2 - SLACK_IN <= float(np.hypot(*d)) <= self._far(r2)
-        if abs(_wrap_pi(ya - yb)) > PARALLEL:
+        if abs(_wrap_pi(a[2] - b[2])) > PARALLEL:
             return False
-        c, s = math.cos(yb), math.sin(yb)
+        c, s = math.cos(b[2]), math.sin(b[2])
         u, v = abs(c * d[0] + s * d[1]), abs(-s * d[0] + c * d[1])
         w, length, _ = self.bcfg.block
         side = w - SLACK_IN <= u <= self._far(w) and v < LATERAL
