@@ -88,3 +88,34 @@ def test_outputs(tmp_path: Path, algo: str) -> None:
     assert evals == [5, 10, 12]
     assert res.checkpoint.is_file() and (tmp_path / "curve.png").stat().st_size > 1000
     assert res.env_steps == sum(int(r["steps"]) for r in rows)
+
+
+def test_an_interrupted_run_keeps_its_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from workers.train import Trainer
+
+    real = Trainer.episode
+    calls = {"n": 0}
+
+    def flaky(self: Trainer, eps: float):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(self, eps)
+
+    monkeypatch.setattr(Trainer, "episode", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        train(
+            TrainConfig(
+                task="grid-disk-3",
+                episodes=10,
+                out=tmp_path,
+                device="cpu",
+                progress=False,
+                eval_every=2,
+                eval_episodes=2,
+            )
+        )
+    with open(tmp_path / "metrics.csv") as f:
+        assert [int(r["episode"]) for r in csv.DictReader(f)] == [1, 2, 3]
+    with open(tmp_path / "eval.csv") as f:
+        assert [int(r["episode"]) for r in csv.DictReader(f)] == [2]

@@ -168,18 +168,30 @@ class Trainer:
         self.tracker: HistoryTracker = HistoryTracker(cfg.k, self.task.crop_size)
         self.ep_rows: list[dict[str, float | int | str]] = []
         self.eval_rows: list[dict[str, float | int | str]] = []
+        # Rows reach disk as they are made, so an interrupted run keeps its log.
+        self.out: Path = Path(cfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._metrics: _CsvLog = _CsvLog(self.out / "metrics.csv", METRICS_FIELDS)
+        self._evals: _CsvLog = _CsvLog(self.out / "eval.csv", EVAL_FIELDS)
         self.env_steps: int = 0
 
     def _open_tasks(self) -> None:
-        self.close()
+        self._close_tasks()
         self.task = make_task(self.cfg.task, **self.options)
         self.eval_task = make_task(self.cfg.task, **self.options)
 
-    def close(self) -> None:
+    def _close_tasks(self) -> None:
         for t in (self.task, self.eval_task):
             if t is not None:
                 t.close()
         self.task = self.eval_task = None
+
+    def close(self) -> None:
+        """Release the tasks' physics clients and close the logs."""
+        self._close_tasks()
+        for log in (getattr(self, "_metrics", None), getattr(self, "_evals", None)):
+            if log is not None:
+                log.close()
 
     def _new_replay(self) -> ReplayBuffer:
         d, hm_shape = self.cfg.dqn, self.image.shape
@@ -206,17 +218,17 @@ class Trainer:
             self.cfg.eval_episodes,
             self.cfg.seed + 1_000_003,
         )
-        self.eval_rows.append(
-            {
-                "episode": episode,
-                "stage": self.stage,
-                "greedy_success": res.success_rate,
-                "mean_steps": res.mean_steps,
-                "env_steps": self.env_steps,
-                "updates": self.dqn.updates,
-                "wall_s": round(time.perf_counter() - self.t0, 3),
-            }
-        )
+        row: dict[str, float | int | str] = {
+            "episode": episode,
+            "stage": self.stage,
+            "greedy_success": res.success_rate,
+            "mean_steps": res.mean_steps,
+            "env_steps": self.env_steps,
+            "updates": self.dqn.updates,
+            "wall_s": round(time.perf_counter() - self.t0, 3),
+        }
+        self.eval_rows.append(row)
+        self._evals.write(row)
         return res
 
     def episode(self, eps: float) -> tuple[float, bool, list[float], int]:
@@ -293,17 +305,17 @@ class Trainer:
             stage = self.stage
             total, solved, losses, steps = self.episode(eps)
             recent.append(float(solved))
-            self.ep_rows.append(
-                {
-                    "episode": ep + 1,
-                    "reward": total,
-                    "success": int(solved),
-                    "epsilon": round(eps, 5),
-                    "loss": f"{np.mean(losses):.6g}" if losses else "",
-                    "steps": steps,
-                    "stage": stage,
-                }
-            )
+            row: dict[str, float | int | str] = {
+                "episode": ep + 1,
+                "reward": total,
+                "success": int(solved),
+                "epsilon": round(eps, 5),
+                "loss": f"{np.mean(losses):.6g}" if losses else "",
+                "steps": steps,
+                "stage": stage,
+            }
+            self.ep_rows.append(row)
+            self._metrics.write(row)
             if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
                 last_eval = self.evaluate(ep + 1)
             if self.curriculum is not None:
@@ -329,10 +341,7 @@ class Trainer:
     def _write(self, last_eval: EvalResult) -> TrainResult:
         cfg, task = self.cfg, self.task
         assert task is not None
-        out = Path(cfg.out)
-        out.mkdir(parents=True, exist_ok=True)
-        _write_csv(out / "metrics.csv", METRICS_FIELDS, self.ep_rows)
-        _write_csv(out / "eval.csv", EVAL_FIELDS, self.eval_rows)
+        out = self.out
         switches = [] if self.curriculum is None else self.curriculum.switches
         if self.curriculum is not None:
             _write_csv(
@@ -378,6 +387,23 @@ def _learn(dqn: DQN, replay: ReplayBuffer, batch_size: int, rng: np.random.Gener
         replay.update_priorities(sample.index, res.td_error)
         return res.loss
     return dqn.update(replay.sample(batch_size, rng)).loss
+
+
+class _CsvLog:
+    """A CSV file written row by row and flushed, so nothing is lost if the run stops."""
+
+    def __init__(self, path: Path, fields: tuple[str, ...]) -> None:
+        self._file = open(path, "w", newline="")  # noqa: SIM115 (closed by close())
+        self._writer = csv.DictWriter(self._file, fieldnames=fields)
+        self._writer.writeheader()
+        self._file.flush()
+
+    def write(self, row: Mapping[str, object]) -> None:
+        self._writer.writerow(row)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
 
 
 def _write_csv(path: Path, fields: tuple[str, ...], rows: Sequence[Mapping[str, object]]) -> None:
