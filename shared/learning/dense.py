@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from shared.geometry import crop_taps
 from shared.heightmap import world_to_pixel
 from shared.lattice import Lattice
-from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch
+from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch, height_keep, read_taps
 
 
 def grid_of(lattice: Lattice, pixel_size: float) -> tuple[int, int, tuple[float, float]]:
@@ -106,15 +106,13 @@ class DenseDeicticQ(nn.Module):
 
     def rotated_images(self, image: Tensor) -> Tensor:
         """(B, O, L, L): for each orientation, the big crop holding all its windows."""
-        b = image.shape[0]
-        flat = torch.cat([image.reshape(b, -1), image.new_zeros(b, 1)], dim=1)
-        vals = flat.gather(1, self.index.reshape(1, -1).expand(b, -1)).reshape(b, *self.index.shape)
-        return (vals * self.weight).sum(-1)
+        return read_taps(image, self.index, self.weight)
 
     def all_q(self, states: StateBatch) -> Tensor:
         net = self.q.net
         b, o_n, n = states.image.shape[0], self.lattice.n_orientations, self.side
         x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
+        mask = self._mask(x, b)
         z = x * net.cfg.height_scale
         for kind, m, k, stride, dil in self._plan:
             if kind == "conv":
@@ -144,7 +142,6 @@ class DenseDeicticQ(nn.Module):
         e_n = q.shape[1]
         # Lattice order: index = e * (O * P) + o * P + p, with p row-major.
         q = q.reshape(b, o_n, e_n, n * n).permute(0, 2, 1, 3).reshape(b, -1)
-        mask = self.action_mask(states)
         return q if mask is None else q.masked_fill(~mask, float("-inf"))
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
@@ -153,10 +150,14 @@ class DenseDeicticQ(nn.Module):
             return None
         b, o_n = states.image.shape[0], self.lattice.n_orientations
         x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
-        peak = F.max_pool2d(x, self.crop_size, stride=self.step).reshape(b, -1)  # (B, O*P)
-        keep = peak > self.q.min_patch_height
-        keep = keep | ~keep.any(dim=1, keepdim=True)
-        return keep.repeat(1, len(self.lattice.effectors))
+        return self._mask(x, b)
+
+    def _mask(self, rotated: Tensor, b: int) -> Tensor | None:
+        """Height-heuristic mask from already sampled (B*O, 1, L, L) rotated images."""
+        if self.q.min_patch_height <= 0:
+            return None
+        peak = F.max_pool2d(rotated, self.crop_size, stride=self.step).reshape(b, -1)  # (B, O*P)
+        return height_keep(peak, self.q.min_patch_height, len(self.lattice.effectors))
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         return self.q.taken_q(states, actions)

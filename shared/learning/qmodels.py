@@ -58,6 +58,30 @@ class ImageSpec:
         return cls((int(h), int(w)), float(d["pixel_size"]), (float(ox), float(oy)))
 
 
+def read_taps(image: Tensor, index: Tensor, weight: Tensor, batched: bool = False) -> Tensor:
+    """Bilinear reads of a (B, H, W) batch through precomputed taps (shared.geometry).
+
+    ``index``/``weight`` are (..., 4) taps shared by the batch, or, with
+    ``batched``, (B, ..., 4) taps of each image's own. The extra zero after each
+    flattened image is what out-of-image taps read.
+    """
+    b = image.shape[0]
+    flat = torch.cat([image.reshape(b, -1), image.new_zeros(b, 1)], dim=1)
+    idx = index.reshape(b, -1) if batched else index.reshape(1, -1).expand(b, -1)
+    shape = index.shape if batched else (b, *index.shape)
+    return (flat.gather(1, idx).reshape(shape) * weight).sum(-1)
+
+
+def height_keep(peak: Tensor, threshold: float, n_effectors: int) -> Tensor:
+    """§4's height heuristic from each pose's highest patch point (B, P) -> (B, E * P).
+
+    A state whose every patch is empty keeps all its actions.
+    """
+    keep = peak > threshold
+    keep = keep | ~keep.any(dim=1, keepdim=True)
+    return keep.repeat(1, n_effectors)
+
+
 class ContractError(ValueError):
     """A lattice or heightmap grid that a model cannot act on."""
 
@@ -162,15 +186,9 @@ class DeicticQ(nn.Module):
 
     def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
         """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M) poses."""
-        b = image.shape[0]
-        flat = torch.cat([image.reshape(b, -1), image.new_zeros(b, 1)], dim=1)
         if poses is None:
-            idx = self.index.reshape(1, -1).expand(b, -1)
-            vals = flat.gather(1, idx).reshape(b, *self.index.shape)
-            return (vals * self.weight).sum(-1)
-        idx = self.index[poses].reshape(b, -1)
-        vals = flat.gather(1, idx).reshape(*poses.shape, *self.index.shape[1:])
-        return (vals * self.weight[poses]).sum(-1)
+            return read_taps(image, self.index, self.weight)
+        return read_taps(image, self.index[poses], self.weight[poses], batched=True)
 
     def all_q(self, states: StateBatch) -> Tensor:
         b = states.image.shape[0]
@@ -200,9 +218,8 @@ class DeicticQ(nn.Module):
         """
         if self.min_patch_height <= 0:
             return None
-        keep = patches.flatten(2).amax(dim=2) > self.min_patch_height  # (B, P)
-        keep = keep | ~keep.any(dim=1, keepdim=True)
-        return keep.repeat(1, len(self.lattice.effectors))
+        peak = patches.flatten(2).amax(dim=2)  # (B, P)
+        return height_keep(peak, self.min_patch_height, len(self.lattice.effectors))
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         effector, pose = (
