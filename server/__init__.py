@@ -1,0 +1,1 @@
+"""FastAPI policy server: heightmap in, best pick/place pose out."""
