@@ -81,6 +81,27 @@ class ActRequest(_Strict):
     top_k: int = Field(1, ge=1, le=MAX_TOP_K, description="how many ranked actions to return")
 
 
+class ActUploadFields(_Strict):
+    """``POST /v1/act`` (multipart/form-data): the form fields beside the ``heightmap`` file.
+
+    The file part ``heightmap`` is a ``.npy`` array (float32 metres) or a 16-bit
+    greyscale PNG in millimetres; the format is told by its first bytes.
+    """
+
+    pixel_size: float = Field(gt=0, description="metres per pixel; must equal the policy's")
+    origin_x: float = Field(description="workspace x in metres of the centre of pixel (0, 0)")
+    origin_y: float = Field(description="workspace y in metres of the centre of pixel (0, 0)")
+    holding: bool = Field(description="gripper state: true when the gripper holds an object")
+    state_token: str | None = Field(None, max_length=65536)
+    top_k: int = Field(1, ge=1, le=MAX_TOP_K)
+
+
+class ActUpload(ActUploadFields):
+    """The whole multipart form, for the OpenAPI schema."""
+
+    heightmap: bytes = Field(description=".npy (float32 metres) or 16-bit PNG (millimetres)")
+
+
 class ActionChoice(_Strict):
     """One scored lattice action, posed in the workspace frame."""
 
@@ -166,7 +187,7 @@ def _check_array(arr: NDArray[Any]) -> NDArray[np.float32]:
         raise HeightmapDecodeError(
             "bad_shape", f"heightmap must be 2-D with sides 1..{MAX_SIDE}, got {arr.shape}"
         )
-    out = np.ascontiguousarray(arr, dtype=np.float32)
+    out = np.array(arr, dtype=np.float32, order="C", copy=True)  # writable, for torch
     if not np.isfinite(out).all():
         bad = int((~np.isfinite(out)).sum())
         raise HeightmapDecodeError("non_finite", f"heightmap holds {bad} NaN or infinite values")

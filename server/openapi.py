@@ -1,0 +1,80 @@
+"""The live OpenAPI schema: request models of the hand-parsed bodies and a working example.
+
+``POST /v1/act`` parses JSON and multipart itself, so its body schemas are
+added here. Its example is a complete request built for the *serving*
+policy's heightmap contract (one 4 cm block on an empty table), with the
+answer that policy gives to it; the schema is rebuilt when the version changes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from numpy.typing import NDArray
+from pydantic import BaseModel
+
+from shared.api import ActRequest, ActUpload
+from shared.heightmap import world_to_pixel
+
+Example = tuple[dict[str, Any], dict[str, Any]]
+"""(request JSON, response JSON) of /v1/act for the serving policy."""
+
+
+def example_heightmap(
+    shape: tuple[int, int], pixel_size: float, origin: tuple[float, float]
+) -> NDArray[np.float32]:
+    """An empty table with one 5 cm x 5 cm x 4 cm block at the workspace origin."""
+    hm = np.zeros(shape, dtype=np.float32)
+    r, c = (int(round(v)) for v in world_to_pixel(np.zeros(2), origin, pixel_size))
+    half = max(1, int(round(0.025 / pixel_size)))
+    r = min(max(r, 0), shape[0] - 1)
+    c = min(max(c, 0), shape[1] - 1)
+    hm[max(r - half, 0) : r + half, max(c - half, 0) : c + half] = 0.04
+    return hm
+
+
+def _add_model(schemas: dict[str, Any], model: type[BaseModel]) -> None:
+    js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    for name, sub in js.pop("$defs", {}).items():
+        schemas.setdefault(name, sub)
+    schemas[model.__name__] = js
+
+
+def install_openapi(app: FastAPI, example: Callable[[], tuple[str, Example] | None]) -> None:
+    """Replace ``app.openapi`` with a builder that injects body schemas and the live example.
+
+    ``example`` returns (policy version, example) or None when nothing is serving.
+    """
+    cache: dict[str, Any] = {}
+
+    def build() -> dict[str, Any]:
+        ex = example()
+        key = ex[0] if ex is not None else ""
+        if cache.get("key") == key and "schema" in cache:
+            schema: dict[str, Any] = cache["schema"]
+            return schema
+        schema = get_openapi(
+            title=app.title, version=app.version, description=app.description, routes=app.routes
+        )
+        schemas = schema.setdefault("components", {}).setdefault("schemas", {})
+        _add_model(schemas, ActRequest)
+        _add_model(schemas, ActUpload)
+        schemas["ActUpload"]["properties"]["heightmap"] = {
+            "type": "string",
+            "format": "binary",
+            "description": ".npy (float32 metres) or 16-bit greyscale PNG (millimetres)",
+        }
+        if ex is not None:
+            req, resp = ex[1]
+            op = schema["paths"]["/v1/act"]["post"]
+            op["requestBody"]["content"]["application/json"]["example"] = req
+            ok = op["responses"]["200"]["content"]["application/json"]
+            ok["example"] = resp
+        cache.update(key=key, schema=schema)
+        return schema
+
+    app.openapi = build  # type: ignore[method-assign]

@@ -1,0 +1,305 @@
+"""One servable policy: a validated checkpoint, its evaluator and the act computation.
+
+Validation happens before a policy can be swapped in: the file loads with no
+unpickling (shared.learning.checkpoint), its metadata is a consistent lattice
+and heightmap contract, and a probe forward pass gives finite values. /v1/act
+scores every lattice action with the exact dense evaluation
+(shared.learning.dense) when the checkpoint allows it and says so otherwise.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from shared.abstraction import SUPPORTED_K, action_patch
+from shared.footprint import Footprint, pick_height, place_height, support_height
+from shared.heightmap import Heightmap
+from shared.lattice import Lattice, index_to_action
+from shared.learning.checkpoint import CheckpointError, CheckpointMeta, load_model
+from shared.learning.dense import DenseDeicticQ
+from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, ImageSpec, QFunction, StateBatch
+from shared.state_token import HandState, contract_id
+
+log = logging.getLogger("deictic.server")
+
+Evaluation = Literal["dense", "crop-and-batch", "flat"]
+
+
+class PolicyRejected(ValueError):
+    """A checkpoint that must not be served; ``kind`` names why."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(detail)
+        self.kind = kind
+        self.detail = detail
+
+
+class ActInputError(ValueError):
+    """A request that does not fit the serving policy's contract."""
+
+    def __init__(self, kind: str, detail: str) -> None:
+        super().__init__(detail)
+        self.kind = kind
+        self.detail = detail
+
+
+@dataclass(frozen=True)
+class Choice:
+    """One scored action and the hand state to carry if it is executed."""
+
+    effector: str
+    x: float
+    y: float
+    z: float
+    theta: float
+    q: float
+    index: int
+    hand: HandState
+
+
+class LoadedPolicy:
+    """A validated checkpoint ready to answer /v1/act; immutable once built."""
+
+    def __init__(
+        self,
+        model: QFunction,
+        meta: CheckpointMeta,
+        digest: str,
+        serial: int,
+        device: torch.device,
+        concurrency: threading.Semaphore,
+        footprint: Footprint | None = None,
+    ) -> None:
+        self.meta = meta
+        self.version = digest
+        """Content digest of the checkpoint bytes: equal on every replica serving them."""
+        self.serial = serial
+        self.device = device
+        self.footprint = footprint if footprint is not None else Footprint()
+        self.loaded_at = time.time()
+        self.lattice: Lattice = model.lattice
+        self.shape: tuple[int, int] = (
+            int(meta.heightmap["shape"][0]),
+            int(meta.heightmap["shape"][1]),
+        )
+        self.pixel_size = float(meta.heightmap["pixel_size"])
+        self.origin = (float(meta.heightmap["origin"][0]), float(meta.heightmap["origin"][1]))
+        self.contract = contract_id(meta.k, meta.crop_size, meta.heightmap)
+        self._gate = concurrency
+        self.evaluator: QFunction | DenseDeicticQ
+        self.evaluation: Evaluation
+        if isinstance(model, FlatQ):
+            self.evaluator, self.evaluation = model, "flat"
+            self.evaluation_note = "flat DQN baseline: one forward pass over the whole image"
+        elif isinstance(model, DeicticQ) and model.net.cfg.valid:
+            try:
+                self.evaluator = DenseDeicticQ(model).to(device).eval()
+                self.evaluation = "dense"
+                self.evaluation_note = "exact dense evaluation over the whole lattice"
+            except ValueError as e:
+                self.evaluator, self.evaluation = model, "crop-and-batch"
+                self.evaluation_note = f"not dense-capable ({e}); crop-and-batch fallback"
+        else:
+            self.evaluator, self.evaluation = model, "crop-and-batch"
+            why = (
+                "Q1'/Q2' hierarchy"
+                if not isinstance(model, DeicticQ)
+                else "padded convolutions (trained without --dense)"
+            )
+            self.evaluation_note = f"not dense-capable ({why}); crop-and-batch fallback"
+
+    @property
+    def k(self) -> int:
+        return self.meta.k
+
+    @property
+    def crop_size(self) -> int:
+        return self.meta.crop_size
+
+    def check_grid(
+        self, shape: tuple[int, int], pixel_size: float, origin: tuple[float, float]
+    ) -> None:
+        """ActInputError unless the request's heightmap grid is exactly the policy's."""
+        if shape != self.shape:
+            raise ActInputError(
+                "contract_mismatch",
+                f"heightmap shape {shape[0]}x{shape[1]} differs from the policy's "
+                f"{self.shape[0]}x{self.shape[1]}; heightmaps are never resampled",
+            )
+        if not math.isclose(pixel_size, self.pixel_size, rel_tol=1e-6, abs_tol=0.0):
+            raise ActInputError(
+                "contract_mismatch",
+                f"pixel_size {pixel_size} m differs from the policy's {self.pixel_size} m",
+            )
+        tol = 1e-3 * self.pixel_size
+        if abs(origin[0] - self.origin[0]) > tol or abs(origin[1] - self.origin[1]) > tol:
+            raise ActInputError(
+                "contract_mismatch",
+                f"origin {tuple(origin)} differs from the policy's {self.origin} "
+                f"(tolerance {tol:g} m)",
+            )
+
+    def q_values(
+        self, image: NDArray[np.float32], hand: float, held: NDArray[np.float32] | None
+    ) -> torch.Tensor:
+        """(n_actions,) Q of every lattice action; masked actions read -inf."""
+        held_t = None
+        if self.k == 2:
+            h = held if held is not None else np.zeros((self.crop_size,) * 2, np.float32)
+            held_t = torch.from_numpy(np.ascontiguousarray(h, np.float32))[None].to(self.device)
+        states = StateBatch(
+            torch.from_numpy(image)[None].to(self.device),
+            torch.tensor([hand], dtype=torch.float32, device=self.device),
+            held_t,
+        )
+        with self._gate, torch.inference_mode():
+            return self.evaluator.all_q(states)[0].float().cpu()
+
+    def act(
+        self, image: NDArray[np.float32], holding: bool, hand: HandState | None, top_k: int
+    ) -> list[Choice]:
+        """The ``top_k`` best actions for a checked heightmap, best first (at least one)."""
+        if hand is not None and hand.held is not None and hand.held.shape != (self.crop_size,) * 2:
+            raise ActInputError(
+                "state_token_mismatch", "state_token patch does not fit this policy"
+            )
+        if holding and self.k == 2 and (hand is None or hand.held is None):
+            raise ActInputError(
+                "state_token_required",
+                "a k = 2 policy needs the state_token of the pick that filled the hand",
+            )
+        current = hand if holding and hand is not None else HandState(None, 0.0, self.version)
+        held = current.held if holding else None
+        q = self.q_values(image, 1.0 if holding else 0.0, held)
+        n = min(top_k, int(q.numel()))
+        vals, idx = torch.topk(q, n)
+        hm = Heightmap(image, self.pixel_size, self.origin)
+        out: list[Choice] = []
+        for v, i in zip(vals.tolist(), idx.tolist(), strict=True):
+            if not math.isfinite(v) and out:
+                break  # masked by the height heuristic
+            a = index_to_action(self.lattice, int(i))
+            if a.effector == "pick":
+                z = pick_height(hm, a.x, a.y, a.theta, self.footprint)
+                if holding:
+                    after = current  # Eq. 3: a pick with a full hand changes nothing held
+                else:
+                    below = z - support_height(hm, a.x, a.y, a.theta, self.footprint)
+                    patch = action_patch(hm, a, self.crop_size) if self.k == 2 else None
+                    after = HandState(patch, max(below, 0.0), self.version)
+            else:
+                z = place_height(hm, a.x, a.y, a.theta, current.held_below, self.footprint)
+                after = current  # if the place fails the hand still holds the same object
+            out.append(Choice(a.effector, a.x, a.y, float(z), a.theta, float(v), int(i), after))
+        return out
+
+
+def _check_meta(meta: CheckpointMeta, model: QFunction) -> None:
+    """PolicyRejected unless the metadata is one consistent lattice + heightmap contract."""
+    image = ImageSpec.from_dict(meta.heightmap)  # load_model built the model from it
+    (h, w), ps, (ox, oy) = image.shape, image.pixel_size, image.origin
+    problems = []
+    if meta.algo not in ALGOS:
+        problems.append(f"unknown algo {meta.algo!r}")
+    if meta.k not in SUPPORTED_K:
+        problems.append(f"k = {meta.k} not in {SUPPORTED_K}")
+    if h < 1 or w < 1:
+        problems.append(f"heightmap shape {image.shape} is empty")
+    if not (math.isfinite(ps) and ps > 0):
+        problems.append(f"pixel size {ps} is not a positive number")
+    if not (math.isfinite(ox) and math.isfinite(oy)):
+        problems.append(f"origin {image.origin} is not finite")
+    if not 1 <= meta.crop_size <= min(h, w):
+        problems.append(f"crop size {meta.crop_size} does not fit {image.shape}")
+    lat = model.lattice
+    if not (np.isfinite(lat.positions).all() and np.isfinite(lat.thetas).all()):
+        problems.append("lattice holds non-finite poses")
+    elif not lat.same_as(Lattice.from_dict(meta.lattice)):
+        problems.append("model lattice differs from the metadata's")
+    else:
+        # The lattice must look at this heightmap: its mean position lies inside the grid.
+        cx, cy = lat.positions.reshape(-1, 2).mean(axis=0)
+        col, row = (cx - ox) / ps, (oy - cy) / ps
+        if not (-0.5 <= col <= w - 0.5 and -0.5 <= row <= h - 0.5):
+            problems.append("lattice lies outside the heightmap grid")
+    if problems:
+        raise PolicyRejected("bad_contract", "; ".join(problems))
+
+
+def _probe(policy: LoadedPolicy) -> float:
+    """Milliseconds of a probe pass; PolicyRejected unless Q is finite where defined."""
+    rng = np.random.default_rng(0)
+    images = [
+        np.zeros(policy.shape, np.float32),
+        (rng.random(policy.shape) * 0.1).astype(np.float32),
+    ]
+    held = (rng.random((policy.crop_size,) * 2) * 0.05).astype(np.float32)
+    t0 = time.perf_counter()
+    for image in images:
+        for hand in (0.0, 1.0):
+            q = policy.q_values(image, hand, held if hand else None)
+            if q.numel() != policy.lattice.size:
+                raise PolicyRejected(
+                    "probe_failed",
+                    f"probe gave {q.numel()} values for {policy.lattice.size} actions",
+                )
+            if (
+                bool(torch.isnan(q).any())
+                or bool(torch.isposinf(q).any())
+                or not bool(torch.isfinite(q).any())
+            ):
+                raise PolicyRejected("probe_failed", "probe forward pass gave non-finite Q-values")
+    return (time.perf_counter() - t0) * 1000.0
+
+
+def load_policy(
+    raw: bytes,
+    serial: int,
+    device: torch.device,
+    concurrency: threading.Semaphore,
+    spool: Path | None = None,
+) -> LoadedPolicy:
+    """Validate checkpoint bytes and build the policy; PolicyRejected if anything is off."""
+    if not raw:
+        raise PolicyRejected("bad_checkpoint", "the checkpoint is empty")
+    digest = hashlib.sha256(raw).hexdigest()[:16]
+    fd, tmp = tempfile.mkstemp(prefix="deictic-upload-", suffix=".safetensors", dir=spool)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+        try:
+            model, meta = load_model(tmp, device)
+        except CheckpointError as e:
+            raise PolicyRejected("bad_checkpoint", str(e).replace(tmp, "upload")) from None
+        except Exception as e:  # untrusted bytes: any failure to load is the file's fault
+            log.warning("checkpoint load failed", exc_info=True)
+            raise PolicyRejected("bad_checkpoint", f"checkpoint does not load: {e}") from None
+    finally:
+        os.unlink(tmp)
+    _check_meta(meta, model)
+    try:
+        policy = LoadedPolicy(model, meta, digest, serial, device, concurrency)
+        probe_ms = _probe(policy)
+    except PolicyRejected:
+        raise
+    except Exception as e:
+        log.warning("probe failed", exc_info=True)
+        raise PolicyRejected("probe_failed", f"probe forward pass failed: {e}") from None
+    log.info(
+        "policy validated",
+        extra={"version": digest, "evaluation": policy.evaluation, "probe_ms": round(probe_ms, 1)},
+    )
+    return policy

@@ -1,0 +1,60 @@
+"""Policy server settings: one pydantic-settings model, from arguments or DEICTIC_* variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class ServerSettings(BaseSettings):
+    """Everything ``deictic serve`` can be told; each also reads ``DEICTIC_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="DEICTIC_", extra="forbid")
+
+    checkpoint: Path | None = None
+    """Checkpoint to serve at start; without one the server waits for PUT /v1/policy."""
+    host: str = "127.0.0.1"
+    """Interface to listen on."""
+    port: int = Field(8000, ge=0, le=65535)
+    """TCP port (0: any free port)."""
+    token_file: Path | None = None
+    """File holding the management bearer token (first line)."""
+    management_token: SecretStr | None = None
+    """The management bearer token itself (overrides token_file); none disables management."""
+    act_open: bool = True
+    """False: /v1/act also needs a bearer token (act_token, or the management token)."""
+    act_token: SecretStr | None = None
+    """Bearer token robots use for /v1/act when act_open is False."""
+    state_key: SecretStr | None = None
+    """HMAC key of state tokens; replicas behind one load balancer must share it.
+    None: a random per-process key (tokens then only work on this process)."""
+    state_token_ttl_s: float = 86400.0
+    """Seconds a state token stays valid (<= 0: forever)."""
+    max_body_bytes: int = Field(4 * 1024 * 1024, ge=1)
+    """Largest request body of /v1/act (and everything but checkpoint uploads)."""
+    max_checkpoint_bytes: int = Field(64 * 1024 * 1024, ge=1)
+    """Largest checkpoint upload (PUT /v1/policy)."""
+    keep_versions: int = Field(3, ge=1)
+    """Policy versions kept for rollback, the serving one included."""
+    torch_threads: int = Field(2, ge=1)
+    """torch CPU threads for inference."""
+    inference_concurrency: int = Field(1, ge=1)
+    """Forward passes run at once (more only helps with spare cores or a GPU)."""
+    device: str = "cpu"
+    """torch device: cpu, cuda, cuda:N or auto."""
+    log_level: str = "info"
+    """Log level of the JSON logs."""
+
+    def management_secret(self) -> str | None:
+        """The management token from the setting or the token file, if any."""
+        if self.management_token is not None:
+            return self.management_token.get_secret_value() or None
+        if self.token_file is not None:
+            lines = self.token_file.read_text().splitlines()
+            token = lines[0].strip() if lines else ""
+            if not token:
+                raise ValueError(f"token file {self.token_file} is empty")
+            return token
+        return None

@@ -1,0 +1,96 @@
+"""Helpers for the policy-server tests: tiny random checkpoints and a real uvicorn thread."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+import uvicorn
+
+from server.app import create_app
+from server.settings import ServerSettings
+from shared.heightmap import centred_origin
+from shared.lattice import Lattice
+from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
+from shared.learning.networks import ConvConfig
+from shared.learning.qmodels import ImageSpec, build_qmodel
+
+TOKEN = "test-management-token"
+STATE_KEY = "test-state-key-0123456789abcdef"
+PS = 0.005
+
+
+def make_checkpoint(
+    path: Path,
+    *,
+    k: int = 1,
+    side: int = 100,
+    positions: int = 5,
+    orientations: int = 2,
+    valid: bool = True,
+    seed: int = 0,
+    algo: str = "deictic",
+) -> Path:
+    """A random-weight checkpoint on a block-align-like rotated lattice (stage 1 by default)."""
+    torch.manual_seed(seed)
+    shape = (side, side)
+    image = ImageSpec(shape, PS, centred_origin(shape, PS))
+    span = side * PS - 0.08
+    step = max(1, round(span / max(positions - 1, 1) / PS)) * PS
+    lattice = Lattice.rotated_grid(positions, positions, step, orientations)
+    cfg = ConvConfig(valid=valid)
+    model = build_qmodel(algo, lattice, image, 24, k, cfg)
+    meta = CheckpointMeta(
+        algo=algo,
+        task="block-align",
+        k=k,
+        crop_size=24,
+        network=cfg.to_dict(),
+        lattice=lattice.to_dict(),
+        heightmap=image.to_dict(),
+        step=0,
+        episodes=0,
+        task_options={"stage": 1, "rotated_lattice": True},
+    )
+    save_checkpoint(path, model, meta)
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def serve(checkpoint: Path | None, **overrides: object) -> Iterator[str]:
+    """A real uvicorn server on a free loopback port in a thread; yields its base URL."""
+    port = free_port()
+    settings = ServerSettings(
+        checkpoint=checkpoint,
+        port=port,
+        management_token=TOKEN,
+        state_key=STATE_KEY,
+        torch_threads=1,
+        **overrides,  # type: ignore[arg-type]
+    )
+    app = create_app(settings)
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while not server.started:
+        if not thread.is_alive() or time.monotonic() > deadline:
+            raise RuntimeError("uvicorn did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
