@@ -283,7 +283,7 @@ def load_policy(
         try:
             model, meta = load_model(tmp, device)
         except CheckpointError as e:
-            raise PolicyRejected("bad_checkpoint", str(e).replace(tmp, "upload")) from None
+            raise PolicyRejected("bad_checkpoint", str(e).replace(tmp, "the checkpoint")) from None
         except Exception as e:  # untrusted bytes: any failure to load is the file's fault
             log.warning("checkpoint load failed", exc_info=True)
             raise PolicyRejected("bad_checkpoint", f"checkpoint does not load: {e}") from None

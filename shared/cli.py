@@ -180,6 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_device(r)
 
     sub.add_parser("tasks", help="list the registered tasks")
+
+    from server.cli import add_serve_parser  # light: the handler imports the server
+
+    add_serve_parser(sub)
     return parser
 
 
@@ -327,7 +331,19 @@ def _cmd_tasks(a: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "render": _cmd_render, "tasks": _cmd_tasks}
+def _cmd_serve(a: argparse.Namespace) -> int:
+    from server.cli import run_serve
+
+    return run_serve(a)
+
+
+COMMANDS = {
+    "train": _cmd_train,
+    "eval": _cmd_eval,
+    "render": _cmd_render,
+    "tasks": _cmd_tasks,
+    "serve": _cmd_serve,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

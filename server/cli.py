@@ -1,0 +1,69 @@
+"""``deictic serve``: its argument parser and handler (heavy imports happen in the handler).
+
+Arguments left out fall back to DEICTIC_* environment variables, then to the
+defaults of :class:`server.settings.ServerSettings`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+
+def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
+    """Add ``serve`` to the ``deictic`` subparsers."""
+    s: argparse.ArgumentParser = sub.add_parser(
+        "serve", help="run the HTTP policy server (uvicorn); settings also from DEICTIC_* env"
+    )
+    s.add_argument("--checkpoint", type=Path, help="checkpoint to serve (DEICTIC_CHECKPOINT)")
+    s.add_argument("--host", help="interface (default 127.0.0.1)")
+    s.add_argument("--port", type=int, help="TCP port (default 8000)")
+    s.add_argument("--token-file", type=Path, help="file holding the management bearer token")
+    s.add_argument("--threads", type=int, help="torch CPU threads for inference (default 2)")
+    return s
+
+
+def run_serve(a: argparse.Namespace) -> int:
+    """Validate settings and the checkpoint, then serve until interrupted."""
+    import uvicorn
+    from pydantic import ValidationError
+
+    from server.app import build_state, create_app
+    from server.observability import configure_json_logging
+    from server.policy import PolicyRejected
+    from server.settings import ServerSettings
+    from shared.cli import UsageError
+
+    given = {
+        "checkpoint": a.checkpoint,
+        "host": a.host,
+        "port": a.port,
+        "token_file": a.token_file,
+        "torch_threads": a.threads,
+    }
+    for name in ("checkpoint", "token_file"):
+        p = given[name]
+        if p is not None and not Path(p).is_file():
+            raise UsageError(f"no such file: {p}")
+    try:
+        settings = ServerSettings(**{k: v for k, v in given.items() if v is not None})
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise UsageError(f"bad setting {where}: {first['msg']}") from None
+    configure_json_logging(settings.log_level)
+    try:
+        state = build_state(settings)
+    except PolicyRejected as e:
+        raise UsageError(f"{settings.checkpoint}: {e.detail}") from None
+    except (ValueError, OSError) as e:
+        raise UsageError(str(e)) from None
+    uvicorn.run(
+        create_app(settings, state),
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        access_log=False,
+    )
+    return 0
