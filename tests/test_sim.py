@@ -287,3 +287,24 @@ def test_no_scene_starts_solved(stage: int) -> None:
             assert task.reward() == (0.0, False), seed  # type: ignore[attr-defined]
     finally:
         task.close()
+
+
+@pytest.mark.parametrize("stage", [1, 3, 5, 8])
+def test_a_place_one_step_beside_an_object_sees_it(stage: int) -> None:
+    """The deictic patch of the nearest lattice place beside an object must show the object,
+    or no Q' (and no height heuristic) could tell it from an empty place (BlockAlignConfig)."""
+    from shared.abstraction import action_patch
+
+    task = make_task("block-align", stage=stage)
+    try:
+        step = task.lattice_step  # type: ignore[attr-defined]
+        assert step <= task.bcfg.max_step + 1e-9  # type: ignore[attr-defined]
+        obs = task.reset(seed=2)
+        x, y, _ = task.initial_poses[0]
+        for dx, dy in ((step, 0.0), (-step, 0.0), (0.0, step), (0.0, -step)):
+            patch = action_patch(
+                obs.heightmap, Action("place", x + dx, y + dy, 0.0), task.crop_size
+            )
+            assert float(patch.max()) > 0.01, (dx, dy)
+    finally:
+        task.close()

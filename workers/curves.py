@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def moving_average(x: Sequence[float], window: int) -> np.ndarray:
+def moving_average(x: Sequence[float] | np.ndarray, window: int) -> np.ndarray:
     """Trailing mean over up to ``window`` values (shorter at the start)."""
     a = np.asarray(x, dtype=np.float64)
     if a.size == 0:

@@ -54,6 +54,12 @@ class BlockAlignConfig(SimTaskConfig):
     """Block size (short side, long side, height) in metres."""
     disk_radius: float = 0.02
     disk_height: float = 0.025
+    max_step: float = 0.06
+    """Largest distance between neighbouring lattice positions. Table 1 fixes only the
+    counts; spread over the whole workspace, the 5 x 5 stages would put neighbours 10.5 cm
+    apart, outside the 12 cm patch of a place beside an object, which could then never
+    tell a good place from an empty one. Coarse stages therefore cover a central region
+    of (side - 1) x max_step; stage 5 on is limited by the workspace instead."""
 
 
 def _wrap_pi(a: float) -> float:
@@ -73,7 +79,14 @@ class BlockAlign(SimTask):
         self.stages = STAGES
         """The curriculum this task's stages come from (the trainer advances through it)."""
         self.stage = STAGES[cfg.stage - 1]
-        cfg = replace(cfg, positions=self.stage.side, orientations=self.stage.orientations)
+        side = self.stage.side
+        span = min(cfg.workspace.size - 2 * cfg.lattice_margin, (side - 1) * cfg.max_step)
+        cfg = replace(
+            cfg,
+            positions=side,
+            orientations=self.stage.orientations,
+            lattice_margin=(cfg.workspace.size - span) / 2,
+        )
         self.bcfg = cfg
         super().__init__(cfg)
         self.feasible = True
