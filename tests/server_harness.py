@@ -71,14 +71,13 @@ def free_port() -> int:
 def serve(checkpoint: Path | None, **overrides: object) -> Iterator[str]:
     """A real uvicorn server on a free loopback port in a thread; yields its base URL."""
     port = free_port()
-    settings = ServerSettings(
-        checkpoint=checkpoint,
-        port=port,
-        management_token=TOKEN,
-        state_key=STATE_KEY,
-        torch_threads=1,
-        **overrides,  # type: ignore[arg-type]
-    )
+    options: dict[str, object] = {
+        "management_token": TOKEN,
+        "state_key": STATE_KEY,
+        "torch_threads": 1,
+        **overrides,
+    }
+    settings = ServerSettings(checkpoint=checkpoint, port=port, **options)  # type: ignore[arg-type]
     app = create_app(settings)
     config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
     server = uvicorn.Server(config)
