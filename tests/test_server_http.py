@@ -80,7 +80,7 @@ def test_live_ready_and_policy_metadata(client: httpx.Client, ckpts: dict[str, P
 
 
 def test_act_matches_the_checkpoints_own_q(client: httpx.Client, ckpts: dict[str, Path]) -> None:
-    """The answer is the argmax of the crop-and-batch Q on the same weights, posed on its lattice."""
+    """The answer is the crop-and-batch argmax on the same weights, posed on its lattice."""
     hm = scene(1)
     r = client.post("/v1/act", json=body(hm, top_k=5))
     assert r.status_code == 200, r.text
