@@ -62,7 +62,10 @@ class Arm:
 
 def arms(a: argparse.Namespace) -> dict[str, Arm]:
     """The benchmark's arms with this invocation's episode budgets."""
-    cur = ("--curriculum", "--eval-every", "250", "--eval-episodes", "50")
+    cur = (
+        *("--curriculum", "--stage-threshold", "0.9", "--stage-window", "50"),
+        *("--eval-every", "250", "--eval-episodes", "50"),
+    )
     one = ("--eval-every", "100", "--eval-episodes", "50")
     return {
         "deictic": Arm("deictic", (*DEICTIC, *cur), a.episodes, 8),

@@ -20,6 +20,7 @@ from shared.tasks import TASKS, TaskConfigError
 if TYPE_CHECKING:
     from shared.tasks.base import Task
     from workers.evaluate import PolicyFn
+    from workers.train import TrainConfig
 
 EXIT_USAGE = 2
 
@@ -97,11 +98,8 @@ def _add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="deictic", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    t = sub.add_parser("train", help="train a policy and write metrics, checkpoint and curve")
+def _add_train_options(t: argparse.ArgumentParser) -> None:
+    """What a run learns and how: shared by ``train`` and ``learner``."""
     t.add_argument("--task", type=_task_name, required=True)
     t.add_argument("--algo", choices=("deictic", "dqn"), default="deictic")
     t.add_argument("--episodes", type=_positive_int, default=1000)
@@ -153,9 +151,30 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--stage-window", type=_positive_int, default=100, help="episodes in that window"
     )
+    t.add_argument(
+        "--stage-greedy-every",
+        type=_non_negative_int,
+        default=4,
+        help="every n-th episode is played greedily and only those fill the window; 0: all",
+    )
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_task_options(t)
     _add_device(t)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="deictic", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    t = sub.add_parser("train", help="train a policy and write metrics, checkpoint and curve")
+    _add_train_options(t)
+    from workers import distributed_cli as dcli  # light: nothing heavy at import
+
+    dcli.add_train_distributed_args(t)
+    lrn = sub.add_parser("learner", help="the central learner: trains on episodes from workers")
+    _add_train_options(lrn)
+    dcli.add_learner_args(lrn)
+    dcli.add_worker_args(sub.add_parser("worker", help="an actor: acts for a learner over Zenoh"))
 
     e = sub.add_parser("eval", help="greedy rollouts; prints JSON")
     src = e.add_mutually_exclusive_group(required=True)
@@ -184,15 +203,18 @@ def build_parser() -> argparse.ArgumentParser:
     from server.cli import add_serve_parser  # light: the handler imports the server
 
     add_serve_parser(sub)
+    from robot_client.cli import add_robot_parser  # light: the handler imports the client
+
+    add_robot_parser(sub)
     return parser
 
 
-def _cmd_train(a: argparse.Namespace) -> int:
+def _train_config(a: argparse.Namespace) -> TrainConfig:
     from shared.learning.dqn import DQNConfig
     from workers.curriculum import CurriculumConfig
-    from workers.train import TrainConfig, train
+    from workers.train import TrainConfig
 
-    cfg = TrainConfig(
+    return TrainConfig(
         task=a.task,
         algo=a.algo,
         episodes=a.episodes,
@@ -209,9 +231,21 @@ def _cmd_train(a: argparse.Namespace) -> int:
         hierarchy_eta=a.eta,
         dense=a.dense,
         dqn=DQNConfig(prioritized=a.prioritized, double=a.double, value_target=a.value_target),
-        curriculum=(CurriculumConfig(a.stage_threshold, a.stage_window) if a.curriculum else None),
+        curriculum=(
+            CurriculumConfig(a.stage_threshold, a.stage_window, a.stage_greedy_every)
+            if a.curriculum
+            else None
+        ),
         task_options=_task_options(a),
     )
+
+
+def _cmd_train(a: argparse.Namespace) -> int:
+    from workers.train import train
+
+    cfg = _train_config(a)
+    if a.workers:
+        return _distributed(lambda: _dcli().cmd_train_workers(a, cfg))
     try:
         res = train(cfg)
     except ValueError as err:  # bad combinations, e.g. --algo dqn --k 2
@@ -331,10 +365,38 @@ def _cmd_tasks(a: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_robot(a: argparse.Namespace) -> int:
+    from robot_client.cli import run_robot
+
+    return run_robot(a)
+
+
 def _cmd_serve(a: argparse.Namespace) -> int:
     from server.cli import run_serve
 
     return run_serve(a)
+
+
+def _dcli() -> Any:
+    import workers.distributed_cli as dcli
+
+    return dcli
+
+
+def _distributed(run: Callable[[], int]) -> int:
+    """Run an actor-learner command; its ValueErrors are usage errors."""
+    try:
+        return run()
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+
+
+def _cmd_learner(a: argparse.Namespace) -> int:
+    return _distributed(lambda: _dcli().cmd_learner(a, _train_config(a)))
+
+
+def _cmd_worker(a: argparse.Namespace) -> int:
+    return _distributed(lambda: _dcli().cmd_worker(a))
 
 
 COMMANDS = {
@@ -343,6 +405,9 @@ COMMANDS = {
     "render": _cmd_render,
     "tasks": _cmd_tasks,
     "serve": _cmd_serve,
+    "robot": _cmd_robot,
+    "learner": _cmd_learner,
+    "worker": _cmd_worker,
 }
 
 

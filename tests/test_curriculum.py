@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import pytest
@@ -74,3 +75,25 @@ def test_curriculum_needs_a_staged_task(tmp_path: Path) -> None:
                 curriculum=CurriculumConfig(),
             )
         )
+
+
+def test_watched_episodes_are_greedy_and_only_they_fill_the_window(tmp_path: Path) -> None:
+    cfg = CurriculumConfig(threshold=0.5, window=2, greedy_every=3)
+    assert [cfg.watches(e) for e in range(6)] == [False, False, True, False, False, True]
+    assert all(CurriculumConfig(greedy_every=0).watches(e) for e in range(4))
+    res = train(
+        TrainConfig(
+            task="block-align",
+            episodes=6,
+            out=tmp_path,
+            device="cpu",
+            progress=False,
+            eps_start=0.9,
+            eval_every=0,
+            eval_episodes=1,
+            curriculum=cfg,
+        )
+    )
+    with open(res.out / "metrics.csv", newline="") as f:
+        eps = [float(r["epsilon"]) for r in csv.DictReader(f)]
+    assert [e == 0.0 for e in eps] == [False, False, True, False, False, True]

@@ -1,9 +1,16 @@
 """The curriculum manager (paper §4): train a stage until it is solved, then advance.
 
 It watches the success of training episodes; when the success rate over the
-last ``window`` episodes of the current stage reaches ``threshold`` (after at
-least ``window`` episodes there), it moves to the next stage and logs the
-switch. The stage table itself is the task's (block-align: Table 1).
+last ``window`` watched episodes of the current stage reaches ``threshold``
+(after at least ``window`` of them there), it moves to the next stage and logs
+the switch. The stage table itself is the task's (block-align: Table 1).
+
+By default it watches every ``greedy_every``-th training episode, which the
+trainer plays greedily (epsilon 0; stored and learned from like the others).
+Success under exploration is a poor test of a stage: with epsilon still near
+0.5 a policy that solves the stage greedily succeeds in barely half its
+episodes, and a threshold on that holds the curriculum back for thousands of
+episodes. ``greedy_every=0`` watches every episode as played.
 """
 
 from __future__ import annotations
@@ -19,7 +26,13 @@ class CurriculumConfig:
     threshold: float = 0.8
     """Training success rate over the window that ends a stage."""
     window: int = 100
-    """Episodes in the moving window (also the fewest a stage gets)."""
+    """Watched episodes in the moving window (also the fewest a stage gets)."""
+    greedy_every: int = 4
+    """Play every n-th training episode greedily and watch only those; 0 watches all."""
+
+    def watches(self, episode: int) -> bool:
+        """Whether 0-based training ``episode`` counts toward the window (and is greedy)."""
+        return self.greedy_every <= 0 or episode % self.greedy_every == self.greedy_every - 1
 
 
 @dataclass(frozen=True)
@@ -41,7 +54,7 @@ class Curriculum:
             raise ValueError(
                 f"curriculum stages must satisfy 1 <= first <= last, got {first}, {last}"
             )
-        if not 0 < cfg.threshold <= 1 or cfg.window < 1:
+        if not 0 < cfg.threshold <= 1 or cfg.window < 1 or cfg.greedy_every < 0:
             raise ValueError(f"bad curriculum config {cfg}")
         self.cfg = cfg
         self.stage = first

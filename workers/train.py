@@ -302,6 +302,10 @@ class Trainer:
         last_eval: EvalResult | None = None
         for ep in bar:
             eps = linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
+            cur = None if self.curriculum is None else self.curriculum.cfg
+            watched = cur is not None and cur.watches(ep)
+            if watched and cur is not None and cur.greedy_every > 0:
+                eps = 0.0  # a greedy episode the curriculum watches
             stage = self.stage
             total, solved, losses, steps = self.episode(eps)
             recent.append(float(solved))
@@ -318,7 +322,7 @@ class Trainer:
             self._metrics.write(row)
             if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
                 last_eval = self.evaluate(ep + 1)
-            if self.curriculum is not None:
+            if self.curriculum is not None and watched:
                 switch = self.curriculum.record(ep + 1, solved)
                 if switch is not None:
                     bar.write(
