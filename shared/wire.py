@@ -1,0 +1,249 @@
+"""The actor-learner wire format: versioned msgpack envelopes, never pickle.
+
+Every message is one msgpack map::
+
+    {"v": WIRE_VERSION, "kind": "transitions" | "weights" | "control",
+     "meta": {...},                     # a pydantic model, validated on decode
+     "arrays": {name: {"dtype": "<f4", "shape": [...], "data": <raw bytes>}},
+     "blob": <bytes> | None}            # weights: the safetensors file, as bytes
+
+Arrays travel as raw little-endian numpy bytes with their dtype and shape;
+decoding checks the dtype against a whitelist and the byte count against the
+shape. Anything that does not parse raises :class:`WireError`
+(:class:`UnknownVersion` for another version), so a receiver can drop the
+message and count it. ``docs/distributed.md`` documents the fields.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal, TypeVar
+
+import msgpack
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+WIRE_VERSION = 1
+Kind = Literal["transitions", "weights", "control"]
+_DTYPES = frozenset({"<f4", "<f8", "<i8", "<i4", "|u1", "|b1"})
+_M = TypeVar("_M", bound=BaseModel)
+
+
+class WireError(ValueError):
+    """A message that cannot be decoded: malformed, truncated or of the wrong kind."""
+
+
+class UnknownVersion(WireError):
+    """A well-formed envelope of a wire version this code does not speak."""
+
+
+class _Meta(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TransitionsMeta(_Meta):
+    """One episode's transitions from one worker (the arrays hold the steps)."""
+
+    worker_id: str = Field(min_length=1, max_length=200)
+    incarnation: int = Field(ge=0)
+    """Random per worker process, so a restarted worker's sequence restarts cleanly."""
+    seq: int = Field(ge=0)
+    """Batch number within (worker_id, incarnation): 0, 1, 2, ..."""
+    stage: int | None = None
+    """Curriculum stage the episode ran on (None for tasks without stages)."""
+    weights_version: int = Field(ge=-1)
+    """Version of the weights that acted (-1: none yet)."""
+    epsilon: float = Field(ge=0.0, le=1.0)
+    episode_return: float
+    success: bool
+    steps: int = Field(ge=1)
+
+
+class WeightsMeta(_Meta):
+    """A versioned set of online Q weights; the blob is the safetensors state dict."""
+
+    version: int = Field(ge=0)
+    updates: int = Field(ge=0)
+    stage: int | None = None
+    model: dict[str, Any]
+    """CheckpointMeta fields (algo, lattice, heightmap, network, ...) to rebuild the model."""
+    dense: bool = False
+    """Act through exact dense evaluation (the learner trains that way)."""
+
+
+class ControlMeta(_Meta):
+    """What the learner broadcasts a few times a second: task, stage, epsilon, progress."""
+
+    learner_id: str
+    task: str
+    task_options: dict[str, Any] = Field(default_factory=dict)
+    stage: int | None = None
+    epsilon: float = Field(ge=0.0, le=1.0)
+    gamma: float = Field(ge=0.0, le=1.0)
+    """Discount, for the actors' initial priorities."""
+    weights_version: int = Field(ge=-1)
+    updates: int = Field(ge=0)
+    episodes: int = Field(ge=0)
+    stop: bool = False
+    """The run is over: workers exit."""
+    acks: dict[str, tuple[int, int]] = Field(default_factory=dict)
+    """worker id -> (incarnation, seq) of the last episode the learner took off its queue:
+    a worker keeps at most a few episodes in flight beyond it (flow control)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Message:
+    """A decoded message."""
+
+    kind: Kind
+    meta: BaseModel
+    arrays: dict[str, NDArray[Any]]
+    blob: bytes | None
+
+
+TRANSITION_ARRAYS = (
+    "image",
+    "hand",
+    "action",
+    "reward",
+    "next_image",
+    "next_hand",
+    "terminated",
+    "priority",
+)
+"""Arrays every transitions message has, each with the episode's steps as first axis."""
+OPTIONAL_TRANSITION_ARRAYS = ("held", "next_held")
+"""Present together when k = 2."""
+
+
+def encode(
+    kind: Kind,
+    meta: BaseModel,
+    arrays: Mapping[str, NDArray[Any]] | None = None,
+    blob: bytes | None = None,
+) -> bytes:
+    """One envelope of ``kind``; arrays are sent little-endian and C-contiguous."""
+    packed: dict[str, dict[str, Any]] = {}
+    for name, a in (arrays or {}).items():
+        le = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+        if le.dtype.str not in _DTYPES:
+            raise ValueError(f"array {name!r}: dtype {le.dtype.str} is not sendable")
+        packed[name] = {"dtype": le.dtype.str, "shape": list(le.shape), "data": le.tobytes()}
+    envelope = {
+        "v": WIRE_VERSION,
+        "kind": kind,
+        "meta": meta.model_dump(mode="json"),
+        "arrays": packed,
+        "blob": blob,
+    }
+    return msgpack.packb(envelope, use_bin_type=True)
+
+
+def decode(raw: bytes, kind: Kind) -> Message:
+    """Parse and validate one envelope of ``kind``; raises WireError on anything wrong."""
+    try:
+        env = msgpack.unpackb(raw, raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several unrelated types on bad bytes
+        raise WireError(f"not a msgpack envelope: {type(e).__name__}: {e}") from None
+    if not isinstance(env, dict):
+        raise WireError("envelope is not a map")
+    if env.get("v") != WIRE_VERSION:
+        raise UnknownVersion(f"wire version {env.get('v')!r}, expected {WIRE_VERSION}")
+    if env.get("kind") != kind:
+        raise WireError(f"expected a {kind} message, got {env.get('kind')!r}")
+    blob = env.get("blob")
+    if blob is not None and not isinstance(blob, bytes):
+        raise WireError("blob is not bytes")
+    arrays = _arrays(env.get("arrays"))
+    meta = _validate(_META[kind], env.get("meta"))
+    return Message(kind, meta, arrays, blob)
+
+
+def _arrays(packed: object) -> dict[str, NDArray[Any]]:
+    if not isinstance(packed, dict):
+        raise WireError("arrays is not a map")
+    out: dict[str, NDArray[Any]] = {}
+    for name, spec in packed.items():
+        if not isinstance(spec, dict):
+            raise WireError(f"array {name!r} is not a map")
+        dtype, shape, data = spec.get("dtype"), spec.get("shape"), spec.get("data")
+        if dtype not in _DTYPES:
+            raise WireError(f"array {name!r}: dtype {dtype!r} not allowed")
+        if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
+            raise WireError(f"array {name!r}: bad shape {shape!r}")
+        if not isinstance(data, bytes):
+            raise WireError(f"array {name!r}: data is not bytes")
+        dt = np.dtype(dtype)
+        if int(np.prod(shape, dtype=np.int64)) * dt.itemsize != len(data):
+            raise WireError(f"array {name!r}: {len(data)} bytes do not fill shape {shape}")
+        out[name] = np.frombuffer(data, dtype=dt).reshape(shape)
+    return out
+
+
+def _validate(model: type[_M], meta: object) -> _M:
+    try:
+        return model.model_validate(meta)
+    except ValidationError as e:
+        raise WireError(f"bad {model.__name__}: {e.error_count()} errors") from None
+
+
+_META: dict[str, type[_Meta]] = {
+    "transitions": TransitionsMeta,
+    "weights": WeightsMeta,
+    "control": ControlMeta,
+}
+
+
+@dataclass(frozen=True, eq=False)
+class TransitionsMsg:
+    """A decoded, shape-checked transitions message."""
+
+    meta: TransitionsMeta
+    arrays: dict[str, NDArray[Any]]
+
+
+def encode_transitions(meta: TransitionsMeta, arrays: Mapping[str, NDArray[Any]]) -> bytes:
+    return encode("transitions", meta, arrays)
+
+
+def decode_transitions(raw: bytes) -> TransitionsMsg:
+    """A transitions message whose arrays all agree on the number of steps."""
+    msg = decode(raw, "transitions")
+    assert isinstance(msg.meta, TransitionsMeta)
+    a, n = msg.arrays, msg.meta.steps
+    names = set(TRANSITION_ARRAYS)
+    if any(k in a for k in OPTIONAL_TRANSITION_ARRAYS):
+        names |= set(OPTIONAL_TRANSITION_ARRAYS)
+    if set(a) != names:
+        raise WireError(f"transitions arrays {sorted(a)} are not {sorted(names)}")
+    if any(v.shape[:1] != (n,) for v in a.values()):
+        raise WireError(f"transitions arrays do not all have {n} steps")
+    if a["image"].ndim != 3 or a["image"].shape != a["next_image"].shape:
+        raise WireError("image and next_image must both be (steps, H, W)")
+    if "held" in a and (a["held"].ndim != 3 or a["held"].shape != a["next_held"].shape):
+        raise WireError("held and next_held must both be (steps, S, S)")
+    return TransitionsMsg(msg.meta, a)
+
+
+def encode_weights(meta: WeightsMeta, safetensors_bytes: bytes) -> bytes:
+    return encode("weights", meta, blob=safetensors_bytes)
+
+
+def decode_weights(raw: bytes) -> tuple[WeightsMeta, bytes]:
+    msg = decode(raw, "weights")
+    assert isinstance(msg.meta, WeightsMeta)
+    if msg.blob is None:
+        raise WireError("weights message without a blob")
+    return msg.meta, msg.blob
+
+
+def encode_control(meta: ControlMeta) -> bytes:
+    return encode("control", meta)
+
+
+def decode_control(raw: bytes) -> ControlMeta:
+    msg = decode(raw, "control")
+    assert isinstance(msg.meta, ControlMeta)
+    return msg.meta

@@ -1,0 +1,226 @@
+"""Command-line parts of the actor-learner: ``deictic learner``, ``deictic worker``, ``--workers``.
+
+``shared.cli`` calls the ``add_*`` functions while building its parser (this
+module imports nothing heavy at import time) and the ``cmd_*`` handlers for
+its subcommands. Bad usage raises ``ValueError`` with a one-line message,
+which the CLI turns into exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from workers.train import TrainConfig, TrainResult
+
+DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _non_negative(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {v}")
+    return v
+
+
+def _add_cadence(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", default="default", help="run name: the <run> of deictic/<run>/...")
+    p.add_argument(
+        "--publish-every", type=_positive, default=20, help="K: updates between weight publishes"
+    )
+    p.add_argument(
+        "--checkpoint-every", type=_positive, default=500, help="M: updates between checkpoints"
+    )
+    p.add_argument(
+        "--spi",
+        type=_positive_float,
+        help="samples per insert the rate limiter holds (default: the batch size)",
+    )
+
+
+def add_train_distributed_args(p: argparse.ArgumentParser) -> None:
+    """``deictic train``'s options for the embedded actor-learner."""
+    p.add_argument(
+        "--workers",
+        type=_non_negative,
+        default=0,
+        help="actor processes around an embedded learner and Zenoh router (0: one process)",
+    )
+    p.add_argument("--port", type=_non_negative, default=0, help="router port (0: a free one)")
+    p.add_argument(
+        "--publish-every", type=_positive, default=20, help="K: updates between weight publishes"
+    )
+    p.add_argument(
+        "--checkpoint-every", type=_positive, default=500, help="M: updates between checkpoints"
+    )
+
+
+def add_learner_args(p: argparse.ArgumentParser) -> None:
+    """``deictic learner``'s own options (the training options come from ``deictic train``)."""
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--listen",
+        action="append",
+        help=f"be the router, listening here (repeatable; default {DEFAULT_LISTEN})",
+    )
+    where.add_argument(
+        "--connect", action="append", help="be a client of a router (zenohd) here (repeatable)"
+    )
+    _add_cadence(p)
+    p.add_argument("--no-resume", action="store_true", help="ignore a learner state in --out")
+    p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard scalars")
+    p.add_argument("--publish-to", help="policy server URL to push each checkpoint to")
+    p.add_argument("--publish-token-file", type=Path, help="file holding that server's token")
+
+
+def add_worker_args(p: argparse.ArgumentParser) -> None:
+    """``deictic worker``'s options."""
+    p.add_argument(
+        "--connect",
+        action="append",
+        required=True,
+        help="learner or router endpoint, e.g. tcp/HOST:7447 (repeatable)",
+    )
+    p.add_argument("--run", default="default", help="run name: the <run> of deictic/<run>/...")
+    p.add_argument("--id", help="worker id (default w<pid>)")
+    p.add_argument("--seed", type=_non_negative, default=0)
+    p.add_argument(
+        "--episodes", type=_non_negative, default=0, help="stop after this many (0: until told)"
+    )
+    p.add_argument("--device", default="cpu", help="auto, cpu or cuda")
+    p.add_argument("--threads", type=_positive, default=1, help="torch CPU threads")
+
+
+def _summary(res: TrainResult) -> str:
+    return json.dumps(
+        {
+            "out": str(res.out),
+            "checkpoint": str(res.checkpoint),
+            **res.final_eval.to_dict(),
+            "env_steps": res.env_steps,
+            "updates": res.updates,
+            "wall_s": round(res.wall_s, 2),
+        }
+    )
+
+
+def _rate(a: argparse.Namespace, cfg: TrainConfig) -> Any:
+    from workers.rate_limit import RateLimitConfig
+
+    if getattr(a, "spi", None) is None:
+        return None
+    d = cfg.dqn
+    return RateLimitConfig(a.spi, max(d.learning_starts, d.batch_size), 200.0 * d.batch_size)
+
+
+def cmd_train_workers(a: argparse.Namespace, cfg: TrainConfig) -> int:
+    """``deictic train --workers N``: learner, loopback router and N worker processes."""
+    from shared.transport import TransportConfig
+    from workers.launch import LaunchConfig, launch
+    from workers.learner import LearnerConfig
+
+    lcfg = LearnerConfig(
+        train=cfg,
+        transport=TransportConfig(mode="router", listen=("tcp/127.0.0.1:0",)),
+        run="embedded",
+        publish_every=a.publish_every,
+        checkpoint_every=a.checkpoint_every,
+        tensorboard=True,
+    )
+    print(_summary(launch(LaunchConfig(lcfg, a.workers, a.port))))
+    return 0
+
+
+def _publisher(
+    url: str | None, token_file: Path | None
+) -> tuple[str, Callable[..., Any], str] | None:
+    if url is None:
+        if token_file is not None:
+            raise ValueError("--publish-token-file needs --publish-to")
+        return None
+    token = ""
+    if token_file is not None:
+        if not token_file.is_file():
+            raise ValueError(f"no such token file: {token_file}")
+        token = token_file.read_text().strip()
+    import shared.api as api
+
+    fn = getattr(api, "publish_checkpoint", None)
+    if fn is None:
+        raise ValueError("--publish-to needs shared.api.publish_checkpoint, which is not here yet")
+    return url, fn, token
+
+
+def cmd_learner(a: argparse.Namespace, cfg: TrainConfig) -> int:
+    """``deictic learner``: the learner as a service for workers on other hosts."""
+    from shared.transport import TransportConfig
+    from workers.learner import LearnerConfig, run_learner
+
+    if a.connect:
+        transport = TransportConfig(mode="client", connect=tuple(a.connect))
+    else:
+        transport = TransportConfig(mode="router", listen=tuple(a.listen or [DEFAULT_LISTEN]))
+    lcfg = LearnerConfig(
+        train=cfg,
+        transport=transport,
+        run=a.run,
+        publish_every=a.publish_every,
+        checkpoint_every=a.checkpoint_every,
+        rate=_rate(a, cfg),
+        resume=not a.no_resume,
+        tensorboard=not a.no_tensorboard,
+        publish=_publisher(a.publish_to, a.publish_token_file),
+    )
+    print(_summary(run_learner(lcfg)))
+    return 0
+
+
+def cmd_worker(a: argparse.Namespace) -> int:
+    """``deictic worker``: act for a learner until it says stop."""
+    from shared.transport import Keys, TransportConfig
+    from workers.actor import ActorConfig, run_actor
+
+    transport = TransportConfig(mode="client", connect=tuple(a.connect))
+    Keys(a.run)
+    kwargs: dict[str, Any] = {} if a.id is None else {"worker_id": a.id}
+    if a.id is not None:
+        Keys(a.run).transitions(a.id)
+    cfg = ActorConfig(
+        transport=transport,
+        run=a.run,
+        seed=a.seed,
+        device=a.device,
+        threads=a.threads,
+        max_episodes=a.episodes,
+        **kwargs,
+    )
+    episodes = run_actor(cfg)
+    print(json.dumps({"worker": cfg.worker_id, "episodes": episodes}))
+    return 0

@@ -1,0 +1,613 @@
+"""The central learner: receive episodes over Zenoh, train deictic DQN, publish weights.
+
+Threads and their jobs:
+
+- Zenoh's receive thread runs :meth:`Learner._on_sample`, which only puts the
+  raw bytes into a bounded queue. When the queue is full it *blocks* (back-
+  pressure, not drop): Zenoh stops reading that link, TCP fills, and the
+  actors' reliable, blocking-congestion publishers wait. Nothing is lost.
+- The ingest thread decodes (malformed, unknown-version, duplicate and
+  stale-stage messages are dropped and counted), waits on the samples-per-
+  insert rate limiter, and inserts into (prioritized) replay with the actors'
+  initial priorities. Each accepted episode is a training episode: it is
+  logged and fed to the curriculum.
+- The main thread samples and updates (``workers.train``'s ``Trainer`` holds
+  the model, replay, evaluation and curriculum), publishes weights every K
+  updates, broadcasts control (task, stage, epsilon) a few times a second,
+  writes atomic checkpoints every M updates, and logs metrics (CSV,
+  TensorBoard, progress bar).
+"""
+
+from __future__ import annotations
+
+import csv
+import queue
+import random
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import zenoh
+from safetensors.torch import save as save_safetensors
+from tqdm import tqdm
+
+from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
+from shared.learning.dense import DenseDeicticQ
+from shared.learning.dqn import linear_epsilon
+from shared.learning.prioritized import PrioritizedReplay
+from shared.learning.qmodels import QFunction
+from shared.learning.replay import Transition
+from shared.transport import Keys, TransportConfig, open_session
+from shared.wire import (
+    ControlMeta,
+    TransitionsMsg,
+    UnknownVersion,
+    WeightsMeta,
+    WireError,
+    decode_transitions,
+    encode_control,
+    encode_weights,
+)
+from workers.evaluate import EvalResult
+from workers.learner_state import Counters, LearnerStateError, load_state, save_state
+from workers.rate_limit import RateLimitConfig, RateLimiter
+from workers.train import TrainConfig, Trainer, TrainResult
+
+STATE_FILE = "learner_state.safetensors"
+POLICY_FILE = "checkpoint.safetensors"
+LEARNER_FIELDS = (
+    "wall_s",
+    "updates",
+    "episodes",
+    "env_steps",
+    "updates_per_s",
+    "env_steps_per_s",
+    "stage",
+    "epsilon",
+    "success",
+    "greedy",
+    "loss",
+    "weights_version",
+    "received",
+    "accepted",
+    "malformed",
+    "unknown_version",
+    "duplicates",
+    "stale",
+    "late",
+    "queue_depth",
+)
+ACK_EVERY_S = 0.02
+"""Shortest interval between control messages sent to return credit after an insert."""
+PublishFn = Callable[[str, Path, str], Any]
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The distributed learner."""
+
+    train: TrainConfig
+    """Task, algorithm, episodes, epsilon schedule, DQN and curriculum, as for one process."""
+    transport: TransportConfig
+    """The learner's Zenoh session (a router that listens, or a client of a router)."""
+    run: str = "default"
+    """Run name: the ``<run>`` of the key expressions."""
+    publish_every: int = 20
+    """K: updates between weight publications."""
+    checkpoint_every: int = 500
+    """M: updates between atomic checkpoints (policy + resumable state)."""
+    rate: RateLimitConfig | None = None
+    """Samples-per-insert limiter; None: one update per transition, like one process."""
+    queue_size: int = 64
+    """Messages the receive queue holds before Zenoh's callback blocks."""
+    control_every_s: float = 0.5
+    """Seconds between control broadcasts."""
+    status_every_s: float = 1.0
+    """Seconds between metric rows and status updates."""
+    resume: bool = True
+    """Resume from ``out/learner_state.safetensors`` when it exists."""
+    tensorboard: bool = True
+    """Also write TensorBoard scalars under ``out/tb``."""
+    publish: tuple[str, PublishFn, str] | None = None
+    """(url, publish_checkpoint function, token): push each checkpoint to a policy server."""
+
+
+@dataclass
+class Stats:
+    """What the receive path counted."""
+
+    received: int = 0
+    accepted: int = 0
+    malformed: int = 0
+    unknown_version: int = 0
+    duplicates: int = 0
+    stale: int = 0
+    """Episodes of another curriculum stage than the current one."""
+    late: int = 0
+    """Episodes that arrived after the run had all it needed."""
+    backpressure_waits: int = 0
+
+
+@dataclass
+class _Seen:
+    """Sequence numbers seen from one (worker, incarnation) stream."""
+
+    top: int = -1
+    recent: set[int] = field(default_factory=set)
+
+    WINDOW = 4096
+
+    def add(self, seq: int) -> bool:
+        """True when ``seq`` is new."""
+        if seq in self.recent or seq <= self.top - self.WINDOW:
+            return False
+        self.recent.add(seq)
+        if seq > self.top:
+            self.top = seq
+            floor = seq - self.WINDOW
+            if len(self.recent) > 2 * self.WINDOW:
+                self.recent = {s for s in self.recent if s > floor}
+        return True
+
+
+class Learner:
+    """One learner process's state; :meth:`run` trains until ``train.episodes`` arrived."""
+
+    def __init__(self, cfg: LearnerConfig) -> None:
+        tcfg = cfg.train
+        if tcfg.dqn.value_target:
+            raise ValueError("V' targets train at action selection, on one process only")
+        self.cfg = cfg
+        self.out = Path(tcfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        state = None
+        if cfg.resume and (self.out / STATE_FILE).is_file():
+            state = load_state(self.out / STATE_FILE)
+            if state.counters.stage is not None:
+                tcfg = replace(
+                    tcfg, task_options={**tcfg.task_options, "stage": state.counters.stage}
+                )
+            _keep_old_logs(self.out, state.counters.updates)
+        self.trainer = Trainer(tcfg)
+        self.lock = threading.RLock()
+        self.episodes = 0
+        self.weights_version = -1
+        if state is not None:
+            c = state.counters
+            state.restore(self._modules(), {"q": self.trainer.dqn.optimizer})
+            self.trainer.dqn.updates = c.updates
+            self.trainer.env_steps = c.env_steps
+            self.episodes = c.episodes
+            self.weights_version = c.weights_version
+        self.resumed = state is not None
+        self.rng = np.random.default_rng(tcfg.seed + 7)
+        d = tcfg.dqn
+        rate = cfg.rate or RateLimitConfig(
+            float(d.batch_size), max(d.learning_starts, d.batch_size), 200.0 * d.batch_size
+        )
+        self.limiter = RateLimiter(rate, d.batch_size)
+        self.stats = Stats()
+        self._seen: dict[tuple[str, int], _Seen] = {}
+        self._queue: queue.Queue[bytes] = queue.Queue(maxsize=cfg.queue_size)
+        self._stop = threading.Event()
+        self._recent: deque[float] = deque(maxlen=100)
+        self._losses: deque[float] = deque(maxlen=100)
+        self._last_eval: EvalResult | None = None
+        self._weights_raw: bytes | None = None
+        self._acks: dict[str, tuple[int, int]] = {}
+        self._last_control = 0.0
+        self.learner_id = f"{random.SystemRandom().getrandbits(48):012x}"
+        self.keys = Keys(cfg.run)
+        self._log = _AppendCsv(self.out / "learner.csv", LEARNER_FIELDS)
+        self._tb: Any = None
+        if cfg.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.out / "tb"))
+        self.session = open_session(cfg.transport)
+        self._weights_pub = self.session.declare_publisher(
+            self.keys.weights,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        self._control_pub = self.session.declare_publisher(self.keys.control)
+        self._queryable = self.session.declare_queryable(self.keys.weights, self._on_query)
+        self._sub = self.session.declare_subscriber(self.keys.all_transitions, self._on_sample)
+        self._ingest = threading.Thread(target=self._ingest_loop, name="ingest", daemon=True)
+        self._ingest.start()
+
+    # ----- Zenoh callbacks: hand over bytes, nothing else -----
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
+        while not self._stop.is_set():
+            try:
+                self._queue.put(raw, timeout=0.5)
+                return
+            except queue.Full:
+                self.stats.backpressure_waits += 1
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        raw = self._weights_raw
+        if raw is not None:
+            query.reply(self.keys.weights, raw)
+
+    # ----- state -----
+    @property
+    def stage(self) -> int | None:
+        s = self.trainer.stage
+        return s if isinstance(s, int) else None
+
+    @property
+    def epsilon(self) -> float:
+        t = self.cfg.train
+        return linear_epsilon(t.eps_start, t.eps_end, self.episodes / max(t.episodes - 1, 1))
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        dqn = self.trainer.dqn
+        return {"online": dqn.online, "target": dqn.target}
+
+    def _policy(self) -> QFunction:
+        online = self.trainer.dqn.online
+        return online.q if isinstance(online, DenseDeicticQ) else online
+
+    def _checkpoint_meta(self) -> CheckpointMeta:
+        t, task = self.trainer, self.trainer.task
+        assert task is not None
+        return CheckpointMeta(
+            algo=t.cfg.algo,
+            task=t.cfg.task,
+            k=t.cfg.k,
+            crop_size=task.crop_size,
+            network=t.conv.to_dict(),
+            lattice=task.lattice.to_dict(),
+            heightmap=t.image.to_dict(),
+            step=t.dqn.updates,
+            episodes=self.episodes,
+            task_options=dict(t.options),
+            min_patch_height=t.cfg.min_patch_height,
+            hierarchy_eta=t.cfg.hierarchy_eta,
+        )
+
+    # ----- receive path -----
+    def _ingest_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                raw = self._queue.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.handle(raw)
+            if time.monotonic() - self._last_control > ACK_EVERY_S:
+                self.publish_control()  # hand the workers their credit back promptly
+
+    def handle(self, raw: bytes) -> bool:
+        """Decode, check and insert one transitions message; True when it was accepted."""
+        s = self.stats
+        s.received += 1
+        try:
+            msg = decode_transitions(raw)
+        except UnknownVersion:
+            s.unknown_version += 1
+            return False
+        except WireError:
+            s.malformed += 1
+            return False
+        m = msg.meta
+        self._acks[m.worker_id] = (m.incarnation, m.seq)
+        if not self._seen.setdefault((m.worker_id, m.incarnation), _Seen()).add(m.seq):
+            s.duplicates += 1
+            return False
+        if self.episodes >= self.cfg.train.episodes:
+            s.late += 1
+            return False
+        if m.stage != self.stage:
+            s.stale += 1
+            return False
+        if not self._fits(msg):
+            s.malformed += 1
+            return False
+        while not self.limiter.await_insert(0.2):
+            if self._stop.is_set():
+                return False
+        with self.lock:
+            if m.stage != self.stage:  # the curriculum moved on while we waited
+                s.stale += 1
+                return False
+            self._insert(msg)
+        return True
+
+    def _fits(self, msg: TransitionsMsg) -> bool:
+        a = msg.arrays
+        k2 = self.cfg.train.k == 2
+        if a["image"].shape[1:] != self.trainer.image.shape or ("held" in a) != k2:
+            return False
+        task = self.trainer.task
+        assert task is not None
+        n = task.lattice.size
+        return bool(
+            np.all((a["action"] >= 0) & (a["action"] < n)) and np.isfinite(a["reward"]).all()
+        )
+
+    def _insert(self, msg: TransitionsMsg) -> None:
+        a, m, t = msg.arrays, msg.meta, self.trainer
+        replay = t.replay
+        held, next_held = a.get("held"), a.get("next_held")
+        for i in range(m.steps):
+            tr = Transition(
+                image=a["image"][i],
+                hand=float(a["hand"][i]),
+                held=None if held is None else held[i],
+                action=int(a["action"][i]),
+                reward=float(a["reward"][i]),
+                next_image=a["next_image"][i],
+                next_hand=float(a["next_hand"][i]),
+                next_held=None if next_held is None else next_held[i],
+                terminated=bool(a["terminated"][i]),
+            )
+            if isinstance(replay, PrioritizedReplay):
+                replay.add(tr, float(a["priority"][i]))
+            else:
+                replay.add(tr)
+        self.limiter.inserted(m.steps)
+        self.stats.accepted += 1
+        self.episodes += 1
+        t.env_steps += m.steps
+        self._recent.append(float(m.success))
+        row: dict[str, float | int | str] = {
+            "episode": self.episodes,
+            "reward": m.episode_return,
+            "success": int(m.success),
+            "epsilon": round(m.epsilon, 5),
+            "loss": f"{np.mean(self._losses):.6g}" if self._losses else "",
+            "steps": m.steps,
+            "stage": "" if m.stage is None else m.stage,
+        }
+        t.ep_rows.append(row)
+        t._metrics.write(row)
+        if t.curriculum is not None:
+            switch = t.curriculum.record(self.episodes, m.success)
+            if switch is not None:
+                tqdm.write(
+                    f"stage {switch.from_stage} -> {switch.to_stage} after episode "
+                    f"{switch.episode} (window success {switch.window_success:.2f})"
+                )
+                t.advance(switch.to_stage)
+                self.limiter.reset()
+                self._recent.clear()
+                self.publish_weights()
+
+    # ----- outputs -----
+    def publish_weights(self) -> None:
+        """Publish the online weights as a new version (and keep them for queries)."""
+        with self.lock:
+            self.weights_version += 1
+            spec = {k: v for k, v in asdict(self._checkpoint_meta()).items()}
+            for volatile in ("step", "episodes", "code_version", "format_version"):
+                spec.pop(volatile)
+            meta = WeightsMeta(
+                version=self.weights_version,
+                updates=self.trainer.dqn.updates,
+                stage=self.stage,
+                model=spec,
+                dense=self.cfg.train.dense,
+            )
+            tensors = {
+                k: v.detach().cpu().contiguous() for k, v in self._policy().state_dict().items()
+            }
+            raw = encode_weights(meta, save_safetensors(tensors))
+            self._weights_raw = raw
+        self._weights_pub.put(raw)
+        self.publish_control()
+
+    def publish_control(self, stop: bool = False) -> None:
+        t = self.cfg.train
+        meta = ControlMeta(
+            learner_id=self.learner_id,
+            task=t.task,
+            task_options=dict(self.trainer.options),
+            stage=self.stage,
+            epsilon=self.epsilon,
+            gamma=t.dqn.gamma,
+            weights_version=self.weights_version,
+            updates=self.trainer.dqn.updates,
+            episodes=self.episodes,
+            stop=stop,
+            acks=dict(self._acks),
+        )
+        self._last_control = time.monotonic()
+        self._control_pub.put(encode_control(meta))
+
+    def checkpoint(self) -> Path:
+        """Write the policy checkpoint and the resumable state, each atomically."""
+        with self.lock:
+            path = self.out / POLICY_FILE
+            save_checkpoint(path, self._policy(), self._checkpoint_meta())
+            counters = Counters(
+                updates=self.trainer.dqn.updates,
+                episodes=self.episodes,
+                env_steps=self.trainer.env_steps,
+                stage=self.stage,
+                epsilon=self.epsilon,
+                weights_version=self.weights_version,
+            )
+            save_state(
+                self.out / STATE_FILE, self._modules(), {"q": self.trainer.dqn.optimizer}, counters
+            )
+        if self.cfg.publish is not None:
+            url, fn, token = self.cfg.publish
+            try:
+                fn(url, path, token)
+            except Exception as e:  # a policy server being down must not stop training
+                tqdm.write(f"publishing {path} to {url} failed: {e}")
+        return path
+
+    def _update(self) -> None:
+        t = self.trainer
+        with self.lock:
+            replay, dqn, b = t.replay, t.dqn, self.cfg.train.dqn.batch_size
+            if len(replay) < b:
+                return
+            if isinstance(replay, PrioritizedReplay):
+                sample = replay.sample_prioritized(b, self.rng)
+                res = dqn.update(sample.batch, sample.weight)
+                replay.update_priorities(sample.index, res.td_error)
+            else:
+                res = dqn.update(replay.sample(b, self.rng))
+        self.limiter.sampled(b)
+        self._losses.append(res.loss)
+
+    # ----- the loop -----
+    def run(self) -> TrainResult:
+        """Train until ``train.episodes`` episodes were accepted, then write the outputs."""
+        tcfg = self.cfg.train
+        self.publish_weights()
+        bar = tqdm(
+            total=tcfg.episodes,
+            initial=self.episodes,
+            desc=f"learner {tcfg.task}",
+            unit="ep",
+            disable=not tcfg.progress,
+        )
+        last_control = last_status = time.monotonic()
+        last_counts = (self.trainer.dqn.updates, self.trainer.env_steps)
+        evals_done = self.episodes // tcfg.eval_every if tcfg.eval_every else 0
+        try:
+            while self.episodes < tcfg.episodes:
+                if self.limiter.await_sample(0.05):
+                    self._update()
+                    u = self.trainer.dqn.updates
+                    if u % self.cfg.publish_every == 0:
+                        self.publish_weights()
+                    if u % self.cfg.checkpoint_every == 0:
+                        self.checkpoint()
+                if tcfg.eval_every and self.episodes // tcfg.eval_every > evals_done:
+                    evals_done = self.episodes // tcfg.eval_every
+                    with self.lock:
+                        self._last_eval = self.trainer.evaluate(self.episodes)
+                now = time.monotonic()
+                if now - last_control >= self.cfg.control_every_s:
+                    last_control = now
+                    self.publish_control()
+                if now - last_status >= self.cfg.status_every_s:
+                    counts = (self.trainer.dqn.updates, self.trainer.env_steps)
+                    rates = [
+                        (c - p) / (now - last_status)
+                        for c, p in zip(counts, last_counts, strict=True)
+                    ]
+                    last_status, last_counts = now, counts
+                    self._status(bar, rates[0], rates[1])
+            with self.lock:
+                last = self.trainer.evaluate(self.episodes)
+                result = self.trainer._write(last)
+            self.checkpoint()
+            for _ in range(5):  # control is best effort: say stop a few times
+                self.publish_control(stop=True)
+                time.sleep(0.1)
+            return result
+        finally:
+            bar.close()
+
+    def _status(self, bar: tqdm, ups: float, eps: float) -> None:
+        s = self.stats
+        success = float(np.mean(self._recent)) if self._recent else 0.0
+        greedy = "" if self._last_eval is None else f"{self._last_eval.success_rate:.2f}"
+        row: dict[str, float | int | str] = {
+            "wall_s": round(time.perf_counter() - self.trainer.t0, 2),
+            "updates": self.trainer.dqn.updates,
+            "episodes": self.episodes,
+            "env_steps": self.trainer.env_steps,
+            "updates_per_s": round(ups, 2),
+            "env_steps_per_s": round(eps, 2),
+            "stage": "" if self.stage is None else self.stage,
+            "epsilon": round(self.epsilon, 4),
+            "success": round(success, 4),
+            "greedy": greedy,
+            "loss": f"{np.mean(self._losses):.6g}" if self._losses else "",
+            "weights_version": self.weights_version,
+            "queue_depth": self._queue.qsize(),
+            **{k: v for k, v in asdict(s).items() if k in LEARNER_FIELDS},
+        }
+        self._log.write(row)
+        if self._tb is not None:
+            step = self.trainer.dqn.updates
+            for k in (
+                "success",
+                "updates_per_s",
+                "env_steps_per_s",
+                "epsilon",
+                "malformed",
+                "duplicates",
+                "unknown_version",
+                "stale",
+                "queue_depth",
+            ):
+                self._tb.add_scalar(f"learner/{k}", float(row[k]), step)
+            if self._last_eval is not None:
+                self._tb.add_scalar("learner/greedy_success", self._last_eval.success_rate, step)
+        bar.n = min(self.episodes, bar.total)
+        bar.set_postfix(
+            {
+                "stage": row["stage"] or "-",
+                "success": f"{success:.2f}",
+                "greedy": greedy or "-",
+                "upd/s": f"{ups:.0f}",
+                "env/s": f"{eps:.0f}",
+            },
+            refresh=True,
+        )
+
+    def close(self) -> None:
+        self._stop.set()
+        self.limiter.close()
+        self._ingest.join(timeout=5)
+        try:
+            self.session.close()
+        finally:
+            self._log.close()
+            if self._tb is not None:
+                self._tb.close()
+            self.trainer.close()
+
+
+def run_learner(cfg: LearnerConfig) -> TrainResult:
+    """Run a learner to the end of its episodes; returns what a one-process run returns."""
+    try:
+        learner = Learner(cfg)
+    except LearnerStateError:
+        raise
+    try:
+        return learner.run()
+    finally:
+        learner.close()
+
+
+def _keep_old_logs(out: Path, updates: int) -> None:
+    """A resumed run starts its episode logs afresh; keep the old ones beside them."""
+    for name in ("metrics.csv", "eval.csv"):
+        p = out / name
+        if p.is_file():
+            p.replace(out / f"{p.stem}.before-{updates}{p.suffix}")
+
+
+class _AppendCsv:
+    """A CSV log appended to across restarts, flushed row by row."""
+
+    def __init__(self, path: Path, fields: tuple[str, ...]) -> None:
+        new = not path.is_file() or path.stat().st_size == 0
+        self._file = open(path, "a", newline="")  # noqa: SIM115 (closed by close())
+        self._writer = csv.DictWriter(self._file, fieldnames=fields, extrasaction="ignore")
+        if new:
+            self._writer.writeheader()
+            self._file.flush()
+
+    def write(self, row: dict[str, float | int | str]) -> None:
+        self._writer.writerow(row)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()

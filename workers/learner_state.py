@@ -1,0 +1,143 @@
+"""The learner's resumable state: one safetensors file of tensors plus JSON, never pickle.
+
+Tensors: ``online/*``, ``target/*`` and ``value/*`` (V', if any) state dicts, and
+the optimizers' per-parameter tensors as ``optim/<name>/<param>/<key>``. JSON
+(the safetensors header's ``deictic_learner`` entry): the optimizers' param
+groups and non-tensor state, plus the run's counters (updates, episodes, env
+steps, stage, epsilon, weights version). Written to a temporary file and moved
+into place with ``os.replace``, so a reader (or a restart after ``kill -9``)
+only ever sees a whole file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+
+STATE_KEY = "deictic_learner"
+STATE_VERSION = 1
+
+
+class LearnerStateError(ValueError):
+    """A learner state file that cannot be read back."""
+
+
+@dataclass(frozen=True)
+class Counters:
+    """Where the run stood when the state was written."""
+
+    updates: int
+    episodes: int
+    env_steps: int
+    stage: int | None
+    epsilon: float
+    weights_version: int
+
+
+def flatten_optimizer(
+    name: str, opt: torch.optim.Optimizer
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """An optimizer's state dict as (tensors, JSON-able rest)."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, st in sd["state"].items():
+        for key, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim/{name}/{pid}/{key}"] = v.detach().cpu().contiguous()
+            else:
+                scalars.setdefault(str(pid), {})[key] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def unflatten_optimizer(
+    name: str, tensors: dict[str, torch.Tensor], rest: dict[str, Any]
+) -> dict[str, Any]:
+    """The state dict :func:`flatten_optimizer` took apart."""
+    state: dict[int, dict[str, Any]] = {}
+    prefix = f"optim/{name}/"
+    for k, v in tensors.items():
+        if k.startswith(prefix):
+            pid, key = k[len(prefix) :].split("/", 1)
+            state.setdefault(int(pid), {})[key] = v
+    for pid, st in rest["scalars"].items():
+        state.setdefault(int(pid), {}).update(st)
+    return {"state": state, "param_groups": rest["param_groups"]}
+
+
+def save_state(
+    path: Path,
+    modules: dict[str, torch.nn.Module],
+    optimizers: dict[str, torch.optim.Optimizer],
+    counters: Counters,
+) -> None:
+    """Write modules, optimizers and counters atomically to ``path``."""
+    tensors: dict[str, torch.Tensor] = {}
+    for name, m in modules.items():
+        for k, v in m.state_dict().items():
+            tensors[f"{name}/{k}"] = v.detach().cpu().contiguous()
+    optim: dict[str, Any] = {}
+    for name, opt in optimizers.items():
+        t, rest = flatten_optimizer(name, opt)
+        tensors.update(t)
+        optim[name] = rest
+    meta = {"version": STATE_VERSION, "counters": asdict(counters), "optim": optim}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata={STATE_KEY: json.dumps(meta)})
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+@dataclass(frozen=True, eq=False)
+class LoadedState:
+    """A learner state read back from disk."""
+
+    counters: Counters
+    tensors: dict[str, torch.Tensor]
+    optim: dict[str, Any]
+
+    def module(self, name: str) -> dict[str, torch.Tensor]:
+        prefix = f"{name}/"
+        return {k[len(prefix) :]: v for k, v in self.tensors.items() if k.startswith(prefix)}
+
+    def optimizer(self, name: str) -> dict[str, Any]:
+        return unflatten_optimizer(name, self.tensors, self.optim[name])
+
+    def restore(
+        self, modules: dict[str, torch.nn.Module], optimizers: dict[str, torch.optim.Optimizer]
+    ) -> None:
+        """Load every module and optimizer saved under the same names."""
+        try:
+            for name, m in modules.items():
+                m.load_state_dict(self.module(name), strict=True)
+            for name, opt in optimizers.items():
+                opt.load_state_dict(self.optimizer(name))
+        except (KeyError, RuntimeError, ValueError) as e:
+            raise LearnerStateError(f"learner state does not fit this model: {e}") from e
+
+
+def load_state(path: Path) -> LoadedState:
+    """Read a learner state file, or raise LearnerStateError."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            header = f.metadata() or {}
+        tensors = load_file(str(path))
+        meta = json.loads(header[STATE_KEY])
+        if meta.get("version") != STATE_VERSION:
+            raise LearnerStateError(f"learner state version {meta.get('version')!r}")
+        return LoadedState(Counters(**meta["counters"]), tensors, meta["optim"])
+    except (SafetensorError, OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise LearnerStateError(f"{path}: {e}") from e
