@@ -20,10 +20,10 @@ from typing import Annotated, Any
 import anyio
 import torch
 from fastapi import Depends, FastAPI, Query, Request
-from fastapi.datastructures import UploadFile
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import ValidationError
+from starlette.datastructures import UploadFile
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.errors import ApiError, install_error_handlers, validation_detail
@@ -116,7 +116,6 @@ def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> Ser
         key = settings.state_key.get_secret_value().encode()
     else:
         key = secrets.token_bytes(32)
-        log.warning("no state_key set: state tokens only verify on this process")
     state = ServerState(
         settings=settings,
         store=PolicyStore(settings.keep_versions),
@@ -133,6 +132,8 @@ def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> Ser
         except OSError as e:
             raise ValueError(f"cannot read checkpoint {settings.checkpoint}: {e}") from e
         state.install(state.load(raw))
+    if settings.state_key is None:
+        log.warning("no state_key set: state tokens only verify on this process")
     return state
 
 

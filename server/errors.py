@@ -77,7 +77,17 @@ def install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         kind = STATUS_KINDS.get(exc.status_code, "http_error")
-        return answer(exc.status_code, kind, exc.detail, getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            # Starlette names only the first route's methods; list every route of the path.
+            methods = {
+                m
+                for r in app.routes
+                if getattr(r, "path", None) == request.url.path
+                for m in (getattr(r, "methods", None) or ())
+            }
+            headers["Allow"] = ", ".join(sorted(methods))
+        return answer(exc.status_code, kind, exc.detail, headers or None)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:

@@ -53,6 +53,8 @@ class _Strict(BaseModel):
 class HeightmapPayload(_Strict):
     """A heightmap as JSON: base64 of little-endian float32 bytes, row major, and its shape."""
 
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
     data: str = Field(description="base64 (standard alphabet, padded) of H*W float32 LE values")
     shape: tuple[int, int] = Field(description="(H, W) in pixels; each side 1..4096")
     dtype: Literal["float32"] = Field(
@@ -62,6 +64,8 @@ class HeightmapPayload(_Strict):
 
 class ActRequest(_Strict):
     """``POST /v1/act`` (JSON): the scene, the gripper state and the history token."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
     heightmap: HeightmapPayload
     pixel_size: float = Field(gt=0, description="metres per pixel; must equal the policy's")

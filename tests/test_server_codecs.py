@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 
 import numpy as np
 import pytest
@@ -55,9 +56,13 @@ def test_npy_and_png_round_trips() -> None:
     ],
 )
 def test_bad_payloads_name_their_kind(mutate, kind) -> None:  # type: ignore[no-untyped-def]
-    good = act_request(np.zeros((4, 4), np.float32), 0.005, (0, 0), False).heightmap.model_dump()
-    req = ActRequest.model_validate(
-        {"heightmap": mutate(good), "pixel_size": 0.005, "origin": [0, 0], "holding": False}
+    good = act_request(np.zeros((4, 4), np.float32), 0.005, (0, 0), False).heightmap.model_dump(
+        mode="json"
+    )
+    req = ActRequest.model_validate_json(
+        json.dumps(
+            {"heightmap": mutate(good), "pixel_size": 0.005, "origin": [0, 0], "holding": False}
+        )
     )
     with pytest.raises(HeightmapDecodeError) as e:
         decode_heightmap(req.heightmap)
@@ -65,15 +70,17 @@ def test_bad_payloads_name_their_kind(mutate, kind) -> None:  # type: ignore[no-
 
 
 def test_request_model_refuses_extras_nan_and_other_dtypes() -> None:
-    base = act_request(np.zeros((2, 2), np.float32), 0.005, (0, 0), False).model_dump()
+    base = act_request(np.zeros((2, 2), np.float32), 0.005, (0, 0), False).model_dump(mode="json")
+    ActRequest.model_validate_json(json.dumps(base))
     for bad in (
         {**base, "colour": "red"},
         {**base, "pixel_size": float("nan")},
         {**base, "heightmap": {**base["heightmap"], "dtype": "float64"}},
         {**base, "top_k": 0},
+        {**base, "holding": 0},
     ):
         with pytest.raises(ValidationError):
-            ActRequest.model_validate(bad)
+            ActRequest.model_validate_json(json.dumps(bad))
 
 
 def test_truncated_png_and_pickled_npy_are_refused() -> None:
