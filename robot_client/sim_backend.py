@@ -1,0 +1,203 @@
+"""The simulated cell: the UR5 twin and a wrist depth camera behind the client's protocols.
+
+A simulated task (``shared.tasks``, built with ``robot="ur5"``) supplies the
+scene, the objects and the success test; the client drives it exactly as it
+drives the real arm. :class:`SimArm` takes base-frame UR pose vectors, as
+``URArm`` does, and turns them into the twin's workspace-frame moves through
+the twin's own base placement; :class:`SimWristCamera` renders depth from the
+camera's true mount on the flange (the hand-eye pose of the sim calibration,
+``calibration.sim.toml``). The loop in between works out the camera pose from
+the arm's measured TCP and the calibration, as on the real robot, so a frame
+mistake there shows up in the stitched heightmap.
+
+pybullet is imported only by :func:`make_sim_cell`'s modules, never by the UR path.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robot_client.calibration import Calibration, CalibrationError
+from robot_client.cell import CellRobot
+from robot_client.frames import (
+    Mat,
+    matrix_to_pose_vector,
+    pose_vector_to_matrix,
+    tilt,
+    tool_pose_of,
+    yaw_transform,
+)
+from robot_client.loop import StepOutcome
+from robot_client.safety import MotionAborted
+from shared.camera import Intrinsics, Pose3
+
+if TYPE_CHECKING:
+    from shared.sim.gripper import FloatingGripper
+    from shared.sim.ur5 import UR5Twin
+    from shared.tasks.sim_task import SimTask
+
+FRAME_TOL = 1e-6
+"""Metres (and radians) by which the sim calibration may differ from the twin's placement."""
+MAX_TILT = 1e-3
+"""Radians a commanded TCP may lean from straight down: the twin plans top-down moves only."""
+
+
+PATH_RESOLUTION = 0.01
+"""Metres between the IK waypoints of the twin's straight lines. IK dominates a simulated
+step; between waypoints the joints interpolate, so a straight line bows by well under a
+millimetre at this spacing (the twin's default, 2 mm, is for its own physics tests)."""
+
+
+class SimArm:
+    """The UR5 twin as an ``Arm``: base-frame pose vectors in, straight TCP lines out."""
+
+    def __init__(self, twin: UR5Twin, path_resolution: float = PATH_RESOLUTION) -> None:
+        self.twin = twin
+        twin.cfg = replace(twin.cfg, path_resolution=path_resolution)
+        cfg = twin.cfg
+        self._ws_from_base = yaw_transform(cfg.base_position, cfg.base_yaw)
+        self._base_from_ws: Mat = np.linalg.inv(self._ws_from_base).astype(np.float64)
+
+    @property
+    def base_from_workspace(self) -> Mat:
+        """Where the twin's base puts the workspace frame."""
+        return self._base_from_ws
+
+    def set_tcp(self, offset: Sequence[float]) -> None:
+        want = [0.0, 0.0, self.twin.tool_length, 0.0, 0.0, 0.0]
+        if max(abs(a - b) for a, b in zip(offset, want, strict=True)) > FRAME_TOL:
+            raise CalibrationError(
+                f"tool.offset {list(offset)} does not match the twin's gripper {want}"
+            )
+
+    def move_linear(self, pose: Sequence[float], speed: float, acceleration: float) -> None:
+        m = self._ws_from_base @ pose_vector_to_matrix(pose)
+        if tilt(m) > MAX_TILT:
+            raise MotionAborted(f"the twin moves top-down only; pose {list(pose)} is tilted")
+        self.twin.cfg = replace(self.twin.cfg, tcp_speed=speed, tcp_accel=acceleration)
+        try:
+            self.twin.move_to(tool_pose_of(m))
+        except ValueError as err:  # out of reach or past a joint limit, before moving
+            raise MotionAborted(str(err)) from None
+
+    def tcp_pose(self) -> list[float]:
+        return matrix_to_pose_vector(self._base_from_ws @ self.twin.tcp_matrix(self.twin.joints()))
+
+
+class SimGripper:
+    """The twin's 2F-85-sized gripper as a ``Gripper``."""
+
+    def __init__(self, gripper: FloatingGripper) -> None:
+        self.gripper = gripper
+
+    def open(self) -> None:
+        self.gripper.open()
+
+    def close(self) -> None:
+        self.gripper.close()
+
+    def holding(self) -> bool:
+        return self.gripper.holding()
+
+
+class SimWristCamera:
+    """A depth camera fixed to the twin's flange at ``flange_from_camera``."""
+
+    def __init__(self, twin: UR5Twin, intrinsics: Intrinsics, flange_from_camera: Mat) -> None:
+        self.twin = twin
+        self.intrinsics = intrinsics
+        self.flange_from_camera = flange_from_camera
+
+    def pose(self) -> Pose3:
+        """world_from_camera where the camera truly is now."""
+        m = self.twin.flange_matrix(self.twin.joints()) @ self.flange_from_camera
+        u, _, vt = np.linalg.svd(m[:3, :3])
+        return Pose3(u @ vt, m[:3, 3])
+
+    def capture(self) -> NDArray[np.float32]:
+        from shared.sim.camera import render_depth
+
+        return render_depth(self.twin.c, self.intrinsics, self.pose())
+
+
+class SimEpisodes:
+    """Scene resets and success judgement from the simulated task's ground truth."""
+
+    def __init__(self, task: SimTask) -> None:
+        self.task = task
+
+    def reset(self, seed: int) -> None:
+        self.task.reset(seed=seed)
+
+    def after_step(self, executed: bool) -> StepOutcome:
+        task = self.task
+        if executed:
+            task.scene.settle(task.objects, max_steps=240)
+        # The task's success test reads which object the fingers hold.
+        touching = [b for b in task.objects if task.gripper.contacts(b)]
+        task.held = touching[0] if touching and task.gripper.holding() else None
+        reward, done = task.reward()
+        return StepOutcome(reward, done, done and reward > 0)
+
+    def close(self) -> None:
+        self.task.close()
+
+
+@dataclass
+class SimCell:
+    """Everything the loop needs from a simulated cell."""
+
+    robot: CellRobot
+    camera: SimWristCamera
+    episodes: SimEpisodes
+
+    def close(self) -> None:
+        self.episodes.close()
+
+
+def make_sim_cell(task: str, calibration: Calibration, **task_options: Any) -> SimCell:
+    """The UR5 twin in ``task``'s scene, checked against ``calibration``."""
+    from shared.tasks import make_task
+    from shared.tasks.sim_task import SimTask
+
+    sim = make_task(task, robot="ur5", **task_options)
+    if not isinstance(sim, SimTask) or sim.arm is None:
+        sim.close()
+        raise CalibrationError(f"{task} is not a simulated task; the sim backend needs one")
+    try:
+        _check_matches(calibration, sim)
+        arm = SimArm(sim.arm)
+        if np.abs(arm.base_from_workspace - calibration.base_from_workspace()).max() > FRAME_TOL:
+            raise CalibrationError(
+                "workspace.origin/yaw must place the workspace where the twin's base sees it: "
+                f"origin {arm.base_from_workspace[:3, 3].round(6).tolist()}, yaw "
+                f"{math.atan2(arm.base_from_workspace[1, 0], arm.base_from_workspace[0, 0]):.6f}"
+            )
+        camera = SimWristCamera(
+            sim.arm,
+            calibration.camera.intrinsics(),
+            pose_vector_to_matrix(calibration.hand_eye.pose),
+        )
+        robot = CellRobot(arm, SimGripper(sim.gripper), calibration)
+    except Exception:
+        sim.close()
+        raise
+    return SimCell(robot, camera, SimEpisodes(sim))
+
+
+def _check_matches(cal: Calibration, sim: SimTask) -> None:
+    ws = sim.cfg.workspace
+    if (
+        abs(cal.workspace.size - ws.size) > FRAME_TOL
+        or abs(cal.workspace.pixel_size - ws.pixel_size) > FRAME_TOL
+    ):
+        raise CalibrationError(
+            f"workspace size {cal.workspace.size} m / pixel {cal.workspace.pixel_size} m must "
+            f"match the simulated task's {ws.size} m / {ws.pixel_size} m"
+        )
