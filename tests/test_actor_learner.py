@@ -1,0 +1,210 @@
+"""The Zenoh actor-learner: rate limiter, resumable state, the receive path, embedded training."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+import zenoh
+
+from shared.learning.dqn import DQNConfig
+from shared.transport import Keys, TransportConfig, open_session
+from shared.wire import TransitionsMeta, encode_transitions
+from workers.launch import free_port
+from workers.learner import Learner, LearnerConfig
+from workers.rate_limit import RateLimitConfig, RateLimiter
+from workers.train import TrainConfig
+
+DEICTIC = str(Path(sys.executable).parent / "deictic")
+
+
+def test_rate_limiter_holds_samples_per_insert_within_the_buffer() -> None:
+    lim = RateLimiter(RateLimitConfig(samples_per_insert=2.0, min_inserts=5, error_buffer=10), 4)
+    assert not lim.can_sample()  # fewer than min_inserts
+    lim.inserted(5)
+    assert lim.can_sample()  # diff = 0
+    lim.sampled(4)
+    assert lim.can_sample()  # diff = -4; one more batch reaches -8 >= -10
+    lim.sampled(4)
+    assert not lim.can_sample() and not lim.await_sample(0.01)  # -12 would pass -10
+    lim.inserted(9)  # diff = 18 - 8 = 10
+    assert lim.can_insert()
+    lim.inserted(1)  # diff = 12 > 10: actors wait
+    assert not lim.can_insert() and not lim.await_insert(0.01)
+    done = threading.Event()
+
+    def insert() -> None:
+        lim.await_insert(5.0)
+        done.set()
+
+    threading.Thread(target=insert).start()
+    time.sleep(0.05)
+    assert not done.is_set()
+    lim.sampled(4)  # the learner catches up: the waiting insert goes ahead
+    assert done.wait(2.0)
+    lim.close()
+    assert not lim.await_sample(1.0)
+
+
+def small_train(out: Path, **over: object) -> TrainConfig:
+    base = TrainConfig(
+        task="grid-disk-3",
+        episodes=1000,
+        out=out,
+        progress=False,
+        eval_every=0,
+        eval_episodes=5,
+        dqn=DQNConfig(prioritized=True, learning_starts=10),
+    )
+    return replace(base, **over)  # type: ignore[arg-type]
+
+
+def learner(out: Path, port: int) -> Learner:
+    transport = TransportConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",))
+    cfg = LearnerConfig(small_train(out), transport, run="t", tensorboard=False)
+    return Learner(cfg)
+
+
+def episode_msg(seq: int, image_side: int = 9, steps: int = 2) -> bytes:
+    meta = TransitionsMeta(
+        worker_id="w9",
+        incarnation=1,
+        seq=seq,
+        weights_version=0,
+        epsilon=1.0,
+        episode_return=0.0,
+        success=False,
+        steps=steps,
+    )
+    z = np.zeros((steps, image_side, image_side), np.float32)
+    arrays = {
+        "image": z,
+        "hand": np.zeros(steps, np.float32),
+        "action": np.zeros(steps, np.int64),
+        "reward": np.zeros(steps, np.float32),
+        "next_image": z,
+        "next_hand": np.zeros(steps, np.float32),
+        "terminated": np.zeros(steps, np.bool_),
+        "priority": np.ones(steps, np.float32),
+    }
+    return encode_transitions(meta, arrays)
+
+
+def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
+    port = free_port()
+    lrn = learner(tmp_path, port)
+    try:
+        side = lrn.trainer.image.shape[0]
+        client = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        pub = client.declare_publisher(
+            Keys("t").transitions("w9"),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        time.sleep(0.5)
+        good = [episode_msg(i, side) for i in range(3)]
+        future = msgpack.unpackb(good[0], raw=False)
+        future["v"] = 99
+        for raw in [
+            *good,
+            good[1],  # duplicate
+            b"\x93\x01\x02",  # msgpack, not an envelope
+            good[2][:-7],  # truncated
+            msgpack.packb(future, use_bin_type=True),
+            episode_msg(5, side + 1),  # wrong heightmap shape
+        ]:
+            pub.put(raw)
+        deadline = time.monotonic() + 10
+        while lrn.stats.received < 8 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        s = lrn.stats
+        assert (s.received, s.accepted, s.duplicates, s.unknown_version) == (8, 3, 1, 1)
+        assert s.malformed == 3
+        assert lrn.episodes == 3 and len(lrn.trainer.replay) == 6
+        client.close()
+    finally:
+        lrn.close()
+
+
+def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> None:
+    port = free_port()
+    lrn = learner(tmp_path, port)
+    try:
+        side = lrn.trainer.image.shape[0]
+        for i in range(20):
+            assert lrn.handle(episode_msg(i, side, steps=5))
+        for _ in range(30):
+            lrn._update()
+        lrn.checkpoint()
+        online = {k: v.clone() for k, v in lrn.trainer.dqn.online.state_dict().items()}
+        adam = lrn.trainer.dqn.optimizer.state_dict()["state"]
+        counters = (lrn.trainer.dqn.updates, lrn.episodes, lrn.trainer.env_steps)
+        version = lrn.weights_version
+    finally:
+        lrn.close()
+    again = learner(tmp_path, free_port())
+    try:
+        assert again.resumed
+        assert (again.trainer.dqn.updates, again.episodes, again.trainer.env_steps) == counters
+        assert again.weights_version == version
+        for k, v in again.trainer.dqn.online.state_dict().items():
+            torch.testing.assert_close(v, online[k])
+        got = again.trainer.dqn.optimizer.state_dict()["state"]
+        assert got.keys() == adam.keys()
+        for pid in adam:
+            torch.testing.assert_close(got[pid]["exp_avg_sq"], adam[pid]["exp_avg_sq"])
+            torch.testing.assert_close(got[pid]["step"], adam[pid]["step"])
+    finally:
+        again.close()
+    assert (tmp_path / "metrics.before-30.csv").is_file()  # the old episode log is kept
+
+
+@pytest.mark.timeout(240)
+def test_embedded_train_with_two_workers_learns_grid_disk(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    p = subprocess.run(
+        [
+            DEICTIC,
+            "train",
+            "--task",
+            "grid-disk-5",
+            "--workers",
+            "2",
+            "--episodes",
+            "300",
+            "--eval-every",
+            "100",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=220,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["success_rate"] >= 0.9, summary
+    for shown in ("stage=", "success=", "upd/s=", "env/s="):
+        assert shown in p.stderr
+    for name in ("checkpoint.safetensors", "learner_state.safetensors", "learner.csv", "eval.csv"):
+        assert (out / name).is_file()
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    for i in range(2):
+        done = json.loads((out / f"worker-{i}.log").read_text().strip().splitlines()[-1])
+        assert done["worker"] == f"w{i}" and done["episodes"] > 0
+    p = subprocess.run(
+        [DEICTIC, "eval", "--checkpoint", str(out / "checkpoint.safetensors"), "--episodes", "50"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode == 0 and json.loads(p.stdout)["success_rate"] >= 0.9
