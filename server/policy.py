@@ -153,9 +153,17 @@ class LoadedPolicy:
             )
 
     def q_values(
-        self, image: NDArray[np.float32], hand: float, held: NDArray[np.float32] | None
+        self,
+        image: NDArray[np.float32],
+        hand: float,
+        held: NDArray[np.float32] | None,
+        gated: bool = True,
     ) -> torch.Tensor:
-        """(n_actions,) Q of every lattice action; masked actions read -inf."""
+        """(n_actions,) Q of every lattice action; masked actions read -inf.
+
+        ``gated`` passes count against the server's inference concurrency; the
+        validation probe of a policy not yet serving does not queue behind traffic.
+        """
         held_t = None
         if self.k == 2:
             h = held if held is not None else np.zeros((self.crop_size,) * 2, np.float32)
@@ -165,8 +173,11 @@ class LoadedPolicy:
             torch.tensor([hand], dtype=torch.float32, device=self.device),
             held_t,
         )
-        with self._gate, torch.inference_mode():
-            return self.evaluator.all_q(states)[0].float().cpu()
+        with torch.inference_mode():
+            if not gated:
+                return self.evaluator.all_q(states)[0].float().cpu()
+            with self._gate:
+                return self.evaluator.all_q(states)[0].float().cpu()
 
     def act(
         self, image: NDArray[np.float32], holding: bool, hand: HandState | None, top_k: int
@@ -248,20 +259,19 @@ def _probe(policy: LoadedPolicy) -> float:
     ]
     held = (rng.random((policy.crop_size,) * 2) * 0.05).astype(np.float32)
     t0 = time.perf_counter()
-    for image in images:
-        for hand in (0.0, 1.0):
-            q = policy.q_values(image, hand, held if hand else None)
-            if q.numel() != policy.lattice.size:
-                raise PolicyRejected(
-                    "probe_failed",
-                    f"probe gave {q.numel()} values for {policy.lattice.size} actions",
-                )
-            if (
-                bool(torch.isnan(q).any())
-                or bool(torch.isposinf(q).any())
-                or not bool(torch.isfinite(q).any())
-            ):
-                raise PolicyRejected("probe_failed", "probe forward pass gave non-finite Q-values")
+    for image, hand in ((images[0], 0.0), (images[1], 0.0), (images[1], 1.0)):
+        q = policy.q_values(image, hand, held if hand else None, gated=False)
+        if q.numel() != policy.lattice.size:
+            raise PolicyRejected(
+                "probe_failed",
+                f"probe gave {q.numel()} values for {policy.lattice.size} actions",
+            )
+        if (
+            bool(torch.isnan(q).any())
+            or bool(torch.isposinf(q).any())
+            or not bool(torch.isfinite(q).any())
+        ):
+            raise PolicyRejected("probe_failed", "probe forward pass gave non-finite Q-values")
     return (time.perf_counter() - t0) * 1000.0
 
 

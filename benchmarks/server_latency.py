@@ -1,0 +1,265 @@
+"""/v1/act latency and throughput of the policy server, then a hot swap under load.
+
+Serves a random-weight checkpoint on the block-align stage-8 lattice (29 x 29
+positions x 16 orientations x 2 effectors = 26,912 actions, dense-capable) with
+``deictic serve`` as its own process on loopback, and measures from an httpx
+client: p50/p99 at concurrency 1, p50/p99 and requests/s at concurrency 8, and
+then, with 8 clients hammering, a PUT /v1/policy of a second checkpoint:
+failed requests and how long the swap took. The request body is encoded once,
+so client-side encoding is not timed. Baseline in the same run: the same
+weights' dense forward pass in this process (``forward_p50_ms``), so the
+server's overhead is ``c1_p50_ms - forward_p50_ms``. Writes
+``server_latency.csv`` and ``server_latency.png`` under ``--out``; the last
+line printed is one JSON object.
+
+    python benchmarks/server_latency.py          # about a minute on 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from shared.api import act_request  # noqa: E402
+from shared.heightmap import centred_origin  # noqa: E402
+from shared.lattice import Lattice  # noqa: E402
+from shared.learning.checkpoint import CheckpointMeta, save_checkpoint  # noqa: E402
+from shared.learning.dense import DenseDeicticQ  # noqa: E402
+from shared.learning.networks import ConvConfig  # noqa: E402
+from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch, build_qmodel  # noqa: E402
+from shared.publish import publish_checkpoint  # noqa: E402
+
+PS = 0.005
+SHAPE = (100, 100)
+TOKEN = "bench-token"
+
+
+def stage8_checkpoint(path: Path, seed: int) -> DeicticQ:
+    """Random weights on the stage-8 rotated lattice (3 px between positions)."""
+    torch.manual_seed(seed)
+    image = ImageSpec(SHAPE, PS, centred_origin(SHAPE, PS))
+    lattice = Lattice.rotated_grid(29, 29, 3 * PS, 16)
+    cfg = ConvConfig(valid=True)
+    model = build_qmodel("deictic", lattice, image, 24, 1, cfg)
+    meta = CheckpointMeta(
+        algo="deictic",
+        task="block-align",
+        k=1,
+        crop_size=24,
+        network=cfg.to_dict(),
+        lattice=lattice.to_dict(),
+        heightmap=image.to_dict(),
+        step=0,
+        episodes=0,
+        task_options={"stage": 8, "rotated_lattice": True},
+    )
+    save_checkpoint(path, model, meta)
+    assert isinstance(model, DeicticQ)
+    return model
+
+
+def scene() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    hm = np.zeros(SHAPE, np.float32)
+    for _ in range(3):
+        r, c = rng.integers(10, 80, size=2)
+        hm[r : r + 10, c : c + 10] = 0.04
+    return hm
+
+
+def forward_ms(model: DeicticQ, hm: np.ndarray, threads: int, n: int) -> list[float]:
+    """Baseline: the dense forward pass alone, in this process."""
+    torch.set_num_threads(threads)
+    dense = DenseDeicticQ(model).eval()
+    state = StateBatch(torch.from_numpy(hm)[None], torch.zeros(1), None)
+    out = []
+    with torch.inference_mode():
+        dense.all_q(state)
+        for _ in range(n):
+            t0 = time.perf_counter()
+            dense.all_q(state)
+            out.append((time.perf_counter() - t0) * 1000)
+    return out
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def hammer(
+    url: str, body: bytes, stop: threading.Event, n: int | None, lat: list[float], fails: list[str]
+) -> None:
+    """Post ``body`` until ``stop`` (or ``n`` times), recording ms and failures."""
+    headers = {"content-type": "application/json"}
+    with httpx.Client(base_url=url, timeout=30) as c:
+        i = 0
+        while not stop.is_set() and (n is None or i < n):
+            i += 1
+            t0 = time.perf_counter()
+            try:
+                r = c.post("/v1/act", content=body, headers=headers)
+                ok = r.status_code == 200
+                why = r.text[:200]
+            except httpx.HTTPError as e:
+                ok, why = False, repr(e)
+            lat.append((time.perf_counter() - t0) * 1000)
+            if not ok:
+                fails.append(why)
+
+
+def concurrent(url: str, body: bytes, workers: int, per_worker: int) -> tuple[list[float], float]:
+    lats: list[list[float]] = [[] for _ in range(workers)]
+    fails: list[str] = []
+    stop = threading.Event()
+    ts = [
+        threading.Thread(target=hammer, args=(url, body, stop, per_worker, lats[i], fails))
+        for i in range(workers)
+    ]
+    t0 = time.perf_counter()
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    wall = time.perf_counter() - t0
+    if fails:
+        raise RuntimeError(f"{len(fails)} failed requests: {fails[0]}")
+    return [x for lst in lats for x in lst], wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--c1-requests", type=int, default=300)
+    ap.add_argument("--c8-requests", type=int, default=40, help="per client")
+    ap.add_argument("--threads", type=int, default=2, help="server torch threads")
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/out/server_latency"))
+    a = ap.parse_args()
+    load_before = os.getloadavg()
+    tmp = Path(tempfile.mkdtemp(prefix="server-bench-"))
+    model = stage8_checkpoint(tmp / "a.safetensors", 0)
+    stage8_checkpoint(tmp / "b.safetensors", 1)
+    hm = scene()
+    base = forward_ms(model, hm, a.threads, 100)
+    body = act_request(hm, PS, centred_origin(SHAPE, PS), False).model_dump_json().encode()
+
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {
+        **os.environ,
+        "DEICTIC_TORCH_THREADS": str(a.threads),
+        "DEICTIC_MANAGEMENT_TOKEN": TOKEN,
+        "DEICTIC_LOG_LEVEL": "warning",
+    }
+    deictic = Path(sys.executable).with_name("deictic")
+    proc = subprocess.Popen(
+        [str(deictic), "serve", "--checkpoint", str(tmp / "a.safetensors"), "--port", str(port)],
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(f"{url}/readyz").status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("server did not start")
+            time.sleep(0.2)
+        info = httpx.get(f"{url}/v1/policy").json()
+        assert info["evaluation"] == "dense" and info["n_actions"] == 26912, info
+        concurrent(url, body, 1, 10)  # warm-up
+        c1, _ = concurrent(url, body, 1, a.c1_requests)
+        c8, c8_wall = concurrent(url, body, 8, a.c8_requests)
+
+        # Hot swap under load: 8 clients post while the second checkpoint is PUT.
+        stop = threading.Event()
+        lats: list[list[float]] = [[] for _ in range(8)]
+        fails: list[str] = []
+        ts = [
+            threading.Thread(target=hammer, args=(url, body, stop, None, lats[i], fails))
+            for i in range(8)
+        ]
+        for t in ts:
+            t.start()
+        time.sleep(1.0)
+        t0 = time.perf_counter()
+        new = publish_checkpoint(url, tmp / "b.safetensors", TOKEN)
+        swap_ms = (time.perf_counter() - t0) * 1000
+        time.sleep(1.0)
+        stop.set()
+        for t in ts:
+            t.join()
+        during = [x for lst in lats for x in lst]
+        served = httpx.get(f"{url}/v1/policy").json()["version"]
+        assert served == new["version"] != info["version"]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    load_after = os.getloadavg()
+
+    a.out.mkdir(parents=True, exist_ok=True)
+    with open(a.out / "server_latency.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["phase", "i", "ms"])
+        for phase, xs in (("forward", base), ("c1", c1), ("c8", c8), ("swap", during)):
+            w.writerows([phase, i, round(x, 3)] for i, x in enumerate(xs))
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.boxplot(
+        [base, c1, c8, during],
+        tick_labels=["forward only", "c=1", "c=8", "c=8 + swap"],
+        orientation="horizontal",
+    )
+    ax.set_xscale("log")
+    ax.set_xlabel("ms per /v1/act (26,912 actions, dense)")
+    fig.tight_layout()
+    fig.savefig(a.out / "server_latency.png", dpi=120)
+
+    def pct(xs: list[float], q: float) -> float:
+        return round(float(np.percentile(xs, q)), 1)
+
+    print(
+        json.dumps(
+            {
+                "actions": 26912,
+                "forward_p50_ms": pct(base, 50),
+                "c1_p50_ms": pct(c1, 50),
+                "c1_p99_ms": pct(c1, 99),
+                "c1_rps": round(len(c1) / (sum(c1) / 1000), 1),
+                "c8_p50_ms": pct(c8, 50),
+                "c8_p99_ms": pct(c8, 99),
+                "c8_rps": round(len(c8) / c8_wall, 1),
+                "swap_requests": len(during),
+                "swap_failed": len(fails),
+                "swap_ms": round(swap_ms, 1),
+                "server_threads": a.threads,
+                "loadavg_before": [round(x, 2) for x in load_before],
+                "loadavg_after": [round(x, 2) for x in load_after],
+                "cpus": os.cpu_count(),
+                "machine": platform.machine(),
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
