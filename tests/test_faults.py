@@ -1,0 +1,194 @@
+"""Faults with real processes: kill -9 a worker, kill -9 the learner, restart the router.
+
+One scenario, in order, on grid-disk-3: a stand-alone router process, a learner
+and two workers as ``deictic`` processes connected to it, and this test's own
+Zenoh client watching the run's keys (control and every worker's transitions).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from shared.transport import Keys, TransportConfig, open_session
+from shared.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
+from workers.launch import free_port
+from workers.learner_state import load_state
+
+DEICTIC = str(Path(sys.executable).parent / "deictic")
+RUN = "faults"
+ROUTER = """
+import sys, time
+from shared.transport import TransportConfig, open_session
+s = open_session(TransportConfig(mode="router", listen=(sys.argv[1],)))
+print("router up", flush=True)
+while True:
+    time.sleep(1)
+"""
+
+
+@dataclass
+class Watch:
+    """What this test's own Zenoh session has seen of the run."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    control: ControlMeta | None = None
+    controls: int = 0
+    episodes: list[TransitionsMeta] = field(default_factory=list)
+    raw: dict[str, bytes] = field(default_factory=dict)
+
+    def on_control(self, sample: object) -> None:
+        c = decode_control(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        with self.lock:
+            self.control, self.controls = c, self.controls + 1
+
+    def on_transitions(self, sample: object) -> None:
+        raw = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        m = decode_transitions(raw).meta
+        with self.lock:
+            self.episodes.append(m)
+            self.raw[m.worker_id] = raw
+
+    def since(self, n: int, worker: str) -> list[TransitionsMeta]:
+        with self.lock:
+            return [m for m in self.episodes[n:] if m.worker_id == worker]
+
+
+def wait_for(what: str, cond: Callable[[], object], timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
+    with open(log, "ab") as f:
+        return subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT)
+
+
+def kill9(p: subprocess.Popen[bytes]) -> None:
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait(timeout=10)
+
+
+@pytest.mark.timeout(180)
+def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "run"
+    router_cmd = [sys.executable, "-c", ROUTER, endpoint]
+    learner_cmd = [
+        DEICTIC, "learner", "--connect", endpoint, "--run", RUN, "--task", "grid-disk-3",
+        "--episodes", "1000000", "--eval-every", "0", "--publish-every", "10",
+        "--checkpoint-every", "50", "--no-progress", "--no-tensorboard", "--out", str(out),
+    ]  # fmt: skip
+
+    def worker_cmd(wid: str) -> list[str]:
+        return [DEICTIC, "worker", "--connect", endpoint, "--run", RUN, "--id", wid]
+
+    procs: list[subprocess.Popen[bytes]] = []
+    watch = Watch()
+    keys = Keys(RUN)
+    try:
+        router = spawn(router_cmd, tmp_path / "router.log")
+        procs.append(router)
+        time.sleep(0.5)
+        learner = spawn(learner_cmd, tmp_path / "learner.log")
+        workers = {w: spawn(worker_cmd(w), tmp_path / f"{w}.log") for w in ("wa", "wb")}
+        procs += [learner, *workers.values()]
+        me = open_session(TransportConfig(connect=(endpoint,)))
+        subs = [
+            me.declare_subscriber(keys.control, watch.on_control),
+            me.declare_subscriber(keys.all_transitions, watch.on_transitions),
+        ]
+
+        def updates() -> int:
+            return -1 if watch.control is None else watch.control.updates
+
+        wait_for("both workers delivering", lambda: watch.since(0, "wa") and watch.since(0, "wb"))
+        wait_for("training", lambda: updates() > 100, 60)
+
+        # 1. kill -9 a worker mid-episode: the learner trains on; the restarted one rejoins.
+        kill9(workers["wa"])
+        u = updates()
+        wait_for("updates without wa", lambda: updates() > u + 50)
+        assert watch.control is not None
+        version = watch.control.weights_version
+        n = len(watch.episodes)
+        workers["wa"] = spawn(worker_cmd("wa"), tmp_path / "wa.log")
+        procs.append(workers["wa"])
+        wait_for("restarted wa delivering", lambda: watch.since(n, "wa"))
+        fresh = watch.since(n, "wa")[0]
+        assert fresh.incarnation != watch.since(0, "wa")[0].incarnation and fresh.seq == 0
+        assert fresh.weights_version >= version  # current weights, not none
+
+        # 2. kill -9 the learner: workers act on; the restart resumes its checkpoint.
+        wait_for("a checkpoint", lambda: (out / "learner_state.safetensors").is_file())
+        kill9(learner)
+        saved = load_state(out / "learner_state.safetensors").counters
+        assert any(
+            k.startswith("optim/q/") for k in load_state(out / "learner_state.safetensors").tensors
+        )
+        old = watch.control.weights_version if watch.control else -1
+        n = len(watch.episodes)
+        wait_for("wb acting without a learner", lambda: len(watch.since(n, "wb")) >= 3)
+        assert all(m.weights_version <= old for m in watch.since(n, "wb"))
+        learner = spawn(learner_cmd, tmp_path / "learner.log")
+        procs.append(learner)
+        wait_for(
+            "the resumed learner",
+            lambda: (
+                watch.control is not None and watch.control.weights_version > saved.weights_version
+            ),
+            60,
+        )
+        assert watch.control is not None and watch.control.updates >= saved.updates
+        assert watch.control.episodes >= saved.episodes
+        n = len(watch.episodes)
+        wait_for(
+            "wb on new weights",
+            lambda: any(m.weights_version > saved.weights_version for m in watch.since(n, "wb")),
+        )
+
+        # 3. restart the router: every session reconnects by itself.
+        wa_seq = watch.since(0, "wa")[-1].seq
+        kill9(router)
+        time.sleep(1.0)
+        router = spawn(router_cmd, tmp_path / "router.log")
+        procs.append(router)
+        n, c = len(watch.episodes), watch.controls
+        wait_for("control after the router restart", lambda: watch.controls > c + 2)
+        wait_for("wa after the router restart", lambda: watch.since(n, "wa"))
+        assert watch.since(n, "wa")[-1].seq > wa_seq  # same process, same incarnation
+        wait_for("wb after the router restart", lambda: watch.since(n, "wb"))
+        u = updates()
+        wait_for("training after the router restart", lambda: updates() > u + 20)
+
+        # 4. a duplicated batch is dropped and counted.
+        pub = me.declare_publisher(keys.transitions("wb"))
+        pub.put(watch.raw["wb"])
+        wait_for("the duplicate counted", lambda: _last_row(out).get("duplicates", "0") != "0", 10)
+        for s in subs:
+            s.undeclare()
+        me.close()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(timeout=10)
+
+
+def _last_row(out: Path) -> dict[str, str]:
+    lines = (out / "learner.csv").read_text().strip().splitlines()
+    header = lines[0].split(",")
+    return dict(zip(header, lines[-1].split(","), strict=True))
