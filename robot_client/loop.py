@@ -35,7 +35,7 @@ from robot_client.camera import DepthCamera, clip_depth
 from robot_client.cell import CellRobot
 from shared.api import MAX_TOP_K, ActionChoice, ActResponse
 from shared.heightmap import Heightmap
-from shared.primitives import pick, place
+from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
 from shared.stitching import View, stitch
 
@@ -144,6 +144,29 @@ def equivalent_theta(theta: float, current: float) -> float:
     return current + (theta - current + math.pi / 2) % math.pi - math.pi / 2
 
 
+def primitive_waypoints(pose: ToolPose, cfg: PrimitiveConfig) -> tuple[ToolPose, ...]:
+    """The TCP poses a pick or place at ``pose`` visits: above, at, above (shared.primitives)."""
+    above = pose._replace(z=max(cfg.travel_z, pose.z + cfg.approach))
+    return (above, pose, above)
+
+
+def run_primitive(robot: CellRobot, effector: str, pose: ToolPose, cfg: PrimitiveConfig) -> None:
+    """Check every waypoint against the safety limits, then pick or place at ``pose``.
+
+    Checking the whole path first means a grasp below the z floor is refused
+    before the arm moves to the approach pose, not half way through.
+    """
+    for p in primitive_waypoints(pose, cfg):
+        robot.safety.check_pose(p)
+    robot.safety.check_motion(robot.speed, robot.acceleration)
+    if effector == "pick":
+        pick(robot, pose, cfg)
+    elif effector == "place":
+        place(robot, pose, cfg)
+    else:
+        raise ValueError(f"unknown effector {effector!r}")
+
+
 def fitting_choice(answer: ActResponse, holding: bool) -> tuple[int, ActionChoice]:
     """(rank, choice) of the best answer the gripper state allows; (-1, the best) if none."""
     ranked = answer.top_k or [_best(answer)]
@@ -204,11 +227,9 @@ class RobotLoop:
         if abs(choice.x) > self._half or abs(choice.y) > self._half:
             return False
         theta = equivalent_theta(choice.theta, self.robot.tcp_pose().theta)
-        pose = ToolPose(choice.x, choice.y, choice.z, theta)
-        if choice.action == "pick":
-            pick(self.robot, pose, self.primitive)
-        else:
-            place(self.robot, pose, self.primitive)
+        run_primitive(
+            self.robot, choice.action, ToolPose(choice.x, choice.y, choice.z, theta), self.primitive
+        )
         return True
 
     def run_episode(

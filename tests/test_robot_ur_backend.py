@@ -1,0 +1,423 @@
+"""The UR backend against a fake of ur_rtde and a real loopback Robotiq gripper socket.
+
+``FakeUR`` has the methods of ``RTDEControlInterface`` and
+``RTDEReceiveInterface`` that the client calls, records every command and
+finishes an asynchronous move after a few progress polls (faults can be
+injected at a chosen poll). ``GripperServer`` is a real TCP server on a free
+loopback port speaking the URCap's ASCII protocol: ``SET ...`` answers
+``ack``, ``GET POS`` answers ``POS 227`` and so on, with the fingers stopping
+on an object when one is between them.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import socketserver
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from robot_client.calibration import Calibration, load_calibration
+from robot_client.cell import CellRobot
+from robot_client.frames import rotvec_to_matrix
+from robot_client.loop import run_primitive
+from robot_client.robotiq import GripperError, RobotiqConfig, RobotiqGripper
+from robot_client.safety import MotionAborted, SafetyError
+from robot_client.ur_backend import URArm, URArmConfig, nominal_duration
+from shared.primitives import PrimitiveConfig, pick, place
+from shared.robot import ToolPose
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "robot_client" / "calibration.example.toml"
+HOME = [-0.05, -0.4, 0.3, math.pi, 0.0, 0.0]
+"""Base-frame start pose of the fake arm."""
+
+
+class FakeUR:
+    """In-process stand-in for RTDEControlInterface + RTDEReceiveInterface."""
+
+    def __init__(self, polls_per_move: int = 3) -> None:
+        self.pose = list(HOME)
+        self.polls_per_move = polls_per_move
+        self.moves: list[tuple[list[float], float, float, bool]] = []
+        self.stops: list[float] = []
+        self.tcp: list[float] | None = None
+        self.connected = True
+        self.protective = False
+        self.estop = False
+        self.shortfall = 0.0
+        """Metres above its target at which a move ends (0: it arrives)."""
+        self.on_poll: Callable[[int], None] | None = None
+        """Called with the poll number (1, 2, ...) of the current move."""
+        self._target: list[float] | None = None
+        self._poll = 0
+
+    # RTDEControlInterface
+    def moveL(  # noqa: N802
+        self, pose: list[float], speed: float, acceleration: float, asynchronous: bool
+    ) -> bool:
+        self.moves.append((list(pose), speed, acceleration, asynchronous))
+        self._target = list(pose)
+        self._poll = 0
+        return True
+
+    def getAsyncOperationProgress(self) -> int:  # noqa: N802
+        if self._target is None:
+            return -1
+        self._poll += 1
+        if self.on_poll is not None:
+            self.on_poll(self._poll)
+        if self.protective or self.estop or not self.connected:
+            self._target = None  # the controller halted the motion
+            return -1
+        if self._poll >= self.polls_per_move:
+            self.pose, self._target = self._target, None
+            self.pose[2] += self.shortfall
+            return -1
+        return 0
+
+    def stopL(self, a: float = 10.0, asynchronous: bool = False) -> None:  # noqa: N802
+        self.stops.append(a)
+        self._target = None
+
+    def setTcp(self, tcp_offset: list[float]) -> bool:  # noqa: N802
+        self.tcp = list(tcp_offset)
+        return True
+
+    def isConnected(self) -> bool:  # noqa: N802
+        return self.connected
+
+    def disconnect(self) -> None:
+        self.connected = False
+
+    # RTDEReceiveInterface
+    def getActualTCPPose(self) -> list[float]:  # noqa: N802
+        return list(self.pose)
+
+    def isProtectiveStopped(self) -> bool:  # noqa: N802
+        return self.protective
+
+    def isEmergencyStopped(self) -> bool:  # noqa: N802
+        return self.estop
+
+
+WRITABLE = {"ACT", "GTO", "ATR", "ADR", "FOR", "SPE", "POS"}
+"""Variables the URCap lets a client SET."""
+
+
+class GripperServer(socketserver.ThreadingTCPServer):
+    """The Robotiq URCap's ASCII socket, simulated: 0 open .. 255 closed."""
+
+    allow_reuse_address = True
+    daemon_threads = True
+
+    def __init__(self, object_at: int | None = 227, move_polls: int = 2) -> None:
+        super().__init__(("127.0.0.1", 0), _GripperHandler)
+        self.object_at = object_at
+        """Finger position where an object stops a close (None: nothing in the hand)."""
+        self.move_polls = move_polls
+        self.lines: list[str] = []
+        self.vars = {"ACT": 0, "GTO": 0, "POS": 0, "SPE": 0, "FOR": 0, "STA": 0, "PRE": 0}
+        self.actual = 0
+        self.obj = 3
+        self._busy = 0
+        self._activating = 0
+        self.lock = threading.Lock()
+
+    def handle_line(self, line: str) -> str:
+        with self.lock:
+            self.lines.append(line)
+            words = line.split()
+            names = words[1::2]
+            if words and words[0] == "SET" and len(words) % 2 == 1 and set(names) <= WRITABLE:
+                for name, value in zip(words[1::2], words[2::2], strict=True):
+                    self.vars[name] = int(value)
+                if self.vars["ACT"] == 1 and self.vars["STA"] == 0:
+                    self.vars["STA"], self._activating = 1, 2
+                if "GTO" in words[1::2] and self.vars["GTO"] == 1:
+                    self.vars["PRE"] = self.vars["POS"]
+                    self.obj, self._busy = 0, self.move_polls
+                return "ack"
+            if len(words) == 2 and words[0] == "GET":
+                return f"{words[1]} {self._get(words[1])}\n"
+            return "?"
+
+    def _get(self, name: str) -> int:
+        if name == "STA" and self._activating:
+            self._activating -= 1
+            if self._activating == 0:
+                self.vars["STA"] = 3
+        if name == "OBJ" and self._busy:
+            self._busy -= 1
+            if self._busy == 0:
+                self._finish()
+        if name == "POS":
+            return self.actual
+        if name == "OBJ":
+            return self.obj
+        if name == "FLT":
+            return 0
+        return self.vars[name]
+
+    def _finish(self) -> None:
+        want = self.vars["PRE"]
+        if want > self.actual and self.object_at is not None and self.object_at < want:
+            self.actual, self.obj = self.object_at, 2  # stopped on an object while closing
+        else:
+            self.actual, self.obj = want, 3
+
+
+class _GripperHandler(socketserver.StreamRequestHandler):
+    server: GripperServer
+
+    def handle(self) -> None:
+        for raw in self.rfile:
+            self.wfile.write(self.server.handle_line(raw.decode("ascii").strip()).encode("ascii"))
+
+
+@pytest.fixture
+def gripper_server() -> Iterator[GripperServer]:
+    server = GripperServer()
+    thread = threading.Thread(target=server.serve_forever, args=(0.01,), daemon=True)
+    thread.start()
+    yield server
+    server.shutdown()
+    server.server_close()
+
+
+def connect_gripper(server: GripperServer) -> RobotiqGripper:
+    port = server.server_address[1]
+    g = RobotiqGripper(RobotiqConfig(host="127.0.0.1", port=port, poll_period=0.0))
+    g.connect()
+    g.activate()
+    return g
+
+
+def make_robot(fake: FakeUR, gripper: RobotiqGripper, cal: Calibration | None = None) -> CellRobot:
+    arm = URArm(fake, fake, URArmConfig(poll_period=0.0, start_grace=0.0))
+    return CellRobot(arm, gripper, cal or load_calibration(EXAMPLE))
+
+
+def expected_rotvec(theta: float) -> np.ndarray:
+    """Example cell, by hand: base = Rz(90 deg) * top-down(theta) is a half turn about the
+    horizontal axis at (theta + 90 deg) / 2."""
+    phi = (theta + math.pi / 2) / 2
+    return math.pi * np.array([math.cos(phi), math.sin(phi), 0.0])
+
+
+def assert_pose(cmd: list[float], xyz: tuple[float, float, float], theta: float) -> None:
+    np.testing.assert_allclose(cmd[:3], xyz, atol=1e-12)
+    rv = np.asarray(cmd[3:])
+    want = expected_rotvec(theta)
+    assert np.allclose(rv, want, atol=1e-9) or np.allclose(rv, -want, atol=1e-9), rv
+    # Both signs are the same half turn; the rotation itself must match exactly.
+    np.testing.assert_allclose(rotvec_to_matrix(rv), rotvec_to_matrix(want), atol=1e-9)
+
+
+# -- commanded motion -------------------------------------------------------------
+
+
+def test_pick_commands_exact_poses_speeds_and_gripper(gripper_server: GripperServer) -> None:
+    fake = FakeUR()
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    assert fake.tcp == [0.0, 0.0, 0.174, 0.0, 0.0, 0.0]  # the calibration's TCP, via setTcp
+    gripper_server.lines.clear()
+    held = pick(robot, ToolPose(0.1, 0.05, 0.02, 0.3), PrimitiveConfig(approach=0.1, travel_z=0.25))
+    assert held
+    # Workspace (0.1, 0.05, z) is base (-0.05, -0.4, z - 0.02) in the example cell.
+    assert [m[1:] for m in fake.moves] == [(0.25, 0.5, True)] * 3
+    assert_pose(fake.moves[0][0], (-0.05, -0.4, 0.23), 0.3)  # above, at travel height
+    assert_pose(fake.moves[1][0], (-0.05, -0.4, 0.0), 0.3)  # straight down to z
+    assert_pose(fake.moves[2][0], (-0.05, -0.4, 0.23), 0.3)  # straight back up
+    sets = [line for line in gripper_server.lines if line.startswith("SET")]
+    assert sets == ["SET POS 0 SPE 255 FOR 100 GTO 1", "SET POS 255 SPE 255 FOR 100 GTO 1"]
+    assert robot.gripper.position() == 227  # type: ignore[attr-defined]
+    assert fake.stops == []
+
+
+def test_place_opens_at_the_pose_and_reports_empty(gripper_server: GripperServer) -> None:
+    fake = FakeUR()
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    robot.close()
+    assert robot.holding()
+    place(robot, ToolPose(-0.2, 0.1, 0.05, 2.0), PrimitiveConfig(approach=0.1, travel_z=0.12))
+    assert not robot.holding()
+    # travel_z 0.12 < z + approach: the descent starts 10 cm above the release height.
+    assert_pose(fake.moves[0][0], (-0.1, -0.7, 0.13), 2.0)
+    assert_pose(fake.moves[1][0], (-0.1, -0.7, 0.03), 2.0)
+    assert robot.tcp_pose() == pytest.approx(ToolPose(-0.2, 0.1, 0.15, 2.0), abs=1e-9)
+
+
+def test_speed_and_acceleration_come_from_the_calibration(gripper_server: GripperServer) -> None:
+    fake = FakeUR()
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    robot.speed, robot.acceleration = 0.5, 1.2  # exactly at the limits: allowed
+    robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
+    assert fake.moves[-1][1:] == (0.5, 1.2, True)
+
+
+# -- safety aborts before any motion ------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("pose", "match"),
+    [
+        (ToolPose(0.5, 0.0, 0.2, 0.0), "outside the workspace bounds"),
+        (ToolPose(0.0, -0.4, 0.2, 0.0), "outside the workspace bounds"),
+        (ToolPose(0.0, 0.0, 0.001, 0.0), "below the floor"),
+        (ToolPose(0.0, 0.0, -0.05, 0.0), "below the floor"),
+        (ToolPose(0.0, 0.0, 0.9, 0.0), "above the ceiling"),
+        (ToolPose(0.0, float("nan"), 0.2, 0.0), "not finite"),
+    ],
+)
+def test_unsafe_poses_never_reach_the_arm(
+    gripper_server: GripperServer, pose: ToolPose, match: str
+) -> None:
+    fake = FakeUR()
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    with pytest.raises(SafetyError, match=match):
+        robot.move_to(pose)
+    for effector in ("pick", "place"):
+        with pytest.raises(SafetyError, match=match):
+            run_primitive(robot, effector, pose, PrimitiveConfig())
+    assert fake.moves == []
+    assert not any(line.startswith("SET POS") for line in gripper_server.lines)
+
+
+@pytest.mark.parametrize(
+    ("speed", "acc", "match"),
+    [(0.51, 0.5, "speed 0.51"), (0.25, 1.3, "acceleration 1.3"), (-0.1, 0.5, "speed")],
+)
+def test_too_fast_is_refused(
+    gripper_server: GripperServer, speed: float, acc: float, match: str
+) -> None:
+    fake = FakeUR()
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    robot.speed, robot.acceleration = speed, acc
+    with pytest.raises(SafetyError, match=match):
+        robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
+    assert fake.moves == []
+
+
+@pytest.mark.parametrize(
+    ("fault", "match"),
+    [
+        ("protective", "protective stopped"),
+        ("estop", "emergency stopped"),
+        ("connected", "connection to the robot is lost"),
+    ],
+)
+def test_stopped_or_disconnected_arm_refuses_motion(
+    gripper_server: GripperServer, fault: str, match: str
+) -> None:
+    fake = FakeUR()
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    setattr(fake, fault, fault == "protective" or fault == "estop")
+    with pytest.raises(SafetyError, match=match):
+        robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
+    assert fake.moves == []
+
+
+# -- aborts during motion -----------------------------------------------------------
+
+
+def test_protective_stop_mid_motion_stops_and_blocks_further_moves(
+    gripper_server: GripperServer,
+) -> None:
+    fake = FakeUR(polls_per_move=5)
+
+    def stop_at_2(n: int) -> None:
+        if n == 2:
+            fake.protective = True
+
+    fake.on_poll = stop_at_2
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    with pytest.raises(MotionAborted, match="protective stop during moveL"):
+        run_primitive(robot, "pick", ToolPose(0.0, 0.0, 0.02, 0.0), PrimitiveConfig())
+    assert len(fake.moves) == 1  # the approach move; nothing after the stop
+    assert fake.stops == [2.0]
+    assert fake.pose == HOME  # the fake never arrived
+    with pytest.raises(SafetyError, match="protective stopped"):
+        robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
+    assert len(fake.moves) == 1
+
+
+def test_lost_connection_mid_motion_aborts(gripper_server: GripperServer) -> None:
+    fake = FakeUR(polls_per_move=5)
+
+    def drop_at_3(n: int) -> None:
+        if n == 3:
+            fake.connected = False
+
+    fake.on_poll = drop_at_3
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    with pytest.raises(MotionAborted, match="connection to the robot lost"):
+        robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
+    with pytest.raises(SafetyError, match="connection to the robot is lost"):
+        robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
+    assert len(fake.moves) == 1
+
+
+def test_a_move_that_never_ends_times_out_and_is_stopped() -> None:
+    fake = FakeUR(polls_per_move=10**9)
+    now = [0.0]
+
+    def sleep(dt: float) -> None:
+        now[0] += dt
+
+    arm = URArm(fake, fake, URArmConfig(poll_period=0.05), clock=lambda: now[0], sleep=sleep)
+    target = [-0.05, -0.4, 0.1, math.pi, 0.0, 0.0]  # 0.2 m below HOME
+    with pytest.raises(MotionAborted, match="still running"):
+        arm.move_linear(target, 0.25, 0.5)
+    assert fake.stops == [2.0]
+    limit = 3.0 * nominal_duration(0.2, 0.25, 0.5) + 2.0
+    assert limit < now[0] <= limit + 0.051
+
+
+def test_a_move_that_ends_short_of_its_target_is_an_abort() -> None:
+    fake = FakeUR()
+    arm = URArm(fake, fake, URArmConfig(poll_period=0.0, start_grace=0.0))
+    fake.shortfall = 0.0029  # within the 3 mm tolerance
+    arm.move_linear([-0.05, -0.4, 0.1, math.pi, 0.0, 0.0], 0.25, 0.5)
+    fake.shortfall = 0.01
+    with pytest.raises(MotionAborted, match="10.0 mm from its target"):
+        arm.move_linear([-0.05, -0.4, 0.2, math.pi, 0.0, 0.0], 0.25, 0.5)
+
+
+def test_nominal_duration() -> None:
+    assert nominal_duration(0.5, 0.25, 0.5) == pytest.approx(0.5 / 0.25 + 0.25 / 0.5)
+    # Too short to reach full speed: a triangle profile.
+    assert nominal_duration(0.02, 0.25, 0.5) == pytest.approx(2 * math.sqrt(0.02 / 0.5))
+
+
+# -- the gripper socket -------------------------------------------------------------
+
+
+def test_gripper_protocol_activation_and_object_detection(gripper_server: GripperServer) -> None:
+    g = connect_gripper(gripper_server)
+    assert gripper_server.lines[:2] == ["GET STA", "SET ACT 1"]
+    assert g.get("STA") == 3
+    g.close()
+    assert g.holding() and g.position() == 227
+    g.open()
+    assert not g.holding() and g.position() == 0
+    gripper_server.object_at = None
+    g.close()
+    assert not g.holding() and g.position() == 255  # closed on nothing
+    g.disconnect()
+
+
+def test_gripper_errors_are_clear(gripper_server: GripperServer) -> None:
+    g = connect_gripper(gripper_server)
+    with pytest.raises(GripperError, match="answered '\\?'"):
+        g.set(sta=3)  # a read-only variable: the server answers '?'
+    with pytest.raises(GripperError, match="cannot reach the gripper socket"):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            free = s.getsockname()[1]
+        RobotiqGripper(RobotiqConfig(host="127.0.0.1", port=free)).connect()
+    with pytest.raises(GripperError, match="not connected"):
+        RobotiqGripper(RobotiqConfig(host="127.0.0.1")).get("POS")
