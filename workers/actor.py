@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import os
 import random
+import re
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -57,8 +59,8 @@ class ActorConfig:
     """How to reach the learner (or the router in front of it)."""
     run: str = "default"
     """Run name: the ``<run>`` of the key expressions."""
-    worker_id: str = field(default_factory=lambda: f"w{os.getpid()}")
-    """Names this worker's transitions key."""
+    worker_id: str = field(default_factory=lambda: default_worker_id())
+    """Names this worker's transitions key (unique per host and process by default)."""
     seed: int = 0
     """Seeds the task and exploration (worker i should get its own)."""
     device: str = "cpu"
@@ -75,6 +77,12 @@ class ActorConfig:
     """Publish anyway after waiting this long for credit (episodes lost with a router)."""
     control_stale_s: float = 2.0
     """Without control for this long the learner counts as gone: act and publish freely."""
+
+
+def default_worker_id() -> str:
+    """``<hostname>-<pid>``: unique across containers, where every pid may be 1."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"
 
 
 @dataclass

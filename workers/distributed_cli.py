@@ -109,7 +109,7 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
         help="learner or router endpoint, e.g. tcp/HOST:7447 (repeatable)",
     )
     p.add_argument("--run", default="default", help="run name: the <run> of deictic/<run>/...")
-    p.add_argument("--id", help="worker id (default w<pid>)")
+    p.add_argument("--id", help="worker id (default <hostname>-<pid>)")
     p.add_argument("--seed", type=_non_negative, default=0)
     p.add_argument(
         "--episodes", type=_non_negative, default=0, help="stop after this many (0: until told)"

@@ -1,0 +1,76 @@
+# The actor-learner spread over containers (docs/distributed.md):
+#   docker compose up --build --scale worker=8
+# A Zenoh router, one learner and N workers connected to it, and the policy
+# server reading the learner's checkpoints from a shared volume.
+services:
+  router:
+    # Same Zenoh protocol line as the eclipse-zenoh Python package (1.x).
+    image: eclipse/zenoh:1.10.2
+    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "8000"]
+    healthcheck:
+      test: ["CMD-SHELL", "wget -qO- http://localhost:8000/@/local/router >/dev/null || exit 1"]
+      interval: 5s
+      timeout: 3s
+      retries: 10
+
+  learner:
+    build: .
+    command:
+      - deictic
+      - learner
+      - --connect
+      - tcp/router:7447
+      - --run
+      - compose
+      - --task
+      - block-align
+      - --stage
+      - "1"
+      - --curriculum
+      - --dense
+      - --prioritized
+      - --episodes
+      - "20000"
+      - --checkpoint-every
+      - "500"
+      - --no-progress
+      - --out
+      - /checkpoints/block-align
+    volumes:
+      - checkpoints:/checkpoints
+    depends_on:
+      router:
+        condition: service_healthy
+    restart: on-failure
+
+  worker:
+    # Scaled with --scale worker=N: no name, no ports; ids default to <hostname>-<pid>.
+    build: .
+    command: ["deictic", "worker", "--connect", "tcp/router:7447", "--run", "compose"]
+    depends_on:
+      router:
+        condition: service_healthy
+    restart: on-failure
+
+  policy:
+    build: .
+    command:
+      - deictic
+      - serve
+      - --checkpoint
+      - /checkpoints/block-align/checkpoint.safetensors
+      - --host
+      - 0.0.0.0
+      - --port
+      - "8000"
+    ports:
+      - "8000:8000"
+    volumes:
+      - checkpoints:/checkpoints:ro
+    depends_on:
+      - learner
+    # Restarts until the learner's first checkpoint exists.
+    restart: on-failure
+
+volumes:
+  checkpoints:
