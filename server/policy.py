@@ -107,6 +107,10 @@ class LoadedPolicy:
         elif isinstance(model, DeicticQ) and model.net.cfg.valid:
             try:
                 self.evaluator = DenseDeicticQ(model).to(device).eval()
+                # Dense scoring never reads the crop-and-batch taps (~370 MB on the
+                # stage-8 lattice); free them so K kept versions stay small.
+                model.index = model.index.new_empty((0, 4))
+                model.weight = model.weight.new_empty((0, 4))
                 self.evaluation = "dense"
                 self.evaluation_note = "exact dense evaluation over the whole lattice"
             except ValueError as e:
