@@ -163,13 +163,14 @@ class SimCell:
 
 def make_sim_cell(task: str, calibration: Calibration, **task_options: Any) -> SimCell:
     """The UR5 twin in ``task``'s scene, checked against ``calibration``."""
-    from shared.tasks import make_task
+    from shared.tasks import TASKS, TaskConfigError, make_task
     from shared.tasks.sim_task import SimTask
 
+    spec = TASKS.get(task)
+    if spec is not None and not spec.simulated:
+        raise TaskConfigError(f"{task} is not a simulated task; the sim backend needs one")
     sim = make_task(task, robot="ur5", **task_options)
-    if not isinstance(sim, SimTask) or sim.arm is None:
-        sim.close()
-        raise CalibrationError(f"{task} is not a simulated task; the sim backend needs one")
+    assert isinstance(sim, SimTask) and sim.arm is not None
     try:
         _check_matches(calibration, sim)
         arm = SimArm(sim.arm)
