@@ -13,13 +13,15 @@ import argparse
 import csv
 import json
 import sys
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from robot_client.calibration import Calibration
-    from robot_client.loop import LoopResult
+    from robot_client.loop import LoopResult, StepRecord
+    from shared.heightmap import Heightmap
 
 SIM_CALIBRATION = Path(__file__).with_name("calibration.sim.toml")
 EXIT_STOPPED = 1
@@ -34,6 +36,12 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--server", required=True, help="policy server base URL, e.g. http://host:8000")
     r.add_argument("--backend", choices=("ur", "sim"), required=True)
     r.add_argument("--robot-ip", help="UR controller address (--backend ur)")
+    r.add_argument(
+        "--gripper",
+        metavar="HOST:PORT",
+        help="Robotiq gripper socket (default: the robot's, port 63352); e.g. a "
+        "robot_client.robotiq_stub beside URSim",
+    )
     r.add_argument("--task", required=True, help="task to run (sim: its scene and success test)")
     r.add_argument("--stage", type=int, help="curriculum stage of the sim task (block-align 1-8)")
     r.add_argument(
@@ -47,7 +55,9 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         type=Path,
         help="calibration TOML (default for --backend sim: robot_client/calibration.sim.toml)",
     )
-    r.add_argument("--out", type=Path, help="write steps.csv and episodes.csv here")
+    r.add_argument(
+        "--out", type=Path, help="write steps.csv, episodes.csv and each step's heightmap here"
+    )
     return r
 
 
@@ -58,6 +68,7 @@ class RobotRunConfig:
     server: str
     backend: str
     robot_ip: str | None
+    gripper: tuple[str, int] | None
     task: str
     task_options: dict[str, object]
     episodes: int
@@ -79,8 +90,14 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         raise UsageError(f"--server must be an http(s) URL, got {a.server!r}")
     if a.backend == "ur" and not a.robot_ip:
         raise UsageError("--backend ur needs --robot-ip")
-    if a.backend == "sim" and a.robot_ip:
-        raise UsageError("--robot-ip is for --backend ur")
+    if a.backend == "sim" and (a.robot_ip or a.gripper):
+        raise UsageError("--robot-ip and --gripper are for --backend ur")
+    gripper = None
+    if a.gripper:
+        host, _, port = a.gripper.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise UsageError(f"--gripper must be HOST:PORT, got {a.gripper!r}")
+        gripper = (host, int(port))
     if a.backend == "sim" and a.task not in TASKS:
         raise UsageError(f"unknown task {a.task!r}; known tasks: {', '.join(TASKS)}")
     options = {k: v for k, v in (("stage", a.stage), ("split", a.split)) if v is not None}
@@ -97,6 +114,7 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         a.server,
         a.backend,
         a.robot_ip,
+        gripper,
         a.task,
         options,
         a.episodes,
@@ -144,6 +162,23 @@ def write_outputs(out: Path, result: LoopResult) -> None:
     _write_csv(out / "episodes.csv", result.episodes)
 
 
+def heightmap_saver(out: Path) -> Callable[[StepRecord, Heightmap], None]:
+    """An ``on_step`` hook writing each step's stitched heightmap as a PNG under ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    folder = out / "heightmaps"
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def save(record: StepRecord, hm: Heightmap) -> None:
+        name = f"episode{record.episode:03d}_step{record.step:02d}.png"
+        plt.imsave(folder / name, hm.data, cmap="viridis", vmin=0.0, vmax=0.1)
+
+    return save
+
+
 def run_robot(a: argparse.Namespace) -> int:
     """Build the cell, run the episodes, print the summary JSON."""
     from robot_client.calibration import CalibrationError, load_calibration
@@ -187,6 +222,7 @@ def _run(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
     from shared.cli import UsageError
 
     policy = PolicyClient(PolicyClientConfig(cfg.server))
+    on_step = heightmap_saver(cfg.out) if cfg.out is not None else None
     try:
         if cfg.backend == "sim":
             from robot_client.sim_backend import make_sim_cell
@@ -203,21 +239,23 @@ def _run(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
                 raise UsageError(str(err)) from None
             try:
                 max_steps = cfg.max_steps or cell.episodes.task.max_steps
-                loop = RobotLoop(cell.robot, cell.camera, cal, policy, cell.episodes)
+                loop = RobotLoop(cell.robot, cell.camera, cal, policy, cell.episodes, on_step)
                 result = loop.run(LoopConfig(cfg.episodes, max_steps, cfg.seed))
             finally:
                 cell.close()
         else:
             from robot_client.camera import RealSenseCamera
+            from robot_client.robotiq import PORT, RobotiqConfig
             from robot_client.ur_backend import connect_ur
 
             assert cfg.robot_ip is not None
-            robot = connect_ur(cfg.robot_ip, cal)
+            host, port = cfg.gripper or (cfg.robot_ip, PORT)
+            robot = connect_ur(cfg.robot_ip, cal, RobotiqConfig(host=host, port=port))
             camera = RealSenseCamera(cal.camera.intrinsics())
             max_steps = cfg.max_steps or 10
             judge = OperatorEpisodes(sys.stdin, sys.stderr)
             try:
-                loop = RobotLoop(robot, camera, cal, policy, judge)
+                loop = RobotLoop(robot, camera, cal, policy, judge, on_step)
                 result = loop.run(LoopConfig(cfg.episodes, max_steps, cfg.seed))
             finally:
                 camera.stop()

@@ -94,6 +94,9 @@ def test_sim_client_solves_block_align_through_the_server(server: str, tmp_path:
     steps = (tmp_path / "steps.csv").read_text().splitlines()
     assert len(episodes) == EPISODES + 1
     assert len(steps) == 1 + round(summary["mean_steps"] * EPISODES)
+    pictures = sorted((tmp_path / "heightmaps").glob("*.png"))
+    assert len(pictures) == len(steps) - 1
+    assert pictures[0].name == "episode000_step01.png"
 
 
 def test_unreachable_server_stops_in_one_line() -> None:
@@ -120,6 +123,10 @@ def test_unreachable_server_stops_in_one_line() -> None:
             "--backend ur needs --calibration",
         ),
         (["--backend", "sim", "--task", "nope"], "unknown task 'nope'"),
+        (
+            ["--backend", "ur", "--robot-ip", "10.0.0.2", "--gripper", "10.0.0.2", "--task", "x"],
+            "--gripper must be HOST:PORT",
+        ),
         (["--backend", "sim", "--task", "block-align", "--episodes", "0"], "--episodes"),
         (
             ["--backend", "sim", "--task", "block-align", "--calibration", "missing.toml"],

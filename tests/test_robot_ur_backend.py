@@ -3,8 +3,8 @@
 ``FakeUR`` has the methods of ``RTDEControlInterface`` and
 ``RTDEReceiveInterface`` that the client calls, records every command and
 finishes an asynchronous move after a few progress polls (faults can be
-injected at a chosen poll). ``GripperServer`` is a real TCP server on a free
-loopback port speaking the URCap's ASCII protocol: ``SET ...`` answers
+injected at a chosen poll). ``RobotiqStub`` (robot_client/robotiq_stub.py) is
+a real TCP server on a free loopback port speaking the URCap's ASCII protocol: ``SET ...`` answers
 ``ack``, ``GET POS`` answers ``POS 227`` and so on, with the fingers stopping
 on an object when one is between them.
 """
@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import math
 import socket
-import socketserver
+import subprocess
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -26,6 +27,7 @@ from robot_client.cell import CellRobot
 from robot_client.frames import rotvec_to_matrix
 from robot_client.loop import run_primitive
 from robot_client.robotiq import GripperError, RobotiqConfig, RobotiqGripper
+from robot_client.robotiq_stub import RobotiqStub
 from robot_client.safety import MotionAborted, SafetyError
 from robot_client.ur_backend import URArm, URArmConfig, nominal_duration
 from shared.primitives import PrimitiveConfig, pick, place
@@ -104,83 +106,9 @@ class FakeUR:
         return self.estop
 
 
-WRITABLE = {"ACT", "GTO", "ATR", "ADR", "FOR", "SPE", "POS"}
-"""Variables the URCap lets a client SET."""
-
-
-class GripperServer(socketserver.ThreadingTCPServer):
-    """The Robotiq URCap's ASCII socket, simulated: 0 open .. 255 closed."""
-
-    allow_reuse_address = True
-    daemon_threads = True
-
-    def __init__(self, object_at: int | None = 227, move_polls: int = 2) -> None:
-        super().__init__(("127.0.0.1", 0), _GripperHandler)
-        self.object_at = object_at
-        """Finger position where an object stops a close (None: nothing in the hand)."""
-        self.move_polls = move_polls
-        self.lines: list[str] = []
-        self.vars = {"ACT": 0, "GTO": 0, "POS": 0, "SPE": 0, "FOR": 0, "STA": 0, "PRE": 0}
-        self.actual = 0
-        self.obj = 3
-        self._busy = 0
-        self._activating = 0
-        self.lock = threading.Lock()
-
-    def handle_line(self, line: str) -> str:
-        with self.lock:
-            self.lines.append(line)
-            words = line.split()
-            names = words[1::2]
-            if words and words[0] == "SET" and len(words) % 2 == 1 and set(names) <= WRITABLE:
-                for name, value in zip(words[1::2], words[2::2], strict=True):
-                    self.vars[name] = int(value)
-                if self.vars["ACT"] == 1 and self.vars["STA"] == 0:
-                    self.vars["STA"], self._activating = 1, 2
-                if "GTO" in words[1::2] and self.vars["GTO"] == 1:
-                    self.vars["PRE"] = self.vars["POS"]
-                    self.obj, self._busy = 0, self.move_polls
-                return "ack"
-            if len(words) == 2 and words[0] == "GET":
-                return f"{words[1]} {self._get(words[1])}\n"
-            return "?"
-
-    def _get(self, name: str) -> int:
-        if name == "STA" and self._activating:
-            self._activating -= 1
-            if self._activating == 0:
-                self.vars["STA"] = 3
-        if name == "OBJ" and self._busy:
-            self._busy -= 1
-            if self._busy == 0:
-                self._finish()
-        if name == "POS":
-            return self.actual
-        if name == "OBJ":
-            return self.obj
-        if name == "FLT":
-            return 0
-        return self.vars[name]
-
-    def _finish(self) -> None:
-        want = self.vars["PRE"]
-        if want > self.actual and self.object_at is not None and self.object_at < want:
-            self.actual, self.obj = self.object_at, 2  # stopped on an object while closing
-        else:
-            self.actual, self.obj = want, 3
-
-
-class _GripperHandler(socketserver.StreamRequestHandler):
-    server: GripperServer
-
-    def handle(self) -> None:
-        for raw in self.rfile:
-            self.wfile.write(self.server.handle_line(raw.decode("ascii").strip()).encode("ascii"))
-
-
 @pytest.fixture
-def gripper_server() -> Iterator[GripperServer]:
-    server = GripperServer()
+def gripper_server() -> Iterator[RobotiqStub]:
+    server = RobotiqStub()
     thread = threading.Thread(target=server.serve_forever, args=(0.01,), daemon=True)
     thread.start()
     yield server
@@ -188,7 +116,7 @@ def gripper_server() -> Iterator[GripperServer]:
     server.server_close()
 
 
-def connect_gripper(server: GripperServer) -> RobotiqGripper:
+def connect_gripper(server: RobotiqStub) -> RobotiqGripper:
     port = server.server_address[1]
     g = RobotiqGripper(RobotiqConfig(host="127.0.0.1", port=port, poll_period=0.0))
     g.connect()
@@ -220,7 +148,7 @@ def assert_pose(cmd: list[float], xyz: tuple[float, float, float], theta: float)
 # -- commanded motion -------------------------------------------------------------
 
 
-def test_pick_commands_exact_poses_speeds_and_gripper(gripper_server: GripperServer) -> None:
+def test_pick_commands_exact_poses_speeds_and_gripper(gripper_server: RobotiqStub) -> None:
     fake = FakeUR()
     robot = make_robot(fake, connect_gripper(gripper_server))
     assert fake.tcp == [0.0, 0.0, 0.174, 0.0, 0.0, 0.0]  # the calibration's TCP, via setTcp
@@ -238,7 +166,7 @@ def test_pick_commands_exact_poses_speeds_and_gripper(gripper_server: GripperSer
     assert fake.stops == []
 
 
-def test_place_opens_at_the_pose_and_reports_empty(gripper_server: GripperServer) -> None:
+def test_place_opens_at_the_pose_and_reports_empty(gripper_server: RobotiqStub) -> None:
     fake = FakeUR()
     robot = make_robot(fake, connect_gripper(gripper_server))
     robot.close()
@@ -251,7 +179,7 @@ def test_place_opens_at_the_pose_and_reports_empty(gripper_server: GripperServer
     assert robot.tcp_pose() == pytest.approx(ToolPose(-0.2, 0.1, 0.15, 2.0), abs=1e-9)
 
 
-def test_speed_and_acceleration_come_from_the_calibration(gripper_server: GripperServer) -> None:
+def test_speed_and_acceleration_come_from_the_calibration(gripper_server: RobotiqStub) -> None:
     fake = FakeUR()
     robot = make_robot(fake, connect_gripper(gripper_server))
     robot.speed, robot.acceleration = 0.5, 1.2  # exactly at the limits: allowed
@@ -274,7 +202,7 @@ def test_speed_and_acceleration_come_from_the_calibration(gripper_server: Grippe
     ],
 )
 def test_unsafe_poses_never_reach_the_arm(
-    gripper_server: GripperServer, pose: ToolPose, match: str
+    gripper_server: RobotiqStub, pose: ToolPose, match: str
 ) -> None:
     fake = FakeUR()
     robot = make_robot(fake, connect_gripper(gripper_server))
@@ -292,7 +220,7 @@ def test_unsafe_poses_never_reach_the_arm(
     [(0.51, 0.5, "speed 0.51"), (0.25, 1.3, "acceleration 1.3"), (-0.1, 0.5, "speed")],
 )
 def test_too_fast_is_refused(
-    gripper_server: GripperServer, speed: float, acc: float, match: str
+    gripper_server: RobotiqStub, speed: float, acc: float, match: str
 ) -> None:
     fake = FakeUR()
     robot = make_robot(fake, connect_gripper(gripper_server))
@@ -311,7 +239,7 @@ def test_too_fast_is_refused(
     ],
 )
 def test_stopped_or_disconnected_arm_refuses_motion(
-    gripper_server: GripperServer, fault: str, match: str
+    gripper_server: RobotiqStub, fault: str, match: str
 ) -> None:
     fake = FakeUR()
     robot = make_robot(fake, connect_gripper(gripper_server))
@@ -325,7 +253,7 @@ def test_stopped_or_disconnected_arm_refuses_motion(
 
 
 def test_protective_stop_mid_motion_stops_and_blocks_further_moves(
-    gripper_server: GripperServer,
+    gripper_server: RobotiqStub,
 ) -> None:
     fake = FakeUR(polls_per_move=5)
 
@@ -345,7 +273,7 @@ def test_protective_stop_mid_motion_stops_and_blocks_further_moves(
     assert len(fake.moves) == 1
 
 
-def test_lost_connection_mid_motion_aborts(gripper_server: GripperServer) -> None:
+def test_lost_connection_mid_motion_aborts(gripper_server: RobotiqStub) -> None:
     fake = FakeUR(polls_per_move=5)
 
     def drop_at_3(n: int) -> None:
@@ -396,7 +324,7 @@ def test_nominal_duration() -> None:
 # -- the gripper socket -------------------------------------------------------------
 
 
-def test_gripper_protocol_activation_and_object_detection(gripper_server: GripperServer) -> None:
+def test_gripper_protocol_activation_and_object_detection(gripper_server: RobotiqStub) -> None:
     g = connect_gripper(gripper_server)
     assert gripper_server.lines[:2] == ["GET STA", "SET ACT 1"]
     assert g.get("STA") == 3
@@ -410,7 +338,7 @@ def test_gripper_protocol_activation_and_object_detection(gripper_server: Grippe
     g.disconnect()
 
 
-def test_gripper_errors_are_clear(gripper_server: GripperServer) -> None:
+def test_gripper_errors_are_clear(gripper_server: RobotiqStub) -> None:
     g = connect_gripper(gripper_server)
     with pytest.raises(GripperError, match="answered '\\?'"):
         g.set(sta=3)  # a read-only variable: the server answers '?'
@@ -421,3 +349,26 @@ def test_gripper_errors_are_clear(gripper_server: GripperServer) -> None:
         RobotiqGripper(RobotiqConfig(host="127.0.0.1", port=free)).connect()
     with pytest.raises(GripperError, match="not connected"):
         RobotiqGripper(RobotiqConfig(host="127.0.0.1")).get("POS")
+
+
+def test_the_stub_runs_as_a_process_for_ursim() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "robot_client.robotiq_stub", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == f"robotiq stub on 127.0.0.1:{port}"
+        g = RobotiqGripper(RobotiqConfig(host="127.0.0.1", port=port, poll_period=0.0))
+        g.connect()
+        g.activate()
+        g.close()
+        assert g.holding() and g.position() == 227
+        g.disconnect()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
