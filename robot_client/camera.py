@@ -3,19 +3,22 @@
 A :class:`DepthCamera` returns one metric z-depth image (float32 metres along
 the optical axis, 0 = no reading) whose pixels match the calibration's
 intrinsics; the loop knows where the camera was from the arm's pose and the
-hand-eye calibration. :class:`RealSenseCamera` needs the optional
+hand-eye calibration. :class:`TableCamera` is a dry-run stand-in (URSim has
+no camera): the depth a camera would see of a bare table from where the arm
+says it is. :class:`RealSenseCamera` needs the optional
 ``pyrealsense2`` package (``pip install 'deictic[realsense]'``; its wheel also
 needs the system's ``libusb-1.0``) and is imported only when used.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.camera import Intrinsics
+from shared.camera import Intrinsics, Pose3
 
 
 class CameraError(RuntimeError):
@@ -83,3 +86,25 @@ class RealSenseCamera:
         if self._pipeline is not None:
             self._pipeline.stop()
             self._pipeline = None
+
+
+class TableCamera:
+    """The depth image of an empty table (z = 0) from the camera's current pose."""
+
+    def __init__(self, intrinsics: Intrinsics, pose: Callable[[], Pose3]) -> None:
+        self.intrinsics = intrinsics
+        self.pose = pose
+        """world_from_camera now, e.g. from the arm's measured TCP and the calibration."""
+
+    def capture(self) -> NDArray[np.float32]:
+        i = self.intrinsics
+        cam = self.pose()
+        xn = (np.arange(i.width) - i.cx) / i.fx
+        yn = (np.arange(i.height) - i.cy) / i.fy
+        # The ray of pixel (u, v) is (xn, yn, 1) in the camera frame, so the table's z-depth
+        # is where t + d R (xn, yn, 1) reaches z = 0.
+        r = cam.rotation
+        down = r[2, 0] * xn[None, :] + r[2, 1] * yn[:, None] + r[2, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = -cam.translation[2] / down
+        return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)

@@ -42,6 +42,13 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         help="Robotiq gripper socket (default: the robot's, port 63352); e.g. a "
         "robot_client.robotiq_stub beside URSim",
     )
+    r.add_argument(
+        "--camera",
+        choices=("realsense", "table"),
+        default="realsense",
+        help="--backend ur: the wrist RealSense, or 'table' (an empty table seen from the "
+        "measured pose: dry runs against URSim)",
+    )
     r.add_argument("--task", required=True, help="task to run (sim: its scene and success test)")
     r.add_argument("--stage", type=int, help="curriculum stage of the sim task (block-align 1-8)")
     r.add_argument(
@@ -69,6 +76,7 @@ class RobotRunConfig:
     backend: str
     robot_ip: str | None
     gripper: tuple[str, int] | None
+    camera: str
     task: str
     task_options: dict[str, object]
     episodes: int
@@ -115,6 +123,7 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         a.backend,
         a.robot_ip,
         gripper,
+        a.camera,
         a.task,
         options,
         a.episodes,
@@ -244,21 +253,26 @@ def _run(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
             finally:
                 cell.close()
         else:
-            from robot_client.camera import RealSenseCamera
+            from robot_client.camera import DepthCamera, RealSenseCamera, TableCamera
             from robot_client.robotiq import PORT, RobotiqConfig
             from robot_client.ur_backend import connect_ur
 
             assert cfg.robot_ip is not None
             host, port = cfg.gripper or (cfg.robot_ip, PORT)
             robot = connect_ur(cfg.robot_ip, cal, RobotiqConfig(host=host, port=port))
-            camera = RealSenseCamera(cal.camera.intrinsics())
+            realsense = RealSenseCamera(cal.camera.intrinsics())
+            camera: DepthCamera = realsense
+            if cfg.camera == "table":
+                camera = TableCamera(
+                    cal.camera.intrinsics(), lambda: cal.camera_pose(robot.tcp_matrix())
+                )
             max_steps = cfg.max_steps or 10
             judge = OperatorEpisodes(sys.stdin, sys.stderr)
             try:
                 loop = RobotLoop(robot, camera, cal, policy, judge, on_step)
                 result = loop.run(LoopConfig(cfg.episodes, max_steps, cfg.seed))
             finally:
-                camera.stop()
+                realsense.stop()
     finally:
         policy.close()
     return result

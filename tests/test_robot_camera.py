@@ -4,14 +4,20 @@ from __future__ import annotations
 
 import importlib.util
 import io
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from robot_client.camera import CameraError, RealSenseCamera, clip_depth
+from robot_client.calibration import load_calibration
+from robot_client.camera import CameraError, RealSenseCamera, TableCamera, clip_depth
 from robot_client.cli import OperatorEpisodes
+from robot_client.frames import top_down_matrix
 from robot_client.loop import StepOutcome
-from shared.camera import Intrinsics
+from shared.camera import Intrinsics, Pose3
+from shared.stitching import View, stitch
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "robot_client" / "calibration.example.toml"
 
 
 def test_clip_depth_drops_near_far_and_invalid_readings() -> None:
@@ -38,3 +44,21 @@ def test_operator_resets_and_judges() -> None:
     assert judge.after_step(True) == StepOutcome(0.0, False, False)
     assert judge.after_step(True) == StepOutcome(1.0, True, True)
     assert stderr.getvalue() == "reset the scene, then press Enter: solved? [y/N] solved? [y/N] "
+
+
+def test_table_camera_sees_a_flat_table_and_stitches_to_zero() -> None:
+    cal = load_calibration(EXAMPLE)
+    intr = cal.camera.intrinsics()
+    pose = Pose3.look_at((0.0, 0.0, 0.45), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0))
+    depth = TableCamera(intr, lambda: pose).capture()
+    np.testing.assert_allclose(depth, 0.45, rtol=1e-6)  # z-depth of a plane facing the camera
+    tilted = Pose3.look_at((0.0, -0.3, 0.45), (0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0))
+    d2 = TableCamera(intr, lambda: tilted).capture()
+    assert d2.min() > 0 and d2[0].mean() > d2[-1].mean()  # the top rows look farther away
+    views = []
+    for vp in cal.view_poses():
+        cam = cal.camera_pose(top_down_matrix(vp))
+        views.append(View(TableCamera(intr, lambda c=cam: c).capture(), intr, cam))
+    out = stitch(views, cal.grid())
+    assert out.valid.all()
+    assert np.abs(out.heightmap.data).max() < 1e-5
