@@ -139,9 +139,11 @@ def over_zenoh(out: Path, producers: int, episodes: int) -> dict[str, float]:
         for i in range(producers):
             cmd = [sys.executable, __file__, "--produce", endpoint, f"p{i}", str(episodes)]
             procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True))
-        for p in procs:
+        t0 = 0.0
+        for i, p in enumerate(procs):
             assert p.stdout is not None and p.stdout.readline().strip() == "go"
-        t0 = time.perf_counter()
+            if i == 0:  # the clock starts with the first producer, a conservative window
+                t0 = time.perf_counter()
         total = producers * episodes
         deadline = t0 + 120
         while lrn.stats.accepted + lrn.stats.duplicates < total and time.perf_counter() < deadline:
