@@ -170,12 +170,9 @@ def _publisher(
         if not token_file.is_file():
             raise ValueError(f"no such token file: {token_file}")
         token = token_file.read_text().strip()
-    import shared.api as api
+    from shared.publish import publish_checkpoint
 
-    fn = getattr(api, "publish_checkpoint", None)
-    if fn is None:
-        raise ValueError("--publish-to needs shared.api.publish_checkpoint, which is not here yet")
-    return url, fn, token
+    return url, publish_checkpoint, token
 
 
 def cmd_learner(a: argparse.Namespace, cfg: TrainConfig) -> int:
