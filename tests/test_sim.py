@@ -308,3 +308,30 @@ def test_a_place_one_step_beside_an_object_sees_it(stage: int) -> None:
             assert float(patch.max()) > 0.01, (dx, dy)
     finally:
         task.close()
+
+
+@pytest.mark.parametrize("stage", [4, 6])
+def test_objects_spawn_at_poses_of_the_rotated_lattice(stage: int) -> None:
+    """On a rotated lattice each object lies on the grid of its own orientation, so the
+    pick across it and the places one step along its axes are lattice actions."""
+    from shared.lattice import action_to_index
+
+    task = make_task("block-align", stage=stage, rotated_lattice=True)
+    try:
+        step = task.lattice_step  # type: ignore[attr-defined]
+        for seed in range(5):
+            task.reset(seed=seed)
+            for x, y, yaw in task.initial_poses:
+                action_to_index(task.lattice, Action("pick", x, y, yaw), tol=1e-6)
+                c, s = math.cos(yaw), math.sin(yaw)
+                on = 0
+                for dx, dy in ((c, s), (-c, -s), (-s, c), (s, -c)):
+                    try:
+                        place = Action("place", x + step * dx, y + step * dy, yaw)
+                        action_to_index(task.lattice, place, tol=1e-6)
+                        on += 1
+                    except ValueError:
+                        pass  # beyond the grid's edge
+                assert on >= 2, (seed, x, y, yaw)
+    finally:
+        task.close()

@@ -39,6 +39,8 @@ SIDE_GAP = 0.014
 """Side by side the jaws close across the gap, so a finger pad must fit in it."""
 SLACK_IN, SLACK_OUT, LATERAL = 0.005, 0.02, 0.015
 PARALLEL = math.radians(15)
+SPAWN_MARGIN = 0.04
+"""Objects spawn at least this far inside the workspace edge."""
 STEP_SLACK = 0.01
 """On a coarse stage the nearest lattice neighbour is a whole step away; "beside"
 then reaches one lattice step plus this, so every stage is solvable on its lattice."""
@@ -102,28 +104,33 @@ class BlockAlign(SimTask):
     # -- scene --------------------------------------------------------------------
 
     def spawn(self, rng: np.random.Generator) -> None:
-        positions = self.lattice.positions[0]
-        thetas = self.lattice.thetas
+        # Each object lies at a lattice pose: a position of its own orientation's grid,
+        # so a pick across it and a place one step along its axes are lattice actions
+        # (on a rotated lattice the grid of a 45-degree orientation is not grid 0).
+        lat = self.lattice
+        half = self.cfg.workspace.size / 2 - SPAWN_MARGIN
         min_dist = 0.09
         for _ in range(10_000):
-            i, j = rng.choice(len(positions), size=2, replace=False)
-            yaws = rng.choice(thetas, size=2)
-            (xa, ya), (xb, yb) = positions[i], positions[j]
-            if math.hypot(xa - xb, ya - yb) < min_dist:
+            orient = rng.integers(lat.n_orientations, size=2)
+            idx = rng.integers(lat.n_positions, size=2)
+            poses = [
+                (float(lat.positions[o, i, 0]), float(lat.positions[o, i, 1]), float(lat.thetas[o]))
+                for o, i in zip(orient, idx, strict=True)
+            ]
+            a, b = poses
+            if math.hypot(a[0] - b[0], a[1] - b[1]) < min_dist:
                 continue
-            a, b = (float(xa), float(ya), float(yaws[0])), (float(xb), float(yb), float(yaws[1]))
+            if any(abs(p[0]) > half or abs(p[1]) > half for p in poses):
+                continue  # a turned grid's corner off the table
             if self.in_line(a, b) or self.in_line(b, a):
                 continue  # already solved before the first step
-            if all(
-                self.accepts_pose(x, y, t)
-                for (x, y), t in zip((positions[i], positions[j]), yaws, strict=True)
-            ):
+            if all(self.accepts_pose(*p) for p in poses):
                 break
         else:
             raise RuntimeError("could not sample a block-align scene for this split")
-        for (x, y), yaw in zip((positions[i], positions[j]), yaws, strict=True):
-            self.objects.append(self._add(float(x), float(y), float(yaw), self.size_factor(rng)))
-            self.initial_poses.append((float(x), float(y), float(yaw)))
+        for x, y, yaw in poses:
+            self.objects.append(self._add(x, y, yaw, self.size_factor(rng)))
+            self.initial_poses.append((x, y, yaw))
         self.feasible = bool(self._targets(0, 1) or self._targets(1, 0))
 
     def _add(self, x: float, y: float, yaw: float, scale: float) -> int:
