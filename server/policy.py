@@ -106,11 +106,8 @@ class LoadedPolicy:
             self.evaluation_note = "flat DQN baseline: one forward pass over the whole image"
         elif isinstance(model, DeicticQ) and model.net.cfg.valid:
             try:
+                # Dense scoring never builds the crop-and-batch taps (DeicticQ.taps).
                 self.evaluator = DenseDeicticQ(model).to(device).eval()
-                # Dense scoring never reads the crop-and-batch taps (~370 MB on the
-                # stage-8 lattice); free them so K kept versions stay small.
-                model.index = model.index.new_empty((0, 4))
-                model.weight = model.weight.new_empty((0, 4))
                 self.evaluation = "dense"
                 self.evaluation_note = "exact dense evaluation over the whole lattice"
             except ValueError as e:

@@ -151,12 +151,11 @@ class DeicticQ(nn.Module):
     """Q'(f(s), g_s(a)) over a lattice, cropping patches from the state's image.
 
     The crop taps depend only on the lattice and the heightmap grid, so they
-    are computed once (not saved: the weights of ``net`` are lattice-free and
-    can be moved to another lattice or grid with :meth:`on_lattice`).
+    are computed once, on first use (not saved: the weights of ``net`` are
+    lattice-free and can be moved to another lattice or grid with
+    :meth:`on_lattice`). Dense evaluation never reads them, and on the stage-8
+    lattice they take about 370 MB.
     """
-
-    index: Tensor
-    weight: Tensor
 
     def __init__(
         self,
@@ -172,23 +171,35 @@ class DeicticQ(nn.Module):
         self.image = image
         self.crop_size = crop_size
         self.min_patch_height = min_patch_height
-        taps = lattice_taps(lattice, image.shape, image.pixel_size, image.origin, crop_size)
-        self.register_buffer("index", torch.from_numpy(taps.pixel), persistent=False)
-        self.register_buffer(
-            "weight", torch.from_numpy(taps.weight.astype(np.float32)), persistent=False
-        )
+        self._taps: tuple[Tensor, Tensor] | None = None
+
+    def _apply(self, fn: Any, recurse: bool = True) -> DeicticQ:
+        # .to()/.cuda(): built taps would stay behind; rebuild them where the net now is.
+        self._taps = None
+        return super()._apply(fn, recurse)
+
+    def taps(self) -> tuple[Tensor, Tensor]:
+        """(pixel index, bilinear weight) of every pose's crop, built on first use."""
+        if self._taps is None:
+            im = self.image
+            taps = lattice_taps(self.lattice, im.shape, im.pixel_size, im.origin, self.crop_size)
+            dev = next(self.net.parameters()).device
+            self._taps = (
+                torch.from_numpy(taps.pixel).to(dev),
+                torch.from_numpy(taps.weight.astype(np.float32)).to(dev),
+            )
+        return self._taps
 
     def on_lattice(self, lattice: Lattice, image: ImageSpec) -> DeicticQ:
         """The same Q' network acting over another lattice or heightmap grid."""
-        return DeicticQ(self.net, lattice, image, self.crop_size, self.min_patch_height).to(
-            self.index.device
-        )
+        return DeicticQ(self.net, lattice, image, self.crop_size, self.min_patch_height)
 
     def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
         """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M) poses."""
+        index, weight = self.taps()
         if poses is None:
-            return read_taps(image, self.index, self.weight)
-        return read_taps(image, self.index[poses], self.weight[poses], batched=True)
+            return read_taps(image, index, weight)
+        return read_taps(image, index[poses], weight[poses], batched=True)
 
     def all_q(self, states: StateBatch) -> Tensor:
         b = states.image.shape[0]
