@@ -127,6 +127,11 @@ def _add_train_options(t: argparse.ArgumentParser) -> None:
         help="height heuristic: skip poses whose patch is below this (m); 0 is off",
     )
     t.add_argument(
+        "--hand-mask",
+        action="store_true",
+        help="only picks with an empty hand and places holding (no no-op effector choices)",
+    )
+    t.add_argument(
         "--eta",
         type=_unit_float,
         default=0.0,
@@ -151,6 +156,7 @@ def _add_train_options(t: argparse.ArgumentParser) -> None:
     t.add_argument(
         "--stage-window", type=_positive_int, default=100, help="episodes in that window"
     )
+    t.add_argument("--last-stage", type=_positive_int, help="stop the curriculum at this stage")
     t.add_argument(
         "--stage-greedy-every",
         type=_non_negative_int,
@@ -228,11 +234,12 @@ def _train_config(a: argparse.Namespace) -> TrainConfig:
         progress=not a.no_progress,
         eps_start=a.eps_start,
         min_patch_height=a.min_patch_height,
+        hand_mask=a.hand_mask,
         hierarchy_eta=a.eta,
         dense=a.dense,
         dqn=DQNConfig(prioritized=a.prioritized, double=a.double, value_target=a.value_target),
         curriculum=(
-            CurriculumConfig(a.stage_threshold, a.stage_window, a.stage_greedy_every)
+            CurriculumConfig(a.stage_threshold, a.stage_window, a.last_stage, a.stage_greedy_every)
             if a.curriculum
             else None
         ),

@@ -86,6 +86,9 @@ class ControlMeta(_Meta):
     weights_version: int = Field(ge=-1)
     updates: int = Field(ge=0)
     episodes: int = Field(ge=0)
+    greedy_every: int = Field(default=0, ge=0)
+    """Workers play every n-th episode greedily (epsilon 0): the episodes the curriculum
+    watches (workers.curriculum); 0: none."""
     stop: bool = False
     """The run is over: workers exit."""
     acks: dict[str, tuple[int, int]] = Field(default_factory=dict)

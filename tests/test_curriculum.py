@@ -97,3 +97,23 @@ def test_watched_episodes_are_greedy_and_only_they_fill_the_window(tmp_path: Pat
     with open(res.out / "metrics.csv", newline="") as f:
         eps = [float(r["epsilon"]) for r in csv.DictReader(f)]
     assert [e == 0.0 for e in eps] == [False, False, True, False, False, True]
+
+
+def test_last_stage_shortens_the_curriculum(tmp_path: Path) -> None:
+    def cfg(last: int) -> TrainConfig:
+        return TrainConfig(
+            task="block-align",
+            episodes=1,
+            out=tmp_path,
+            device="cpu",
+            progress=False,
+            curriculum=CurriculumConfig(last_stage=last),
+        )
+
+    run = Trainer(cfg(2))
+    try:
+        assert run.curriculum is not None and run.curriculum.last == 2
+    finally:
+        run.close()
+    with pytest.raises(ValueError, match="last stage 9"):
+        Trainer(cfg(9))

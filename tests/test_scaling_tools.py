@@ -12,7 +12,7 @@ from shared.abstraction import AbstractState
 from shared.learning.dqn import DQN, DQNConfig
 from shared.learning.networks import ConvConfig
 from shared.learning.prioritized import PrioritizedReplay, SumTree
-from shared.learning.qmodels import ImageSpec, build_qmodel, state_batch
+from shared.learning.qmodels import ImageSpec, StateBatch, build_qmodel, state_batch
 from shared.learning.replay import Transition
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig, GridState
 from workers.train import TrainConfig, train
@@ -263,3 +263,35 @@ def test_deictic_with_hierarchy_learns(tmp_path: Path) -> None:
         )
     )
     assert res.final_eval.success_rate >= 0.9
+
+
+@pytest.mark.parametrize("kind", ["deictic", "dense", "hier", "dqn"])
+def test_hand_mask_allows_picks_empty_and_places_holding(kind: str) -> None:
+    from shared.heightmap import centred_origin
+    from shared.lattice import Lattice
+    from shared.learning.dense import DenseDeicticQ
+
+    torch.manual_seed(0)
+    ps = 0.01
+    image = ImageSpec((60, 60), ps, centred_origin((60, 60), ps))
+    rotated = kind == "dense"
+    lat = (Lattice.rotated_grid if rotated else Lattice.grid)(4, 4, 3 * ps, 2)
+    algo = "dqn" if kind == "dqn" else "deictic"
+    eta = 0.5 if kind == "hier" else 0.0
+    model = build_qmodel(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta, True)
+    if kind == "dense":
+        model = DenseDeicticQ(model)  # type: ignore[arg-type]
+    g = torch.Generator().manual_seed(3)
+    hand = torch.tensor([0.0, 1.0])
+    batch = StateBatch(torch.rand(2, 60, 60, generator=g) * 0.05, hand, None)
+    n = lat.n_poses
+    with torch.no_grad():
+        q = model.all_q(batch)
+        mask = model.action_mask(batch)
+    assert mask is not None
+    assert mask[0, :n].all() and not mask[0, n:].any()  # empty hand: picks only
+    assert mask[1, n:].all() and not mask[1, :n].any()  # holding: places only
+    assert torch.isneginf(q[0, n:]).all() and torch.isneginf(q[1, :n]).all()
+    assert torch.isfinite(q[0, :n]).any() and torch.isfinite(q[1, n:]).any()
+    off = build_qmodel(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta)
+    assert off.action_mask(batch) is None

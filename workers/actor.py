@@ -141,6 +141,7 @@ def model_from_spec(spec: dict[str, Any]) -> QFunction:
         ConvConfig.from_dict(spec["network"]),
         float(spec.get("min_patch_height", 0.0)),
         float(spec.get("hierarchy_eta", 0.0)),
+        bool(spec.get("hand_mask", False)),
     )
 
 
@@ -300,6 +301,8 @@ class Actor:
         c, p, task = self.control, self.policy, self.task
         assert c is not None and p is not None and task is not None
         eps, gamma, stage = c.epsilon, c.gamma, c.stage
+        if c.greedy_every > 0 and self.episodes % c.greedy_every == c.greedy_every - 1:
+            eps = 0.0  # an episode the curriculum watches
         obs = task.reset()
         tracker = HistoryTracker(p.k, task.crop_size)
         state = tracker.reset(obs.hand)

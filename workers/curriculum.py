@@ -27,6 +27,8 @@ class CurriculumConfig:
     """Training success rate over the window that ends a stage."""
     window: int = 100
     """Watched episodes in the moving window (also the fewest a stage gets)."""
+    last_stage: int | None = None
+    """Stop advancing at this stage (a short curriculum); None: the task's last."""
     greedy_every: int = 4
     """Play every n-th training episode greedily and watch only those; 0 watches all."""
 

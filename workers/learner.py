@@ -272,6 +272,7 @@ class Learner:
             task_options=dict(t.options),
             min_patch_height=t.cfg.min_patch_height,
             hierarchy_eta=t.cfg.hierarchy_eta,
+            hand_mask=t.cfg.hand_mask,
         )
 
     # ----- receive path -----
@@ -369,7 +370,9 @@ class Learner:
         }
         t.ep_rows.append(row)
         t._metrics.write(row)
-        if t.curriculum is not None:
+        cur = t.curriculum
+        watched = cur is not None and (cur.cfg.greedy_every <= 0 or m.epsilon == 0.0)
+        if t.curriculum is not None and watched:
             switch = t.curriculum.record(self.episodes, m.success)
             if switch is not None:
                 tqdm.write(
@@ -416,6 +419,7 @@ class Learner:
             weights_version=self.weights_version,
             updates=self.trainer.dqn.updates,
             episodes=self.episodes,
+            greedy_every=0 if t.curriculum is None else t.curriculum.greedy_every,
             stop=stop,
             acks=dict(self._acks),
         )

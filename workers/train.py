@@ -79,6 +79,8 @@ class TrainConfig:
     min_patch_height: float = 0.0
     """Height heuristic (§4): skip poses whose patch is lower than this everywhere; 0 is off."""
     hierarchy_eta: float = 0.0
+    hand_mask: bool = False
+    """Only picks with an empty hand and places with a full one (qmodels.hand_keep)."""
     """Q1'/Q2' hierarchy (§4): fraction of positions Q2' examines; 0 is off."""
     dense: bool = False
     """Score every action with exact dense evaluation (deictic on a simulated task): the
@@ -144,7 +146,10 @@ class Trainer:
             if "stage" not in self.options:
                 self.options["stage"] = 1
                 self._open_tasks()
-            self.curriculum = Curriculum(int(self.options["stage"]), len(stages), cfg.curriculum)
+            last = cfg.curriculum.last_stage or len(stages)
+            if not 1 <= last <= len(stages):
+                raise ValueError(f"{cfg.task} has stages 1-{len(stages)}, not a last stage {last}")
+            self.curriculum = Curriculum(int(self.options["stage"]), last, cfg.curriculum)
         assert self.task is not None
         self.obs: Observation = self.task.reset(seed=cfg.seed)
         hm = self.obs.heightmap
@@ -158,6 +163,7 @@ class Trainer:
             self.conv,
             cfg.min_patch_height,
             cfg.hierarchy_eta,
+            cfg.hand_mask,
         )
         if cfg.dense:
             assert isinstance(model, DeicticQ)
@@ -367,6 +373,7 @@ class Trainer:
             task_options=dict(self.options),
             min_patch_height=cfg.min_patch_height,
             hierarchy_eta=cfg.hierarchy_eta,
+            hand_mask=cfg.hand_mask,
         )
         online = self.dqn.online
         save_checkpoint(ckpt, online.q if isinstance(online, DenseDeicticQ) else online, meta)

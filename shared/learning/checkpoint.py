@@ -54,6 +54,8 @@ class CheckpointMeta:
     """Height heuristic threshold in metres (0: off)."""
     hierarchy_eta: float = 0.0
     """Fraction of positions the Q1'/Q2' hierarchy examines (0: no hierarchy)."""
+    hand_mask: bool = False
+    """Only the effectors the gripper state makes sense of (qmodels.hand_keep)."""
     code_version: str = __version__
     format_version: int = FORMAT_VERSION
 
@@ -120,6 +122,7 @@ def load_model(
             ConvConfig.from_dict(meta.network),
             meta.min_patch_height,
             meta.hierarchy_eta,
+            meta.hand_mask,
         )
         model.load_state_dict(tensors, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:

@@ -26,7 +26,14 @@ from torch import Tensor, nn
 from shared.geometry import crop_taps
 from shared.heightmap import world_to_pixel
 from shared.lattice import Lattice
-from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch, height_keep, read_taps
+from shared.learning.qmodels import (
+    DeicticQ,
+    ImageSpec,
+    StateBatch,
+    both,
+    height_keep,
+    read_taps,
+)
 
 
 def grid_of(lattice: Lattice, pixel_size: float) -> tuple[int, int, tuple[float, float]]:
@@ -112,7 +119,7 @@ class DenseDeicticQ(nn.Module):
         net = self.q.net
         b, o_n, n = states.image.shape[0], self.lattice.n_orientations, self.side
         x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
-        mask = self._mask(x, b)
+        mask = self._mask(x, b, states.hand)
         z = x * net.cfg.height_scale
         for kind, m, k, stride, dil in self._plan:
             if kind == "conv":
@@ -147,17 +154,19 @@ class DenseDeicticQ(nn.Module):
     def action_mask(self, states: StateBatch) -> Tensor | None:
         """The height heuristic from window maxima of the rotated images (as exact as crops)."""
         if self.q.min_patch_height <= 0:
-            return None
+            return self.q.hand_keep(states.hand)
         b, o_n = states.image.shape[0], self.lattice.n_orientations
         x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
-        return self._mask(x, b)
+        return self._mask(x, b, states.hand)
 
-    def _mask(self, rotated: Tensor, b: int) -> Tensor | None:
-        """Height-heuristic mask from already sampled (B*O, 1, L, L) rotated images."""
-        if self.q.min_patch_height <= 0:
-            return None
-        peak = F.max_pool2d(rotated, self.crop_size, stride=self.step).reshape(b, -1)  # (B, O*P)
-        return height_keep(peak, self.q.min_patch_height, len(self.lattice.effectors))
+    def _mask(self, rotated: Tensor, b: int, hand: Tensor) -> Tensor | None:
+        """Height-heuristic mask from already sampled (B*O, 1, L, L) rotated images, and
+        the hand mask."""
+        height = None
+        if self.q.min_patch_height > 0:
+            peak = F.max_pool2d(rotated, self.crop_size, stride=self.step).reshape(b, -1)
+            height = height_keep(peak, self.q.min_patch_height, len(self.lattice.effectors))
+        return both(height, self.q.hand_keep(hand))
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         return self.q.taken_q(states, actions)

@@ -10,6 +10,7 @@ multiple actions as a batch").
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
@@ -82,6 +83,26 @@ def height_keep(peak: Tensor, threshold: float, n_effectors: int) -> Tensor:
     return keep.repeat(1, n_effectors)
 
 
+def hand_keep(hand: Tensor, effectors: Sequence[str], n_poses: int) -> Tensor:
+    """Effectors the gripper state allows, (B,) hand -> (B, E * P): a pick only with an
+    empty hand, a place only holding; any other effector always. A pick with a full hand
+    or a place with an empty one changes nothing, and a greedy policy that rates such a
+    no-op highest repeats it for the rest of the episode."""
+    holding = hand >= 0.5
+    cols = []
+    for name in effectors:
+        ok = ~holding if name == "pick" else holding if name == "place" else holding | ~holding
+        cols.append(ok.unsqueeze(1).expand(-1, n_poses))
+    return torch.cat(cols, dim=1)
+
+
+def both(a: Tensor | None, b: Tensor | None) -> Tensor | None:
+    """The intersection of two optional action masks."""
+    if a is None:
+        return b
+    return a if b is None else a & b
+
+
 class ContractError(ValueError):
     """A lattice or heightmap grid that a model cannot act on."""
 
@@ -115,21 +136,28 @@ class QModel(Protocol):
 class FlatQ(nn.Module):
     """The flat DQN baseline over a fixed lattice."""
 
-    def __init__(self, lattice: Lattice, image: ImageSpec, cfg: ConvConfig) -> None:
+    def __init__(
+        self, lattice: Lattice, image: ImageSpec, cfg: ConvConfig, hand_mask: bool = False
+    ) -> None:
         super().__init__()
         self.lattice = lattice
         self.image = image
+        self.hand_mask = hand_mask
         self.net = FlatDuelingQNet(image.shape, lattice.size, cfg)
 
     def all_q(self, states: StateBatch) -> Tensor:
-        return self.net(states.image, states.hand)
+        q = self.net(states.image, states.hand)
+        mask = self.action_mask(states)
+        return q if mask is None else q.masked_fill(~mask, float("-inf"))
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         return self.all_q(states).gather(1, actions.long().unsqueeze(1)).squeeze(1)
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
-        """The flat baseline scores every action."""
-        return None
+        """The hand mask (:func:`hand_keep`) if on; the flat baseline has no patches."""
+        if not self.hand_mask:
+            return None
+        return hand_keep(states.hand, self.lattice.effectors, self.lattice.n_poses)
 
     def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
         """No auxiliary network to train."""
@@ -141,7 +169,7 @@ class FlatQ(nn.Module):
         A flat Q-network's outputs are its lattice, so moving to a curriculum's
         next stage keeps what can carry over and starts the advantages anew.
         """
-        moved = FlatQ(lattice, self.image, self.net.cfg)
+        moved = FlatQ(lattice, self.image, self.net.cfg, self.hand_mask)
         own = {k: v for k, v in self.net.state_dict().items() if not k.startswith("advantage.")}
         moved.net.load_state_dict(own, strict=False)
         return moved.to(next(self.parameters()).device)
@@ -164,6 +192,7 @@ class DeicticQ(nn.Module):
         image: ImageSpec,
         crop_size: int,
         min_patch_height: float = 0.0,
+        hand_mask: bool = False,
     ) -> None:
         super().__init__()
         self.net = net
@@ -171,6 +200,8 @@ class DeicticQ(nn.Module):
         self.image = image
         self.crop_size = crop_size
         self.min_patch_height = min_patch_height
+        self.hand_mask = hand_mask
+        """Allow only the effectors the gripper state makes sense of (:func:`hand_keep`)."""
         self._taps: tuple[Tensor, Tensor] | None = None
 
     def _apply(self, fn: Any, recurse: bool = True) -> DeicticQ:
@@ -192,7 +223,9 @@ class DeicticQ(nn.Module):
 
     def on_lattice(self, lattice: Lattice, image: ImageSpec) -> DeicticQ:
         """The same Q' network acting over another lattice or heightmap grid."""
-        return DeicticQ(self.net, lattice, image, self.crop_size, self.min_patch_height)
+        return DeicticQ(
+            self.net, lattice, image, self.crop_size, self.min_patch_height, self.hand_mask
+        )
 
     def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
         """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M) poses."""
@@ -211,26 +244,34 @@ class DeicticQ(nn.Module):
         q = self.net.all_effectors(flat, hand, held)  # (B*P, E)
         # Lattice order is effector-major: index = e * P + pose.
         q = q.reshape(b, p, -1).transpose(1, 2).reshape(b, -1)
-        mask = self._mask(patches)
+        mask = self._mask(patches, states.hand)
         return q if mask is None else q.masked_fill(~mask, float("-inf"))
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
-        """(B, n_actions) True for the actions the height heuristic keeps, or None if off."""
-        return self._mask(self.patches(states.image))
+        """(B, n_actions) True for the actions the height heuristic and the hand mask keep,
+        or None if both are off."""
+        if self.min_patch_height <= 0 and not self.hand_mask:
+            return None
+        return self._mask(self.patches(states.image), states.hand)
 
     def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
         """No auxiliary network to train."""
         return None
 
-    def _mask(self, patches: Tensor) -> Tensor | None:
-        """§4's heuristic: drop poses whose patch shows nothing above ``min_patch_height``.
+    def _mask(self, patches: Tensor, hand: Tensor) -> Tensor | None:
+        """§4's heuristic: drop poses whose patch shows nothing above ``min_patch_height``
+        (a state whose every patch is empty keeps all its actions); and the hand mask."""
+        height = None
+        if self.min_patch_height > 0:
+            peak = patches.flatten(2).amax(dim=2)  # (B, P)
+            height = height_keep(peak, self.min_patch_height, len(self.lattice.effectors))
+        return both(height, self.hand_keep(hand))
 
-        A state whose every patch is empty keeps all its actions.
-        """
-        if self.min_patch_height <= 0:
+    def hand_keep(self, hand: Tensor) -> Tensor | None:
+        """The hand mask of a (B,) hand batch, or None if off."""
+        if not self.hand_mask:
             return None
-        peak = patches.flatten(2).amax(dim=2)  # (B, P)
-        return height_keep(peak, self.min_patch_height, len(self.lattice.effectors))
+        return hand_keep(hand, self.lattice.effectors, self.lattice.n_poses)
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         effector, pose = (
@@ -265,7 +306,7 @@ class HierarchicalQ(nn.Module):
         self.crop_size = q2.crop_size
         self.eta = eta
         fixed = Lattice(lat.positions[:1], lat.thetas[:1], lat.effectors)
-        self.q1 = DeicticQ(q1_net, fixed, q2.image, q2.crop_size, q2.min_patch_height)
+        self.q1 = DeicticQ(q1_net, fixed, q2.image, q2.crop_size, q2.min_patch_height, q2.hand_mask)
 
     @property
     def net(self) -> DeicticQNet:
@@ -297,7 +338,10 @@ class HierarchicalQ(nn.Module):
         vals = self.q2.net.all_effectors(patches, hand, held).reshape(b, m, -1)
         vals = vals.gather(2, eff.unsqueeze(2)).squeeze(2)
         out = vals.new_full((b, lat.size), float("-inf"))
-        return out.scatter(1, eff * lat.n_poses + poses, vals)
+        out = out.scatter(1, eff * lat.n_poses + poses, vals)
+        # Q1's top K can reach past the actions its masks keep; Q2' must not revive them.
+        mask = self.action_mask(states)
+        return out if mask is None else out.masked_fill(~mask, float("-inf"))
 
     def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
         return self.q2.taken_q(states, actions)
@@ -349,15 +393,17 @@ def build_qmodel(
     cfg: ConvConfig,
     min_patch_height: float = 0.0,
     hierarchy_eta: float = 0.0,
+    hand_mask: bool = False,
 ) -> QFunction:
     """A fresh Q-function for ``algo`` ('deictic' or 'dqn').
 
     ``min_patch_height`` > 0 turns on the height heuristic and ``hierarchy_eta`` > 0
-    the Q1'/Q2' hierarchy (deictic only).
+    the Q1'/Q2' hierarchy (deictic only); ``hand_mask`` allows only the effectors the
+    gripper state makes sense of (:func:`hand_keep`).
     """
     if algo == "deictic":
         net = DeicticQNet(crop_size, k, len(lattice.effectors), cfg)
-        q = DeicticQ(net, lattice, image, crop_size, min_patch_height)
+        q = DeicticQ(net, lattice, image, crop_size, min_patch_height, hand_mask)
         if hierarchy_eta > 0:
             return HierarchicalQ(
                 q, DeicticQNet(crop_size, k, len(lattice.effectors), cfg), hierarchy_eta
@@ -370,7 +416,7 @@ def build_qmodel(
             raise ValueError(
                 "the height heuristic and the hierarchy need deictic patches; the flat DQN has none"
             )
-        return FlatQ(lattice, image, cfg)
+        return FlatQ(lattice, image, cfg, hand_mask)
     raise ValueError(f"unknown algo {algo!r}; choose from {ALGOS}")
 
 
