@@ -14,10 +14,9 @@ $(STAMP): pyproject.toml constraints.txt
 
 setup: $(STAMP)
 
+# The whole system on one machine: embedded Zenoh learner + 2 workers, policy server, sim UR5 client.
 demo: $(STAMP)
-	$(BIN)/deictic train --task grid-disk-5 --algo deictic --episodes 500 --seed 0 --out $(DEMO_OUT)
-	$(BIN)/deictic eval --checkpoint $(DEMO_OUT)/checkpoint.safetensors --task grid-disk-5 --episodes 200
-	@echo "learning curve: $(DEMO_OUT)/curve.png, metrics: $(DEMO_OUT)/metrics.csv"
+	$(BIN)/python scripts/demo.py --out $(DEMO_OUT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -67,7 +67,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=400, help="training episodes (all workers)")
     ap.add_argument("--last-stage", type=int, default=3, help="block-align curriculum: 1 to this")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--robot-episodes", type=int, default=5)
+    ap.add_argument("--robot-episodes", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     out: Path = a.out
@@ -88,7 +88,7 @@ def main() -> None:
                 "--stage-window",
                 "20",
             ),
-            *("--dense", "--prioritized", "--min-patch-height", "0.01"),
+            *("--dense", "--hand-mask", "--prioritized", "--min-patch-height", "0.01"),
             *("--eps-start", "0.5", "--eval-every", "0", "--eval-episodes", "20"),
             *("--workers", str(a.workers), "--episodes", str(a.episodes)),
             *("--seed", str(a.seed), "--out", str(train)),
