@@ -4,7 +4,8 @@ Arms (each a ``deictic train`` run in its own directory under ``--out``):
 
 - ``deictic``: deictic DQN through all 8 stages (Figure 4), with dense exact
   evaluation of every action, a V' target network, prioritized replay, the
-  height heuristic and epsilon from 0.5; then 200 greedy episodes at stage 8.
+  height heuristic, the hand mask and epsilon from 0.5; then 200 greedy
+  episodes at stage 8.
 - ``flat``: the flat dueling DQN on the same curriculum (a new output head per
   stage), beside it.
 - ``scratch-4`` / ``scratch-5``: stage 4 and stage 5 from a fresh network
@@ -44,7 +45,9 @@ import numpy as np  # noqa: E402
 from workers.curves import moving_average  # noqa: E402
 
 COMMON = ("--task", "block-align", "--prioritized", "--eps-start", "0.5", "--no-progress")
-DEICTIC = ("--dense", "--value-target", "--min-patch-height", "0.01")
+DEICTIC = ("--dense", "--value-target", "--hand-mask", "--min-patch-height", "0.01")
+HEURISTICS = ("--value-target", "--hand-mask", "--min-patch-height", "0.01")
+"""The hierarchy arms: as DEICTIC, on the crop-and-batch path."""
 WINDOW = 100
 
 
@@ -74,13 +77,13 @@ def arms(a: argparse.Namespace) -> dict[str, Arm]:
         "scratch-5": Arm("scratch-5", (*DEICTIC, "--stage", "5", *one), a.ablation_episodes, 5),
         "hier": Arm(
             "hier",
-            ("--value-target", "--min-patch-height", "0.01", "--eta", "0.1", "--stage", "5", *one),
+            (*HEURISTICS, "--eta", "0.1", "--stage", "5", *one),
             a.ablation_episodes,
             5,
         ),
         "nohier": Arm(
             "nohier",
-            ("--value-target", "--min-patch-height", "0.01", "--stage", "5", *one),
+            (*HEURISTICS, "--stage", "5", *one),
             a.ablation_episodes,
             5,
         ),
