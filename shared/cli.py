@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -247,16 +248,24 @@ def _train_config(a: argparse.Namespace) -> TrainConfig:
     )
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM as Ctrl-C: the trainer stops after the current step and writes its outputs."""
+    raise KeyboardInterrupt
+
+
 def _cmd_train(a: argparse.Namespace) -> int:
     from workers.train import train
 
     cfg = _train_config(a)
     if a.workers:
         return _distributed(lambda: _dcli().cmd_train_workers(a, cfg))
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # docker stop, kill: save and exit
     try:
         res = train(cfg)
     except ValueError as err:  # bad combinations, e.g. --algo dqn --k 2
         raise UsageError(str(err)) from err
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     summary = {
         "out": str(res.out),
         "checkpoint": str(res.checkpoint),
@@ -264,9 +273,11 @@ def _cmd_train(a: argparse.Namespace) -> int:
         "env_steps": res.env_steps,
         "updates": res.updates,
         "wall_s": round(res.wall_s, 2),
+        "episodes_done": res.episodes,
+        "interrupted": res.interrupted,
     }
     print(json.dumps(summary))
-    return 0
+    return 130 if res.interrupted else 0
 
 
 def _cmd_render(a: argparse.Namespace) -> int:

@@ -232,3 +232,34 @@ def test_train_with_every_scaling_tool_and_reload(tmp_path: Path) -> None:
     p = run("eval", "--checkpoint", str(out / "checkpoint.safetensors"), "--episodes", "3")
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["episodes"] == 3
+
+
+def test_sigterm_stops_training_and_keeps_the_checkpoint(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    from shared.learning.checkpoint import read_checkpoint
+
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [DEICTIC, "train", "--task", "grid-disk-3", "--episodes", "1000000", "--out", str(out)]
+        + ["--eval-every", "20", "--eval-episodes", "5", "--no-progress"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "eval.csv").exists() or len((out / "eval.csv").read_text().split()) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        stdout, _ = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    assert summary["interrupted"] is True and 20 <= summary["episodes_done"] < 1_000_000
+    _, meta = read_checkpoint(out / "checkpoint.safetensors")
+    assert meta.episodes == summary["episodes_done"]
+    assert (out / "curve.png").exists()

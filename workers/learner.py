@@ -507,6 +507,7 @@ class Learner:
                     self._status(bar, rates[0], rates[1])
             with self.lock:
                 last = self.trainer.evaluate(self.episodes)
+                self.trainer.episodes_done = self.episodes
                 result = self.trainer._write(last)
             self.checkpoint()
             for _ in range(5):  # control is best effort: say stop a few times

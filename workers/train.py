@@ -103,6 +103,10 @@ class TrainResult:
     env_steps: int
     updates: int
     wall_s: float
+    episodes: int = 0
+    """Training episodes completed."""
+    interrupted: bool = False
+    """Ctrl-C or SIGTERM ended the run before ``episodes`` of the config."""
 
 
 def train(cfg: TrainConfig) -> TrainResult:
@@ -122,6 +126,10 @@ class Trainer:
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
         self.t0 = time.perf_counter()
+        self.episodes_done = 0
+        """Training episodes completed (what the checkpoint records)."""
+        self.interrupted = False
+        """Whether Ctrl-C or SIGTERM ended the run early."""
         self.device = resolve_device(cfg.device)
         if self.device.type == "cpu":
             torch.set_num_threads(cfg.threads)
@@ -306,45 +314,54 @@ class Trainer:
             range(cfg.episodes), desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, unit="ep"
         )
         last_eval: EvalResult | None = None
-        for ep in bar:
-            eps = linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
-            cur = None if self.curriculum is None else self.curriculum.cfg
-            watched = cur is not None and cur.watches(ep)
-            if watched and cur is not None and cur.greedy_every > 0:
-                eps = 0.0  # a greedy episode the curriculum watches
-            stage = self.stage
-            total, solved, losses, steps = self.episode(eps)
-            recent.append(float(solved))
-            row: dict[str, float | int | str] = {
-                "episode": ep + 1,
-                "reward": total,
-                "success": int(solved),
-                "epsilon": round(eps, 5),
-                "loss": f"{np.mean(losses):.6g}" if losses else "",
-                "steps": steps,
-                "stage": stage,
-            }
-            self.ep_rows.append(row)
-            self._metrics.write(row)
-            if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
-                last_eval = self.evaluate(ep + 1)
-            if self.curriculum is not None and watched:
-                switch = self.curriculum.record(ep + 1, solved)
-                if switch is not None:
-                    bar.write(
-                        f"stage {switch.from_stage} -> {switch.to_stage} after episode "
-                        f"{switch.episode} (window success {switch.window_success:.2f})"
-                    )
-                    self.advance(switch.to_stage)
-            postfix = {"success": f"{np.mean(recent):.2f}", "eps": f"{eps:.2f}"}
-            if self.curriculum is not None:
-                postfix["stage"] = str(self.curriculum.stage)
-            if last_eval is not None:
-                postfix["greedy"] = f"{last_eval.success_rate:.2f}"
-            bar.set_postfix(postfix, refresh=False)
+        self.episodes_done = 0
+        try:
+            for ep in bar:
+                eps = linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
+                cur = None if self.curriculum is None else self.curriculum.cfg
+                watched = cur is not None and cur.watches(ep)
+                if watched and cur is not None and cur.greedy_every > 0:
+                    eps = 0.0  # a greedy episode the curriculum watches
+                stage = self.stage
+                total, solved, losses, steps = self.episode(eps)
+                recent.append(float(solved))
+                row: dict[str, float | int | str] = {
+                    "episode": ep + 1,
+                    "reward": total,
+                    "success": int(solved),
+                    "epsilon": round(eps, 5),
+                    "loss": f"{np.mean(losses):.6g}" if losses else "",
+                    "steps": steps,
+                    "stage": stage,
+                }
+                self.ep_rows.append(row)
+                self._metrics.write(row)
+                if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
+                    last_eval = self.evaluate(ep + 1)
+                if self.curriculum is not None and watched:
+                    switch = self.curriculum.record(ep + 1, solved)
+                    if switch is not None:
+                        bar.write(
+                            f"stage {switch.from_stage} -> {switch.to_stage} after episode "
+                            f"{switch.episode} (window success {switch.window_success:.2f})"
+                        )
+                        self.advance(switch.to_stage)
+                postfix = {"success": f"{np.mean(recent):.2f}", "eps": f"{eps:.2f}"}
+                if self.curriculum is not None:
+                    postfix["stage"] = str(self.curriculum.stage)
+                if last_eval is not None:
+                    postfix["greedy"] = f"{last_eval.success_rate:.2f}"
+                bar.set_postfix(postfix, refresh=False)
+                self.episodes_done = ep + 1
+        except KeyboardInterrupt:
+            # Ctrl-C or SIGTERM (the CLI turns it into this): keep what was learned.
+            self.interrupted = True
+            bar.write(f"interrupted after {self.episodes_done} episodes: writing outputs")
         bar.close()
-        if not self.eval_rows or self.eval_rows[-1]["episode"] != cfg.episodes:
-            last_eval = self.evaluate(cfg.episodes)
+        if self.interrupted and last_eval is not None:
+            pass  # stop promptly: the last greedy evaluation stands
+        elif not self.eval_rows or self.eval_rows[-1]["episode"] != self.episodes_done:
+            last_eval = self.evaluate(self.episodes_done)
         assert last_eval is not None
         return self._write(last_eval)
 
@@ -369,7 +386,7 @@ class Trainer:
             lattice=task.lattice.to_dict(),
             heightmap=self.image.to_dict(),
             step=self.dqn.updates,
-            episodes=cfg.episodes,
+            episodes=self.episodes_done,
             task_options=dict(self.options),
             min_patch_height=cfg.min_patch_height,
             hierarchy_eta=cfg.hierarchy_eta,
@@ -387,7 +404,16 @@ class Trainer:
             switches=[s.episode for s in switches],
         )
         wall = time.perf_counter() - self.t0
-        return TrainResult(out, ckpt, last_eval, self.env_steps, self.dqn.updates, wall)
+        return TrainResult(
+            out,
+            ckpt,
+            last_eval,
+            self.env_steps,
+            self.dqn.updates,
+            wall,
+            self.episodes_done,
+            self.interrupted,
+        )
 
 
 def _learn(dqn: DQN, replay: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> float:
