@@ -66,7 +66,7 @@ class Arm:
 def arms(a: argparse.Namespace) -> dict[str, Arm]:
     """The benchmark's arms with this invocation's episode budgets."""
     cur = (
-        *("--curriculum", "--stage-threshold", "0.9", "--stage-window", "50"),
+        *("--curriculum", "--stage-threshold", "0.8", "--stage-window", "50"),
         *("--eval-every", "250", "--eval-episodes", "50"),
     )
     one = ("--eval-every", "100", "--eval-episodes", "50")
@@ -115,10 +115,15 @@ def run_arm(arm: Arm, out: Path, seed: int, eval_episodes: int) -> dict[str, obj
         "--out",
         str(d),
     ]
-    t0 = time.perf_counter()
-    with open(d / "train.log", "w") as log:
-        subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT)
-    train_s = time.perf_counter() - t0
+    summary = d / "train.json"
+    if summary.exists():  # trained before, not yet evaluated: evaluate only
+        train_s = float(json.loads(summary.read_text())["train_wall_s"])
+    else:
+        t0 = time.perf_counter()
+        with open(d / "train.log", "w") as log:
+            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT)
+        train_s = time.perf_counter() - t0
+        summary.write_text(json.dumps({"train_wall_s": round(train_s, 1)}))
     ev = [
         *deictic_cmd(),
         "eval",

@@ -365,6 +365,9 @@ def _cmd_eval(a: argparse.Namespace) -> int:
             a.task = meta.task
             if a.task not in TASKS:
                 raise UsageError(f"checkpoint task {a.task!r} is not registered here")
+        if a.task == meta.task:
+            # The task as trained (e.g. its rotated lattice, where objects spawn on the
+            # grid of their own orientation), with what the command line says on top.
             options = {**meta.task_options, **options}
         task = make_task(a.task, **options)
         try:
