@@ -208,3 +208,25 @@ def test_embedded_train_with_two_workers_learns_grid_disk(tmp_path: Path) -> Non
         timeout=120,
     )
     assert p.returncode == 0 and json.loads(p.stdout)["success_rate"] >= 0.9
+
+
+def test_embedded_curriculum_advances_on_the_workers_greedy_episodes(tmp_path: Path) -> None:
+    """Block-align stage 1 -> 2 through Zenoh: workers play every 4th episode greedily and
+    only those fill the curriculum's window."""
+    import csv
+
+    out = tmp_path / "run"
+    cmd = [DEICTIC, "train", "--task", "block-align", "--curriculum", "--last-stage", "2"]
+    cmd += ["--stage-window", "10", "--stage-threshold", "0.8", "--dense", "--hand-mask"]
+    cmd += ["--min-patch-height", "0.01", "--prioritized", "--eps-start", "0.5"]
+    cmd += ["--workers", "2", "--episodes", "240", "--eval-every", "0", "--eval-episodes", "10"]
+    p = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    with open(out / "stages.csv", newline="") as f:
+        switches = list(csv.DictReader(f))
+    assert [(s["from_stage"], s["to_stage"]) for s in switches] == [("1", "2")]
+    with open(out / "metrics.csv", newline="") as f:
+        eps = [float(r["epsilon"]) for r in csv.DictReader(f)]
+    greedy = sum(e == 0.0 for e in eps) / len(eps)
+    assert 0.15 <= greedy <= 0.35, greedy  # every 4th episode of each worker
+    assert json.loads(p.stdout.strip().splitlines()[-1])["success_rate"] >= 0.8
