@@ -1,7 +1,10 @@
 # The actor-learner spread over containers (docs/distributed.md):
 #   docker compose up --build --scale worker=8
 # A Zenoh router, one learner and N workers connected to it, and the policy
-# server reading the learner's checkpoints from a shared volume.
+# server: it starts from the learner's checkpoint on the shared volume, and the
+# learner pushes every later checkpoint to it (PUT /v1/policy, hot swap). Both
+# read the management token from deploy/management.token, which you create:
+#   mkdir -p deploy && openssl rand -hex 32 > deploy/management.token
 services:
   router:
     # Same Zenoh protocol line as the eclipse-zenoh Python package (1.x).
@@ -36,8 +39,14 @@ services:
       - --no-progress
       - --out
       - /checkpoints/block-align
+      - --publish-to
+      - http://policy:8000
+      - --publish-token-file
+      - /run/secrets/management_token
     volumes:
       - checkpoints:/checkpoints
+    secrets:
+      - management_token
     depends_on:
       router:
         condition: service_healthy
@@ -63,10 +72,14 @@ services:
       - 0.0.0.0
       - --port
       - "8000"
+      - --token-file
+      - /run/secrets/management_token
     ports:
       - "8000:8000"
     volumes:
       - checkpoints:/checkpoints:ro
+    secrets:
+      - management_token
     depends_on:
       - learner
     # Restarts until the learner's first checkpoint exists.
@@ -74,3 +87,7 @@ services:
 
 volumes:
   checkpoints:
+
+secrets:
+  management_token:
+    file: ./deploy/management.token

@@ -4,10 +4,11 @@
 (or anything with the same methods, such as the tests' fake). Before each move
 it checks that both are connected and that the arm is not protective or
 emergency stopped; it then sends ``moveL(pose, speed, acceleration, True)``
-(asynchronous) and watches the move: a protective stop, an emergency stop or a
-lost connection stops it with ``stopL`` and raises ``MotionAborted``, as does
-a move that takes far longer than its length and speed allow or ends away
-from its target. :func:`connect_ur` builds the real interfaces; ur_rtde is
+(asynchronous) and watches the move: a protective stop is answered with
+``stopL`` and ``MotionAborted``; an emergency stop or a lost connection (where
+no command can reach the arm) raises ``MotionAborted`` at once, as does a move
+that takes far longer than its length and speed allow or ends away from its
+target. :func:`connect_ur` builds the real interfaces; ur_rtde is
 imported there only.
 """
 
