@@ -22,7 +22,6 @@ import csv
 import json
 import os
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
@@ -45,6 +44,7 @@ from shared.learning.checkpoint import CheckpointMeta, save_checkpoint  # noqa: 
 from shared.learning.dense import DenseDeicticQ  # noqa: E402
 from shared.learning.networks import ConvConfig  # noqa: E402
 from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch, build_qmodel  # noqa: E402
+from shared.net import free_port  # noqa: E402
 from shared.publish import publish_checkpoint  # noqa: E402
 
 PS = 0.005
@@ -98,12 +98,6 @@ def forward_ms(model: DeicticQ, hm: np.ndarray, threads: int, n: int) -> list[fl
             dense.all_q(state)
             out.append((time.perf_counter() - t0) * 1000)
     return out
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def hammer(

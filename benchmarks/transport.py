@@ -28,9 +28,9 @@ import numpy as np
 import zenoh
 
 from shared.learning.dqn import DQNConfig
+from shared.net import free_port
 from shared.transport import Keys, TransportConfig, open_session
 from shared.wire import TransitionsMeta, encode_transitions
-from workers.launch import free_port
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig
 from workers.train import TrainConfig

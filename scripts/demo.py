@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -28,14 +27,9 @@ from pathlib import Path
 
 import httpx
 
+from shared.net import free_port
+
 DEICTIC = str(Path(sys.executable).with_name("deictic"))
-
-
-def free_port() -> int:
-    """A free TCP port on loopback."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def run(cmd: list[str]) -> None:

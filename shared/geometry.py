@@ -13,6 +13,7 @@ Samples outside the image read 0 (Eq. 2's zero padding).
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -35,10 +36,9 @@ class BilinearTaps(NamedTuple):
     """(n, size, size, 4) bilinear weights, summing to 1 inside the image."""
 
 
-def rotation(theta: float) -> NDArray[np.float64]:
-    """The 2x2 counter-clockwise rotation matrix R(theta)."""
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -s], [s, c]])
+def wrap_angle(angle: float, period: float = 2 * math.pi) -> float:
+    """``angle`` folded into [-period / 2, period / 2) (period pi: a symmetric gripper)."""
+    return (angle + period / 2) % period - period / 2
 
 
 def patch_offsets(size: int) -> NDArray[np.float64]:

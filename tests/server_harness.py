@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -19,6 +18,7 @@ from shared.lattice import Lattice
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
 from shared.learning.networks import ConvConfig
 from shared.learning.qmodels import ImageSpec, build_qmodel
+from shared.net import free_port
 
 TOKEN = "test-management-token"
 STATE_KEY = "test-state-key-0123456789abcdef"
@@ -59,12 +59,6 @@ def make_checkpoint(
     )
     save_checkpoint(path, model, meta)
     return path
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextmanager

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import pytest
 
+from shared.net import free_port
 from shared.transport import Keys, TransportConfig, open_session
 from shared.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
-from workers.launch import free_port
 from workers.learner_state import load_state
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")

@@ -10,7 +10,6 @@ make it again is in ``tests/data/README.md``.
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -20,17 +19,13 @@ from pathlib import Path
 import httpx
 import pytest
 
+from shared.net import free_port
+
 DEICTIC = str(Path(sys.executable).with_name("deictic"))
 CHECKPOINT = Path(__file__).parent / "data" / "block_align_stage1.safetensors"
 EPISODES = 20
 MIN_SUCCESS = 0.8
 """The checkpoint solves 20/20 here; a frame, stitching or execution bug drops it far below."""
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,9 @@ import time
 from pathlib import Path
 
 import httpx
-from server_harness import free_port, make_checkpoint
+from server_harness import make_checkpoint
+
+from shared.net import free_port
 
 DEICTIC = Path(sys.executable).with_name("deictic")
 

@@ -8,12 +8,12 @@ on many hosts, only closer together. Worker logs go to ``out/worker-<i>.log``.
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from shared.net import free_port
 from shared.transport import TransportConfig
 from workers.learner import LearnerConfig, run_learner
 from workers.train import TrainResult
@@ -32,13 +32,6 @@ class LaunchConfig:
     """Worker processes to start."""
     port: int = 0
     """Loopback port of the router (0: pick a free one)."""
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def worker_command(endpoint: str, run: str, worker_id: str, seed: int) -> list[str]:

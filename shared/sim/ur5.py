@@ -30,6 +30,10 @@ from numpy.typing import ArrayLike, NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from shared.robot import ToolPose
+from shared.se3 import matrix_to_rotvec as rot_log
+from shared.se3 import rotvec_to_matrix as rot_exp
+from shared.se3 import top_down_rotation
+from shared.se3 import transform as _transform
 from shared.sim.gripper import FloatingGripper
 
 DH_D = (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823)
@@ -142,39 +146,6 @@ def jacobian(q: ArrayLike) -> Mat:
     return jac
 
 
-def _skew(w: Mat) -> Mat:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
-def rot_exp(w: ArrayLike) -> Mat:
-    """Rotation matrix of the rotation vector ``w`` (Rodrigues)."""
-    v = np.asarray(w, dtype=np.float64)
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3) + _skew(v)
-    k = _skew(v / angle)
-    return np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
-
-
-def rot_log(r: ArrayLike) -> Mat:
-    """Rotation vector of the rotation matrix ``r`` (inverse of :func:`rot_exp`)."""
-    m = np.asarray(r, dtype=np.float64)
-    cos = min(1.0, max(-1.0, (float(np.trace(m)) - 1.0) / 2.0))
-    angle = math.acos(cos)
-    vee = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
-    if angle < 1e-6:
-        return vee / 2.0
-    if angle > math.pi - 1e-4:
-        # sin(angle) ~ 0: read the axis off the symmetric part, R + I = 2 k k^T.
-        b = (m + np.eye(3)) / 2.0
-        i = int(np.argmax(np.diag(b)))
-        axis = b[:, i] / math.sqrt(max(b[i, i], 1e-12))
-        if float(axis @ vee) < 0:
-            axis = -axis
-        return axis * angle
-    return vee * (angle / (2.0 * math.sin(angle)))
-
-
 def inverse_kinematics(
     target: ArrayLike, seed: ArrayLike, max_iter: int = 100, damping: float = 1e-3
 ) -> tuple[Mat, float, float]:
@@ -202,19 +173,6 @@ def inverse_kinematics(
     pos_err = float(np.linalg.norm(t[:3, 3] - cur[:3, 3]))
     rot_err = float(np.linalg.norm(rot_log(t[:3, :3] @ cur[:3, :3].T)))
     return q, pos_err, rot_err
-
-
-def top_down_rotation(theta: float) -> Mat:
-    """Tool rotation pointing straight down with the jaw axis (tool x) at angle ``theta``."""
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
-
-
-def _transform(rot: Mat, pos: ArrayLike) -> Mat:
-    m = np.eye(4)
-    m[:3, :3] = rot
-    m[:3, 3] = np.asarray(pos, dtype=np.float64)
-    return m
 
 
 def _smoothstep(u: Mat) -> Mat:

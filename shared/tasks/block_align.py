@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from shared.geometry import wrap_angle
 from shared.lattice import Action
 from shared.tasks.curriculum import Stage, load_stages
 from shared.tasks.sim_task import SimTask, SimTaskConfig
@@ -62,11 +63,6 @@ class BlockAlignConfig(SimTaskConfig):
     apart, outside the 12 cm patch of a place beside an object, which could then never
     tell a good place from an empty one. Coarse stages therefore cover a central region
     of (side - 1) x max_step; stage 5 on is limited by the workspace instead."""
-
-
-def _wrap_pi(a: float) -> float:
-    """Angle difference folded into [-pi/2, pi/2) (blocks are symmetric under pi)."""
-    return (a + math.pi / 2) % math.pi - math.pi / 2
 
 
 class BlockAlign(SimTask):
@@ -155,7 +151,7 @@ class BlockAlign(SimTask):
         if self.disks:
             r2 = 2 * self.bcfg.disk_radius
             return r2 - SLACK_IN <= float(np.hypot(*d)) <= self._far(r2)
-        if abs(_wrap_pi(a[2] - b[2])) > PARALLEL:
+        if abs(wrap_angle(a[2] - b[2], math.pi)) > PARALLEL:  # blocks: symmetric under pi
             return False
         c, s = math.cos(b[2]), math.sin(b[2])
         u, v = abs(c * d[0] + s * d[1]), abs(-s * d[0] + c * d[1])

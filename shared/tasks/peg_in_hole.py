@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.footprint import pick_height
-from shared.geometry import held_tcp_xy
+from shared.geometry import held_tcp_xy, wrap_angle
 from shared.lattice import Action
 from shared.sim.scene import IDENTITY, Part
 from shared.tasks.base import Observation
@@ -63,11 +63,6 @@ class PegInHoleConfig(SimTaskConfig):
     """(x, y, yaw) of the hole in split ``test``; snapped to the lattice."""
     inserted_depth: float = 0.01
     """Highest the peg's bottom may stand above the table and count as inserted."""
-
-
-def _wrap(a: float, period: float) -> float:
-    """Angle folded into [-period/2, period/2)."""
-    return (a + period / 2) % period - period / 2
 
 
 class PegInHole(SimTask):
@@ -100,7 +95,7 @@ class PegInHole(SimTask):
         positions = self.lattice.positions[0]
         i = int(np.argmin(np.hypot(positions[:, 0] - pose[0], positions[:, 1] - pose[1])))
         thetas = self.lattice.thetas
-        o = int(np.argmin([abs(_wrap(pose[2] - t, math.pi)) for t in thetas]))
+        o = int(np.argmin([abs(wrap_angle(pose[2] - t, math.pi)) for t in thetas]))
         return (float(positions[i, 0]), float(positions[i, 1]), float(thetas[o]))
 
     # -- scene --------------------------------------------------------------------

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.geometry import wrap_angle
 from shared.lattice import Action
 from shared.tasks.base import StepResult
 from shared.tasks.sim_task import SimTask, SimTaskConfig
@@ -68,11 +69,6 @@ class StackRectConfig(SimTaskConfig):
             raise ValueError("stack-rect needs at least two blocks")
         if any(not 0 < w <= length or w >= self.gripper.stroke for w, length, _ in self.blocks):
             raise ValueError("each block needs 0 < short side <= long side, short side < stroke")
-
-
-def _wrap(angle: float, period: float) -> float:
-    """``angle`` folded into [-period / 2, period / 2)."""
-    return (angle + period / 2) % period - period / 2
 
 
 class Rect:
@@ -221,7 +217,7 @@ class StackRect(SimTask):
             # squares under pi/2); the jaws themselves turn the short way (carry_angle).
             w, length, _ = self.sizes[self.held]
             period = math.pi / 2 if math.isclose(w, length) else math.pi
-            turn = _wrap(yaw - self.scene.pose(self.held)[1], period)
+            turn = wrap_angle(yaw - self.scene.pose(self.held)[1], period)
             theta = (self.gripper.tcp_pose().theta + turn) % math.pi
             return Action("place", float(p[0]), float(p[1]), theta)
         others = [b for b in self.objects if b != base] or [base]
