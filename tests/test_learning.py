@@ -103,19 +103,21 @@ def test_an_interrupted_run_keeps_its_log(tmp_path: Path, monkeypatch: pytest.Mo
         return real(self, eps)
 
     monkeypatch.setattr(Trainer, "episode", flaky)
-    with pytest.raises(KeyboardInterrupt):
-        train(
-            TrainConfig(
-                task="grid-disk-3",
-                episodes=10,
-                out=tmp_path,
-                device="cpu",
-                progress=False,
-                eval_every=2,
-                eval_episodes=2,
-            )
+    res = train(
+        TrainConfig(
+            task="grid-disk-3",
+            episodes=10,
+            out=tmp_path,
+            device="cpu",
+            progress=False,
+            eval_every=2,
+            eval_episodes=2,
         )
+    )
+    # Ctrl-C during episode 4: the three finished episodes are kept, and so is the model.
+    assert res.interrupted and res.episodes == 3
     with open(tmp_path / "metrics.csv") as f:
         assert [int(r["episode"]) for r in csv.DictReader(f)] == [1, 2, 3]
     with open(tmp_path / "eval.csv") as f:
         assert [int(r["episode"]) for r in csv.DictReader(f)] == [2]
+    assert res.checkpoint.is_file() and (tmp_path / "curve.png").is_file()
