@@ -124,6 +124,9 @@ def run_arm(arm: Arm, out: Path, seed: int, eval_episodes: int) -> dict[str, obj
             subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT)
         train_s = time.perf_counter() - t0
         summary.write_text(json.dumps({"train_wall_s": round(train_s, 1)}))
+    # A run that stopped short of its final stage (the flat DQN) is judged where it got to:
+    # its policy only acts on the lattice of the stage it was trained on last.
+    stage = min(arm.final_stage, int(read_metrics(d)[2].max()))
     ev = [
         *deictic_cmd(),
         "eval",
@@ -132,7 +135,7 @@ def run_arm(arm: Arm, out: Path, seed: int, eval_episodes: int) -> dict[str, obj
         "--task",
         "block-align",
         "--stage",
-        str(arm.final_stage),
+        str(stage),
         "--episodes",
         str(eval_episodes),
         "--seed",
@@ -145,7 +148,7 @@ def run_arm(arm: Arm, out: Path, seed: int, eval_episodes: int) -> dict[str, obj
         "command": " ".join(cmd),
         "eval_command": " ".join(ev),
         "train_wall_s": round(train_s, 1),
-        "final_stage": arm.final_stage,
+        "final_stage": stage,
         "greedy_success": greedy["success_rate"],
         "greedy_episodes": greedy["episodes"],
     }
@@ -270,7 +273,8 @@ def main() -> None:
         _, ok, st = read_metrics(a.out / "flat")
         headline |= {
             "flat_stage_reached": int(st.max()),
-            "flat_stage8_greedy_success": results["flat"]["greedy_success"],
+            "flat_greedy_success": results["flat"]["greedy_success"],
+            "flat_greedy_stage": results["flat"]["final_stage"],
             "flat_last_window_success": round(float(ok[-WINDOW:].mean()), 3),
         }
     for s in (4, 5):
