@@ -44,7 +44,7 @@ from shared.learning.checkpoint import CheckpointMeta, save_checkpoint  # noqa: 
 from shared.learning.dense import DenseDeicticQ  # noqa: E402
 from shared.learning.networks import ConvConfig  # noqa: E402
 from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch, build_qmodel  # noqa: E402
-from shared.net import free_port  # noqa: E402
+from shared.net import free_port, wait_ready  # noqa: E402
 from shared.publish import publish_checkpoint  # noqa: E402
 
 PS = 0.005
@@ -169,16 +169,7 @@ def main() -> None:
         env=env,
     )
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("server did not start")
-            time.sleep(0.2)
+        wait_ready(url, proc, 120)
         info = httpx.get(f"{url}/v1/policy").json()
         assert info["evaluation"] == "dense" and info["n_actions"] == 26912, info
         concurrent(url, body, 1, 10)  # warm-up

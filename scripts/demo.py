@@ -27,7 +27,7 @@ from pathlib import Path
 
 import httpx
 
-from shared.net import free_port
+from shared.net import free_port, wait_ready
 
 DEICTIC = str(Path(sys.executable).with_name("deictic"))
 
@@ -38,21 +38,6 @@ def run(cmd: list[str]) -> None:
     rc = subprocess.run(cmd).returncode
     if rc != 0:
         raise SystemExit(f"demo: step failed with exit code {rc}: {' '.join(cmd)}")
-
-
-def wait_ready(url: str, proc: subprocess.Popen[bytes], timeout: float = 120.0) -> None:
-    """Poll ``/readyz`` until the server has a policy, or fail with its exit status."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise SystemExit(f"demo: the policy server exited with code {proc.returncode}")
-        try:
-            if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.3)
-    raise SystemExit(f"demo: the policy server was not ready within {timeout:.0f} s")
 
 
 def main() -> None:
@@ -96,7 +81,10 @@ def main() -> None:
     print("$ " + " ".join(serve) + " &", flush=True)
     server = subprocess.Popen(serve, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        wait_ready(url, server)
+        try:
+            wait_ready(url, server, 120)
+        except RuntimeError as err:
+            raise SystemExit(f"demo: {err}") from err
         policy = httpx.get(f"{url}/v1/policy", timeout=10.0).json()
         robot_out = out / "robot"
         cmd = [

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import time
+from typing import Any
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -10,3 +13,22 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket() as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def wait_ready(url: str, proc: subprocess.Popen[Any], timeout: float = 60.0) -> None:
+    """Poll ``url``/readyz until a server process answers 200; RuntimeError if it exits
+    or ``timeout`` seconds pass first."""
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None:
+            raise RuntimeError(f"the server at {url} exited with code {proc.returncode}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the server at {url} was not ready within {timeout:.0f} s")
+        time.sleep(0.2)

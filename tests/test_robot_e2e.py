@@ -19,7 +19,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from shared.net import free_port
+from shared.net import free_port, wait_ready
 
 DEICTIC = str(Path(sys.executable).with_name("deictic"))
 CHECKPOINT = Path(__file__).parent / "data" / "block_align_stage1.safetensors"
@@ -39,18 +39,7 @@ def server() -> Iterator[str]:
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None, (
-                f"server exited: {proc.stderr.read() if proc.stderr else ''}"
-            )
-            assert time.monotonic() < deadline, "server did not become ready in 60 s"
-            time.sleep(0.2)
+        wait_ready(url, proc, 60)
         yield url
     finally:
         proc.terminate()

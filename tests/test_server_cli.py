@@ -6,13 +6,12 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 from server_harness import make_checkpoint
 
-from shared.net import free_port
+from shared.net import free_port, wait_ready
 
 DEICTIC = Path(sys.executable).with_name("deictic")
 
@@ -39,15 +38,7 @@ def test_serve_process_answers_and_logs_json(tmp_path: Path) -> None:
     )
     url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/readyz").status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None and time.monotonic() < deadline, "server did not start"
-            time.sleep(0.2)
+        wait_ready(url, proc, 60)
         auth = {"Authorization": "Bearer file-token"}
         assert httpx.post(f"{url}/v1/policy/rollback", headers=auth).status_code == 409
         assert httpx.post(f"{url}/v1/policy/rollback").status_code == 401
