@@ -29,11 +29,11 @@ import zenoh
 
 from shared.learning.dqn import DQNConfig
 from shared.net import free_port
-from shared.transport import Keys, TransportConfig, open_session
-from shared.wire import TransitionsMeta, encode_transitions
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig
 from workers.train import TrainConfig
+from workers.transport import Keys, TransportConfig, open_session
+from workers.wire import TransitionsMeta, encode_transitions
 
 RUN = "bench"
 STEPS = 10

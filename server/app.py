@@ -32,6 +32,7 @@ from server.observability import Metrics
 from server.openapi import example_heightmap, install_openapi
 from server.policy import ActInputError, Choice, LoadedPolicy, PolicyRejected, load_policy
 from server.settings import ServerSettings
+from server.state_token import HandState, StateTokenCodec, StateTokenError
 from server.store import NoPreviousVersion, PolicyStore
 from shared.api import (
     ActionChoice,
@@ -48,7 +49,6 @@ from shared.api import (
     decode_png_mm,
 )
 from shared.learning.device import resolve_device
-from shared.state_token import HandState, StateTokenCodec, StateTokenError
 
 log = logging.getLogger("deictic.server")
 

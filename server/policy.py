@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from server.state_token import HandState, contract_id
 from shared.abstraction import SUPPORTED_K, action_patch
 from shared.footprint import Footprint, pick_height, place_height, support_height
 from shared.heightmap import Heightmap
@@ -31,7 +32,6 @@ from shared.lattice import Lattice, index_to_action
 from shared.learning.checkpoint import CheckpointError, CheckpointMeta, load_model
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, ImageSpec, QFunction, StateBatch
-from shared.state_token import HandState, contract_id
 
 log = logging.getLogger("deictic.server")
 

@@ -18,11 +18,11 @@ import zenoh
 
 from shared.learning.dqn import DQNConfig
 from shared.net import free_port
-from shared.transport import Keys, TransportConfig, open_session
-from shared.wire import TransitionsMeta, encode_transitions
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig, RateLimiter
 from workers.train import TrainConfig
+from workers.transport import Keys, TransportConfig, open_session
+from workers.wire import TransitionsMeta, encode_transitions
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")
 

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 import yaml
 
-from shared.cli import build_parser
+from cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 DEICTIC = str(Path(sys.executable).parent / "deictic")

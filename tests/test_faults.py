@@ -20,15 +20,15 @@ from pathlib import Path
 import pytest
 
 from shared.net import free_port
-from shared.transport import Keys, TransportConfig, open_session
-from shared.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
 from workers.learner_state import load_state
+from workers.transport import Keys, TransportConfig, open_session
+from workers.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")
 RUN = "faults"
 ROUTER = """
 import sys, time
-from shared.transport import TransportConfig, open_session
+from workers.transport import TransportConfig, open_session
 s = open_session(TransportConfig(mode="router", listen=(sys.argv[1],)))
 print("router up", flush=True)
 while True:

@@ -11,9 +11,9 @@ import pytest
 
 from robot_client.calibration import load_calibration
 from robot_client.camera import CameraError, RealSenseCamera, TableCamera, clip_depth
-from robot_client.cli import OperatorEpisodes
 from robot_client.frames import top_down_matrix
 from robot_client.loop import StepOutcome
+from robot_client.run import OperatorEpisodes
 from shared.camera import Intrinsics, Pose3
 from shared.stitching import View, stitch
 

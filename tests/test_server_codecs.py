@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from pydantic import ValidationError
 
+from server.state_token import HandState, StateTokenCodec, StateTokenError, contract_id
 from shared.api import (
     ActRequest,
     HeightmapDecodeError,
@@ -22,7 +23,6 @@ from shared.api import (
     encode_npy,
     encode_png_mm,
 )
-from shared.state_token import HandState, StateTokenCodec, StateTokenError, contract_id
 
 finite = st.floats(0.0, 1.0, width=32)
 

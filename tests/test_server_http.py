@@ -16,6 +16,7 @@ import pytest
 import torch
 from server_harness import STATE_KEY, TOKEN, make_checkpoint, serve
 
+from server.state_token import StateTokenCodec
 from shared.abstraction import action_patch
 from shared.api import act_request, encode_npy, encode_png_mm
 from shared.footprint import pick_height, place_height, support_height
@@ -24,7 +25,6 @@ from shared.lattice import index_to_action
 from shared.learning.checkpoint import load_model
 from shared.learning.qmodels import StateBatch
 from shared.publish import PublishError, publish_checkpoint
-from shared.state_token import StateTokenCodec
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 ORIGIN = centred_origin((100, 100), 0.005)
@@ -329,7 +329,7 @@ def test_k2_history_travels_in_the_token(tmp_path: Path, ckpts: dict[str, Path])
 
 
 def _contract(c: httpx.Client) -> str:
-    from shared.state_token import contract_id
+    from server.state_token import contract_id
 
     info = c.get("/v1/policy").json()
     return contract_id(info["k"], info["crop_size"], info["heightmap"])

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.wire import (
+from workers.wire import (
     WIRE_VERSION,
     ControlMeta,
     TransitionsMeta,

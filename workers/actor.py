@@ -38,8 +38,9 @@ from shared.learning.device import resolve_device
 from shared.learning.networks import ConvConfig
 from shared.learning.qmodels import DeicticQ, ImageSpec, QFunction, build_qmodel, state_batch
 from shared.tasks import Observation, Task, make_task
-from shared.transport import Keys, TransportConfig, open_session
-from shared.wire import (
+from workers.evaluate import is_success
+from workers.transport import Keys, TransportConfig, open_session
+from workers.wire import (
     ControlMeta,
     TransitionsMeta,
     WeightsMeta,
@@ -48,7 +49,6 @@ from shared.wire import (
     decode_weights,
     encode_transitions,
 )
-from workers.evaluate import is_success
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from shared.net import free_port
-from shared.transport import TransportConfig
 from workers.learner import LearnerConfig, run_learner
 from workers.train import TrainResult
+from workers.transport import TransportConfig
 
 STOP_GRACE_S = 15.0
 """How long workers get to exit after the learner says stop."""
@@ -39,7 +39,7 @@ def worker_command(endpoint: str, run: str, worker_id: str, seed: int) -> list[s
     return [
         sys.executable,
         "-m",
-        "shared.cli",
+        "cli.main",
         "worker",
         "--connect",
         endpoint,

@@ -43,8 +43,12 @@ from shared.learning.dqn import linear_epsilon
 from shared.learning.prioritized import PrioritizedReplay
 from shared.learning.qmodels import QFunction
 from shared.learning.replay import Transition
-from shared.transport import Keys, TransportConfig, open_session
-from shared.wire import (
+from workers.evaluate import EvalResult
+from workers.learner_state import Counters, LearnerStateError, load_state, save_state
+from workers.rate_limit import RateLimitConfig, RateLimiter
+from workers.train import TrainConfig, Trainer, TrainResult
+from workers.transport import Keys, TransportConfig, open_session
+from workers.wire import (
     ControlMeta,
     TransitionsMsg,
     UnknownVersion,
@@ -54,10 +58,6 @@ from shared.wire import (
     encode_control,
     encode_weights,
 )
-from workers.evaluate import EvalResult
-from workers.learner_state import Counters, LearnerStateError, load_state, save_state
-from workers.rate_limit import RateLimitConfig, RateLimiter
-from workers.train import TrainConfig, Trainer, TrainResult
 
 STATE_FILE = "learner_state.safetensors"
 POLICY_FILE = "checkpoint.safetensors"

@@ -1,9 +1,9 @@
-"""Command-line parts of the actor-learner: ``deictic learner``, ``deictic worker``, ``--workers``.
+"""The actor-learner commands: ``deictic learner``, ``deictic worker``, ``train --workers``.
 
-``shared.cli`` calls the ``add_*`` functions while building its parser (this
+``cli.main`` calls the ``add_*`` functions while building its parser (this
 module imports nothing heavy at import time) and the ``cmd_*`` handlers for
-its subcommands. Bad usage raises ``ValueError`` with a one-line message,
-which the CLI turns into exit code 2.
+its subcommands. A ``ValueError`` from the configs they build is bad usage:
+:class:`cli.options.UsageError`, exit 2.
 """
 
 from __future__ import annotations
@@ -11,8 +11,11 @@ from __future__ import annotations
 import argparse
 import json
 from collections.abc import Callable
+from functools import wraps
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from cli.options import UsageError, non_negative_int, positive_float, positive_int, train_config
 
 if TYPE_CHECKING:
     from workers.train import TrainConfig, TrainResult
@@ -20,47 +23,30 @@ if TYPE_CHECKING:
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
 
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+def _usage_errors(cmd: Callable[..., int]) -> Callable[..., int]:
+    """A handler whose ValueErrors (bad combinations of settings) are usage errors."""
 
+    @wraps(cmd)
+    def run(*args: Any) -> int:
+        try:
+            return cmd(*args)
+        except ValueError as err:
+            raise UsageError(str(err)) from err
 
-def _non_negative(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not v > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {v}")
-    return v
+    return run
 
 
 def _add_cadence(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="default", help="run name: the <run> of deictic/<run>/...")
     p.add_argument(
-        "--publish-every", type=_positive, default=20, help="K: updates between weight publishes"
+        "--publish-every", type=positive_int, default=20, help="K: updates between weight publishes"
     )
     p.add_argument(
-        "--checkpoint-every", type=_positive, default=500, help="M: updates between checkpoints"
+        "--checkpoint-every", type=positive_int, default=500, help="M: updates between checkpoints"
     )
     p.add_argument(
         "--spi",
-        type=_positive_float,
+        type=positive_float,
         help="samples per insert the rate limiter holds (default: the batch size)",
     )
 
@@ -69,16 +55,16 @@ def add_train_distributed_args(p: argparse.ArgumentParser) -> None:
     """``deictic train``'s options for the embedded actor-learner."""
     p.add_argument(
         "--workers",
-        type=_non_negative,
+        type=non_negative_int,
         default=0,
         help="actor processes around an embedded learner and Zenoh router (0: one process)",
     )
-    p.add_argument("--port", type=_non_negative, default=0, help="router port (0: a free one)")
+    p.add_argument("--port", type=non_negative_int, default=0, help="router port (0: a free one)")
     p.add_argument(
-        "--publish-every", type=_positive, default=20, help="K: updates between weight publishes"
+        "--publish-every", type=positive_int, default=20, help="K: updates between weight publishes"
     )
     p.add_argument(
-        "--checkpoint-every", type=_positive, default=500, help="M: updates between checkpoints"
+        "--checkpoint-every", type=positive_int, default=500, help="M: updates between checkpoints"
     )
 
 
@@ -110,12 +96,12 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--run", default="default", help="run name: the <run> of deictic/<run>/...")
     p.add_argument("--id", help="worker id (default <hostname>-<pid>)")
-    p.add_argument("--seed", type=_non_negative, default=0)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument(
-        "--episodes", type=_non_negative, default=0, help="stop after this many (0: until told)"
+        "--episodes", type=non_negative_int, default=0, help="stop after this many (0: until told)"
     )
     p.add_argument("--device", default="cpu", help="auto, cpu or cuda")
-    p.add_argument("--threads", type=_positive, default=1, help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
 
 
 def _summary(res: TrainResult) -> str:
@@ -140,11 +126,12 @@ def _rate(a: argparse.Namespace, cfg: TrainConfig) -> Any:
     return RateLimitConfig(a.spi, max(d.learning_starts, d.batch_size), 200.0 * d.batch_size)
 
 
+@_usage_errors
 def cmd_train_workers(a: argparse.Namespace, cfg: TrainConfig) -> int:
     """``deictic train --workers N``: learner, loopback router and N worker processes."""
-    from shared.transport import TransportConfig
     from workers.launch import LaunchConfig, launch
     from workers.learner import LearnerConfig
+    from workers.transport import TransportConfig
 
     lcfg = LearnerConfig(
         train=cfg,
@@ -175,10 +162,12 @@ def _publisher(
     return url, publish_checkpoint, token
 
 
-def cmd_learner(a: argparse.Namespace, cfg: TrainConfig) -> int:
+@_usage_errors
+def cmd_learner(a: argparse.Namespace) -> int:
     """``deictic learner``: the learner as a service for workers on other hosts."""
-    from shared.transport import TransportConfig
+    cfg = train_config(a)
     from workers.learner import LearnerConfig, run_learner
+    from workers.transport import TransportConfig
 
     if a.connect:
         transport = TransportConfig(mode="client", connect=tuple(a.connect))
@@ -199,10 +188,11 @@ def cmd_learner(a: argparse.Namespace, cfg: TrainConfig) -> int:
     return 0
 
 
+@_usage_errors
 def cmd_worker(a: argparse.Namespace) -> int:
     """``deictic worker``: act for a learner until it says stop."""
-    from shared.transport import Keys, TransportConfig
     from workers.actor import ActorConfig, run_actor
+    from workers.transport import Keys, TransportConfig
 
     transport = TransportConfig(mode="client", connect=tuple(a.connect))
     Keys(a.run)

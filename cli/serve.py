@@ -1,4 +1,4 @@
-"""``deictic serve``: its argument parser and handler (heavy imports happen in the handler).
+"""``deictic serve``: its argument parser and handler (the handler imports the server).
 
 Arguments left out fall back to DEICTIC_* environment variables, then to the
 defaults of :class:`server.settings.ServerSettings`.
@@ -29,11 +29,11 @@ def run_serve(a: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
+    from cli.options import UsageError
     from server.app import build_state, create_app
     from server.observability import configure_json_logging
     from server.policy import PolicyRejected
     from server.settings import ServerSettings
-    from shared.cli import UsageError
 
     given = {
         "checkpoint": a.checkpoint,

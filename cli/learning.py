@@ -1,0 +1,155 @@
+"""Handlers of ``deictic train`` (one process), ``eval``, ``render`` and ``tasks``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+from typing import TYPE_CHECKING
+
+from cli.options import UsageError, task_options, train_config
+from shared.tasks import TASKS
+
+if TYPE_CHECKING:
+    from shared.tasks.base import Task
+    from workers.evaluate import PolicyFn
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    """SIGTERM as Ctrl-C: the trainer stops after the current step and writes its outputs."""
+    raise KeyboardInterrupt
+
+
+def cmd_train(a: argparse.Namespace) -> int:
+    from workers.train import train
+
+    cfg = train_config(a)
+    if a.workers:
+        from cli.distributed import cmd_train_workers
+
+        return cmd_train_workers(a, cfg)
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # docker stop, kill: save and exit
+    try:
+        res = train(cfg)
+    except ValueError as err:  # bad combinations, e.g. --algo dqn --k 2
+        raise UsageError(str(err)) from err
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    summary = {
+        "out": str(res.out),
+        "checkpoint": str(res.checkpoint),
+        **res.final_eval.to_dict(),
+        "env_steps": res.env_steps,
+        "updates": res.updates,
+        "wall_s": round(res.wall_s, 2),
+        "episodes_done": res.episodes,
+        "interrupted": res.interrupted,
+    }
+    print(json.dumps(summary))
+    return 130 if res.interrupted else 0
+
+
+def cmd_render(a: argparse.Namespace) -> int:
+    from shared.abstraction import HistoryTracker
+    from shared.tasks import make_task
+    from workers.evaluate import oracle_policy
+    from workers.render import render_episode
+
+    if a.out.suffix.lower() != ".gif":
+        raise UsageError(f"--out must name a .gif file, got {a.out}")
+    task = make_task(a.task, **task_options(a))
+    try:
+        if a.checkpoint is None:
+            policy, k = oracle_policy(task), 1
+        else:
+            policy, k = checkpoint_policy(a, task)
+        res = render_episode(task, policy, HistoryTracker(k, task.crop_size), a.seed, a.out)
+    finally:
+        task.close()
+    print(
+        json.dumps(
+            {"out": str(res.path), "frames": res.frames, "steps": res.steps, "success": res.success}
+        )
+    )
+    return 0
+
+
+def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int]:
+    """The greedy policy of ``--checkpoint``, fitted to ``task``; and its k."""
+    import torch
+
+    from shared.learning.checkpoint import CheckpointError, load_model
+    from shared.learning.dense import DenseDeicticQ
+    from shared.learning.device import resolve_device
+    from shared.learning.qmodels import ContractError, DeicticQ, ImageSpec, retarget
+    from workers.evaluate import greedy_policy
+
+    try:
+        device = resolve_device(a.device)
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    if device.type == "cpu":
+        torch.set_num_threads(a.threads)
+    try:
+        model, meta = load_model(a.checkpoint, device)
+    except CheckpointError as err:
+        raise UsageError(str(err)) from err
+    hm = task.reset(seed=a.seed).heightmap
+    try:
+        model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
+    except ContractError as err:
+        raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
+    if isinstance(model, DeicticQ) and model.net.cfg.valid:
+        try:
+            return greedy_policy(DenseDeicticQ(model), device), meta.k  # same values, faster
+        except ValueError:
+            pass  # not a rotated-grid lattice: crop-and-batch it is
+    return greedy_policy(model, device), meta.k
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    from shared.abstraction import HistoryTracker
+    from shared.tasks import make_task
+    from workers.evaluate import oracle_policy, rollout
+
+    if a.policy == "oracle":
+        if a.task is None:
+            raise UsageError("--policy oracle needs --task")
+        task = make_task(a.task, **task_options(a))
+        try:
+            tracker = HistoryTracker(1, task.crop_size)
+            result = rollout(oracle_policy(task), task, tracker, a.episodes, a.seed)
+        finally:
+            task.close()
+    else:
+        from shared.learning.checkpoint import CheckpointError, read_checkpoint
+
+        try:
+            meta = read_checkpoint(a.checkpoint)[1]
+        except CheckpointError as err:
+            raise UsageError(str(err)) from err
+        options = task_options(a)
+        if a.task is None:
+            # Same task as in training, unless told otherwise.
+            a.task = meta.task
+            if a.task not in TASKS:
+                raise UsageError(f"checkpoint task {a.task!r} is not registered here")
+        if a.task == meta.task:
+            # The task as trained (e.g. its rotated lattice, where objects spawn on the
+            # grid of their own orientation), with what the command line says on top.
+            options = {**meta.task_options, **options}
+        task = make_task(a.task, **options)
+        try:
+            policy, k = checkpoint_policy(a, task)
+            result = rollout(policy, task, HistoryTracker(k, task.crop_size), a.episodes, a.seed)
+        finally:
+            task.close()
+    print(json.dumps(result.to_dict()))
+    return 0
+
+
+def cmd_tasks(a: argparse.Namespace) -> int:
+    width = max(len(n) for n in TASKS)
+    for name, spec in TASKS.items():
+        print(f"{name:<{width}}  {spec.summary}")
+    return 0

@@ -1,0 +1,149 @@
+"""``deictic robot``: its argument parser (light) and handler (imports the client).
+
+``deictic robot --server URL --backend {ur,sim} [--robot-ip IP] --task T
+--episodes N --calibration FILE`` runs the client loop against a policy server
+and prints ``{"success_rate", "episodes", "mean_steps", ...}`` as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from cli.options import UsageError
+from shared.tasks import TASKS
+
+if TYPE_CHECKING:
+    from robot_client.run import RobotRunConfig
+
+EXIT_STOPPED = 1
+"""Exit code when a run stops on a safety refusal, an aborted motion or a device fault."""
+
+
+def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
+    """Add ``robot`` to the ``deictic`` subparsers."""
+    r: argparse.ArgumentParser = sub.add_parser(
+        "robot", help="run the UR5 client (real arm or its sim twin) against a policy server"
+    )
+    r.add_argument("--server", required=True, help="policy server base URL, e.g. http://host:8000")
+    r.add_argument("--backend", choices=("ur", "sim"), required=True)
+    r.add_argument("--robot-ip", help="UR controller address (--backend ur)")
+    r.add_argument(
+        "--gripper",
+        metavar="HOST:PORT",
+        help="Robotiq gripper socket (default: the robot's, port 63352); e.g. a "
+        "robot_client.robotiq_stub beside URSim",
+    )
+    r.add_argument(
+        "--camera",
+        choices=("realsense", "table"),
+        default="realsense",
+        help="--backend ur: the wrist RealSense, or 'table' (an empty table seen from the "
+        "measured pose: dry runs against URSim)",
+    )
+    r.add_argument("--task", required=True, help="task to run (sim: its scene and success test)")
+    r.add_argument("--stage", type=int, help="curriculum stage of the sim task (block-align 1-8)")
+    r.add_argument(
+        "--split", choices=("train", "test", "pose-train", "pose-test"), help="sim task split"
+    )
+    r.add_argument("--episodes", type=int, default=1)
+    r.add_argument("--max-steps", type=int, help="steps per episode (default: the task's, or 10)")
+    r.add_argument("--seed", type=int, default=0, help="episode i resets the sim with seed + i")
+    r.add_argument(
+        "--calibration",
+        type=Path,
+        help="calibration TOML (default for --backend sim: robot_client/calibration.sim.toml)",
+    )
+    r.add_argument(
+        "--out", type=Path, help="write steps.csv, episodes.csv and each step's heightmap here"
+    )
+    return r
+
+
+def _config(a: argparse.Namespace) -> RobotRunConfig:
+    from robot_client.run import SIM_CALIBRATION, RobotRunConfig
+
+    if a.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {a.episodes}")
+    if a.max_steps is not None and a.max_steps < 1:
+        raise UsageError(f"--max-steps must be at least 1, got {a.max_steps}")
+    if not a.server.startswith(("http://", "https://")):
+        raise UsageError(f"--server must be an http(s) URL, got {a.server!r}")
+    if a.backend == "ur" and not a.robot_ip:
+        raise UsageError("--backend ur needs --robot-ip")
+    if a.backend == "sim" and (a.robot_ip or a.gripper):
+        raise UsageError("--robot-ip and --gripper are for --backend ur")
+    gripper = None
+    if a.gripper:
+        host, _, port = a.gripper.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise UsageError(f"--gripper must be HOST:PORT, got {a.gripper!r}")
+        gripper = (host, int(port))
+    if a.backend == "sim" and a.task not in TASKS:
+        raise UsageError(f"unknown task {a.task!r}; known tasks: {', '.join(TASKS)}")
+    options = {k: v for k, v in (("stage", a.stage), ("split", a.split)) if v is not None}
+    if options and a.backend != "sim":
+        raise UsageError("--stage and --split choose the simulated scene (--backend sim)")
+    cal = a.calibration
+    if cal is None:
+        if a.backend == "ur":
+            raise UsageError("--backend ur needs --calibration (see calibration.example.toml)")
+        cal = SIM_CALIBRATION
+    if not cal.is_file():
+        raise UsageError(f"no such file: {cal}")
+    return RobotRunConfig(
+        a.server,
+        a.backend,
+        a.robot_ip,
+        gripper,
+        a.camera,
+        a.task,
+        options,
+        a.episodes,
+        a.max_steps,
+        a.seed,
+        cal,
+        a.out,
+    )
+
+
+def run_robot(a: argparse.Namespace) -> int:
+    """Build the cell, run the episodes, print the summary JSON."""
+    from robot_client.calibration import CalibrationError, load_calibration
+    from robot_client.run import run_cell, write_outputs
+    from shared.tasks import TaskConfigError
+
+    cfg = _config(a)
+    try:
+        cal = load_calibration(cfg.calibration)
+    except CalibrationError as err:
+        raise UsageError(str(err)) from None
+    from robot_client.camera import CameraError
+    from robot_client.policy_client import PolicyServerError
+    from robot_client.robotiq import GripperError
+    from robot_client.safety import MotionAborted, SafetyError
+    from robot_client.ur_backend import URConnectionError
+
+    try:
+        result = run_cell(cfg, cal)
+    except (CalibrationError, TaskConfigError) as err:
+        raise UsageError(str(err)) from None
+    except (
+        SafetyError,
+        MotionAborted,
+        GripperError,
+        CameraError,
+        PolicyServerError,
+        URConnectionError,
+    ) as err:
+        # A refused or aborted motion, a gripper or camera fault, an unreachable server:
+        # one line, exit 1, nothing moves further.
+        print(f"deictic robot: stopped: {err}", file=sys.stderr)
+        return EXIT_STOPPED
+    if cfg.out is not None:
+        write_outputs(cfg.out, result)
+    print(json.dumps({"task": cfg.task, "backend": cfg.backend, **result.summary()}))
+    return 0
