@@ -29,12 +29,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
-from shared.heightmap import centred_origin  # noqa: E402
+from shared.heightmap import HeightmapContract, centred_origin  # noqa: E402
 from shared.lattice import Lattice  # noqa: E402
 from shared.learning.dense import DenseDeicticQ  # noqa: E402
 from shared.learning.device import resolve_device  # noqa: E402
 from shared.learning.networks import ConvConfig, DeicticQNet  # noqa: E402
-from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch  # noqa: E402
+from shared.learning.qmodels import DeicticQ, StateBatch  # noqa: E402
 
 
 def timings(
@@ -83,7 +83,7 @@ def main() -> None:
 
     torch.manual_seed(0)
     ps = 0.005
-    image = ImageSpec((100, 100), ps, centred_origin((100, 100), ps))
+    image = HeightmapContract((100, 100), ps, centred_origin((100, 100), ps))
     lattice = Lattice.rotated_grid(29, 29, 3 * ps, 16)
     q = DeicticQ(DeicticQNet(24, 1, 2, ConvConfig(valid=True)), lattice, image, 24).to(device)
     dense = DenseDeicticQ(q).to(device)

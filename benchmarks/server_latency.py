@@ -38,12 +38,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from shared.api import act_request  # noqa: E402
-from shared.heightmap import centred_origin  # noqa: E402
+from shared.heightmap import HeightmapContract, centred_origin  # noqa: E402
 from shared.lattice import Lattice  # noqa: E402
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint  # noqa: E402
 from shared.learning.dense import DenseDeicticQ  # noqa: E402
 from shared.learning.networks import ConvConfig  # noqa: E402
-from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch, build_qmodel  # noqa: E402
+from shared.learning.qmodels import DeicticQ, StateBatch, build_qmodel  # noqa: E402
 from shared.net import free_port, wait_ready  # noqa: E402
 from shared.publish import publish_checkpoint  # noqa: E402
 
@@ -55,7 +55,7 @@ TOKEN = "bench-token"
 def stage8_checkpoint(path: Path, seed: int) -> DeicticQ:
     """Random weights on the stage-8 rotated lattice (3 px between positions)."""
     torch.manual_seed(seed)
-    image = ImageSpec(SHAPE, PS, centred_origin(SHAPE, PS))
+    image = HeightmapContract(SHAPE, PS, centred_origin(SHAPE, PS))
     lattice = Lattice.rotated_grid(29, 29, 3 * PS, 16)
     cfg = ConvConfig(valid=True)
     model = build_qmodel("deictic", lattice, image, 24, 1, cfg)

@@ -8,6 +8,7 @@ import signal
 from typing import TYPE_CHECKING
 
 from cli.options import UsageError, task_options, train_config
+from shared.heightmap import HeightmapContract
 from shared.tasks import TASKS
 
 if TYPE_CHECKING:
@@ -81,7 +82,7 @@ def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int]
     from shared.learning.checkpoint import CheckpointError, load_model
     from shared.learning.dense import DenseDeicticQ
     from shared.learning.device import resolve_device
-    from shared.learning.qmodels import ContractError, DeicticQ, ImageSpec, retarget
+    from shared.learning.qmodels import ContractError, DeicticQ, retarget
     from workers.evaluate import greedy_policy
 
     try:
@@ -96,7 +97,7 @@ def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int]
         raise UsageError(str(err)) from err
     hm = task.reset(seed=a.seed).heightmap
     try:
-        model = retarget(model, task.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin))
+        model = retarget(model, task.lattice, HeightmapContract.of(hm))
     except ContractError as err:
         raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
     if isinstance(model, DeicticQ) and model.net.cfg.valid:

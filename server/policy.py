@@ -27,11 +27,11 @@ from numpy.typing import NDArray
 from server.state_token import HandState, contract_id
 from shared.abstraction import SUPPORTED_K, action_patch
 from shared.footprint import Footprint, pick_height, place_height, support_height
-from shared.heightmap import Heightmap
+from shared.heightmap import Heightmap, HeightmapContract
 from shared.lattice import Lattice, index_to_action
 from shared.learning.checkpoint import CheckpointError, CheckpointMeta, load_model
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, ImageSpec, QFunction, StateBatch
+from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, QFunction, StateBatch
 
 log = logging.getLogger("deictic.server")
 
@@ -221,7 +221,7 @@ class LoadedPolicy:
 
 def _check_meta(meta: CheckpointMeta, model: QFunction) -> None:
     """PolicyRejected unless the metadata is one consistent lattice + heightmap contract."""
-    image = ImageSpec.from_dict(meta.heightmap)  # load_model built the model from it
+    image = HeightmapContract.from_dict(meta.heightmap)  # load_model built the model from it
     (h, w), ps, (ox, oy) = image.shape, image.pixel_size, image.origin
     problems = []
     if meta.algo not in ALGOS:

@@ -7,10 +7,14 @@ the workspace-frame (x, y) of the centre of pixel (0, 0).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ConfigDict
+from pydantic.dataclasses import dataclass as checked_dataclass
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,6 +41,63 @@ class Heightmap:
         """(H, W) in pixels."""
         h, w = self.data.shape
         return int(h), int(w)
+
+
+@checked_dataclass(frozen=True, config=ConfigDict(extra="forbid"))
+class HeightmapContract:
+    """The grid a policy was trained on, which its inputs must match exactly.
+
+    The one contract type of checkpoints, models, the policy server's answers and
+    the robot client (a pydantic dataclass: it validates what it is built from and
+    is a field type of the API's models). Heightmaps are never resampled to fit.
+    """
+
+    shape: tuple[int, int]
+    """(H, W) in pixels."""
+    pixel_size: float
+    """Metres per pixel."""
+    origin: tuple[float, float]
+    """Workspace-frame (x, y) of the centre of pixel (0, 0)."""
+
+    @classmethod
+    def of(cls, hm: Heightmap) -> HeightmapContract:
+        """The contract ``hm`` satisfies."""
+        return cls(hm.shape, hm.pixel_size, (float(hm.origin[0]), float(hm.origin[1])))
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        return {
+            "shape": list(d["shape"]),
+            "pixel_size": d["pixel_size"],
+            "origin": list(d["origin"]),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> HeightmapContract:
+        return cls(**d)
+
+    def mismatch(
+        self, shape: tuple[int, int], pixel_size: float, origin: tuple[float, float]
+    ) -> str | None:
+        """Why a heightmap on this grid breaks the contract, or None when it fits.
+
+        The shape must be equal, the pixel size equal to 1e-6 relative, and the origin
+        within a thousandth of a pixel.
+        """
+        if tuple(shape) != self.shape:
+            return (
+                f"heightmap shape {shape[0]}x{shape[1]} differs from the policy's "
+                f"{self.shape[0]}x{self.shape[1]}; heightmaps are never resampled"
+            )
+        if not math.isclose(pixel_size, self.pixel_size, rel_tol=1e-6, abs_tol=0.0):
+            return f"pixel_size {pixel_size} m differs from the policy's {self.pixel_size} m"
+        tol = 1e-3 * self.pixel_size
+        if abs(origin[0] - self.origin[0]) > tol or abs(origin[1] - self.origin[1]) > tol:
+            return (
+                f"origin {tuple(origin)} differs from the policy's {self.origin} "
+                f"(tolerance {tol:g} m)"
+            )
+        return None
 
 
 def world_to_pixel(

@@ -26,6 +26,10 @@ class Action(NamedTuple):
     x: float
     y: float
     theta: float
+    z: float | None = None
+    """Height (m) at which to close or open. None: whoever executes the action derives it
+    from the heightmap under the gripper's footprint (shared.footprint), as the simulated
+    tasks do; the policy server fills it in for the robot client."""
 
 
 class LatticeIndex(NamedTuple):

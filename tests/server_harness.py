@@ -13,11 +13,11 @@ import uvicorn
 
 from server.app import create_app
 from server.settings import ServerSettings
-from shared.heightmap import centred_origin
+from shared.heightmap import HeightmapContract, centred_origin
 from shared.lattice import Lattice
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import ImageSpec, build_qmodel
+from shared.learning.qmodels import build_qmodel
 from shared.net import free_port
 
 TOKEN = "test-management-token"
@@ -39,7 +39,7 @@ def make_checkpoint(
     """A random-weight checkpoint on a block-align-like rotated lattice (stage 1 by default)."""
     torch.manual_seed(seed)
     shape = (side, side)
-    image = ImageSpec(shape, PS, centred_origin(shape, PS))
+    image = HeightmapContract(shape, PS, centred_origin(shape, PS))
     span = side * PS - 0.08
     step = max(1, round(span / max(positions - 1, 1) / PS)) * PS
     lattice = Lattice.rotated_grid(positions, positions, step, orientations)

@@ -11,6 +11,7 @@ import torch
 from safetensors.torch import save_file
 
 from shared.abstraction import AbstractState
+from shared.heightmap import HeightmapContract
 from shared.learning.checkpoint import (
     CheckpointError,
     CheckpointMeta,
@@ -19,7 +20,7 @@ from shared.learning.checkpoint import (
     save_checkpoint,
 )
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import ImageSpec, build_qmodel, state_batch
+from shared.learning.qmodels import build_qmodel, state_batch
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig
 
 
@@ -28,7 +29,7 @@ def _model_and_meta(algo: str, k: int = 1, eta: float = 0.0):  # type: ignore[no
     env = GridDisk(GridDiskConfig(size=4))
     obs = env.reset(seed=1)
     hm = obs.heightmap
-    image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+    image = HeightmapContract.of(hm)
     cfg = ConvConfig()
     model = build_qmodel(algo, env.lattice, image, env.crop_size, k, cfg, 0.0, eta)
     meta = CheckpointMeta(

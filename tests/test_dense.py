@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import torch
 
-from shared.heightmap import centred_origin
+from shared.heightmap import HeightmapContract, centred_origin
 from shared.lattice import Lattice
 from shared.learning.dense import DenseDeicticQ, grid_of
 from shared.learning.networks import ConvConfig, DeicticQNet
-from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch
+from shared.learning.qmodels import DeicticQ, StateBatch
 
 PS = 0.005
-IMAGE = ImageSpec((100, 100), PS, centred_origin((100, 100), PS))
+IMAGE = HeightmapContract((100, 100), PS, centred_origin((100, 100), PS))
 
 
 def _models(n: int, step_px: int, n_o: int, k: int, crop: int, seed: int, height: float = 0.0):  # type: ignore[no-untyped-def]

@@ -65,36 +65,41 @@ def test_shared_imports_no_service_and_not_the_cli() -> None:
     assert not up, sorted(up)
 
 
-def test_no_import_loop_between_packages() -> None:
-    """Between top-level packages and between the sub-packages of ``shared``."""
-
-    def unit(mod: str) -> str:
-        parts = mod.split(".")
-        if parts[0] == "shared" and len(parts) > 1 and (ROOT / "shared" / parts[1]).is_dir():
-            return ".".join(parts[:2])
-        return parts[0]
-
-    edges: dict[str, set[str]] = defaultdict(set)
-    for m, ts in _imports().items():
-        for t in ts:
-            if unit(m) != unit(t):
-                edges[unit(m)].add(unit(t))
+def _cycles(edges: dict[str, set[str]]) -> list[str]:
+    """Every back edge of a depth-first walk, as the loop it closes."""
     state: dict[str, int] = {}
     loops: list[str] = []
 
     def visit(n: str, path: list[str]) -> None:
         state[n] = 1
-        for t in sorted(edges[n]):
+        for t in sorted(edges.get(n, ())):
             if state.get(t) == 1:
-                loops.append(" -> ".join(path[path.index(t) :] + [t]) if t in path else t)
+                loops.append(" -> ".join(path[path.index(t) :] + [t]))
             elif t not in state:
                 visit(t, path + [t])
         state[n] = 2
 
-    for n in sorted(list(edges)):
+    for n in sorted(edges):
         if n not in state:
             visit(n, [n])
-    assert not loops, loops
+    return loops
+
+
+def test_no_import_loop_between_modules_or_packages() -> None:
+    graph = _imports()
+    # A package's __init__ re-exporting its modules is not a loop of the design.
+    modules = {m: {t for t in ts if not m.startswith(t + ".")} for m, ts in graph.items()}
+    assert not _cycles(modules), _cycles(modules)
+    packages: dict[str, set[str]] = defaultdict(set)
+    for m, ts in graph.items():
+        packages[m.split(".")[0]].update(
+            t.split(".")[0] for t in ts if t.split(".")[0] != m.split(".")[0]
+        )
+    assert not _cycles(packages), _cycles(packages)
+
+
+def test_the_loop_check_finds_a_loop() -> None:
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a -> b -> c -> a"]
 
 
 def test_the_floor_checks_see_lazy_imports() -> None:

@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from shared.abstraction import AbstractState, action_patches
+from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.networks import ConvConfig, FlatDuelingQNet
 from shared.learning.qmodels import (
     ContractError,
     DeicticQ,
     FlatQ,
-    ImageSpec,
     build_qmodel,
     retarget,
     state_batch,
@@ -27,7 +27,7 @@ def _setup(k: int, size: int = 4) -> tuple[GridDisk, DeicticQ, list, list]:
     torch.manual_seed(0)
     env = GridDisk(GridDiskConfig(size=size))
     hm = env.reset(seed=0).heightmap
-    image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+    image = HeightmapContract.of(hm)
     model = build_qmodel("deictic", env.lattice, image, env.crop_size, k, ConvConfig())
     assert isinstance(model, DeicticQ)
     obs, states = [], []
@@ -89,7 +89,7 @@ def test_retarget_moves_deictic_but_not_flat_models() -> None:
     env, model, _, _ = _setup(1, size=3)
     big = GridDisk(GridDiskConfig(size=5))
     hm = big.reset(seed=0).heightmap
-    image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+    image = HeightmapContract.of(hm)
     moved = retarget(model, big.lattice, image)
     assert moved.lattice.size == 50 and moved.net is model.net
     flat = build_qmodel("dqn", env.lattice, model.image, 9, 1, ConvConfig())
@@ -97,7 +97,7 @@ def test_retarget_moves_deictic_but_not_flat_models() -> None:
     assert retarget(flat, env.lattice, model.image) is flat
     with pytest.raises(ContractError, match="cannot act"):
         retarget(flat, big.lattice, image)
-    finer = ImageSpec(hm.shape, hm.pixel_size / 2, hm.origin)
+    finer = HeightmapContract(hm.shape, hm.pixel_size / 2, hm.origin)
     with pytest.raises(ContractError, match="never resampled"):
         retarget(model, big.lattice, finer)
 
@@ -105,4 +105,4 @@ def test_retarget_moves_deictic_but_not_flat_models() -> None:
 def test_flat_baseline_rejects_k2() -> None:
     lat = Lattice.grid(3, 3, 0.05)
     with pytest.raises(ValueError, match="k = 1"):
-        build_qmodel("dqn", lat, ImageSpec((9, 9), 0.01, (0.0, 0.0)), 9, 2, ConvConfig())
+        build_qmodel("dqn", lat, HeightmapContract((9, 9), 0.01, (0.0, 0.0)), 9, 2, ConvConfig())

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from shared.heightmap import HeightmapContract
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import ImageSpec, build_qmodel
+from shared.learning.qmodels import build_qmodel
 from shared.learning.replay import ReplayBuffer, Transition, TransitionBatch
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig
 
@@ -54,7 +55,7 @@ def test_updates_fit_a_fixed_batch_and_sync_the_target(algo: str, double: bool) 
     obs = env.reset(seed=0)
     hm = obs.heightmap
     model = build_qmodel(
-        algo, env.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin), 9, 1, ConvConfig()
+        algo, env.lattice, HeightmapContract.of(hm), 9, 1, ConvConfig()
     )
     dqn = DQN(model, DQNConfig(target_update_every=5, double=double, lr=1e-3), torch.device("cpu"))
     img = np.stack([hm.data] * 4)

@@ -9,10 +9,11 @@ import pytest
 import torch
 
 from shared.abstraction import AbstractState
+from shared.heightmap import HeightmapContract
 from shared.learning.dqn import DQN, DQNConfig
 from shared.learning.networks import ConvConfig
 from shared.learning.prioritized import PrioritizedReplay, SumTree
-from shared.learning.qmodels import ImageSpec, StateBatch, build_qmodel, state_batch
+from shared.learning.qmodels import StateBatch, build_qmodel, state_batch
 from shared.learning.replay import Transition
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig, GridState
 from workers.train import TrainConfig, train
@@ -74,7 +75,7 @@ def _height_setup(threshold: float) -> tuple[GridDisk, DQN]:
     torch.manual_seed(0)
     env = GridDisk(GridDiskConfig(size=5))
     hm = env.reset(seed=0).heightmap
-    image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+    image = HeightmapContract.of(hm)
     model = build_qmodel("deictic", env.lattice, image, 9, 1, ConvConfig(), threshold)
     return env, DQN(model, DQNConfig(), CPU)
 
@@ -108,7 +109,7 @@ def test_heuristic_off_and_flat_refuses_it() -> None:
         build_qmodel(
             "dqn",
             env.lattice,
-            ImageSpec(obs.heightmap.shape, 0.1, (0, 0)),
+            HeightmapContract(obs.heightmap.shape, 0.1, (0, 0)),
             9,
             1,
             ConvConfig(),
@@ -174,7 +175,7 @@ def test_value_target_needs_a_value_net() -> None:
     env = GridDisk(GridDiskConfig(size=3))
     hm = env.reset(seed=0).heightmap
     model = build_qmodel(
-        "deictic", env.lattice, ImageSpec(hm.shape, hm.pixel_size, hm.origin), 9, 1, ConvConfig()
+        "deictic", env.lattice, HeightmapContract.of(hm), 9, 1, ConvConfig()
     )
     with pytest.raises(ValueError, match="V'"):
         DQN(model, DQNConfig(value_target=True), CPU)
@@ -186,7 +187,7 @@ def _hier(eta: float, n_o: int = 4):  # type: ignore[no-untyped-def]
 
     torch.manual_seed(1)
     lat = Lattice.grid(5, 5, 0.05, n_orientations=n_o)
-    image = ImageSpec((15, 15), 1 / 60, (-7 / 60, 7 / 60))
+    image = HeightmapContract((15, 15), 1 / 60, (-7 / 60, 7 / 60))
     model = build_qmodel("deictic", lat, image, 9, 1, ConvConfig(), 0.0, eta)
     assert isinstance(model, HierarchicalQ)
     env = GridDisk(GridDiskConfig(size=5))
@@ -267,13 +268,13 @@ def test_deictic_with_hierarchy_learns(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("kind", ["deictic", "dense", "hier", "dqn"])
 def test_hand_mask_allows_picks_empty_and_places_holding(kind: str) -> None:
-    from shared.heightmap import centred_origin
+    from shared.heightmap import HeightmapContract, centred_origin
     from shared.lattice import Lattice
     from shared.learning.dense import DenseDeicticQ
 
     torch.manual_seed(0)
     ps = 0.01
-    image = ImageSpec((60, 60), ps, centred_origin((60, 60), ps))
+    image = HeightmapContract((60, 60), ps, centred_origin((60, 60), ps))
     rotated = kind == "dense"
     lat = (Lattice.rotated_grid if rotated else Lattice.grid)(4, 4, 3 * ps, 2)
     algo = "dqn" if kind == "dqn" else "deictic"

@@ -32,11 +32,12 @@ from numpy.typing import NDArray
 from safetensors.torch import load as load_safetensors
 
 from shared.abstraction import AbstractState, HistoryTracker
+from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice, index_to_action
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.device import resolve_device
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import DeicticQ, ImageSpec, QFunction, build_qmodel, state_batch
+from shared.learning.qmodels import DeicticQ, QFunction, build_qmodel, state_batch
 from shared.tasks import Observation, Task, make_task
 from workers.evaluate import is_success
 from workers.transport import Keys, TransportConfig, open_session
@@ -135,7 +136,7 @@ def model_from_spec(spec: dict[str, Any]) -> QFunction:
     return build_qmodel(
         spec["algo"],
         Lattice.from_dict(spec["lattice"]),
-        ImageSpec.from_dict(spec["heightmap"]),
+        HeightmapContract.from_dict(spec["heightmap"]),
         int(spec["crop_size"]),
         int(spec["k"]),
         ConvConfig.from_dict(spec["network"]),

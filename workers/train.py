@@ -19,6 +19,7 @@ import torch
 from tqdm import tqdm
 
 from shared.abstraction import HistoryTracker
+from shared.heightmap import HeightmapContract
 from shared.lattice import index_to_action
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
 from shared.learning.dense import DenseDeicticQ
@@ -29,7 +30,6 @@ from shared.learning.prioritized import PrioritizedReplay
 from shared.learning.qmodels import (
     DeicticQ,
     FlatQ,
-    ImageSpec,
     QFunction,
     build_qmodel,
     retarget,
@@ -161,7 +161,7 @@ class Trainer:
         assert self.task is not None
         self.obs: Observation = self.task.reset(seed=cfg.seed)
         hm = self.obs.heightmap
-        self.image: ImageSpec = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+        self.image: HeightmapContract = HeightmapContract.of(hm)
         model: QFunction | DenseDeicticQ = build_qmodel(
             cfg.algo,
             self.task.lattice,
@@ -292,7 +292,7 @@ class Trainer:
         assert self.task is not None
         self.obs = self.task.reset()
         hm = self.obs.heightmap
-        self.image = ImageSpec(hm.shape, hm.pixel_size, hm.origin)
+        self.image = HeightmapContract.of(hm)
         online = self.dqn.online
         model: QFunction | DenseDeicticQ
         if isinstance(online, FlatQ):

@@ -21,9 +21,10 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from shared import __version__
+from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import ImageSpec, QFunction, build_qmodel
+from shared.learning.qmodels import QFunction, build_qmodel
 
 FORMAT_VERSION = 1
 META_KEY = "deictic"
@@ -116,7 +117,7 @@ def load_model(
         model = build_qmodel(
             meta.algo,
             Lattice.from_dict(meta.lattice),
-            ImageSpec.from_dict(meta.heightmap),
+            HeightmapContract.from_dict(meta.heightmap),
             meta.crop_size,
             meta.k,
             ConvConfig.from_dict(meta.network),

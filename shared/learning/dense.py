@@ -24,11 +24,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from shared.geometry import crop_taps
-from shared.heightmap import world_to_pixel
+from shared.heightmap import HeightmapContract, world_to_pixel
 from shared.lattice import Lattice
 from shared.learning.qmodels import (
     DeicticQ,
-    ImageSpec,
     StateBatch,
     both,
     height_keep,
@@ -174,5 +173,5 @@ class DenseDeicticQ(nn.Module):
     def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
         return None
 
-    def on_lattice(self, lattice: Lattice, image: ImageSpec) -> DenseDeicticQ:
+    def on_lattice(self, lattice: Lattice, image: HeightmapContract) -> DenseDeicticQ:
         return DenseDeicticQ(self.q.on_lattice(lattice, image))

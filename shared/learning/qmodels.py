@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -19,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from shared.abstraction import AbstractState, lattice_taps
+from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.networks import ConvConfig, DeicticQNet, FlatDuelingQNet
 from shared.tasks.base import Observation
@@ -35,28 +35,6 @@ class StateBatch(NamedTuple):
     """(B,) gripper state theta."""
     held: Tensor | None
     """(B, S, S) held-object patches (k = 2) or None."""
-
-
-@dataclass(frozen=True)
-class ImageSpec:
-    """The heightmap contract a model was built for."""
-
-    shape: tuple[int, int]
-    pixel_size: float
-    origin: tuple[float, float]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "shape": list(self.shape),
-            "pixel_size": self.pixel_size,
-            "origin": list(self.origin),
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ImageSpec:
-        h, w = d["shape"]
-        ox, oy = d["origin"]
-        return cls((int(h), int(w)), float(d["pixel_size"]), (float(ox), float(oy)))
 
 
 def read_taps(image: Tensor, index: Tensor, weight: Tensor, batched: bool = False) -> Tensor:
@@ -137,7 +115,7 @@ class FlatQ(nn.Module):
     """The flat DQN baseline over a fixed lattice."""
 
     def __init__(
-        self, lattice: Lattice, image: ImageSpec, cfg: ConvConfig, hand_mask: bool = False
+        self, lattice: Lattice, image: HeightmapContract, cfg: ConvConfig, hand_mask: bool = False
     ) -> None:
         super().__init__()
         self.lattice = lattice
@@ -189,7 +167,7 @@ class DeicticQ(nn.Module):
         self,
         net: DeicticQNet,
         lattice: Lattice,
-        image: ImageSpec,
+        image: HeightmapContract,
         crop_size: int,
         min_patch_height: float = 0.0,
         hand_mask: bool = False,
@@ -221,7 +199,7 @@ class DeicticQ(nn.Module):
             )
         return self._taps
 
-    def on_lattice(self, lattice: Lattice, image: ImageSpec) -> DeicticQ:
+    def on_lattice(self, lattice: Lattice, image: HeightmapContract) -> DeicticQ:
         """The same Q' network acting over another lattice or heightmap grid."""
         return DeicticQ(
             self.net, lattice, image, self.crop_size, self.min_patch_height, self.hand_mask
@@ -312,7 +290,7 @@ class HierarchicalQ(nn.Module):
     def net(self) -> DeicticQNet:
         return self.q2.net
 
-    def on_lattice(self, lattice: Lattice, image: ImageSpec) -> HierarchicalQ:
+    def on_lattice(self, lattice: Lattice, image: HeightmapContract) -> HierarchicalQ:
         return HierarchicalQ(self.q2.on_lattice(lattice, image), self.q1.net, self.eta)
 
     def top_k(self) -> int:
@@ -362,7 +340,7 @@ QFunction = FlatQ | DeicticQ | HierarchicalQ
 """Every Q-function a DQN, a policy or a checkpoint can hold."""
 
 
-def retarget(model: QFunction, lattice: Lattice, image: ImageSpec) -> QFunction:
+def retarget(model: QFunction, lattice: Lattice, image: HeightmapContract) -> QFunction:
     """The same weights acting on another lattice or heightmap grid, where possible.
 
     Deictic Q' sees only patches, so it moves to any lattice and grid of the
@@ -387,7 +365,7 @@ def retarget(model: QFunction, lattice: Lattice, image: ImageSpec) -> QFunction:
 def build_qmodel(
     algo: str,
     lattice: Lattice,
-    image: ImageSpec,
+    image: HeightmapContract,
     crop_size: int,
     k: int,
     cfg: ConvConfig,
