@@ -43,7 +43,8 @@ from shared.lattice import Lattice  # noqa: E402
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint  # noqa: E402
 from shared.learning.dense import DenseDeicticQ  # noqa: E402
 from shared.learning.networks import ConvConfig  # noqa: E402
-from shared.learning.qmodels import DeicticQ, StateBatch, build_qmodel  # noqa: E402
+from shared.learning.qmodels import DeicticQ, StateBatch  # noqa: E402
+from shared.learning.spec import ModelSpec  # noqa: E402
 from shared.net import free_port, wait_ready  # noqa: E402
 from shared.publish import publish_checkpoint  # noqa: E402
 
@@ -58,15 +59,11 @@ def stage8_checkpoint(path: Path, seed: int) -> DeicticQ:
     image = HeightmapContract(SHAPE, PS, centred_origin(SHAPE, PS))
     lattice = Lattice.rotated_grid(29, 29, 3 * PS, 16)
     cfg = ConvConfig(valid=True)
-    model = build_qmodel("deictic", lattice, image, 24, 1, cfg)
+    spec = ModelSpec("deictic", lattice, image, 24, 1, cfg)
+    model = spec.build()
     meta = CheckpointMeta(
-        algo="deictic",
+        spec=spec,
         task="block-align",
-        k=1,
-        crop_size=24,
-        network=cfg.to_dict(),
-        lattice=lattice.to_dict(),
-        heightmap=image.to_dict(),
         step=0,
         episodes=0,
         task_options={"stage": 8, "rotated_lattice": True},

@@ -28,6 +28,7 @@ import numpy as np
 import zenoh
 
 from shared.learning.dqn import DQNConfig
+from shared.learning.replay import Transitions
 from shared.net import free_port
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig
@@ -54,17 +55,18 @@ def episode(worker: str, incarnation: int, seq: int, rng: np.random.Generator) -
         success=False,
         steps=STEPS,
     )
-    arrays = {
-        "image": image,
-        "hand": np.zeros(STEPS, np.float32),
-        "action": rng.integers(0, 100, STEPS),
-        "reward": np.zeros(STEPS, np.float32),
-        "next_image": np.roll(image, 1, axis=0),
-        "next_hand": np.zeros(STEPS, np.float32),
-        "terminated": np.zeros(STEPS, np.bool_),
-        "priority": rng.random(STEPS, dtype=np.float32),
-    }
-    return encode_transitions(meta, arrays)
+    transitions = Transitions(
+        image=image,
+        hand=np.zeros(STEPS, np.float32),
+        held=None,
+        action=rng.integers(0, 100, STEPS),
+        reward=np.zeros(STEPS, np.float32),
+        next_image=np.roll(image, 1, axis=0),
+        next_hand=np.zeros(STEPS, np.float32),
+        next_held=None,
+        terminated=np.zeros(STEPS, np.float32),
+    )
+    return encode_transitions(meta, transitions, rng.random(STEPS, dtype=np.float32))
 
 
 def produce(endpoint: str, worker: str, episodes: int) -> None:

@@ -12,8 +12,8 @@ from shared.heightmap import HeightmapContract
 from shared.tasks import TASKS
 
 if TYPE_CHECKING:
+    from shared.episode import Policy
     from shared.tasks.base import Task
-    from workers.evaluate import PolicyFn
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -52,16 +52,17 @@ def cmd_train(a: argparse.Namespace) -> int:
 
 def cmd_render(a: argparse.Namespace) -> int:
     from shared.abstraction import HistoryTracker
+    from shared.learning.policy import OraclePolicy
     from shared.tasks import make_task
-    from workers.evaluate import oracle_policy
     from workers.render import render_episode
 
     if a.out.suffix.lower() != ".gif":
         raise UsageError(f"--out must name a .gif file, got {a.out}")
     task = make_task(a.task, **task_options(a))
     try:
+        policy: Policy
         if a.checkpoint is None:
-            policy, k = oracle_policy(task), 1
+            policy, k = OraclePolicy(task), 1
         else:
             policy, k = checkpoint_policy(a, task)
         res = render_episode(task, policy, HistoryTracker(k, task.crop_size), a.seed, a.out)
@@ -75,15 +76,15 @@ def cmd_render(a: argparse.Namespace) -> int:
     return 0
 
 
-def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int]:
+def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[Policy, int]:
     """The greedy policy of ``--checkpoint``, fitted to ``task``; and its k."""
     import torch
 
     from shared.learning.checkpoint import CheckpointError, load_model
-    from shared.learning.dense import DenseDeicticQ
     from shared.learning.device import resolve_device
-    from shared.learning.qmodels import ContractError, DeicticQ, retarget
-    from workers.evaluate import greedy_policy
+    from shared.learning.policy import QPolicy
+    from shared.learning.qmodels import ContractError, retarget
+    from shared.learning.spec import evaluator
 
     try:
         device = resolve_device(a.device)
@@ -100,18 +101,14 @@ def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[PolicyFn, int]
         model = retarget(model, task.lattice, HeightmapContract.of(hm))
     except ContractError as err:
         raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
-    if isinstance(model, DeicticQ) and model.net.cfg.valid:
-        try:
-            return greedy_policy(DenseDeicticQ(model), device), meta.k  # same values, faster
-        except ValueError:
-            pass  # not a rotated-grid lattice: crop-and-batch it is
-    return greedy_policy(model, device), meta.k
+    return QPolicy(evaluator(model), device), meta.k
 
 
 def cmd_eval(a: argparse.Namespace) -> int:
     from shared.abstraction import HistoryTracker
+    from shared.learning.policy import OraclePolicy
     from shared.tasks import make_task
-    from workers.evaluate import oracle_policy, rollout
+    from workers.evaluate import rollout
 
     if a.policy == "oracle":
         if a.task is None:
@@ -119,7 +116,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
         task = make_task(a.task, **task_options(a))
         try:
             tracker = HistoryTracker(1, task.crop_size)
-            result = rollout(oracle_policy(task), task, tracker, a.episodes, a.seed)
+            result = rollout(OraclePolicy(task), task, tracker, a.episodes, a.seed)
         finally:
             task.close()
     else:

@@ -148,9 +148,7 @@ def add_train_options(t: argparse.ArgumentParser) -> None:
         default=0.8,
         help="training success over the window that ends a stage",
     )
-    t.add_argument(
-        "--stage-window", type=positive_int, default=100, help="episodes in that window"
-    )
+    t.add_argument("--stage-window", type=positive_int, default=100, help="episodes in that window")
     t.add_argument("--last-stage", type=positive_int, help="stop the curriculum at this stage")
     t.add_argument(
         "--stage-greedy-every",
@@ -161,7 +159,6 @@ def add_train_options(t: argparse.ArgumentParser) -> None:
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_task_options(t)
     add_device(t)
-
 
 
 def train_config(a: argparse.Namespace) -> TrainConfig:
@@ -194,8 +191,6 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
         ),
         task_options=task_options(a),
     )
-
-
 
 
 positive_float = number(float, "a number > 0", math.nextafter(0.0, 1.0))

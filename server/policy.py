@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from server.state_token import HandState, contract_id
 from shared.abstraction import SUPPORTED_K, action_patch
 from shared.footprint import Footprint, pick_height, place_height, support_height
-from shared.heightmap import Heightmap, HeightmapContract
+from shared.heightmap import Heightmap
 from shared.lattice import Lattice, index_to_action
 from shared.learning.checkpoint import CheckpointError, CheckpointMeta, load_model
 from shared.learning.dense import DenseDeicticQ
@@ -92,12 +92,12 @@ class LoadedPolicy:
         self.loaded_at = time.time()
         self.lattice: Lattice = model.lattice
         self.shape: tuple[int, int] = (
-            int(meta.heightmap["shape"][0]),
-            int(meta.heightmap["shape"][1]),
+            int(meta.spec.heightmap.shape[0]),
+            int(meta.spec.heightmap.shape[1]),
         )
-        self.pixel_size = float(meta.heightmap["pixel_size"])
-        self.origin = (float(meta.heightmap["origin"][0]), float(meta.heightmap["origin"][1]))
-        self.contract = contract_id(meta.k, meta.crop_size, meta.heightmap)
+        self.pixel_size = meta.spec.heightmap.pixel_size
+        self.origin = (float(meta.spec.heightmap.origin[0]), float(meta.spec.heightmap.origin[1]))
+        self.contract = contract_id(meta.k, meta.crop_size, meta.spec.heightmap.to_dict())
         self._gate = concurrency
         self.evaluator: QFunction | DenseDeicticQ
         self.evaluation: Evaluation
@@ -221,7 +221,7 @@ class LoadedPolicy:
 
 def _check_meta(meta: CheckpointMeta, model: QFunction) -> None:
     """PolicyRejected unless the metadata is one consistent lattice + heightmap contract."""
-    image = HeightmapContract.from_dict(meta.heightmap)  # load_model built the model from it
+    image = meta.spec.heightmap  # load_model built the model from it
     (h, w), ps, (ox, oy) = image.shape, image.pixel_size, image.origin
     problems = []
     if meta.algo not in ALGOS:
@@ -239,7 +239,7 @@ def _check_meta(meta: CheckpointMeta, model: QFunction) -> None:
     lat = model.lattice
     if not (np.isfinite(lat.positions).all() and np.isfinite(lat.thetas).all()):
         problems.append("lattice holds non-finite poses")
-    elif not lat.same_as(Lattice.from_dict(meta.lattice)):
+    elif not lat.same_as(meta.spec.lattice):
         problems.append("model lattice differs from the metadata's")
     else:
         # The lattice must look at this heightmap: its mean position lies inside the grid.

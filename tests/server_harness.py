@@ -17,7 +17,7 @@ from shared.heightmap import HeightmapContract, centred_origin
 from shared.lattice import Lattice
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import build_qmodel
+from shared.learning.spec import ModelSpec
 from shared.net import free_port
 
 TOKEN = "test-management-token"
@@ -44,15 +44,11 @@ def make_checkpoint(
     step = max(1, round(span / max(positions - 1, 1) / PS)) * PS
     lattice = Lattice.rotated_grid(positions, positions, step, orientations)
     cfg = ConvConfig(valid=valid)
-    model = build_qmodel(algo, lattice, image, 24, k, cfg)
+    spec = ModelSpec(algo, lattice, image, 24, k, cfg)
+    model = spec.build()
     meta = CheckpointMeta(
-        algo=algo,
+        spec=spec,
         task="block-align",
-        k=k,
-        crop_size=24,
-        network=cfg.to_dict(),
-        lattice=lattice.to_dict(),
-        heightmap=image.to_dict(),
         step=0,
         episodes=0,
         task_options={"stage": 1, "rotated_lattice": True},

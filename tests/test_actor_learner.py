@@ -17,6 +17,7 @@ import torch
 import zenoh
 
 from shared.learning.dqn import DQNConfig
+from shared.learning.replay import Transitions
 from shared.net import free_port
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig, RateLimiter
@@ -86,17 +87,9 @@ def episode_msg(seq: int, image_side: int = 9, steps: int = 2) -> bytes:
         steps=steps,
     )
     z = np.zeros((steps, image_side, image_side), np.float32)
-    arrays = {
-        "image": z,
-        "hand": np.zeros(steps, np.float32),
-        "action": np.zeros(steps, np.int64),
-        "reward": np.zeros(steps, np.float32),
-        "next_image": z,
-        "next_hand": np.zeros(steps, np.float32),
-        "terminated": np.zeros(steps, np.bool_),
-        "priority": np.ones(steps, np.float32),
-    }
-    return encode_transitions(meta, arrays)
+    zero = np.zeros(steps, np.float32)
+    t = Transitions(z, zero, None, np.zeros(steps, np.int64), zero, z, zero, None, zero)
+    return encode_transitions(meta, t, np.ones(steps, np.float32))
 
 
 def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:

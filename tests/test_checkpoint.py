@@ -20,7 +20,8 @@ from shared.learning.checkpoint import (
     save_checkpoint,
 )
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import build_qmodel, state_batch
+from shared.learning.qmodels import state_batch
+from shared.learning.spec import ModelSpec
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig
 
 
@@ -31,19 +32,9 @@ def _model_and_meta(algo: str, k: int = 1, eta: float = 0.0):  # type: ignore[no
     hm = obs.heightmap
     image = HeightmapContract.of(hm)
     cfg = ConvConfig()
-    model = build_qmodel(algo, env.lattice, image, env.crop_size, k, cfg, 0.0, eta)
-    meta = CheckpointMeta(
-        algo=algo,
-        task=env.name,
-        k=k,
-        crop_size=env.crop_size,
-        network=cfg.to_dict(),
-        lattice=env.lattice.to_dict(),
-        heightmap=image.to_dict(),
-        step=12,
-        episodes=3,
-        hierarchy_eta=eta,
-    )
+    spec = ModelSpec(algo, env.lattice, image, env.crop_size, k, cfg, 0.0, eta)
+    model = spec.build()
+    meta = CheckpointMeta(spec=spec, task=env.name, step=12, episodes=3)
     return env, obs, model, meta
 
 

@@ -121,6 +121,6 @@ def test_trainer_runs_dense_through_a_stage_switch(tmp_path: Path) -> None:
     finally:
         run.close()
     model, meta = load_model(res.checkpoint)
-    assert isinstance(model, DeicticQ) and meta.network["valid"]
+    assert isinstance(model, DeicticQ) and meta.spec.network.valid
     assert meta.task_options["rotated_lattice"] is True
     DenseDeicticQ(model)  # the saved lattice still admits dense evaluation

@@ -14,10 +14,10 @@ from shared.learning.qmodels import (
     ContractError,
     DeicticQ,
     FlatQ,
-    build_qmodel,
     retarget,
     state_batch,
 )
+from shared.learning.spec import ModelSpec
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig, GridState
 
 CPU = torch.device("cpu")
@@ -28,7 +28,7 @@ def _setup(k: int, size: int = 4) -> tuple[GridDisk, DeicticQ, list, list]:
     env = GridDisk(GridDiskConfig(size=size))
     hm = env.reset(seed=0).heightmap
     image = HeightmapContract.of(hm)
-    model = build_qmodel("deictic", env.lattice, image, env.crop_size, k, ConvConfig())
+    model = ModelSpec("deictic", env.lattice, image, env.crop_size, k, ConvConfig()).build()
     assert isinstance(model, DeicticQ)
     obs, states = [], []
     rng = np.random.default_rng(0)
@@ -92,7 +92,7 @@ def test_retarget_moves_deictic_but_not_flat_models() -> None:
     image = HeightmapContract.of(hm)
     moved = retarget(model, big.lattice, image)
     assert moved.lattice.size == 50 and moved.net is model.net
-    flat = build_qmodel("dqn", env.lattice, model.image, 9, 1, ConvConfig())
+    flat = ModelSpec("dqn", env.lattice, model.image, 9, 1, ConvConfig()).build()
     assert isinstance(flat, FlatQ)
     assert retarget(flat, env.lattice, model.image) is flat
     with pytest.raises(ContractError, match="cannot act"):
@@ -105,4 +105,6 @@ def test_retarget_moves_deictic_but_not_flat_models() -> None:
 def test_flat_baseline_rejects_k2() -> None:
     lat = Lattice.grid(3, 3, 0.05)
     with pytest.raises(ValueError, match="k = 1"):
-        build_qmodel("dqn", lat, HeightmapContract((9, 9), 0.01, (0.0, 0.0)), 9, 2, ConvConfig())
+        ModelSpec(
+            "dqn", lat, HeightmapContract((9, 9), 0.01, (0.0, 0.0)), 9, 2, ConvConfig()
+        ).build()

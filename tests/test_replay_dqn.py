@@ -9,15 +9,17 @@ import torch
 from shared.heightmap import HeightmapContract
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import build_qmodel
-from shared.learning.replay import ReplayBuffer, Transition, TransitionBatch
+from shared.learning.replay import ReplayBuffer, Transitions
+from shared.learning.spec import ModelSpec
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig
 
 
-def _t(i: int, held: bool = False) -> Transition:
-    img = np.full((9, 9), i, np.float32)
-    h = np.full((9, 9), i, np.float32) if held else None
-    return Transition(img, 0.0, h, i, float(i), img + 1, 1.0, h, i % 2 == 0)
+def _t(i: int, held: bool = False) -> Transitions:
+    """One transition, as a column of one row."""
+    img = np.full((1, 9, 9), i, np.float32)
+    h = np.full((1, 9, 9), i, np.float32) if held else None
+    one = np.ones(1, np.float32)
+    return Transitions(img, 0 * one, h, np.array([i]), i * one, img + 1, one, h, (i % 2 == 0) * one)
 
 
 def test_ring_buffer_overwrites_oldest() -> None:
@@ -25,7 +27,7 @@ def test_ring_buffer_overwrites_oldest() -> None:
     for i in range(5):
         buf.add(_t(i))
     assert len(buf) == 3
-    b = buf.sample(200, np.random.default_rng(0))
+    b = buf.sample(200, np.random.default_rng(0)).batch
     assert set(b.action.tolist()) == {2, 3, 4}
     np.testing.assert_array_equal(b.image[:, 0, 0], b.action.astype(np.float32))
     np.testing.assert_array_equal(b.terminated, (b.action % 2 == 0).astype(np.float32))
@@ -34,7 +36,7 @@ def test_ring_buffer_overwrites_oldest() -> None:
 def test_k2_buffer_needs_held_patches() -> None:
     buf = ReplayBuffer(4, (9, 9), (9, 9))
     buf.add(_t(1, held=True))
-    assert buf.sample(2, np.random.default_rng(0)).held.shape == (2, 9, 9)  # type: ignore[union-attr]
+    assert buf.sample(2, np.random.default_rng(0)).batch.held.shape == (2, 9, 9)  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="held"):
         buf.add(_t(1))
     with pytest.raises(ValueError, match="empty"):
@@ -54,12 +56,10 @@ def test_updates_fit_a_fixed_batch_and_sync_the_target(algo: str, double: bool) 
     env = GridDisk(GridDiskConfig(size=3))
     obs = env.reset(seed=0)
     hm = obs.heightmap
-    model = build_qmodel(
-        algo, env.lattice, HeightmapContract.of(hm), 9, 1, ConvConfig()
-    )
+    model = ModelSpec(algo, env.lattice, HeightmapContract.of(hm), 9, 1, ConvConfig()).build()
     dqn = DQN(model, DQNConfig(target_update_every=5, double=double, lr=1e-3), torch.device("cpu"))
     img = np.stack([hm.data] * 4)
-    batch = TransitionBatch(
+    batch = Transitions(
         img,
         np.zeros(4, np.float32),
         None,

@@ -12,9 +12,11 @@ from shared.abstraction import AbstractState
 from shared.heightmap import HeightmapContract
 from shared.learning.dqn import DQN, DQNConfig
 from shared.learning.networks import ConvConfig
+from shared.learning.policy import QPolicy
 from shared.learning.prioritized import PrioritizedReplay, SumTree
-from shared.learning.qmodels import StateBatch, build_qmodel, state_batch
-from shared.learning.replay import Transition
+from shared.learning.qmodels import StateBatch, state_batch
+from shared.learning.replay import Transitions
+from shared.learning.spec import ModelSpec
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig, GridState
 from workers.train import TrainConfig, train
 
@@ -40,22 +42,23 @@ def test_sum_tree_sums_and_finds() -> None:
         t.set(0, -1.0)
 
 
-def _t(i: int) -> Transition:
-    img = np.full((9, 9), i, np.float32)
-    return Transition(img, 0.0, None, i, 0.0, img, 0.0, None, False)
+def _t(i: int) -> Transitions:
+    img = np.full((1, 9, 9), i, np.float32)
+    zero = np.zeros(1, np.float32)
+    return Transitions(img, zero, None, np.array([i]), zero, img, zero, None, zero)
 
 
 def test_sampling_follows_priorities_with_is_weights() -> None:
     buf = PrioritizedReplay(8, (9, 9), None, alpha=1.0, beta=1.0, eps=0.0)
     for i in range(4):
-        buf.add(_t(i), priority=float(i + 1))  # priorities 1, 2, 3, 4
+        buf.add(_t(i), priority=np.array([i + 1.0]))  # priorities 1, 2, 3, 4
     rng = np.random.default_rng(0)
     counts = np.zeros(4)
     for _ in range(2000):
-        s = buf.sample_prioritized(4, rng)
+        s = buf.sample(4, rng)
         np.add.at(counts, s.batch.action, 1)
     np.testing.assert_allclose(counts / counts.sum(), [0.1, 0.2, 0.3, 0.4], atol=0.02)
-    s = buf.sample_prioritized(4, rng)
+    s = buf.sample(4, rng)
     # w_i = (N P(i))^-beta, normalised by the batch's largest weight.
     raw = 1.0 / (4 * (s.batch.action + 1) / 10.0)
     np.testing.assert_allclose(s.weight, raw / raw.max(), rtol=1e-5)
@@ -63,11 +66,11 @@ def test_sampling_follows_priorities_with_is_weights() -> None:
 
 def test_new_transitions_get_the_max_priority_and_updates_apply() -> None:
     buf = PrioritizedReplay(4, (9, 9), None, alpha=0.6, beta=0.4, eps=1e-6)
-    buf.add(_t(0), priority=5.0)
+    buf.add(_t(0), priority=np.array([5.0]))
     buf.add(_t(1))  # unseen: the largest priority so far
     rng = np.random.default_rng(1)
     buf.update_priorities(np.array([0]), np.array([0.0]))
-    picks = [int(buf.sample_prioritized(1, rng).batch.action[0]) for _ in range(200)]
+    picks = [int(buf.sample(1, rng).batch.action[0]) for _ in range(200)]
     assert sum(picks) > 190  # transition 0 now has priority eps only
 
 
@@ -76,7 +79,7 @@ def _height_setup(threshold: float) -> tuple[GridDisk, DQN]:
     env = GridDisk(GridDiskConfig(size=5))
     hm = env.reset(seed=0).heightmap
     image = HeightmapContract.of(hm)
-    model = build_qmodel("deictic", env.lattice, image, 9, 1, ConvConfig(), threshold)
+    model = ModelSpec("deictic", env.lattice, image, 9, 1, ConvConfig(), threshold).build()
     return env, DQN(model, DQNConfig(), CPU)
 
 
@@ -94,8 +97,9 @@ def test_height_heuristic_keeps_only_poses_near_objects() -> None:
     q = dqn.q_values(batch)[0].numpy()
     assert np.isneginf(q[~mask[0].numpy()]).all() and np.isfinite(q[mask[0].numpy()]).all()
     rng = np.random.default_rng(0)
+    explore = QPolicy(dqn.online, CPU, 1.0, rng)
     for _ in range(100):  # exploration stays within the kept actions
-        assert mask[0, dqn.act(batch, 1.0, rng)]
+        assert mask[0, explore.select(obs, AbstractState(0.0, None)).index]
     empty = env.set_state(GridState((), True))
     assert dqn.online.action_mask(state_batch([empty], [AbstractState(1.0, None)], CPU)).all()  # type: ignore[union-attr]
 
@@ -106,7 +110,7 @@ def test_heuristic_off_and_flat_refuses_it() -> None:
     obs = env.reset(seed=1)
     assert dqn.online.action_mask(state_batch([obs], [AbstractState(0.0, None)], CPU)) is None
     with pytest.raises(ValueError, match="height heuristic"):
-        build_qmodel(
+        ModelSpec(
             "dqn",
             env.lattice,
             HeightmapContract(obs.heightmap.shape, 0.1, (0, 0)),
@@ -114,7 +118,7 @@ def test_heuristic_off_and_flat_refuses_it() -> None:
             1,
             ConvConfig(),
             0.01,
-        )
+        ).build()
 
 
 def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
@@ -174,9 +178,7 @@ def test_value_target_learns_and_v_matches_the_optimal_values(tmp_path: Path, k:
 def test_value_target_needs_a_value_net() -> None:
     env = GridDisk(GridDiskConfig(size=3))
     hm = env.reset(seed=0).heightmap
-    model = build_qmodel(
-        "deictic", env.lattice, HeightmapContract.of(hm), 9, 1, ConvConfig()
-    )
+    model = ModelSpec("deictic", env.lattice, HeightmapContract.of(hm), 9, 1, ConvConfig()).build()
     with pytest.raises(ValueError, match="V'"):
         DQN(model, DQNConfig(value_target=True), CPU)
 
@@ -188,7 +190,7 @@ def _hier(eta: float, n_o: int = 4):  # type: ignore[no-untyped-def]
     torch.manual_seed(1)
     lat = Lattice.grid(5, 5, 0.05, n_orientations=n_o)
     image = HeightmapContract((15, 15), 1 / 60, (-7 / 60, 7 / 60))
-    model = build_qmodel("deictic", lat, image, 9, 1, ConvConfig(), 0.0, eta)
+    model = ModelSpec("deictic", lat, image, 9, 1, ConvConfig(), 0.0, eta).build()
     assert isinstance(model, HierarchicalQ)
     env = GridDisk(GridDiskConfig(size=5))
     obs = [env.reset(seed=s) for s in range(3)]
@@ -224,10 +226,8 @@ def test_hierarchy_with_eta_one_is_the_full_max() -> None:
 def test_q1_is_trained_on_the_same_targets(tmp_path: Path) -> None:
     model, batch = _hier(0.3)
     dqn = DQN(model, DQNConfig(lr=3e-3), CPU)
-    from shared.learning.replay import TransitionBatch
-
     img = batch.image.numpy()
-    b = TransitionBatch(
+    b = Transitions(
         img,
         batch.hand.numpy(),
         None,
@@ -279,7 +279,7 @@ def test_hand_mask_allows_picks_empty_and_places_holding(kind: str) -> None:
     lat = (Lattice.rotated_grid if rotated else Lattice.grid)(4, 4, 3 * ps, 2)
     algo = "dqn" if kind == "dqn" else "deictic"
     eta = 0.5 if kind == "hier" else 0.0
-    model = build_qmodel(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta, True)
+    model = ModelSpec(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta, True).build()
     if kind == "dense":
         model = DenseDeicticQ(model)  # type: ignore[arg-type]
     g = torch.Generator().manual_seed(3)
@@ -294,5 +294,5 @@ def test_hand_mask_allows_picks_empty_and_places_holding(kind: str) -> None:
     assert mask[1, n:].all() and not mask[1, :n].any()  # holding: places only
     assert torch.isneginf(q[0, n:]).all() and torch.isneginf(q[1, :n]).all()
     assert torch.isfinite(q[0, :n]).any() and torch.isfinite(q[1, n:]).any()
-    off = build_qmodel(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta)
+    off = ModelSpec(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta).build()
     assert off.action_mask(batch) is None

@@ -10,6 +10,7 @@ import pytest
 
 from shared.abstraction import HistoryTracker
 from shared.lattice import Action, index_to_action
+from shared.learning.policy import OraclePolicy
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
 from shared.sim.gripper import FloatingGripper
@@ -17,7 +18,7 @@ from shared.sim.scene import Scene
 from shared.tasks import make_task
 from shared.tasks.block_align import STAGES, BlockAlign
 from shared.tasks.curriculum import load_stages
-from workers.evaluate import oracle_policy, rollout
+from workers.evaluate import rollout
 
 
 def _random_scene(scene: Scene, rng: np.random.Generator, n: int = 6) -> list[int]:
@@ -107,7 +108,7 @@ def test_block_align_lattice_follows_the_stage(stage: int) -> None:
 def test_block_align_oracle(stage: int) -> None:
     task = make_task("block-align", stage=stage)
     try:
-        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 12, seed=stage)
+        res = rollout(OraclePolicy(task), task, HistoryTracker(1, task.crop_size), 12, seed=stage)
     finally:
         task.close()
     assert res.success_rate >= 0.9
@@ -225,7 +226,7 @@ def test_depth_noise_and_randomisation() -> None:
     try:
         obs = task.reset(seed=5)
         assert obs.heightmap.data.max() > 0.02
-        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 3, seed=5)
+        res = rollout(OraclePolicy(task), task, HistoryTracker(1, task.crop_size), 3, seed=5)
         assert res.success_rate >= 2 / 3
     finally:
         task.close()
@@ -237,7 +238,7 @@ def test_ur5_twin_runs_the_same_tasks(name: str, opts: dict) -> None:
     task = make_task(name, robot="ur5", **opts)
     try:
         assert task.arm is not None  # type: ignore[attr-defined]
-        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 3, seed=1)
+        res = rollout(OraclePolicy(task), task, HistoryTracker(1, task.crop_size), 3, seed=1)
     finally:
         task.close()
     assert res.success_rate == 1.0

@@ -10,6 +10,7 @@ import pytest
 
 from shared.abstraction import HistoryTracker
 from shared.lattice import Action, action_to_index
+from shared.learning.policy import OraclePolicy
 from shared.sim.scene import MAX_PARTS
 from shared.tasks.cube_in_mug import (
     BASE_MUG,
@@ -23,7 +24,7 @@ from shared.tasks.cube_in_mug import (
 from shared.tasks.cube_in_mug import make as make_mug
 from shared.tasks.peg_in_hole import PegInHole
 from shared.tasks.peg_in_hole import make as make_peg
-from workers.evaluate import oracle_policy, rollout
+from workers.evaluate import rollout
 
 Maker = Callable[..., CubeInMug | PegInHole]
 
@@ -60,7 +61,7 @@ def _put(
 def test_oracle_solves_the_task(make: Maker, split: str) -> None:
     task = make(split=split)
     try:
-        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 20, seed=7)
+        res = rollout(OraclePolicy(task), task, HistoryTracker(1, task.crop_size), 20, seed=7)
         task.reset(seed=7)
         assert task.feasible
     finally:
@@ -232,7 +233,7 @@ def test_pose_splits_partition_object_poses(make: Maker, split: str) -> None:
             for x, _, yaw in task.initial_poses:
                 inside = x < 0 and (yaw % math.pi) < math.pi / 4
                 assert inside == (split == "pose-train")
-        res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), 2, seed=1)
+        res = rollout(OraclePolicy(task), task, HistoryTracker(1, task.crop_size), 2, seed=1)
         assert res.success_rate == 1.0
     finally:
         task.close()

@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from shared.abstraction import HistoryTracker
+from shared.learning.policy import OraclePolicy
 from shared.sim.scene import WorkspaceConfig
 from shared.tasks import cubes_in_row, stack_cubes, stack_rect
 from shared.tasks.cubes_in_row import CubesInRow, CubeTask, CubeTaskConfig, in_row
 from shared.tasks.sim_task import SimTask
 from shared.tasks.stack_cubes import StackCubes
 from shared.tasks.stack_rect import Rect, StackRect, StackRectConfig
-from workers.evaluate import oracle_policy, rollout
+from workers.evaluate import rollout
 
 FACTORIES: dict[str, Callable[..., SimTask]] = {
     "cubes-in-row": cubes_in_row.make,
@@ -62,7 +63,7 @@ def test_cube_oracles_solve(
     make: Callable[..., SimTask], name: str, episodes: int, steps: float
 ) -> None:
     task = make(name)
-    res = rollout(oracle_policy(task), task, HistoryTracker(1, task.crop_size), episodes, seed=1)
+    res = rollout(OraclePolicy(task), task, HistoryTracker(1, task.crop_size), episodes, seed=1)
     assert res.success_rate >= 0.95
     assert res.mean_steps <= steps
     assert isinstance(task, CubeTask) and task.feasible

@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from shared.heightmap import HeightmapContract
+from shared.lattice import Lattice
+from shared.learning.networks import ConvConfig
+from shared.learning.replay import Transitions
+from shared.learning.spec import ModelSpec
 from workers.wire import (
     WIRE_VERSION,
     ControlMeta,
@@ -24,22 +31,26 @@ from workers.wire import (
 )
 
 
-def episode(steps: int = 3, side: int = 5, k2: bool = False) -> dict[str, np.ndarray]:
+def episode(steps: int = 3, side: int = 5, k2: bool = False) -> tuple[Transitions, np.ndarray]:
+    """An episode's transition columns and initial priorities."""
     rng = np.random.default_rng(0)
-    a: dict[str, np.ndarray] = {
-        "image": rng.random((steps, side, side), dtype=np.float32),
-        "hand": np.zeros(steps, np.float32),
-        "action": np.arange(steps, dtype=np.int64),
-        "reward": np.ones(steps, np.float32),
-        "next_image": rng.random((steps, side, side), dtype=np.float32),
-        "next_hand": np.ones(steps, np.float32),
-        "terminated": np.array([False] * (steps - 1) + [True]),
-        "priority": np.full(steps, 0.5, np.float32),
-    }
-    if k2:
-        a["held"] = np.zeros((steps, 3, 3), np.float32)
-        a["next_held"] = np.ones((steps, 3, 3), np.float32)
-    return a
+    held = (np.zeros((steps, 3, 3), np.float32), np.ones((steps, 3, 3), np.float32))
+    t = Transitions(
+        image=rng.random((steps, side, side), dtype=np.float32),
+        hand=np.zeros(steps, np.float32),
+        held=held[0] if k2 else None,
+        action=np.arange(steps, dtype=np.int64),
+        reward=np.ones(steps, np.float32),
+        next_image=rng.random((steps, side, side), dtype=np.float32),
+        next_hand=np.ones(steps, np.float32),
+        next_held=held[1] if k2 else None,
+        terminated=np.array([0.0] * (steps - 1) + [1.0], np.float32),
+    )
+    return t, np.full(steps, 0.5, np.float32)
+
+
+def encode(m: TransitionsMeta, ep: tuple[Transitions, np.ndarray]) -> bytes:
+    return encode_transitions(m, *ep)
 
 
 def meta(steps: int = 3, seq: int = 0) -> TransitionsMeta:
@@ -58,28 +69,39 @@ def meta(steps: int = 3, seq: int = 0) -> TransitionsMeta:
 
 @pytest.mark.parametrize("k2", [False, True])
 def test_transitions_round_trip(k2: bool) -> None:
-    a = episode(k2=k2)
-    msg = decode_transitions(encode_transitions(meta(), a))
+    t, priority = episode(k2=k2)
+    msg = decode_transitions(encode(meta(), (t, priority)))
     assert msg.meta == meta()
-    assert set(msg.arrays) == set(a)
-    for name, v in a.items():
-        np.testing.assert_array_equal(msg.arrays[name], v)
-        assert msg.arrays[name].dtype == v.dtype
+    assert set(msg.transitions.arrays()) == set(t.arrays())
+    for name, v in t.arrays().items():
+        np.testing.assert_array_equal(msg.transitions.arrays()[name], v)
+        assert msg.transitions.arrays()[name].dtype == v.dtype
+    np.testing.assert_array_equal(msg.priority, priority)
 
 
 def test_big_endian_input_is_sent_little_endian() -> None:
-    a = episode()
-    a["image"] = a["image"].astype(">f4")
-    a["next_image"] = a["next_image"].astype(">f4")
-    msg = decode_transitions(encode_transitions(meta(), a))
-    assert msg.arrays["image"].dtype.str == "<f4"
-    np.testing.assert_array_equal(msg.arrays["image"], a["image"])
+    t, priority = episode()
+    big = replace(t, image=t.image.astype(">f4"), next_image=t.next_image.astype(">f4"))
+    raw = encode(meta(), (big, priority))
+    assert msgpack.unpackb(raw, raw=False)["arrays"]["image"]["dtype"] == "<f4"
+    msg = decode_transitions(raw)
+    assert msg.transitions.image.dtype.str == "<f4"
+    np.testing.assert_array_equal(msg.transitions.image, t.image)
 
 
 def test_weights_and_control_round_trip() -> None:
-    wm = WeightsMeta(version=3, updates=60, stage=2, model={"algo": "deictic"}, dense=True)
+    spec = ModelSpec(
+        "deictic",
+        Lattice.grid(3, 3, 0.05),
+        HeightmapContract((9, 9), 0.01, (0, 0)),
+        5,
+        1,
+        ConvConfig(),
+    )
+    wm = WeightsMeta(version=3, updates=60, stage=2, model=spec)
     got, blob = decode_weights(encode_weights(wm, b"\x00\x01safetensors"))
-    assert got == wm and blob == b"\x00\x01safetensors"
+    assert blob == b"\x00\x01safetensors"
+    assert got.model.same_as(spec) and (got.version, got.stage) == (3, 2)
     cm = ControlMeta(
         learner_id="abc",
         task="grid-disk-5",
@@ -94,7 +116,7 @@ def test_weights_and_control_round_trip() -> None:
 
 
 def _envelope(**over: object) -> bytes:
-    env = msgpack.unpackb(encode_transitions(meta(), episode()), raw=False)
+    env = msgpack.unpackb(encode(meta(), episode()), raw=False)
     env.update(over)
     return msgpack.packb(env, use_bin_type=True)
 
@@ -119,7 +141,7 @@ def test_garbage_is_a_wire_error(raw: bytes) -> None:
 
 
 def test_wrong_kind_and_bad_fields_are_wire_errors() -> None:
-    raw = encode_transitions(meta(), episode())
+    raw = encode(meta(), episode())
     with pytest.raises(WireError):
         decode_weights(raw)
     with pytest.raises(WireError):
@@ -139,13 +161,13 @@ def test_wrong_kind_and_bad_fields_are_wire_errors() -> None:
     with pytest.raises(WireError, match="arrays"):
         decode_transitions(msgpack.packb(env, use_bin_type=True))
     with pytest.raises(WireError, match="steps"):
-        decode_transitions(encode_transitions(meta(steps=4), episode(steps=3)))
+        decode_transitions(encode(meta(steps=4), episode(steps=3)))
 
 
 @settings(max_examples=200, deadline=None)
 @given(cut=st.integers(min_value=0, max_value=10_000), flip=st.integers(0, 255))
 def test_truncated_or_corrupted_never_crashes(cut: int, flip: int) -> None:
-    raw = bytearray(encode_transitions(meta(), episode()))
+    raw = bytearray(encode(meta(), episode()))
     cut %= len(raw)
     truncated = bytes(raw[:cut])
     with pytest.raises(WireError):

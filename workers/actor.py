@@ -23,23 +23,19 @@ import socket
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import torch
 import zenoh
-from numpy.typing import NDArray
 from safetensors.torch import load as load_safetensors
 
-from shared.abstraction import AbstractState, HistoryTracker
-from shared.heightmap import HeightmapContract
-from shared.lattice import Lattice, index_to_action
-from shared.learning.dense import DenseDeicticQ
+from shared.abstraction import HistoryTracker
+from shared.episode import PassiveObserver, Step, StopEpisode, run_episode
 from shared.learning.device import resolve_device
-from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import DeicticQ, QFunction, build_qmodel, state_batch
-from shared.tasks import Observation, Task, make_task
-from workers.evaluate import is_success
+from shared.learning.policy import QPolicy
+from shared.learning.replay import Transitions
+from shared.learning.spec import Evaluator, evaluator, trainable
+from shared.tasks import Task, make_task
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import (
     ControlMeta,
@@ -96,86 +92,57 @@ class _Inbox:
     malformed: int = 0
 
 
-class Policy:
-    """The actor's copy of the Q-function, rebuilt when the lattice changes."""
+class ModelCopy:
+    """The actor's copy of the learner's model, rebuilt when the model spec changes."""
 
     def __init__(self, meta: WeightsMeta, blob: bytes, device: torch.device) -> None:
         self.version = meta.version
         self.stage = meta.stage
-        self.k = int(meta.model["k"])
-        self.model_spec = meta.model
-        q = model_from_spec(meta.model)
+        self.spec = meta.model
+        q = self.spec.build()
         q.load_state_dict(load_safetensors(blob), strict=True)
-        model: QFunction | DenseDeicticQ = q
-        if meta.dense and isinstance(q, DeicticQ):
-            model = DenseDeicticQ(q)
-        self.model = model.to(device).eval()
+        self.model: Evaluator = evaluator(q).to(device).eval()
         self.device = device
 
     def load(self, meta: WeightsMeta, blob: bytes) -> None:
         """Swap in newer weights of the same model."""
-        target = self.model.q if isinstance(self.model, DenseDeicticQ) else self.model
-        target.load_state_dict(load_safetensors(blob), strict=True)
+        trainable(self.model).load_state_dict(load_safetensors(blob), strict=True)
         self.version = meta.version
 
-    @torch.no_grad()
-    def q_values(self, obs: Observation, state: AbstractState) -> torch.Tensor:
-        return self.model.all_q(state_batch([obs], [state], self.device))[0]
 
-    @torch.no_grad()
-    def explore(self, obs: Observation, state: AbstractState, rng: np.random.Generator) -> int:
-        """A uniformly random action among those the model allows."""
-        mask = self.model.action_mask(state_batch([obs], [state], self.device))
-        if mask is None:
-            return int(rng.integers(self.model.lattice.size))
-        return int(rng.choice(np.flatnonzero(mask[0].cpu().numpy())))
+class _Publisher(PassiveObserver):
+    """Gathers an episode's steps with their initial priorities; follows the learner.
 
+    A step's priority |r + gamma max_a' Q(s', a') - Q(s, a)| takes max Q(s') from the
+    next step's selection, or from one more evaluation when the episode is cut at
+    its step limit. Between steps the actor takes new control and weights; when the
+    model itself changed (a new stage) the episode is void.
+    """
 
-def model_from_spec(spec: dict[str, Any]) -> QFunction:
-    """A fresh Q-function from CheckpointMeta-style fields (as weights messages carry)."""
-    return build_qmodel(
-        spec["algo"],
-        Lattice.from_dict(spec["lattice"]),
-        HeightmapContract.from_dict(spec["heightmap"]),
-        int(spec["crop_size"]),
-        int(spec["k"]),
-        ConvConfig.from_dict(spec["network"]),
-        float(spec.get("min_patch_height", 0.0)),
-        float(spec.get("hierarchy_eta", 0.0)),
-        bool(spec.get("hand_mask", False)),
-    )
+    def __init__(self, actor: Actor, copy: ModelCopy, policy: QPolicy, gamma: float) -> None:
+        self.actor, self.copy, self.model, self.gamma = actor, copy, policy, gamma
+        self.steps: list[Step] = []
+        self.priority: list[float] = []
 
+    def _settle(self, q_next_max: float) -> None:
+        last = self.steps[-1]
+        q = last.decision.q
+        assert q is not None
+        self.priority.append(abs(last.result.reward + self.gamma * q_next_max - q))
 
-@dataclass
-class _Episode:
-    """Steps of one episode, gathered for one transitions message."""
-
-    image: list[NDArray[np.float32]] = field(default_factory=list)
-    hand: list[float] = field(default_factory=list)
-    held: list[NDArray[np.float32]] = field(default_factory=list)
-    action: list[int] = field(default_factory=list)
-    reward: list[float] = field(default_factory=list)
-    next_image: list[NDArray[np.float32]] = field(default_factory=list)
-    next_hand: list[float] = field(default_factory=list)
-    next_held: list[NDArray[np.float32]] = field(default_factory=list)
-    terminated: list[bool] = field(default_factory=list)
-    priority: list[float] = field(default_factory=list)
-
-    def arrays(self) -> dict[str, NDArray[Any]]:
-        out: dict[str, NDArray[Any]] = {
-            "image": np.stack(self.image).astype(np.float32),
-            "hand": np.asarray(self.hand, np.float32),
-            "action": np.asarray(self.action, np.int64),
-            "reward": np.asarray(self.reward, np.float32),
-            "next_image": np.stack(self.next_image).astype(np.float32),
-            "next_hand": np.asarray(self.next_hand, np.float32),
-            "terminated": np.asarray(self.terminated, np.bool_),
-            "priority": np.asarray(self.priority, np.float32),
-        }
-        if self.held:
-            out["held"] = np.stack(self.held).astype(np.float32)
-            out["next_held"] = np.stack(self.next_held).astype(np.float32)
-        return out
+    def step(self, step: Step) -> None:
+        if self.steps:
+            self._settle(float(step.decision.info["q_max"]))
+        self.steps.append(step)
+        if step.result.terminated:
+            self._settle(0.0)
+        elif step.done:
+            q_next = self.model.q_values(step.result.observation, step.next_state)
+            self._settle(float(q_next.max()))
+        else:
+            self.actor.poll()  # new weights are taken between steps
+            if self.actor.model is not self.copy:
+                raise StopEpisode  # the model changed (new stage): this episode is void
 
 
 class Actor:
@@ -194,7 +161,7 @@ class Actor:
         self.weights_swaps = 0
         self._inbox = _Inbox()
         self.control: ControlMeta | None = None
-        self.policy: Policy | None = None
+        self.model: ModelCopy | None = None
         self.task: Task | None = None
         self._task_key: tuple[str, str] | None = None
         self._last_query = 0.0
@@ -253,18 +220,18 @@ class Actor:
             else:
                 self._take_weights(meta, blob)
         c = self.control
-        stale = self.policy is None or (c is not None and c.weights_version > self.policy.version)
+        stale = self.model is None or (c is not None and c.weights_version > self.model.version)
         now = time.monotonic()
         if c is not None and stale and now - self._last_query > self.cfg.query_every_s:
             self._last_query = now
             self.session.get(self.keys.weights, self._on_reply, timeout=2.0)
 
     def _take_weights(self, meta: WeightsMeta, blob: bytes) -> None:
-        p = self.policy
+        p = self.model
         if p is not None and meta.version <= p.version and meta.stage == p.stage:
             return
-        if p is None or meta.model != p.model_spec:
-            self.policy = Policy(meta, blob, self.device)
+        if p is None or not meta.model.same_as(p.spec):
+            self.model = ModelCopy(meta, blob, self.device)
         else:
             p.load(meta, blob)
             p.stage = meta.stage
@@ -272,7 +239,7 @@ class Actor:
 
     def _ready(self) -> bool:
         """Control and weights of the same stage are in hand, and the task matches them."""
-        c, p = self.control, self.policy
+        c, p = self.control, self.model
         if c is None or p is None or p.stage != c.stage:
             return False
         key = (c.task, repr(sorted(c.task_options.items())))
@@ -299,51 +266,16 @@ class Actor:
 
     def run_episode(self) -> None:
         """One epsilon-greedy episode, published as one message."""
-        c, p, task = self.control, self.policy, self.task
-        assert c is not None and p is not None and task is not None
-        eps, gamma, stage = c.epsilon, c.gamma, c.stage
+        c, copy, task = self.control, self.model, self.task
+        assert c is not None and copy is not None and task is not None
+        eps, stage = c.epsilon, c.stage
         if c.greedy_every > 0 and self.episodes % c.greedy_every == c.greedy_every - 1:
             eps = 0.0  # an episode the curriculum watches
-        obs = task.reset()
-        tracker = HistoryTracker(p.k, task.crop_size)
-        state = tracker.reset(obs.hand)
-        ep = _Episode()
-        version = p.version
-        total, solved = 0.0, False
-        q = p.q_values(obs, state)
-        while True:
-            greedy = self.rng.random() >= eps
-            a = int(q.argmax()) if greedy else p.explore(obs, state, self.rng)
-            action = index_to_action(p.model.lattice, a)
-            res = task.step(action)
-            nxt = tracker.step(obs.heightmap, action, res.observation.hand)
-            ep.image.append(obs.heightmap.data)
-            ep.hand.append(state.hand)
-            ep.action.append(a)
-            ep.reward.append(res.reward)
-            ep.next_image.append(res.observation.heightmap.data)
-            ep.next_hand.append(nxt.hand)
-            ep.terminated.append(res.terminated)
-            if state.held is not None and nxt.held is not None:
-                ep.held.append(state.held)
-                ep.next_held.append(nxt.held)
-            total += res.reward
-            solved = solved or is_success(res)
-            done = res.terminated or res.truncated
-            q_next = None if res.terminated else p.q_values(res.observation, nxt)
-            # Ape-X initial priority, with the weights that acted.
-            bootstrap = 0.0 if q_next is None else gamma * float(q_next.max())
-            ep.priority.append(abs(res.reward + bootstrap - float(q[a])))
-            if done:
-                break
-            obs, state = res.observation, nxt
-            assert q_next is not None
-            self.poll()  # new weights are taken between steps
-            if self.policy is not p:
-                break  # the lattice changed (new stage): this episode is void
-            q = q_next if self.policy.version == version else p.q_values(obs, state)
-            version = p.version
-        if self.policy is not p:
+        policy = QPolicy(copy.model, copy.device, eps, self.rng, always_q=True)
+        episode = _Publisher(self, copy, policy, c.gamma)
+        tracker = HistoryTracker(copy.spec.k, task.crop_size)
+        summary = run_episode(task, policy, tracker, (episode,))
+        if summary.stopped:
             return
         self._await_credit()
         meta = TransitionsMeta(
@@ -351,13 +283,14 @@ class Actor:
             incarnation=self.incarnation,
             seq=self.seq,
             stage=stage,
-            weights_version=version,
+            weights_version=copy.version,
             epsilon=eps,
-            episode_return=total,
-            success=solved,
-            steps=len(ep.action),
+            episode_return=summary.reward,
+            success=summary.success,
+            steps=summary.steps,
         )
-        self.publisher.put(encode_transitions(meta, ep.arrays()))
+        transitions = Transitions.of_steps(episode.steps)
+        self.publisher.put(encode_transitions(meta, transitions, np.asarray(episode.priority)))
         self.seq += 1
         self.episodes += 1
 

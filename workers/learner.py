@@ -37,12 +37,8 @@ import zenoh
 from safetensors.torch import save as save_safetensors
 from tqdm import tqdm
 
-from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
-from shared.learning.dense import DenseDeicticQ
+from shared.learning.checkpoint import save_checkpoint
 from shared.learning.dqn import linear_epsilon
-from shared.learning.prioritized import PrioritizedReplay
-from shared.learning.qmodels import QFunction
-from shared.learning.replay import Transition
 from workers.evaluate import EvalResult
 from workers.learner_state import Counters, LearnerStateError, load_state, save_state
 from workers.rate_limit import RateLimitConfig, RateLimiter
@@ -174,19 +170,17 @@ class Learner:
                     tcfg, task_options={**tcfg.task_options, "stage": state.counters.stage}
                 )
             _keep_old_logs(self.out, state.counters.updates)
-        self.trainer = Trainer(tcfg)
+        self.trainer = Trainer(tcfg, act=False)
         self.lock = threading.RLock()
         self.episodes = 0
         self.weights_version = -1
         if state is not None:
             c = state.counters
             state.restore(self._modules(), {"q": self.trainer.dqn.optimizer})
-            self.trainer.dqn.updates = c.updates
-            self.trainer.env_steps = c.env_steps
+            self.trainer.restore_counters(c.updates, c.env_steps)
             self.episodes = c.episodes
             self.weights_version = c.weights_version
         self.resumed = state is not None
-        self.rng = np.random.default_rng(tcfg.seed + 7)
         d = tcfg.dqn
         rate = cfg.rate or RateLimitConfig(
             float(d.batch_size), max(d.learning_starts, d.batch_size), 200.0 * d.batch_size
@@ -252,29 +246,6 @@ class Learner:
         dqn = self.trainer.dqn
         return {"online": dqn.online, "target": dqn.target}
 
-    def _policy(self) -> QFunction:
-        online = self.trainer.dqn.online
-        return online.q if isinstance(online, DenseDeicticQ) else online
-
-    def _checkpoint_meta(self) -> CheckpointMeta:
-        t, task = self.trainer, self.trainer.task
-        assert task is not None
-        return CheckpointMeta(
-            algo=t.cfg.algo,
-            task=t.cfg.task,
-            k=t.cfg.k,
-            crop_size=task.crop_size,
-            network=t.conv.to_dict(),
-            lattice=task.lattice.to_dict(),
-            heightmap=t.image.to_dict(),
-            step=t.dqn.updates,
-            episodes=self.episodes,
-            task_options=dict(t.options),
-            min_patch_height=t.cfg.min_patch_height,
-            hierarchy_eta=t.cfg.hierarchy_eta,
-            hand_mask=t.cfg.hand_mask,
-        )
-
     # ----- receive path -----
     def _ingest_loop(self) -> None:
         while not self._stop.is_set():
@@ -323,41 +294,21 @@ class Learner:
         return True
 
     def _fits(self, msg: TransitionsMsg) -> bool:
-        a = msg.arrays
-        k2 = self.cfg.train.k == 2
-        if a["image"].shape[1:] != self.trainer.image.shape or ("held" in a) != k2:
+        t, spec = msg.transitions, self.trainer.spec
+        if t.image.shape[1:] != spec.heightmap.shape or (t.held is not None) != (spec.k == 2):
             return False
-        task = self.trainer.task
-        assert task is not None
-        n = task.lattice.size
-        return bool(
-            np.all((a["action"] >= 0) & (a["action"] < n)) and np.isfinite(a["reward"]).all()
-        )
+        if t.held is not None and t.held.shape[1:] != (spec.crop_size, spec.crop_size):
+            return False
+        n = spec.lattice.size
+        return bool(np.all((t.action >= 0) & (t.action < n)) and np.isfinite(t.reward).all())
 
     def _insert(self, msg: TransitionsMsg) -> None:
-        a, m, t = msg.arrays, msg.meta, self.trainer
-        replay = t.replay
-        held, next_held = a.get("held"), a.get("next_held")
-        for i in range(m.steps):
-            tr = Transition(
-                image=a["image"][i],
-                hand=float(a["hand"][i]),
-                held=None if held is None else held[i],
-                action=int(a["action"][i]),
-                reward=float(a["reward"][i]),
-                next_image=a["next_image"][i],
-                next_hand=float(a["next_hand"][i]),
-                next_held=None if next_held is None else next_held[i],
-                terminated=bool(a["terminated"][i]),
-            )
-            if isinstance(replay, PrioritizedReplay):
-                replay.add(tr, float(a["priority"][i]))
-            else:
-                replay.add(tr)
+        m, t = msg.meta, self.trainer
+        t.replay.add(msg.transitions, msg.priority)
         self.limiter.inserted(m.steps)
         self.stats.accepted += 1
         self.episodes += 1
-        t.env_steps += m.steps
+        t.count_env_steps(m.steps)
         self._recent.append(float(m.success))
         row: dict[str, float | int | str] = {
             "episode": self.episodes,
@@ -368,8 +319,7 @@ class Learner:
             "steps": m.steps,
             "stage": "" if m.stage is None else m.stage,
         }
-        t.ep_rows.append(row)
-        t._metrics.write(row)
+        t.log_episode(row)
         cur = t.curriculum
         watched = cur is not None and (cur.cfg.greedy_every <= 0 or m.epsilon == 0.0)
         if t.curriculum is not None and watched:
@@ -389,19 +339,14 @@ class Learner:
         """Publish the online weights as a new version (and keep them for queries)."""
         with self.lock:
             self.weights_version += 1
-            spec = {k: v for k, v in asdict(self._checkpoint_meta()).items()}
-            for volatile in ("step", "episodes", "code_version", "format_version"):
-                spec.pop(volatile)
             meta = WeightsMeta(
                 version=self.weights_version,
                 updates=self.trainer.dqn.updates,
                 stage=self.stage,
-                model=spec,
-                dense=self.cfg.train.dense,
+                model=self.trainer.spec,
             )
-            tensors = {
-                k: v.detach().cpu().contiguous() for k, v in self._policy().state_dict().items()
-            }
+            state = self.trainer.policy().state_dict()
+            tensors = {k: v.detach().cpu().contiguous() for k, v in state.items()}
             raw = encode_weights(meta, save_safetensors(tensors))
             self._weights_raw = raw
         self._weights_pub.put(raw)
@@ -430,7 +375,9 @@ class Learner:
         """Write the policy checkpoint and the resumable state, each atomically."""
         with self.lock:
             path = self.out / POLICY_FILE
-            save_checkpoint(path, self._policy(), self._checkpoint_meta())
+            save_checkpoint(
+                path, self.trainer.policy(), self.trainer.checkpoint_meta(self.episodes)
+            )
             counters = Counters(
                 updates=self.trainer.dqn.updates,
                 episodes=self.episodes,
@@ -453,17 +400,11 @@ class Learner:
     def _update(self) -> None:
         t = self.trainer
         with self.lock:
-            replay, dqn, b = t.replay, t.dqn, self.cfg.train.dqn.batch_size
-            if len(replay) < b:
+            if len(t.replay) < self.cfg.train.dqn.batch_size:
                 return
-            if isinstance(replay, PrioritizedReplay):
-                sample = replay.sample_prioritized(b, self.rng)
-                res = dqn.update(sample.batch, sample.weight)
-                replay.update_priorities(sample.index, res.td_error)
-            else:
-                res = dqn.update(replay.sample(b, self.rng))
-        self.limiter.sampled(b)
-        self._losses.append(res.loss)
+            loss = t.learn()
+        self.limiter.sampled(self.cfg.train.dqn.batch_size)
+        self._losses.append(loss)
 
     # ----- the loop -----
     def run(self) -> TrainResult:
@@ -508,7 +449,7 @@ class Learner:
             with self.lock:
                 last = self.trainer.evaluate(self.episodes)
                 self.trainer.episodes_done = self.episodes
-                result = self.trainer._write(last)
+                result = self.trainer.finish(last)
             self.checkpoint()
             for _ in range(5):  # control is best effort: say stop a few times
                 self.publish_control(stop=True)

@@ -14,9 +14,9 @@ from numpy.typing import NDArray  # noqa: E402
 from PIL import Image, ImageDraw  # noqa: E402
 
 from shared.abstraction import HistoryTracker  # noqa: E402
+from shared.episode import Policy, Step, run_episode  # noqa: E402
 from shared.heightmap import Heightmap  # noqa: E402
-from shared.tasks.base import Task  # noqa: E402
-from workers.evaluate import PolicyFn, episode, is_success  # noqa: E402
+from shared.tasks.base import Observation, Task  # noqa: E402
 
 SIDE = 320
 """Pixel height of each panel."""
@@ -57,27 +57,41 @@ def _frame(task: Task, hm: Heightmap, vmax: float, caption: str) -> Image.Image:
     return img
 
 
+class _Frames:
+    """An observer drawing one frame per step: scene (if simulated) | heightmap."""
+
+    def __init__(self, task: Task, seed: int) -> None:
+        self.task, self.seed = task, seed
+        self.frames: list[Image.Image] = []
+        self.vmax = 0.01
+
+    def first(self, observation: Observation) -> None:
+        hm = observation.heightmap
+        self.vmax = max(float(hm.data.max()), 0.01)
+        caption = f"{self.task.name} seed {self.seed}: start"
+        self.frames.append(_frame(self.task, hm, self.vmax, caption))
+
+    def step(self, step: Step) -> None:
+        a, res = step.decision.action, step.result
+        caption = (
+            f"step {step.index + 1}: {a.effector} x={a.x:+.3f} y={a.y:+.3f} "
+            f"th={np.degrees(a.theta):.0f}deg r={res.reward:g}"
+        )
+        self.frames.append(_frame(self.task, res.observation.heightmap, self.vmax, caption))
+
+
 def render_episode(
     task: Task,
-    policy: PolicyFn,
+    policy: Policy,
     tracker: HistoryTracker,
     seed: int,
     out: Path,
     ms_per_frame: int = 700,
 ) -> RenderResult:
     """Run one episode and write it as a GIF: scene (if simulated) | heightmap per step."""
-    obs = task.reset(seed=seed)
-    vmax = max(float(obs.heightmap.data.max()), 0.01)
-    frames = [_frame(task, obs.heightmap, vmax, f"{task.name} seed {seed}: start")]
-    solved, steps = False, 0
-    for action, res in episode(policy, task, tracker, obs):
-        steps += 1
-        solved = solved or is_success(res)
-        caption = (
-            f"step {steps}: {action.effector} x={action.x:+.3f} y={action.y:+.3f} "
-            f"th={np.degrees(action.theta):.0f}deg r={res.reward:g}"
-        )
-        frames.append(_frame(task, res.observation.heightmap, vmax, caption))
+    frames = _Frames(task, seed)
+    summary = run_episode(task, policy, tracker, (frames,), seed=seed)
     out.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(out, save_all=True, append_images=frames[1:], duration=ms_per_frame, loop=0)
-    return RenderResult(out, len(frames), solved, steps)
+    first, *rest = frames.frames
+    first.save(out, save_all=True, append_images=rest, duration=ms_per_frame, loop=0)
+    return RenderResult(out, len(frames.frames), summary.success, summary.steps)

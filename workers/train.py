@@ -19,28 +19,22 @@ import torch
 from tqdm import tqdm
 
 from shared.abstraction import HistoryTracker
+from shared.episode import PassiveObserver, Step, run_episode
 from shared.heightmap import HeightmapContract
-from shared.lattice import index_to_action
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
-from shared.learning.dense import DenseDeicticQ
 from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
+from shared.learning.policy import QPolicy
 from shared.learning.prioritized import PrioritizedReplay
-from shared.learning.qmodels import (
-    DeicticQ,
-    FlatQ,
-    QFunction,
-    build_qmodel,
-    retarget,
-    state_batch,
-)
-from shared.learning.replay import ReplayBuffer, Transition
+from shared.learning.qmodels import FlatQ, QFunction, retarget
+from shared.learning.replay import ReplayBuffer, Transitions
+from shared.learning.spec import ModelSpec, evaluator, trainable
 from shared.learning.value import ValueNet
 from shared.tasks import Observation, Task, make_task
 from workers.curriculum import Curriculum, CurriculumConfig
 from workers.curves import plot_training_curve
-from workers.evaluate import EvalResult, greedy_policy, is_success, rollout
+from workers.evaluate import EvalResult, rollout
 
 METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps", "stage")
 EVAL_FIELDS = ("episode", "stage", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
@@ -121,10 +115,16 @@ def train(cfg: TrainConfig) -> TrainResult:
 
 
 class Trainer:
-    """The state of one training run: tasks, learner, replay, logs, curriculum stage."""
+    """The state of one training run: tasks, model, replay, logs, curriculum stage.
 
-    def __init__(self, cfg: TrainConfig) -> None:
+    :meth:`train` runs it in one process. The Zenoh learner (``workers.learner``)
+    drives the same state through its public methods, with ``act=False``: it
+    never opens a task to act in, because its episodes come from the workers.
+    """
+
+    def __init__(self, cfg: TrainConfig, act: bool = True) -> None:
         self.cfg = cfg
+        self.acts = act
         self.t0 = time.perf_counter()
         self.episodes_done = 0
         """Training episodes completed (what the checkpoint records)."""
@@ -146,40 +146,37 @@ class Trainer:
         self.eval_task: Task | None = None
         self.curriculum: Curriculum | None = None
         self._open_tasks()
-        assert self.task is not None
+        task = self._any_task()
         if cfg.curriculum is not None:
-            stages = getattr(self.task, "stages", None)
+            stages = getattr(task, "stages", None)
             if stages is None:
                 raise ValueError(f"{cfg.task} has no curriculum stages to advance through")
             if "stage" not in self.options:
                 self.options["stage"] = 1
                 self._open_tasks()
+                task = self._any_task()
             last = cfg.curriculum.last_stage or len(stages)
             if not 1 <= last <= len(stages):
                 raise ValueError(f"{cfg.task} has stages 1-{len(stages)}, not a last stage {last}")
             self.curriculum = Curriculum(int(self.options["stage"]), last, cfg.curriculum)
-        assert self.task is not None
-        self.obs: Observation = self.task.reset(seed=cfg.seed)
-        hm = self.obs.heightmap
-        self.image: HeightmapContract = HeightmapContract.of(hm)
-        model: QFunction | DenseDeicticQ = build_qmodel(
+        first = task.reset(seed=cfg.seed)
+        self.obs: Observation | None = first if self.task is not None else None
+        self.spec = ModelSpec(
             cfg.algo,
-            self.task.lattice,
-            self.image,
-            self.task.crop_size,
+            task.lattice,
+            HeightmapContract.of(first.heightmap),
+            task.crop_size,
             cfg.k,
             self.conv,
             cfg.min_patch_height,
             cfg.hierarchy_eta,
             cfg.hand_mask,
         )
-        if cfg.dense:
-            assert isinstance(model, DeicticQ)
-            model = DenseDeicticQ(model)
-        value = ValueNet(cfg.k, self.task.crop_size, cfg.conv) if cfg.dqn.value_target else None
-        self.dqn: DQN = DQN(model, cfg.dqn, self.device, value)
+        """What the model is: the checkpoint and the weights messages carry it."""
+        value = ValueNet(cfg.k, task.crop_size, cfg.conv) if cfg.dqn.value_target else None
+        self.dqn: DQN = DQN(evaluator(self.spec.build()), cfg.dqn, self.device, value)
         self.replay: ReplayBuffer = self._new_replay()
-        self.tracker: HistoryTracker = HistoryTracker(cfg.k, self.task.crop_size)
+        self.tracker: HistoryTracker = HistoryTracker(cfg.k, task.crop_size)
         self.ep_rows: list[dict[str, float | int | str]] = []
         self.eval_rows: list[dict[str, float | int | str]] = []
         # Rows reach disk as they are made, so an interrupted run keeps its log.
@@ -189,9 +186,15 @@ class Trainer:
         self._evals: _CsvLog = _CsvLog(self.out / "eval.csv", EVAL_FIELDS)
         self.env_steps: int = 0
 
+    def _any_task(self) -> Task:
+        task = self.task or self.eval_task
+        assert task is not None
+        return task
+
     def _open_tasks(self) -> None:
         self._close_tasks()
-        self.task = make_task(self.cfg.task, **self.options)
+        if self.acts:
+            self.task = make_task(self.cfg.task, **self.options)
         self.eval_task = make_task(self.cfg.task, **self.options)
 
     def _close_tasks(self) -> None:
@@ -208,9 +211,9 @@ class Trainer:
                 log.close()
 
     def _new_replay(self) -> ReplayBuffer:
-        d, hm_shape = self.cfg.dqn, self.image.shape
-        assert self.task is not None
-        held = (self.task.crop_size, self.task.crop_size) if self.cfg.k == 2 else None
+        d, hm_shape = self.cfg.dqn, self.spec.heightmap.shape
+        crop = self.spec.crop_size
+        held = (crop, crop) if self.cfg.k == 2 else None
         if d.prioritized:
             return PrioritizedReplay(
                 d.buffer_size, hm_shape, held, d.per_alpha, d.per_beta, d.per_eps
@@ -223,10 +226,52 @@ class Trainer:
             self.curriculum.stage if self.curriculum is not None else self.options.get("stage", "")
         )
 
+    @property
+    def lattice_size(self) -> int:
+        return self.spec.lattice.size
+
+    def ready_to_learn(self) -> bool:
+        """Replay holds enough transitions for the first update."""
+        d = self.cfg.dqn
+        return len(self.replay) >= max(d.learning_starts, d.batch_size)
+
+    def learn(self) -> float:
+        """One update from replay; returns its loss."""
+        return self.dqn.learn(self.replay, self.rng).loss
+
+    def count_env_steps(self, n: int) -> None:
+        """``n`` more environment steps went into replay (from any actor)."""
+        self.env_steps += n
+
+    def restore_counters(self, updates: int, env_steps: int) -> None:
+        """Continue the counts of a resumed run."""
+        self.dqn.updates = updates
+        self.env_steps = env_steps
+
+    def log_episode(self, row: Mapping[str, float | int | str]) -> None:
+        """One training episode's row of ``metrics.csv``."""
+        self.ep_rows.append(dict(row))
+        self._metrics.write(row)
+
+    def policy(self) -> QFunction:
+        """The online Q-function (what a checkpoint holds)."""
+        return trainable(self.dqn.online)
+
+    def checkpoint_meta(self, episodes: int | None = None) -> CheckpointMeta:
+        """The checkpoint metadata of the model as it is now."""
+        return CheckpointMeta(
+            spec=self.spec,
+            task=self.cfg.task,
+            step=self.dqn.updates,
+            episodes=self.episodes_done if episodes is None else episodes,
+            task_options=dict(self.options),
+        )
+
     def evaluate(self, episode: int) -> EvalResult:
+        """Greedy success on the evaluation scenes; logged to ``eval.csv``."""
         assert self.eval_task is not None
         res = rollout(
-            greedy_policy(self.dqn.online, self.device),
+            QPolicy(self.dqn.online, self.device),
             self.eval_task,
             HistoryTracker(self.cfg.k, self.eval_task.crop_size),
             self.cfg.eval_episodes,
@@ -247,40 +292,15 @@ class Trainer:
 
     def episode(self, eps: float) -> tuple[float, bool, list[float], int]:
         """One epsilon-greedy training episode; returns (return, solved, losses, steps)."""
-        task, dqn, cfg = self.task, self.dqn, self.cfg
-        assert task is not None
-        obs = self.obs
-        state = self.tracker.reset(obs.hand)
-        total, solved, losses, steps = 0.0, False, [], 0
-        while True:
-            a = dqn.act(state_batch([obs], [state], self.device), eps, self.rng)
-            action = index_to_action(task.lattice, a)
-            res = task.step(action)
-            nxt = self.tracker.step(obs.heightmap, action, res.observation.hand)
-            self.replay.add(
-                Transition(
-                    image=obs.heightmap.data,
-                    hand=state.hand,
-                    held=state.held,
-                    action=a,
-                    reward=res.reward,
-                    next_image=res.observation.heightmap.data,
-                    next_hand=nxt.hand,
-                    next_held=nxt.held,
-                    terminated=res.terminated,
-                )
-            )
-            self.env_steps += 1
-            steps += 1
-            if len(self.replay) >= max(cfg.dqn.learning_starts, cfg.dqn.batch_size):
-                losses.append(_learn(dqn, self.replay, cfg.dqn.batch_size, self.rng))
-            total += res.reward
-            solved = solved or is_success(res)
-            obs, state = res.observation, nxt
-            if res.terminated or res.truncated:
-                break
+        task = self.task
+        assert task is not None and self.obs is not None, "this trainer does not act"
+        policy = QPolicy(
+            self.dqn.online, self.device, eps, self.rng, on_q=self.dqn.selection_hook(self.rng)
+        )
+        adder = _ReplayAdder(self)
+        summary = run_episode(task, policy, self.tracker, (adder,), first=self.obs)
         self.obs = task.reset()
-        return total, solved, losses, steps
+        return summary.reward, summary.success, adder.losses, summary.steps
 
     def advance(self, stage: int) -> None:
         """Move to curriculum ``stage``: new lattice, same Q' weights, fresh replay.
@@ -289,22 +309,20 @@ class Trainer:
         """
         self.options["stage"] = stage
         self._open_tasks()
-        assert self.task is not None
-        self.obs = self.task.reset()
-        hm = self.obs.heightmap
-        self.image = HeightmapContract.of(hm)
-        online = self.dqn.online
-        model: QFunction | DenseDeicticQ
+        task = self._any_task()
+        image = self.spec.heightmap
+        if self.task is not None:
+            self.obs = self.task.reset()
+            image = HeightmapContract.of(self.obs.heightmap)
+        self.spec = self.spec.on(task.lattice, image)
+        online = trainable(self.dqn.online)
+        model: QFunction
         if isinstance(online, FlatQ):
-            model = online.with_new_head(self.task.lattice)
-        elif isinstance(online, DenseDeicticQ):
-            model = online.on_lattice(self.task.lattice, self.image)
+            model = online.with_new_head(task.lattice)
         else:
-            model = retarget(online, self.task.lattice, self.image)
-        updates = self.dqn.updates
+            model = retarget(online, task.lattice, image)
         value = None if self.dqn.value is None else self.dqn.value.net  # V' is lattice-free
-        self.dqn = DQN(model, self.cfg.dqn, self.device, value)
-        self.dqn.updates = updates
+        self.dqn = DQN(evaluator(model), self.cfg.dqn, self.device, value, self.dqn.updates)
         self.replay = self._new_replay()
 
     def train(self) -> TrainResult:
@@ -334,8 +352,7 @@ class Trainer:
                     "steps": steps,
                     "stage": stage,
                 }
-                self.ep_rows.append(row)
-                self._metrics.write(row)
+                self.log_episode(row)
                 if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
                     last_eval = self.evaluate(ep + 1)
                 if self.curriculum is not None and watched:
@@ -363,9 +380,10 @@ class Trainer:
         elif not self.eval_rows or self.eval_rows[-1]["episode"] != self.episodes_done:
             last_eval = self.evaluate(self.episodes_done)
         assert last_eval is not None
-        return self._write(last_eval)
+        return self.finish(last_eval)
 
-    def _write(self, last_eval: EvalResult) -> TrainResult:
+    def finish(self, last_eval: EvalResult) -> TrainResult:
+        """Write checkpoint, stages and curve; the run's result."""
         cfg, task = self.cfg, self.task
         assert task is not None
         out = self.out
@@ -377,23 +395,7 @@ class Trainer:
                 [asdict(s) for s in switches],
             )
         ckpt = out / "checkpoint.safetensors"
-        meta = CheckpointMeta(
-            algo=cfg.algo,
-            task=cfg.task,
-            k=cfg.k,
-            crop_size=task.crop_size,
-            network=self.conv.to_dict(),
-            lattice=task.lattice.to_dict(),
-            heightmap=self.image.to_dict(),
-            step=self.dqn.updates,
-            episodes=self.episodes_done,
-            task_options=dict(self.options),
-            min_patch_height=cfg.min_patch_height,
-            hierarchy_eta=cfg.hierarchy_eta,
-            hand_mask=cfg.hand_mask,
-        )
-        online = self.dqn.online
-        save_checkpoint(ckpt, online.q if isinstance(online, DenseDeicticQ) else online, meta)
+        save_checkpoint(ckpt, self.policy(), self.checkpoint_meta())
         plot_training_curve(
             out / "curve.png",
             f"{cfg.algo} on {cfg.task} (seed {cfg.seed})",
@@ -416,14 +418,19 @@ class Trainer:
         )
 
 
-def _learn(dqn: DQN, replay: ReplayBuffer, batch_size: int, rng: np.random.Generator) -> float:
-    """One update from replay (prioritized when the buffer is); returns the loss."""
-    if isinstance(replay, PrioritizedReplay):
-        sample = replay.sample_prioritized(batch_size, rng)
-        res = dqn.update(sample.batch, sample.weight)
-        replay.update_priorities(sample.index, res.td_error)
-        return res.loss
-    return dqn.update(replay.sample(batch_size, rng)).loss
+class _ReplayAdder(PassiveObserver):
+    """Stores each step in the trainer's replay and learns from it (one update a step)."""
+
+    def __init__(self, trainer: Trainer) -> None:
+        self.trainer = trainer
+        self.losses: list[float] = []
+
+    def step(self, step: Step) -> None:
+        t = self.trainer
+        t.replay.add(Transitions.of_steps([step]))
+        t.count_env_steps(1)
+        if t.ready_to_learn():
+            self.losses.append(t.learn())
 
 
 class _CsvLog:

@@ -25,6 +25,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from shared.learning.replay import Transitions
+from shared.learning.spec import ModelSpec
+
 WIRE_VERSION = 1
 Kind = Literal["transitions", "weights", "control"]
 _DTYPES = frozenset({"<f4", "<f8", "<i8", "<i4", "|u1", "|b1"})
@@ -40,7 +43,7 @@ class UnknownVersion(WireError):
 
 
 class _Meta(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
 
 
 class TransitionsMeta(_Meta):
@@ -67,10 +70,8 @@ class WeightsMeta(_Meta):
     version: int = Field(ge=0)
     updates: int = Field(ge=0)
     stage: int | None = None
-    model: dict[str, Any]
-    """CheckpointMeta fields (algo, lattice, heightmap, network, ...) to rebuild the model."""
-    dense: bool = False
-    """Act through exact dense evaluation (the learner trains that way)."""
+    model: ModelSpec
+    """The model the weights belong to (the actor builds it and its fastest evaluator)."""
 
 
 class ControlMeta(_Meta):
@@ -106,19 +107,8 @@ class Message:
     blob: bytes | None
 
 
-TRANSITION_ARRAYS = (
-    "image",
-    "hand",
-    "action",
-    "reward",
-    "next_image",
-    "next_hand",
-    "terminated",
-    "priority",
-)
-"""Arrays every transitions message has, each with the episode's steps as first axis."""
-OPTIONAL_TRANSITION_ARRAYS = ("held", "next_held")
-"""Present together when k = 2."""
+PRIORITY = "priority"
+"""The array beside the transition columns: the actors' initial (Ape-X) priorities."""
 
 
 def encode(
@@ -201,33 +191,39 @@ _META: dict[str, type[_Meta]] = {
 
 @dataclass(frozen=True, eq=False)
 class TransitionsMsg:
-    """A decoded, shape-checked transitions message."""
+    """A decoded, shape-checked transitions message: one episode's columns."""
 
     meta: TransitionsMeta
-    arrays: dict[str, NDArray[Any]]
+    transitions: Transitions
+    priority: NDArray[np.float32]
+    """(steps,) initial priorities."""
 
 
-def encode_transitions(meta: TransitionsMeta, arrays: Mapping[str, NDArray[Any]]) -> bytes:
+def encode_transitions(
+    meta: TransitionsMeta, transitions: Transitions, priority: NDArray[np.floating]
+) -> bytes:
+    arrays = {**transitions.arrays(), PRIORITY: np.asarray(priority, np.float32)}
+    arrays["terminated"] = arrays["terminated"].astype(np.bool_)
     return encode("transitions", meta, arrays)
 
 
 def decode_transitions(raw: bytes) -> TransitionsMsg:
-    """A transitions message whose arrays all agree on the number of steps."""
+    """A transitions message whose columns all agree on the episode's number of steps."""
     msg = decode(raw, "transitions")
     assert isinstance(msg.meta, TransitionsMeta)
-    a, n = msg.arrays, msg.meta.steps
-    names = set(TRANSITION_ARRAYS)
-    if any(k in a for k in OPTIONAL_TRANSITION_ARRAYS):
-        names |= set(OPTIONAL_TRANSITION_ARRAYS)
-    if set(a) != names:
-        raise WireError(f"transitions arrays {sorted(a)} are not {sorted(names)}")
-    if any(v.shape[:1] != (n,) for v in a.values()):
+    a, n = dict(msg.arrays), msg.meta.steps
+    priority = a.pop(PRIORITY, None)
+    if priority is None:
+        raise WireError("transitions arrays lack the priorities")
+    try:
+        t = Transitions.from_arrays(a)
+    except ValueError as e:
+        raise WireError(f"bad transitions: {e}") from None
+    if len(t) != n or priority.shape != (n,):
         raise WireError(f"transitions arrays do not all have {n} steps")
-    if a["image"].ndim != 3 or a["image"].shape != a["next_image"].shape:
-        raise WireError("image and next_image must both be (steps, H, W)")
-    if "held" in a and (a["held"].ndim != 3 or a["held"].shape != a["next_held"].shape):
-        raise WireError("held and next_held must both be (steps, S, S)")
-    return TransitionsMsg(msg.meta, a)
+    if set(a) != set(t.arrays()):
+        raise WireError(f"transitions arrays {sorted(a)} are not {sorted(t.arrays())}")
+    return TransitionsMsg(msg.meta, t, priority.astype(np.float32))
 
 
 def encode_weights(meta: WeightsMeta, safetensors_bytes: bytes) -> bytes:

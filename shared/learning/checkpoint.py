@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -21,10 +21,8 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from shared import __version__
-from shared.heightmap import HeightmapContract
-from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig
-from shared.learning.qmodels import QFunction, build_qmodel
+from shared.learning.qmodels import QFunction
+from shared.learning.spec import ModelSpec
 
 FORMAT_VERSION = 1
 META_KEY = "deictic"
@@ -36,41 +34,56 @@ class CheckpointError(ValueError):
 
 @dataclass(frozen=True)
 class CheckpointMeta:
-    """What a checkpoint declares about the policy it holds."""
+    """What a checkpoint declares: the model's spec plus the run's counters.
 
-    algo: str
+    In the file the spec's fields sit at the top level of the JSON, beside the
+    counters (the layout of format 1).
+    """
+
+    spec: ModelSpec
+    """Architecture, lattice, heightmap contract, k and masks."""
     task: str
-    k: int
-    crop_size: int
-    network: dict[str, Any]
-    lattice: dict[str, Any]
-    heightmap: dict[str, Any]
     step: int
     """Gradient updates performed."""
     episodes: int
     """Training episodes run."""
     task_options: dict[str, Any] = field(default_factory=dict)
     """Options the task was built with (e.g. its curriculum stage)."""
-    min_patch_height: float = 0.0
-    """Height heuristic threshold in metres (0: off)."""
-    hierarchy_eta: float = 0.0
-    """Fraction of positions the Q1'/Q2' hierarchy examines (0: no hierarchy)."""
-    hand_mask: bool = False
-    """Only the effectors the gripper state makes sense of (qmodels.hand_keep)."""
     code_version: str = __version__
     format_version: int = FORMAT_VERSION
 
+    # The spec's fields, read through (what most consumers look at).
+    @property
+    def algo(self) -> str:
+        return self.spec.algo
+
+    @property
+    def k(self) -> int:
+        return self.spec.k
+
+    @property
+    def crop_size(self) -> int:
+        return self.spec.crop_size
+
     def to_json(self) -> str:
-        return json.dumps(asdict(self), separators=(",", ":"))
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "spec"}
+        return json.dumps({**self.spec.to_dict(), **d}, separators=(",", ":"))
 
     @classmethod
     def from_json(cls, text: str) -> CheckpointMeta:
         d = json.loads(text)
+        if not isinstance(d, dict):
+            raise CheckpointError("checkpoint metadata is not a JSON object")
         if d.get("format_version") != FORMAT_VERSION:
             raise CheckpointError(
                 f"checkpoint format {d.get('format_version')!r} is not {FORMAT_VERSION}"
             )
-        return cls(**d)
+        spec_keys = {f.name for f in fields(ModelSpec)}
+        try:
+            spec = ModelSpec.from_dict({k: v for k, v in d.items() if k in spec_keys})
+        except ValueError as e:
+            raise CheckpointError(f"checkpoint model spec is invalid: {e}") from e
+        return cls(spec=spec, **{k: v for k, v in d.items() if k not in spec_keys})
 
 
 def save_checkpoint(path: str | Path, model: QFunction, meta: CheckpointMeta) -> None:
@@ -114,17 +127,7 @@ def load_model(
     """Rebuild the Q-function a checkpoint holds, with its weights loaded."""
     tensors, meta = read_checkpoint(path)
     try:
-        model = build_qmodel(
-            meta.algo,
-            Lattice.from_dict(meta.lattice),
-            HeightmapContract.from_dict(meta.heightmap),
-            meta.crop_size,
-            meta.k,
-            ConvConfig.from_dict(meta.network),
-            meta.min_patch_height,
-            meta.hierarchy_eta,
-            meta.hand_mask,
-        )
+        model = meta.spec.build()
         model.load_state_dict(tensors, strict=True)
     except (KeyError, TypeError, ValueError, RuntimeError) as e:
         raise CheckpointError(f"{path} does not match its metadata: {e}") from e

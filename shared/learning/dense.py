@@ -85,6 +85,17 @@ class DenseDeicticQ(nn.Module):
         )
         self._plan = self._layer_plan()
 
+    @staticmethod
+    def applies(q: DeicticQ) -> bool:
+        """Whether dense evaluation of ``q`` is exact: valid convolutions on a rotated grid."""
+        if not q.net.cfg.valid:
+            return False
+        try:
+            grid_of(q.lattice, q.image.pixel_size)
+        except ValueError:
+            return False
+        return True
+
     @property
     def net(self) -> nn.Module:
         return self.q.net

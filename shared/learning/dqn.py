@@ -7,6 +7,7 @@ runs over every lattice action of s', each seen through its own crop.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -17,7 +18,7 @@ from torch import Tensor, nn
 
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, StateBatch
-from shared.learning.replay import TransitionBatch
+from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.value import ValueLearner, ValueNet
 
 
@@ -79,14 +80,16 @@ class DQN:
         cfg: DQNConfig,
         device: torch.device,
         value: ValueNet | None = None,
+        updates: int = 0,
     ) -> None:
-        """``value`` is V' (required when ``cfg.value_target``)."""
+        """``value`` is V' (required when ``cfg.value_target``); ``updates`` the count
+        of gradient steps so far (a run that moves to a new lattice keeps counting)."""
         self.cfg = cfg
         self.device = device
         self.online = model.to(device)
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
-        self.updates = 0
+        self.updates = updates
         self.value: ValueLearner | None = None
         if cfg.value_target:
             if value is None:
@@ -98,28 +101,25 @@ class DQN:
         """Online Q-values of every lattice action, (B, n_actions)."""
         return self.online.all_q(states)
 
-    def act(self, states: StateBatch, epsilon: float, rng: np.random.Generator) -> int:
-        """epsilon-greedy action index for a batch of one state.
+    def selection_hook(
+        self, rng: np.random.Generator
+    ) -> Callable[[StateBatch, Tensor], None] | None:
+        """What every action selection must report to the learner, or None.
 
-        Exploration draws among the actions the model allows (all of them unless
-        the height heuristic is on).
+        With V' targets (§4), V' learns from the max of each selection's Q-values,
+        greedy or not: the hook records it and trains V' once it has a batch.
         """
-        if self.value is not None:
-            # V' learns from every action selection's max, greedy or not.
-            q = self.q_values(states)[0]
+        value = self.value
+        if value is None:
+            return None
+
+        def record(states: StateBatch, q: Tensor) -> None:
             held = None if states.held is None else states.held[0].cpu().numpy()
-            self.value.record(float(states.hand[0]), held, float(q.max()))
-            if len(self.value) >= self.cfg.batch_size:
-                self.value.update(rng)
-            if rng.random() >= epsilon:
-                return int(q.argmax())
-        elif rng.random() >= epsilon:
-            return int(self.q_values(states)[0].argmax())
-        mask = self.online.action_mask(states)
-        if mask is None:
-            return int(rng.integers(self.online.lattice.size))
-        allowed = np.flatnonzero(mask[0].cpu().numpy())
-        return int(rng.choice(allowed))
+            value.record(float(states.hand[0]), held, float(q.max()))
+            if len(value) >= self.cfg.batch_size:
+                value.update(rng)
+
+        return record
 
     def _max_next(self, s2: StateBatch) -> Tensor:
         """max_a Q_target(f(s'), g_s'(a)) over every lattice action (§3.3), or double DQN's."""
@@ -129,7 +129,7 @@ class DQN:
             return q_next.gather(1, best).squeeze(1)
         return q_next.max(dim=1).values
 
-    def _states(self, b: TransitionBatch, nxt: bool) -> StateBatch:
+    def _states(self, b: Transitions, nxt: bool) -> StateBatch:
         image, hand, held = (
             (b.next_image, b.next_hand, b.next_held) if nxt else (b.image, b.hand, b.held)
         )
@@ -139,7 +139,7 @@ class DQN:
             None if held is None else torch.from_numpy(held).to(self.device),
         )
 
-    def update(self, b: TransitionBatch, weight: NDArray[np.float32] | None = None) -> UpdateResult:
+    def update(self, b: Transitions, weight: NDArray[np.float32] | None = None) -> UpdateResult:
         """One gradient step on a batch, each sample's loss scaled by ``weight`` if given."""
         s, s2 = self._states(b, False), self._states(b, True)
         actions = torch.from_numpy(b.action).to(self.device)
@@ -168,3 +168,11 @@ class DQN:
             self.target.load_state_dict(self.online.state_dict())
         td = (target - q).detach().cpu().numpy().astype(np.float32)
         return UpdateResult(float(loss.item()), td)
+
+    def learn(self, replay: ReplayBuffer, rng: np.random.Generator) -> UpdateResult:
+        """One update on a batch from ``replay``: the one place prioritized replay is
+        handled (weights from the sample, new priorities back into the buffer)."""
+        sample = replay.sample(self.cfg.batch_size, rng)
+        res = self.update(sample.batch, sample.weight)
+        replay.update_priorities(sample.slots, res.td_error)
+        return res

@@ -8,12 +8,10 @@ eps = 1e-6 (§5.1).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 
-from shared.learning.replay import ReplayBuffer, Transition, TransitionBatch
+from shared.learning.replay import ReplayBuffer, Sample, Transitions
 
 
 class SumTree:
@@ -56,15 +54,6 @@ class SumTree:
         return min(i - self._size, self.capacity - 1)
 
 
-@dataclass(frozen=True, eq=False)
-class PrioritizedSample:
-    """A prioritized batch: the transitions, where they sit, and their IS weights."""
-
-    batch: TransitionBatch
-    index: NDArray[np.int64]
-    weight: NDArray[np.float32]
-
-
 class PrioritizedReplay(ReplayBuffer):
     """A replay ring whose sampling follows stored priorities."""
 
@@ -82,15 +71,19 @@ class PrioritizedReplay(ReplayBuffer):
         self._tree = SumTree(capacity)
         self._max_priority = 1.0
 
-    def add(self, t: Transition, priority: float | None = None) -> None:
-        """Store ``t``; a new transition gets the largest priority seen unless one is given."""
-        i = self._next
-        super().add(t)
-        p = self._max_priority if priority is None else abs(priority) + self.eps
-        self._max_priority = max(self._max_priority, p)
-        self._tree.set(i, p**self.alpha)
+    def add(self, t: Transitions, priority: NDArray[np.floating] | None = None) -> None:
+        """Store the rows of ``t`` with priorities |priority| + eps (e.g. the actors'
+        initial ones); without them, new rows get the largest priority seen so far."""
+        slots = self._store(t)
+        if priority is not None and len(priority) != len(slots):
+            raise ValueError(f"{len(priority)} priorities for {len(slots)} transitions")
+        for j, i in enumerate(slots.tolist()):
+            p = self._max_priority if priority is None else abs(float(priority[j])) + self.eps
+            self._max_priority = max(self._max_priority, p)
+            self._tree.set(i, p**self.alpha)
 
-    def sample_prioritized(self, batch_size: int, rng: np.random.Generator) -> PrioritizedSample:
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Sample:
+        """A batch drawn in proportion to priority, with importance-sampling weights."""
         if len(self) == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         total = self._tree.total
@@ -100,7 +93,7 @@ class PrioritizedReplay(ReplayBuffer):
         probs = self._tree.get(index) / total
         weight = (len(self) * probs) ** (-self.beta)
         weight /= weight.max()
-        return PrioritizedSample(self.gather(index), index, weight.astype(np.float32))
+        return Sample(self.gather(index), index, weight.astype(np.float32))
 
     def update_priorities(self, index: NDArray[np.int64], td_error: NDArray[np.floating]) -> None:
         """New priorities |td_error| + eps for the transitions at ``index``."""

@@ -362,42 +362,6 @@ def retarget(model: QFunction, lattice: Lattice, image: HeightmapContract) -> QF
     )
 
 
-def build_qmodel(
-    algo: str,
-    lattice: Lattice,
-    image: HeightmapContract,
-    crop_size: int,
-    k: int,
-    cfg: ConvConfig,
-    min_patch_height: float = 0.0,
-    hierarchy_eta: float = 0.0,
-    hand_mask: bool = False,
-) -> QFunction:
-    """A fresh Q-function for ``algo`` ('deictic' or 'dqn').
-
-    ``min_patch_height`` > 0 turns on the height heuristic and ``hierarchy_eta`` > 0
-    the Q1'/Q2' hierarchy (deictic only); ``hand_mask`` allows only the effectors the
-    gripper state makes sense of (:func:`hand_keep`).
-    """
-    if algo == "deictic":
-        net = DeicticQNet(crop_size, k, len(lattice.effectors), cfg)
-        q = DeicticQ(net, lattice, image, crop_size, min_patch_height, hand_mask)
-        if hierarchy_eta > 0:
-            return HierarchicalQ(
-                q, DeicticQNet(crop_size, k, len(lattice.effectors), cfg), hierarchy_eta
-            )
-        return q
-    if algo == "dqn":
-        if k != 1:
-            raise ValueError("the flat DQN baseline sees the whole image; use k = 1")
-        if min_patch_height > 0 or hierarchy_eta > 0:
-            raise ValueError(
-                "the height heuristic and the hierarchy need deictic patches; the flat DQN has none"
-            )
-        return FlatQ(lattice, image, cfg, hand_mask)
-    raise ValueError(f"unknown algo {algo!r}; choose from {ALGOS}")
-
-
 def state_batch(
     observations: list[Observation], states: list[AbstractState], device: torch.device
 ) -> StateBatch:

@@ -1,50 +1,122 @@
-"""Uniform experience replay of underlying transitions (s, a, r, s', done).
+"""Transitions as columns, and uniform experience replay of them.
 
 States are stored as images plus abstract state, so both the flat and the
 deictic Q-functions can read them (paper §3.3: "we store the underlying
-transition ... in the standard way").
+transition ... in the standard way"). :class:`Transitions` is the one record
+of a transition: the fields are named here only, and the same columns travel
+from an episode (:meth:`Transitions.of_steps`) through the wire
+(``workers.wire``) into replay and out of it as a training batch.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-
-@dataclass(frozen=True, eq=False)
-class Transition:
-    """One environment step, with abstract states before and after."""
-
-    image: NDArray[np.float32]
-    hand: float
-    held: NDArray[np.float32] | None
-    action: int
-    reward: float
-    next_image: NDArray[np.float32]
-    next_hand: float
-    next_held: NDArray[np.float32] | None
-    terminated: bool
+from shared.episode import Step
 
 
 @dataclass(frozen=True, eq=False)
-class TransitionBatch:
-    """Stacked transitions, as numpy arrays."""
+class Transitions:
+    """N steps (s, a, r, s', terminated), each field a column with N rows."""
 
     image: NDArray[np.float32]
+    """(N, H, W) heightmaps I_t in metres."""
     hand: NDArray[np.float32]
+    """(N,) gripper state theta_t."""
     held: NDArray[np.float32] | None
+    """(N, S, S) held-object patches of f_2(s_t) (k = 2), else None."""
     action: NDArray[np.int64]
+    """(N,) lattice indices of a_t."""
     reward: NDArray[np.float32]
+    """(N,) r_t."""
     next_image: NDArray[np.float32]
+    """(N, H, W) I_{t+1}."""
     next_hand: NDArray[np.float32]
+    """(N,) theta_{t+1}."""
     next_held: NDArray[np.float32] | None
+    """(N, S, S) held patches of f_2(s_{t+1}) (k = 2), else None."""
     terminated: NDArray[np.float32]
+    """(N,) 1.0 where s_{t+1} is terminal (no bootstrapping past it)."""
+
+    OPTIONAL = ("held", "next_held")
+    """Columns present together, only when k = 2."""
+
+    @classmethod
+    def columns(cls, held: bool) -> tuple[str, ...]:
+        """The column names a k = 1 (``held`` False) or k = 2 record has."""
+        return tuple(f.name for f in fields(cls) if held or f.name not in cls.OPTIONAL)
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        """The columns by name (the optional ones only when present)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        return {k: v for k, v in out.items() if v is not None}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, NDArray[Any]]) -> Transitions:
+        """Columns by name, as :meth:`arrays` gives them; ValueError when they disagree."""
+        held = all(k in arrays for k in cls.OPTIONAL)
+        want = set(cls.columns(held))
+        got = set(arrays) & {f.name for f in fields(cls)}
+        if got != want:
+            raise ValueError(f"transition columns {sorted(got)} are not {sorted(want)}")
+        n = arrays["action"].shape[:1]
+        if any(arrays[k].shape[:1] != n for k in want):
+            raise ValueError("transition columns do not all have the same number of rows")
+        for a, b in (("image", "next_image"), ("held", "next_held")):
+            if a in want and (arrays[a].ndim != 3 or arrays[a].shape != arrays[b].shape):
+                raise ValueError(f"{a} and {b} must both be (N, rows, cols)")
+        kinds = {"action": np.int64}
+        cols: dict[str, Any] = {
+            f.name: (
+                None
+                if f.name not in want
+                else np.asarray(arrays[f.name], dtype=kinds.get(f.name, np.float32))
+            )
+            for f in fields(cls)
+        }
+        return cls(**cols)
+
+    @classmethod
+    def of_steps(cls, steps: Sequence[Step]) -> Transitions:
+        """The transitions of episode steps (``shared.episode.Step``)."""
+        held = bool(steps) and steps[0].state.held is not None
+
+        def col(get: Any, dtype: Any) -> NDArray[Any]:
+            return np.asarray([get(s) for s in steps], dtype=dtype)
+
+        return cls(
+            image=col(lambda s: s.observation.heightmap.data, np.float32),
+            hand=col(lambda s: s.state.hand, np.float32),
+            held=col(lambda s: s.state.held, np.float32) if held else None,
+            action=col(lambda s: s.decision.index, np.int64),
+            reward=col(lambda s: s.result.reward, np.float32),
+            next_image=col(lambda s: s.result.observation.heightmap.data, np.float32),
+            next_hand=col(lambda s: s.next_state.hand, np.float32),
+            next_held=col(lambda s: s.next_state.held, np.float32) if held else None,
+            terminated=col(lambda s: s.result.terminated, np.float32),
+        )
+
+
+class Sample(NamedTuple):
+    """A training batch: the transitions, where they sit in replay, and their loss weights."""
+
+    batch: Transitions
+    slots: NDArray[np.int64]
+    """Where each row sits in the buffer (for new priorities)."""
+    weight: NDArray[np.float32] | None
+    """Importance-sampling weights (prioritized replay); None for uniform sampling."""
 
 
 class ReplayBuffer:
-    """A fixed-capacity ring buffer; the oldest transition is overwritten first."""
+    """A fixed-capacity ring of transition columns; the oldest row is overwritten first."""
 
     def __init__(
         self, capacity: int, image_shape: tuple[int, int], held_shape: tuple[int, int] | None
@@ -52,53 +124,56 @@ class ReplayBuffer:
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
         self.capacity = capacity
-        self._image = np.zeros((capacity, *image_shape), np.float32)
-        self._next_image = np.zeros_like(self._image)
-        self._held = None if held_shape is None else np.zeros((capacity, *held_shape), np.float32)
-        self._next_held = None if self._held is None else np.zeros_like(self._held)
-        self._hand = np.zeros(capacity, np.float32)
-        self._next_hand = np.zeros(capacity, np.float32)
-        self._action = np.zeros(capacity, np.int64)
-        self._reward = np.zeros(capacity, np.float32)
-        self._terminated = np.zeros(capacity, np.float32)
+        self.held = held_shape is not None
+        shapes = {"image": image_shape, "next_image": image_shape}
+        if held_shape is not None:
+            shapes |= {"held": held_shape, "next_held": held_shape}
+        self._cols: dict[str, NDArray[Any]] = {
+            name: np.zeros(
+                (capacity, *shapes.get(name, ())), np.int64 if name == "action" else np.float32
+            )
+            for name in Transitions.columns(self.held)
+        }
         self._next = 0
         self._size = 0
 
     def __len__(self) -> int:
         return self._size
 
-    def add(self, t: Transition) -> None:
-        i = self._next
-        self._image[i] = t.image
-        self._next_image[i] = t.next_image
-        if self._held is not None and self._next_held is not None:
-            if t.held is None or t.next_held is None:
-                raise ValueError("this buffer stores held patches (k = 2); got None")
-            self._held[i] = t.held
-            self._next_held[i] = t.next_held
-        self._hand[i] = t.hand
-        self._next_hand[i] = t.next_hand
-        self._action[i] = t.action
-        self._reward[i] = t.reward
-        self._terminated[i] = float(t.terminated)
-        self._next = (i + 1) % self.capacity
-        self._size = min(self._size + 1, self.capacity)
+    def add(self, t: Transitions, priority: NDArray[np.floating] | None = None) -> None:
+        """Store the rows of ``t``. ``priority`` is for prioritized replay and ignored here."""
+        self._store(t)
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
+    def _store(self, t: Transitions) -> NDArray[np.int64]:
+        """Write the rows of ``t`` into the ring; returns the slots they took."""
+        if (t.held is not None) != self.held:
+            raise ValueError(
+                "this buffer stores held patches (k = 2); got None"
+                if self.held
+                else "this buffer stores no held patches (k = 1)"
+            )
+        n = len(t)
+        slots = (self._next + np.arange(n)) % self.capacity
+        arrays = t.arrays()
+        for name, col in self._cols.items():
+            col[slots] = arrays[name]
+        self._next = int((self._next + n) % self.capacity)
+        self._size = min(self._size + n, self.capacity)
+        return slots
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Sample:
+        """A uniform batch."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        return self.gather(rng.integers(0, self._size, size=batch_size))
+        index = rng.integers(0, self._size, size=batch_size)
+        return Sample(self.gather(index), index, None)
 
-    def gather(self, idx: NDArray[np.int64]) -> TransitionBatch:
+    def update_priorities(self, index: NDArray[np.int64], td_error: NDArray[np.floating]) -> None:
+        """New TD errors of sampled rows (used by prioritized replay; nothing here)."""
+        return None
+
+    def gather(self, idx: NDArray[np.int64]) -> Transitions:
         """The transitions stored at ``idx``."""
-        return TransitionBatch(
-            image=self._image[idx],
-            hand=self._hand[idx],
-            held=None if self._held is None else self._held[idx],
-            action=self._action[idx],
-            reward=self._reward[idx],
-            next_image=self._next_image[idx],
-            next_hand=self._next_hand[idx],
-            next_held=None if self._next_held is None else self._next_held[idx],
-            terminated=self._terminated[idx],
-        )
+        cols: dict[str, Any] = {name: col[idx] for name, col in self._cols.items()}
+        every: dict[str, Any] = {f.name: cols.get(f.name) for f in fields(Transitions)}
+        return Transitions(**every)

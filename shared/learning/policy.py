@@ -1,0 +1,104 @@
+"""Policies over a Q-model, in the shape of :class:`shared.episode.Policy`.
+
+:class:`QPolicy` is epsilon-greedy (greedy at epsilon 0) over the actions a
+model allows (its height and hand masks): the trainer, the Zenoh actor,
+evaluation and rendering all act through it. :class:`OraclePolicy` plays a
+task's ground-truth solver.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from shared.abstraction import AbstractState
+from shared.episode import Decision, Step
+from shared.lattice import index_to_action
+from shared.learning.qmodels import StateBatch, state_batch
+from shared.learning.spec import Evaluator
+from shared.tasks.base import Observation, Task
+
+QHook = Callable[[StateBatch, torch.Tensor], None]
+"""Sees the states and Q-values of every action selection where Q was computed."""
+
+
+class QPolicy:
+    """Epsilon-greedy over the allowed actions of ``model``.
+
+    With ``rng`` given, every selection draws one uniform number to decide between
+    exploring and acting greedily (so the draw sequence does not depend on epsilon);
+    exploration then draws among the allowed actions. Q is computed when acting
+    greedily, or always with ``always_q`` (the actor's initial priorities, V').
+    """
+
+    def __init__(
+        self,
+        model: Evaluator,
+        device: torch.device,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+        always_q: bool = False,
+        on_q: QHook | None = None,
+    ) -> None:
+        if epsilon > 0 and rng is None:
+            raise ValueError("exploration (epsilon > 0) needs an rng")
+        self.model = model
+        self.device = device
+        self.epsilon = epsilon
+        self.rng = rng
+        self.always_q = always_q or on_q is not None
+        self.on_q = on_q
+
+    def begin(self, observation: Observation) -> None:
+        return None
+
+    def after(self, step: Step) -> None:
+        return None
+
+    @torch.no_grad()
+    def q_values(self, observation: Observation, state: AbstractState) -> torch.Tensor:
+        """Q of every lattice action (masked ones at -inf), shape (n_actions,)."""
+        return self.model.all_q(state_batch([observation], [state], self.device))[0]
+
+    def select(self, observation: Observation, state: AbstractState) -> Decision:
+        states = state_batch([observation], [state], self.device)
+        explore = self.rng is not None and self.rng.random() < self.epsilon
+        q = None
+        if self.always_q or not explore:
+            with torch.no_grad():
+                q = self.model.all_q(states)[0]
+            if self.on_q is not None:
+                self.on_q(states, q)  # may train (V'): outside no_grad
+        if explore:
+            assert self.rng is not None
+            with torch.no_grad():
+                mask = self.model.action_mask(states)
+            if mask is None:
+                index = int(self.rng.integers(self.model.lattice.size))
+            else:
+                index = int(self.rng.choice(np.flatnonzero(mask[0].cpu().numpy())))
+        else:
+            assert q is not None
+            index = int(q.argmax())
+        value = None if q is None else float(q[index])
+        info = {} if q is None else {"q_max": float(q.max())}
+        action = index_to_action(self.model.lattice, index)
+        return Decision(action, index, value, explore, info)
+
+
+class OraclePolicy:
+    """The task's ground-truth solver as a policy."""
+
+    def __init__(self, task: Task) -> None:
+        self.task = task
+
+    def begin(self, observation: Observation) -> None:
+        return None
+
+    def after(self, step: Step) -> None:
+        return None
+
+    def select(self, observation: Observation, state: AbstractState) -> Decision:
+        return Decision(self.task.oracle())
