@@ -1,6 +1,17 @@
-"""The client's loop: look, ask, act, check; the same code for the UR5 and its twin.
+"""The client's episodes: look, ask, act, check; the same code for the UR5 and its twin.
 
-Per step (paper §5, the robot experiments):
+Each episode runs through :func:`shared.episode.run_episode`, the loop that
+training, the actors and evaluation use, with three robot-side roles:
+
+- :class:`CellEnvironment`, the cell as an ``Environment``: ``reset`` resets
+  the scene (the :class:`Episodes` judge), opens the gripper and looks;
+  ``step`` executes one pick or place and looks again;
+- :class:`ServerPolicy`, the policy server as a ``Policy``: it asks
+  ``POST /v1/act`` and carries the ``state_token`` of each executed answer;
+- :class:`StepLog`, an ``Observer`` that writes the step and episode rows and
+  calls the ``on_step`` hook (the heightmap saver).
+
+A step at the cell (paper §5, the robot experiments):
 
 1. move the wrist camera to each viewpoint (four by default), take a depth
    image, and place it in the workspace frame from the arm's measured TCP and
@@ -17,9 +28,11 @@ The client asks for the server's ``top_k`` ranked actions and executes the
 best one the gripper state allows: a pick needs an empty hand (the pick
 primitive opens the gripper first, which would drop what it holds) and a
 place a full one. When none of them fits, or the pose lies outside the
-workspace square, the step is a no-op, as in the simulated tasks. What ends an episode
-and whether it succeeded comes from an :class:`Episodes` judge: the simulated
-task's ground truth, or an operator at a real cell.
+workspace square, the step is a no-op, as in the simulated tasks. What ends an
+episode and whether it succeeded comes from an :class:`Episodes` judge: the
+simulated task's ground truth, or an operator at a real cell. After an
+episode's last step the cell does not look again: the arm makes no move that
+no decision needs.
 """
 
 from __future__ import annotations
@@ -27,17 +40,21 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 from robot_client.calibration import Calibration
 from robot_client.camera import DepthCamera, clip_depth
 from robot_client.cell import CellRobot
+from shared.abstraction import AbstractState, HistoryTracker
 from shared.api import MAX_TOP_K, ActionChoice, ActResponse
+from shared.episode import Decision, Step, run_episode
 from shared.heightmap import Heightmap
+from shared.lattice import Action
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
 from shared.stitching import View, stitch
+from shared.tasks.base import Observation, StepResult
 
 
 class StepOutcome(NamedTuple):
@@ -52,7 +69,7 @@ class StepOutcome(NamedTuple):
 class Episodes(Protocol):
     """Resets the scene and judges each step."""
 
-    def reset(self, seed: int) -> None: ...
+    def reset(self, seed: int | None) -> None: ...
 
     def after_step(self, executed: bool) -> StepOutcome: ...
 
@@ -67,11 +84,9 @@ class Policy(Protocol):
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """How many episodes, and how long each may run."""
+    """How many episodes, and what to ask the server (the cell sets the step limit)."""
 
     episodes: int = 1
-    max_steps: int = 10
-    """Steps after which an unsolved episode ends."""
     seed: int = 0
     """Episode i resets the scene with seed + i."""
     top_k: int = MAX_TOP_K
@@ -167,48 +182,50 @@ def run_primitive(robot: CellRobot, effector: str, pose: ToolPose, cfg: Primitiv
         raise ValueError(f"unknown effector {effector!r}")
 
 
+def fits(effector: str, holding: bool) -> bool:
+    """A pick needs an empty hand (it opens the gripper first), a place a full one."""
+    return (effector == "place") == holding
+
+
 def fitting_choice(answer: ActResponse, holding: bool) -> tuple[int, ActionChoice]:
     """(rank, choice) of the best answer the gripper state allows; (-1, the best) if none."""
-    ranked = answer.top_k or [_best(answer)]
+    # The server ranks at least one action; an answer without the list is its best alone.
+    ranked = answer.top_k or [
+        ActionChoice.model_validate(answer.model_dump(exclude={"policy_version", "top_k"}))
+    ]
     for rank, choice in enumerate(ranked):
-        if (choice.action == "place") == holding:
+        if fits(choice.action, holding):
             return rank, choice
     return -1, ranked[0]
 
 
-def _best(answer: ActResponse) -> ActionChoice:
-    return ActionChoice(
-        action=answer.action,
-        x=answer.x,
-        y=answer.y,
-        z=answer.z,
-        theta=answer.theta,
-        q=answer.q,
-        index=answer.index,
-        state_token=answer.state_token,
-    )
+class CellEnvironment:
+    """The cell (robot, wrist camera, calibration, judge) as a ``shared.episode.Environment``.
 
-
-class RobotLoop:
-    """One cell (robot, wrist camera, calibration) driven by one policy."""
+    ``step`` returns ``info`` with ``success`` (the judge's), ``executed`` (False for a
+    no-op step), ``observe_s`` (seconds spent taking the views the step acted on) and
+    ``execute_s`` (seconds of the motion and the gripper read). An episode is truncated
+    after ``max_steps`` steps.
+    """
 
     def __init__(
         self,
         robot: CellRobot,
         camera: DepthCamera,
         calibration: Calibration,
-        policy: Policy,
-        episodes: Episodes,
-        on_step: Callable[[StepRecord, Heightmap], None] | None = None,
+        judge: Episodes,
+        max_steps: int,
     ) -> None:
         self.robot = robot
         self.camera = camera
         self.cal = calibration
-        self.policy = policy
-        self.judge = episodes
-        self.on_step = on_step
+        self.judge = judge
+        self.max_steps = max_steps
         self.primitive = calibration.motion.primitive()
         self._half = calibration.workspace.size / 2.0
+        self._steps = 0
+        self._current: Observation | None = None
+        self._observe_s = 0.0
 
     def observe(self) -> Heightmap:
         """Take the depth views and stitch them into the workspace heightmap."""
@@ -222,72 +239,155 @@ class RobotLoop:
             views.append(View(depth, intr, pose))
         return stitch(views, self.cal.grid()).heightmap
 
-    def execute(self, choice: ActionChoice) -> bool:
-        """Run the choice's primitive; False (nothing moved) outside the workspace."""
-        if abs(choice.x) > self._half or abs(choice.y) > self._half:
-            return False
-        theta = equivalent_theta(choice.theta, self.robot.tcp_pose().theta)
-        run_primitive(
-            self.robot, choice.action, ToolPose(choice.x, choice.y, choice.z, theta), self.primitive
-        )
-        return True
+    def _look(self, holding: bool) -> Observation:
+        t0 = time.perf_counter()
+        self._current = Observation(self.observe(), 1.0 if holding else 0.0)
+        self._observe_s = time.perf_counter() - t0
+        return self._current
 
-    def run_episode(
-        self, episode: int, seed: int, max_steps: int, top_k: int, out: LoopResult
-    ) -> None:
+    def reset(self, seed: int | None = None) -> Observation:
+        """Reset the scene, open the gripper (the hand is then empty) and look."""
         self.judge.reset(seed)
         self.robot.open()
-        token: str | None = None
-        holding = False
-        outcome = StepOutcome(0.0, False, False)
-        steps = 0
-        while steps < max_steps and not outcome.done:
-            steps += 1
-            t0 = time.perf_counter()
-            hm = self.observe()
-            t1 = time.perf_counter()
-            answer = self.policy.act(hm, holding, token, top_k)
-            t2 = time.perf_counter()
-            rank, choice = fitting_choice(answer, holding)
-            executed = rank >= 0 and self.execute(choice)
-            holding = self.robot.holding()
-            t3 = time.perf_counter()
-            if executed:
-                token = choice.state_token
-            outcome = self.judge.after_step(executed)
-            record = StepRecord(
-                episode,
-                steps,
-                rank,
-                choice.action,
-                choice.x,
-                choice.y,
-                choice.z,
-                choice.theta,
-                choice.q,
-                answer.policy_version,
-                executed,
-                holding,
-                outcome.reward,
-                outcome.done,
-                t1 - t0,
-                t2 - t1,
-                t3 - t2,
-            )
-            out.steps.append(record)
-            if self.on_step is not None:
-                self.on_step(record, hm)
-        out.episodes.append(EpisodeRecord(episode, seed, steps, outcome.success, outcome.reward))
+        self._steps = 0
+        return self._look(holding=False)
 
-    def run(self, cfg: LoopConfig) -> LoopResult:
-        out = LoopResult()
+    def execute(self, action: Action, holding: bool) -> bool:
+        """Run the action's primitive; False (nothing moved) when the effector does not fit
+        the gripper state or the pose lies outside the workspace."""
+        if not fits(action.effector, holding):
+            return False
+        if abs(action.x) > self._half or abs(action.y) > self._half:
+            return False
+        if action.z is None:
+            raise ValueError(f"the cell needs the height z of {action} (the server gives it)")
+        theta = equivalent_theta(action.theta, self.robot.tcp_pose().theta)
+        pose = ToolPose(action.x, action.y, action.z, theta)
+        run_primitive(self.robot, action.effector, pose, self.primitive)
+        return True
+
+    def step(self, action: Action) -> StepResult:
+        current = self._current
+        if current is None:
+            raise RuntimeError("step() before reset()")
         t0 = time.perf_counter()
-        for i in range(cfg.episodes):
-            self.run_episode(i, cfg.seed + i, cfg.max_steps, cfg.top_k, out)
-        out.wall_s = time.perf_counter() - t0
-        return out
+        executed = self.execute(action, current.hand > 0.5)
+        holding = self.robot.holding()
+        execute_s = time.perf_counter() - t0
+        outcome = self.judge.after_step(executed)
+        self._steps += 1
+        truncated = not outcome.done and self._steps >= self.max_steps
+        info = {
+            "success": outcome.success,
+            "executed": executed,
+            "observe_s": self._observe_s,
+            "execute_s": execute_s,
+        }
+        if outcome.done or truncated:
+            # The episode is over: keep the last views rather than move the arm for new ones.
+            nxt = Observation(current.heightmap, 1.0 if holding else 0.0)
+        else:
+            nxt = self._look(holding)
+        return StepResult(nxt, outcome.reward, outcome.done, truncated, info)
 
 
-def record_row(record: StepRecord | EpisodeRecord) -> dict[str, object]:
-    """A CSV row of a record."""
-    return asdict(record)
+class ServerPolicy:
+    """The policy server as a ``shared.episode.Policy``.
+
+    It asks for ``top_k`` ranked actions and chooses the best the gripper state allows
+    (:func:`fitting_choice`). The server tracks the abstract state f_k(s) itself, in the
+    ``state_token`` of each answer: the token of the chosen answer is sent with the next
+    request once that answer has been executed. ``Decision.info`` holds the ``answer``,
+    the ``choice``, its ``rank`` and ``act_s`` (seconds of the round trip).
+    """
+
+    def __init__(self, server: Policy, top_k: int = MAX_TOP_K) -> None:
+        self.server = server
+        self.top_k = top_k
+        self._token: str | None = None
+
+    def begin(self, observation: Observation) -> None:
+        self._token = None
+
+    def select(self, observation: Observation, state: AbstractState) -> Decision:
+        holding = observation.hand > 0.5
+        t0 = time.perf_counter()
+        answer = self.server.act(observation.heightmap, holding, self._token, self.top_k)
+        act_s = time.perf_counter() - t0
+        rank, c = fitting_choice(answer, holding)
+        return Decision(
+            Action(c.action, c.x, c.y, c.theta, c.z),
+            index=c.index,
+            q=c.q,
+            info={"answer": answer, "choice": c, "rank": rank, "act_s": act_s},
+        )
+
+    def after(self, step: Step) -> None:
+        if step.result.info["executed"]:
+            self._token = step.decision.info["choice"].state_token
+
+
+class StepLog:
+    """An ``Observer`` writing one episode's :class:`StepRecord` rows and its
+    :class:`EpisodeRecord` into ``out``; ``on_step`` sees each row and the heightmap
+    the step acted on."""
+
+    def __init__(
+        self,
+        out: LoopResult,
+        episode: int,
+        seed: int,
+        on_step: Callable[[StepRecord, Heightmap], None] | None = None,
+    ) -> None:
+        self.out = out
+        self.episode = episode
+        self.seed = seed
+        self.on_step = on_step
+
+    def first(self, observation: Observation) -> None:
+        return None
+
+    def step(self, step: Step) -> None:
+        d, r = step.decision, step.result
+        choice: ActionChoice = d.info["choice"]
+        record = StepRecord(
+            episode=self.episode,
+            step=step.index + 1,
+            rank=d.info["rank"],
+            **choice.model_dump(include={"action", "x", "y", "z", "theta", "q"}),
+            policy_version=d.info["answer"].policy_version,
+            executed=r.info["executed"],
+            holding=r.observation.hand > 0.5,
+            reward=r.reward,
+            done=r.terminated,
+            observe_s=r.info["observe_s"],
+            act_s=d.info["act_s"],
+            execute_s=r.info["execute_s"],
+        )
+        self.out.steps.append(record)
+        if self.on_step is not None:
+            self.on_step(record, step.observation.heightmap)
+        if step.done:
+            self.out.episodes.append(
+                EpisodeRecord(self.episode, self.seed, record.step, r.info["success"], r.reward)
+            )
+
+
+def run_loop(
+    env: CellEnvironment,
+    server: Policy,
+    cfg: LoopConfig,
+    on_step: Callable[[StepRecord, Heightmap], None] | None = None,
+) -> LoopResult:
+    """Run ``cfg.episodes`` episodes of the policy ``server`` at the cell ``env``."""
+    policy = ServerPolicy(server, cfg.top_k)
+    # The server keeps f_k(s) in its state token; locally only the gripper state
+    # (k = 1) is tracked, which needs no patch.
+    tracker = HistoryTracker(k=1, crop_size=1)
+    out = LoopResult()
+    t0 = time.perf_counter()
+    for i in range(cfg.episodes):
+        seed = cfg.seed + i
+        run_episode(env, policy, tracker, [StepLog(out, i, seed, on_step)], seed=seed)
+    out.wall_s = time.perf_counter() - t0
+    return out

@@ -48,7 +48,7 @@ class OperatorEpisodes:
         self.stdin = stdin
         self.stderr = stderr
 
-    def reset(self, seed: int) -> None:
+    def reset(self, seed: int | None) -> None:
         self.stderr.write("reset the scene, then press Enter: ")
         self.stderr.flush()
         self.stdin.readline()
@@ -102,7 +102,7 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
     built from the calibration and the task options, and the device and safety errors
     of the backends when a run must stop.
     """
-    from robot_client.loop import LoopConfig, RobotLoop
+    from robot_client.loop import CellEnvironment, LoopConfig, run_loop
     from robot_client.policy_client import PolicyClient, PolicyClientConfig
 
     policy = PolicyClient(PolicyClientConfig(cfg.server))
@@ -119,8 +119,8 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
             cell = make_sim_cell(cfg.task, cal, **options)
             try:
                 max_steps = cfg.max_steps or cell.episodes.task.max_steps
-                loop = RobotLoop(cell.robot, cell.camera, cal, policy, cell.episodes, on_step)
-                result = loop.run(LoopConfig(cfg.episodes, max_steps, cfg.seed))
+                env = CellEnvironment(cell.robot, cell.camera, cal, cell.episodes, max_steps)
+                result = run_loop(env, policy, LoopConfig(cfg.episodes, cfg.seed), on_step)
             finally:
                 cell.close()
         else:
@@ -137,11 +137,10 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
                 camera = TableCamera(
                     cal.camera.intrinsics(), lambda: cal.camera_pose(robot.tcp_matrix())
                 )
-            max_steps = cfg.max_steps or 10
             judge = OperatorEpisodes(sys.stdin, sys.stderr)
             try:
-                loop = RobotLoop(robot, camera, cal, policy, judge, on_step)
-                result = loop.run(LoopConfig(cfg.episodes, max_steps, cfg.seed))
+                env = CellEnvironment(robot, camera, cal, judge, cfg.max_steps or 10)
+                result = run_loop(env, policy, LoopConfig(cfg.episodes, cfg.seed), on_step)
             finally:
                 realsense.stop()
     finally:

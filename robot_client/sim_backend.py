@@ -38,7 +38,6 @@ from robot_client.safety import MotionAborted
 from shared.camera import Intrinsics, Pose3
 
 if TYPE_CHECKING:
-    from shared.sim.gripper import FloatingGripper
     from shared.sim.ur5 import UR5Twin
     from shared.tasks.sim_task import SimTask
 
@@ -90,22 +89,6 @@ class SimArm:
         return matrix_to_pose_vector(self._base_from_ws @ self.twin.tcp_matrix(self.twin.joints()))
 
 
-class SimGripper:
-    """The twin's 2F-85-sized gripper as a ``Gripper``."""
-
-    def __init__(self, gripper: FloatingGripper) -> None:
-        self.gripper = gripper
-
-    def open(self) -> None:
-        self.gripper.open()
-
-    def close(self) -> None:
-        self.gripper.close()
-
-    def holding(self) -> bool:
-        return self.gripper.holding()
-
-
 class SimWristCamera:
     """A depth camera fixed to the twin's flange at ``flange_from_camera``."""
 
@@ -132,7 +115,7 @@ class SimEpisodes:
     def __init__(self, task: SimTask) -> None:
         self.task = task
 
-    def reset(self, seed: int) -> None:
+    def reset(self, seed: int | None) -> None:
         self.task.reset(seed=seed)
 
     def after_step(self, executed: bool) -> StepOutcome:
@@ -185,7 +168,8 @@ def make_sim_cell(task: str, calibration: Calibration, **task_options: Any) -> S
             calibration.camera.intrinsics(),
             pose_vector_to_matrix(calibration.hand_eye.pose),
         )
-        robot = CellRobot(arm, SimGripper(sim.gripper), calibration)
+        # The twin's 2F-85-sized gripper is a ``Gripper`` as it is.
+        robot = CellRobot(arm, sim.gripper, calibration)
     except Exception:
         sim.close()
         raise

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from robot_client.calibration import CalibrationError, load_calibration, parse_calibration
-from robot_client.loop import RobotLoop, StepOutcome, run_primitive
+from robot_client.loop import CellEnvironment, StepOutcome, run_primitive
 from robot_client.sim_backend import SimCell, make_sim_cell
 from shared.footprint import pick_height
 from shared.robot import ToolPose
@@ -33,9 +33,8 @@ def cell() -> Iterator[SimCell]:
     c.close()
 
 
-def loop_of(cell: SimCell) -> RobotLoop:
-    cal = load_calibration(SIM)
-    return RobotLoop(cell.robot, cell.camera, cal, policy=None, episodes=cell.episodes)  # type: ignore[arg-type]
+def env_of(cell: SimCell) -> CellEnvironment:
+    return CellEnvironment(cell.robot, cell.camera, load_calibration(SIM), cell.episodes, 10)
 
 
 def test_camera_pose_from_the_calibration_is_where_the_camera_is(cell: SimCell) -> None:
@@ -55,7 +54,7 @@ def test_stitched_wrist_views_match_the_simulators_heightmap(cell: SimCell) -> N
     task = cell.episodes.task
     for seed in (0, 1):
         cell.episodes.reset(seed)
-        hm = loop_of(cell).observe()
+        hm = env_of(cell).observe()
         task.arm.home()  # type: ignore[union-attr]
         ref = task.scene.heightmap()
         assert hm.shape == ref.shape and hm.origin == ref.origin
@@ -69,18 +68,18 @@ def test_stitched_wrist_views_match_the_simulators_heightmap(cell: SimCell) -> N
 def test_pick_through_the_client_and_the_held_object_stays_out_of_view(cell: SimCell) -> None:
     task = cell.episodes.task
     cell.episodes.reset(3)
-    loop = loop_of(cell)
-    hm = loop.observe()
+    env = env_of(cell)
+    hm = env.observe()
     a = task.oracle()
     assert a.effector == "pick"
     z = pick_height(hm, a.x, a.y, a.theta, task.footprint)
-    run_primitive(cell.robot, "pick", ToolPose(a.x, a.y, z, a.theta), loop.primitive)
+    run_primitive(cell.robot, "pick", ToolPose(a.x, a.y, z, a.theta), env.primitive)
     assert cell.robot.holding()
     assert cell.episodes.after_step(True) == StepOutcome(0.0, False, False)
     assert task.held is not None
     # The held disk rides 9 cm below the camera, nearer than depth_min: the map shows
     # only the disk left on the table (2.5 cm), not one floating at the viewpoints.
-    held = loop.observe()
+    held = env.observe()
     assert held.data.max() < 0.03
     assert (held.data > 0.01).sum() < 0.7 * (hm.data > 0.01).sum()
 
