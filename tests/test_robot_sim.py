@@ -15,11 +15,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from robot_client.calibration import CalibrationError, load_calibration, parse_calibration
-from robot_client.loop import CellEnvironment, StepOutcome, run_primitive
-from robot_client.sim_backend import SimCell, make_sim_cell
+from robot_client.loop import (
+    CellEnvironment,
+    EpisodeRecord,
+    LoopConfig,
+    StepOutcome,
+    run_loop,
+    run_primitive,
+)
+from robot_client.sim_backend import SimCell, SimWristCamera, make_sim_cell
+from shared.api import ActionChoice, ActResponse, Effector
 from shared.footprint import pick_height
+from shared.heightmap import Heightmap
 from shared.robot import ToolPose
 from shared.tasks import TaskConfigError
 
@@ -84,6 +94,74 @@ def test_pick_through_the_client_and_the_held_object_stays_out_of_view(cell: Sim
     assert (held.data > 0.01).sum() < 0.7 * (hm.data > 0.01).sum()
 
 
+class CountingCamera:
+    """The wrist camera, counting its captures."""
+
+    def __init__(self, camera: SimWristCamera) -> None:
+        self.camera = camera
+        self.captures = 0
+
+    def capture(self) -> NDArray[np.float32]:
+        self.captures += 1
+        return self.camera.capture()
+
+
+def answer(*choices: ActionChoice) -> ActResponse:
+    best = choices[0]
+    return ActResponse(
+        **best.model_dump(exclude={"state_token"}),
+        policy_version="v",
+        state_token=best.state_token,
+        top_k=list(choices),
+    )
+
+
+def choice(
+    effector: Effector, x: float, y: float, z: float, theta: float, token: str
+) -> ActionChoice:
+    return ActionChoice(
+        action=effector, x=x, y=y, z=z, theta=theta, q=0.5, index=0, state_token=token
+    )
+
+
+class ScriptedServer:
+    """Picks what the task's oracle picks, then offers only places outside the workspace."""
+
+    def __init__(self, cell: SimCell) -> None:
+        self.task = cell.episodes.task
+        self.sent: list[tuple[bool, str | None]] = []
+
+    def act(
+        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+    ) -> ActResponse:
+        self.sent.append((holding, state_token))
+        far = choice("place", 0.5, 0.5, 0.1, 0.0, "far")
+        if holding:
+            return answer(far)
+        a = self.task.oracle()
+        z = pick_height(hm, a.x, a.y, a.theta, self.task.footprint)
+        return answer(far, choice("pick", a.x, a.y, z, a.theta, "picked"))
+
+
+def test_a_cell_episode_through_run_episode(cell: SimCell) -> None:
+    camera = CountingCamera(cell.camera)
+    env = CellEnvironment(cell.robot, camera, load_calibration(SIM), cell.episodes, max_steps=3)
+    server = ScriptedServer(cell)
+    out = run_loop(env, server, LoopConfig(episodes=1, seed=3))
+    # The best answer that fits an empty hand is the pick (rank 1); it is executed and
+    # its token sent next; the far place is a no-op whose token is never sent.
+    assert server.sent == [(False, None), (True, "picked"), (True, "picked")]
+    assert [(s.rank, s.action, s.executed, s.holding) for s in out.steps] == [
+        (1, "pick", True, True),
+        (0, "place", False, True),
+        (0, "place", False, True),
+    ]
+    assert [s.step for s in out.steps] == [1, 2, 3]
+    assert out.episodes == [EpisodeRecord(0, 3, 3, False, 0.0)]
+    # Views at the reset and after steps 1 and 2; none after the last step.
+    assert camera.captures == 3 * len(env.cal.view_poses())
+
+
 def test_sim_calibration_must_match_the_twin(tmp_path: Path) -> None:
     data = tomllib.loads(SIM.read_text())
     data["workspace"]["origin"] = [0.0, 0.40, 0.0]
@@ -117,16 +195,20 @@ UR_PATH = [
 ]
 
 
+def python(code: str) -> str:
+    """What a fresh interpreter running ``code`` prints."""
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+
+
 def test_the_client_never_imports_torch_and_the_ur_path_not_pybullet() -> None:
     code = (
         "import sys\n"
         f"for m in {UR_PATH!r}: __import__(m)\n"
         "print(sorted(m for m in ('torch', 'pybullet', 'server', 'workers') if m in sys.modules))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout
-    assert out.strip() == "[]"
+    assert python(code).strip() == "[]"
     # The sim cell itself needs pybullet, but still not torch.
     code = (
         "import sys\n"
@@ -135,7 +217,4 @@ def test_the_client_never_imports_torch_and_the_ur_path_not_pybullet() -> None:
         f"make_sim_cell('block-align', load_calibration({str(SIM)!r}), stage=1).close()\n"
         "print('torch' in sys.modules, 'pybullet' in sys.modules)"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout
-    assert out.split()[-2:] == ["False", "True"]
+    assert python(code).split()[-2:] == ["False", "True"]
