@@ -16,7 +16,7 @@ import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -52,8 +52,9 @@ class FakeUR:
         self.estop = False
         self.shortfall = 0.0
         """Metres above its target at which a move ends (0: it arrives)."""
-        self.on_poll: Callable[[int], None] | None = None
-        """Called with the poll number (1, 2, ...) of the current move."""
+        self.at_poll: tuple[int, str, bool] | None = None
+        """(n, flag, value): at the n-th poll (1, 2, ...) of a move, set ``flag`` (protective,
+        estop or connected) to ``value``."""
         self._target: list[float] | None = None
         self._poll = 0
 
@@ -70,8 +71,8 @@ class FakeUR:
         if self._target is None:
             return -1
         self._poll += 1
-        if self.on_poll is not None:
-            self.on_poll(self._poll)
+        if self.at_poll is not None and self.at_poll[0] == self._poll:
+            setattr(self, self.at_poll[1], self.at_poll[2])
         if self.protective or self.estop or not self.connected:
             self._target = None  # the controller halted the motion
             return -1
@@ -256,12 +257,7 @@ def test_protective_stop_mid_motion_stops_and_blocks_further_moves(
     gripper_server: RobotiqStub,
 ) -> None:
     fake = FakeUR(polls_per_move=5)
-
-    def stop_at_2(n: int) -> None:
-        if n == 2:
-            fake.protective = True
-
-    fake.on_poll = stop_at_2
+    fake.at_poll = (2, "protective", True)
     robot = make_robot(fake, connect_gripper(gripper_server))
     with pytest.raises(MotionAborted, match="protective stop during moveL"):
         run_primitive(robot, "pick", ToolPose(0.0, 0.0, 0.02, 0.0), PrimitiveConfig())
@@ -275,12 +271,7 @@ def test_protective_stop_mid_motion_stops_and_blocks_further_moves(
 
 def test_lost_connection_mid_motion_aborts(gripper_server: RobotiqStub) -> None:
     fake = FakeUR(polls_per_move=5)
-
-    def drop_at_3(n: int) -> None:
-        if n == 3:
-            fake.connected = False
-
-    fake.on_poll = drop_at_3
+    fake.at_poll = (3, "connected", False)
     robot = make_robot(fake, connect_gripper(gripper_server))
     with pytest.raises(MotionAborted, match="connection to the robot lost"):
         robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
