@@ -27,11 +27,23 @@ PORT = 63352
 """The Robotiq URCap's gripper socket on the UR controller."""
 
 OBJ_MOVING, OBJ_OUTER, OBJ_INNER, OBJ_AT_REQUEST = 0, 1, 2, 3
+POS_OPEN, POS_CLOSED = 0, 255
+"""The requested positions of an open (fully) and a close (until the fingers stop)."""
 STA_ACTIVE = 3
 
 
 class GripperError(RuntimeError):
     """The gripper did not answer, refused a command or did not finish in time."""
+
+
+@dataclass(frozen=True)
+class FingerMotion:
+    """What every open and close sets beside the position."""
+
+    speed: int = 255
+    """Finger speed 0..255 (SPE)."""
+    force: int = 100
+    """Grip force 0..255 (FOR)."""
 
 
 @dataclass(frozen=True)
@@ -43,12 +55,8 @@ class RobotiqConfig:
     port: int = PORT
     timeout: float = 2.0
     """Socket timeout in seconds for each reply."""
-    speed: int = 255
-    """Finger speed 0..255."""
-    force: int = 100
-    """Grip force 0..255."""
-    open_position: int = 0
-    closed_position: int = 255
+    fingers: FingerMotion = FingerMotion()
+    """Finger speed and force."""
     poll_period: float = 0.02
     """Seconds between status reads while the fingers move."""
     motion_timeout: float = 5.0
@@ -119,7 +127,8 @@ class RobotiqGripper:
     def move(self, position: int) -> int:
         """Go to ``position`` (0..255) at the configured speed and force; returns OBJ."""
         pos = min(255, max(0, int(position)))
-        self.set(pos=pos, spe=self.cfg.speed, **{"for": self.cfg.force}, gto=1)
+        f = self.cfg.fingers
+        self.set(pos=pos, spe=f.speed, **{"for": f.force}, gto=1)
         self._wait(lambda: self.get("PRE") == pos, "position request")
         obj = OBJ_MOVING
 
@@ -135,10 +144,10 @@ class RobotiqGripper:
         return obj
 
     def open(self) -> None:
-        self.move(self.cfg.open_position)
+        self.move(POS_OPEN)
 
     def close(self) -> None:
-        self.move(self.cfg.closed_position)
+        self.move(POS_CLOSED)
 
     def holding(self) -> bool:
         """True when the fingers stopped on an object while closing (OBJ 2)."""

@@ -62,6 +62,27 @@ class URConnectionError(RuntimeError):
     """The UR controller (RTDE) could not be reached."""
 
 
+def nominal_duration(distance: float, speed: float, acceleration: float) -> float:
+    """Seconds of a trapezoidal (or triangular) rest-to-rest move of ``distance`` metres."""
+    if distance * acceleration <= speed * speed:
+        return 2.0 * math.sqrt(distance / acceleration)
+    return distance / speed + speed / acceleration
+
+
+@dataclass(frozen=True)
+class MoveTimeout:
+    """How long a move may run before it is aborted: ``factor`` x nominal + ``margin``."""
+
+    factor: float = 3.0
+    """Multiple of the move's nominal (trapezoid) duration ..."""
+    margin: float = 2.0
+    """... plus this many seconds."""
+
+    def limit(self, distance: float, speed: float, acceleration: float) -> float:
+        """Seconds a move of ``distance`` metres at ``speed``/``acceleration`` may take."""
+        return self.factor * nominal_duration(distance, speed, acceleration) + self.margin
+
+
 @dataclass(frozen=True)
 class URArmConfig:
     """How moves are watched."""
@@ -70,21 +91,12 @@ class URArmConfig:
     """Seconds between state checks during a move (RTDE runs at 125-500 Hz)."""
     start_grace: float = 0.2
     """Seconds after sending a move before 'no operation running' may mean 'done'."""
-    timeout_factor: float = 3.0
-    """A move is aborted after this many times its nominal duration ..."""
-    timeout_margin: float = 2.0
-    """... plus this many seconds."""
+    timeout: MoveTimeout = MoveTimeout()
+    """When a move that is still running is stopped and aborted."""
     reach_tolerance: float = 0.003
     """Metres between the target and the measured TCP accepted as arrived."""
     stop_deceleration: float = 2.0
     """Deceleration of stopL (m/s^2) when a move is aborted."""
-
-
-def nominal_duration(distance: float, speed: float, acceleration: float) -> float:
-    """Seconds of a trapezoidal (or triangular) rest-to-rest move of ``distance`` metres."""
-    if distance * acceleration <= speed * speed:
-        return 2.0 * math.sqrt(distance / acceleration)
-    return distance / speed + speed / acceleration
 
 
 class URArm:
@@ -125,11 +137,7 @@ class URArm:
         target = [float(v) for v in pose]
         self.check_state()
         start = self.tcp_pose()
-        distance = math.dist(start[:3], target[:3])
-        limit = (
-            self.cfg.timeout_factor * nominal_duration(distance, speed, acceleration)
-            + self.cfg.timeout_margin
-        )
+        limit = self.cfg.timeout.limit(math.dist(start[:3], target[:3]), speed, acceleration)
         if not self.control.moveL(target, speed, acceleration, True):
             raise MotionAborted(f"the controller refused moveL to {target}")
         t0 = self._clock()
