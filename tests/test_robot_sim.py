@@ -15,11 +15,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from robot_client.calibration import CalibrationError, load_calibration, parse_calibration
-from robot_client.loop import RobotLoop, StepOutcome, run_primitive
-from robot_client.sim_backend import SimCell, make_sim_cell
+from robot_client.loop import (
+    CellEnvironment,
+    EpisodeRecord,
+    LoopConfig,
+    StepOutcome,
+    run_loop,
+    run_primitive,
+)
+from robot_client.sim_backend import SimCell, SimWristCamera, make_sim_cell
+from shared.api import ActionChoice, ActResponse, Effector
 from shared.footprint import pick_height
+from shared.heightmap import Heightmap
 from shared.robot import ToolPose
 from shared.tasks import TaskConfigError
 
@@ -33,9 +43,8 @@ def cell() -> Iterator[SimCell]:
     c.close()
 
 
-def loop_of(cell: SimCell) -> RobotLoop:
-    cal = load_calibration(SIM)
-    return RobotLoop(cell.robot, cell.camera, cal, policy=None, episodes=cell.episodes)  # type: ignore[arg-type]
+def env_of(cell: SimCell) -> CellEnvironment:
+    return CellEnvironment(cell.robot, cell.camera, load_calibration(SIM), cell.episodes, 10)
 
 
 def test_camera_pose_from_the_calibration_is_where_the_camera_is(cell: SimCell) -> None:
@@ -55,7 +64,7 @@ def test_stitched_wrist_views_match_the_simulators_heightmap(cell: SimCell) -> N
     task = cell.episodes.task
     for seed in (0, 1):
         cell.episodes.reset(seed)
-        hm = loop_of(cell).observe()
+        hm = env_of(cell).observe()
         task.arm.home()  # type: ignore[union-attr]
         ref = task.scene.heightmap()
         assert hm.shape == ref.shape and hm.origin == ref.origin
@@ -69,20 +78,88 @@ def test_stitched_wrist_views_match_the_simulators_heightmap(cell: SimCell) -> N
 def test_pick_through_the_client_and_the_held_object_stays_out_of_view(cell: SimCell) -> None:
     task = cell.episodes.task
     cell.episodes.reset(3)
-    loop = loop_of(cell)
-    hm = loop.observe()
+    env = env_of(cell)
+    hm = env.observe()
     a = task.oracle()
     assert a.effector == "pick"
     z = pick_height(hm, a.x, a.y, a.theta, task.footprint)
-    run_primitive(cell.robot, "pick", ToolPose(a.x, a.y, z, a.theta), loop.primitive)
+    run_primitive(cell.robot, "pick", ToolPose(a.x, a.y, z, a.theta), env.primitive)
     assert cell.robot.holding()
     assert cell.episodes.after_step(True) == StepOutcome(0.0, False, False)
     assert task.held is not None
     # The held disk rides 9 cm below the camera, nearer than depth_min: the map shows
     # only the disk left on the table (2.5 cm), not one floating at the viewpoints.
-    held = loop.observe()
+    held = env.observe()
     assert held.data.max() < 0.03
     assert (held.data > 0.01).sum() < 0.7 * (hm.data > 0.01).sum()
+
+
+class CountingCamera:
+    """The wrist camera, counting its captures."""
+
+    def __init__(self, camera: SimWristCamera) -> None:
+        self.camera = camera
+        self.captures = 0
+
+    def capture(self) -> NDArray[np.float32]:
+        self.captures += 1
+        return self.camera.capture()
+
+
+def answer(*choices: ActionChoice) -> ActResponse:
+    best = choices[0]
+    return ActResponse(
+        **best.model_dump(exclude={"state_token"}),
+        policy_version="v",
+        state_token=best.state_token,
+        top_k=list(choices),
+    )
+
+
+def choice(
+    effector: Effector, x: float, y: float, z: float, theta: float, token: str
+) -> ActionChoice:
+    return ActionChoice(
+        action=effector, x=x, y=y, z=z, theta=theta, q=0.5, index=0, state_token=token
+    )
+
+
+class ScriptedServer:
+    """Picks what the task's oracle picks, then offers only places outside the workspace."""
+
+    def __init__(self, cell: SimCell) -> None:
+        self.task = cell.episodes.task
+        self.sent: list[tuple[bool, str | None]] = []
+
+    def act(
+        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+    ) -> ActResponse:
+        self.sent.append((holding, state_token))
+        far = choice("place", 0.5, 0.5, 0.1, 0.0, "far")
+        if holding:
+            return answer(far)
+        a = self.task.oracle()
+        z = pick_height(hm, a.x, a.y, a.theta, self.task.footprint)
+        return answer(far, choice("pick", a.x, a.y, z, a.theta, "picked"))
+
+
+def test_a_cell_episode_through_run_episode(cell: SimCell) -> None:
+    camera = CountingCamera(cell.camera)
+    env = CellEnvironment(cell.robot, camera, load_calibration(SIM), cell.episodes, max_steps=3)
+    server = ScriptedServer(cell)
+    out = run_loop(env, server, LoopConfig(episodes=1, seed=3))
+    # The best answer that fits an empty hand is the pick (rank 1); it is executed and
+    # its token sent next; the far place is a no-op whose token is never sent.
+    assert server.sent == [(False, None), (True, "picked"), (True, "picked")]
+    assert [(s.rank, s.action, s.executed, s.holding) for s in out.steps] == [
+        (1, "pick", True, True),
+        (0, "place", False, True),
+        (0, "place", False, True),
+    ]
+    assert [s.step for s in out.steps] == [1, 2, 3]
+    assert out.episodes == [EpisodeRecord(0, 3, 3, False, 0.0)]
+    # Views at the reset and after steps 1 and 2; none after the last step.
+    assert camera.captures == 3 * len(env.cal.view_poses())
 
 
 def test_sim_calibration_must_match_the_twin(tmp_path: Path) -> None:
@@ -118,16 +195,20 @@ UR_PATH = [
 ]
 
 
+def python(code: str) -> str:
+    """What a fresh interpreter running ``code`` prints."""
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+
+
 def test_the_client_never_imports_torch_and_the_ur_path_not_pybullet() -> None:
     code = (
         "import sys\n"
         f"for m in {UR_PATH!r}: __import__(m)\n"
         "print(sorted(m for m in ('torch', 'pybullet', 'server', 'workers') if m in sys.modules))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout
-    assert out.strip() == "[]"
+    assert python(code).strip() == "[]"
     # The sim cell itself needs pybullet, but still not torch.
     code = (
         "import sys\n"
@@ -136,7 +217,4 @@ def test_the_client_never_imports_torch_and_the_ur_path_not_pybullet() -> None:
         f"make_sim_cell('block-align', load_calibration({str(SIM)!r}), stage=1).close()\n"
         "print('torch' in sys.modules, 'pybullet' in sys.modules)"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout
-    assert out.split()[-2:] == ["False", "True"]
+    assert python(code).split()[-2:] == ["False", "True"]
