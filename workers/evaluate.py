@@ -1,12 +1,42 @@
-"""Greedy rollouts of a policy on a task: the figures ``deictic eval`` prints."""
+"""Greedy rollouts of a policy on a task: the figures ``deictic eval`` prints.
+
+Evaluation follows docs/evaluation.md: episodes start from one of the seed
+streams of :mod:`shared.seeding` (``validation`` while training, ``test`` for
+held-out figures), each episode's start state is recorded by its reset seed
+and scene hash, and success comes with a Wilson 95% interval.
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+import math
+from dataclasses import asdict, dataclass, field
 
 from shared.abstraction import HistoryTracker
-from shared.episode import Observer, Policy, run_episode
-from shared.tasks.base import Task
+from shared.episode import Observer, PassiveObserver, Policy, run_episode
+from shared.seeding import episode_seed
+from shared.tasks.base import Observation, Task
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95% for z = 1.96)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One evaluation episode, enough to audit and replay it."""
+
+    seed: int | None
+    """Reset seed (None: the episode continued the task's stream)."""
+    scene_hash: str
+    """The task's digest of its start scene ('' for tasks without one)."""
+    success: bool
+    steps: int
 
 
 @dataclass(frozen=True)
@@ -17,9 +47,25 @@ class EvalResult:
     mean_steps: float
     """Mean episode length over all episodes, successful or not."""
     episodes: int
+    ci_low: float = 0.0
+    """Lower end of the Wilson 95% interval of ``success_rate``."""
+    ci_high: float = 1.0
+    """Upper end of that interval."""
+    records: tuple[EpisodeRecord, ...] = field(default=(), repr=False)
 
     def to_dict(self) -> dict[str, float | int]:
-        return asdict(self)
+        d = asdict(self)
+        d.pop("records")
+        return d
+
+
+class _SceneHash(PassiveObserver):
+    def __init__(self, task: Task) -> None:
+        self.task = task
+        self.hash = ""
+
+    def first(self, observation: Observation) -> None:
+        self.hash = str(getattr(self.task, "scene_hash", ""))
 
 
 def rollout(
@@ -28,16 +74,28 @@ def rollout(
     tracker: HistoryTracker,
     episodes: int,
     seed: int,
+    stream: str | None = None,
     observers: tuple[Observer, ...] = (),
 ) -> EvalResult:
-    """Run ``episodes`` episodes from the seeded start states; count successes.
+    """Run ``episodes`` episodes of ``policy`` on ``task``; count successes.
 
-    The first episode resets the task with ``seed`` and the others continue its
-    stream, so a (task, seed) pair always gives the same start states.
+    With ``stream`` ('train', 'validation' or 'test'), episode i resets with
+    :func:`shared.seeding.episode_seed` (``seed``, ``stream``, i). Without it the
+    first episode resets with ``seed`` and the others continue the task's stream.
+    Either way a (task, seed, stream) triple always gives the same start states.
     """
-    successes, steps = 0, 0
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    scene = _SceneHash(task)
+    records = []
     for ep in range(episodes):
-        summary = run_episode(task, policy, tracker, observers, seed=seed if ep == 0 else None)
-        steps += summary.steps
-        successes += summary.success
-    return EvalResult(successes / episodes, steps / episodes, episodes)
+        if stream is not None:
+            reset: int | None = episode_seed(seed, stream, ep)
+        else:
+            reset = seed if ep == 0 else None
+        summary = run_episode(task, policy, tracker, (scene, *observers), seed=reset)
+        records.append(EpisodeRecord(reset, scene.hash, summary.success, summary.steps))
+    wins = sum(r.success for r in records)
+    low, high = wilson_interval(wins, episodes)
+    steps = sum(r.steps for r in records)
+    return EvalResult(wins / episodes, steps / episodes, episodes, low, high, tuple(records))

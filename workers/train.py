@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from shared import seeding
 from shared.abstraction import HistoryTracker
 from shared.episode import PassiveObserver, Step, run_episode
 from shared.heightmap import HeightmapContract
@@ -31,12 +32,14 @@ from shared.learning.qmodels import FlatQ, QFunction, retarget
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import ModelSpec, evaluator, trainable
 from shared.learning.value import ValueNet
-from shared.tasks import Observation, Task, make_task
+from shared.tasks import Task, make_task
 from workers.curriculum import Curriculum, CurriculumConfig
 from workers.curves import plot_training_curve
 from workers.evaluate import EvalResult, rollout
 
 METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps", "stage")
+EVAL_EPISODE_FIELDS = ("episode", "stage", "seed", "scene_hash", "success", "steps")
+"""eval_episodes.csv: every evaluation episode, for audits (which scenes, which result)."""
 EVAL_FIELDS = ("episode", "stage", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
 
 
@@ -51,7 +54,8 @@ class TrainConfig:
     episodes: int = 1000
     """Training episodes; epsilon decays linearly over all of them."""
     seed: int = 0
-    """Seeds the task, exploration, replay sampling and network init."""
+    """Every random stream of the run derives from it (shared.seeding): training and
+    validation episodes, exploration, replay sampling, network init, the workers."""
     out: Path = Path("runs/default")
     """Output directory."""
     k: int = 1
@@ -63,7 +67,7 @@ class TrainConfig:
     eval_every: int = 50
     """Episodes between greedy evaluations; 0 evaluates only at the end."""
     eval_episodes: int = 50
-    """Episodes per greedy evaluation (same seeded start states each time)."""
+    """Episodes per greedy evaluation: the same validation-stream scenes each time."""
     device: str = "auto"
     """'auto', 'cpu' or 'cuda'."""
     threads: int = 1
@@ -133,8 +137,11 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         if self.device.type == "cpu":
             torch.set_num_threads(cfg.threads)
-        torch.manual_seed(cfg.seed)
-        self.rng = np.random.default_rng(cfg.seed)
+        torch.manual_seed(seeding.int_seed(cfg.seed, "init"))
+        self.explore_rng = seeding.generator(cfg.seed, "explore")
+        """Exploration draws (and nothing else)."""
+        self.replay_rng = seeding.generator(cfg.seed, "replay")
+        """Replay sampling and V' batches."""
         self.options = dict(cfg.task_options)
         self.conv = cfg.conv
         if cfg.dense:
@@ -159,8 +166,7 @@ class Trainer:
             if not 1 <= last <= len(stages):
                 raise ValueError(f"{cfg.task} has stages 1-{len(stages)}, not a last stage {last}")
             self.curriculum = Curriculum(int(self.options["stage"]), last, cfg.curriculum)
-        first = task.reset(seed=cfg.seed)
-        self.obs: Observation | None = first if self.task is not None else None
+        first = task.reset(seed=seeding.episode_seed(cfg.seed, "train", 0))
         self.spec = ModelSpec(
             cfg.algo,
             task.lattice,
@@ -184,6 +190,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         self._metrics: _CsvLog = _CsvLog(self.out / "metrics.csv", METRICS_FIELDS)
         self._evals: _CsvLog = _CsvLog(self.out / "eval.csv", EVAL_FIELDS)
+        self._eval_episodes = _CsvLog(self.out / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
         self.env_steps: int = 0
 
     def _any_task(self) -> Task:
@@ -206,7 +213,8 @@ class Trainer:
     def close(self) -> None:
         """Release the tasks' physics clients and close the logs."""
         self._close_tasks()
-        for log in (getattr(self, "_metrics", None), getattr(self, "_evals", None)):
+        logs = ("_metrics", "_evals", "_eval_episodes")
+        for log in (getattr(self, name, None) for name in logs):
             if log is not None:
                 log.close()
 
@@ -237,7 +245,7 @@ class Trainer:
 
     def learn(self) -> float:
         """One update from replay; returns its loss."""
-        return self.dqn.learn(self.replay, self.rng).loss
+        return self.dqn.learn(self.replay, self.replay_rng).loss
 
     def count_env_steps(self, n: int) -> None:
         """``n`` more environment steps went into replay (from any actor)."""
@@ -275,8 +283,11 @@ class Trainer:
             self.eval_task,
             HistoryTracker(self.cfg.k, self.eval_task.crop_size),
             self.cfg.eval_episodes,
-            self.cfg.seed + 1_000_003,
+            self.cfg.seed,
+            stream="validation",
         )
+        for r in res.records:
+            self._eval_episodes.write({"episode": episode, "stage": self.stage, **asdict(r)})
         row: dict[str, float | int | str] = {
             "episode": episode,
             "stage": self.stage,
@@ -293,13 +304,12 @@ class Trainer:
     def episode(self, eps: float) -> tuple[float, bool, list[float], int]:
         """One epsilon-greedy training episode; returns (return, solved, losses, steps)."""
         task = self.task
-        assert task is not None and self.obs is not None, "this trainer does not act"
-        policy = QPolicy(
-            self.dqn.online, self.device, eps, self.rng, on_q=self.dqn.selection_hook(self.rng)
-        )
+        assert task is not None, "this trainer does not act"
+        hook = self.dqn.selection_hook(self.replay_rng)
+        policy = QPolicy(self.dqn.online, self.device, eps, self.explore_rng, on_q=hook)
         adder = _ReplayAdder(self)
-        summary = run_episode(task, policy, self.tracker, (adder,), first=self.obs)
-        self.obs = task.reset()
+        seed = seeding.episode_seed(self.cfg.seed, "train", self.episodes_done)
+        summary = run_episode(task, policy, self.tracker, (adder,), seed=seed)
         return summary.reward, summary.success, adder.losses, summary.steps
 
     def advance(self, stage: int) -> None:
@@ -310,10 +320,7 @@ class Trainer:
         self.options["stage"] = stage
         self._open_tasks()
         task = self._any_task()
-        image = self.spec.heightmap
-        if self.task is not None:
-            self.obs = self.task.reset()
-            image = HeightmapContract.of(self.obs.heightmap)
+        image = self.spec.heightmap  # the workspace grid does not change with the stage
         self.spec = self.spec.on(task.lattice, image)
         online = trainable(self.dqn.online)
         model: QFunction
