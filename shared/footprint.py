@@ -7,7 +7,7 @@ return z and the client never needs object models.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,15 +17,32 @@ from shared.heightmap import Heightmap, world_to_pixel
 
 
 @dataclass(frozen=True)
+class JawGeometry:
+    """The parallel-jaw gripper's finger pads (Robotiq 2F-85): what decides where it grasps.
+
+    The simulated gripper is built from it and the footprint measures the
+    heightmap with it, so the twin and the robot agree on the pads.
+    """
+
+    stroke: float = 0.085
+    """Maximum opening between the finger pads in metres (2F-85: 85 mm)."""
+    pad_thickness: float = 0.01
+    """Finger pad size along the jaw axis."""
+    pad_width: float = 0.022
+    """Finger pad size across the jaw axis."""
+
+    @property
+    def span(self) -> float:
+        """Outer length of the open jaws along the jaw axis: both pads and the gap between."""
+        return self.stroke + 2 * self.pad_thickness
+
+
+@dataclass(frozen=True)
 class Footprint:
     """The parallel-jaw gripper's shadow on the table, and how deep it grasps."""
 
-    stroke: float = 0.085
-    """Opening between the finger pads in metres (2F-85)."""
-    pad_thickness: float = 0.01
-    """Pad size along the jaw axis."""
-    pad_width: float = 0.022
-    """Pad size across the jaw axis."""
+    jaws: JawGeometry = field(default_factory=JawGeometry)
+    """The finger pads whose shadow this is."""
     grasp_depth: float = 0.02
     """How far below the top of what lies between the pads to close."""
     min_z: float = 0.005
@@ -54,7 +71,7 @@ def pick_height(
     hm: Heightmap, x: float, y: float, theta: float, fp: Footprint = Footprint()
 ) -> float:
     """TCP height at which to close: ``grasp_depth`` below the top between the pads."""
-    top = float(rectangle_heights(hm, x, y, theta, fp.stroke, fp.pad_width).max())
+    top = float(rectangle_heights(hm, x, y, theta, fp.jaws.stroke, fp.jaws.pad_width).max())
     return max(top - fp.grasp_depth, fp.min_z)
 
 
@@ -62,8 +79,7 @@ def support_height(
     hm: Heightmap, x: float, y: float, theta: float, fp: Footprint = Footprint()
 ) -> float:
     """Height of what an object grasped here stands on: the lowest point under the jaws."""
-    span = fp.stroke + 2 * fp.pad_thickness
-    return float(rectangle_heights(hm, x, y, theta, span, fp.pad_width).min())
+    return float(rectangle_heights(hm, x, y, theta, fp.jaws.span, fp.jaws.pad_width).min())
 
 
 def place_height(
@@ -74,6 +90,5 @@ def place_height(
     ``held_below`` is how far the held object reaches below the TCP (grasp
     height minus support height at pick time).
     """
-    span = fp.stroke + 2 * fp.pad_thickness
-    under = float(rectangle_heights(hm, x, y, theta, span, fp.pad_width).max())
+    under = float(rectangle_heights(hm, x, y, theta, fp.jaws.span, fp.jaws.pad_width).max())
     return max(under + held_below + fp.clearance, fp.min_z)

@@ -12,25 +12,34 @@ closing along (cos theta, sin theta, 0).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet
 from pybullet_utils.bullet_client import BulletClient
 
+from shared.footprint import JawGeometry
 from shared.robot import ToolPose
+
+
+@dataclass(frozen=True)
+class PalmDrive:
+    """How the constraint that holds the palm drives it."""
+
+    force: float = 300.0
+    """Force limit of the constraint (ten times this once mounted on an arm)."""
+    speed: float = 0.6
+    """Straight-line speed of the free palm in m/s."""
+    turn_speed: float = 3.0
+    """Yaw rate of the free palm in rad/s."""
 
 
 @dataclass(frozen=True)
 class GripperConfig:
     """Geometry and actuation of the gripper."""
 
-    stroke: float = 0.085
-    """Maximum opening between the finger pads (2F-85: 85 mm)."""
-    pad_thickness: float = 0.01
-    """Finger pad size along the jaw axis."""
-    pad_width: float = 0.022
-    """Finger pad size across the jaw axis."""
+    jaws: JawGeometry = field(default_factory=JawGeometry)
+    """The finger pads, shared with the heightmap footprint."""
     finger_length: float = 0.05
     """Finger length below the palm."""
     palm_size: tuple[float, float, float] = (0.12, 0.06, 0.04)
@@ -39,12 +48,8 @@ class GripperConfig:
     """Finger force limit in newtons (the 2F-85 range is 20-235 N)."""
     finger_speed: float = 0.15
     """Finger closing speed in m/s."""
-    arm_force: float = 300.0
-    """Force limit of the constraint that moves the palm."""
-    speed: float = 0.6
-    """Straight-line speed of the palm in m/s."""
-    turn_speed: float = 3.0
-    """Yaw rate of the palm in rad/s."""
+    palm: PalmDrive = field(default_factory=PalmDrive)
+    """How the palm is moved (free) or held (mounted)."""
     friction: float = 1.5
     """Lateral friction of the finger pads."""
 
@@ -56,8 +61,9 @@ class FloatingGripper:
         self.c = client
         self.cfg = cfg or GripperConfig()
         g = self.cfg
+        jaws = g.jaws
         px, py, pz = (v / 2 for v in g.palm_size)
-        pad = [g.pad_thickness / 2, g.pad_width / 2, g.finger_length / 2]
+        pad = [jaws.pad_thickness / 2, jaws.pad_width / 2, g.finger_length / 2]
         c = client
         palm_col = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=[px, py, pz])
         palm_vis = c.createVisualShape(
@@ -69,7 +75,7 @@ class FloatingGripper:
         )
         # Palm centre sits finger_length + pz above the TCP; fingers hang below it.
         self._tcp_offset = g.finger_length + pz
-        open_x = g.stroke / 2 + pad[0]
+        open_x = jaws.stroke / 2 + pad[0]
         fz = -(pz + pad[2])
         self.body = c.createMultiBody(
             baseMass=0.5,
@@ -90,7 +96,7 @@ class FloatingGripper:
         for link in (-1, 0, 1):
             c.changeDynamics(self.body, link, lateralFriction=g.friction, spinningFriction=0.002)
         for j in (0, 1):
-            c.changeDynamics(self.body, j, jointLowerLimit=0.0, jointUpperLimit=g.stroke / 2)
+            c.changeDynamics(self.body, j, jointLowerLimit=0.0, jointUpperLimit=jaws.stroke / 2)
         self.constraint = c.createConstraint(
             self.body, -1, -1, -1, pybullet.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 1.0]
         )
@@ -167,7 +173,7 @@ class FloatingGripper:
             [0, 0, 0],
             frame_orn,
         )
-        c.changeConstraint(self.constraint, maxForce=self.cfg.arm_force * 10)
+        c.changeConstraint(self.constraint, maxForce=self.cfg.palm.force * 10)
         for link in (-1, 0, 1):
             c.setCollisionFilterPair(parent, self.body, parent_link, link, 0)
         self.mounted = True
@@ -175,7 +181,7 @@ class FloatingGripper:
     def opening(self) -> float:
         """Distance between the finger pads in metres."""
         q = [self.c.getJointState(self.body, j)[0] for j in (0, 1)]
-        return float(self.cfg.stroke - q[0] - q[1])
+        return float(self.cfg.jaws.stroke - q[0] - q[1])
 
     def contacts(self, body: int) -> bool:
         """True when both fingers touch ``body``."""
@@ -192,7 +198,7 @@ class FloatingGripper:
         self.c.resetBaseVelocity(self.body, [0, 0, 0], [0, 0, 0])
         self._target = np.array(pos)
         self._theta = theta
-        self.c.changeConstraint(self.constraint, pos, quat, maxForce=self.cfg.arm_force)
+        self.c.changeConstraint(self.constraint, pos, quat, maxForce=self.cfg.palm.force)
 
     def move_to(self, pose: ToolPose, settle: int = 4) -> None:
         """Straight-line move of the TCP at the configured speed."""
@@ -202,12 +208,13 @@ class FloatingGripper:
         goal = np.array([x, y, z + self._tcp_offset])
         dt = self.c.getPhysicsEngineParameters()["fixedTimeStep"]
         dist = float(np.linalg.norm(goal - self._target))
-        n = max(1, int(np.ceil(max(dist / self.cfg.speed, abs(dth) / self.cfg.turn_speed) / dt)))
+        palm = self.cfg.palm
+        n = max(1, int(np.ceil(max(dist / palm.speed, abs(dth) / palm.turn_speed) / dt)))
         start, th0 = self._target, self._theta
         for i in range(1, n + 1):
             p = start + (goal - start) * i / n
             quat = self.c.getQuaternionFromEuler([0, 0, th0 + dth * i / n])
-            self.c.changeConstraint(self.constraint, p.tolist(), quat, maxForce=self.cfg.arm_force)
+            self.c.changeConstraint(self.constraint, p.tolist(), quat, maxForce=palm.force)
             self.step()
         th = th0 + dth
         self._target = goal
@@ -242,12 +249,12 @@ class FloatingGripper:
 
     def close(self) -> None:
         """Close under the force limit until the fingers stop."""
-        self._drive_fingers(self.cfg.stroke / 2)
+        self._drive_fingers(self.cfg.jaws.stroke / 2)
         self._wait_fingers()
 
     def open(self) -> None:
         """Open fully (returns at once when already open)."""
-        if self._finger_target == 0.0 and self.opening() > self.cfg.stroke - 1e-3:
+        if self._finger_target == 0.0 and self.opening() > self.cfg.jaws.stroke - 1e-3:
             return
         self._drive_fingers(0.0)
         self._wait_fingers()

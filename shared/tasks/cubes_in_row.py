@@ -109,9 +109,9 @@ class CubeTask(SimTask):
     def place_clear(self, target: NDArray[np.float64], others: list[NDArray[np.float64]]) -> bool:
         """No cube centred at ``others`` overlaps one at ``target`` or lies under the open jaws."""
         s = self.ccfg.cube
-        g = self.cfg.gripper
-        jaw = g.stroke / 2 + g.pad_thickness + s / 2  # along x, the jaw axis
-        across = g.pad_width / 2 + s / 2
+        jaws = self.cfg.gripper.jaws
+        jaw = jaws.span / 2 + s / 2  # along x, the jaw axis
+        across = jaws.pad_width / 2 + s / 2
         for p in others:
             dx, dy = np.abs(p - target)
             if (dx < s + 0.005 and dy < s + 0.005) or (dx < jaw and dy < across):

@@ -107,11 +107,7 @@ class SimTask:
             self.lattice = Lattice.rotated_grid(n, n, step, n_orientations=cfg.orientations)
         else:
             self.lattice = Lattice.grid(n, n, step, n_orientations=cfg.orientations)
-        self.footprint = Footprint(
-            stroke=cfg.gripper.stroke,
-            pad_thickness=cfg.gripper.pad_thickness,
-            pad_width=cfg.gripper.pad_width,
-        )
+        self.footprint = Footprint(jaws=cfg.gripper.jaws)
         self.scene = Scene(cfg.workspace)
         self.gripper = FloatingGripper(self.scene.client, cfg.gripper)
         self.arm = UR5Twin(self.scene.client, gripper=self.gripper) if cfg.robot == "ur5" else None

@@ -67,7 +67,8 @@ class StackRectConfig(SimTaskConfig):
         super().__post_init__()
         if len(self.blocks) < 2:
             raise ValueError("stack-rect needs at least two blocks")
-        if any(not 0 < w <= length or w >= self.gripper.stroke for w, length, _ in self.blocks):
+        stroke = self.gripper.jaws.stroke
+        if any(not 0 < w <= length or w >= stroke for w, length, _ in self.blocks):
             raise ValueError("each block needs 0 < short side <= long side, short side < stroke")
 
 
@@ -110,8 +111,8 @@ class StackRect(SimTask):
 
     def jaw_zone(self, x: float, y: float, yaw: float) -> Rect:
         """What the open jaws sweep when grasping a block at its centre, across its short side."""
-        g = self.cfg.gripper
-        return Rect(x, y, yaw, g.stroke / 2 + g.pad_thickness, g.pad_width / 2)
+        jaws = self.cfg.gripper.jaws
+        return Rect(x, y, yaw, jaws.span / 2, jaws.pad_width / 2)
 
     def rect(self, body: int) -> Rect:
         p, yaw = self.scene.pose(body)
