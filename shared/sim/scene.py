@@ -216,30 +216,26 @@ class Scene:
         if len(parts) > MAX_PARTS:
             raise ValueError(f"{len(parts)} parts; pybullet keeps only {MAX_PARTS} in one body")
         c = self.client
-        types = [pybullet.GEOM_CYLINDER if p.cylinder else pybullet.GEOM_BOX for p in parts]
-        radii = [p.half_extents[0] for p in parts]
-        lengths = [2 * p.half_extents[2] for p in parts]
-        halves = [list(p.half_extents) for p in parts]
+        geometry = {
+            "shapeTypes": [
+                pybullet.GEOM_CYLINDER if p.cylinder else pybullet.GEOM_BOX for p in parts
+            ],
+            "radii": [p.half_extents[0] for p in parts],
+            "halfExtents": [list(p.half_extents) for p in parts],
+            "lengths": [2 * p.half_extents[2] for p in parts],
+        }
         positions = [list(p.position) for p in parts]
         orientations = [list(p.orientation) for p in parts]
         col, vis = self._shape(
             ("compound", *parts),
             lambda: (
                 c.createCollisionShapeArray(
-                    shapeTypes=types,
-                    radii=radii,
-                    halfExtents=halves,
-                    lengths=lengths,
+                    **geometry,
                     collisionFramePositions=positions,
                     collisionFrameOrientations=orientations,
                 ),
                 c.createVisualShapeArray(
-                    shapeTypes=types,
-                    radii=radii,
-                    halfExtents=halves,
-                    lengths=lengths,
-                    visualFramePositions=positions,
-                    visualFrameOrientations=orientations,
+                    **geometry, visualFramePositions=positions, visualFrameOrientations=orientations
                 ),
             ),
         )
