@@ -23,6 +23,19 @@ def moving_average(x: Sequence[float] | np.ndarray, window: int) -> np.ndarray:
     return (c[idx] - c[lo]) / (idx - lo)
 
 
+def _save_success_axes(fig: plt.Figure, ax: plt.Axes, path: Path, title: str, ylabel: str) -> None:
+    """Label a success-rate plot against episodes (0.9 target line), save it and close it."""
+    ax.axhline(0.9, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel("episode")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_training_curve(
     path: Path,
     title: str,
@@ -45,15 +58,7 @@ def plot_training_curve(
     )
     if eval_episodes:
         ax.plot(eval_episodes, eval_success, marker="o", ms=3, label="greedy evaluation")
-    ax.axhline(0.9, color="grey", lw=0.8, ls="--")
-    ax.set_xlabel("episode")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save_success_axes(fig, ax, path, title, "success rate")
 
 
 def plot_mean_std(
@@ -68,12 +73,4 @@ def plot_mean_std(
         m, s = y.mean(axis=0), y.std(axis=0)
         (line,) = ax.plot(x, m, label=f"{label} (n={y.shape[0]})")
         ax.fill_between(x, m - s, m + s, color=line.get_color(), alpha=0.2)
-    ax.axhline(0.9, color="grey", lw=0.8, ls="--")
-    ax.set_xlabel("episode")
-    ax.set_ylabel(ylabel)
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save_success_axes(fig, ax, path, title, ylabel)
