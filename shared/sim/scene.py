@@ -253,6 +253,15 @@ class Scene:
         yaw = self.client.getEulerFromQuaternion(quat)[2]
         return np.asarray(pos, dtype=np.float64), float(yaw)
 
+    def position_in(self, body: int, frame: int) -> tuple[float, float, float]:
+        """Where a body's origin lies in another body's frame."""
+        c = self.client
+        fp, fq = c.getBasePositionAndOrientation(frame)
+        bp, _ = c.getBasePositionAndOrientation(body)
+        inv_p, inv_q = c.invertTransform(fp, fq)
+        u, v, w = c.multiplyTransforms(inv_p, inv_q, bp, IDENTITY)[0]
+        return u, v, w
+
     def tilt(self, body: int) -> float:
         """Angle in radians between a body's z axis and the world's."""
         _, quat = self.client.getBasePositionAndOrientation(body)

@@ -43,14 +43,12 @@ seeds 0-99: 100/100 on each of ``train``, ``test``, ``pose-train`` and
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
 import pybullet
 
-from shared.footprint import pick_height
-from shared.geometry import held_tcp_xy
 from shared.lattice import Action
 from shared.sim.scene import IDENTITY, Part, Quaternion
 from shared.tasks.base import Observation, StepResult
@@ -232,6 +230,32 @@ TEST_MUGS = (
 """Novel shapes for the test split: none is a rescaling of the base mug."""
 
 
+class MugPose(NamedTuple):
+    """The mug's centre and orientation, to tell whether a step moved it."""
+
+    position: tuple[float, float, float]
+    orientation: Quaternion
+
+
+@dataclass(frozen=True)
+class MovePenalty:
+    """The penalty for a step that moved the mug (paper §5.2), and what counts as moved."""
+
+    amount: float = 0.1
+    """Reward subtracted for a step that moved the mug."""
+    shift: float = 0.01
+    """Metres the mug's centre may shift in a step before it counts as moved."""
+    turn: float = 0.1
+    """Radians the mug may turn in a step before it counts as moved."""
+
+    def moved(self, start: MugPose, now: MugPose) -> bool:
+        """Whether the mug shifted or turned past the tolerances between two poses."""
+        shift = math.dist(now.position, start.position)
+        dot = abs(float(np.dot(now.orientation, start.orientation)))
+        turn = 2 * math.acos(min(1.0, dot))
+        return shift > self.shift or turn > self.turn
+
+
 @dataclass(frozen=True)
 class CubeInMugConfig(SimTaskConfig):
     """cube-in-mug: object sizes, the mug-moved penalty and its thresholds."""
@@ -240,21 +264,10 @@ class CubeInMugConfig(SimTaskConfig):
     """Cube side in metres."""
     mug_mass: float = 0.3
     """Kilograms (a ceramic mug)."""
-    move_penalty: float = 0.1
-    """Reward subtracted for a step that moved the mug (paper §5.2)."""
-    move_tolerance: float = 0.01
-    """Metres the mug's centre may shift in a step before it counts as moved."""
-    turn_tolerance: float = 0.1
-    """Radians the mug may turn in a step before it counts as moved."""
+    move_penalty: MovePenalty = field(default_factory=MovePenalty)
+    """What a step that moves the mug costs."""
     upright: float = 0.35
     """Largest tilt in radians of a mug the cube can be inside."""
-
-
-class MugPose(NamedTuple):
-    """The mug's centre and orientation, to tell whether a step moved it."""
-
-    position: tuple[float, float, float]
-    orientation: Quaternion
 
 
 class CubeInMug(SimTask):
@@ -331,74 +344,42 @@ class CubeInMug(SimTask):
     def _feasible(self) -> bool:
         upright = self.scene.tilt(self.mug) < 0.1
         fits = self.mug_shape.inner_radius > self.ccfg.cube_size / math.sqrt(2) + 0.003
-        return upright and fits and self._cube_grasp() is not None
+        return upright and fits and self.grasp_clear(self.cube, self.ccfg.cube_size) is not None
 
     # -- success ------------------------------------------------------------------
 
     def mug_moved(self) -> bool:
         """Whether the mug shifted or turned past the tolerances since the step began."""
-        now = self._mug_pose()
-        shift = math.dist(now.position, self._mug_start.position)
-        dot = abs(float(np.dot(now.orientation, self._mug_start.orientation)))
-        turn = 2 * math.acos(min(1.0, dot))
-        return shift > self.ccfg.move_tolerance or turn > self.ccfg.turn_tolerance
+        return self.ccfg.move_penalty.moved(self._mug_start, self._mug_pose())
 
     def cube_in_mug(self) -> bool:
         """Whether the cube's centre lies inside the upright mug (module docstring)."""
         if self.scene.tilt(self.mug) > self.ccfg.upright:
             return False
-        c = self.scene.client
-        mp, mq = c.getBasePositionAndOrientation(self.mug)
-        cp, _ = c.getBasePositionAndOrientation(self.cube)
-        inv_p, inv_q = c.invertTransform(mp, mq)
-        u, v, w = c.multiplyTransforms(inv_p, inv_q, cp, IDENTITY)[0]
+        u, v, w = self.scene.position_in(self.cube, self.mug)
         m = self.mug_shape
         z = w + m.centre_height  # height above the mug's foot, along its axis
         radius = m.radius - m.wall + m.flare * max(z, 0.0) / m.height
         return math.hypot(u, v) < radius and m.floor < z < m.height
 
     def reward(self) -> tuple[float, bool]:
-        r = -self.ccfg.move_penalty if self.mug_moved() else 0.0
+        r = -self.ccfg.move_penalty.amount if self.mug_moved() else 0.0
         if self.held is None and self.cube_in_mug():
             return r + 1.0, True
         return r, False
 
     # -- oracle ---------------------------------------------------------------------
 
-    def _cube_grasp(self) -> float | None:
-        """A jaw angle across two faces of the cube whose footprint keeps off the mug."""
-        p, yaw = self.scene.pose(self.cube)
-        hm = self._last.heightmap
-        expected = max(self.ccfg.cube_size - self.footprint.grasp_depth, self.footprint.min_z)
-        for theta in (yaw % math.pi, (yaw + math.pi / 2) % math.pi):
-            z = pick_height(hm, float(p[0]), float(p[1]), theta, self.footprint)
-            if z < expected + 0.005:
-                return theta
-        return None
-
     def oracle(self) -> Action:
         if self.held is None:
-            p, yaw = self.scene.pose(self.cube)
-            theta = self._cube_grasp()
-            return Action(
-                "pick", float(p[0]), float(p[1]), yaw % math.pi if theta is None else theta
-            )
-        tcp = self.gripper.tcp_pose()
-        theta = tcp.theta % math.pi
-        held, _ = self.scene.pose(self.held)
+            return self.pick_clear(self.cube, self.ccfg.cube_size)
+        theta = self.gripper.tcp_pose().theta % math.pi
         if self.held == self.mug:  # put it back where it stood
             target = self.initial_poses[1][:2]
         else:
             mug, _ = self.scene.pose(self.mug)
             target = (float(mug[0]), float(mug[1]))
-        x, y = held_tcp_xy(
-            (tcp.x, tcp.y),
-            tcp.theta,
-            (float(held[0]), float(held[1])),
-            target,
-            self.carry_angle(theta),
-        )
-        return Action("place", x, y, theta)
+        return self.place_held_at(target, theta)
 
 
 def make(**options: object) -> CubeInMug:

@@ -31,18 +31,44 @@ the fixture's edge and falls over.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.footprint import pick_height
-from shared.geometry import held_tcp_xy, wrap_angle
+from shared.geometry import wrap_angle
 from shared.lattice import Action
-from shared.sim.scene import IDENTITY, Part
+from shared.sim.scene import Part
 from shared.tasks.base import Observation
 from shared.tasks.sim_task import SimTask, SimTaskConfig
 
 Pose2 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FixtureShape:
+    """The fixture's geometry in metres: a square block with a square hole through its centre."""
+
+    side: float = 0.1
+    """Outer side."""
+    height: float = 0.04
+    """Height above the table: the depth of the hole."""
+
+    @property
+    def reach_radius(self) -> float:
+        """Radius of the circle about the hole's axis that holds the whole fixture."""
+        return self.side / math.sqrt(2)
+
+    def parts(self, hole: float) -> list[Part]:
+        """Four walls framing a hole of half-side ``hole``, in a frame at the fixture's centre."""
+        outer = self.side / 2
+        wall = (outer - hole) / 2
+        hz = self.height / 2
+        return [
+            Part((outer, wall, hz), (0.0, hole + wall, 0.0)),
+            Part((outer, wall, hz), (0.0, -hole - wall, 0.0)),
+            Part((wall, hole, hz), (hole + wall, 0.0, 0.0)),
+            Part((wall, hole, hz), (-hole - wall, 0.0, 0.0)),
+        ]
 
 
 @dataclass(frozen=True)
@@ -53,16 +79,19 @@ class PegInHoleConfig(SimTaskConfig):
     peg_height: float = 0.06
     clearance: float = 0.004
     """Hole side minus peg side, in metres."""
-    fixture_side: float = 0.1
-    """Outer side of the square fixture."""
-    fixture_height: float = 0.04
-    """Depth of the hole."""
+    fixture_shape: FixtureShape = field(default_factory=FixtureShape)
+    """The block the hole goes through."""
     hole_a: Pose2 = (-0.09, 0.075, 0.0)
     """(x, y, yaw) of the hole in split ``train``; snapped to the lattice."""
     hole_b: Pose2 = (0.105, -0.06, 3 * math.pi / 8)
     """(x, y, yaw) of the hole in split ``test``; snapped to the lattice."""
     inserted_depth: float = 0.01
     """Highest the peg's bottom may stand above the table and count as inserted."""
+
+    @property
+    def hole_half(self) -> float:
+        """Half the side of the square hole."""
+        return (self.peg_side + self.clearance) / 2
 
 
 class PegInHole(SimTask):
@@ -86,10 +115,6 @@ class PegInHole(SimTask):
     def fixture(self) -> int:
         return self.objects[1]
 
-    @property
-    def _fixture_radius(self) -> float:
-        return self.pcfg.fixture_side / math.sqrt(2)
-
     def _snap(self, pose: Pose2) -> Pose2:
         """The lattice pose nearest ``pose``."""
         positions = self.lattice.positions[0]
@@ -104,9 +129,10 @@ class PegInHole(SimTask):
         c = self.pcfg
         positions = self.lattice.positions[0]
         thetas = self.lattice.thetas
-        inside = self.cfg.workspace.size / 2 - self._fixture_radius - 0.005
+        reach = c.fixture_shape.reach_radius
+        inside = self.cfg.workspace.size / 2 - reach - 0.005
         # Far enough that the jaws' span (52.5 mm half-length) never reaches the fixture.
-        apart = self._fixture_radius + 0.06 + c.peg_side / math.sqrt(2)
+        apart = reach + 0.06 + c.peg_side / math.sqrt(2)
         for _ in range(10_000):
             if self.cfg.split in ("train", "test"):
                 hole = self.hole_a if self.cfg.split == "train" else self.hole_b
@@ -127,10 +153,10 @@ class PegInHole(SimTask):
         half = c.peg_side / 2
         peg_id = self.scene.add_box((half, half, c.peg_height / 2), peg[0], peg[1], peg[2])
         fixture = self.scene.add_compound(
-            self._fixture_parts(),
+            c.fixture_shape.parts(c.hole_half),
             hole[0],
             hole[1],
-            c.fixture_height / 2,
+            c.fixture_shape.height / 2,
             hole[2],
             mass=0.0,
             color=(0.5, 0.35, 0.2, 1.0),
@@ -138,27 +164,14 @@ class PegInHole(SimTask):
         self.objects += [peg_id, fixture]
         self.initial_poses += [peg, hole]
 
-    def _fixture_parts(self) -> list[Part]:
-        """Four walls framing the hole, in a frame at the fixture's centre."""
-        c = self.pcfg
-        hole = (c.peg_side + c.clearance) / 2
-        outer = c.fixture_side / 2
-        wall = (outer - hole) / 2
-        hz = c.fixture_height / 2
-        return [
-            Part((outer, wall, hz), (0.0, hole + wall, 0.0)),
-            Part((outer, wall, hz), (0.0, -hole - wall, 0.0)),
-            Part((wall, hole, hz), (hole + wall, 0.0, 0.0)),
-            Part((wall, hole, hz), (-hole - wall, 0.0, 0.0)),
-        ]
-
     def reset(self, seed: int | None = None) -> Observation:
         obs = super().reset(seed)
-        inside = max(abs(self.hole[0]), abs(self.hole[1])) + self._fixture_radius
+        reach = self.pcfg.fixture_shape.reach_radius
+        inside = max(abs(self.hole[0]), abs(self.hole[1])) + reach
         self.feasible = (
             inside <= self.cfg.workspace.size / 2
             and self.scene.tilt(self.peg) < 0.1
-            and self._peg_grasp() is not None
+            and self.grasp_clear(self.peg, self.pcfg.peg_height) is not None
         )
         return obs
 
@@ -168,13 +181,9 @@ class PegInHole(SimTask):
         """Whether the peg stands in the hole (module docstring)."""
         if self.scene.tilt(self.peg) > 0.1:
             return False
-        c = self.scene.client
-        fp, fq = c.getBasePositionAndOrientation(self.fixture)
-        pp, _ = c.getBasePositionAndOrientation(self.peg)
-        inv_p, inv_q = c.invertTransform(fp, fq)
-        u, v, _ = c.multiplyTransforms(inv_p, inv_q, pp, IDENTITY)[0]
-        hole = (self.pcfg.peg_side + self.pcfg.clearance) / 2
-        bottom = pp[2] - self.pcfg.peg_height / 2
+        u, v, _ = self.scene.position_in(self.peg, self.fixture)
+        hole = self.pcfg.hole_half
+        bottom = self.scene.pose(self.peg)[0][2] - self.pcfg.peg_height / 2
         return abs(u) < hole and abs(v) < hole and bottom < self.pcfg.inserted_depth
 
     def reward(self) -> tuple[float, bool]:
@@ -184,34 +193,17 @@ class PegInHole(SimTask):
 
     # -- oracle ---------------------------------------------------------------------
 
-    def _peg_grasp(self) -> float | None:
-        """A jaw angle across two faces of the peg whose footprint keeps off the fixture."""
-        p, yaw = self.scene.pose(self.peg)
-        hm = self._last.heightmap
-        fp = self.footprint
-        expected = max(self.pcfg.peg_height - fp.grasp_depth, fp.min_z)
-        for theta in (yaw % math.pi, (yaw + math.pi / 2) % math.pi):
-            if pick_height(hm, float(p[0]), float(p[1]), theta, fp) < expected + 0.005:
-                return theta
-        return None
-
     def oracle(self) -> Action:
-        p, yaw = self.scene.pose(self.peg)
         if self.held is None:
-            theta = self._peg_grasp()
-            return Action(
-                "pick", float(p[0]), float(p[1]), yaw % math.pi if theta is None else theta
-            )
+            return self.pick_clear(self.peg, self.pcfg.peg_height)
         tcp = self.gripper.tcp_pose()
         if self.held != self.peg:
             return Action("place", tcp.x, tcp.y, tcp.theta % math.pi)
         # The jaws turn the short way (carry_angle); the square peg may land any quarter turn.
         hx, hy, hyaw = self.hole
+        _, yaw = self.scene.pose(self.peg)
         theta = (hyaw - (yaw - tcp.theta)) % (math.pi / 2)
-        x, y = held_tcp_xy(
-            (tcp.x, tcp.y), tcp.theta, (float(p[0]), float(p[1])), (hx, hy), self.carry_angle(theta)
-        )
-        return Action("place", x, y, theta)
+        return self.place_held_at((hx, hy), theta)
 
 
 def make(**options: object) -> PegInHole:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from shared.footprint import Footprint, pick_height, place_height, support_height
+from shared.geometry import held_tcp_xy
 from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice
 from shared.primitives import PrimitiveConfig, pick, place
@@ -218,6 +219,39 @@ class SimTask:
             self.held = None
         # else the fingers stalled on it and it is still in the hand; _park carries it.
         self.scene.settle(self.objects, max_steps=240)
+
+    def grasp_clear(self, body: int, height: float) -> float | None:
+        """A jaw angle across two faces of an upright box ``height`` tall that keeps the
+        footprint off everything else: there the heightmap's pick height is the box's own."""
+        p, yaw = self.scene.pose(body)
+        hm = self._last.heightmap
+        fp = self.footprint
+        expected = max(height - fp.grasp_depth, fp.min_z)
+        for theta in (yaw % math.pi, (yaw + math.pi / 2) % math.pi):
+            if pick_height(hm, float(p[0]), float(p[1]), theta, fp) < expected + 0.005:
+                return theta
+        return None
+
+    def pick_clear(self, body: int, height: float) -> Action:
+        """Pick a box at a :meth:`grasp_clear` angle (along its yaw when there is none)."""
+        p, yaw = self.scene.pose(body)
+        theta = self.grasp_clear(body, height)
+        return Action("pick", float(p[0]), float(p[1]), yaw % math.pi if theta is None else theta)
+
+    def place_held_at(self, target: tuple[float, float], theta: float) -> Action:
+        """A place that puts the held object's centre on ``target`` with the jaws at ``theta``."""
+        if self.held is None:
+            raise RuntimeError("place_held_at: nothing is held")
+        tcp = self.gripper.tcp_pose()
+        held, _ = self.scene.pose(self.held)
+        x, y = held_tcp_xy(
+            (tcp.x, tcp.y),
+            tcp.theta,
+            (float(held[0]), float(held[1])),
+            target,
+            self.carry_angle(theta),
+        )
+        return Action("place", x, y, theta)
 
     def carry_angle(self, theta: float) -> float:
         """The jaw angle a commanded ``theta`` ends at: its equal mod pi nearest the current one.
