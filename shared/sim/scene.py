@@ -216,30 +216,26 @@ class Scene:
         if len(parts) > MAX_PARTS:
             raise ValueError(f"{len(parts)} parts; pybullet keeps only {MAX_PARTS} in one body")
         c = self.client
-        types = [pybullet.GEOM_CYLINDER if p.cylinder else pybullet.GEOM_BOX for p in parts]
-        radii = [p.half_extents[0] for p in parts]
-        lengths = [2 * p.half_extents[2] for p in parts]
-        halves = [list(p.half_extents) for p in parts]
+        geometry = {
+            "shapeTypes": [
+                pybullet.GEOM_CYLINDER if p.cylinder else pybullet.GEOM_BOX for p in parts
+            ],
+            "radii": [p.half_extents[0] for p in parts],
+            "halfExtents": [list(p.half_extents) for p in parts],
+            "lengths": [2 * p.half_extents[2] for p in parts],
+        }
         positions = [list(p.position) for p in parts]
         orientations = [list(p.orientation) for p in parts]
         col, vis = self._shape(
             ("compound", *parts),
             lambda: (
                 c.createCollisionShapeArray(
-                    shapeTypes=types,
-                    radii=radii,
-                    halfExtents=halves,
-                    lengths=lengths,
+                    **geometry,
                     collisionFramePositions=positions,
                     collisionFrameOrientations=orientations,
                 ),
                 c.createVisualShapeArray(
-                    shapeTypes=types,
-                    radii=radii,
-                    halfExtents=halves,
-                    lengths=lengths,
-                    visualFramePositions=positions,
-                    visualFrameOrientations=orientations,
+                    **geometry, visualFramePositions=positions, visualFrameOrientations=orientations
                 ),
             ),
         )
@@ -256,6 +252,15 @@ class Scene:
         pos, quat = self.client.getBasePositionAndOrientation(body)
         yaw = self.client.getEulerFromQuaternion(quat)[2]
         return np.asarray(pos, dtype=np.float64), float(yaw)
+
+    def position_in(self, body: int, frame: int) -> tuple[float, float, float]:
+        """Where a body's origin lies in another body's frame."""
+        c = self.client
+        fp, fq = c.getBasePositionAndOrientation(frame)
+        bp, _ = c.getBasePositionAndOrientation(body)
+        inv_p, inv_q = c.invertTransform(fp, fq)
+        u, v, w = c.multiplyTransforms(inv_p, inv_q, bp, IDENTITY)[0]
+        return u, v, w
 
     def tilt(self, body: int) -> float:
         """Angle in radians between a body's z axis and the world's."""
