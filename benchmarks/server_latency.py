@@ -45,7 +45,7 @@ from shared.learning.dense import DenseDeicticQ  # noqa: E402
 from shared.learning.networks import ConvConfig  # noqa: E402
 from shared.learning.qmodels import DeicticQ, StateBatch, build_qmodel  # noqa: E402
 from shared.net import free_port, wait_ready  # noqa: E402
-from shared.publish import publish_checkpoint  # noqa: E402
+from shared.policy_client import publish_checkpoint  # noqa: E402
 
 PS = 0.005
 SHAPE = (100, 100)

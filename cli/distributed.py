@@ -157,7 +157,7 @@ def _publisher(
         if not token_file.is_file():
             raise ValueError(f"no such token file: {token_file}")
         token = token_file.read_text().strip()
-    from shared.publish import publish_checkpoint
+    from shared.policy_client import publish_checkpoint
 
     return url, publish_checkpoint, token
 

@@ -122,10 +122,10 @@ def run_robot(a: argparse.Namespace) -> int:
     except CalibrationError as err:
         raise UsageError(str(err)) from None
     from robot_client.camera import CameraError
-    from robot_client.policy_client import PolicyServerError
     from robot_client.robotiq import GripperError
     from robot_client.safety import MotionAborted, SafetyError
     from robot_client.ur_backend import URConnectionError
+    from shared.policy_client import PolicyServerError
 
     try:
         result = run_cell(cfg, cal)

@@ -103,7 +103,7 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
     of the backends when a run must stop.
     """
     from robot_client.loop import LoopConfig, RobotLoop
-    from robot_client.policy_client import PolicyClient, PolicyClientConfig
+    from shared.policy_client import PolicyClient, PolicyClientConfig
 
     policy = PolicyClient(PolicyClientConfig(cfg.server))
     on_step = heightmap_saver(cfg.out) if cfg.out is not None else None

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.heightmap import Heightmap
+from shared.heightmap import Heightmap, HeightmapContract
 
 MAX_TOP_K = 32
 """Most ranked actions one /v1/act call returns."""
@@ -36,14 +36,26 @@ PNG_SCALE = 1000.0
 Effector = Literal["pick", "place"]
 
 
-class HeightmapDecodeError(ValueError):
-    """A heightmap payload that cannot be turned into a finite float32 (H, W) array."""
+class ApiError(ValueError):
+    """A refusal of the policy API: answered as ``{"error": kind, "detail": detail}``.
 
-    def __init__(self, kind: str, detail: str) -> None:
+    The base of every error the server turns into an answer; the status each
+    kind gets is in the server's one table (``server.errors.STATUS``).
+    """
+
+    def __init__(self, kind: str, detail: Any) -> None:
         super().__init__(detail)
         self.kind = kind
-        """Machine-readable error kind: bad_base64, bad_shape, bad_npy, bad_png, non_finite."""
+        """Machine-readable error kind, e.g. ``contract_mismatch``."""
         self.detail = detail
+        """Human-readable detail (a string, or pydantic's error list)."""
+
+
+class HeightmapDecodeError(ApiError):
+    """A heightmap payload that cannot be turned into a finite float32 (H, W) array.
+
+    Kinds: bad_base64, bad_shape, bad_npy, bad_png, bad_dtype, non_finite.
+    """
 
 
 class _Strict(BaseModel):
@@ -119,27 +131,11 @@ class ActionChoice(_Strict):
     state_token: str = Field(description="send this back with the next request if you execute it")
 
 
-class ActResponse(_Strict):
+class ActResponse(ActionChoice):
     """``POST /v1/act``: the best action, and the ``top_k`` best in order."""
 
-    action: Effector
-    x: float
-    y: float
-    z: float
-    theta: float
-    q: float
-    index: int
     policy_version: str = Field(description="content digest of the checkpoint that answered")
-    state_token: str = Field(description="opaque, signed history; send it with the next request")
     top_k: list[ActionChoice] = Field(description="the best actions, best first (top_k of them)")
-
-
-class HeightmapContract(_Strict):
-    """The heightmap a policy was trained on; requests must match it exactly."""
-
-    shape: tuple[int, int]
-    pixel_size: float
-    origin: tuple[float, float]
 
 
 class PolicyInfo(_Strict):

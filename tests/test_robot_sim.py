@@ -110,7 +110,7 @@ UR_PATH = [
     "cli.robot",
     "robot_client.frames",
     "robot_client.loop",
-    "robot_client.policy_client",
+    "shared.policy_client",
     "robot_client.robotiq",
     "robot_client.safety",
     "robot_client.sim_backend",

@@ -24,7 +24,8 @@ from shared.heightmap import Heightmap, centred_origin
 from shared.lattice import index_to_action
 from shared.learning.checkpoint import load_model
 from shared.learning.qmodels import StateBatch
-from shared.publish import PublishError, publish_checkpoint
+from shared.policy_client import PolicyServerError as PublishError
+from shared.policy_client import publish_checkpoint
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 ORIGIN = centred_origin((100, 100), 0.005)
