@@ -30,9 +30,10 @@ def run_serve(a: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
     from cli.options import UsageError
-    from server.app import build_state, create_app
+    from server.app import create_app
     from server.observability import configure_json_logging
     from server.policy import PolicyRejected
+    from server.serving import build_state
     from server.settings import ServerSettings
 
     given = {

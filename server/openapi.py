@@ -1,15 +1,14 @@
-"""The live OpenAPI schema: request models of the hand-parsed bodies and a working example.
+"""The live OpenAPI schema: request bodies of the hand-parsed routes and a working example.
 
-``POST /v1/act`` parses JSON and multipart itself, so its body schemas are
-added here. Its example is a complete request built for the *serving*
+``POST /v1/act`` and ``PUT /v1/policy`` parse their bodies themselves, so
+their body schemas are declared here. Its example is a complete request built for the *serving*
 policy's heightmap contract (one 4 cm block on an empty table), with the
 answer that policy gives to it; the schema is rebuilt when the version changes.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from fastapi import FastAPI
@@ -17,11 +16,42 @@ from fastapi.openapi.utils import get_openapi
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
-from shared.api import ActRequest, ActUpload
+from server.policy import ActInput
+from shared.api import ActRequest, ActUpload, act_request
 from shared.heightmap import world_to_pixel
+
+if TYPE_CHECKING:
+    from server.serving import ServerState
 
 Example = tuple[dict[str, Any], dict[str, Any]]
 """(request JSON, response JSON) of /v1/act for the serving policy."""
+
+ACT_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/ActRequest"}},
+            "multipart/form-data": {"schema": {"$ref": "#/components/schemas/ActUpload"}},
+        },
+    }
+}
+"""``openapi_extra`` of POST /v1/act."""
+CHECKPOINT_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["checkpoint"],
+                    "properties": {"checkpoint": {"type": "string", "format": "binary"}},
+                }
+            },
+        },
+    }
+}
+"""``openapi_extra`` of PUT /v1/policy."""
 
 
 def example_heightmap(
@@ -44,15 +74,28 @@ def _add_model(schemas: dict[str, Any], model: type[BaseModel]) -> None:
     schemas[model.__name__] = js
 
 
-def install_openapi(app: FastAPI, example: Callable[[], tuple[str, Example] | None]) -> None:
+def live_example(state: ServerState | None) -> tuple[str, Example] | None:
+    """(serving version, its example), or None before the state or a policy is there."""
+    policy = state.store.current() if state is not None else None
+    if state is None or policy is None:
+        return None
+    grid = policy.heightmap
+    hm = example_heightmap(grid.shape, grid.pixel_size, grid.origin)
+    req = act_request(hm, grid.pixel_size, grid.origin, holding=False, top_k=2)
+    inp = ActInput(hm, req.pixel_size, req.origin, req.holding, None, req.top_k)
+    resp = policy.answer(inp, state.codec)
+    return policy.version, (req.model_dump(mode="json"), resp.model_dump(mode="json"))
+
+
+def install_openapi(app: FastAPI) -> None:
     """Replace ``app.openapi`` with a builder that injects body schemas and the live example.
 
-    ``example`` returns (policy version, example) or None when nothing is serving.
+    The example is built for what ``app.state.server`` serves, once per version.
     """
     cache: dict[str, Any] = {}
 
     def build() -> dict[str, Any]:
-        ex = example()
+        ex = live_example(getattr(app.state, "server", None))
         key = ex[0] if ex is not None else ""
         if cache.get("key") == key and "schema" in cache:
             schema: dict[str, Any] = cache["schema"]

@@ -4,7 +4,8 @@ Validation happens before a policy can be swapped in: the file loads with no
 unpickling (shared.learning.checkpoint), its metadata is a consistent lattice
 and heightmap contract, and a probe forward pass gives finite values. /v1/act
 scores every lattice action with the exact dense evaluation
-(shared.learning.dense) when the checkpoint allows it and says so otherwise.
+(shared.learning.dense) when the checkpoint allows it and says so otherwise,
+then poses the best actions and mints the state tokens they would leave.
 """
 
 from __future__ import annotations
@@ -16,16 +17,18 @@ import os
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
 
-from server.state_token import HandState, contract_id
+from server.state_token import HandState, StateTokenCodec, contract_id
 from shared.abstraction import SUPPORTED_K, action_patch
+from shared.api import ActionChoice, ActResponse, ApiError, PolicyInfo
 from shared.footprint import Footprint, pick_height, place_height, support_height
 from shared.heightmap import Heightmap, HeightmapContract
 from shared.lattice import Lattice, index_to_action
@@ -36,38 +39,28 @@ from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, QFunction, StateBatc
 log = logging.getLogger("deictic.server")
 
 Evaluation = Literal["dense", "crop-and-batch", "flat"]
+_DECLARED = ("algo", "task", "k", "crop_size", "step", "episodes", "code_version")
+"""Checkpoint metadata that ``GET /v1/policy`` reports as the file declares it."""
 
 
-class PolicyRejected(ValueError):
-    """A checkpoint that must not be served; ``kind`` names why."""
-
-    def __init__(self, kind: str, detail: str) -> None:
-        super().__init__(detail)
-        self.kind = kind
-        self.detail = detail
+class PolicyRejected(ApiError):
+    """A checkpoint that must not be served: bad_checkpoint, bad_contract or probe_failed."""
 
 
-class ActInputError(ValueError):
-    """A request that does not fit the serving policy's contract."""
-
-    def __init__(self, kind: str, detail: str) -> None:
-        super().__init__(detail)
-        self.kind = kind
-        self.detail = detail
+class ActInputError(ApiError):
+    """A request that does not fit the serving policy: contract_mismatch, state_token_*."""
 
 
 @dataclass(frozen=True)
-class Choice:
-    """One scored action and the hand state to carry if it is executed."""
+class ActInput:
+    """A parsed /v1/act request, whichever its encoding."""
 
-    effector: str
-    x: float
-    y: float
-    z: float
-    theta: float
-    q: float
-    index: int
-    hand: HandState
+    image: NDArray[np.float32]
+    pixel_size: float
+    origin: tuple[float, float]
+    holding: bool
+    state_token: str | None
+    top_k: int
 
 
 class LoadedPolicy:
@@ -91,13 +84,10 @@ class LoadedPolicy:
         self.footprint = footprint if footprint is not None else Footprint()
         self.loaded_at = time.time()
         self.lattice: Lattice = model.lattice
-        self.shape: tuple[int, int] = (
-            int(meta.heightmap["shape"][0]),
-            int(meta.heightmap["shape"][1]),
-        )
-        self.pixel_size = float(meta.heightmap["pixel_size"])
-        self.origin = (float(meta.heightmap["origin"][0]), float(meta.heightmap["origin"][1]))
+        self.heightmap = HeightmapContract.from_dict(meta.heightmap)
+        """The grid every request's heightmap must be on."""
         self.contract = contract_id(meta.k, meta.crop_size, meta.heightmap)
+        """What this policy's state tokens are bound to (k, crop size, grid)."""
         self._gate = concurrency
         self.evaluator: QFunction | DenseDeicticQ
         self.evaluation: Evaluation
@@ -130,28 +120,38 @@ class LoadedPolicy:
     def crop_size(self) -> int:
         return self.meta.crop_size
 
-    def check_grid(
-        self, shape: tuple[int, int], pixel_size: float, origin: tuple[float, float]
-    ) -> None:
-        """ActInputError unless the request's heightmap grid is exactly the policy's."""
-        if shape != self.shape:
-            raise ActInputError(
-                "contract_mismatch",
-                f"heightmap shape {shape[0]}x{shape[1]} differs from the policy's "
-                f"{self.shape[0]}x{self.shape[1]}; heightmaps are never resampled",
-            )
-        if not math.isclose(pixel_size, self.pixel_size, rel_tol=1e-6, abs_tol=0.0):
-            raise ActInputError(
-                "contract_mismatch",
-                f"pixel_size {pixel_size} m differs from the policy's {self.pixel_size} m",
-            )
-        tol = 1e-3 * self.pixel_size
-        if abs(origin[0] - self.origin[0]) > tol or abs(origin[1] - self.origin[1]) > tol:
-            raise ActInputError(
-                "contract_mismatch",
-                f"origin {tuple(origin)} differs from the policy's {self.origin} "
-                f"(tolerance {tol:g} m)",
-            )
+    def info(self, history: list[str]) -> PolicyInfo:
+        """``GET /v1/policy`` of this version, with the store's kept ``history``."""
+        declared = {name: getattr(self.meta, name) for name in _DECLARED}
+        lat = self.lattice
+        return PolicyInfo(
+            **declared,
+            version=self.version,
+            serial=self.serial,
+            evaluation=self.evaluation,
+            evaluation_note=self.evaluation_note,
+            task_options=dict(self.meta.task_options),
+            n_actions=lat.size,
+            n_positions=lat.n_positions,
+            n_orientations=lat.n_orientations,
+            effectors=list(lat.effectors),
+            heightmap=self.heightmap,
+            loaded_at=self.loaded_at,
+            history=history,
+        )
+
+    def answer(self, inp: ActInput, codec: StateTokenCodec) -> ActResponse:
+        """The /v1/act answer: contract checked, hand read from the token, ranked and posed."""
+        h, w = inp.image.shape
+        off = self.heightmap.mismatch((int(h), int(w)), inp.pixel_size, inp.origin)
+        if off is not None:
+            raise ActInputError("contract_mismatch", off)
+        hand = None if inp.state_token is None else codec.read(inp.state_token, self.contract)
+        ranked = self.act(
+            inp.image, inp.holding, hand, inp.top_k, lambda s: codec.mint(self.contract, s)
+        )
+        best: dict[str, Any] = ranked[0].model_dump()
+        return ActResponse(**best, policy_version=self.version, top_k=ranked)
 
     def q_values(
         self,
@@ -181,9 +181,17 @@ class LoadedPolicy:
                 return self.evaluator.all_q(states)[0].float().cpu()
 
     def act(
-        self, image: NDArray[np.float32], holding: bool, hand: HandState | None, top_k: int
-    ) -> list[Choice]:
-        """The ``top_k`` best actions for a checked heightmap, best first (at least one)."""
+        self,
+        image: NDArray[np.float32],
+        holding: bool,
+        hand: HandState | None,
+        top_k: int,
+        mint: Callable[[HandState], str],
+    ) -> list[ActionChoice]:
+        """The ``top_k`` best actions for a checked heightmap, best first (at least one).
+
+        Each carries ``mint`` of the hand state it would leave once executed.
+        """
         if hand is not None and hand.held is not None and hand.held.shape != (self.crop_size,) * 2:
             raise ActInputError(
                 "state_token_mismatch", "state_token patch does not fit this policy"
@@ -198,8 +206,8 @@ class LoadedPolicy:
         q = self.q_values(image, 1.0 if holding else 0.0, held)
         n = min(top_k, int(q.numel()))
         vals, idx = torch.topk(q, n)
-        hm = Heightmap(image, self.pixel_size, self.origin)
-        out: list[Choice] = []
+        hm = Heightmap(image, self.heightmap.pixel_size, self.heightmap.origin)
+        out: list[ActionChoice] = []
         for v, i in zip(vals.tolist(), idx.tolist(), strict=True):
             if not math.isfinite(v) and out:
                 break  # masked by the height heuristic
@@ -215,7 +223,18 @@ class LoadedPolicy:
             else:
                 z = place_height(hm, a.x, a.y, a.theta, current.held_below, self.footprint)
                 after = current  # if the place fails the hand still holds the same object
-            out.append(Choice(a.effector, a.x, a.y, float(z), a.theta, float(v), int(i), after))
+            out.append(
+                ActionChoice(
+                    action="pick" if a.effector == "pick" else "place",
+                    x=a.x,
+                    y=a.y,
+                    z=float(z),
+                    theta=a.theta,
+                    q=float(v),
+                    index=int(i),
+                    state_token=mint(after),
+                )
+            )
         return out
 
 
@@ -254,10 +273,8 @@ def _check_meta(meta: CheckpointMeta, model: QFunction) -> None:
 def _probe(policy: LoadedPolicy) -> float:
     """Milliseconds of a probe pass; PolicyRejected unless Q is finite where defined."""
     rng = np.random.default_rng(0)
-    images = [
-        np.zeros(policy.shape, np.float32),
-        (rng.random(policy.shape) * 0.1).astype(np.float32),
-    ]
+    shape = policy.heightmap.shape
+    images = [np.zeros(shape, np.float32), (rng.random(shape) * 0.1).astype(np.float32)]
     held = (rng.random((policy.crop_size,) * 2) * 0.05).astype(np.float32)
     t0 = time.perf_counter()
     for image, hand in ((images[0], 0.0), (images[1], 0.0), (images[1], 1.0)):

@@ -30,18 +30,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.api import ApiError
+
 PREFIX = "v1"
 MIN_KEY_BYTES = 16
 
 
-class StateTokenError(ValueError):
-    """A token that is forged, malformed, expired or minted for another contract."""
+class StateTokenError(ApiError):
+    """A forged, malformed, expired or other-contract token.
 
-    def __init__(self, kind: str, detail: str) -> None:
-        super().__init__(detail)
-        self.kind = kind
-        """bad_state_token, state_token_expired or state_token_mismatch."""
-        self.detail = detail
+    Kinds: bad_state_token, state_token_expired, state_token_mismatch.
+    """
 
 
 @dataclass(frozen=True, eq=False)

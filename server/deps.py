@@ -1,0 +1,93 @@
+"""The routes' dependencies, as ``Annotated`` types: the state, the settings, the serving
+policy, and the bearer-token checks (constant-time compares).
+
+The state is built in the app's lifespan and read from ``app.state``; nothing
+here is global.
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from server.policy import LoadedPolicy
+from server.serving import ServerState
+from server.settings import ServerSettings
+from shared.api import ApiError
+
+
+def get_state(request: Request) -> ServerState:
+    """The state the lifespan built."""
+    state: ServerState = request.app.state.server
+    return state
+
+
+State = Annotated[ServerState, Depends(get_state)]
+
+
+def get_settings(state: State) -> ServerSettings:
+    """The frozen settings the app was built with."""
+    return state.settings
+
+
+Settings = Annotated[ServerSettings, Depends(get_settings)]
+
+
+def serving_policy(state: State) -> LoadedPolicy:
+    """The serving policy, read once for the whole request (a swap never changes it halfway)."""
+    policy = state.store.current()
+    if policy is None:
+        raise ApiError("not_ready", "no policy is loaded yet")
+    return policy
+
+
+Serving = Annotated[LoadedPolicy, Depends(serving_policy)]
+
+
+def _bearer(request: Request) -> str | None:
+    h = request.headers.get("authorization", "")
+    scheme, _, token = h.partition(" ")
+    return token.strip() if scheme.lower() == "bearer" and token.strip() else None
+
+
+def _matches(given: str | None, expected: str | None) -> bool:
+    if given is None or expected is None:
+        return False
+    return hmac.compare_digest(given.encode(), expected.encode())
+
+
+def _unauthorized() -> ApiError:
+    return ApiError("unauthorized", "a valid bearer token is required")
+
+
+def require_manager(request: Request, state: State) -> None:
+    """Management calls need the management bearer token."""
+    if state.management_token is None:
+        raise ApiError("management_disabled", "no management token is configured")
+    if not _matches(_bearer(request), state.management_token):
+        raise _unauthorized()
+
+
+def require_actor(request: Request, state: State) -> None:
+    """/v1/act is open unless ``act_open`` is off; then the act or management token."""
+    if state.settings.act_open:
+        return
+    given = _bearer(request)
+    if not (_matches(given, state.act_token) or _matches(given, state.management_token)):
+        raise _unauthorized()
+
+
+Manager = Depends(require_manager)
+"""Route dependency of the management calls."""
+Actor = Depends(require_actor)
+"""Route dependency of /v1/act."""
+
+
+def media_type(request: Request) -> str:
+    """The request's media type, lower case, without parameters ('' when not given)."""
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+Media = Annotated[str, Depends(media_type)]

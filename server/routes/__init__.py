@@ -1,0 +1,1 @@
+"""One APIRouter per resource: acting, policy management, health and metrics."""

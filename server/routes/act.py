@@ -1,0 +1,103 @@
+"""``POST /v1/act``: a heightmap (JSON or multipart) in, the best pick/place poses out.
+
+The body is parsed here, by hand, so that both encodings share one route and
+every refusal has its own kind; the computation is ``LoadedPolicy.answer``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import anyio
+from fastapi import APIRouter, Request
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from server.deps import Actor, Media, Serving, State
+from server.errors import error_docs, validation_detail
+from server.openapi import ACT_BODY
+from server.policy import ActInput
+from shared.api import (
+    ActRequest,
+    ActResponse,
+    ActUploadFields,
+    ApiError,
+    decode_heightmap,
+    decode_npy,
+    decode_png_mm,
+)
+
+router = APIRouter()
+
+
+def parse_json_act(body: bytes) -> ActInput:
+    """An :class:`ActRequest` body; ApiError (validation or a decode kind) if bad."""
+    try:
+        req = ActRequest.model_validate_json(body)
+    except ValidationError as e:
+        raise ApiError("validation", validation_detail(e)) from None
+    image = decode_heightmap(req.heightmap)
+    return ActInput(image, req.pixel_size, req.origin, req.holding, req.state_token, req.top_k)
+
+
+async def parse_multipart_act(request: Request) -> ActInput:
+    """An :class:`shared.api.ActUpload` form: one ``heightmap`` file (.npy or PNG), fields."""
+    form = await request.form(max_files=1, max_fields=8)
+    fields: dict[str, Any] = {}
+    upload: UploadFile | None = None
+    for key, value in form.multi_items():
+        if key in fields or (key == "heightmap" and upload is not None):
+            raise ApiError("validation", f"form field {key!r} given twice")
+        if key == "heightmap":
+            if not isinstance(value, UploadFile):
+                raise ApiError("validation", "heightmap must be a file part")
+            upload = value
+        elif isinstance(value, UploadFile):
+            raise ApiError("validation", f"form field {key!r} must not be a file")
+        else:
+            fields[key] = value
+    if upload is None:
+        raise ApiError("validation", "the heightmap file part is missing")
+    try:
+        meta = ActUploadFields.model_validate(fields)
+    except ValidationError as e:
+        raise ApiError("validation", validation_detail(e)) from None
+    raw = await upload.read()
+    if raw.startswith(b"\x93NUMPY"):
+        image = decode_npy(raw)
+    elif raw.startswith(b"\x89PNG"):
+        image = decode_png_mm(raw)
+    else:
+        raise ApiError("unknown_format", "heightmap file is neither .npy nor PNG")
+    origin = (meta.origin_x, meta.origin_y)
+    return ActInput(image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k)
+
+
+@router.post(
+    "/v1/act",
+    summary="best pick/place pose for a heightmap",
+    responses=error_docs(
+        400,
+        401,
+        413,
+        422,
+        503,
+        special={
+            409: "state_token from another contract",
+            415: "neither JSON nor multipart",
+        },
+    ),
+    openapi_extra=ACT_BODY,
+    dependencies=[Actor],
+)
+async def act(request: Request, media: Media, state: State, policy: Serving) -> ActResponse:
+    if media == "multipart/form-data":
+        inp = await parse_multipart_act(request)
+    elif media in ("application/json", ""):
+        body = await request.body()
+        if not body:
+            raise ApiError("empty_body", "the request body is empty")
+        inp = await anyio.to_thread.run_sync(parse_json_act, body)
+    else:
+        raise ApiError("unsupported_media_type", f"send JSON or multipart, not {media}")
+    return await anyio.to_thread.run_sync(policy.answer, inp, state.codec)

@@ -1,0 +1,84 @@
+"""Policy management: ``GET``/``PUT /v1/policy`` and ``POST /v1/policy/rollback``.
+
+Uploads and rollbacks need the management token; both go through the serving
+state's one install path (``server.serving``).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import anyio
+from fastapi import APIRouter, Query, Request
+from starlette.datastructures import UploadFile
+
+from server.deps import Manager, Media, Serving, Settings, State
+from server.errors import error_docs
+from server.openapi import CHECKPOINT_BODY
+from shared.api import ApiError, PolicyInfo
+
+router = APIRouter(prefix="/v1/policy")
+
+
+@router.get("", summary="the serving version and its metadata", responses=error_docs(503))
+async def get_policy(state: State, policy: Serving) -> PolicyInfo:
+    return policy.info(state.store.history())
+
+
+async def checkpoint_bytes(request: Request, media: Media, settings: Settings) -> bytes:
+    """The uploaded file: the raw body, or the multipart part ``checkpoint``."""
+    if media == "multipart/form-data":
+        form = await request.form(
+            max_files=1, max_fields=1, max_part_size=settings.max_checkpoint_bytes
+        )
+        part = form.get("checkpoint")
+        if not isinstance(part, UploadFile):
+            raise ApiError("validation", "the checkpoint file part is missing")
+        raw = await part.read()
+    elif media in ("application/octet-stream", ""):
+        raw = await request.body()
+    else:
+        raise ApiError("unsupported_media_type", f"send octet-stream or multipart, not {media}")
+    if not raw:
+        raise ApiError("empty_body", "the checkpoint is empty")
+    return raw
+
+
+@router.put(
+    "",
+    summary="upload a checkpoint; validated, then swapped in atomically",
+    responses=error_docs(
+        400,
+        401,
+        403,
+        413,
+        special={
+            409: "heightmap contract would change",
+            415: "neither octet-stream nor multipart",
+            422: "the checkpoint was refused",
+        },
+    ),
+    openapi_extra=CHECKPOINT_BODY,
+    dependencies=[Manager],
+)
+async def put_policy(
+    request: Request,
+    media: Media,
+    settings: Settings,
+    state: State,
+    allow_contract_change: Annotated[
+        bool, Query(description="accept a new heightmap contract (clients must follow)")
+    ] = False,
+) -> PolicyInfo:
+    raw = await checkpoint_bytes(request, media, settings)
+    return await anyio.to_thread.run_sync(state.upload, raw, allow_contract_change)
+
+
+@router.post(
+    "/rollback",
+    summary="serve the previous kept version again",
+    responses=error_docs(401, 403, special={409: "nothing to roll back to"}),
+    dependencies=[Manager],
+)
+async def rollback(state: State) -> PolicyInfo:
+    return await anyio.to_thread.run_sync(state.rollback)  # may wait for an upload's lock
