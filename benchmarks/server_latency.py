@@ -38,40 +38,25 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from shared.api import act_request  # noqa: E402
-from shared.heightmap import HeightmapContract, centred_origin  # noqa: E402
-from shared.lattice import Lattice  # noqa: E402
-from shared.learning.checkpoint import CheckpointMeta, save_checkpoint  # noqa: E402
+from shared.heightmap import centred_origin  # noqa: E402
+from shared.learning.checkpoint import load_model  # noqa: E402
 from shared.learning.dense import DenseDeicticQ  # noqa: E402
-from shared.learning.networks import ConvConfig  # noqa: E402
-from shared.learning.qmodels import DeicticQ, StateBatch, build_qmodel  # noqa: E402
+from shared.learning.qmodels import DeicticQ, StateBatch  # noqa: E402
 from shared.net import free_port, wait_ready  # noqa: E402
-from shared.policy_client import publish_checkpoint  # noqa: E402
+from shared.policy_client import PolicyClient, PolicyClientConfig  # noqa: E402
 
-PS = 0.005
+# The tests' checkpoint factory, so the benchmark serves the kind of file the tests do.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from server_harness import PS, make_checkpoint  # noqa: E402
+
 SHAPE = (100, 100)
 TOKEN = "bench-token"
 
 
 def stage8_checkpoint(path: Path, seed: int) -> DeicticQ:
-    """Random weights on the stage-8 rotated lattice (3 px between positions)."""
-    torch.manual_seed(seed)
-    image = HeightmapContract(SHAPE, PS, centred_origin(SHAPE, PS))
-    lattice = Lattice.rotated_grid(29, 29, 3 * PS, 16)
-    cfg = ConvConfig(valid=True)
-    model = build_qmodel("deictic", lattice, image, 24, 1, cfg)
-    meta = CheckpointMeta(
-        algo="deictic",
-        task="block-align",
-        k=1,
-        crop_size=24,
-        network=cfg.to_dict(),
-        lattice=lattice.to_dict(),
-        heightmap=image.to_dict(),
-        step=0,
-        episodes=0,
-        task_options={"stage": 8, "rotated_lattice": True},
-    )
-    save_checkpoint(path, model, meta)
+    """Random weights on the stage-8 rotated lattice (29 x 29 positions 3 px apart, 16 angles)."""
+    make_checkpoint(path, positions=29, orientations=16, seed=seed, stage=8)
+    model, _ = load_model(path)
     assert isinstance(model, DeicticQ)
     return model
 
@@ -168,10 +153,11 @@ def main() -> None:
         [str(deictic), "serve", "--checkpoint", str(tmp / "a.safetensors"), "--port", str(port)],
         env=env,
     )
+    client = PolicyClient(PolicyClientConfig(url, timeout=60.0, token=TOKEN))
     try:
         wait_ready(url, proc, 120)
-        info = httpx.get(f"{url}/v1/policy").json()
-        assert info["evaluation"] == "dense" and info["n_actions"] == 26912, info
+        info = client.policy()
+        assert info.evaluation == "dense" and info.n_actions == 26912, info
         concurrent(url, body, 1, 10)  # warm-up
         c1, _ = concurrent(url, body, 1, a.c1_requests)
         c8, c8_wall = concurrent(url, body, 8, a.c8_requests)
@@ -188,16 +174,16 @@ def main() -> None:
             t.start()
         time.sleep(1.0)
         t0 = time.perf_counter()
-        new = publish_checkpoint(url, tmp / "b.safetensors", TOKEN)
+        new = client.publish(tmp / "b.safetensors")
         swap_ms = (time.perf_counter() - t0) * 1000
         time.sleep(1.0)
         stop.set()
         for t in ts:
             t.join()
         during = [x for lst in lats for x in lst]
-        served = httpx.get(f"{url}/v1/policy").json()["version"]
-        assert served == new["version"] != info["version"]
+        assert client.policy().version == new.version != info.version
     finally:
+        client.close()
         proc.terminate()
         proc.wait(timeout=30)
     load_after = os.getloadavg()

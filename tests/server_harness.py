@@ -1,4 +1,7 @@
-"""Helpers for the policy-server tests: tiny random checkpoints and a real uvicorn thread."""
+"""Helpers for the policy-server tests: tiny random checkpoints and a real uvicorn thread.
+
+``benchmarks/server_latency.py`` serves checkpoints from :func:`make_checkpoint` too.
+"""
 
 from __future__ import annotations
 
@@ -35,8 +38,12 @@ def make_checkpoint(
     valid: bool = True,
     seed: int = 0,
     algo: str = "deictic",
+    stage: int = 1,
 ) -> Path:
-    """A random-weight checkpoint on a block-align-like rotated lattice (stage 1 by default)."""
+    """A random-weight checkpoint on a block-align-like rotated lattice (stage 1 by default).
+
+    ``positions`` x ``positions`` spread over the image less 4 cm a side, on whole pixels.
+    """
     torch.manual_seed(seed)
     shape = (side, side)
     image = HeightmapContract(shape, PS, centred_origin(shape, PS))
@@ -55,7 +62,7 @@ def make_checkpoint(
         heightmap=image.to_dict(),
         step=0,
         episodes=0,
-        task_options={"stage": 1, "rotated_lattice": True},
+        task_options={"stage": stage, "rotated_lattice": True},
     )
     save_checkpoint(path, model, meta)
     return path
