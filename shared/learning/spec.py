@@ -16,7 +16,7 @@ keys are those of the checkpoint metadata since format 1.
 from __future__ import annotations
 
 from dataclasses import fields, replace
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BeforeValidator, ConfigDict, PlainSerializer
 from pydantic.dataclasses import dataclass as checked_dataclass
@@ -148,7 +148,7 @@ def trainable(model: Evaluator) -> QFunction:
     return model.q if isinstance(model, DenseDeicticQ) else model
 
 
-def evaluation_name(model: Evaluator) -> str:
+def evaluation_name(model: Evaluator) -> Literal["dense", "crop-and-batch", "flat"]:
     """'dense', 'crop-and-batch' or 'flat': how ``model`` scores its lattice."""
     if isinstance(model, DenseDeicticQ):
         return "dense"
