@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from cli.options import UsageError, task_options, train_config
@@ -14,6 +15,7 @@ from shared.tasks import TASKS
 if TYPE_CHECKING:
     from shared.episode import Policy
     from shared.tasks.base import Task
+    from workers.evaluate import EvalResult
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -39,6 +41,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     summary = {
         "out": str(res.out),
         "checkpoint": str(res.checkpoint),
+        "best": None if res.best is None else str(res.best),
         **res.final_eval.to_dict(),
         "env_steps": res.env_steps,
         "updates": res.updates,
@@ -116,7 +119,7 @@ def cmd_eval(a: argparse.Namespace) -> int:
         task = make_task(a.task, **task_options(a))
         try:
             tracker = HistoryTracker(1, task.crop_size)
-            result = rollout(OraclePolicy(task), task, tracker, a.episodes, a.seed)
+            result = rollout(OraclePolicy(task), task, tracker, a.episodes, a.seed, a.stream)
         finally:
             task.close()
     else:
@@ -139,10 +142,40 @@ def cmd_eval(a: argparse.Namespace) -> int:
         task = make_task(a.task, **options)
         try:
             policy, k = checkpoint_policy(a, task)
-            result = rollout(policy, task, HistoryTracker(k, task.crop_size), a.episodes, a.seed)
+            tracker = HistoryTracker(k, task.crop_size)
+            result = rollout(policy, task, tracker, a.episodes, a.seed, a.stream)
         finally:
             task.close()
-    print(json.dumps(result.to_dict()))
+    summary = {**result.to_dict(), "stream": a.stream, "seed": a.seed}
+    if a.episodes_csv is not None:
+        write_records(a.episodes_csv, result)
+    print(json.dumps(summary))
+    return 0
+
+
+def write_records(path: Path, result: EvalResult) -> None:
+    """One row per evaluation episode: reset seed, scene hash, success, steps."""
+    import csv
+    from dataclasses import asdict, fields
+
+    from workers.evaluate import EpisodeRecord
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[fl.name for fl in fields(EpisodeRecord)])
+        w.writeheader()
+        w.writerows(asdict(r) for r in result.records)
+
+
+def cmd_recipes(a: argparse.Namespace) -> int:
+    """Print the settings ``deictic train --task T --algo A`` resolves, with their sources."""
+    from workers.recipes import RecipeError, resolve
+
+    try:
+        cfg = resolve(a.task, a.algo, {})
+    except RecipeError as err:
+        raise UsageError(str(err)) from err
+    print(json.dumps(dict(cfg.recipe), indent=1))
     return 0
 
 

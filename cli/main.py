@@ -28,6 +28,7 @@ from cli.options import (
 )
 from cli.robot import add_robot_parser, run_robot
 from cli.serve import add_serve_parser, run_serve
+from shared.seeding import STREAMS
 from shared.tasks import TaskConfigError
 
 
@@ -51,7 +52,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--task", type=task_name, help="defaults to the checkpoint's task")
     e.add_argument("--episodes", type=positive_int, default=100)
-    e.add_argument("--seed", type=non_negative_int, default=0)
+    e.add_argument("--seed", type=non_negative_int, default=0, help="root of the episode seeds")
+    e.add_argument(
+        "--stream",
+        choices=STREAMS,
+        default="test",
+        help="episode seed stream (docs/evaluation.md); test: held-out scenes",
+    )
+    e.add_argument("--episodes-csv", type=Path, help="write each episode's seed, scene, result")
     add_task_options(e)
     add_device(e)
 
@@ -66,6 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_device(r)
 
     sub.add_parser("tasks", help="list the registered tasks")
+    rc = sub.add_parser("recipes", help="print the settings a task's training recipe resolves")
+    rc.add_argument("--task", type=task_name, required=True)
+    rc.add_argument("--algo", choices=("deictic", "dqn"), default="deictic")
 
     add_serve_parser(sub)
     add_robot_parser(sub)
@@ -77,6 +88,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "eval": learning.cmd_eval,
     "render": learning.cmd_render,
     "tasks": learning.cmd_tasks,
+    "recipes": learning.cmd_recipes,
     "serve": run_serve,
     "robot": run_robot,
     "learner": dcli.cmd_learner,

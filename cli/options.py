@@ -47,6 +47,7 @@ def number(
 
 
 positive_int = number(int, "a positive integer", 1)
+positive_float = number(float, "a number > 0", math.nextafter(0.0, 1.0))
 non_negative_int = number(int, "an integer >= 0", 0)
 unit_float = number(float, "a number in [0, 1]", 0.0, 1.0)
 non_negative_float = number(float, "a number >= 0", 0.0)
@@ -93,67 +94,89 @@ def add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
 
 
+SETTING_FLAGS = {
+    "episodes": "episodes",
+    "k": "k",
+    "eval_every": "eval_every",
+    "eval_episodes": "eval_episodes",
+    "eps_start": "eps_start",
+    "min_patch_height": "min_patch_height",
+    "hand_mask": "hand_mask",
+    "eta": "hierarchy_eta",
+    "dense": "dense",
+    "prioritized": "dqn.prioritized",
+    "double": "dqn.double",
+    "value_target": "dqn.value_target",
+    "batch_size": "dqn.batch_size",
+    "lr": "dqn.lr",
+    "curriculum": "curriculum",
+    "stage_threshold": "curriculum.threshold",
+    "stage_window": "curriculum.window",
+    "last_stage": "curriculum.last_stage",
+    "stage_greedy_every": "curriculum.greedy_every",
+}
+"""argparse destination -> recipe setting (workers.recipes) it overrides."""
+
+
 def add_train_options(t: argparse.ArgumentParser) -> None:
-    """What a run learns and how: shared by ``train`` and ``learner``."""
+    """What a run learns and how: shared by ``train`` and ``learner``.
+
+    Every setting defaults to the task's recipe (workers/recipes/); a flag given
+    on the command line overrides it.
+    """
+    on_off = argparse.BooleanOptionalAction
     t.add_argument("--task", type=task_name, required=True)
     t.add_argument("--algo", choices=("deictic", "dqn"), default="deictic")
-    t.add_argument("--episodes", type=positive_int, default=1000)
-    t.add_argument("--seed", type=non_negative_int, default=0)
+    t.add_argument("--seed", type=non_negative_int, default=0, help="every random stream's root")
     t.add_argument("--out", type=Path, default=Path("runs/default"))
-    t.add_argument(
-        "--k", type=int, choices=(1, 2), default=1, help="abstract-state history (Eq. 3)"
-    )
-    t.add_argument(
-        "--eval-every", type=non_negative_int, default=50, help="episodes between greedy evals"
-    )
-    t.add_argument("--eval-episodes", type=positive_int, default=50)
-    t.add_argument("--eps-start", type=unit_float, default=1.0, help="initial exploration rate")
-    t.add_argument("--prioritized", action="store_true", help="prioritized replay (0.6, 0.4, 1e-6)")
-    t.add_argument("--double", action="store_true", help="double DQN targets")
-    t.add_argument(
+    r = t.add_argument_group("settings (default: the task's recipe; see deictic recipes)")
+    r.add_argument("--episodes", type=positive_int)
+    r.add_argument("--k", type=int, choices=(1, 2), help="abstract-state history (Eq. 3)")
+    r.add_argument("--eval-every", type=non_negative_int, help="episodes between greedy evals")
+    r.add_argument("--eval-episodes", type=positive_int, help="validation episodes per eval")
+    r.add_argument("--eps-start", type=unit_float, help="initial exploration rate")
+    r.add_argument("--prioritized", action=on_off, help="prioritized replay (0.6, 0.4, 1e-6)")
+    r.add_argument("--double", action=on_off, help="double DQN targets")
+    r.add_argument(
         "--value-target",
-        action="store_true",
+        action=on_off,
         help="targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima",
     )
-    t.add_argument(
+    r.add_argument("--batch-size", type=positive_int, help="transitions per update")
+    r.add_argument("--lr", type=positive_float, help="Adam learning rate")
+    r.add_argument(
         "--min-patch-height",
         type=non_negative_float,
-        default=0.0,
         help="height heuristic: skip poses whose patch is below this (m); 0 is off",
     )
-    t.add_argument(
+    r.add_argument(
         "--hand-mask",
-        action="store_true",
+        action=on_off,
         help="only picks with an empty hand and places holding (no no-op effector choices)",
     )
-    t.add_argument(
-        "--eta",
-        type=unit_float,
-        default=0.0,
-        help="Q1'/Q2' hierarchy: fraction of positions Q2' examines; 0 is off",
+    r.add_argument(
+        "--eta", type=unit_float, help="Q1'/Q2' hierarchy: fraction of positions Q2' examines"
     )
-    t.add_argument(
+    r.add_argument(
         "--dense",
-        action="store_true",
+        action=on_off,
         help="exact dense evaluation of every action (rotated lattice, valid convolutions)",
     )
-    t.add_argument(
+    r.add_argument(
         "--curriculum",
-        action="store_true",
+        action=on_off,
         help="advance through the task's stages (from --stage, default 1) as each is solved",
     )
-    t.add_argument(
+    r.add_argument(
         "--stage-threshold",
         type=unit_float,
-        default=0.8,
-        help="training success over the window that ends a stage",
+        help="watched success over the window that ends a stage",
     )
-    t.add_argument("--stage-window", type=positive_int, default=100, help="episodes in that window")
-    t.add_argument("--last-stage", type=positive_int, help="stop the curriculum at this stage")
-    t.add_argument(
+    r.add_argument("--stage-window", type=positive_int, help="episodes in that window")
+    r.add_argument("--last-stage", type=positive_int, help="stop the curriculum at this stage")
+    r.add_argument(
         "--stage-greedy-every",
         type=non_negative_int,
-        default=4,
         help="every n-th episode is played greedily and only those fill the window; 0: all",
     )
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -162,35 +185,23 @@ def add_train_options(t: argparse.ArgumentParser) -> None:
 
 
 def train_config(a: argparse.Namespace) -> TrainConfig:
-    from shared.learning.dqn import DQNConfig
-    from workers.curriculum import CurriculumConfig
-    from workers.train import TrainConfig
+    """The run's settings: the config defaults, then the recipe, then the flags given."""
+    from workers.recipes import RecipeError, resolve
 
-    return TrainConfig(
-        task=a.task,
-        algo=a.algo,
-        episodes=a.episodes,
-        seed=a.seed,
-        out=a.out,
-        k=a.k,
-        eval_every=a.eval_every,
-        eval_episodes=a.eval_episodes,
-        device=a.device,
-        threads=a.threads,
-        progress=not a.no_progress,
-        eps_start=a.eps_start,
-        min_patch_height=a.min_patch_height,
-        hand_mask=a.hand_mask,
-        hierarchy_eta=a.eta,
-        dense=a.dense,
-        dqn=DQNConfig(prioritized=a.prioritized, double=a.double, value_target=a.value_target),
-        curriculum=(
-            CurriculumConfig(a.stage_threshold, a.stage_window, a.last_stage, a.stage_greedy_every)
-            if a.curriculum
-            else None
-        ),
-        task_options=task_options(a),
-    )
-
-
-positive_float = number(float, "a number > 0", math.nextafter(0.0, 1.0))
+    given = {
+        setting: getattr(a, dest)
+        for dest, setting in SETTING_FLAGS.items()
+        if getattr(a, dest, None) is not None
+    }
+    base = {
+        "seed": a.seed,
+        "out": a.out,
+        "device": a.device,
+        "threads": a.threads,
+        "progress": not a.no_progress,
+        "task_options": task_options(a),
+    }
+    try:
+        return resolve(a.task, a.algo, given, base)
+    except RecipeError as err:
+        raise UsageError(str(err)) from err

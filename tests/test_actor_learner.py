@@ -96,7 +96,7 @@ def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
-        side = lrn.trainer.image.shape[0]
+        side = lrn.trainer.spec.heightmap.shape[0]
         client = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
         pub = client.declare_publisher(
             Keys("t").transitions("w9"),
@@ -132,7 +132,7 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
-        side = lrn.trainer.image.shape[0]
+        side = lrn.trainer.spec.heightmap.shape[0]
         for i in range(20):
             assert lrn.handle(episode_msg(i, side, steps=5))
         for _ in range(30):

@@ -45,12 +45,34 @@ def test_train_then_eval_round_trip(tmp_path: Path) -> None:
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     assert summary["checkpoint"] == str(out / "checkpoint.safetensors")
     assert "success" in p.stderr  # the progress bar shows the running success rate
-    for name in ("metrics.csv", "eval.csv", "checkpoint.safetensors", "curve.png"):
+    for name in (
+        "metrics.csv",
+        "eval.csv",
+        "eval_episodes.csv",
+        "checkpoint.safetensors",
+        "best.safetensors",
+        "settings.json",
+        "curve.png",
+    ):
         assert (out / name).is_file()
+    assert summary["best"] == str(out / "best.safetensors")
+    settings = json.loads((out / "settings.json").read_text())["recipe"]["settings"]
+    assert settings["episodes"] == {"value": 150, "source": "command line"}
+    assert settings["dqn.lr"]["source"].startswith("paper")
     p = run("eval", "--checkpoint", str(out / "checkpoint.safetensors"), "--episodes", "20")
     assert p.returncode == 0, p.stderr
     res = json.loads(p.stdout)
-    assert set(res) == {"success_rate", "mean_steps", "episodes"} and res["episodes"] == 20
+    assert set(res) == {
+        "success_rate",
+        "mean_steps",
+        "episodes",
+        "ci_low",
+        "ci_high",
+        "stream",
+        "seed",
+    }
+    assert res["episodes"] == 20 and res["stream"] == "test"
+    assert res["ci_low"] <= res["success_rate"] <= res["ci_high"]
     # Deictic Q' transfers to a bigger grid; the flat baseline cannot.
     p = run(
         "eval",
@@ -67,7 +89,9 @@ def test_train_then_eval_round_trip(tmp_path: Path) -> None:
 def test_oracle_eval() -> None:
     p = run("eval", "--policy", "oracle", "--task", "grid-disk-5", "--episodes", "30")
     assert p.returncode == 0
-    assert json.loads(p.stdout) == {"success_rate": 1.0, "mean_steps": 2.0, "episodes": 30}
+    res = json.loads(p.stdout)
+    assert (res["success_rate"], res["mean_steps"], res["episodes"]) == (1.0, 2.0, 30)
+    assert 0.88 < res["ci_low"] < 1.0 == res["ci_high"]  # Wilson 95% for 30 of 30
 
 
 @pytest.fixture(scope="module")

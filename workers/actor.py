@@ -29,6 +29,7 @@ import torch
 import zenoh
 from safetensors.torch import load as load_safetensors
 
+from shared import seeding
 from shared.abstraction import HistoryTracker
 from shared.episode import PassiveObserver, Step, StopEpisode, run_episode
 from shared.learning.device import resolve_device
@@ -154,7 +155,7 @@ class Actor:
         self.device = resolve_device(cfg.device)
         if self.device.type == "cpu":
             torch.set_num_threads(cfg.threads)
-        self.rng = np.random.default_rng(cfg.seed)
+        self.rng = seeding.generator(cfg.seed, "explore")
         self.incarnation = random.SystemRandom().getrandbits(62)
         self.seq = 0
         self.episodes = 0
@@ -274,7 +275,8 @@ class Actor:
         policy = QPolicy(copy.model, copy.device, eps, self.rng, always_q=True)
         episode = _Publisher(self, copy, policy, c.gamma)
         tracker = HistoryTracker(copy.spec.k, task.crop_size)
-        summary = run_episode(task, policy, tracker, (episode,))
+        start = seeding.episode_seed(self.cfg.seed, "train", self.episodes)
+        summary = run_episode(task, policy, tracker, (episode,), seed=start)
         if summary.stopped:
             return
         self._await_credit()

@@ -13,6 +13,7 @@ import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from shared import seeding
 from shared.net import free_port
 from workers.learner import LearnerConfig, run_learner
 from workers.train import TrainResult
@@ -67,7 +68,7 @@ def launch(cfg: LaunchConfig) -> TrainResult:
         for i in range(cfg.workers):
             log = open(out / f"worker-{i}.log", "wb")  # noqa: SIM115 (closed below)
             logs.append(log)
-            seed = lcfg.train.seed * 1000 + i + 1
+            seed = seeding.int_seed(lcfg.train.seed, "worker", i) % 2**31
             cmd = worker_command(endpoint, lcfg.run, f"w{i}", seed)
             procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
         result = run_learner(lcfg)

@@ -7,6 +7,7 @@ row per greedy evaluation), ``checkpoint.safetensors`` and ``curve.png``.
 from __future__ import annotations
 
 import csv
+import json
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from shared import seeding
+from shared import __version__, seeding
 from shared.abstraction import HistoryTracker
 from shared.episode import PassiveObserver, Step, run_episode
 from shared.heightmap import HeightmapContract
@@ -38,6 +39,8 @@ from workers.curves import plot_training_curve
 from workers.evaluate import EvalResult, rollout
 
 METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps", "stage")
+BEST_FILE = "best.safetensors"
+"""The model of the best validation evaluation (``Trainer._keep_if_best``)."""
 EVAL_EPISODE_FIELDS = ("episode", "stage", "seed", "scene_hash", "success", "steps")
 """eval_episodes.csv: every evaluation episode, for audits (which scenes, which result)."""
 EVAL_FIELDS = ("episode", "stage", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
@@ -89,6 +92,9 @@ class TrainConfig:
     """Task config overrides, e.g. split and stage of a simulated task."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
     conv: ConvConfig = field(default_factory=ConvConfig)
+    recipe: Mapping[str, Any] = field(default_factory=dict)
+    """The resolved settings with the source of each (workers.recipes); written to
+    settings.json. Empty for a config built in code."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +111,8 @@ class TrainResult:
     """Training episodes completed."""
     interrupted: bool = False
     """Ctrl-C or SIGTERM ended the run before ``episodes`` of the config."""
+    best: Path | None = None
+    """The policy chosen on validation episodes (``best.safetensors``)."""
 
 
 def train(cfg: TrainConfig) -> TrainResult:
@@ -191,7 +199,23 @@ class Trainer:
         self._metrics: _CsvLog = _CsvLog(self.out / "metrics.csv", METRICS_FIELDS)
         self._evals: _CsvLog = _CsvLog(self.out / "eval.csv", EVAL_FIELDS)
         self._eval_episodes = _CsvLog(self.out / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
+        self._write_settings()
+        self.best_key: tuple[int, float] | None = None
+        """(stage, validation success) of the best evaluation so far."""
         self.env_steps: int = 0
+
+    def _write_settings(self) -> None:
+        """settings.json: what this run resolved, so it can be audited and repeated."""
+        cfg = self.cfg
+        doc = {
+            "task": cfg.task,
+            "algo": cfg.algo,
+            "seed": cfg.seed,
+            "task_options": dict(self.options),
+            "recipe": dict(cfg.recipe),
+            "code_version": __version__,
+        }
+        (self.out / "settings.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
 
     def _any_task(self) -> Task:
         task = self.task or self.eval_task
@@ -288,6 +312,7 @@ class Trainer:
         )
         for r in res.records:
             self._eval_episodes.write({"episode": episode, "stage": self.stage, **asdict(r)})
+        self._keep_if_best(episode, res)
         row: dict[str, float | int | str] = {
             "episode": episode,
             "stage": self.stage,
@@ -300,6 +325,28 @@ class Trainer:
         self.eval_rows.append(row)
         self._evals.write(row)
         return res
+
+    def _keep_if_best(self, episode: int, res: EvalResult) -> None:
+        """Keep the best evaluated model as ``best.safetensors``: the policy a run ships.
+
+        Chosen on validation episodes only: the furthest curriculum stage first, then
+        the greedy success there; a tie goes to the later evaluation.
+        """
+        stage = self.stage if isinstance(self.stage, int) else 0
+        key = (stage, res.success_rate)
+        if self.best_key is not None and key < self.best_key:
+            return
+        self.best_key = key
+        save_checkpoint(self.out / BEST_FILE, self.policy(), self.checkpoint_meta())
+        chosen = {
+            "episode": episode,
+            "stage": self.stage,
+            "validation_success": res.success_rate,
+            "ci95": [res.ci_low, res.ci_high],
+            "validation_episodes": res.episodes,
+            "updates": self.dqn.updates,
+        }
+        (self.out / "best.json").write_text(json.dumps(chosen, indent=1) + "\n")
 
     def episode(self, eps: float) -> tuple[float, bool, list[float], int]:
         """One epsilon-greedy training episode; returns (return, solved, losses, steps)."""
@@ -422,6 +469,7 @@ class Trainer:
             wall,
             self.episodes_done,
             self.interrupted,
+            out / BEST_FILE if (out / BEST_FILE).is_file() else None,
         )
 
 

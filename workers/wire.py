@@ -23,7 +23,7 @@ from typing import Any, Literal, TypeVar
 import msgpack
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from shared.learning.replay import Transitions
 from shared.learning.spec import ModelSpec
@@ -72,6 +72,12 @@ class WeightsMeta(_Meta):
     stage: int | None = None
     model: ModelSpec
     """The model the weights belong to (the actor builds it and its fastest evaluator)."""
+
+    @field_validator("model")
+    @classmethod
+    def _buildable(cls, spec: ModelSpec) -> ModelSpec:
+        spec.check()
+        return spec
 
 
 class ControlMeta(_Meta):

@@ -24,24 +24,29 @@ from shared.learning.value import ValueLearner, ValueNet
 
 @dataclass(frozen=True)
 class DQNConfig:
-    """Hyperparameters of the DQN update (defaults: the paper's §2.2 settings)."""
+    """Hyperparameters of the DQN update.
+
+    The paper gives the learning rate, batch size and buffer size (§2.2) and the
+    prioritized-replay constants (§5.1); the other defaults are ours. Huber loss
+    is ours too. Recipes (workers/recipes/) record the source of every value.
+    """
 
     gamma: float = 0.9
-    """Discount factor."""
+    """Discount factor (ours: the paper gives none)."""
     lr: float = 3e-4
-    """Adam learning rate."""
+    """Adam learning rate (paper §2.2)."""
     batch_size: int = 10
-    """Transitions per update."""
+    """Transitions per update (paper §2.2)."""
     buffer_size: int = 10_000
-    """Replay capacity."""
+    """Replay capacity (paper §2.2)."""
     learning_starts: int = 100
-    """Transitions collected before the first update."""
+    """Transitions collected before the first update (ours)."""
     target_update_every: int = 100
-    """Updates between hard copies into the target network."""
+    """Updates between hard copies into the target network (ours)."""
     double: bool = False
     """Double DQN: the online network picks the target action."""
     grad_clip: float = 10.0
-    """Max gradient norm."""
+    """Max gradient norm (ours)."""
     prioritized: bool = False
     """Prioritized replay (the paper's deictic runs in §5.1 use it)."""
     per_alpha: float = 0.6

@@ -18,7 +18,7 @@ from __future__ import annotations
 from dataclasses import fields, replace
 from typing import Annotated, Any, Literal
 
-from pydantic import BeforeValidator, ConfigDict, PlainSerializer
+from pydantic import BeforeValidator, ConfigDict, PlainSerializer, ValidationError
 from pydantic.dataclasses import dataclass as checked_dataclass
 
 from shared.heightmap import HeightmapContract
@@ -66,7 +66,8 @@ class ModelSpec:
     hand_mask: bool = False
     """Only picks with an empty hand and places holding (qmodels.hand_keep)."""
 
-    def __post_init__(self) -> None:
+    def check(self) -> None:
+        """ValueError (one line) when the settings cannot make a model."""
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; choose from {ALGOS}")
         if self.k not in (1, 2):
@@ -96,7 +97,17 @@ class ModelSpec:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelSpec:
-        return cls(**d)
+        """The spec a JSON object describes; ValueError (one line) when it cannot."""
+        try:
+            spec = cls(**d)
+        except ValidationError as e:
+            raise ValueError(
+                "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors())
+            ) from None
+        except TypeError as e:
+            raise ValueError(str(e)) from None
+        spec.check()
+        return spec
 
     def same_as(self, other: ModelSpec) -> bool:
         """Both describe the same model (lattices compared action by action)."""
@@ -118,6 +129,7 @@ class ModelSpec:
 
     def build(self) -> QFunction:
         """A fresh, trainable Q-function with random weights."""
+        self.check()
         n_eff = len(self.lattice.effectors)
         if self.algo == "dqn":
             return FlatQ(self.lattice, self.heightmap, self.network, self.hand_mask)

@@ -1,0 +1,90 @@
+"""Runs are reproducible from --seed, and the episode seed streams never overlap."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from shared import seeding
+from shared.learning.dqn import DQNConfig
+from workers.curriculum import CurriculumConfig
+from workers.train import TrainConfig, Trainer, train
+
+
+def _run(out: Path, seed: int) -> str:
+    cfg = TrainConfig(
+        task="grid-disk-3",
+        episodes=40,
+        seed=seed,
+        out=out,
+        progress=False,
+        eval_every=20,
+        eval_episodes=5,
+        eps_start=0.5,
+        dqn=DQNConfig(prioritized=True, learning_starts=20),
+    )
+    train(cfg)
+    return (out / "metrics.csv").read_text()
+
+
+def test_the_same_seed_writes_the_same_metrics_and_another_seed_does_not(tmp_path: Path) -> None:
+    a = _run(tmp_path / "a", 3)
+    b = _run(tmp_path / "b", 3)
+    c = _run(tmp_path / "c", 4)
+    assert a == b
+    assert a != c
+    assert len(a.splitlines()) == 41  # header + one row per episode
+
+
+def test_evaluation_episodes_are_recorded_from_the_validation_stream(tmp_path: Path) -> None:
+    _run(tmp_path / "a", 3)
+    with (tmp_path / "a" / "eval_episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * 5  # two evaluations of five episodes
+    assert {seeding.stream_of(int(r["seed"])) for r in rows} == {"validation"}
+    # Each evaluation sees the same validation scenes.
+    assert [r["seed"] for r in rows[:5]] == [r["seed"] for r in rows[5:]]
+
+
+def _stage2_scene(out: Path, seed: int) -> str:
+    cfg = TrainConfig(
+        task="block-align",
+        episodes=10,
+        seed=seed,
+        out=out,
+        progress=False,
+        curriculum=CurriculumConfig(),
+        eval_episodes=1,
+    )
+    t = Trainer(cfg)
+    try:
+        t.advance(2)  # rebuilds the tasks: must not lose the seeding
+        t.episode(1.0)
+        assert t.task is not None
+        return str(t.task.scene_hash)
+    finally:
+        t.close()
+
+
+def test_a_curriculum_advance_keeps_episodes_seeded(tmp_path: Path) -> None:
+    a = _stage2_scene(tmp_path / "a", 5)
+    assert a and a == _stage2_scene(tmp_path / "b", 5)
+    assert a != _stage2_scene(tmp_path / "c", 6)
+
+
+@pytest.mark.parametrize("run_seed", [0, 1, 12345])
+def test_seed_streams_never_overlap(run_seed: int) -> None:
+    streams = {s: set(seeding.episode_seeds(run_seed, s, 500)) for s in seeding.STREAMS}
+    for s, seeds in streams.items():
+        assert {seeding.stream_of(x) for x in seeds} == {s}
+    train, val, test = streams.values()
+    assert not (train & val) and not (train & test) and not (val & test)
+
+
+def test_named_generators_are_independent_and_repeatable() -> None:
+    a = seeding.generator(7, "explore").random(3)
+    assert (a == seeding.generator(7, "explore").random(3)).all()
+    assert not (a == seeding.generator(7, "replay").random(3)).any()
+    assert seeding.int_seed(7, "worker", 0) != seeding.int_seed(7, "worker", 1)

@@ -1,0 +1,193 @@
+"""Recipes: the stored training settings that learn one task with one algorithm.
+
+A recipe is a TOML file in ``workers/recipes/`` named ``<task>.<algo>.toml``
+(or ``<algo>.toml``, the fallback for tasks without their own). Each setting
+carries its value and where it comes from, so a run can say which of its
+settings the paper gives and which are ours::
+
+    [settings]
+    "dqn.prioritized" = { value = true, source = "paper §5.1" }
+
+``deictic train --task T`` resolves its settings as: the defaults of the
+configs, then T's recipe, then what the command line says. The run writes
+what it resolved, with the source of every value, to ``settings.json``.
+Settings are dotted names of :class:`workers.train.TrainConfig` fields:
+``episodes``, ``dqn.batch_size``, ``curriculum.threshold``, ...; the setting
+``curriculum`` (true/false) switches the curriculum on or off.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from shared.learning.dqn import DQNConfig
+from workers.curriculum import CurriculumConfig
+from workers.train import TrainConfig
+
+RECIPES = Path(__file__).with_name("recipes")
+
+PAPER_DEFAULTS = {
+    "eps_start": "paper §2.2 (1.0, linear decay)",
+    "eps_end": "paper §2.2 (0.1)",
+    "dqn.lr": "paper §2.2 (Adam, 3e-4)",
+    "dqn.batch_size": "paper §2.2 (10)",
+    "dqn.buffer_size": "paper §2.2 (10k)",
+    "dqn.per_alpha": "paper §5.1 (0.6)",
+    "dqn.per_beta": "paper §5.1 (0.4)",
+    "dqn.per_eps": "paper §5.1 (1e-6)",
+    "conv": "paper §2.2 (conv+relu+pool 16, 32, stride 3; fc 48)",
+}
+"""Config defaults the paper gives; every other default is ours."""
+
+SUBCONFIGS = {"dqn": DQNConfig, "curriculum": CurriculumConfig}
+NOT_SETTINGS = (
+    "task",
+    "algo",
+    "seed",
+    "out",
+    "device",
+    "threads",
+    "progress",
+    "task_options",
+    "recipe",
+    "dqn",
+    "curriculum",
+)
+"""TrainConfig fields that say what and where to run, not how to learn."""
+
+
+class RecipeError(ValueError):
+    """A recipe file or a setting name that does not fit the configs."""
+
+
+@dataclass(frozen=True)
+class Setting:
+    """A resolved setting: its value and where the value came from."""
+
+    value: Any
+    source: str
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A task's training settings for one algorithm."""
+
+    name: str
+    """File stem, e.g. 'block-align.deictic'."""
+    task: str | None
+    """The task it was found for (None: the algorithm's fallback)."""
+    description: str
+    settings: dict[str, Setting]
+
+
+def recipe_path(task: str, algo: str) -> Path:
+    """The recipe file ``task`` and ``algo`` use (their own, else the algorithm's)."""
+    own = RECIPES / f"{task}.{algo}.toml"
+    return own if own.is_file() else RECIPES / f"{algo}.toml"
+
+
+def load_recipe(task: str, algo: str) -> Recipe:
+    """The recipe of ``task`` with ``algo``; RecipeError when it is malformed."""
+    path = recipe_path(task, algo)
+    if not path.is_file():
+        raise RecipeError(f"no recipe for {task} with {algo} (looked for {path.name})")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise RecipeError(f"{path}: {e}") from e
+    settings = {}
+    for name, entry in raw.get("settings", {}).items():
+        if not isinstance(entry, dict) or set(entry) != {"value", "source"}:
+            raise RecipeError(f"{path}: setting {name!r} needs exactly a value and a source")
+        settings[name] = Setting(entry["value"], f"recipe {path.stem}: {entry['source']}")
+        _check_name(name)
+    found = path.stem.split(".")[0] if path.stem.count(".") else None
+    return Recipe(path.stem, found, str(raw.get("description", "")), settings)
+
+
+def _check_name(name: str) -> None:
+    head, _, tail = name.partition(".")
+    if tail:
+        cls = SUBCONFIGS.get(head)
+        if cls is None or tail not in {f.name for f in fields(cls)}:
+            raise RecipeError(f"unknown setting {name!r}")
+    elif name != "curriculum" and (
+        name not in {f.name for f in fields(TrainConfig)} or name in NOT_SETTINGS
+    ):
+        raise RecipeError(f"unknown setting {name!r}")
+
+
+def defaults() -> dict[str, Setting]:
+    """Every setting's config default, labelled with its source."""
+    out: dict[str, Setting] = {}
+    base = TrainConfig(task="-")
+    for f in fields(TrainConfig):
+        if f.name in NOT_SETTINGS:
+            continue
+        out[f.name] = Setting(getattr(base, f.name), PAPER_DEFAULTS.get(f.name, "ours"))
+    for head, cls in SUBCONFIGS.items():
+        for f in fields(cls):
+            name = f"{head}.{f.name}"
+            out[name] = Setting(getattr(cls(), f.name), PAPER_DEFAULTS.get(name, "ours"))
+    out["curriculum"] = Setting(False, "ours (off unless a recipe or --curriculum says)")
+    return out
+
+
+def resolve(
+    task: str, algo: str, given: dict[str, Any], base: dict[str, Any] | None = None
+) -> TrainConfig:
+    """The run's TrainConfig: defaults, then the recipe, then ``given`` (command line).
+
+    ``base`` holds fields that are not settings (out, device, threads, progress,
+    task_options). The result records every resolved setting in ``recipe``.
+    """
+    recipe = load_recipe(task, algo)
+    settings = defaults()
+    settings.update(recipe.settings)
+    for name, value in given.items():
+        _check_name(name)
+        settings[name] = Setting(value, "command line")
+    top: dict[str, Any] = {}
+    sub: dict[str, dict[str, Any]] = {head: {} for head in SUBCONFIGS}
+    for name, s in settings.items():
+        head, _, tail = name.partition(".")
+        if tail:
+            sub[head][tail] = s.value
+        elif name != "curriculum":
+            top[name] = s.value
+    top.pop("conv", None)  # the network shape is not a recipe setting (yet)
+    curriculum = CurriculumConfig(**sub["curriculum"]) if settings["curriculum"].value else None
+    record = {
+        name: {"value": _plain(s.value), "source": s.source} for name, s in sorted(settings.items())
+    }
+    return TrainConfig(
+        task=task,
+        algo=algo,
+        **{**top, **(base or {})},
+        dqn=DQNConfig(**sub["dqn"]),
+        curriculum=curriculum,
+        recipe={"name": recipe.name, "description": recipe.description, "settings": record},
+    )
+
+
+def _plain(value: Any) -> Any:
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, tuple):
+        return list(value)
+    return value
+
+
+def with_settings(cfg: TrainConfig, **over: Any) -> TrainConfig:
+    """``cfg`` with dotted settings replaced (benchmarks: one arm's changes)."""
+    top = {k: v for k, v in over.items() if "." not in k}
+    out = replace(cfg, **top)
+    for head in SUBCONFIGS:
+        part = {k.split(".", 1)[1]: v for k, v in over.items() if k.startswith(head + ".")}
+        if part:
+            current = getattr(out, head) or SUBCONFIGS[head]()
+            out = replace(out, **{head: replace(current, **part)})
+    return out
