@@ -94,91 +94,53 @@ def add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
 
 
-SETTING_FLAGS = {
-    "episodes": "episodes",
-    "k": "k",
-    "eval_every": "eval_every",
-    "eval_episodes": "eval_episodes",
-    "eps_start": "eps_start",
-    "min_patch_height": "min_patch_height",
-    "hand_mask": "hand_mask",
-    "eta": "hierarchy_eta",
-    "dense": "dense",
-    "prioritized": "dqn.prioritized",
-    "double": "dqn.double",
-    "value_target": "dqn.value_target",
-    "batch_size": "dqn.batch_size",
-    "lr": "dqn.lr",
-    "curriculum": "curriculum",
-    "stage_threshold": "curriculum.threshold",
-    "stage_window": "curriculum.window",
-    "last_stage": "curriculum.last_stage",
-    "stage_greedy_every": "curriculum.greedy_every",
-}
-"""argparse destination -> recipe setting (workers.recipes) it overrides."""
+ON_OFF = "on/off"
+"""A setting flag that is a switch: --x turns it on, --no-x off."""
+
+SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
+    ("--episodes", "episodes", positive_int, "training episodes"),
+    ("--k", "k", int, "abstract-state history (Eq. 3): 1 or 2"),
+    ("--eval-every", "eval_every", non_negative_int, "episodes between greedy evals"),
+    ("--eval-episodes", "eval_episodes", positive_int, "validation episodes per eval"),
+    ("--eps-start", "eps_start", unit_float, "initial exploration rate"),
+    ("--prioritized", "dqn.prioritized", ON_OFF, "prioritized replay (0.6, 0.4, 1e-6)"),
+    ("--double", "dqn.double", ON_OFF, "double DQN targets"),
+    ("--value-target", "dqn.value_target", ON_OFF, "targets r + gamma V'(f(s')) (paper §4)"),
+    ("--batch-size", "dqn.batch_size", positive_int, "transitions per update"),
+    ("--lr", "dqn.lr", positive_float, "Adam learning rate"),
+    ("--min-patch-height", "min_patch_height", non_negative_float, "height heuristic (m); 0: off"),
+    ("--hand-mask", "hand_mask", ON_OFF, "only picks with an empty hand and places holding"),
+    ("--eta", "hierarchy_eta", unit_float, "Q1'/Q2' hierarchy: share of positions Q2' sees"),
+    ("--dense", "dense", ON_OFF, "exact dense evaluation (rotated lattice, valid convs)"),
+    ("--curriculum", "curriculum", ON_OFF, "advance through the task's stages as each is solved"),
+    ("--stage-threshold", "curriculum.threshold", unit_float, "watched success that ends a stage"),
+    ("--stage-window", "curriculum.window", positive_int, "watched episodes in that window"),
+    ("--last-stage", "curriculum.last_stage", positive_int, "stop the curriculum at this stage"),
+    ("--stage-greedy-every", "curriculum.greedy_every", non_negative_int, "watch every n-th"),
+)
+"""(flag, recipe setting it overrides, argparse type or ON_OFF, help)."""
+
+
+def _dest(flag: str) -> str:
+    return flag.lstrip("-").replace("-", "_")
 
 
 def add_train_options(t: argparse.ArgumentParser) -> None:
     """What a run learns and how: shared by ``train`` and ``learner``.
 
-    Every setting defaults to the task's recipe (workers/recipes/); a flag given
-    on the command line overrides it.
+    Every setting defaults to the task's recipe (workers/recipes/, ``deictic
+    recipes --task T``); a flag given on the command line overrides it.
     """
-    on_off = argparse.BooleanOptionalAction
     t.add_argument("--task", type=task_name, required=True)
     t.add_argument("--algo", choices=("deictic", "dqn"), default="deictic")
     t.add_argument("--seed", type=non_negative_int, default=0, help="every random stream's root")
     t.add_argument("--out", type=Path, default=Path("runs/default"))
-    r = t.add_argument_group("settings (default: the task's recipe; see deictic recipes)")
-    r.add_argument("--episodes", type=positive_int)
-    r.add_argument("--k", type=int, choices=(1, 2), help="abstract-state history (Eq. 3)")
-    r.add_argument("--eval-every", type=non_negative_int, help="episodes between greedy evals")
-    r.add_argument("--eval-episodes", type=positive_int, help="validation episodes per eval")
-    r.add_argument("--eps-start", type=unit_float, help="initial exploration rate")
-    r.add_argument("--prioritized", action=on_off, help="prioritized replay (0.6, 0.4, 1e-6)")
-    r.add_argument("--double", action=on_off, help="double DQN targets")
-    r.add_argument(
-        "--value-target",
-        action=on_off,
-        help="targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima",
-    )
-    r.add_argument("--batch-size", type=positive_int, help="transitions per update")
-    r.add_argument("--lr", type=positive_float, help="Adam learning rate")
-    r.add_argument(
-        "--min-patch-height",
-        type=non_negative_float,
-        help="height heuristic: skip poses whose patch is below this (m); 0 is off",
-    )
-    r.add_argument(
-        "--hand-mask",
-        action=on_off,
-        help="only picks with an empty hand and places holding (no no-op effector choices)",
-    )
-    r.add_argument(
-        "--eta", type=unit_float, help="Q1'/Q2' hierarchy: fraction of positions Q2' examines"
-    )
-    r.add_argument(
-        "--dense",
-        action=on_off,
-        help="exact dense evaluation of every action (rotated lattice, valid convolutions)",
-    )
-    r.add_argument(
-        "--curriculum",
-        action=on_off,
-        help="advance through the task's stages (from --stage, default 1) as each is solved",
-    )
-    r.add_argument(
-        "--stage-threshold",
-        type=unit_float,
-        help="watched success over the window that ends a stage",
-    )
-    r.add_argument("--stage-window", type=positive_int, help="episodes in that window")
-    r.add_argument("--last-stage", type=positive_int, help="stop the curriculum at this stage")
-    r.add_argument(
-        "--stage-greedy-every",
-        type=non_negative_int,
-        help="every n-th episode is played greedily and only those fill the window; 0: all",
-    )
+    group = t.add_argument_group("settings (default: the task's recipe; see deictic recipes)")
+    for flag, setting, kind, text in SETTING_FLAGS:
+        if kind == ON_OFF:
+            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
+        else:
+            group.add_argument(flag, type=kind, help=f"{text} [{setting}]")
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_task_options(t)
     add_device(t)
@@ -189,9 +151,9 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
     from workers.recipes import RecipeError, resolve
 
     given = {
-        setting: getattr(a, dest)
-        for dest, setting in SETTING_FLAGS.items()
-        if getattr(a, dest, None) is not None
+        setting: getattr(a, _dest(flag))
+        for flag, setting, _, _ in SETTING_FLAGS
+        if getattr(a, _dest(flag), None) is not None
     }
     base = {
         "seed": a.seed,

@@ -87,20 +87,13 @@ class LoadedPolicy:
         self.lattice: Lattice = model.lattice
         self.heightmap = meta.spec.heightmap
         """The grid every request's heightmap must be on."""
-        self.contract = contract_id(meta.k, meta.crop_size, meta.spec.heightmap.to_dict())
+        self.k, self.crop_size = meta.spec.k, meta.spec.crop_size
+        self.contract = contract_id(self.k, self.crop_size, meta.spec.heightmap.to_dict())
         """What this policy's state tokens are bound to (k, crop size, grid)."""
         self._gate = concurrency
         self.evaluator: Evaluator = evaluator(model).to(device).eval()
         self.evaluation: Evaluation = evaluation_name(self.evaluator)
         self.evaluation_note = _evaluation_note(self.evaluator)
-
-    @property
-    def k(self) -> int:
-        return self.meta.k
-
-    @property
-    def crop_size(self) -> int:
-        return self.meta.crop_size
 
     def info(self, history: list[str]) -> PolicyInfo:
         """``GET /v1/policy`` of this version, with the store's kept ``history``."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -12,20 +13,20 @@ from shared.learning.dqn import DQNConfig
 from workers.curriculum import CurriculumConfig
 from workers.train import TrainConfig, Trainer, train
 
+SHORT = TrainConfig(
+    "grid-disk-3",
+    episodes=40,
+    progress=False,
+    eval_every=20,
+    eval_episodes=5,
+    eps_start=0.5,
+    dqn=DQNConfig(prioritized=True, learning_starts=20),
+)
+"""A short grid-disk run that explores, samples prioritized replay and evaluates."""
+
 
 def _run(out: Path, seed: int) -> str:
-    cfg = TrainConfig(
-        task="grid-disk-3",
-        episodes=40,
-        seed=seed,
-        out=out,
-        progress=False,
-        eval_every=20,
-        eval_episodes=5,
-        eps_start=0.5,
-        dqn=DQNConfig(prioritized=True, learning_starts=20),
-    )
-    train(cfg)
+    train(replace(SHORT, out=out, seed=seed))
     return (out / "metrics.csv").read_text()
 
 
@@ -49,16 +50,8 @@ def test_evaluation_episodes_are_recorded_from_the_validation_stream(tmp_path: P
 
 
 def _stage2_scene(out: Path, seed: int) -> str:
-    cfg = TrainConfig(
-        task="block-align",
-        episodes=10,
-        seed=seed,
-        out=out,
-        progress=False,
-        curriculum=CurriculumConfig(),
-        eval_episodes=1,
-    )
-    t = Trainer(cfg)
+    cfg = replace(SHORT, task="block-align", curriculum=CurriculumConfig(), dqn=DQNConfig())
+    t = Trainer(replace(cfg, out=out, seed=seed))
     try:
         t.advance(2)  # rebuilds the tasks: must not lose the seeding
         t.episode(1.0)

@@ -52,7 +52,7 @@ import pybullet
 from shared.lattice import Action
 from shared.sim.scene import IDENTITY, Part, Quaternion
 from shared.tasks.base import Observation, StepResult
-from shared.tasks.sim_task import SimTask, SimTaskConfig
+from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
 
 
 @dataclass(frozen=True)
@@ -273,6 +273,9 @@ class CubeInMugConfig(SimTaskConfig):
 class CubeInMug(SimTask):
     """Drop the cube into the mug; train mugs are rescalings, test mugs novel shapes."""
 
+    cube = ObjectRole(0)
+    mug = ObjectRole(1)
+
     name = "cube-in-mug"
 
     def __init__(self, cfg: CubeInMugConfig | None = None) -> None:
@@ -282,14 +285,6 @@ class CubeInMug(SimTask):
         self.mug_shape = self.mugs[0]
         self.feasible = True
         self._mug_start = MugPose((0.0, 0.0, 0.0), IDENTITY)
-
-    @property
-    def cube(self) -> int:
-        return self.objects[0]
-
-    @property
-    def mug(self) -> int:
-        return self.objects[1]
 
     # -- scene --------------------------------------------------------------------
 

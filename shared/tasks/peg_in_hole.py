@@ -39,7 +39,7 @@ from shared.geometry import wrap_angle
 from shared.lattice import Action
 from shared.sim.scene import Part
 from shared.tasks.base import Observation
-from shared.tasks.sim_task import SimTask, SimTaskConfig
+from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
 
 Pose2 = tuple[float, float, float]
 
@@ -98,6 +98,8 @@ class PegInHole(SimTask):
     """Insert the peg into the hole at pose A (train) or pose B (test)."""
 
     name = "peg-in-hole"
+    peg = ObjectRole(0)
+    fixture = ObjectRole(1)
 
     def __init__(self, cfg: PegInHoleConfig | None = None) -> None:
         self.pcfg = cfg or PegInHoleConfig()
@@ -106,14 +108,6 @@ class PegInHole(SimTask):
         self.hole_b = self._snap(self.pcfg.hole_b)
         self.hole: Pose2 = self.hole_a
         self.feasible = True
-
-    @property
-    def peg(self) -> int:
-        return self.objects[0]
-
-    @property
-    def fixture(self) -> int:
-        return self.objects[1]
 
     def _snap(self, pose: Pose2) -> Pose2:
         """The lattice pose nearest ``pose``."""

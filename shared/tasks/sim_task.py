@@ -90,6 +90,17 @@ def pose_train_region(x: float, y: float, theta: float) -> bool:
     return x < 0 and (theta % math.pi) < math.pi / 4
 
 
+class ObjectRole:
+    """A task's object by its role, e.g. ``cube = ObjectRole(0)``: the body id of
+    ``task.objects[index]`` in this episode's scene."""
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+
+    def __get__(self, task: SimTask, owner: type | None = None) -> int:
+        return task.objects[self.index]
+
+
 class SimTask:
     """Base of the pybullet pick-and-place tasks (see module docstring)."""
 
