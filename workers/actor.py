@@ -292,7 +292,10 @@ class Actor:
             steps=summary.steps,
         )
         transitions = Transitions.of_steps(episode.steps)
-        self.publisher.put(encode_transitions(meta, transitions, np.asarray(episode.priority)))
+        q_max = np.asarray([s.decision.info["q_max"] for s in episode.steps])
+        self.publisher.put(
+            encode_transitions(meta, transitions, np.asarray(episode.priority), q_max)
+        )
         self.seq += 1
         self.episodes += 1
 

@@ -157,8 +157,6 @@ class Learner:
 
     def __init__(self, cfg: LearnerConfig) -> None:
         tcfg = cfg.train
-        if tcfg.dqn.value_target:
-            raise ValueError("V' targets train at action selection, on one process only")
         self.cfg = cfg
         self.out = Path(tcfg.out)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -176,7 +174,7 @@ class Learner:
         self.weights_version = -1
         if state is not None:
             c = state.counters
-            state.restore(self._modules(), {"q": self.trainer.dqn.optimizer})
+            state.restore(self._modules(), self._optimizers())
             self.trainer.restore_counters(c.updates, c.env_steps)
             self.episodes = c.episodes
             self.weights_version = c.weights_version
@@ -244,7 +242,17 @@ class Learner:
 
     def _modules(self) -> dict[str, torch.nn.Module]:
         dqn = self.trainer.dqn
-        return {"online": dqn.online, "target": dqn.target}
+        modules: dict[str, torch.nn.Module] = {"online": dqn.online, "target": dqn.target}
+        if dqn.value is not None:
+            modules["value"] = dqn.value.net
+        return modules
+
+    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        dqn = self.trainer.dqn
+        optimizers: dict[str, torch.optim.Optimizer] = {"q": dqn.optimizer}
+        if dqn.value is not None:
+            optimizers["value"] = dqn.value.optimizer
+        return optimizers
 
     # ----- receive path -----
     def _ingest_loop(self) -> None:
@@ -305,6 +313,7 @@ class Learner:
     def _insert(self, msg: TransitionsMsg) -> None:
         m, t = msg.meta, self.trainer
         t.replay.add(msg.transitions, msg.priority)
+        t.observe_selections(msg.transitions, msg.q_max)
         self.limiter.inserted(m.steps)
         self.stats.accepted += 1
         self.episodes += 1
@@ -386,9 +395,7 @@ class Learner:
                 epsilon=self.epsilon,
                 weights_version=self.weights_version,
             )
-            save_state(
-                self.out / STATE_FILE, self._modules(), {"q": self.trainer.dqn.optimizer}, counters
-            )
+            save_state(self.out / STATE_FILE, self._modules(), self._optimizers(), counters)
         if self.cfg.publish is not None:
             url, fn, token = self.cfg.publish
             try:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from shared import __version__, seeding
@@ -280,6 +281,14 @@ class Trainer:
         self.dqn.updates = updates
         self.env_steps = env_steps
 
+    def observe_selections(self, t: Transitions, q_max: NDArray[np.float32]) -> None:
+        """The max Q of action selections made elsewhere (the workers), for V'."""
+        if self.dqn.value is None:
+            return
+        for i in range(len(t)):
+            held = None if t.held is None else t.held[i]
+            self.dqn.observe_selection(float(t.hand[i]), held, float(q_max[i]), self.replay_rng)
+
     def log_episode(self, row: Mapping[str, float | int | str]) -> None:
         """One training episode's row of ``metrics.csv``."""
         self.ep_rows.append(dict(row))
@@ -438,9 +447,7 @@ class Trainer:
 
     def finish(self, last_eval: EvalResult) -> TrainResult:
         """Write checkpoint, stages and curve; the run's result."""
-        cfg, task = self.cfg, self.task
-        assert task is not None
-        out = self.out
+        cfg, out = self.cfg, self.out
         switches = [] if self.curriculum is None else self.curriculum.switches
         if self.curriculum is not None:
             _write_csv(

@@ -114,7 +114,9 @@ class Message:
 
 
 PRIORITY = "priority"
-"""The array beside the transition columns: the actors' initial (Ape-X) priorities."""
+"""An array beside the transition columns: the actors' initial (Ape-X) priorities."""
+Q_MAX = "q_max"
+"""An array beside the transition columns: max Q of each action selection, V's targets."""
 
 
 def encode(
@@ -203,12 +205,23 @@ class TransitionsMsg:
     transitions: Transitions
     priority: NDArray[np.float32]
     """(steps,) initial priorities."""
+    q_max: NDArray[np.float32]
+    """(steps,) max Q of each step's action selection (for V' on the learner)."""
 
 
 def encode_transitions(
-    meta: TransitionsMeta, transitions: Transitions, priority: NDArray[np.floating]
+    meta: TransitionsMeta,
+    transitions: Transitions,
+    priority: NDArray[np.floating],
+    q_max: NDArray[np.floating] | None = None,
 ) -> bytes:
-    arrays = {**transitions.arrays(), PRIORITY: np.asarray(priority, np.float32)}
+    """One episode's columns; ``q_max`` defaults to zeros (an actor that computes none)."""
+    qm = np.zeros(len(transitions), np.float32) if q_max is None else q_max
+    arrays = {
+        **transitions.arrays(),
+        PRIORITY: np.asarray(priority, np.float32),
+        Q_MAX: np.asarray(qm, np.float32),
+    }
     arrays["terminated"] = arrays["terminated"].astype(np.bool_)
     return encode("transitions", meta, arrays)
 
@@ -218,18 +231,18 @@ def decode_transitions(raw: bytes) -> TransitionsMsg:
     msg = decode(raw, "transitions")
     assert isinstance(msg.meta, TransitionsMeta)
     a, n = dict(msg.arrays), msg.meta.steps
-    priority = a.pop(PRIORITY, None)
-    if priority is None:
-        raise WireError("transitions arrays lack the priorities")
+    priority, q_max = a.pop(PRIORITY, None), a.pop(Q_MAX, None)
+    if priority is None or q_max is None:
+        raise WireError("transitions arrays lack the priorities or the selection maxima")
     try:
         t = Transitions.from_arrays(a)
     except ValueError as e:
         raise WireError(f"bad transitions: {e}") from None
-    if len(t) != n or priority.shape != (n,):
+    if len(t) != n or priority.shape != (n,) or q_max.shape != (n,):
         raise WireError(f"transitions arrays do not all have {n} steps")
     if set(a) != set(t.arrays()):
         raise WireError(f"transitions arrays {sorted(a)} are not {sorted(t.arrays())}")
-    return TransitionsMsg(msg.meta, t, priority.astype(np.float32))
+    return TransitionsMsg(msg.meta, t, priority.astype(np.float32), q_max.astype(np.float32))
 
 
 def encode_weights(meta: WeightsMeta, safetensors_bytes: bytes) -> bytes:

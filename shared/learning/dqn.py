@@ -114,17 +114,26 @@ class DQN:
         With V' targets (§4), V' learns from the max of each selection's Q-values,
         greedy or not: the hook records it and trains V' once it has a batch.
         """
-        value = self.value
-        if value is None:
+        if self.value is None:
             return None
 
         def record(states: StateBatch, q: Tensor) -> None:
             held = None if states.held is None else states.held[0].cpu().numpy()
-            value.record(float(states.hand[0]), held, float(q.max()))
-            if len(value) >= self.cfg.batch_size:
-                value.update(rng)
+            self.observe_selection(float(states.hand[0]), held, float(q.max()), rng)
 
         return record
+
+    def observe_selection(
+        self, hand: float, held: NDArray[np.float32] | None, q_max: float, rng: np.random.Generator
+    ) -> None:
+        """One action selection's max Q for V' (§4): recorded, then one V' step once
+        there is a batch. Nothing without V' targets. The Zenoh learner feeds the
+        maxima its actors computed."""
+        if self.value is None:
+            return
+        self.value.record(hand, held, q_max)
+        if len(self.value) >= self.cfg.batch_size:
+            self.value.update(rng)
 
     def _max_next(self, s2: StateBatch) -> Tensor:
         """max_a Q_target(f(s'), g_s'(a)) over every lattice action (§3.3), or double DQN's."""
