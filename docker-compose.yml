@@ -25,15 +25,10 @@ services:
       - tcp/router:7447
       - --run
       - compose
+      # The task's recipe (workers/recipes/block-align.deictic.toml), as for
+      # `deictic train --task block-align`; `deictic recipes --task block-align` prints it.
       - --task
       - block-align
-      - --stage
-      - "1"
-      - --curriculum
-      - --dense
-      - --prioritized
-      - --episodes
-      - "20000"
       - --checkpoint-every
       - "500"
       - --no-progress

@@ -1,8 +1,9 @@
 """The whole system on one machine: the README's main job (``make demo``).
 
 1. ``deictic train --workers 2``: the learner with an embedded Zenoh router on
-   loopback and two pybullet actor processes, deictic DQN with dense
-   evaluation, on the first stages of the block-align curriculum.
+   loopback and two pybullet actor processes, with block-align's recipe
+   (deictic DQN, dense evaluation, V', the hand mask) on the first stages of
+   its curriculum.
 2. ``deictic serve``: the FastAPI policy server with the checkpoint it wrote,
    on a free loopback port.
 3. ``deictic robot --backend sim``: the UR5 client against that server, on the
@@ -58,17 +59,9 @@ def main() -> None:
             "train",
             "--task",
             "block-align",
-            "--curriculum",
-            *(
-                "--last-stage",
-                str(a.last_stage),
-                "--stage-threshold",
-                "0.9",
-                "--stage-window",
-                "20",
-            ),
-            *("--dense", "--hand-mask", "--prioritized", "--min-patch-height", "0.01"),
-            *("--eps-start", "0.5", "--eval-every", "0", "--eval-episodes", "20"),
+            # The task's recipe (workers/recipes/block-align.deictic.toml), shortened:
+            *("--last-stage", str(a.last_stage), "--stage-threshold", "0.9"),
+            *("--stage-window", "20", "--eval-every", "0", "--eval-episodes", "20"),
             *("--workers", str(a.workers), "--episodes", str(a.episodes)),
             *("--seed", str(a.seed), "--out", str(train)),
         ]
