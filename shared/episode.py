@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 from shared.abstraction import AbstractState, HistoryTracker
 from shared.lattice import Action
+from shared.profiling import OFF, Sections
 from shared.tasks.base import Observation, StepResult
 
 
@@ -134,13 +135,15 @@ def run_episode(
     seed: int | None = None,
     first: Observation | None = None,
     max_steps: int | None = None,
+    sections: Sections = OFF,
 ) -> EpisodeSummary:
     """Run one episode of ``policy`` in ``env``; every observer sees every step.
 
     The episode starts at ``first`` when given (an observation the caller already
     reset to), else at ``env.reset(seed)``. It ends when the environment says it is
     terminated or truncated, after ``max_steps`` steps, or when the policy or an
-    observer raises :class:`StopEpisode`.
+    observer raises :class:`StopEpisode`. ``sections`` times selection, the
+    environment step and the observers (profiles).
     """
     obs = env.reset(seed) if first is None else first
     state = tracker.reset(obs.hand)
@@ -150,16 +153,19 @@ def run_episode(
     steps, total, solved = 0, 0.0, False
     try:
         while max_steps is None or steps < max_steps:
-            decision = policy.select(obs, state)
-            result = env.step(decision.action)
+            with sections("select"):
+                decision = policy.select(obs, state)
+            with sections("env_step"):
+                result = env.step(decision.action)
             nxt = tracker.step(obs.heightmap, decision.action, result.observation.hand)
             step = Step(steps, obs, state, decision, result, nxt)
             steps += 1
             total += result.reward
             solved = solved or is_success(result)
             policy.after(step)
-            for o in observers:
-                o.step(step)
+            with sections("observers"):
+                for o in observers:
+                    o.step(step)
             if step.done:
                 break
             obs, state = result.observation, nxt

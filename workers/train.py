@@ -34,6 +34,7 @@ from shared.learning.qmodels import FlatQ, QFunction, retarget
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import ModelSpec, evaluator, trainable
 from shared.learning.value import ValueNet
+from shared.profiling import OFF, Sections
 from shared.tasks import Task, make_task
 from workers.curriculum import Curriculum, CurriculumConfig
 from workers.curves import plot_training_curve
@@ -204,6 +205,8 @@ class Trainer:
         self.best_key: tuple[int, float] | None = None
         """(stage, validation success) of the best evaluation so far."""
         self.env_steps: int = 0
+        self.sections: Sections = OFF
+        """Where a training step's time goes, when :meth:`profile` turned it on."""
 
     def _write_settings(self) -> None:
         """settings.json: what this run resolved, so it can be audited and repeated."""
@@ -262,6 +265,14 @@ class Trainer:
     @property
     def lattice_size(self) -> int:
         return self.spec.lattice.size
+
+    def profile(self, sections: Sections) -> None:
+        """Time the parts of every training step into ``sections`` from now on."""
+        self.sections = sections
+        self.dqn.sections = sections
+        for t in (self.task, self.eval_task):
+            if t is not None:
+                t.sections = sections  # type: ignore[attr-defined]
 
     def ready_to_learn(self) -> bool:
         """Replay holds enough transitions for the first update."""
@@ -365,7 +376,9 @@ class Trainer:
         policy = QPolicy(self.dqn.online, self.device, eps, self.explore_rng, on_q=hook)
         adder = _ReplayAdder(self)
         seed = seeding.episode_seed(self.cfg.seed, "train", self.episodes_done)
-        summary = run_episode(task, policy, self.tracker, (adder,), seed=seed)
+        summary = run_episode(
+            task, policy, self.tracker, (adder,), seed=seed, sections=self.sections
+        )
         return summary.reward, summary.success, adder.losses, summary.steps
 
     def advance(self, stage: int) -> None:
@@ -387,6 +400,7 @@ class Trainer:
         value = None if self.dqn.value is None else self.dqn.value.net  # V' is lattice-free
         self.dqn = DQN(evaluator(model), self.cfg.dqn, self.device, value, self.dqn.updates)
         self.replay = self._new_replay()
+        self.profile(self.sections)
 
     def train(self) -> TrainResult:
         cfg = self.cfg
@@ -489,10 +503,12 @@ class _ReplayAdder(PassiveObserver):
 
     def step(self, step: Step) -> None:
         t = self.trainer
-        t.replay.add(Transitions.of_steps([step]))
+        with t.sections("replay_add"):
+            t.replay.add(Transitions.of_steps([step]))
         t.count_env_steps(1)
         if t.ready_to_learn():
-            self.losses.append(t.learn())
+            with t.sections("learn"):
+                self.losses.append(t.learn())
 
 
 class _CsvLog:

@@ -20,6 +20,7 @@ from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, StateBatch
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.value import ValueLearner, ValueNet
+from shared.profiling import OFF, Sections
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,8 @@ class DQN:
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=cfg.lr)
         self.updates = updates
+        self.sections: Sections = OFF
+        """Times the parts of an update when a profile sets a live one."""
         self.value: ValueLearner | None = None
         if cfg.value_target:
             if value is None:
@@ -133,7 +136,8 @@ class DQN:
             return
         self.value.record(hand, held, q_max)
         if len(self.value) >= self.cfg.batch_size:
-            self.value.update(rng)
+            with self.sections("value"):
+                self.value.update(rng)
 
     def _max_next(self, s2: StateBatch) -> Tensor:
         """max_a Q_target(f(s'), g_s'(a)) over every lattice action (§3.3), or double DQN's."""
@@ -155,28 +159,32 @@ class DQN:
 
     def update(self, b: Transitions, weight: NDArray[np.float32] | None = None) -> UpdateResult:
         """One gradient step on a batch, each sample's loss scaled by ``weight`` if given."""
+        timed = self.sections
         s, s2 = self._states(b, False), self._states(b, True)
         actions = torch.from_numpy(b.action).to(self.device)
         reward = torch.from_numpy(b.reward).to(self.device)
         not_done = 1.0 - torch.from_numpy(b.terminated).to(self.device)
-        with torch.no_grad():
+        with timed("target"), torch.no_grad():
             if self.value is not None:
                 v_next = self.value.value(s2.hand, s2.held)
             else:
                 v_next = self._max_next(s2)
             target = reward + self.cfg.gamma * not_done * v_next
-        q = self.online.taken_q(s, actions)
-        per_sample = nn.functional.smooth_l1_loss(q, target, reduction="none")
-        aux = self.online.aux_loss(s, actions, target)  # Q1' of the hierarchy, if any
-        if aux is not None:
-            per_sample = per_sample + aux
-        if weight is not None:
-            per_sample = per_sample * torch.from_numpy(weight).to(self.device)
-        loss = per_sample.mean()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.grad_clip)
-        self.optimizer.step()
+        with timed("forward"):
+            q = self.online.taken_q(s, actions)
+            per_sample = nn.functional.smooth_l1_loss(q, target, reduction="none")
+            aux = self.online.aux_loss(s, actions, target)  # Q1' of the hierarchy, if any
+            if aux is not None:
+                per_sample = per_sample + aux
+            if weight is not None:
+                per_sample = per_sample * torch.from_numpy(weight).to(self.device)
+            loss = per_sample.mean()
+        with timed("backward"):
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with timed("optimizer"):
+            nn.utils.clip_grad_norm_(self.online.parameters(), self.cfg.grad_clip)
+            self.optimizer.step()
         self.updates += 1
         if self.updates % self.cfg.target_update_every == 0:
             self.target.load_state_dict(self.online.state_dict())
@@ -186,7 +194,9 @@ class DQN:
     def learn(self, replay: ReplayBuffer, rng: np.random.Generator) -> UpdateResult:
         """One update on a batch from ``replay``: the one place prioritized replay is
         handled (weights from the sample, new priorities back into the buffer)."""
-        sample = replay.sample(self.cfg.batch_size, rng)
+        with self.sections("sample"):
+            sample = replay.sample(self.cfg.batch_size, rng)
         res = self.update(sample.batch, sample.weight)
-        replay.update_priorities(sample.slots, res.td_error)
+        with self.sections("priorities"):
+            replay.update_priorities(sample.slots, res.td_error)
         return res

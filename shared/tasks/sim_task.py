@@ -21,6 +21,7 @@ from shared.geometry import held_tcp_xy
 from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice
 from shared.primitives import PrimitiveConfig, pick, place
+from shared.profiling import OFF, Sections
 from shared.robot import Robot, ToolPose
 from shared.sim.depth_noise import DepthNoise
 from shared.sim.gripper import FloatingGripper, GripperConfig
@@ -105,6 +106,8 @@ class SimTask:
     """Base of the pybullet pick-and-place tasks (see module docstring)."""
 
     name = "sim"
+    sections: Sections = OFF
+    """Times the observation of each step when a profile sets a live one."""
 
     def __init__(self, cfg: SimTaskConfig) -> None:
         self.cfg = cfg
@@ -201,7 +204,9 @@ class SimTask:
         r, done = self.reward()
         info["success"] = done and r > 0
         truncated = not done and self._steps >= self.max_steps
-        return StepResult(self._observe(), r, done, truncated, info)
+        with self.sections("observe"):
+            obs = self._observe()
+        return StepResult(obs, r, done, truncated, info)
 
     def close(self) -> None:
         self.scene.close()

@@ -1,0 +1,163 @@
+"""Where one training step's time goes, in one process (issue: training throughput).
+
+Builds the task's recipe at a fixed curriculum stage (block-align stage 8 by
+default: 26,912 actions), fills replay past ``learning_starts``, then times
+``--steps`` training steps section by section (shared.profiling):
+
+- select: action selection (the dense Q of every action, masks, epsilon-greedy),
+  including value (V' updates at selection)
+- env_step: the simulated primitive, including observe (the next heightmap)
+- observers: replay_add and learn (sample, target, forward, backward,
+  optimizer, priorities)
+
+The baseline measured in the same run is the bare environment: the same task
+stepped by its oracle, no learning. Writes ``train_profile.csv`` and
+``train_profile.png`` under ``--out``; the last line is one JSON object.
+
+    python benchmarks/train_profile.py                      # block-align stage 8, 200 steps
+    python benchmarks/train_profile.py --stage 5 --steps 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from shared.profiling import Sections  # noqa: E402
+from shared.tasks import make_task  # noqa: E402
+from workers.recipes import resolve  # noqa: E402
+from workers.train import Trainer  # noqa: E402
+
+NESTED = {
+    "select": ("value",),
+    "env_step": ("observe",),
+    "observers": ("replay_add", "learn"),
+    "learn": ("sample", "target", "forward", "backward", "optimizer", "priorities"),
+}
+"""Each section and the sections timed inside it."""
+
+
+def bare_env_steps_per_s(task_name: str, options: dict[str, object], steps: int) -> float:
+    """The baseline: the task stepped by its oracle, no model, no learning."""
+    task = make_task(task_name, **options)
+    try:
+        task.reset(seed=0)
+        t0, n = time.perf_counter(), 0
+        while n < steps:
+            res = task.step(task.oracle())
+            n += 1
+            if res.terminated or res.truncated:
+                task.reset()
+        return n / (time.perf_counter() - t0)
+    finally:
+        task.close()
+
+
+def rows_of(sections: Sections, steps: int, wall: float) -> list[dict[str, object]]:
+    """One row per section: ms per training step and its share of the step."""
+    rows = []
+    for name, total in sorted(sections.total.items(), key=lambda kv: -kv[1]):
+        parent = next((p for p, kids in NESTED.items() if name in kids), "")
+        rows.append(
+            {
+                "section": name,
+                "inside": parent,
+                "ms_per_step": round(1000 * total / steps, 3),
+                "share_of_step": round(total / wall, 4),
+                "calls": sections.count[name],
+            }
+        )
+    top = sum(sections.total[n] for n in ("select", "env_step", "observers"))
+    rows.append(
+        {
+            "section": "loop_and_logging",
+            "inside": "",
+            "ms_per_step": round(1000 * (wall - top) / steps, 3),
+            "share_of_step": round((wall - top) / wall, 4),
+            "calls": steps,
+        }
+    )
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--task", default="block-align")
+    ap.add_argument("--stage", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=200, help="timed training steps")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--eps", type=float, default=0.5, help="exploration while timing")
+    ap.add_argument("--out", type=Path, default=Path("runs/bench/train_profile"))
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    options: dict[str, object] = {"stage": a.stage}
+    cfg = resolve(
+        a.task,
+        "deictic",
+        {"curriculum": False, "eval_every": 0, "eval_episodes": 1, "episodes": 10**6},
+        {"out": a.out / "run", "progress": False, "threads": a.threads, "task_options": options},
+    )
+    baseline = bare_env_steps_per_s(a.task, {**options, "rotated_lattice": cfg.dense}, a.steps)
+    trainer = Trainer(cfg)
+    try:
+        while not trainer.ready_to_learn():  # fill replay past learning_starts, untimed
+            trainer.episode(1.0)
+            trainer.episodes_done += 1
+        sections = Sections()
+        trainer.profile(sections)
+        start_steps, start_updates = trainer.env_steps, trainer.dqn.updates
+        t0 = time.perf_counter()
+        while trainer.env_steps - start_steps < a.steps:
+            trainer.episode(a.eps)
+            trainer.episodes_done += 1
+        wall = time.perf_counter() - t0
+        steps = trainer.env_steps - start_steps
+        updates = trainer.dqn.updates - start_updates
+        n_actions = trainer.spec.lattice.size
+    finally:
+        trainer.close()
+    rows = rows_of(sections, steps, wall)
+    with open(a.out / "train_profile.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    names = [str(r["section"]) for r in rows]
+    ax.barh(names, [float(r["ms_per_step"]) for r in rows])  # type: ignore[arg-type]
+    ax.invert_yaxis()
+    ax.set_xlabel("ms per training step")
+    ax.set_title(f"{a.task} stage {a.stage}: {steps / wall:.1f} steps/s ({n_actions} actions)")
+    fig.tight_layout()
+    fig.savefig(a.out / "train_profile.png", dpi=120)
+    top = {str(r["section"]): r["ms_per_step"] for r in rows}
+    print(
+        json.dumps(
+            {
+                "task": a.task,
+                "stage": a.stage,
+                "actions": n_actions,
+                "steps": steps,
+                "env_steps_per_s": round(steps / wall, 2),
+                "updates_per_s": round(updates / wall, 2),
+                "bare_env_steps_per_s": round(baseline, 2),
+                "training_vs_bare_env": round((steps / wall) / baseline, 3),
+                "ms_per_step": top,
+                "threads": a.threads,
+                "machine": f"{platform.machine()} {os.cpu_count()} cpus",
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
