@@ -16,7 +16,7 @@ from server.settings import ServerSettings
 from shared.heightmap import centred_origin
 from shared.lattice import Lattice
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
-from shared.learning.networks import ConvConfig
+from shared.learning.networks import ConvConfig, covering_size
 from shared.learning.qmodels import ImageSpec, build_qmodel
 from shared.net import free_port
 
@@ -44,18 +44,19 @@ def make_checkpoint(
     step = max(1, round(span / max(positions - 1, 1) / PS)) * PS
     lattice = Lattice.rotated_grid(positions, positions, step, orientations)
     cfg = ConvConfig(valid=valid)
-    model = build_qmodel(algo, lattice, image, 24, k, cfg)
+    crop = covering_size(24, cfg)  # valid convolutions see 26 px whole, 24 px not
+    model = build_qmodel(algo, lattice, image, crop, k, cfg)
     meta = CheckpointMeta(
         algo=algo,
         task="block-align",
         k=k,
-        crop_size=24,
+        crop_size=crop,
         network=cfg.to_dict(),
         lattice=lattice.to_dict(),
         heightmap=image.to_dict(),
         step=0,
         episodes=0,
-        task_options={"stage": 1, "rotated_lattice": True},
+        task_options={"stage": 1, "rotated_lattice": True, "crop_size": crop},
     )
     save_checkpoint(path, model, meta)
     return path

@@ -123,3 +123,32 @@ def test_missing_truncated_and_mismatched_files(tmp_path: Path) -> None:
     save_file({"w": torch.zeros(2)}, str(future), metadata={"deictic": json.dumps(d)})
     with pytest.raises(CheckpointError, match="format"):
         load_model(future)
+
+
+def test_a_blind_dense_checkpoint_is_refused_not_misread(tmp_path: Path) -> None:
+    """Checkpoints of the old dense network (valid convolutions on a 24 px crop, which saw
+    rows and columns 0-16 only) have the same tensor shapes as a 17 px network's, so only
+    the metadata can tell: loading one names the blind rows and the size to retrain at."""
+    from shared.heightmap import centred_origin
+    from shared.lattice import Lattice
+
+    image = ImageSpec((100, 100), 0.005, centred_origin((100, 100), 0.005))
+    lattice = Lattice.rotated_grid(5, 5, 0.105, 2)
+    cfg = ConvConfig(valid=True)
+    same_shapes = build_qmodel("deictic", lattice, image, 17, 1, cfg)
+    meta = CheckpointMeta(
+        algo="deictic",
+        task="block-align",
+        k=1,
+        crop_size=24,
+        network=cfg.to_dict(),
+        lattice=lattice.to_dict(),
+        heightmap=image.to_dict(),
+        step=0,
+        episodes=0,
+        task_options={"stage": 1, "rotated_lattice": True},
+    )
+    path = tmp_path / "old.safetensors"
+    save_checkpoint(path, same_shapes, meta)
+    with pytest.raises(CheckpointError, match="sees rows 0-16 of a 24 px side.*is 26"):
+        load_model(path)

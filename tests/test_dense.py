@@ -36,7 +36,7 @@ def _states(k: int, crop: int, seed: int) -> StateBatch:
 
 @pytest.mark.parametrize(
     "n,step,n_o,k,crop",
-    [(29, 3, 16, 1, 24), (5, 21, 2, 1, 24), (17, 6, 8, 2, 24), (9, 12, 4, 1, 24), (7, 9, 3, 2, 18)],
+    [(29, 3, 16, 1, 26), (5, 21, 2, 1, 26), (17, 6, 8, 2, 26), (9, 12, 4, 1, 26), (7, 9, 3, 2, 17)],
 )
 def test_dense_equals_crop_and_batch(n: int, step: int, n_o: int, k: int, crop: int) -> None:
     q, dense = _models(n, step, n_o, k, crop, seed=n)
@@ -49,8 +49,8 @@ def test_dense_equals_crop_and_batch(n: int, step: int, n_o: int, k: int, crop: 
 
 
 def test_dense_height_heuristic_matches_crops() -> None:
-    q, dense = _models(9, 6, 4, 1, 24, seed=1, height=0.079)
-    states = _states(1, 24, seed=2)
+    q, dense = _models(9, 6, 4, 1, 26, seed=1, height=0.079)
+    states = _states(1, 26, seed=2)
     with torch.no_grad():
         m_ref, m_dense = q.action_mask(states), dense.action_mask(states)
         assert m_ref is not None and m_dense is not None
@@ -61,7 +61,7 @@ def test_dense_height_heuristic_matches_crops() -> None:
 def test_float32_agrees_too() -> None:
     torch.manual_seed(0)
     lat = Lattice.rotated_grid(29, 29, 3 * PS, 16)
-    q = DeicticQ(DeicticQNet(24, 1, 2, ConvConfig(valid=True)), lat, IMAGE, 24)
+    q = DeicticQ(DeicticQNet(26, 1, 2, ConvConfig(valid=True)), lat, IMAGE, 26)
     states = StateBatch(torch.rand(1, 100, 100) * 0.08, torch.zeros(1), None)
     with torch.no_grad():
         ref, got = q.all_q(states), DenseDeicticQ(q).all_q(states)
@@ -74,11 +74,13 @@ def test_what_dense_refuses() -> None:
     same = DeicticQ(DeicticQNet(24, 1, 2, ConvConfig()), lat, IMAGE, 24)
     with pytest.raises(ValueError, match="valid"):
         DenseDeicticQ(same)
-    net = DeicticQNet(24, 1, 2, ConvConfig(valid=True))
+    with pytest.raises(ValueError, match="sees rows 0-16 of a 24 px side"):
+        DeicticQNet(24, 1, 2, ConvConfig(valid=True))
+    net = DeicticQNet(26, 1, 2, ConvConfig(valid=True))
     with pytest.raises(ValueError, match="rotated_grid"):
-        DenseDeicticQ(DeicticQ(net, Lattice.grid(5, 5, 3 * PS, 2), IMAGE, 24))
+        DenseDeicticQ(DeicticQ(net, Lattice.grid(5, 5, 3 * PS, 2), IMAGE, 26))
     with pytest.raises(ValueError, match="whole number"):
-        DenseDeicticQ(DeicticQ(net, Lattice.rotated_grid(5, 5, 2.5 * PS, 2), IMAGE, 24))
+        DenseDeicticQ(DeicticQ(net, Lattice.rotated_grid(5, 5, 2.5 * PS, 2), IMAGE, 26))
     n, step, center = grid_of(lat, PS)
     assert (n, step) == (5, 3) and np.allclose(center, (0.0, 0.0), atol=1e-12)
 
@@ -123,4 +125,5 @@ def test_trainer_runs_dense_through_a_stage_switch(tmp_path: Path) -> None:
     model, meta = load_model(res.checkpoint)
     assert isinstance(model, DeicticQ) and meta.network["valid"]
     assert meta.task_options["rotated_lattice"] is True
+    assert meta.crop_size == meta.task_options["crop_size"] == 26 == model.crop_size
     DenseDeicticQ(model)  # the saved lattice still admits dense evaluation

@@ -278,7 +278,8 @@ def test_hand_mask_allows_picks_empty_and_places_holding(kind: str) -> None:
     lat = (Lattice.rotated_grid if rotated else Lattice.grid)(4, 4, 3 * ps, 2)
     algo = "dqn" if kind == "dqn" else "deictic"
     eta = 0.5 if kind == "hier" else 0.0
-    model = build_qmodel(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta, True)
+    crop = 26 if rotated else 24  # valid convolutions see 26 px whole
+    model = build_qmodel(algo, lat, image, crop, 1, ConvConfig(valid=rotated), 0.0, eta, True)
     if kind == "dense":
         model = DenseDeicticQ(model)  # type: ignore[arg-type]
     g = torch.Generator().manual_seed(3)
@@ -293,5 +294,5 @@ def test_hand_mask_allows_picks_empty_and_places_holding(kind: str) -> None:
     assert mask[1, n:].all() and not mask[1, :n].any()  # holding: places only
     assert torch.isneginf(q[0, n:]).all() and torch.isneginf(q[1, :n]).all()
     assert torch.isfinite(q[0, :n]).any() and torch.isfinite(q[1, n:]).any()
-    off = build_qmodel(algo, lat, image, 24, 1, ConvConfig(valid=rotated), 0.0, eta)
+    off = build_qmodel(algo, lat, image, crop, 1, ConvConfig(valid=rotated), 0.0, eta)
     assert off.action_mask(batch) is None

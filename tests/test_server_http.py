@@ -51,7 +51,7 @@ def ckpts(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         "a": make_checkpoint(d / "a.safetensors", seed=0),
         "b": make_checkpoint(d / "b.safetensors", seed=1),
         "c": make_checkpoint(d / "c.safetensors", seed=2),
-        "k2": make_checkpoint(d / "k2.safetensors", k=2, seed=3),
+        "k2": make_checkpoint(d / "k2.safetensors", k=2, seed=10),  # ranks picks in its top 32
         "crop": make_checkpoint(d / "crop.safetensors", valid=False, seed=4),
         "small": make_checkpoint(d / "small.safetensors", side=80, seed=5),
     }
@@ -301,7 +301,7 @@ def test_k2_history_travels_in_the_token(tmp_path: Path, ckpts: dict[str, Path])
         p = picks[0]
         hand = codec.read(p["state_token"], _contract(c))
         a = index_to_action(_lattice(ckpts["k2"]), p["index"])
-        np.testing.assert_allclose(hand.held, action_patch(h, a, 24))
+        np.testing.assert_allclose(hand.held, action_patch(h, a, 26))
         assert hand.held_below == pytest.approx(
             pick_height(h, a.x, a.y, a.theta) - support_height(h, a.x, a.y, a.theta)
         )

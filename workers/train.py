@@ -10,7 +10,7 @@ import csv
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,7 @@ from tqdm import tqdm
 from shared.abstraction import HistoryTracker
 from shared.lattice import index_to_action
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
-from shared.learning.dense import DenseDeicticQ
+from shared.learning.dense import DenseDeicticQ, dense_network
 from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
@@ -84,7 +84,8 @@ class TrainConfig:
     """Q1'/Q2' hierarchy (§4): fraction of positions Q2' examines; 0 is off."""
     dense: bool = False
     """Score every action with exact dense evaluation (deictic on a simulated task): the
-    task gets a rotated lattice and Q' valid convolutions (shared.learning.dense)."""
+    task gets a rotated lattice, and Q' valid convolutions on the smallest patch at least
+    the task's crop that they see whole (shared.learning.dense.dense_network)."""
     curriculum: CurriculumConfig | None = None
     """Advance through the task's stage table (from ``stage``, default 1) as stages are solved."""
     task_options: Mapping[str, Any] = field(default_factory=dict)
@@ -141,12 +142,18 @@ class Trainer:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
                 raise ValueError("dense evaluation is for deictic Q' without the hierarchy")
             self.options["rotated_lattice"] = True
-            self.conv = replace(cfg.conv, valid=True)
         self.task: Task | None = None
         self.eval_task: Task | None = None
         self.curriculum: Curriculum | None = None
         self._open_tasks()
         assert self.task is not None
+        if cfg.dense:
+            self.conv, crop = dense_network(cfg.conv, self.task.crop_size)
+            if crop != self.task.crop_size:
+                # The task's patch is what Q' sees, the height heuristic tests and
+                # the checkpoint declares; task_options carry it to eval and server.
+                self.options["crop_size"] = crop
+                self._open_tasks()
         if cfg.curriculum is not None:
             stages = getattr(self.task, "stages", None)
             if stages is None:

@@ -10,13 +10,31 @@ convolutional network. Pooling keeps its stride while it divides the lattice
 step; after that it runs at stride 1 and later layers are dilated instead, so
 each output is exactly the patch network on one window. The fully connected
 layer becomes a (dilated) convolution over the last feature map, plus a
-per-state offset from the abstract state. This needs valid (unpadded)
-convolutions and floor pooling (``ConvConfig(valid=True)``).
+per-state offset from the abstract state.
+
+Why valid convolutions on a patch they tile. Eq. 2's crop(I, a_m) is centred
+on and aligned with a_m, and Q' must see all of it. Padded ("same")
+convolutions see a whole patch, but a crop's zero padding is not what the
+fully convolutional pass reads there (the neighbouring pixels of the rotated
+image), so dense evaluation would be exact only away from window borders.
+Valid convolutions read real pixels only, so each dense output equals the
+crop-and-batch one; with floor pooling they see every pixel only when each
+pool tiles its map exactly. :func:`dense_network` therefore takes the
+smallest patch side at least the task's crop that the valid trunk sees whole:
+24 px would leave rows and columns 17-23 unseen (24 -> 22 -> 7 -> 5 -> 1, the
+seen part 3.5 px off the pose); 26 px gives 26 -> 24 -> 8 -> 6 -> 2, every
+pixel seen and the seen region centred on the pose (between pixels 12 and 13,
+where shared.geometry puts a 26 px crop's centre). The fully connected layer
+then reads a 2 x 2 map, a 2 x 2 convolution with the last dilation here. A
+larger crop keeps the exact path and costs only the extra 2 x 2 taps of that
+layer; shrinking it to 17 px would narrow the context below the documented
+12 cm, and padded layers would give up exactness.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -26,6 +44,7 @@ from torch import Tensor, nn
 from shared.geometry import crop_taps
 from shared.heightmap import world_to_pixel
 from shared.lattice import Lattice
+from shared.learning.networks import ConvConfig, covering_size
 from shared.learning.qmodels import (
     DeicticQ,
     ImageSpec,
@@ -58,6 +77,13 @@ def grid_of(lattice: Lattice, pixel_size: float) -> tuple[int, int, tuple[float,
             "dense evaluation needs Lattice.rotated_grid positions a whole number of pixels apart"
         )
     return n, step_px, center
+
+
+def dense_network(cfg: ConvConfig, crop_size: int) -> tuple[ConvConfig, int]:
+    """The Q' network shape and patch side a dense run uses, given the task's crop:
+    valid convolutions, on the smallest side >= ``crop_size`` they see whole."""
+    valid = replace(cfg, valid=True)
+    return valid, covering_size(crop_size, valid)
 
 
 class DenseDeicticQ(nn.Module):

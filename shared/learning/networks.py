@@ -5,6 +5,17 @@ with a stride of 3 followed by one fully connected layer with 48 units". We read
 the stride as the pooling window and stride (3 x 3 convolutions with same
 padding, then 3 x 3 max-pooling of stride 3), which on grid-disk pools exactly
 one cell per output.
+
+Eq. 2's crop(I, a_m) is centred on and aligned with a_m, so Q' must see the
+whole patch: a pixel that reaches no output, or a seen region off the pose,
+breaks the abstraction (and the rotation equivariance it buys). Padded
+convolutions with ceil pooling reach every pixel of any patch. Valid
+convolutions with floor pooling (what exact dense evaluation needs,
+shared.learning.dense) reach every pixel only when each pooling window tiles its
+map with nothing left over: with 3 x 3 kernels and pools that is a patch side of
+17, 26, 35, ... (26 -> 24 -> 8 -> 6 -> 2), never 24 (24 -> 22 -> 7 -> 5 -> 1
+sees rows 0-16 only). :func:`check_sees_whole` refuses any other size, and
+:func:`covering_size` picks the smallest one at least as large as a task's crop.
 """
 
 from __future__ import annotations
@@ -32,7 +43,8 @@ class ConvConfig:
     """Multiplies heights in metres before the first layer (1 / 5 cm)."""
     valid: bool = False
     """Unpadded convolutions and floor pooling: what exact dense evaluation of every
-    action needs (shared.learning.dense). Same padding suits tiny patches (grid-disk)."""
+    action needs (shared.learning.dense), on a patch side they tile exactly
+    (:func:`covering_size`). Same padding suits tiny patches (grid-disk)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -42,6 +54,55 @@ class ConvConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ConvConfig:
         return cls(**{**d, "channels": tuple(d["channels"])})
+
+
+def _layers(cfg: ConvConfig) -> list[tuple[int, int, int, bool]]:
+    """(kernel, stride, padding, ceil) of each spatial layer of :func:`conv_trunk`."""
+    pad = 0 if cfg.valid else cfg.kernel // 2
+    out: list[tuple[int, int, int, bool]] = []
+    for _ in cfg.channels:
+        out += [(cfg.kernel, 1, pad, False), (cfg.pool, cfg.pool, 0, not cfg.valid)]
+    return out
+
+
+def seen_pixels(size: int, cfg: ConvConfig) -> list[int]:
+    """Indices along one side of a ``size`` input that reach the trunk's output.
+
+    What a pixel can influence, from the layer arithmetic (tests/test_coverage.py
+    checks it against input gradients). Empty if the output map is empty.
+    """
+    sizes = [size]
+    for k, s, p, ceil in _layers(cfg):
+        n = sizes[-1] + 2 * p - k
+        out = (-(-n // s) if ceil else n // s) + 1 if n >= 0 else 0
+        if ceil and out > 0 and (out - 1) * s >= sizes[-1] + p:
+            out -= 1  # torch drops a last window that starts in the padding
+        sizes.append(max(out, 0))
+    seen = set(range(sizes[-1]))
+    for (k, s, p, _), n_in in zip(reversed(_layers(cfg)), reversed(sizes[:-1]), strict=True):
+        seen = {j for i in seen for j in range(i * s - p, i * s - p + k) if 0 <= j < n_in}
+    return sorted(seen)
+
+
+def check_sees_whole(size: int, cfg: ConvConfig) -> None:
+    """ValueError unless every pixel of a ``size`` side reaches the trunk's output."""
+    seen = seen_pixels(size, cfg)
+    if len(seen) != size:
+        got = f"rows {seen[0]}-{seen[-1]}" if seen else "nothing"
+        mode = "valid" if cfg.valid else "padded"
+        raise ValueError(
+            f"a {mode}-convolution trunk {cfg.to_dict()} sees {got} of a {size} px side "
+            f"(0-{size - 1}); the smallest side it sees whole from {size} up is "
+            f"{covering_size(size, cfg)}"
+        )
+
+
+def covering_size(min_size: int, cfg: ConvConfig) -> int:
+    """The smallest side >= ``min_size`` whose every pixel reaches the trunk's output."""
+    for size in range(max(min_size, 1), max(min_size, 1) + 10_000):
+        if len(seen_pixels(size, cfg)) == size:
+            return size
+    raise ValueError(f"no side from {min_size} up is seen whole by {cfg.to_dict()}")
 
 
 def conv_trunk(in_channels: int, cfg: ConvConfig) -> nn.Sequential:
@@ -60,7 +121,12 @@ def conv_trunk(in_channels: int, cfg: ConvConfig) -> nn.Sequential:
 
 
 def trunk_features(in_channels: int, shape: tuple[int, int], cfg: ConvConfig) -> int:
-    """Flattened feature count of :func:`conv_trunk` for an input of ``shape``."""
+    """Flattened feature count of :func:`conv_trunk` for an input of ``shape``.
+
+    ValueError if the trunk would leave any row or column of that input unseen.
+    """
+    for side in shape:
+        check_sees_whole(side, cfg)
     with torch.no_grad():
         out = conv_trunk(in_channels, cfg)(torch.zeros(1, in_channels, *shape))
     return int(out.shape[1])
