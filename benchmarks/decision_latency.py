@@ -31,7 +31,7 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 from shared.heightmap import centred_origin  # noqa: E402
 from shared.lattice import Lattice  # noqa: E402
-from shared.learning.dense import DenseDeicticQ  # noqa: E402
+from shared.learning.dense import DenseDeicticQ, dense_network  # noqa: E402
 from shared.learning.device import resolve_device  # noqa: E402
 from shared.learning.networks import ConvConfig, DeicticQNet  # noqa: E402
 from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch  # noqa: E402
@@ -85,7 +85,8 @@ def main() -> None:
     ps = 0.005
     image = ImageSpec((100, 100), ps, centred_origin((100, 100), ps))
     lattice = Lattice.rotated_grid(29, 29, 3 * ps, 16)
-    q = DeicticQ(DeicticQNet(24, 1, 2, ConvConfig(valid=True)), lattice, image, 24).to(device)
+    cfg, crop = dense_network(ConvConfig(), 24)  # what `deictic train --dense` builds
+    q = DeicticQ(DeicticQNet(crop, 1, 2, cfg), lattice, image, crop).to(device)
     dense = DenseDeicticQ(q).to(device)
     g = torch.Generator().manual_seed(1)
     state = StateBatch(
@@ -126,6 +127,7 @@ def main() -> None:
         json.dumps(
             {
                 "actions": lattice.size,
+                "crop_px": crop,
                 "dense_p50_ms": round(d50, 2),
                 "dense_p99_ms": round(d99, 2),
                 "crop_p50_ms": round(c50, 1),

@@ -41,7 +41,7 @@ from shared.api import act_request  # noqa: E402
 from shared.heightmap import centred_origin  # noqa: E402
 from shared.lattice import Lattice  # noqa: E402
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint  # noqa: E402
-from shared.learning.dense import DenseDeicticQ  # noqa: E402
+from shared.learning.dense import DenseDeicticQ, dense_network  # noqa: E402
 from shared.learning.networks import ConvConfig  # noqa: E402
 from shared.learning.qmodels import DeicticQ, ImageSpec, StateBatch, build_qmodel  # noqa: E402
 from shared.net import free_port, wait_ready  # noqa: E402
@@ -57,19 +57,19 @@ def stage8_checkpoint(path: Path, seed: int) -> DeicticQ:
     torch.manual_seed(seed)
     image = ImageSpec(SHAPE, PS, centred_origin(SHAPE, PS))
     lattice = Lattice.rotated_grid(29, 29, 3 * PS, 16)
-    cfg = ConvConfig(valid=True)
-    model = build_qmodel("deictic", lattice, image, 24, 1, cfg)
+    cfg, crop = dense_network(ConvConfig(), 24)  # what `deictic train --dense` builds
+    model = build_qmodel("deictic", lattice, image, crop, 1, cfg)
     meta = CheckpointMeta(
         algo="deictic",
         task="block-align",
         k=1,
-        crop_size=24,
+        crop_size=crop,
         network=cfg.to_dict(),
         lattice=lattice.to_dict(),
         heightmap=image.to_dict(),
         step=0,
         episodes=0,
-        task_options={"stage": 8, "rotated_lattice": True},
+        task_options={"stage": 8, "rotated_lattice": True, "crop_size": crop},
     )
     save_checkpoint(path, model, meta)
     assert isinstance(model, DeicticQ)
