@@ -19,7 +19,7 @@ from server.settings import ServerSettings
 from shared.heightmap import HeightmapContract, centred_origin
 from shared.lattice import Lattice
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
-from shared.learning.networks import ConvConfig
+from shared.learning.networks import ConvConfig, covering_size
 from shared.learning.spec import ModelSpec
 from shared.net import free_port
 
@@ -51,14 +51,15 @@ def make_checkpoint(
     step = max(1, round(span / max(positions - 1, 1) / PS)) * PS
     lattice = Lattice.rotated_grid(positions, positions, step, orientations)
     cfg = ConvConfig(valid=valid)
-    spec = ModelSpec(algo, lattice, image, 24, k, cfg)
+    crop = covering_size(24, cfg)  # valid convolutions see 26 px whole, 24 px not
+    spec = ModelSpec(algo, lattice, image, crop, k, cfg)
     model = spec.build()
     meta = CheckpointMeta(
         spec=spec,
         task="block-align",
         step=0,
         episodes=0,
-        task_options={"stage": stage, "rotated_lattice": True},
+        task_options={"stage": stage, "rotated_lattice": True, "crop_size": crop},
     )
     save_checkpoint(path, model, meta)
     return path
