@@ -74,7 +74,7 @@ class Episodes(Protocol):
     def after_step(self, executed: bool) -> StepOutcome: ...
 
 
-class Policy(Protocol):
+class PolicyServer(Protocol):
     """The policy server, as the loop sees it (``PolicyClient``)."""
 
     def act(
@@ -301,7 +301,7 @@ class ServerPolicy:
     the ``choice``, its ``rank`` and ``act_s`` (seconds of the round trip).
     """
 
-    def __init__(self, server: Policy, top_k: int = MAX_TOP_K) -> None:
+    def __init__(self, server: PolicyServer, top_k: int = MAX_TOP_K) -> None:
         self.server = server
         self.top_k = top_k
         self._token: str | None = None
@@ -375,7 +375,7 @@ class StepLog:
 
 def run_loop(
     env: CellEnvironment,
-    server: Policy,
+    server: PolicyServer,
     cfg: LoopConfig,
     on_step: Callable[[StepRecord, Heightmap], None] | None = None,
 ) -> LoopResult:
