@@ -117,6 +117,8 @@ SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--stage-window", "curriculum.window", positive_int, "watched episodes in that window"),
     ("--last-stage", "curriculum.last_stage", positive_int, "stop the curriculum at this stage"),
     ("--stage-greedy-every", "curriculum.greedy_every", non_negative_int, "watch every n-th"),
+    ("--demos", "demos", non_negative_int, "oracle demonstration episodes per stage (DQfD)"),
+    ("--demo-pretrain", "demo_pretrain", non_negative_int, "updates on demos before acting"),
 )
 """(flag, recipe setting it overrides, argparse type or ON_OFF, help)."""
 

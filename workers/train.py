@@ -29,7 +29,7 @@ from shared.learning.dense import dense_network
 from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
 from shared.learning.networks import ConvConfig
-from shared.learning.policy import QPolicy
+from shared.learning.policy import OraclePolicy, QPolicy
 from shared.learning.prioritized import PrioritizedReplay
 from shared.learning.qmodels import FlatQ, QFunction, retarget
 from shared.learning.replay import ReplayBuffer, Transitions
@@ -42,6 +42,9 @@ from workers.curves import plot_training_curve
 from workers.evaluate import EvalResult, rollout
 
 METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps", "stage")
+DEMO_INDEX = 1 << 40
+"""Demonstration episodes take training-stream seeds from this index on (training
+episodes count from 0, so the two never share a start state in practice)."""
 BEST_FILE = "best.safetensors"
 """The model of the best validation evaluation (``Trainer._keep_if_best``)."""
 EVAL_EPISODE_FIELDS = ("episode", "stage", "seed", "scene_hash", "success", "steps")
@@ -96,6 +99,11 @@ class TrainConfig:
     """Task config overrides, e.g. split and stage of a simulated task."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
     conv: ConvConfig = field(default_factory=ConvConfig)
+    demos: int = 0
+    """Oracle demonstration episodes played at the start of each stage, kept in their
+    own replay and learned from with DQfD's large-margin loss (0: none)."""
+    demo_pretrain: int = 0
+    """Updates on the demonstrations alone before acting (DQfD's pre-training)."""
     recipe: Mapping[str, Any] = field(default_factory=dict)
     """The resolved settings with the source of each (workers.recipes); written to
     settings.json. Empty for a config built in code."""
@@ -201,6 +209,8 @@ class Trainer:
         value = ValueNet(cfg.k, task.crop_size, cfg.conv) if cfg.dqn.value_target else None
         self.dqn: DQN = DQN(evaluator(self.spec.build()), cfg.dqn, self.device, value)
         self.replay: ReplayBuffer = self._new_replay()
+        self.demo_replay: ReplayBuffer | None = None
+        """Oracle demonstrations of the current stage (never overwritten), or None."""
         self.tracker: HistoryTracker = HistoryTracker(cfg.k, task.crop_size)
         self.ep_rows: list[dict[str, float | int | str]] = []
         self.eval_rows: list[dict[str, float | int | str]] = []
@@ -213,6 +223,9 @@ class Trainer:
         self._write_settings()
         self.best_key: tuple[int, float] | None = None
         """(stage, validation success) of the best evaluation so far."""
+        self.demo_steps = 0
+        """Environment steps spent on demonstrations (not counted in env_steps)."""
+        self.play_demos()
         self.env_steps: int = 0
         self.sections: Sections = OFF
         """Where a training step's time goes, when :meth:`profile` turned it on."""
@@ -284,13 +297,35 @@ class Trainer:
                 t.sections = sections  # type: ignore[attr-defined]
 
     def ready_to_learn(self) -> bool:
-        """Replay holds enough transitions for the first update."""
+        """Replay holds enough transitions for the first update (with demonstrations,
+        learning starts at once)."""
         d = self.cfg.dqn
+        if self.demo_replay is not None and len(self.replay) > 0:
+            return True
         return len(self.replay) >= max(d.learning_starts, d.batch_size)
 
     def learn(self) -> float:
-        """One update from replay; returns its loss."""
-        return self.dqn.learn(self.replay, self.replay_rng).loss
+        """One update from replay (and the demonstrations); returns its loss."""
+        return self.dqn.learn(self.replay, self.replay_rng, self.demo_replay).loss
+
+    def play_demos(self) -> None:
+        """Play ``cfg.demos`` oracle episodes on this stage's lattice into ``demo_replay``,
+        seeded from the training stream, then ``cfg.demo_pretrain`` updates on them."""
+        task, n = self.task, self.cfg.demos
+        if n <= 0 or task is None:
+            return
+        stage = self.stage if isinstance(self.stage, int) else 0
+        crop = self.spec.crop_size
+        held = (crop, crop) if self.cfg.k == 2 else None
+        demos = ReplayBuffer(n * task.max_steps, self.spec.heightmap.shape, held)
+        policy = OraclePolicy(task, self.spec.lattice)
+        adder = DemoAdder(demos)
+        for i in range(n):
+            seed = seeding.episode_seed(self.cfg.seed, "train", DEMO_INDEX + stage * n + i)
+            self.demo_steps += run_episode(task, policy, self.tracker, (adder,), seed=seed).steps
+        self.demo_replay = demos
+        for _ in range(self.cfg.demo_pretrain):
+            self.dqn.learn(self.replay, self.replay_rng, demos)
 
     def count_env_steps(self, n: int) -> None:
         """``n`` more environment steps went into replay (from any actor)."""
@@ -409,7 +444,9 @@ class Trainer:
         value = None if self.dqn.value is None else self.dqn.value.net  # V' is lattice-free
         self.dqn = DQN(evaluator(model), self.cfg.dqn, self.device, value, self.dqn.updates)
         self.replay = self._new_replay()
+        self.demo_replay = None
         self.profile(self.sections)
+        self.play_demos()
 
     def train(self) -> TrainResult:
         cfg = self.cfg
@@ -501,6 +538,16 @@ class Trainer:
             self.interrupted,
             out / BEST_FILE if (out / BEST_FILE).is_file() else None,
         )
+
+
+class DemoAdder(PassiveObserver):
+    """Stores each demonstration step in the demonstrations' replay."""
+
+    def __init__(self, replay: ReplayBuffer) -> None:
+        self.replay = replay
+
+    def step(self, step: Step) -> None:
+        self.replay.add(Transitions.of_steps([step]))
 
 
 class _ReplayAdder(PassiveObserver):

@@ -60,6 +60,12 @@ class DQNConfig:
     """Targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima (§4)."""
     value_buffer: int = 200
     """Most recent action-selection maxima V' trains on (older ones are stale)."""
+    demo_batch: int = 5
+    """Demonstration transitions added to each batch while there are any (ours)."""
+    demo_margin: float = 0.8
+    """Large-margin loss l(a_E, a) for every action but the demonstrated one (DQfD's 0.8)."""
+    demo_weight: float = 1.0
+    """Weight of the large-margin loss on demonstration rows (DQfD's lambda_2 = 1)."""
 
 
 class UpdateResult(NamedTuple):
@@ -157,8 +163,18 @@ class DQN:
             None if held is None else torch.from_numpy(held).to(self.device),
         )
 
-    def update(self, b: Transitions, weight: NDArray[np.float32] | None = None) -> UpdateResult:
-        """One gradient step on a batch, each sample's loss scaled by ``weight`` if given."""
+    def update(
+        self,
+        b: Transitions,
+        weight: NDArray[np.float32] | None = None,
+        demo: NDArray[np.bool_] | None = None,
+    ) -> UpdateResult:
+        """One gradient step on a batch, each sample's loss scaled by ``weight`` if given.
+
+        Rows where ``demo`` is true are demonstrations: they also get the large-margin
+        loss of DQfD (Hester et al. 2018), max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), so the
+        demonstrated action outscores every other by the margin.
+        """
         timed = self.sections
         s, s2 = self._states(b, False), self._states(b, True)
         actions = torch.from_numpy(b.action).to(self.device)
@@ -179,6 +195,8 @@ class DQN:
             if weight is not None:
                 per_sample = per_sample * torch.from_numpy(weight).to(self.device)
             loss = per_sample.mean()
+            if demo is not None and demo.any():
+                loss = loss + self.cfg.demo_weight * self._margin_loss(s, actions, demo)
         with timed("backward"):
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -191,12 +209,43 @@ class DQN:
         td = (target - q).detach().cpu().numpy().astype(np.float32)
         return UpdateResult(float(loss.item()), td)
 
-    def learn(self, replay: ReplayBuffer, rng: np.random.Generator) -> UpdateResult:
-        """One update on a batch from ``replay``: the one place prioritized replay is
-        handled (weights from the sample, new priorities back into the buffer)."""
+    def _margin_loss(self, s: StateBatch, actions: Tensor, demo: NDArray[np.bool_]) -> Tensor:
+        rows = torch.from_numpy(np.flatnonzero(demo)).to(self.device)
+        held = None if s.held is None else s.held[rows]
+        q_all = self.online.all_q(StateBatch(s.image[rows], s.hand[rows], held))
+        a_e = actions[rows].long().unsqueeze(1)
+        margin = torch.full_like(q_all, self.cfg.demo_margin).scatter_(1, a_e, 0.0)
+        best = (q_all + margin).max(dim=1).values  # masked actions stay at -inf
+        return (best - q_all.gather(1, a_e).squeeze(1)).mean()
+
+    def learn(
+        self, replay: ReplayBuffer, rng: np.random.Generator, demos: ReplayBuffer | None = None
+    ) -> UpdateResult:
+        """One update on a batch from ``replay`` (and ``demo_batch`` rows of ``demos``).
+
+        The one place prioritized replay is handled: importance weights from the
+        sample, new priorities back into the buffer. Demonstrations are sampled
+        uniformly and never overwritten.
+        """
+        parts, weights, flags = [], [], []
         with self.sections("sample"):
-            sample = replay.sample(self.cfg.batch_size, rng)
-        res = self.update(sample.batch, sample.weight)
-        with self.sections("priorities"):
-            replay.update_priorities(sample.slots, res.td_error)
+            sample = replay.sample(self.cfg.batch_size, rng) if len(replay) else None
+            if sample is not None:
+                parts.append(sample.batch)
+                n = len(sample.batch)
+                weights.append(np.ones(n, np.float32) if sample.weight is None else sample.weight)
+                flags.append(np.zeros(n, np.bool_))
+            if demos is not None and len(demos):
+                d = demos.sample(self.cfg.demo_batch, rng).batch
+                parts.append(d)
+                weights.append(np.ones(len(d), np.float32))
+                flags.append(np.ones(len(d), np.bool_))
+        if not parts:
+            raise ValueError("nothing to learn from: replay and demonstrations are empty")
+        batch = parts[0] if len(parts) == 1 else Transitions.concat(parts)
+        plain = sample is not None and sample.weight is None and len(parts) == 1
+        res = self.update(batch, None if plain else np.concatenate(weights), np.concatenate(flags))
+        if sample is not None:
+            with self.sections("priorities"):
+                replay.update_priorities(sample.slots, res.td_error[: len(sample.batch)])
         return res

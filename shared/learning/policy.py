@@ -8,6 +8,7 @@ task's ground-truth solver.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -15,7 +16,7 @@ import torch
 
 from shared.abstraction import AbstractState
 from shared.episode import Decision, Step
-from shared.lattice import index_to_action
+from shared.lattice import Lattice, action_to_index, index_to_action
 from shared.learning.qmodels import StateBatch, state_batch
 from shared.learning.spec import Evaluator
 from shared.tasks.base import Observation, Task
@@ -89,10 +90,16 @@ class QPolicy:
 
 
 class OraclePolicy:
-    """The task's ground-truth solver as a policy."""
+    """The task's ground-truth solver as a policy.
 
-    def __init__(self, task: Task) -> None:
+    With ``lattice``, each oracle action is snapped to the nearest lattice action
+    (same effector, nearest orientation modulo pi, then nearest position), which is
+    what is executed: the demonstrations a lattice policy can learn from.
+    """
+
+    def __init__(self, task: Task, lattice: Lattice | None = None) -> None:
         self.task = task
+        self.lattice = lattice
 
     def begin(self, observation: Observation) -> None:
         return None
@@ -101,4 +108,8 @@ class OraclePolicy:
         return None
 
     def select(self, observation: Observation, state: AbstractState) -> Decision:
-        return Decision(self.task.oracle())
+        action = self.task.oracle()
+        if self.lattice is None:
+            return Decision(action)
+        index = action_to_index(self.lattice, action, tol=math.inf)
+        return Decision(index_to_action(self.lattice, index), index)

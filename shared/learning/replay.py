@@ -85,6 +85,15 @@ class Transitions:
         return cls(**cols)
 
     @classmethod
+    def concat(cls, parts: Sequence[Transitions]) -> Transitions:
+        """The rows of ``parts``, in order (all k = 1 or all k = 2)."""
+        cols: dict[str, Any] = {}
+        for f in fields(cls):
+            values = [getattr(p, f.name) for p in parts]
+            cols[f.name] = None if values[0] is None else np.concatenate(values)
+        return cls(**cols)
+
+    @classmethod
     def of_steps(cls, steps: Sequence[Step]) -> Transitions:
         """The transitions of episode steps (``shared.episode.Step``)."""
         held = bool(steps) and steps[0].state.held is not None

@@ -1,0 +1,74 @@
+"""Learning from the oracles' demonstrations (DQfD's large-margin loss)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared.abstraction import HistoryTracker
+from shared.episode import run_episode
+from shared.heightmap import HeightmapContract
+from shared.lattice import Lattice
+from shared.learning.dense import DenseDeicticQ
+from shared.learning.dqn import DQN, DQNConfig
+from shared.learning.networks import ConvConfig
+from shared.learning.policy import OraclePolicy
+from shared.learning.qmodels import StateBatch
+from shared.learning.replay import ReplayBuffer, Transitions
+from shared.learning.spec import ModelSpec
+from shared.tasks import make_task
+from workers.recipes import resolve
+from workers.train import DemoAdder, train
+
+CPU = torch.device("cpu")
+
+
+def test_the_margin_loss_makes_the_demonstrated_action_the_best_through_dense() -> None:
+    """Gradients flow through dense evaluation: the demonstrated action wins by the margin."""
+    torch.manual_seed(0)
+    side, ps = 40, 0.01
+    image = HeightmapContract((side, side), ps, (-0.195, 0.195))
+    spec = ModelSpec(
+        "deictic", Lattice.rotated_grid(3, 3, 0.05, 2), image, 17, 1, ConvConfig(valid=True)
+    )
+    dense = DenseDeicticQ(spec.build())  # type: ignore[arg-type]
+    dqn = DQN(dense, DQNConfig(lr=3e-3, gamma=0.0, demo_weight=1.0), CPU)
+    rng = np.random.default_rng(0)
+    img = (rng.random((4, side, side)) * 0.05).astype(np.float32)
+    a_e = np.array([3, 11, 20, 30])
+    zero = np.zeros(4, np.float32)
+    batch = Transitions(img, zero, None, a_e, zero, img, zero, None, np.ones(4, np.float32))
+    demo = np.ones(4, np.bool_)
+    for _ in range(150):
+        dqn.update(batch, None, demo)
+    with torch.no_grad():
+        q = dense.all_q(StateBatch(torch.from_numpy(img), torch.zeros(4), None))
+    assert (q.argmax(dim=1).numpy() == a_e).all()
+    top2 = q.topk(2, dim=1).values
+    assert (top2[:, 0] - top2[:, 1] > 0.5).all()  # close to the 0.8 margin
+
+
+def test_oracle_demonstrations_snap_to_the_lattice_and_fill_their_own_replay() -> None:
+    task = make_task("block-align", stage=3)
+    try:
+        replay = ReplayBuffer(50, (100, 100), None)
+        policy = OraclePolicy(task, task.lattice)
+        res = run_episode(
+            task, policy, HistoryTracker(1, task.crop_size), (DemoAdder(replay),), seed=1
+        )
+    finally:
+        task.close()
+    assert res.success and len(replay) == res.steps
+    b = replay.gather(np.arange(len(replay)))
+    assert ((b.action >= 0) & (b.action < task.lattice.size)).all()
+
+
+def test_a_few_demonstrations_make_grid_disk_learn_in_forty_episodes(tmp_path: Path) -> None:
+    over = {"episodes": 40, "eval_every": 0, "eval_episodes": 50, "eps_start": 0.2}
+    cfg = resolve("grid-disk-5", "deictic", {**over, "demos": 20, "demo_pretrain": 300})
+    res = train(replace(cfg, out=tmp_path, progress=False))
+    assert res.final_eval.success_rate >= 0.7
+    assert res.env_steps <= 400
