@@ -1,7 +1,8 @@
 """block-align (paper §5.1, Figure 4): pick one block and place it in line with the other.
 
 Two objects (disks in curriculum stages 1-2, blocks after) lie at poses drawn
-from the stage's own lattice (Table 1, ``curricula/block_align.json``), and
+from the stage's own lattice (Table 1, ``curricula/block_align.json``; under
+``off_lattice`` within half a step and half an orientation step of one), and
 the action lattice is that stage's. The episode succeeds (+1, ends) when,
 after a step, nothing is held and the two objects are aligned:
 
@@ -89,9 +90,6 @@ class BlockAlign(SimTask):
         super().__init__(cfg)
         self.feasible = True
         self._rel_yaw = 0.0
-        pos = self.lattice.positions[0]
-        self.lattice_step = float(np.linalg.norm(pos[1] - pos[0])) if len(pos) > 1 else 0.0
-        """Distance between neighbouring lattice positions."""
 
     @property
     def disks(self) -> bool:
@@ -102,7 +100,8 @@ class BlockAlign(SimTask):
     def spawn(self, rng: np.random.Generator) -> None:
         # Each object lies at a lattice pose: a position of its own orientation's grid,
         # so a pick across it and a place one step along its axes are lattice actions
-        # (on a rotated lattice the grid of a 45-degree orientation is not grid 0).
+        # (on a rotated lattice the grid of a 45-degree orientation is not grid 0);
+        # off the lattice (``off_lattice``) near one.
         lat = self.lattice
         half = self.cfg.workspace.size / 2 - SPAWN_MARGIN
         min_dist = 0.09
@@ -113,6 +112,7 @@ class BlockAlign(SimTask):
                 (float(lat.positions[o, i, 0]), float(lat.positions[o, i, 1]), float(lat.thetas[o]))
                 for o, i in zip(orient, idx, strict=True)
             ]
+            poses = [self.spawn_pose(rng, *p) for p in poses]
             a, b = poses
             if math.hypot(a[0] - b[0], a[1] - b[1]) < min_dist:
                 continue

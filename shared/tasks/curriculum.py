@@ -1,4 +1,11 @@
-"""Curriculum stage tables, stored as data next to the tasks (paper §4, Table 1)."""
+"""Curriculum stage tables, stored as data next to the tasks (paper §4, Table 1).
+
+Each ``curricula/<name>.json`` holds a ``source`` line (the paper's table or
+section it follows, or "ours" where the paper gives no table) and a list of
+stages. A task exposes its table as ``task.stages`` and takes ``stage=N``
+(1-based; its default is the last stage, the full task); the trainer advances
+through the table from there (workers/train.py).
+"""
 
 from __future__ import annotations
 
@@ -20,6 +27,9 @@ class Stage:
     """Lattice orientations over [0, pi)."""
     actions: int
     """positions x orientations x 2 effectors."""
+    step: float | None = None
+    """Metres between neighbouring positions (the paper's step size, cube tasks); None:
+    the task spreads the positions over its lattice region."""
 
     @property
     def side(self) -> int:
@@ -31,7 +41,12 @@ def load_stages(name: str) -> tuple[Stage, ...]:
     """The stage table ``curricula/<name>.json``, checked for consistency."""
     text = resources.files("shared.tasks").joinpath("curricula", f"{name}.json").read_text()
     stages = tuple(Stage(**s) for s in json.loads(text)["stages"])
-    for s in stages:
-        if s.side**2 != s.positions or s.positions * s.orientations * 2 != s.actions:
+    for i, s in enumerate(stages, 1):
+        if (
+            s.stage != i
+            or s.side**2 != s.positions
+            or s.positions * s.orientations * 2 != s.actions
+            or (s.step is not None and not s.step > 0)
+        ):
             raise ValueError(f"curriculum {name} stage {s.stage} is inconsistent: {s}")
     return stages

@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, TypeVar
 
 import numpy as np
 
 from shared.footprint import Footprint, pick_height, place_height, support_height
 from shared.geometry import held_tcp_xy
 from shared.heightmap import Heightmap
-from shared.lattice import Action, Lattice
+from shared.lattice import Action, Lattice, action_to_index, index_to_action
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import Robot, ToolPose
 from shared.sim.depth_noise import DepthNoise
@@ -27,6 +27,7 @@ from shared.sim.gripper import FloatingGripper, GripperConfig
 from shared.sim.scene import PARK_Z, Scene, WorkspaceConfig
 from shared.sim.ur5 import UR5Twin
 from shared.tasks.base import Observation, StepResult, check_finite_action
+from shared.tasks.curriculum import Stage
 
 SPLITS = ("train", "test", "pose-train", "pose-test")
 """Generalisation splits every task offers (docs/contracts.md)."""
@@ -63,6 +64,10 @@ class SimTaskConfig:
     """'fast' (orthographic render) or 'stitched' (four perspective depth views)."""
     depth_noise: DepthNoise | None = None
     """Structured-light sensor noise on the stitched path's depth images."""
+    off_lattice: bool = False
+    """Off-lattice test condition: objects spawn at continuous poses, as on a real table,
+    each drawn lattice pose moved by up to half a lattice step in x and y and half an
+    orientation step in yaw (uniformly); the lattice and the success test are unchanged."""
     randomize: bool = False
     """Domain randomisation: friction and mass of every object drawn per episode."""
     friction_range: tuple[float, float] = (0.6, 1.2)
@@ -83,6 +88,30 @@ class SimTaskConfig:
             raise ValueError(f"robot must be one of {ROBOTS}, got {self.robot!r}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+
+
+C = TypeVar("C", bound=SimTaskConfig)
+
+
+def stage_config(cfg: C, stages: tuple[Stage, ...], stage: int, task: str) -> tuple[Stage, C]:
+    """Curriculum stage ``stage`` (1-based) of ``stages`` and ``cfg`` with its lattice.
+
+    The lattice has the stage's side x side positions and orientations, ``step`` apart
+    about the centre when the stage gives a step, else over the task's whole lattice
+    region. A stage whose lattice is the task's own leaves ``cfg`` as it was.
+    """
+    if not 1 <= stage <= len(stages):
+        raise ValueError(f"{task} has stages 1-{len(stages)}, got {stage}")
+    s = stages[stage - 1]
+    full = cfg.workspace.size - 2 * cfg.lattice_margin
+    margin = cfg.lattice_margin
+    if s.step is not None:
+        span = (s.side - 1) * s.step
+        if span > full + 1e-9:
+            raise ValueError(f"{task} stage {stage}: {s.side} positions {s.step} m apart overflow")
+        if span < full - 1e-9:
+            margin = (cfg.workspace.size - span) / 2
+    return s, replace(cfg, positions=s.side, orientations=s.orientations, lattice_margin=margin)
 
 
 def pose_train_region(x: float, y: float, theta: float) -> bool:
@@ -119,6 +148,9 @@ class SimTask:
             self.lattice = Lattice.rotated_grid(n, n, step, n_orientations=cfg.orientations)
         else:
             self.lattice = Lattice.grid(n, n, step, n_orientations=cfg.orientations)
+        pos = self.lattice.positions[0]
+        self.lattice_step = float(np.linalg.norm(pos[1] - pos[0])) if len(pos) > 1 else 0.0
+        """Distance between neighbouring lattice positions."""
         self.footprint = Footprint(jaws=cfg.gripper.jaws)
         self.scene = Scene(cfg.workspace)
         self.gripper = FloatingGripper(self.scene.client, cfg.gripper)
@@ -151,6 +183,43 @@ class SimTask:
     def oracle(self) -> Action:
         """An action that makes progress, computed from the true object poses."""
         raise NotImplementedError
+
+    # -- lattice ------------------------------------------------------------------
+
+    def spawn_pose(
+        self,
+        rng: np.random.Generator,
+        x: float,
+        y: float,
+        yaw: float,
+        max_turn: float | None = None,
+    ) -> tuple[float, float, float]:
+        """The pose an object drawn at lattice pose (x, y, yaw) spawns at.
+
+        On the lattice that pose itself; under ``off_lattice`` it is moved uniformly by up
+        to half a lattice step in x and y and by up to ``max_turn`` in yaw (default: half
+        an orientation step). Spawn loops test their constraints on the result, so
+        spacing and workspace limits hold off the lattice too; draws come from the
+        episode's stream, so a seed gives the same scene.
+        """
+        if not self.cfg.off_lattice:
+            return x, y, yaw
+        half = self.lattice_step / 2
+        turn = math.pi / self.lattice.n_orientations / 2 if max_turn is None else max_turn
+        dx, dy = rng.uniform(-half, half, 2)
+        return x + float(dx), y + float(dy), yaw + float(rng.uniform(-turn, turn))
+
+    def in_lattice_region(self, x: float, y: float) -> bool:
+        """Whether (x, y) lies in the square the lattice's positions span (the corners of a
+        rotated lattice's turned grids lie outside it, some off the table)."""
+        half = self.cfg.workspace.size / 2 - self.cfg.lattice_margin + 1e-6
+        return abs(x) <= half and abs(y) <= half
+
+    def lattice_action(self, action: Action) -> Action:
+        """The action of this task's lattice nearest ``action``: the nearest orientation
+        (mod pi), then the nearest position of that orientation's grid. An oracle passed
+        through it is a policy restricted to the lattice."""
+        return index_to_action(self.lattice, action_to_index(self.lattice, action, tol=math.inf))
 
     # -- episode ------------------------------------------------------------------
 
