@@ -3,8 +3,15 @@
 Eight rectangular blocks of varied sizes (two each of a 3 cm cube and 5, 7.5
 and 10 cm long blocks, by default) lie at lattice poses, 16 orientations over
 [0, pi), clear of each other and of each other's grasp: the open jaws, closing
-across a block's short side at its centre, touch nothing else. The lattice is
-the paper's: 40 x 40 positions x 16 orientations x 2 effectors = 51.2k actions.
+across a block's short side at its centre, touch nothing else. The lattice at
+the default, last curriculum stage is the paper's: 40 x 40 positions x 16
+orientations x 2 effectors = 51.2k actions; the paper's seven-stage
+curriculum is given only by its length, so its table is ours
+(``curricula/stack_rect.json``, docs/tasks.md): every stage keeps the whole
+workspace and alternately refines orientations and positions, as Table 1
+does, from 5 x 5 positions x 2 orientations (100 actions). Under
+``off_lattice`` each block lies within half a step and half an orientation
+step of a lattice pose, with the same clearances.
 
 Reward: after each step, every block that is not held and rests on another
 block gives +1 and is then removed from the table by the task, as the
@@ -32,7 +39,10 @@ from numpy.typing import NDArray
 from shared.geometry import wrap_angle
 from shared.lattice import Action
 from shared.tasks.base import StepResult
-from shared.tasks.sim_task import SimTask, SimTaskConfig
+from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.sim_task import SimTask, SimTaskConfig, stage_config
+
+STAGES: tuple[Stage, ...] = load_stages("stack_rect")
 
 BLOCKS: tuple[tuple[float, float, float], ...] = (
     *((0.03, 0.03, 0.03),) * 2,
@@ -51,6 +61,8 @@ ON_TOP = 0.006
 class StackRectConfig(SimTaskConfig):
     """stack-rect: the blocks and how far apart they spawn."""
 
+    stage: int = 7
+    """Curriculum stage 1-7 (``curricula/stack_rect.json``); 7 is the paper's 51.2k lattice."""
     blocks: tuple[tuple[float, float, float], ...] = BLOCKS
     """(short side, long side, height) of each block in metres; the short side must fit the
     jaws."""
@@ -59,7 +71,7 @@ class StackRectConfig(SimTaskConfig):
     edge: float = 0.005
     """Least gap in metres between a spawned block and the workspace edge."""
     positions: int = 40
-    """Lattice positions per side (paper: 51.2k actions)."""
+    """Lattice positions per side (paper: 51.2k actions; the stage sets it)."""
     orientations: int = 16
     """Lattice orientations over [0, pi) (paper §5.2)."""
 
@@ -96,7 +108,10 @@ class StackRect(SimTask):
     name = "stack-rect"
 
     def __init__(self, cfg: StackRectConfig | None = None) -> None:
-        self.rcfg = cfg or StackRectConfig()
+        cfg = cfg or StackRectConfig()
+        self.stages = STAGES
+        """The curriculum this task's stages come from (the trainer advances through it)."""
+        self.stage, self.rcfg = stage_config(cfg, STAGES, cfg.stage, self.name)
         super().__init__(self.rcfg)
         self.sizes: dict[int, tuple[float, float, float]] = {}
         """Body id -> (short side, long side, height)."""
@@ -143,7 +158,7 @@ class StackRect(SimTask):
                 for _ in range(500):
                     o = int(rng.integers(lat.n_orientations))
                     x, y = (float(v) for v in lat.positions[o, rng.integers(lat.n_positions)])
-                    yaw = float(lat.thetas[o])
+                    x, y, yaw = self.spawn_pose(rng, x, y, float(lat.thetas[o]))
                     if not self.accepts_pose(x, y, yaw):
                         continue
                     body = self.footprint_of(c.blocks[i], x, y, yaw, c.spacing / 2)
