@@ -2,7 +2,13 @@
 
 A cube and an upright mug lie on the table at lattice poses (positions and
 yaws of the task's own action lattice, the mug's yaw over the full turn, so
-its handle points anywhere). Rewards, after each step:
+its handle points anywhere; both positions on the grid of the cube's
+orientation, so that on a rotated lattice the pick across the cube and the
+place over the mug, at the same jaw angle, are lattice actions). The lattice
+is the curriculum stage's (``curricula/cube_in_mug.json``, ours: four nested
+grids, 5 x 5 x 2 to 29 x 29 x 16); the default, last stage is the task's own.
+Under ``off_lattice`` each lies within half a step and half an orientation
+step of a lattice pose, with the same clearances. Rewards, after each step:
 
 - +1 and the episode ends when nothing is held and the cube's centre is inside
   the mug: within the wall's inner radius of the mug's axis, between its floor
@@ -52,7 +58,10 @@ import pybullet
 from shared.lattice import Action
 from shared.sim.scene import IDENTITY, Part, Quaternion
 from shared.tasks.base import Observation, StepResult
-from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
+from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig, stage_config
+
+STAGES: tuple[Stage, ...] = load_stages("cube_in_mug")
 
 
 @dataclass(frozen=True)
@@ -260,6 +269,8 @@ class MovePenalty:
 class CubeInMugConfig(SimTaskConfig):
     """cube-in-mug: object sizes, the mug-moved penalty and its thresholds."""
 
+    stage: int = 4
+    """Curriculum stage 1-4 (``curricula/cube_in_mug.json``); 4 is the full task."""
     cube_size: float = 0.03
     """Cube side in metres."""
     mug_mass: float = 0.3
@@ -279,7 +290,10 @@ class CubeInMug(SimTask):
     name = "cube-in-mug"
 
     def __init__(self, cfg: CubeInMugConfig | None = None) -> None:
-        self.ccfg = cfg or CubeInMugConfig()
+        cfg = cfg or CubeInMugConfig()
+        self.stages = STAGES
+        """The curriculum this task's stages come from (the trainer advances through it)."""
+        self.stage, self.ccfg = stage_config(cfg, STAGES, cfg.stage, self.name)
         super().__init__(self.ccfg)
         self.mugs = TEST_MUGS if self.cfg.split == "test" else TRAIN_MUGS
         self.mug_shape = self.mugs[0]
@@ -290,17 +304,23 @@ class CubeInMug(SimTask):
 
     def spawn(self, rng: np.random.Generator) -> None:
         shape = self.mugs[int(rng.integers(len(self.mugs)))]
-        positions = self.lattice.positions[0]
-        thetas = self.lattice.thetas
+        lat = self.lattice
+        thetas = lat.thetas
         # The mug lies wholly inside the workspace; the cube far enough that the
         # jaws' span (52.5 mm half-length) around it never reaches the mug.
         inside = self.cfg.workspace.size / 2 - shape.reach_radius - 0.005
         apart = shape.reach_radius + 0.06 + self.ccfg.cube_size / math.sqrt(2)
         for _ in range(10_000):
-            i, j = rng.choice(len(positions), size=2, replace=False)
-            (xc, yc), (xm, ym) = positions[i], positions[j]
+            i, j = rng.choice(lat.n_positions, size=2, replace=False)
             yaw_c = float(rng.choice(thetas))
             yaw_m = float(rng.choice(thetas)) + math.pi * float(rng.integers(2))
+            # The cube's grid holds both: a quarter turn maps a grid onto itself, so either
+            # grasp of the cube and the place over the mug at its angle lie on the lattice.
+            grid = lat.positions[int(np.argmin(np.abs(thetas - yaw_c)))]
+            if not self.in_lattice_region(float(grid[i, 0]), float(grid[i, 1])):
+                continue
+            xc, yc, yaw_c = self.spawn_pose(rng, float(grid[i, 0]), float(grid[i, 1]), yaw_c)
+            xm, ym, yaw_m = self.spawn_pose(rng, float(grid[j, 0]), float(grid[j, 1]), yaw_m)
             if max(abs(xm), abs(ym)) > inside or math.hypot(xc - xm, yc - ym) < apart:
                 continue
             if self.accepts_pose(xc, yc, yaw_c) and self.accepts_pose(xm, ym, yaw_m):

@@ -7,7 +7,13 @@ hole pose A (split ``train``) or hole pose B (split ``test``, another position
 and orientation), the paper's Hole A / Hole B; the pose splits draw the hole
 pose at random from their own region, as the base's ``accepts_pose`` defines
 it, and every split draws the peg's pose at random. All poses are snapped to
-the task's action lattice, so a lattice policy can insert exactly.
+the task's action lattice, each to a position of its own orientation's grid
+(a rotated lattice's grids turn with the orientation), so a lattice policy can
+insert exactly. The lattice is the curriculum stage's
+(``curricula/peg_in_hole.json``, ours: four nested grids, 5 x 5 x 2 to
+29 x 29 x 16, poses A and B snapped to each); the default, last stage is the
+task's own. Under ``off_lattice`` the peg and the fixture each lie within half
+a step and half an orientation step of their lattice poses.
 
 The episode succeeds (+1, ends) when, after a step, nothing is held and the
 peg is inserted: its centre lies over the hole (inside the hole's square in
@@ -39,7 +45,10 @@ from shared.geometry import wrap_angle
 from shared.lattice import Action
 from shared.sim.scene import Part
 from shared.tasks.base import Observation
-from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
+from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig, stage_config
+
+STAGES: tuple[Stage, ...] = load_stages("peg_in_hole")
 
 Pose2 = tuple[float, float, float]
 
@@ -75,6 +84,8 @@ class FixtureShape:
 class PegInHoleConfig(SimTaskConfig):
     """peg-in-hole: peg and fixture sizes, and the two hole poses of Figure 1."""
 
+    stage: int = 4
+    """Curriculum stage 1-4 (``curricula/peg_in_hole.json``); 4 is the full task."""
     peg_side: float = 0.025
     peg_height: float = 0.06
     clearance: float = 0.004
@@ -102,7 +113,10 @@ class PegInHole(SimTask):
     fixture = ObjectRole(1)
 
     def __init__(self, cfg: PegInHoleConfig | None = None) -> None:
-        self.pcfg = cfg or PegInHoleConfig()
+        cfg = cfg or PegInHoleConfig()
+        self.stages = STAGES
+        """The curriculum this task's stages come from (the trainer advances through it)."""
+        self.stage, self.pcfg = stage_config(cfg, STAGES, cfg.stage, self.name)
         super().__init__(self.pcfg)
         self.hole_a = self._snap(self.pcfg.hole_a)
         self.hole_b = self._snap(self.pcfg.hole_b)
@@ -110,18 +124,24 @@ class PegInHole(SimTask):
         self.feasible = True
 
     def _snap(self, pose: Pose2) -> Pose2:
-        """The lattice pose nearest ``pose``."""
-        positions = self.lattice.positions[0]
-        i = int(np.argmin(np.hypot(positions[:, 0] - pose[0], positions[:, 1] - pose[1])))
+        """The lattice pose nearest ``pose``: its orientation, then a position of that grid."""
         thetas = self.lattice.thetas
         o = int(np.argmin([abs(wrap_angle(pose[2] - t, math.pi)) for t in thetas]))
+        positions = self.lattice.positions[o]
+        i = int(np.argmin(np.hypot(positions[:, 0] - pose[0], positions[:, 1] - pose[1])))
         return (float(positions[i, 0]), float(positions[i, 1]), float(thetas[o]))
+
+    def _lattice_pose(self, position: int, theta: float) -> Pose2:
+        """Position ``position`` of the grid of orientation ``theta``, at that yaw."""
+        o = int(np.argmin(np.abs(self.lattice.thetas - theta)))
+        x, y = self.lattice.positions[o, position]
+        return (float(x), float(y), theta)
 
     # -- scene --------------------------------------------------------------------
 
     def spawn(self, rng: np.random.Generator) -> None:
         c = self.pcfg
-        positions = self.lattice.positions[0]
+        n = self.lattice.n_positions
         thetas = self.lattice.thetas
         reach = c.fixture_shape.reach_radius
         inside = self.cfg.workspace.size / 2 - reach - 0.005
@@ -131,10 +151,14 @@ class PegInHole(SimTask):
             if self.cfg.split in ("train", "test"):
                 hole = self.hole_a if self.cfg.split == "train" else self.hole_b
             else:
-                i = int(rng.integers(len(positions)))
-                hole = (float(positions[i, 0]), float(positions[i, 1]), float(rng.choice(thetas)))
-            j = int(rng.integers(len(positions)))
-            peg = (float(positions[j, 0]), float(positions[j, 1]), float(rng.choice(thetas)))
+                i = int(rng.integers(n))
+                hole = self._lattice_pose(i, float(rng.choice(thetas)))
+            j = int(rng.integers(n))
+            peg = self._lattice_pose(j, float(rng.choice(thetas)))
+            if not self.in_lattice_region(peg[0], peg[1]):
+                continue
+            peg = self.spawn_pose(rng, *peg)
+            hole = self.spawn_pose(rng, *hole)
             if max(abs(hole[0]), abs(hole[1])) > inside:
                 continue
             if math.hypot(peg[0] - hole[0], peg[1] - hole[1]) < apart:
