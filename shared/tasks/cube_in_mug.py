@@ -323,6 +323,8 @@ class CubeInMug(SimTask):
             xm, ym, yaw_m = self.spawn_pose(rng, float(grid[j, 0]), float(grid[j, 1]), yaw_m)
             if max(abs(xm), abs(ym)) > inside or math.hypot(xc - xm, yc - ym) < apart:
                 continue
+            if not self.in_lattice_region(xc, yc):
+                continue  # moved off the lattice's square
             if self.accepts_pose(xc, yc, yaw_c) and self.accepts_pose(xm, ym, yaw_m):
                 break
         else:

@@ -112,7 +112,7 @@ class CubeTask(SimTask):
             d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
             if (
                 d[np.triu_indices(c.n_cubes, 1)].min() >= c.min_separation
-                and all(self.accepts_pose(*p) for p in poses)
+                and all(self.accepts_pose(*p) and self.in_lattice_region(p[0], p[1]) for p in poses)
                 and not self.solved_at(xy)
             ):
                 break

@@ -159,6 +159,8 @@ class PegInHole(SimTask):
                 continue
             peg = self.spawn_pose(rng, *peg)
             hole = self.spawn_pose(rng, *hole)
+            if not self.in_lattice_region(peg[0], peg[1]):
+                continue  # moved off the lattice's square
             if max(abs(hole[0]), abs(hole[1])) > inside:
                 continue
             if math.hypot(peg[0] - hole[0], peg[1] - hole[1]) < apart:
