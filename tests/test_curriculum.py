@@ -117,3 +117,30 @@ def test_last_stage_shortens_the_curriculum(tmp_path: Path) -> None:
         run.close()
     with pytest.raises(ValueError, match="last stage 9"):
         Trainer(cfg(9))
+
+
+@pytest.mark.parametrize(
+    "task,first,second", [("stack-3", 50, 162), ("stack-rect", 100, 200), ("peg-in-hole", 100, 512)]
+)
+def test_every_task_curriculum_starts_coarse_and_advances(
+    tmp_path: Path, task: str, first: int, second: int
+) -> None:
+    """The trainer finds each task's stage table (``task.stages``) and moves along it."""
+    run = Trainer(
+        TrainConfig(
+            task=task,
+            episodes=1,
+            out=tmp_path,
+            device="cpu",
+            progress=False,
+            curriculum=CurriculumConfig(),
+            eval_episodes=1,
+        )
+    )
+    try:
+        assert run.curriculum is not None and run.curriculum.stage == 1
+        assert run.task is not None and run.task.lattice.size == first
+        run.advance(2)
+        assert run.task.lattice.size == second and run.dqn.online.lattice.size == second
+    finally:
+        run.close()

@@ -205,3 +205,14 @@ def test_off_lattice_poses_keep_their_split(build: Build, name: str, split: str)
     task.reset(seed=1)
     for x, y, yaw in task.initial_poses:
         assert task.accepts_pose(x, y, yaw)
+
+
+@pytest.mark.parametrize("name", list(TABLES))
+def test_off_lattice_on_the_coarsest_stage_stays_on_the_table(build: Build, name: str) -> None:
+    """Half a 10 cm step is 5 cm: the moved poses must still pass each task's limits."""
+    task = build(name, stage=1, off_lattice=True)
+    for seed in range(6):
+        task.reset(seed=seed)
+        for x, y, _ in task.initial_poses:
+            assert task.cfg.workspace.contains(x, y)
+    assert _oracle_rate(task, range(EPISODES.get(name, 4)), snap=False) >= 0.8
