@@ -34,8 +34,9 @@ class StackCubes(CubeTask):
     name = "stack-cubes"
 
     def __init__(self, cfg: CubeTaskConfig | None = None) -> None:
-        super().__init__(cfg or CubeTaskConfig())
-        self.name = f"stack-{self.ccfg.n_cubes}"
+        cfg = cfg or CubeTaskConfig()
+        self.name = f"stack-{cfg.n_cubes}"
+        super().__init__(cfg)
 
     def towers(self) -> list[list[int]]:
         """Cubes not held, grouped into towers from the table up (a lone cube is a tower)."""
