@@ -72,20 +72,34 @@ def add_task_options(p: argparse.ArgumentParser) -> None:
         choices=("train", "test", "pose-train", "pose-test"),
         help="generalisation split (simulated tasks; default train)",
     )
-    p.add_argument("--stage", type=positive_int, help="curriculum stage (block-align: 1-8)")
+    p.add_argument(
+        "--stage", type=positive_int, help="curriculum stage (default: the task's last)"
+    )
     p.add_argument(
         "--robot",
         choices=("floating", "ur5"),
         help="simulated tasks: floating gripper (default) or the UR5 twin, as on the robot",
     )
+    p.add_argument(
+        "--off-lattice",
+        action="store_true",
+        default=None,
+        help="objects at continuous poses and yaws, as on a real table (docs/evaluation.md)",
+    )
 
 
 def task_options(a: argparse.Namespace) -> dict[str, object]:
-    """Options for make_task from --split/--stage; refused for tasks that lack them."""
-    pairs = (("split", a.split), ("stage", a.stage), ("robot", a.robot))
+    """Options for make_task from --split/--stage/--robot/--off-lattice; refused for tasks
+    that lack them."""
+    pairs = (
+        ("split", a.split),
+        ("stage", a.stage),
+        ("robot", a.robot),
+        ("off_lattice", getattr(a, "off_lattice", None)),
+    )
     opts = {k: v for k, v in pairs if v is not None}
     if opts and a.task is not None and not TASKS[a.task].simulated:
-        raise UsageError(f"{a.task} takes no {' or '.join('--' + k for k in opts)}")
+        raise UsageError(f"{a.task} takes no {' or '.join('--' + k.replace('_', '-') for k in opts)}")
     return opts
 
 
