@@ -99,7 +99,8 @@ def task_options(a: argparse.Namespace) -> dict[str, object]:
     )
     opts = {k: v for k, v in pairs if v is not None}
     if opts and a.task is not None and not TASKS[a.task].simulated:
-        raise UsageError(f"{a.task} takes no {' or '.join('--' + k.replace('_', '-') for k in opts)}")
+        flags = " or ".join("--" + k.replace("_", "-") for k in opts)
+        raise UsageError(f"{a.task} takes no {flags}")
     return opts
 
 
