@@ -195,7 +195,8 @@ def test_embedded_train_with_two_workers_learns_grid_disk(tmp_path: Path) -> Non
         done = json.loads((out / f"worker-{i}.log").read_text().strip().splitlines()[-1])
         assert done["worker"] == f"w{i}" and done["episodes"] > 0
     p = subprocess.run(
-        [DEICTIC, "eval", "--checkpoint", str(out / "checkpoint.safetensors"), "--episodes", "50"],
+        # The shipped policy: the best on validation episodes, scored on the test stream.
+        [DEICTIC, "eval", "--checkpoint", str(out / "best.safetensors"), "--episodes", "50"],
         capture_output=True,
         text=True,
         timeout=120,

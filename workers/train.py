@@ -23,7 +23,6 @@ from tqdm import tqdm
 from shared import __version__, seeding
 from shared.abstraction import HistoryTracker
 from shared.episode import PassiveObserver, Step, run_episode
-from shared.heightmap import HeightmapContract
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
 from shared.learning.dense import dense_network
 from shared.learning.device import resolve_device
@@ -36,7 +35,7 @@ from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import ModelSpec, evaluator, trainable
 from shared.learning.value import ValueNet
 from shared.profiling import OFF, Sections
-from shared.tasks import Task, make_task
+from shared.tasks import Task, TaskLayout, make_task, task_layout
 from workers.curriculum import Curriculum, CurriculumConfig
 from workers.curves import plot_training_curve
 from workers.evaluate import EvalResult, rollout
@@ -168,37 +167,34 @@ class Trainer:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
                 raise ValueError("dense evaluation is for deictic Q' without the hierarchy")
             self.options["rotated_lattice"] = True
+        self.sections: Sections = OFF
+        """Where a training step's time goes, when :meth:`profile` turned it on."""
         self.task: Task | None = None
         self.eval_task: Task | None = None
         self.curriculum: Curriculum | None = None
-        self._open_tasks()
-        task = self._any_task()
+        layout = task_layout(cfg.task, **self.options)
         if cfg.dense:
-            self.conv, crop = dense_network(cfg.conv, task.crop_size)
-            if crop != task.crop_size:
+            self.conv, crop = dense_network(cfg.conv, layout.crop_size)
+            if crop != layout.crop_size:
                 # The task's patch is what Q' sees, the height heuristic tests and
                 # the checkpoint declares; task_options carry it to eval and server.
                 self.options["crop_size"] = crop
-                self._open_tasks()
-                task = self._any_task()
         if cfg.curriculum is not None:
-            stages = getattr(task, "stages", None)
+            stages = layout.stages
             if stages is None:
                 raise ValueError(f"{cfg.task} has no curriculum stages to advance through")
-            if "stage" not in self.options:
-                self.options["stage"] = 1
-                self._open_tasks()
-                task = self._any_task()
+            self.options.setdefault("stage", 1)
             last = cfg.curriculum.last_stage or len(stages)
             if not 1 <= last <= len(stages):
                 raise ValueError(f"{cfg.task} has stages 1-{len(stages)}, not a last stage {last}")
             self.curriculum = Curriculum(int(self.options["stage"]), last, cfg.curriculum)
-        first = task.reset(seed=seeding.episode_seed(cfg.seed, "train", 0))
+        self._open_tasks()
+        layout = self.layout
         self.spec = ModelSpec(
             cfg.algo,
-            task.lattice,
-            HeightmapContract.of(first.heightmap),
-            task.crop_size,
+            layout.lattice,
+            layout.heightmap,
+            layout.crop_size,
             cfg.k,
             self.conv,
             cfg.min_patch_height,
@@ -206,12 +202,12 @@ class Trainer:
             cfg.hand_mask,
         )
         """What the model is: the checkpoint and the weights messages carry it."""
-        value = ValueNet(cfg.k, task.crop_size, cfg.conv) if cfg.dqn.value_target else None
+        value = ValueNet(cfg.k, layout.crop_size, cfg.conv) if cfg.dqn.value_target else None
         self.dqn: DQN = DQN(evaluator(self.spec.build()), cfg.dqn, self.device, value)
         self.replay: ReplayBuffer = self._new_replay()
         self.demo_replay: ReplayBuffer | None = None
         """Oracle demonstrations of the current stage (never overwritten), or None."""
-        self.tracker: HistoryTracker = HistoryTracker(cfg.k, task.crop_size)
+        self.tracker: HistoryTracker = HistoryTracker(cfg.k, layout.crop_size)
         self.ep_rows: list[dict[str, float | int | str]] = []
         self.eval_rows: list[dict[str, float | int | str]] = []
         # Rows reach disk as they are made, so an interrupted run keeps its log.
@@ -227,8 +223,6 @@ class Trainer:
         """Environment steps spent on demonstrations (not counted in env_steps)."""
         self.play_demos()
         self.env_steps: int = 0
-        self.sections: Sections = OFF
-        """Where a training step's time goes, when :meth:`profile` turned it on."""
 
     def _write_settings(self) -> None:
         """settings.json: what this run resolved, so it can be audited and repeated."""
@@ -243,16 +237,19 @@ class Trainer:
         }
         (self.out / "settings.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
 
-    def _any_task(self) -> Task:
-        task = self.task or self.eval_task
-        assert task is not None
-        return task
-
     def _open_tasks(self) -> None:
+        """The layout of the current stage; the acting task (in one process). The
+        evaluation task opens when first needed (:meth:`evaluate`)."""
         self._close_tasks()
+        self.layout: TaskLayout = task_layout(self.cfg.task, **self.options)
         if self.acts:
             self.task = make_task(self.cfg.task, **self.options)
-        self.eval_task = make_task(self.cfg.task, **self.options)
+            self.task.sections = self.sections  # type: ignore[attr-defined]
+
+    def _evaluation_task(self) -> Task:
+        if self.eval_task is None:
+            self.eval_task = make_task(self.cfg.task, **self.options)
+        return self.eval_task
 
     def _close_tasks(self) -> None:
         for t in (self.task, self.eval_task):
@@ -365,11 +362,11 @@ class Trainer:
 
     def evaluate(self, episode: int) -> EvalResult:
         """Greedy success on the evaluation scenes; logged to ``eval.csv``."""
-        assert self.eval_task is not None
+        task = self._evaluation_task()
         res = rollout(
             QPolicy(self.dqn.online, self.device),
-            self.eval_task,
-            HistoryTracker(self.cfg.k, self.eval_task.crop_size),
+            task,
+            HistoryTracker(self.cfg.k, task.crop_size),
             self.cfg.eval_episodes,
             self.cfg.seed,
             stream="validation",
@@ -432,15 +429,15 @@ class Trainer:
         """
         self.options["stage"] = stage
         self._open_tasks()
-        task = self._any_task()
+        lattice = self.layout.lattice
         image = self.spec.heightmap  # the workspace grid does not change with the stage
-        self.spec = self.spec.on(task.lattice, image)
+        self.spec = self.spec.on(lattice, image)
         online = trainable(self.dqn.online)
         model: QFunction
         if isinstance(online, FlatQ):
-            model = online.with_new_head(task.lattice)
+            model = online.with_new_head(lattice)
         else:
-            model = retarget(online, task.lattice, image)
+            model = retarget(online, lattice, image)
         value = None if self.dqn.value is None else self.dqn.value.net  # V' is lattice-free
         self.dqn = DQN(evaluator(model), self.cfg.dqn, self.device, value, self.dqn.updates)
         self.replay = self._new_replay()

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
 
+from shared.heightmap import HeightmapContract
+from shared.lattice import Lattice
 from shared.tasks.base import Observation, StepResult, Task
 
 
@@ -97,6 +99,45 @@ _SPECS = [
 TASKS: Mapping[str, TaskSpec] = MappingProxyType({s.name: s for s in _SPECS})
 
 
+@dataclass(frozen=True, eq=False)
+class TaskLayout:
+    """What a model for a task is built on, without a simulator: its action lattice,
+    patch side, episode length, heightmap grid and curriculum stages."""
+
+    lattice: Lattice
+    crop_size: int
+    max_steps: int
+    heightmap: HeightmapContract
+    stages: tuple[Any, ...] | None
+    """The task's curriculum stage table, or None for a task without one."""
+
+
+def task_layout(name: str, **options: object) -> TaskLayout:
+    """The layout of task ``name`` with ``options``, without opening a simulator.
+
+    The Zenoh learner builds its model from this: its episodes come from the
+    workers, so it needs the lattice, not a scene.
+    """
+    spec = TASKS.get(name)
+    if spec is None:
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
+    try:
+        task = spec.make(**options, **({"physics": False} if spec.simulated else {}))
+    except (TypeError, ValueError) as err:
+        raise TaskConfigError(f"{name}: {err}") from err
+    try:
+        cfg = getattr(task, "cfg", None)
+        if spec.simulated and cfg is not None:
+            ws = cfg.workspace
+            grid = HeightmapContract(ws.shape, ws.pixel_size, ws.origin)
+        else:
+            grid = HeightmapContract.of(task.reset(seed=0).heightmap)
+        stages = getattr(task, "stages", None)
+        return TaskLayout(task.lattice, task.crop_size, task.max_steps, grid, stages)
+    finally:
+        task.close()
+
+
 def make_task(name: str, **options: object) -> Task:
     """Build the task registered as ``name``; options override its config."""
     spec = TASKS.get(name)
@@ -113,7 +154,9 @@ __all__ = [
     "Observation",
     "StepResult",
     "Task",
+    "TaskLayout",
     "TaskSpec",
     "UnknownTaskError",
     "make_task",
+    "task_layout",
 ]

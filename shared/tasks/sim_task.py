@@ -69,6 +69,9 @@ class SimTaskConfig:
     """Off-lattice test condition: objects spawn at continuous poses, as on a real table,
     each drawn lattice pose moved by up to half a lattice step in x and y and half an
     orientation step in yaw (uniformly); the lattice and the success test are unchanged."""
+    physics: bool = True
+    """False builds the task's layout only (lattice, patch, stages, heightmap grid) and
+    no simulator: what ``shared.tasks.task_layout`` reads; such a task cannot reset."""
     randomize: bool = False
     """Domain randomisation: friction and mass of every object drawn per episode."""
     friction_range: tuple[float, float] = (0.6, 1.2)
@@ -155,13 +158,15 @@ class SimTask:
         self.lattice_step = float(np.linalg.norm(pos[1] - pos[0])) if len(pos) > 1 else 0.0
         """Distance between neighbouring lattice positions."""
         self.footprint = Footprint(jaws=cfg.gripper.jaws)
+        self.objects: list[int] = []
+        if not cfg.physics:
+            return  # the layout only: no pybullet client
         self.scene = Scene(cfg.workspace)
         self.gripper = FloatingGripper(self.scene.client, cfg.gripper)
         self.arm = UR5Twin(self.scene.client, gripper=self.gripper) if cfg.robot == "ur5" else None
         self.robot: Robot = self.arm if self.arm is not None else self.gripper
         # On the arm every move is driven, so the primitives start from travel height.
         self.primitive = cfg.primitive if self.arm is None else PrimitiveConfig()
-        self.objects: list[int] = []
         self.initial_poses: list[tuple[float, float, float]] = []
         """(x, y, yaw) each object was spawned at, this episode."""
         self.held: int | None = None
@@ -240,6 +245,8 @@ class SimTask:
         return True
 
     def reset(self, seed: int | None = None) -> Observation:
+        if not self.cfg.physics:
+            raise RuntimeError(f"{self.name} was built as a layout only (physics=False)")
         if seed is not None:
             self._rng = self.seed_for(seed)
             self._noise_rng = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
@@ -278,7 +285,8 @@ class SimTask:
         return StepResult(obs, r, done, truncated, info)
 
     def close(self) -> None:
-        self.scene.close()
+        if self.cfg.physics:
+            self.scene.close()
 
     # -- mechanics ------------------------------------------------------------------
 
