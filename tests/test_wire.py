@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import copy
+import random
+from collections.abc import Callable
 from dataclasses import replace
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -16,6 +20,7 @@ from shared.learning.networks import ConvConfig
 from shared.learning.replay import Transitions
 from shared.learning.spec import ModelSpec
 from workers.wire import (
+    MAX_MESSAGE_BYTES,
     WIRE_VERSION,
     ControlMeta,
     TransitionsMeta,
@@ -178,3 +183,117 @@ def test_truncated_or_corrupted_never_crashes(cut: int, flip: int) -> None:
     except WireError:
         return
     assert msg.meta.steps == 3  # a flip inside array data still decodes, consistently
+
+
+# ----- mutation fuzzing: every decoder, every kind of damage -----
+
+FUZZ_INPUTS = 10_000
+"""Mutated inputs each decoder must turn into WireError (the issue asks for >= 10,000)."""
+_NASTY: list[object] = [
+    None, True, False, 0, -1, 1, 2**31, 2**32 + 1, 2**62, 2**63 - 1, -(2**63), 2**64 - 1,
+    0.5, -0.0, float("nan"), float("inf"), "", "x", "<f4", "|b1", "O", "<U8", b"", b"\x00" * 9,
+    [], [0], [-1], [2**32, 2**32], [2**40, 2**40, 2**40], [3, 5, 5], [True, 1],
+    [1] * 64, {}, {"a": 1}, {"dtype": "<f4", "shape": [0], "data": b""}, [[[]]],
+]  # fmt: skip
+
+
+def _spec() -> ModelSpec:
+    return ModelSpec(
+        "deictic", Lattice.grid(3, 3, 0.05), HeightmapContract((9, 9), 0.01, (0, 0)), 5, 1,
+        ConvConfig(),
+    )  # fmt: skip
+
+
+def _valid_messages() -> dict[str, bytes]:
+    control = ControlMeta(
+        learner_id="abc", task="grid-disk-5", task_options={"stage": 1}, epsilon=0.5, gamma=0.9,
+        weights_version=3, updates=60, episodes=10, acks={"w0": (7, 4)},
+    )  # fmt: skip
+    return {
+        "transitions": encode(meta(), episode(k2=True)),
+        "weights": encode_weights(WeightsMeta(version=1, updates=2, model=_spec()), b"blob"),
+        "control": encode_control(control),
+    }
+
+
+def _paths(obj: object, at: tuple[object, ...] = ()) -> list[tuple[object, ...]]:
+    """Every place inside a decoded envelope a value sits."""
+    out = [at]
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            out += _paths(v, (*at, k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            out += _paths(v, (*at, i))
+    return out
+
+
+def _mutate(raw: bytes, rng: random.Random) -> bytes:
+    """One random mutation of a valid message: at the byte level or inside the envelope."""
+    b = bytearray(raw)
+    op = rng.randrange(8)
+    if op == 0:  # flip bytes
+        for _ in range(rng.randint(1, 8)):
+            b[rng.randrange(len(b))] ^= rng.randint(1, 255)
+        return bytes(b)
+    if op == 1:  # truncate
+        return bytes(b[: rng.randrange(len(b))])
+    if op == 2:  # splice in random bytes
+        i = rng.randrange(len(b))
+        return bytes(b[:i] + rng.randbytes(rng.randint(1, 16)) + b[i:])
+    if op == 3:  # duplicate or drop a slice
+        i, j = sorted(rng.sample(range(len(b)), 2))
+        return bytes(b[:j] + b[i:j] + b[j:]) if rng.random() < 0.5 else bytes(b[:i] + b[j:])
+    env = msgpack.unpackb(raw, raw=False)
+    for _ in range(rng.randint(1, 3)):
+        path = rng.choice(_paths(env)[1:])
+        parent: Any = env
+        for p in path[:-1]:
+            parent = parent[p]
+        key = path[-1]
+        if op <= 5 or not isinstance(parent, dict):  # replace a value with a nasty one
+            parent[key] = copy.deepcopy(rng.choice(_NASTY))
+        elif op == 6:  # remove a field
+            del parent[key]
+        else:  # add an unknown field
+            parent[f"x{rng.randrange(9)}"] = copy.deepcopy(rng.choice(_NASTY))
+    return msgpack.packb(env, use_bin_type=True)
+
+
+def test_mutated_messages_only_ever_raise_wire_errors() -> None:
+    """10,000 mutations of each valid message: decoding succeeds or raises WireError from
+    the decoder's own checks; nothing reaches the catch-all backstop, nothing else escapes."""
+    decoders: dict[str, Callable[[bytes], object]] = {
+        "transitions": decode_transitions,
+        "weights": decode_weights,
+        "control": decode_control,
+    }
+    rng = random.Random(15)
+    backstop: dict[str, list[str]] = {k: [] for k in decoders}
+    rejected = dict.fromkeys(decoders, 0)
+    for kind, raw in _valid_messages().items():
+        decoders[kind](raw)  # the unmutated message decodes
+        for _ in range(FUZZ_INPUTS):
+            bad = _mutate(raw, rng)
+            try:
+                decoders[kind](bad)
+            except WireError as e:  # UnknownVersion is one
+                rejected[kind] += 1
+                if e.__cause__ is not None:
+                    backstop[kind].append(repr(e))
+    assert backstop == {k: [] for k in decoders}, backstop
+    assert all(n > FUZZ_INPUTS // 2 for n in rejected.values()), rejected
+
+
+def test_a_shape_past_int64_is_a_wire_error() -> None:
+    """The issue's message: a declared shape whose int64 product wraps to 0."""
+    env = msgpack.unpackb(encode(meta(), episode()), raw=False)
+    env["arrays"]["image"]["shape"] = [2**32, 2**32, 0 + 1]
+    env["arrays"]["image"]["data"] = b""
+    with pytest.raises(WireError, match="shape|bytes"):
+        decode_transitions(msgpack.packb(env, use_bin_type=True))
+    env["arrays"]["image"]["shape"] = [2**31 - 1] * 4
+    with pytest.raises(WireError):
+        decode_transitions(msgpack.packb(env, use_bin_type=True))
+    with pytest.raises(WireError, match="exceeds"):
+        decode_transitions(b"\x00" * (MAX_MESSAGE_BYTES + 1))

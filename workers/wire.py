@@ -9,14 +9,20 @@ Every message is one msgpack map::
 
 Arrays travel as raw little-endian numpy bytes with their dtype and shape;
 decoding checks the dtype against a whitelist and the byte count against the
-shape. Anything that does not parse raises :class:`WireError`
-(:class:`UnknownVersion` for another version), so a receiver can drop the
-message and count it. ``docs/distributed.md`` documents the fields.
+shape. Every size is bounded before it is used (message bytes, arrays per
+message, dimensions per array, rows per dimension) and computed with Python
+integers, so no declared shape can overflow into a false match. Anything that
+does not parse raises :class:`WireError` (:class:`UnknownVersion` for another
+version), so a receiver can drop the message and count it; an unforeseen
+exception inside a decoder is turned into a WireError too, so no bytes from
+the network can raise anything else. ``docs/distributed.md`` documents the
+fields.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
@@ -32,6 +38,15 @@ WIRE_VERSION = 1
 Kind = Literal["transitions", "weights", "control"]
 _DTYPES = frozenset({"<f4", "<f8", "<i8", "<i4", "|u1", "|b1"})
 _M = TypeVar("_M", bound=BaseModel)
+_T = TypeVar("_T")
+MAX_MESSAGE_BYTES = 256 * 2**20
+"""Largest envelope a decoder reads (weights of the biggest model are a few MB)."""
+MAX_ARRAYS = 32
+"""Most arrays one message may carry (a k = 2 transitions message has 12)."""
+MAX_NDIM = 8
+"""Most dimensions one array may declare."""
+MAX_DIM = 2**31 - 1
+"""Largest extent of one dimension."""
 
 
 class WireError(ValueError):
@@ -136,6 +151,29 @@ def encode(
 
 def decode(raw: bytes, kind: Kind) -> Message:
     """Parse and validate one envelope of ``kind``; raises WireError on anything wrong."""
+    return _guard(_decode, raw, kind)
+
+
+def _guard(fn: Callable[..., _T], raw: bytes, *args: Any) -> _T:
+    """``fn(raw, *args)`` with any exception but a WireError turned into one.
+
+    The checks below are meant to catch every malformed message themselves; this is
+    the backstop that keeps a missed case from killing a receive thread. Its errors
+    keep their cause (``__cause__``), so tests can tell a backstop catch from a check.
+    """
+    if not isinstance(raw, bytes | bytearray | memoryview):
+        raise WireError(f"a message is bytes, not {type(raw).__name__}")
+    if len(raw) > MAX_MESSAGE_BYTES:
+        raise WireError(f"message of {len(raw)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    try:
+        return fn(raw, *args)
+    except WireError:
+        raise
+    except Exception as e:  # a missed case: still a malformed message, not a crash
+        raise WireError(f"undecodable message: {type(e).__name__}: {e}") from e
+
+
+def _decode(raw: bytes, kind: Kind) -> Message:
     try:
         env = msgpack.unpackb(raw, raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several unrelated types on bad bytes
@@ -154,32 +192,52 @@ def decode(raw: bytes, kind: Kind) -> Message:
     return Message(kind, meta, arrays, blob)
 
 
+def _shape(name: object, shape: object) -> tuple[int, ...]:
+    """A declared shape, checked: a short list of non-negative, bounded ints (no bools)."""
+    if not isinstance(shape, list) or len(shape) > MAX_NDIM:
+        raise WireError(f"array {name!r}: bad shape {shape!r}")
+    for n in shape:
+        if type(n) is not int or not 0 <= n <= MAX_DIM:
+            raise WireError(f"array {name!r}: bad shape {shape!r}")
+    return tuple(shape)
+
+
 def _arrays(packed: object) -> dict[str, NDArray[Any]]:
     if not isinstance(packed, dict):
         raise WireError("arrays is not a map")
+    if len(packed) > MAX_ARRAYS:
+        raise WireError(f"{len(packed)} arrays, at most {MAX_ARRAYS}")
     out: dict[str, NDArray[Any]] = {}
     for name, spec in packed.items():
+        if not isinstance(name, str):
+            raise WireError(f"array name {name!r} is not a string")
         if not isinstance(spec, dict):
             raise WireError(f"array {name!r} is not a map")
-        dtype, shape, data = spec.get("dtype"), spec.get("shape"), spec.get("data")
-        if dtype not in _DTYPES:
+        dtype, data = spec.get("dtype"), spec.get("data")
+        if not isinstance(dtype, str) or dtype not in _DTYPES:
             raise WireError(f"array {name!r}: dtype {dtype!r} not allowed")
-        if not isinstance(shape, list) or not all(isinstance(n, int) and n >= 0 for n in shape):
-            raise WireError(f"array {name!r}: bad shape {shape!r}")
+        shape = _shape(name, spec.get("shape"))
         if not isinstance(data, bytes):
             raise WireError(f"array {name!r}: data is not bytes")
         dt = np.dtype(dtype)
-        if int(np.prod(shape, dtype=np.int64)) * dt.itemsize != len(data):
+        # Python ints: a product of bounded extents cannot wrap around as int64 would.
+        if math.prod(shape) * dt.itemsize != len(data):
             raise WireError(f"array {name!r}: {len(data)} bytes do not fill shape {shape}")
         out[name] = np.frombuffer(data, dtype=dt).reshape(shape)
     return out
 
 
 def _validate(model: type[_M], meta: object) -> _M:
+    if not isinstance(meta, dict):
+        raise WireError(f"bad {model.__name__}: not a map")
     try:
         return model.model_validate(meta)
     except ValidationError as e:
         raise WireError(f"bad {model.__name__}: {e.error_count()} errors") from None
+    except (TypeError, KeyError, AttributeError, IndexError, ValueError) as e:
+        # Nested types (ModelSpec's lattice, heightmap) validate in their own
+        # constructors, whose errors pydantic does not all wrap.
+        raise WireError(f"bad {model.__name__}: {type(e).__name__}: {e}") from None
 
 
 _META: dict[str, type[_Meta]] = {
@@ -209,7 +267,11 @@ def encode_transitions(
 
 def decode_transitions(raw: bytes) -> TransitionsMsg:
     """A transitions message whose columns all agree on the episode's number of steps."""
-    msg = decode(raw, "transitions")
+    return _guard(_decode_transitions, raw)
+
+
+def _decode_transitions(raw: bytes) -> TransitionsMsg:
+    msg = _decode(raw, "transitions")
     assert isinstance(msg.meta, TransitionsMeta)
     a, n = dict(msg.arrays), msg.meta.steps
     priority = a.pop(PRIORITY, None)
@@ -231,7 +293,12 @@ def encode_weights(meta: WeightsMeta, safetensors_bytes: bytes) -> bytes:
 
 
 def decode_weights(raw: bytes) -> tuple[WeightsMeta, bytes]:
-    msg = decode(raw, "weights")
+    """A weights message: its meta and the safetensors blob (parsed by the receiver)."""
+    return _guard(_decode_weights, raw)
+
+
+def _decode_weights(raw: bytes) -> tuple[WeightsMeta, bytes]:
+    msg = _decode(raw, "weights")
     assert isinstance(msg.meta, WeightsMeta)
     if msg.blob is None:
         raise WireError("weights message without a blob")
@@ -243,6 +310,11 @@ def encode_control(meta: ControlMeta) -> bytes:
 
 
 def decode_control(raw: bytes) -> ControlMeta:
-    msg = decode(raw, "control")
+    """A control message's meta."""
+    return _guard(_decode_control, raw)
+
+
+def _decode_control(raw: bytes) -> ControlMeta:
+    msg = _decode(raw, "control")
     assert isinstance(msg.meta, ControlMeta)
     return msg.meta
