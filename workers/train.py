@@ -391,8 +391,7 @@ class Trainer:
 
     def finish(self, last_eval: EvalResult) -> TrainResult:
         """Write checkpoint, stages and curve; the run's result."""
-        cfg, task = self.cfg, self.task
-        assert task is not None
+        cfg = self.cfg
         out = self.out
         switches = [] if self.curriculum is None else self.curriculum.switches
         if self.curriculum is not None:
