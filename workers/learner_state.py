@@ -7,6 +7,12 @@ groups and non-tensor state, plus the run's counters (updates, episodes, env
 steps, stage, epsilon, weights version). Written to a temporary file and moved
 into place with ``os.replace``, so a reader (or a restart after ``kill -9``)
 only ever sees a whole file.
+
+Beside it, ``replay.safetensors`` holds the replay buffer's rows (oldest first,
+bounded in bytes: the newest rows that fit) and, for prioritized replay, their
+sum-tree leaves, with JSON naming the counters it was written at. A learner
+killed with ``kill -9`` restarts with both, so it loses only the transitions
+that arrived after the last checkpoint.
 """
 
 from __future__ import annotations
@@ -14,16 +20,23 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from safetensors import SafetensorError, safe_open
+from safetensors.numpy import load_file as load_numpy
+from safetensors.numpy import save_file as save_numpy
 from safetensors.torch import load_file, save_file
 
 STATE_KEY = "deictic_learner"
 STATE_VERSION = 1
+REPLAY_KEY = "deictic_replay"
+REPLAY_VERSION = 1
 
 
 class LearnerStateError(ValueError):
@@ -90,15 +103,40 @@ def save_state(
         tensors.update(t)
         optim[name] = rest
     meta = {"version": STATE_VERSION, "counters": asdict(counters), "optim": optim}
+    _atomic(path, lambda tmp: save_file(tensors, tmp, metadata={STATE_KEY: json.dumps(meta)}))
+
+
+def _atomic(path: Path, write: Callable[[str], None]) -> None:
+    """``write`` a temporary file beside ``path`` and move it into place."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
-        save_file(tensors, tmp, metadata={STATE_KEY: json.dumps(meta)})
+        write(tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def save_replay(path: Path, state: dict[str, NDArray[Any]], counters: Counters) -> None:
+    """Write a replay buffer's ``state_dict()`` atomically, tagged with ``counters``."""
+    meta = {"version": REPLAY_VERSION, "counters": asdict(counters)}
+    arrays = {k: np.ascontiguousarray(v) for k, v in state.items()}
+    _atomic(path, lambda tmp: save_numpy(arrays, tmp, metadata={REPLAY_KEY: json.dumps(meta)}))
+
+
+def load_replay(path: Path) -> tuple[dict[str, NDArray[Any]], Counters]:
+    """A replay state file's arrays and counters, or raise LearnerStateError."""
+    try:
+        with safe_open(str(path), framework="np") as f:
+            header = f.metadata() or {}
+        meta = json.loads(header[REPLAY_KEY])
+        if meta.get("version") != REPLAY_VERSION:
+            raise LearnerStateError(f"replay state version {meta.get('version')!r}")
+        return load_numpy(str(path)), Counters(**meta["counters"])
+    except (SafetensorError, OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+        raise LearnerStateError(f"{path}: {e}") from e
 
 
 @dataclass(frozen=True, eq=False)

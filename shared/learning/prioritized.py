@@ -8,6 +8,9 @@ eps = 1e-6 (§5.1).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -81,6 +84,30 @@ class PrioritizedReplay(ReplayBuffer):
             p = self._max_priority if priority is None else abs(float(priority[j])) + self.eps
             self._max_priority = max(self._max_priority, p)
             self._tree.set(i, p**self.alpha)
+
+    PRIORITY = "priority"
+    """The state's array of tree leaves (p^alpha), beside the columns."""
+
+    def state_dict(self, max_rows: int | None = None) -> dict[str, NDArray[Any]]:
+        """The rows and their sampling priorities (leaves p^alpha), oldest first, and the
+        largest priority seen (``max_priority``, shape (1,))."""
+        order = self._order(max_rows)
+        return {
+            **super().state_dict(max_rows),
+            self.PRIORITY: self._tree.get(order).copy(),
+            "max_priority": np.array([self._max_priority]),
+        }
+
+    def load_state_dict(self, state: Mapping[str, NDArray[Any]]) -> None:
+        """Rows and priorities from :meth:`state_dict`; the sum tree is rebuilt."""
+        leaves = np.asarray(state[self.PRIORITY], np.float64)
+        if leaves.shape != state["action"].shape[:1] or not np.all(leaves >= 0):
+            raise ValueError("replay state priorities do not match its rows")
+        super().load_state_dict(state)
+        self._tree = SumTree(self.capacity)
+        for slot, leaf in enumerate(leaves[-self.capacity :].tolist()):
+            self._tree.set(slot, leaf)
+        self._max_priority = float(np.asarray(state["max_priority"]).reshape(-1)[0])
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Sample:
         """A batch drawn in proportion to priority, with importance-sampling weights."""

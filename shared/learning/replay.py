@@ -140,6 +140,39 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self._size
 
+    @property
+    def row_nbytes(self) -> int:
+        """Bytes one stored transition takes (what a saved state costs per row)."""
+        return sum(col[0].nbytes for col in self._cols.values())
+
+    def _order(self, max_rows: int | None) -> NDArray[np.int64]:
+        """Slots of the stored rows, oldest first; only the newest ``max_rows`` of them."""
+        start = self._next if self._size == self.capacity else 0
+        order = (start + np.arange(self._size)) % self.capacity
+        return order if max_rows is None else order[max(self._size - max_rows, 0) :]
+
+    def state_dict(self, max_rows: int | None = None) -> dict[str, NDArray[Any]]:
+        """The stored rows, oldest first, as column arrays (copies; the newest ``max_rows``
+        of them when given). :meth:`load_state_dict` takes them back, into a buffer of
+        any capacity."""
+        order = self._order(max_rows)
+        return {name: col[order] for name, col in self._cols.items()}
+
+    def load_state_dict(self, state: Mapping[str, NDArray[Any]]) -> None:
+        """Replace the contents with rows :meth:`state_dict` gave (ValueError if they do
+        not fit this buffer's columns and shapes)."""
+        # The newest rows that fit, in slots 0, 1, ...: a smaller buffer keeps the newest.
+        cols = {name: state[name][-self.capacity :] for name in self._cols if name in state}
+        if set(cols) != set(self._cols):
+            raise ValueError(f"replay state columns {sorted(state)} are not {sorted(self._cols)}")
+        for name, col in self._cols.items():
+            if cols[name].shape[1:] != col.shape[1:]:
+                raise ValueError(
+                    f"replay state {name}: rows {cols[name].shape[1:]}, want {col.shape[1:]}"
+                )
+        self._next = self._size = 0
+        self._store(Transitions.from_arrays(cols))
+
     def add(self, t: Transitions, priority: NDArray[np.floating] | None = None) -> None:
         """Store the rows of ``t``. ``priority`` is for prioritized replay and ignored here."""
         self._store(t)
