@@ -102,6 +102,12 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--device", default="cpu", help="auto, cpu or cuda")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
+    p.add_argument(
+        "--parent-pid",
+        type=non_negative_int,
+        default=0,
+        help="exit once this process is no longer the parent (set by an embedded launcher)",
+    )
 
 
 def _summary(res: TrainResult) -> str:
@@ -113,6 +119,8 @@ def _summary(res: TrainResult) -> str:
             "env_steps": res.env_steps,
             "updates": res.updates,
             "wall_s": round(res.wall_s, 2),
+            "episodes_done": res.episodes,
+            "interrupted": res.interrupted,
         }
     )
 
@@ -141,8 +149,9 @@ def cmd_train_workers(a: argparse.Namespace, cfg: TrainConfig) -> int:
         checkpoint_every=a.checkpoint_every,
         tensorboard=True,
     )
-    print(_summary(launch(LaunchConfig(lcfg, a.workers, a.port))))
-    return 0
+    res = launch(LaunchConfig(lcfg, a.workers, a.port))
+    print(_summary(res))
+    return 130 if res.interrupted else 0  # as the one-process run
 
 
 def _publisher(
@@ -184,8 +193,9 @@ def cmd_learner(a: argparse.Namespace) -> int:
         tensorboard=not a.no_tensorboard,
         publish=_publisher(a.publish_to, a.publish_token_file),
     )
-    print(_summary(run_learner(lcfg)))
-    return 0
+    res = run_learner(lcfg)
+    print(_summary(res))
+    return 130 if res.interrupted else 0
 
 
 @_usage_errors
@@ -206,6 +216,7 @@ def cmd_worker(a: argparse.Namespace) -> int:
         device=a.device,
         threads=a.threads,
         max_episodes=a.episodes,
+        parent_pid=a.parent_pid,
         **kwargs,
     )
     episodes = run_actor(cfg)

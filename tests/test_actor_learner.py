@@ -96,7 +96,7 @@ def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
-        side = lrn.trainer.image.shape[0]
+        side = lrn.trainer.spec.heightmap.shape[0]
         client = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
         pub = client.declare_publisher(
             Keys("t").transitions("w9"),
@@ -132,7 +132,7 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
-        side = lrn.trainer.image.shape[0]
+        side = lrn.trainer.spec.heightmap.shape[0]
         for i in range(20):
             assert lrn.handle(episode_msg(i, side, steps=5))
         for _ in range(30):
@@ -142,6 +142,7 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
         adam = lrn.trainer.dqn.optimizer.state_dict()["state"]
         counters = (lrn.trainer.dqn.updates, lrn.episodes, lrn.trainer.env_steps)
         version = lrn.weights_version
+        replay = lrn.trainer.replay.state_dict()
     finally:
         lrn.close()
     again = learner(tmp_path, free_port())
@@ -156,9 +157,73 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
         for pid in adam:
             torch.testing.assert_close(got[pid]["exp_avg_sq"], adam[pid]["exp_avg_sq"])
             torch.testing.assert_close(got[pid]["step"], adam[pid]["step"])
+        # Replay came back with the checkpoint: every row and its PER priority.
+        assert again.replay_restored == len(again.trainer.replay) == 100
+        restored = again.trainer.replay.state_dict()
+        assert restored.keys() == replay.keys()
+        for k, v in replay.items():
+            np.testing.assert_array_equal(restored[k], v)
+        again.trainer.replay.sample(10, np.random.default_rng(0))
     finally:
         again.close()
     assert (tmp_path / "metrics.before-30.csv").is_file()  # the old episode log is kept
+
+
+def test_replay_state_round_trips_a_wrapped_ring_into_any_capacity() -> None:
+    from shared.learning.prioritized import PrioritizedReplay
+
+    def rows(n: int, start: int) -> Transitions:
+        img = np.repeat(np.arange(start, start + n, dtype=np.float32), 4).reshape(n, 2, 2)
+        v = np.arange(start, start + n, dtype=np.float32)
+        return Transitions(img, v, None, v.astype(np.int64), v, img, v, None, v * 0)
+
+    full = PrioritizedReplay(5, (2, 2), None)
+    full.add(rows(7, 0), np.arange(7, dtype=np.float32))  # wraps: holds rows 2..6
+    state = full.state_dict()
+    np.testing.assert_array_equal(state["action"], [2, 3, 4, 5, 6])  # oldest first
+    small = PrioritizedReplay(3, (2, 2), None)
+    small.load_state_dict(state)  # keeps the newest three
+    np.testing.assert_array_equal(small.state_dict()["action"], [4, 5, 6])
+    np.testing.assert_allclose(small.state_dict()["priority"], state["priority"][-3:])
+    assert small._tree.total == pytest.approx(state["priority"][-3:].sum())
+    newest = full.state_dict(max_rows=2)
+    np.testing.assert_array_equal(newest["action"], [5, 6])
+    with pytest.raises(ValueError):
+        PrioritizedReplay(3, (4, 4), None).load_state_dict(state)
+
+
+def test_an_exception_while_ingesting_is_logged_counted_and_survived(tmp_path: Path) -> None:
+    port = free_port()
+    lrn = learner(tmp_path, port)
+    try:
+        side = lrn.trainer.spec.heightmap.shape[0]
+        real = lrn._insert
+        calls = []
+
+        def flaky(msg: object) -> None:
+            calls.append(msg)
+            if len(calls) == 1:
+                raise RuntimeError("boom")
+            real(msg)  # type: ignore[arg-type]
+
+        lrn._insert = flaky  # type: ignore[method-assign]
+        client = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+        pub = client.declare_publisher(
+            Keys("t").transitions("w9"),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
+        time.sleep(0.5)
+        for i in range(3):
+            pub.put(episode_msg(i, side))
+        deadline = time.monotonic() + 10
+        while lrn.stats.accepted < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert lrn.stats.ingest_errors == 1 and lrn.stats.accepted == 2
+        assert lrn._ingest.is_alive()
+        client.close()
+    finally:
+        lrn.close()
 
 
 @pytest.mark.timeout(240)

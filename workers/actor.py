@@ -20,6 +20,7 @@ import os
 import random
 import re
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -73,7 +74,11 @@ class ActorConfig:
     credit_timeout_s: float = 5.0
     """Publish anyway after waiting this long for credit (episodes lost with a router)."""
     control_stale_s: float = 2.0
-    """Without control for this long the learner counts as gone: act and publish freely."""
+    """Without control for this long the learner counts as gone: wait for it, idle."""
+    idle_max_s: float = 1.0
+    """Longest back-off sleep while waiting for a learner (a message wakes it at once)."""
+    parent_pid: int = 0
+    """Exit once this process is no longer our parent (an embedded launcher); 0: never."""
 
 
 def default_worker_id() -> str:
@@ -90,6 +95,8 @@ class _Inbox:
     control: bytes | None = None
     weights: bytes | None = None
     malformed: int = 0
+    arrived: threading.Event = field(default_factory=threading.Event)
+    """Set by every callback: wakes an idle actor as soon as its learner speaks."""
 
 
 class ModelCopy:
@@ -185,11 +192,13 @@ class Actor:
         raw = sample.payload.to_bytes()
         with self._inbox.lock:
             self._inbox.control = raw
+        self._inbox.arrived.set()
 
     def _on_weights(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
         with self._inbox.lock:
             self._inbox.weights = raw
+        self._inbox.arrived.set()
 
     def _on_reply(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
@@ -251,15 +260,44 @@ class Actor:
             self.task.reset(seed=self.cfg.seed)
         return True
 
+    def learner_alive(self) -> bool:
+        """Control arrived within ``control_stale_s``: a learner is there to act for."""
+        return (
+            self.control is not None
+            and time.monotonic() - self._control_at <= self.cfg.control_stale_s
+        )
+
+    def orphaned(self) -> bool:
+        """The launcher that started us (``parent_pid``) is gone."""
+        return bool(self.cfg.parent_pid) and os.getppid() != self.cfg.parent_pid
+
     def run(self) -> int:
-        """Act until the learner says stop (or ``max_episodes``); returns episodes published."""
+        """Act until the learner says stop (or ``max_episodes``); returns episodes published.
+
+        Without a learner (none yet, or its control stopped) the actor does not act:
+        acting into the void only burns a core. It waits on the next message with a
+        back-off sleep (20 ms doubling to ``idle_max_s``), so it idles at near-zero CPU
+        and resumes the moment control arrives again.
+        """
+        idle, waiting = 0.0, False
         while True:
+            if self.orphaned():
+                print(f"worker {self.cfg.worker_id}: parent gone, exiting", file=sys.stderr)
+                return self.episodes
+            self._inbox.arrived.clear()
             self.poll()
             if self.control is not None and self.control.stop:
                 return self.episodes
-            if not self._ready():
-                time.sleep(0.02)
+            if not self.learner_alive() or not self._ready():
+                if not waiting and not self.learner_alive():
+                    print(f"worker {self.cfg.worker_id}: waiting for the learner", file=sys.stderr)
+                    waiting = True
+                idle = min(max(2 * idle, 0.02), self.cfg.idle_max_s)
+                self._inbox.arrived.wait(idle)
                 continue
+            if waiting:
+                print(f"worker {self.cfg.worker_id}: learner found, acting", file=sys.stderr)
+            idle, waiting = 0.0, False
             self.run_episode()
             if self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes:
                 return self.episodes
@@ -316,8 +354,9 @@ class Actor:
             if now - t0 > self.cfg.credit_timeout_s:
                 self.credit_timeouts += 1
                 return
-            time.sleep(0.002)
+            self._inbox.arrived.clear()
             self.poll()
+            self._inbox.arrived.wait(0.05)  # credit comes with the next control message
 
 
 def run_actor(cfg: ActorConfig) -> int:

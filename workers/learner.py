@@ -14,21 +14,32 @@ Threads and their jobs:
 - The main thread samples and updates (``workers.train``'s ``Trainer`` holds
   the model, replay, evaluation and curriculum), publishes weights every K
   updates, broadcasts control (task, stage, epsilon) a few times a second,
-  writes atomic checkpoints every M updates, and logs metrics (CSV,
-  TensorBoard, progress bar).
+  writes atomic checkpoints every M updates (policy, resumable state and
+  replay), and logs metrics (CSV, TensorBoard, progress bar).
+
+No thread dies silently. An exception while handling one message is logged
+with its traceback and counted (``ingest_errors``), and the ingest loop goes on
+with the next; should the ingest thread end anyway, the main loop raises, so
+the process exits non-zero and its supervisor restarts it. :meth:`Learner.interrupt`
+(SIGTERM, Ctrl-C) ends the run as reaching the last episode does: final
+evaluation, checkpoint, stop broadcast.
 """
 
 from __future__ import annotations
 
 import csv
+import logging
 import queue
 import random
+import signal
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -40,7 +51,14 @@ from tqdm import tqdm
 from shared.learning.checkpoint import save_checkpoint
 from shared.learning.dqn import linear_epsilon
 from workers.evaluate import EvalResult
-from workers.learner_state import Counters, LearnerStateError, load_state, save_state
+from workers.learner_state import (
+    Counters,
+    LearnerStateError,
+    load_replay,
+    load_state,
+    save_replay,
+    save_state,
+)
 from workers.rate_limit import RateLimitConfig, RateLimiter
 from workers.train import TrainConfig, Trainer, TrainResult
 from workers.transport import Keys, TransportConfig, open_session
@@ -57,6 +75,7 @@ from workers.wire import (
 
 STATE_FILE = "learner_state.safetensors"
 POLICY_FILE = "checkpoint.safetensors"
+REPLAY_FILE = "replay.safetensors"
 LEARNER_FIELDS = (
     "wall_s",
     "updates",
@@ -78,10 +97,17 @@ LEARNER_FIELDS = (
     "stale",
     "late",
     "queue_depth",
+    "replay",
+    "ingest_errors",
+    "workers_alive",
+    "worker_restarts",
 )
 ACK_EVERY_S = 0.02
 """Shortest interval between control messages sent to return credit after an insert."""
 PublishFn = Callable[[str, Path, str], Any]
+StatusFn = Callable[[], Mapping[str, int]]
+"""Extra counters for the status row and bar (the embedded launcher's worker restarts)."""
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -97,7 +123,9 @@ class LearnerConfig:
     publish_every: int = 20
     """K: updates between weight publications."""
     checkpoint_every: int = 500
-    """M: updates between atomic checkpoints (policy + resumable state)."""
+    """M: updates between atomic checkpoints (policy, resumable state, replay)."""
+    replay_checkpoint_mb: float = 512.0
+    """Most megabytes of replay each checkpoint writes (its newest rows); 0: none."""
     rate: RateLimitConfig | None = None
     """Samples-per-insert limiter; None: one update per transition, like one process."""
     queue_size: int = 64
@@ -128,6 +156,8 @@ class Stats:
     late: int = 0
     """Episodes that arrived after the run had all it needed."""
     backpressure_waits: int = 0
+    ingest_errors: int = 0
+    """Unexpected exceptions while handling a message (logged; the message is dropped)."""
 
 
 @dataclass
@@ -181,15 +211,23 @@ class Learner:
             self.episodes = c.episodes
             self.weights_version = c.weights_version
         self.resumed = state is not None
+        self.replay_restored = 0
+        """Transitions read back from ``replay.safetensors`` on resume."""
+        if state is not None and (self.out / REPLAY_FILE).is_file():
+            self.replay_restored = self._restore_replay(state.counters.stage)
         d = tcfg.dqn
         rate = cfg.rate or RateLimitConfig(
             float(d.batch_size), max(d.learning_starts, d.batch_size), 200.0 * d.batch_size
         )
         self.limiter = RateLimiter(rate, d.batch_size)
+        # Restored rows were sampled before: they pass learning-starts, not the target.
+        self.limiter.inserted(min(self.replay_restored, rate.min_inserts))
         self.stats = Stats()
         self._seen: dict[tuple[str, int], _Seen] = {}
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
+        self._interrupted = threading.Event()
+        self._extra: StatusFn | None = None
         self._recent: deque[float] = deque(maxlen=100)
         self._losses: deque[float] = deque(maxlen=100)
         self._last_eval: EvalResult | None = None
@@ -246,6 +284,21 @@ class Learner:
         dqn = self.trainer.dqn
         return {"online": dqn.online, "target": dqn.target}
 
+    def _restore_replay(self, stage: int | None) -> int:
+        """Load the saved replay when it belongs to this stage and model; rows restored."""
+        path = self.out / REPLAY_FILE
+        try:
+            arrays, at = load_replay(path)
+            if at.stage != stage:
+                raise LearnerStateError(f"replay of stage {at.stage}, learner at {stage}")
+            self.trainer.replay.load_state_dict(arrays)
+        except (LearnerStateError, KeyError, ValueError) as e:  # data: it refills
+            tqdm.write(f"not restoring replay from {path}: {e}")
+            return 0
+        n = len(self.trainer.replay)
+        tqdm.write(f"restored {n} transitions of replay (saved at episode {at.episodes})")
+        return n
+
     # ----- receive path -----
     def _ingest_loop(self) -> None:
         while not self._stop.is_set():
@@ -253,9 +306,14 @@ class Learner:
                 raw = self._queue.get(timeout=0.1)
             except queue.Empty:
                 continue
-            self.handle(raw)
-            if time.monotonic() - self._last_control > ACK_EVERY_S:
-                self.publish_control()  # hand the workers their credit back promptly
+            try:
+                self.handle(raw)
+                if time.monotonic() - self._last_control > ACK_EVERY_S:
+                    self.publish_control()  # hand the workers their credit back promptly
+            except Exception:  # one bad message or a glitch must not end the receive path
+                self.stats.ingest_errors += 1
+                log.exception("ingest: unexpected error handling a message (dropped)")
+                tqdm.write(f"ingest error #{self.stats.ingest_errors} (see the log); going on")
 
     def handle(self, raw: bytes) -> bool:
         """Decode, check and insert one transitions message; True when it was accepted."""
@@ -283,6 +341,7 @@ class Learner:
         if not self._fits(msg):
             s.malformed += 1
             return False
+
         while not self.limiter.await_insert(0.2):
             if self._stop.is_set():
                 return False
@@ -300,7 +359,10 @@ class Learner:
         if t.held is not None and t.held.shape[1:] != (spec.crop_size, spec.crop_size):
             return False
         n = spec.lattice.size
-        return bool(np.all((t.action >= 0) & (t.action < n)) and np.isfinite(t.reward).all())
+        finite = (t.reward, t.image, t.next_image, t.hand, t.next_hand, msg.priority)
+        return bool(
+            np.all((t.action >= 0) & (t.action < n)) and all(np.isfinite(a).all() for a in finite)
+        )
 
     def _insert(self, msg: TransitionsMsg) -> None:
         m, t = msg.meta, self.trainer
@@ -389,6 +451,11 @@ class Learner:
             save_state(
                 self.out / STATE_FILE, self._modules(), {"q": self.trainer.dqn.optimizer}, counters
             )
+            replay = self.trainer.replay
+            rows = int(self.cfg.replay_checkpoint_mb * 2**20) // max(replay.row_nbytes, 1)
+            rows_state = replay.state_dict(rows) if rows > 0 else None
+        if rows_state is not None:  # written outside the lock: ingest and training go on
+            save_replay(self.out / REPLAY_FILE, rows_state, counters)
         if self.cfg.publish is not None:
             url, fn, token = self.cfg.publish
             try:
@@ -422,7 +489,9 @@ class Learner:
         last_counts = (self.trainer.dqn.updates, self.trainer.env_steps)
         evals_done = self.episodes // tcfg.eval_every if tcfg.eval_every else 0
         try:
-            while self.episodes < tcfg.episodes:
+            while self.episodes < tcfg.episodes and not self._interrupted.is_set():
+                if not self._ingest.is_alive():
+                    raise RuntimeError("the ingest thread ended: nothing more can be learned")
                 if self.limiter.await_sample(0.05):
                     self._update()
                     u = self.trainer.dqn.updates
@@ -446,8 +515,13 @@ class Learner:
                     ]
                     last_status, last_counts = now, counts
                     self._status(bar, rates[0], rates[1])
+            if self._interrupted.is_set():
+                self.trainer.interrupted = True
+                tqdm.write(f"interrupted after {self.episodes} episodes: writing outputs")
             with self.lock:
-                last = self.trainer.evaluate(self.episodes)
+                stand = self._interrupted.is_set() and self._last_eval is not None
+                last = self._last_eval if stand else self.trainer.evaluate(self.episodes)
+                assert last is not None
                 self.trainer.episodes_done = self.episodes
                 result = self.trainer.finish(last)
             self.checkpoint()
@@ -457,6 +531,14 @@ class Learner:
             return result
         finally:
             bar.close()
+
+    def interrupt(self) -> None:
+        """End :meth:`run` early, as its last episode would (safe from a signal handler)."""
+        self._interrupted.set()
+
+    def report(self, extra: StatusFn) -> None:
+        """Add ``extra()``'s counters to every status row and the progress bar."""
+        self._extra = extra
 
     def _status(self, bar: tqdm, ups: float, eps: float) -> None:
         s = self.stats
@@ -476,8 +558,11 @@ class Learner:
             "loss": f"{np.mean(self._losses):.6g}" if self._losses else "",
             "weights_version": self.weights_version,
             "queue_depth": self._queue.qsize(),
+            "replay": len(self.trainer.replay),
             **{k: v for k, v in asdict(s).items() if k in LEARNER_FIELDS},
         }
+        extra = dict(self._extra()) if self._extra is not None else {}
+        row.update(extra)
         self._log.write(row)
         if self._tb is not None:
             step = self.trainer.dqn.updates
@@ -491,6 +576,7 @@ class Learner:
                 "unknown_version",
                 "stale",
                 "queue_depth",
+                "ingest_errors",
             ):
                 self._tb.add_scalar(f"learner/{k}", float(row[k]), step)
             if self._last_eval is not None:
@@ -503,6 +589,11 @@ class Learner:
                 "greedy": greedy or "-",
                 "upd/s": f"{ups:.0f}",
                 "env/s": f"{eps:.0f}",
+                **(
+                    {"restarts": str(extra["worker_restarts"])}
+                    if "worker_restarts" in extra
+                    else {}
+                ),
             },
             refresh=True,
         )
@@ -520,14 +611,36 @@ class Learner:
             self.trainer.close()
 
 
+@contextmanager
+def stop_on_signals(learner: Learner) -> Iterator[None]:
+    """SIGTERM and SIGINT end ``learner.run`` gracefully (checkpoint, logs, stop broadcast);
+    a second one raises KeyboardInterrupt at once. Outside the main thread: nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    seen: list[int] = []
+
+    def handle(signum: int, frame: FrameType | None) -> None:
+        seen.append(signum)
+        if len(seen) > 1:
+            raise KeyboardInterrupt
+        learner.interrupt()
+
+    previous = {s: signal.signal(s, handle) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
 def run_learner(cfg: LearnerConfig) -> TrainResult:
-    """Run a learner to the end of its episodes; returns what a one-process run returns."""
+    """Run a learner to the end of its episodes (or SIGTERM / Ctrl-C); returns what a
+    one-process run returns."""
+    learner = Learner(cfg)
     try:
-        learner = Learner(cfg)
-    except LearnerStateError:
-        raise
-    try:
-        return learner.run()
+        with stop_on_signals(learner):
+            return learner.run()
     finally:
         learner.close()
 
