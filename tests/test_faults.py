@@ -8,6 +8,7 @@ Zenoh client watching the run's keys (control and every worker's transitions).
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from shared.net import free_port
 from workers.learner_state import load_state
@@ -99,6 +101,8 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
     procs: list[subprocess.Popen[bytes]] = []
     watch = Watch()
     keys = Keys(RUN)
+    me: zenoh.Session | None = None
+    subs: list[zenoh.Subscriber[None]] = []
     try:
         router = spawn(router_cmd, tmp_path / "router.log")
         procs.append(router)
@@ -107,7 +111,7 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         workers = {w: spawn(worker_cmd(w), tmp_path / f"{w}.log") for w in ("wa", "wb")}
         procs += [learner, *workers.values()]
         me = open_session(TransportConfig(connect=(endpoint,)))
-        subs = [
+        subs = [  # kept referenced for the whole test
             me.declare_subscriber(keys.control, watch.on_control),
             me.declare_subscriber(keys.all_transitions, watch.on_transitions),
         ]
@@ -139,21 +143,36 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         assert any(
             k.startswith("optim/q/") for k in load_state(out / "learner_state.safetensors").tensors
         )
-        old = watch.control.weights_version if watch.control else -1
+        with watch.lock:
+            published = sum(m.steps for m in watch.episodes)
+        # Without a learner the workers stop acting (an episode in hand may still go out)
+        # and idle at near-zero CPU instead of burning a core.
+        time.sleep(3.0)  # control goes stale after 2 s
         n = len(watch.episodes)
-        wait_for("wb acting without a learner", lambda: len(watch.since(n, "wb")) >= 3)
-        assert all(m.weights_version <= old for m in watch.since(n, "wb"))
+        idle = cpu_share(workers["wb"].pid)
+        assert len(watch.since(n, "wb")) == 0, "wb acted without a learner"
+        assert idle < 0.05, f"wb used {100 * idle:.1f} % of a core without a learner"
         learner = spawn(learner_cmd, tmp_path / "learner.log")
         procs.append(learner)
+        dead = watch.control.learner_id if watch.control else ""
         wait_for(
             "the resumed learner",
             lambda: (
-                watch.control is not None and watch.control.weights_version > saved.weights_version
+                watch.control is not None
+                and watch.control.learner_id != dead  # not the dead one's last word
+                and watch.control.weights_version > saved.weights_version
             ),
             60,
         )
         assert watch.control is not None and watch.control.updates >= saved.updates
         assert watch.control.episodes >= saved.episodes
+        # Replay came back with the checkpoint: only what arrived after it is lost.
+        restored = re.findall(r"restored (\d+) transitions", (tmp_path / "learner.log").read_text())
+        assert restored, "the resumed learner did not restore replay"
+        lost = published - int(restored[-1])
+        print(f"kill -9 of the learner: {published} transitions published, "
+              f"{restored[-1]} restored, {lost} lost")  # fmt: skip
+        assert 0 <= lost <= 1000
         n = len(watch.episodes)
         wait_for(
             "wb on new weights",
@@ -178,14 +197,27 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         pub = me.declare_publisher(keys.transitions("wb"))
         pub.put(watch.raw["wb"])
         wait_for("the duplicate counted", lambda: _last_row(out).get("duplicates", "0") != "0", 10)
-        for s in subs:
-            s.undeclare()
-        me.close()
     finally:
+        if me is not None:  # an open session left to interpreter exit can hang it
+            for sub in subs:
+                sub.undeclare()
+            me.close()
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.wait(timeout=10)
+
+
+def cpu_share(pid: int, seconds: float = 3.0) -> float:
+    """The share of one core ``pid`` used over the next ``seconds``."""
+
+    def cpu() -> float:
+        stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(stat[11]) + int(stat[12])) / os.sysconf("SC_CLK_TCK")
+
+    c0, t0 = cpu(), time.monotonic()
+    time.sleep(seconds)
+    return (cpu() - c0) / (time.monotonic() - t0)
 
 
 def _last_row(out: Path) -> dict[str, str]:

@@ -32,6 +32,7 @@ import logging
 import queue
 import random
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -293,10 +294,12 @@ class Learner:
                 raise LearnerStateError(f"replay of stage {at.stage}, learner at {stage}")
             self.trainer.replay.load_state_dict(arrays)
         except (LearnerStateError, KeyError, ValueError) as e:  # data: it refills
-            tqdm.write(f"not restoring replay from {path}: {e}")
+            tqdm.write(f"not restoring replay from {path}: {e}", file=sys.stderr)
             return 0
         n = len(self.trainer.replay)
-        tqdm.write(f"restored {n} transitions of replay (saved at episode {at.episodes})")
+        tqdm.write(
+            f"restored {n} transitions of replay (saved at episode {at.episodes})", file=sys.stderr
+        )
         return n
 
     # ----- receive path -----
@@ -313,7 +316,10 @@ class Learner:
             except Exception:  # one bad message or a glitch must not end the receive path
                 self.stats.ingest_errors += 1
                 log.exception("ingest: unexpected error handling a message (dropped)")
-                tqdm.write(f"ingest error #{self.stats.ingest_errors} (see the log); going on")
+                tqdm.write(
+                    f"ingest error #{self.stats.ingest_errors} (see the log); going on",
+                    file=sys.stderr,
+                )
 
     def handle(self, raw: bytes) -> bool:
         """Decode, check and insert one transitions message; True when it was accepted."""
@@ -517,7 +523,9 @@ class Learner:
                     self._status(bar, rates[0], rates[1])
             if self._interrupted.is_set():
                 self.trainer.interrupted = True
-                tqdm.write(f"interrupted after {self.episodes} episodes: writing outputs")
+                tqdm.write(
+                    f"interrupted after {self.episodes} episodes: writing outputs", file=sys.stderr
+                )
             with self.lock:
                 stand = self._interrupted.is_set() and self._last_eval is not None
                 last = self._last_eval if stand else self.trainer.evaluate(self.episodes)
