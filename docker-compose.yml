@@ -5,11 +5,29 @@
 # learner pushes every later checkpoint to it (PUT /v1/policy, hot swap). Both
 # read the management token from deploy/management.token, which you create:
 #   mkdir -p deploy && openssl rand -hex 32 > deploy/management.token
+# Zenoh is secured (docs/distributed.md, "Security"): TLS only, every session logs in
+# with a user and password, and the router's access control lets only the learner
+# publish weights and control, and the workers only transitions. Make the secrets once:
+#   scripts/zenoh-secrets.sh        # deploy/zenoh/: CA, router certificate, passwords
 services:
   router:
     # Same Zenoh protocol line as the eclipse-zenoh Python package (1.x).
     image: eclipse/zenoh:1.10.2
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", "--rest-http-port", "8000"]
+    # The REST admin API (healthcheck) answers on the container's loopback only: it
+    # is a local session, which access control does not filter.
+    command:
+      - --config
+      - /etc/zenoh/router.json5
+      - --no-multicast-scouting
+      - --rest-http-port
+      - 127.0.0.1:8000
+    volumes:
+      - ./compose/zenoh-router.json5:/etc/zenoh/router.json5:ro
+    secrets:
+      - zenoh_users
+      - zenoh_ca
+      - zenoh_router_cert
+      - zenoh_router_key
     healthcheck:
       test: ["CMD-SHELL", "wget -qO- http://localhost:8000/@/local/router >/dev/null || exit 1"]
       interval: 5s
@@ -22,7 +40,13 @@ services:
       - deictic
       - learner
       - --connect
-      - tcp/router:7447
+      - tls/router:7447
+      - --user
+      - learner
+      - --password-file
+      - /run/secrets/zenoh_learner_password
+      - --tls-ca
+      - /run/secrets/zenoh_ca
       - --run
       - compose
       - --task
@@ -47,6 +71,8 @@ services:
       - checkpoints:/checkpoints
     secrets:
       - management_token
+      - zenoh_learner_password
+      - zenoh_ca
     depends_on:
       router:
         condition: service_healthy
@@ -55,7 +81,22 @@ services:
   worker:
     # Scaled with --scale worker=N: no name, no ports; ids default to <hostname>-<pid>.
     build: .
-    command: ["deictic", "worker", "--connect", "tcp/router:7447", "--run", "compose"]
+    command:
+      - deictic
+      - worker
+      - --connect
+      - tls/router:7447
+      - --user
+      - worker
+      - --password-file
+      - /run/secrets/zenoh_worker_password
+      - --tls-ca
+      - /run/secrets/zenoh_ca
+      - --run
+      - compose
+    secrets:
+      - zenoh_worker_password
+      - zenoh_ca
     depends_on:
       router:
         condition: service_healthy
@@ -91,3 +132,15 @@ volumes:
 secrets:
   management_token:
     file: ./deploy/management.token
+  zenoh_users:
+    file: ./deploy/zenoh/users.txt
+  zenoh_ca:
+    file: ./deploy/zenoh/ca.pem
+  zenoh_router_cert:
+    file: ./deploy/zenoh/router.pem
+  zenoh_router_key:
+    file: ./deploy/zenoh/router.key
+  zenoh_learner_password:
+    file: ./deploy/zenoh/learner.password
+  zenoh_worker_password:
+    file: ./deploy/zenoh/worker.password

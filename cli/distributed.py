@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Callable
 from functools import wraps
 from pathlib import Path
@@ -68,6 +69,61 @@ def add_train_distributed_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_security(p: argparse.ArgumentParser, router: bool) -> None:
+    """Zenoh authentication, TLS and access control (docs/distributed.md, "Security")."""
+    g = p.add_argument_group("Zenoh security (see docs/distributed.md)")
+    g.add_argument("--user", default="", help="user name for Zenoh user/password auth")
+    g.add_argument("--password-file", type=Path, help="file holding that user's password")
+    g.add_argument("--tls-ca", type=Path, help="root CA (PEM) for tls/ endpoints")
+    g.add_argument("--tls-cert", type=Path, help="this side's certificate (PEM)")
+    g.add_argument("--tls-key", type=Path, help="the private key of --tls-cert (PEM)")
+    g.add_argument(
+        "--tls-mutual", action="store_true", help="mutual TLS: certificates on both sides"
+    )
+    g.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config read first")
+    if router:
+        g.add_argument(
+            "--users-file",
+            type=Path,
+            help="as the router: user:password lines to admit; turns on access control",
+        )
+        g.add_argument(
+            "--learner-user",
+            action="append",
+            help="as the router: a user who may publish weights/control (default: learner)",
+        )
+
+
+def _security(a: argparse.Namespace) -> Any:
+    from workers.transport import Security
+
+    learners = getattr(a, "learner_user", None)
+    return Security(
+        user=a.user,
+        password_file=a.password_file,
+        users_file=getattr(a, "users_file", None),
+        learners=tuple(learners) if learners else ("learner",),
+        tls_ca=a.tls_ca,
+        tls_cert=a.tls_cert,
+        tls_key=a.tls_key,
+        tls_mutual=a.tls_mutual,
+        zenoh_config=a.zenoh_config,
+    )
+
+
+def _warn_if_open(transport: Any) -> None:
+    """Say so when a session listens beyond loopback without any security."""
+    sec = transport.security
+    exposed = [e for e in transport.listen if "127.0.0.1" not in e and "localhost" not in e]
+    if exposed and not (sec.users_file or sec.tls or sec.zenoh_config):
+        print(
+            f"deictic: warning: listening on {', '.join(exposed)} without authentication or "
+            "TLS: anyone who reaches it can publish weights and transitions "
+            "(see --users-file, --tls-* in docs/distributed.md)",
+            file=sys.stderr,
+        )
+
+
 def add_learner_args(p: argparse.ArgumentParser) -> None:
     """``deictic learner``'s own options (the training options come from ``deictic train``)."""
     where = p.add_mutually_exclusive_group()
@@ -84,6 +140,7 @@ def add_learner_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard scalars")
     p.add_argument("--publish-to", help="policy server URL to push each checkpoint to")
     p.add_argument("--publish-token-file", type=Path, help="file holding that server's token")
+    _add_security(p, router=True)
 
 
 def add_worker_args(p: argparse.ArgumentParser) -> None:
@@ -108,6 +165,7 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
         default=0,
         help="exit once this process is no longer the parent (set by an embedded launcher)",
     )
+    _add_security(p, router=False)
 
 
 def _summary(res: TrainResult) -> str:
@@ -178,10 +236,13 @@ def cmd_learner(a: argparse.Namespace) -> int:
     from workers.learner import LearnerConfig, run_learner
     from workers.transport import TransportConfig
 
+    security = _security(a)
     if a.connect:
-        transport = TransportConfig(mode="client", connect=tuple(a.connect))
+        transport = TransportConfig(mode="client", connect=tuple(a.connect), security=security)
     else:
-        transport = TransportConfig(mode="router", listen=tuple(a.listen or [DEFAULT_LISTEN]))
+        listen = tuple(a.listen or [DEFAULT_LISTEN])
+        transport = TransportConfig(mode="router", listen=listen, security=security)
+        _warn_if_open(transport)
     lcfg = LearnerConfig(
         train=cfg,
         transport=transport,
@@ -204,7 +265,7 @@ def cmd_worker(a: argparse.Namespace) -> int:
     from workers.actor import ActorConfig, run_actor
     from workers.transport import Keys, TransportConfig
 
-    transport = TransportConfig(mode="client", connect=tuple(a.connect))
+    transport = TransportConfig(mode="client", connect=tuple(a.connect), security=_security(a))
     Keys(a.run)
     kwargs: dict[str, Any] = {} if a.id is None else {"worker_id": a.id}
     if a.id is not None:

@@ -44,7 +44,8 @@ def test_compose_has_router_learner_workers_server_and_volume() -> None:
     assert "container_name" not in worker and "ports" not in worker
     for name in ("learner", "worker"):
         assert services[name]["depends_on"]["router"]["condition"] == "service_healthy"
-        assert "tcp/router:7447" in services[name]["command"]
+        assert "tls/router:7447" in services[name]["command"]  # TLS, with a password
+        assert "--password-file" in services[name]["command"]
     assert "checkpoints" in c["volumes"]
     learner_out = services["learner"]["command"]
     out = learner_out[learner_out.index("--out") + 1]

@@ -8,6 +8,15 @@ endpoints given, so tests on a shared machine never cross-talk. Connect
 endpoints are retried for ever with a capped back-off, which is what lets a
 session survive a restarted router or learner by itself.
 
+Security (:class:`Security`, off by default, for sessions on loopback): Zenoh's
+own user/password authentication (``transport/auth/usrpwd``), TLS on ``tls/``
+endpoints with a root CA (mutual when both sides hold a certificate), and, on
+a router given a users file, access control with default deny
+(:func:`access_control`): users named as learners may publish weights and
+control and serve the weights query; every other user, a worker, may publish
+only transitions and only read weights and control. A session that fails to
+authenticate is never admitted; its ``open`` retries like any connect.
+
 Keys (``<run>`` names one training run)::
 
     deictic/<run>/transitions/<worker-id>   worker -> learner, one message per episode
@@ -19,8 +28,9 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
 
 import zenoh
 
@@ -28,6 +38,65 @@ Mode = Literal["router", "peer", "client"]
 MODES: tuple[Mode, ...] = ("router", "peer", "client")
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|unixsock-stream)/\S+$")
 _RUN = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+@dataclass(frozen=True)
+class Security:
+    """Authentication, encryption and access control of one session (all off by default)."""
+
+    user: str = ""
+    """This session's user name for Zenoh's usrpwd authentication ('': none)."""
+    password_file: Path | None = None
+    """File whose first line is this session's password (needs ``user``)."""
+    users_file: Path | None = None
+    """Router: ``user:password`` lines it admits (Zenoh's dictionary file); also turns on
+    access control, default deny."""
+    learners: tuple[str, ...] = ("learner",)
+    """Router: the users who may publish weights and control; every other user of
+    ``users_file`` is a worker."""
+    tls_ca: Path | None = None
+    """Root CA that the other side's certificate must chain to (``tls/`` endpoints)."""
+    tls_cert: Path | None = None
+    """This session's certificate (PEM): a router's server certificate, or a client's
+    for mutual TLS."""
+    tls_key: Path | None = None
+    """The private key of ``tls_cert`` (PEM)."""
+    tls_mutual: bool = False
+    """Mutual TLS: a router demands, and a client presents, a certificate of ``tls_ca``."""
+    zenoh_config: Path | None = None
+    """A Zenoh JSON5 config file read first; the settings above go on top of it."""
+
+    def __post_init__(self) -> None:
+        if (self.user == "") != (self.password_file is None):
+            raise ValueError("--user and --password-file go together")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("--tls-cert and --tls-key go together")
+        if self.tls_mutual and (self.tls_ca is None or self.tls_cert is None):
+            raise ValueError("mutual TLS needs --tls-ca, --tls-cert and --tls-key")
+        for name in ("password_file", "users_file", "tls_ca", "tls_cert", "tls_key"):
+            path = getattr(self, name)
+            if path is not None and not Path(path).is_file():
+                raise ValueError(f"no such file for {name}: {path}")
+        if self.zenoh_config is not None and not Path(self.zenoh_config).is_file():
+            raise ValueError(f"no such Zenoh config file: {self.zenoh_config}")
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_ca is not None or self.tls_cert is not None
+
+    def password(self) -> str:
+        assert self.password_file is not None
+        lines = Path(self.password_file).read_text().splitlines()
+        if not lines or not lines[0].strip():
+            raise ValueError(f"empty password file: {self.password_file}")
+        return lines[0].strip()
+
+    def users(self) -> list[str]:
+        """The user names of ``users_file``."""
+        if self.users_file is None:
+            return []
+        lines = Path(self.users_file).read_text().splitlines()
+        return [ln.split(":", 1)[0] for ln in lines if ":" in ln and ln.strip()]
 
 
 @dataclass(frozen=True)
@@ -44,6 +113,8 @@ class TransportConfig:
     """First reconnect delay."""
     retry_max_ms: int = 1000
     """Longest reconnect delay: a lost router is found again within about this long."""
+    security: Security = field(default_factory=Security)
+    """Authentication, TLS and access control (off: loopback-only runs)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -64,7 +135,8 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
         "period_max_ms": cfg.retry_max_ms,
         "period_increase_factor": 2,
     }
-    conf = zenoh.Config()
+    sec = cfg.security
+    conf = zenoh.Config() if sec.zenoh_config is None else zenoh.Config.from_file(sec.zenoh_config)
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
@@ -77,7 +149,85 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
         conf.insert_json5("connect/timeout_ms", "-1")
         conf.insert_json5("connect/exit_on_failure", "false")
         conf.insert_json5("connect/retry", json.dumps(retry))
+    _secure(conf, cfg)
     return conf
+
+
+def _secure(conf: zenoh.Config, cfg: TransportConfig) -> None:
+    sec = cfg.security
+    usrpwd: dict[str, str] = {}
+    if sec.user:
+        usrpwd |= {"user": sec.user, "password": sec.password()}
+    if sec.users_file is not None:
+        usrpwd["dictionary_file"] = str(sec.users_file)
+    if usrpwd:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    if sec.tls:
+        tls: dict[str, Any] = {}
+        if sec.tls_ca is not None:
+            tls["root_ca_certificate"] = str(sec.tls_ca)
+        if sec.tls_cert is not None and sec.tls_key is not None:
+            pem = {"certificate": str(sec.tls_cert), "private_key": str(sec.tls_key)}
+            for side, endpoints in (("listen", cfg.listen), ("connect", cfg.connect)):
+                if endpoints:
+                    tls |= {f"{side}_{k}": v for k, v in pem.items()}
+        tls["enable_mtls"] = sec.tls_mutual
+        conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if sec.users_file is not None and cfg.mode == "router":
+        learners = [u for u in sec.users() if u in sec.learners]
+        workers = [u for u in sec.users() if u not in sec.learners]
+        conf.insert_json5("access_control", json.dumps(access_control(learners, workers)))
+
+
+def access_control(learners: list[str], workers: list[str]) -> dict[str, Any]:
+    """Zenoh ``access_control`` for a router: default deny; learners publish weights and
+    control and answer the weights query; workers publish transitions and read the rest.
+
+    Ingress is what a user's session may send the router; egress what the router may
+    send it (declarations included, since a client only publishes where it was told a
+    subscriber is).
+    """
+    k = {
+        "transitions": "deictic/*/transitions/*",
+        "weights": "deictic/*/weights",
+        "control": "deictic/*/control",
+    }
+    rules = [
+        _rule("learner-send", "ingress", ["put"], [k["weights"], k["control"]]),
+        _rule("learner-serve", "ingress", ["declare_queryable", "reply"], [k["weights"]]),
+        _rule("learner-listen", "ingress", ["declare_subscriber"], [k["transitions"]]),
+        _rule("learner-receive", "egress", ["put"], [k["transitions"]]),
+        _rule("learner-asked", "egress", ["query"], [k["weights"]]),
+        _rule("worker-send", "ingress", ["put"], [k["transitions"]]),
+        _rule("worker-listen", "ingress", ["declare_subscriber"], [k["weights"], k["control"]]),
+        _rule("worker-ask", "ingress", ["query"], [k["weights"]]),
+        _rule("worker-receive", "egress", ["put"], [k["weights"], k["control"]]),
+        _rule("worker-answered", "egress", ["reply", "declare_queryable"], [k["weights"]]),
+        _rule("worker-heard", "egress", ["declare_subscriber"], [k["transitions"]]),
+    ]
+    subjects, policies = [], []
+    for role, users in (("learner", learners), ("worker", workers)):
+        if users:
+            subjects.append({"id": f"{role}s", "usernames": users})
+            ids = [r["id"] for r in rules if r["id"].startswith(f"{role}-")]
+            policies.append({"id": f"{role}-policy", "rules": ids, "subjects": [f"{role}s"]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
+    return {
+        "id": rid,
+        "messages": messages,
+        "flows": [flow],
+        "permission": "allow",
+        "key_exprs": keys,
+    }
 
 
 def open_session(cfg: TransportConfig) -> zenoh.Session:
