@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 import zenoh
+from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 
 from shared.abstraction import HistoryTracker
@@ -227,7 +228,13 @@ class Actor:
             except WireError:
                 self._inbox.malformed += 1
             else:
-                self._take_weights(meta, blob)
+                try:
+                    self._take_weights(meta, blob)
+                except (SafetensorError, RuntimeError, ValueError, KeyError) as e:
+                    # A blob that is no state dict of its model: drop it, like bad bytes,
+                    # rather than crash-loop on the same newest weights.
+                    self._inbox.malformed += 1
+                    print(f"worker {self.cfg.worker_id}: bad weights dropped: {e}", file=sys.stderr)
         c = self.control
         stale = self.model is None or (c is not None and c.weights_version > self.model.version)
         now = time.monotonic()
