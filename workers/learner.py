@@ -347,7 +347,6 @@ class Learner:
         if not self._fits(msg):
             s.malformed += 1
             return False
-
         while not self.limiter.await_insert(0.2):
             if self._stop.is_set():
                 return False
