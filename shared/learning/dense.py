@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from shared.geometry import crop_taps
+from shared.geometry import sample_points
 from shared.heightmap import world_to_pixel
 from shared.lattice import Lattice
 from shared.learning.networks import ConvConfig, covering_size
@@ -51,7 +51,6 @@ from shared.learning.qmodels import (
     StateBatch,
     both,
     height_keep,
-    read_taps,
 )
 
 
@@ -86,11 +85,37 @@ def dense_network(cfg: ConvConfig, crop_size: int) -> tuple[ConvConfig, int]:
     return valid, covering_size(crop_size, valid)
 
 
+def _conv(z: Tensor, weight: Tensor, bias: Tensor | None, dil: int) -> Tensor:
+    """A valid convolution of an (N, C, H, W) map, channels-last in and out.
+
+    With one input channel (the rotated heightmaps) oneDNN's direct convolution is
+    several times slower than with a few: the k row shifts of the map become k
+    channels and the k x k kernel a 1 x k one over them, the same sums.
+    """
+    o, c, k, _ = weight.shape
+    if c == 1 and dil == 1 and k > 1:
+        rows = z.shape[2] - k + 1
+        z = torch.stack([z[:, 0, i : i + rows] for i in range(k)], dim=-1).permute(0, 3, 1, 2)
+        weight = weight.permute(0, 2, 1, 3)  # (O, k rows as channels, 1, k)
+    cl = torch.channels_last
+    return F.conv2d(
+        z.contiguous(memory_format=cl), weight.contiguous(memory_format=cl), bias, dilation=dil
+    )
+
+
+def _sliding_max(z: Tensor, k: int, dil: int) -> Tensor:
+    """Stride-1 max-pooling of window k and dilation dil, one axis after the other."""
+    for dim in (2, 3):
+        n = z.shape[dim] - dil * (k - 1)
+        out = z.narrow(dim, 0, n)
+        for i in range(1, k):
+            out = torch.maximum(out, z.narrow(dim, i * dil, n))
+        z = out
+    return z
+
+
 class DenseDeicticQ(nn.Module):
     """A :class:`DeicticQ` whose ``all_q`` runs convolutionally over rotated images."""
-
-    index: Tensor
-    weight: Tensor
 
     def __init__(self, q: DeicticQ) -> None:
         super().__init__()
@@ -105,11 +130,13 @@ class DenseDeicticQ(nn.Module):
         self.big = q.crop_size + step * (n - 1)
         rc = world_to_pixel(np.asarray([center]), q.image.origin, q.image.pixel_size)
         rcs = np.repeat(rc, q.lattice.n_orientations, axis=0)
-        taps = crop_taps(rcs, q.lattice.thetas, self.big, q.image.shape)
-        self.register_buffer("index", torch.from_numpy(taps.pixel), persistent=False)
-        self.register_buffer(
-            "weight", torch.from_numpy(taps.weight.astype(np.float32)), persistent=False
-        )
+        # The crops' own sample points (shared.geometry), as one grid_sample grid for all
+        # orientations. Kept in float64 and out of the module's buffers so that .float()
+        # cannot round it: float32 coordinates would move samples by up to 1e-5 px.
+        pts = sample_points(rcs, q.lattice.thetas, self.big)  # (O, L, L, (row, col))
+        h, w = (max(side - 1, 1) for side in q.image.shape)
+        xy = np.stack([pts[..., 1] * (2 / w) - 1, pts[..., 0] * (2 / h) - 1], axis=-1)
+        self._grid = torch.from_numpy(xy.reshape(1, -1, self.big, 2))
         self._plan = self._layer_plan()
 
     @property
@@ -138,43 +165,65 @@ class DenseDeicticQ(nn.Module):
         return plan
 
     def rotated_images(self, image: Tensor) -> Tensor:
-        """(B, O, L, L): for each orientation, the big crop holding all its windows."""
-        return read_taps(image, self.index, self.weight)
+        """(B, O, L, L): for each orientation, the big crop holding all its windows.
+
+        One bilinear grid_sample for every orientation, zero outside the image, with
+        the same sample points and taps as the crops (shared.geometry), in float64.
+        """
+        if self._grid.device != image.device:
+            self._grid = self._grid.to(image.device)
+        b = image.shape[0]
+        x = F.grid_sample(
+            image.unsqueeze(1).double(),
+            self._grid.expand(b, -1, -1, -1),
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=True,
+        )
+        return x.to(image.dtype).reshape(b, self.lattice.n_orientations, self.big, self.big)
 
     def all_q(self, states: StateBatch) -> Tensor:
         net = self.q.net
         b, o_n, n = states.image.shape[0], self.lattice.n_orientations, self.side
         x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
         mask = self._mask(x, b, states.hand)
-        z = x * net.cfg.height_scale
+        z = x
+        scale = net.cfg.height_scale
+        relu_due = False
         for kind, m, k, stride, dil in self._plan:
             if kind == "conv":
                 assert isinstance(m, nn.Conv2d)
-                z = F.conv2d(z, m.weight, m.bias, stride=1, dilation=dil)
+                z = _conv(z, m.weight * scale, m.bias, dil)
+                scale = 1.0
             elif kind == "relu":
-                z = torch.relu(z)
+                relu_due = True  # max-pooling commutes with relu: pool first, on fewer pixels
             else:
-                z = F.max_pool2d(z, k, stride=stride, dilation=dil)
-        # The fully connected layer over each window's C x f x f features, as a conv.
+                z = F.max_pool2d(z, k, stride) if stride > 1 else _sliding_max(z, k, dil)
+                if relu_due:
+                    z, relu_due = torch.relu(z), False
+        if relu_due:
+            z = torch.relu(z)
+        # The fully connected layer over each window's C x f x f features, as a conv whose
+        # stride picks the lattice positions, with the per-state offset as its bias.
         c = z.shape[1]
         f = math.isqrt(net.action_features // c)
         w_action = net.fc.weight[:, : net.action_features].reshape(-1, c, f, f)
-        h = F.conv2d(z, w_action, dilation=self._dil)  # (B*O, hidden, G, G)
         state = net.state_features(states.hand, states.held)
         offset = state @ net.fc.weight[:, net.action_features :].T + net.fc.bias  # (B, hidden)
-        h = h.reshape(b, o_n, *h.shape[1:]) + offset[:, None, :, None, None]
-        q = F.conv2d(
-            torch.relu(h).reshape(b * o_n, *h.shape[2:]),
-            net.out.weight[:, :, None, None],
-            net.out.bias,
-        )  # (B*O, E, G, G)
         stride = self.step // self._real
-        q = q[:, :, : (n - 1) * stride + 1 : stride, : (n - 1) * stride + 1 : stride]
-        if q.shape[-1] != n or q.shape[-2] != n:
-            raise RuntimeError(f"dense output grid {tuple(q.shape[-2:])} does not cover {n}x{n}")
-        e_n = q.shape[1]
+        z = z.contiguous(memory_format=torch.channels_last)
+        if b == 1:
+            h = F.conv2d(z, w_action, offset[0], stride=stride, dilation=self._dil)
+        else:
+            h = F.conv2d(z, w_action, stride=stride, dilation=self._dil)
+            h = (h.reshape(b, o_n, *h.shape[1:]) + offset[:, None, :, None, None]).flatten(0, 1)
+        if h.shape[-1] != n or h.shape[-2] != n:
+            raise RuntimeError(f"dense output grid {tuple(h.shape[-2:])} does not cover {n}x{n}")
+        # (B*O, n, n, hidden) @ (hidden, E): channels-last h makes this one matmul.
+        q = torch.relu(h).permute(0, 2, 3, 1) @ net.out.weight.T + net.out.bias
+        e_n = q.shape[-1]
         # Lattice order: index = e * (O * P) + o * P + p, with p row-major.
-        q = q.reshape(b, o_n, e_n, n * n).permute(0, 2, 1, 3).reshape(b, -1)
+        q = q.reshape(b, o_n, n * n, e_n).permute(0, 3, 1, 2).reshape(b, -1)
         return q if mask is None else q.masked_fill(~mask, float("-inf"))
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
@@ -190,7 +239,8 @@ class DenseDeicticQ(nn.Module):
         the hand mask."""
         height = None
         if self.q.min_patch_height > 0:
-            peak = F.max_pool2d(rotated, self.crop_size, stride=self.step).reshape(b, -1)
+            s, c = self.step, self.crop_size
+            peak = rotated[:, 0].unfold(2, c, s).amax(-1).unfold(1, c, s).amax(-1).reshape(b, -1)
             height = height_keep(peak, self.q.min_patch_height, len(self.lattice.effectors))
         return both(height, self.q.hand_keep(hand))
 

@@ -214,10 +214,12 @@ class DeicticQ(nn.Module):
         if self._taps is None:
             im = self.image
             taps = lattice_taps(self.lattice, im.shape, im.pixel_size, im.origin, self.crop_size)
-            dev = next(self.net.parameters()).device
+            param = next(self.net.parameters())
+            # Weights in the network's precision: a float64 Q' reads float64 taps, as
+            # dense evaluation's float64 sampling does (shared.learning.dense).
             self._taps = (
-                torch.from_numpy(taps.pixel).to(dev),
-                torch.from_numpy(taps.weight.astype(np.float32)).to(dev),
+                torch.from_numpy(taps.pixel).to(param.device),
+                torch.from_numpy(taps.weight).to(param.device, param.dtype),
             )
         return self._taps
 
