@@ -29,6 +29,16 @@ then reads a 2 x 2 map, a 2 x 2 convolution with the last dilation here. A
 larger crop keeps the exact path and costs only the extra 2 x 2 taps of that
 layer; shrinking it to 17 px would narrow the context below the documented
 12 cm, and padded layers would give up exactness.
+
+How it is kept fast (profiled with torch.profiler: neither the bilinear reads
+nor arithmetic were the limit, but ops with poor CPU kernels): all orientations
+are sampled by one float64 ``grid_sample`` (as exact as the crops' taps, one
+kernel instead of gather, multiply and sum); the first convolution reads the k
+row shifts of the one-channel map as k channels, which oneDNN runs several times
+faster than a one-channel k x k convolution; maps stay channels-last; relu
+follows each max-pool (they commute) on 9x fewer pixels; stride-1 pooling is
+two passes of elementwise maxima; the fully connected layer's stride picks only
+the lattice positions, with the per-state offset as its bias for one state.
 """
 
 from __future__ import annotations
