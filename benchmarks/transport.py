@@ -148,7 +148,8 @@ def over_zenoh(out: Path, producers: int, episodes: int) -> dict[str, float]:
                 t0 = time.perf_counter()
         total = producers * episodes
         deadline = t0 + 120
-        while lrn.stats.accepted + lrn.stats.duplicates < total and time.perf_counter() < deadline:
+        counts = lrn.stats
+        while counts["accepted"] + counts["duplicates"] < total and time.perf_counter() < deadline:
             time.sleep(0.01)
         wall = time.perf_counter() - t0
         time.sleep(0.5)  # anything more (duplicates) would arrive now
@@ -156,13 +157,13 @@ def over_zenoh(out: Path, producers: int, episodes: int) -> dict[str, float]:
         return {
             "producers": producers,
             "sent_transitions": total * STEPS,
-            "delivered_transitions": s.accepted * STEPS,
-            "lost": (total - s.accepted) * STEPS,
-            "duplicated": s.duplicates * STEPS,
-            "malformed": s.malformed,
+            "delivered_transitions": s["accepted"] * STEPS,
+            "lost": (total - s["accepted"]) * STEPS,
+            "duplicated": s["duplicates"] * STEPS,
+            "malformed": s["malformed"],
             "wall_s": round(wall, 3),
-            "transitions_per_s": round(s.accepted * STEPS / wall, 1),
-            "mb_per_s": round(s.accepted * STEPS * 2 * SIDE * SIDE * 4 / wall / 1e6, 1),
+            "transitions_per_s": round(s["accepted"] * STEPS / wall, 1),
+            "mb_per_s": round(s["accepted"] * STEPS * 2 * SIDE * SIDE * 4 / wall / 1e6, 1),
         }
     finally:
         for p in procs:

@@ -117,11 +117,11 @@ def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
         ]:
             pub.put(raw)
         deadline = time.monotonic() + 10
-        while lrn.stats.received < 8 and time.monotonic() < deadline:
+        while lrn.stats["received"] < 8 and time.monotonic() < deadline:
             time.sleep(0.05)
         s = lrn.stats
-        assert (s.received, s.accepted, s.duplicates, s.unknown_version) == (8, 3, 1, 1)
-        assert s.malformed == 3
+        assert (s["received"], s["accepted"], s["duplicates"], s["unknown_version"]) == (8, 3, 1, 1)
+        assert s["malformed"] == 3
         assert lrn.episodes == 3 and len(lrn.trainer.replay) == 6
         client.close()
     finally:
@@ -217,9 +217,9 @@ def test_an_exception_while_ingesting_is_logged_counted_and_survived(tmp_path: P
         for i in range(3):
             pub.put(episode_msg(i, side))
         deadline = time.monotonic() + 10
-        while lrn.stats.accepted < 2 and time.monotonic() < deadline:
+        while lrn.stats["accepted"] < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert lrn.stats.ingest_errors == 1 and lrn.stats.accepted == 2
+        assert lrn.stats["ingest_errors"] == 1 and lrn.stats["accepted"] == 2
         assert lrn._ingest.is_alive()
         client.close()
     finally:

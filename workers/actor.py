@@ -52,6 +52,22 @@ from workers.wire import (
 
 
 @dataclass(frozen=True)
+class FollowConfig:
+    """How a worker follows its learner: weight queries, credit and back-off."""
+
+    query_every_s: float = 1.0
+    """How often to ask for weights while the control message says ours are stale."""
+    window: int = 4
+    """Flow control: episodes in flight beyond the learner's last acknowledgement."""
+    credit_timeout_s: float = 5.0
+    """Publish anyway after waiting this long for credit (episodes lost with a router)."""
+    control_stale_s: float = 2.0
+    """Without control for this long the learner counts as gone: wait for it, idle."""
+    idle_max_s: float = 1.0
+    """Longest back-off sleep while waiting for a learner (a message wakes it at once)."""
+
+
+@dataclass(frozen=True)
 class ActorConfig:
     """One actor worker process."""
 
@@ -69,16 +85,8 @@ class ActorConfig:
     """torch CPU threads."""
     max_episodes: int = 0
     """Stop after this many episodes (0: until the learner says stop)."""
-    query_every_s: float = 1.0
-    """How often to ask for weights while the control message says ours are stale."""
-    window: int = 4
-    """Flow control: episodes in flight beyond the learner's last acknowledgement."""
-    credit_timeout_s: float = 5.0
-    """Publish anyway after waiting this long for credit (episodes lost with a router)."""
-    control_stale_s: float = 2.0
-    """Without control for this long the learner counts as gone: wait for it, idle."""
-    idle_max_s: float = 1.0
-    """Longest back-off sleep while waiting for a learner (a message wakes it at once)."""
+    follow: FollowConfig = field(default_factory=FollowConfig)
+    """Weight queries, flow-control credit and back-off without a learner."""
     parent_pid: int = 0
     """Exit once this process is no longer our parent (an embedded launcher); 0: never."""
 
@@ -239,7 +247,7 @@ class Actor:
         c = self.control
         stale = self.model is None or (c is not None and c.weights_version > self.model.version)
         now = time.monotonic()
-        if c is not None and stale and now - self._last_query > self.cfg.query_every_s:
+        if c is not None and stale and now - self._last_query > self.cfg.follow.query_every_s:
             self._last_query = now
             self.session.get(self.keys.weights, self._on_reply, timeout=2.0)
 
@@ -272,7 +280,7 @@ class Actor:
         """Control arrived within ``control_stale_s``: a learner is there to act for."""
         return (
             self.control is not None
-            and time.monotonic() - self._control_at <= self.cfg.control_stale_s
+            and time.monotonic() - self._control_at <= self.cfg.follow.control_stale_s
         )
 
     def orphaned(self) -> bool:
@@ -300,7 +308,7 @@ class Actor:
                 if not waiting and not self.learner_alive():
                     print(f"worker {self.cfg.worker_id}: waiting for the learner", file=sys.stderr)
                     waiting = True
-                idle = min(max(2 * idle, 0.02), self.cfg.idle_max_s)
+                idle = min(max(2 * idle, 0.02), self.cfg.follow.idle_max_s)
                 self._inbox.arrived.wait(idle)
                 continue
             if waiting:
@@ -354,16 +362,16 @@ class Actor:
         t0 = time.monotonic()
         while True:
             c, now = self.control, time.monotonic()
-            if c is None or now - self._control_at > self.cfg.control_stale_s:
+            if c is None or now - self._control_at > self.cfg.follow.control_stale_s:
                 return  # no learner in sight: publish anyway (into the void if it is down)
             if c.learner_id != self._learner_id:
                 self._learner_id, self._base = c.learner_id, self.seq
             ack = c.acks.get(self.cfg.worker_id)
             mine = ack is not None and ack[0] == self.incarnation
             acked = max(ack[1] if mine and ack is not None else -1, self._base - 1)
-            if self.seq - acked <= self.cfg.window:
+            if self.seq - acked <= self.cfg.follow.window:
                 return
-            if now - t0 > self.cfg.credit_timeout_s:
+            if now - t0 > self.cfg.follow.credit_timeout_s:
                 self.credit_timeouts += 1
                 return
             self._inbox.arrived.clear()

@@ -35,10 +35,10 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -143,22 +143,23 @@ class LearnerConfig:
     """(url, publish_checkpoint function, token): push each checkpoint to a policy server."""
 
 
-@dataclass
-class Stats:
-    """What the receive path counted."""
+STATS = {
+    "received": "messages taken off the receive queue",
+    "accepted": "episodes inserted into replay",
+    "malformed": "messages that did not decode, or whose arrays do not fit the model",
+    "unknown_version": "messages of another wire version",
+    "duplicates": "episodes seen before (same worker, incarnation and seq)",
+    "stale": "episodes of another curriculum stage than the current one",
+    "late": "episodes that arrived after the run had all it needed",
+    "backpressure_waits": "times the Zenoh callback waited for room in the queue",
+    "ingest_errors": "unexpected exceptions while handling a message (logged; dropped)",
+}
+"""What the receive path counts, by name (also the learner.csv columns)."""
 
-    received: int = 0
-    accepted: int = 0
-    malformed: int = 0
-    unknown_version: int = 0
-    duplicates: int = 0
-    stale: int = 0
-    """Episodes of another curriculum stage than the current one."""
-    late: int = 0
-    """Episodes that arrived after the run had all it needed."""
-    backpressure_waits: int = 0
-    ingest_errors: int = 0
-    """Unexpected exceptions while handling a message (logged; the message is dropped)."""
+
+def new_stats() -> Counter[str]:
+    """Every counter of :data:`STATS` at zero."""
+    return Counter(dict.fromkeys(STATS, 0))
 
 
 @dataclass
@@ -221,7 +222,7 @@ class Learner:
         self.limiter = RateLimiter(rate, d.batch_size)
         # Restored rows were sampled before: they pass learning-starts, not the target.
         self.limiter.inserted(min(self.replay_restored, rate.min_inserts))
-        self.stats = Stats()
+        self.stats: Counter[str] = new_stats()
         self._seen: dict[tuple[str, int], _Seen] = {}
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
@@ -261,7 +262,7 @@ class Learner:
                 self._queue.put(raw, timeout=0.5)
                 return
             except queue.Full:
-                self.stats.backpressure_waits += 1
+                self.stats["backpressure_waits"] += 1
 
     def _on_query(self, query: zenoh.Query) -> None:
         raw = self._weights_raw
@@ -322,45 +323,45 @@ class Learner:
                 if time.monotonic() - self._last_control > ACK_EVERY_S:
                     self.publish_control()  # hand the workers their credit back promptly
             except Exception:  # one bad message or a glitch must not end the receive path
-                self.stats.ingest_errors += 1
+                self.stats["ingest_errors"] += 1
                 log.exception("ingest: unexpected error handling a message (dropped)")
                 tqdm.write(
-                    f"ingest error #{self.stats.ingest_errors} (see the log); going on",
+                    f"ingest error #{self.stats['ingest_errors']} (see the log); going on",
                     file=sys.stderr,
                 )
 
     def handle(self, raw: bytes) -> bool:
         """Decode, check and insert one transitions message; True when it was accepted."""
         s = self.stats
-        s.received += 1
+        s["received"] += 1
         try:
             msg = decode_transitions(raw)
         except UnknownVersion:
-            s.unknown_version += 1
+            s["unknown_version"] += 1
             return False
         except WireError:
-            s.malformed += 1
+            s["malformed"] += 1
             return False
         m = msg.meta
         self._acks[m.worker_id] = (m.incarnation, m.seq)
         if not self._seen.setdefault((m.worker_id, m.incarnation), _Seen()).add(m.seq):
-            s.duplicates += 1
+            s["duplicates"] += 1
             return False
         if self.episodes >= self.cfg.train.episodes:
-            s.late += 1
+            s["late"] += 1
             return False
         if m.stage != self.stage:
-            s.stale += 1
+            s["stale"] += 1
             return False
         if not self._fits(msg):
-            s.malformed += 1
+            s["malformed"] += 1
             return False
         while not self.limiter.await_insert(0.2):
             if self._stop.is_set():
                 return False
         with self.lock:
             if m.stage != self.stage:  # the curriculum moved on while we waited
-                s.stale += 1
+                s["stale"] += 1
                 return False
             self._insert(msg)
         return True
@@ -382,7 +383,7 @@ class Learner:
         t.replay.add(msg.transitions, msg.priority)
         t.observe_selections(msg.transitions, msg.q_max)
         self.limiter.inserted(m.steps)
-        self.stats.accepted += 1
+        self.stats["accepted"] += 1
         self.episodes += 1
         t.count_env_steps(m.steps)
         self._recent.append(float(m.success))
@@ -575,7 +576,7 @@ class Learner:
             "weights_version": self.weights_version,
             "queue_depth": self._queue.qsize(),
             "replay": len(self.trainer.replay),
-            **{k: v for k, v in asdict(s).items() if k in LEARNER_FIELDS},
+            **{k: v for k, v in s.items() if k in LEARNER_FIELDS},
         }
         extra = dict(self._extra()) if self._extra is not None else {}
         row.update(extra)

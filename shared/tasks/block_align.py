@@ -70,13 +70,12 @@ class BlockAlign(SimTask):
     """The block alignment task at one curriculum stage."""
 
     name = "block-align"
+    stages = STAGES
 
     def __init__(self, cfg: BlockAlignConfig | None = None) -> None:
         cfg = cfg or BlockAlignConfig()
         if not 1 <= cfg.stage <= len(STAGES):
             raise ValueError(f"block-align has stages 1-{len(STAGES)}, got {cfg.stage}")
-        self.stages = STAGES
-        """The curriculum this task's stages come from (the trainer advances through it)."""
         self.stage = STAGES[cfg.stage - 1]
         side = self.stage.side
         span = min(cfg.workspace.size - 2 * cfg.lattice_margin, (side - 1) * cfg.max_step)

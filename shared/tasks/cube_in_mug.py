@@ -59,7 +59,7 @@ from shared.lattice import Action
 from shared.sim.scene import IDENTITY, Part, Quaternion
 from shared.tasks.base import Observation, StepResult
 from shared.tasks.curriculum import Stage, load_stages
-from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig, stage_config
+from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("cube_in_mug")
 
@@ -288,12 +288,11 @@ class CubeInMug(SimTask):
     mug = ObjectRole(1)
 
     name = "cube-in-mug"
+    stages = STAGES
 
     def __init__(self, cfg: CubeInMugConfig | None = None) -> None:
         cfg = cfg or CubeInMugConfig()
-        self.stages = STAGES
-        """The curriculum this task's stages come from (the trainer advances through it)."""
-        self.stage, self.ccfg = stage_config(cfg, STAGES, cfg.stage, self.name)
+        self.ccfg = self.staged(cfg, cfg.stage)
         super().__init__(self.ccfg)
         self.mugs = TEST_MUGS if self.cfg.split == "test" else TRAIN_MUGS
         self.mug_shape = self.mugs[0]

@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 
 from shared.lattice import Action
 from shared.tasks.curriculum import Stage, load_stages
-from shared.tasks.sim_task import SimTask, SimTaskConfig, stage_config
+from shared.tasks.sim_task import SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("cubes")
 
@@ -84,13 +84,12 @@ class CubeTask(SimTask):
     """Cubes at yaw 0 on lattice positions; subclasses say what to build."""
 
     name = "cubes"
+    stages = STAGES
 
     def __init__(self, cfg: CubeTaskConfig) -> None:
         if cfg.n_cubes < 2:
             raise ValueError(f"n_cubes must be at least 2, got {cfg.n_cubes}")
-        self.stages = STAGES
-        """The curriculum this task's stages come from (the trainer advances through it)."""
-        self.stage, cfg = stage_config(cfg, STAGES, cfg.stage, self.name)
+        cfg = self.staged(cfg, cfg.stage)
         self.ccfg = cfg
         super().__init__(cfg)
         self.feasible = True

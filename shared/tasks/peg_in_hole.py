@@ -46,7 +46,7 @@ from shared.lattice import Action
 from shared.sim.scene import Part
 from shared.tasks.base import Observation
 from shared.tasks.curriculum import Stage, load_stages
-from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig, stage_config
+from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("peg_in_hole")
 
@@ -109,14 +109,13 @@ class PegInHole(SimTask):
     """Insert the peg into the hole at pose A (train) or pose B (test)."""
 
     name = "peg-in-hole"
+    stages = STAGES
     peg = ObjectRole(0)
     fixture = ObjectRole(1)
 
     def __init__(self, cfg: PegInHoleConfig | None = None) -> None:
         cfg = cfg or PegInHoleConfig()
-        self.stages = STAGES
-        """The curriculum this task's stages come from (the trainer advances through it)."""
-        self.stage, self.pcfg = stage_config(cfg, STAGES, cfg.stage, self.name)
+        self.pcfg = self.staged(cfg, cfg.stage)
         super().__init__(self.pcfg)
         self.hole_a = self._snap(self.pcfg.hole_a)
         self.hole_b = self._snap(self.pcfg.hole_b)

@@ -138,8 +138,17 @@ class SimTask:
     """Base of the pybullet pick-and-place tasks (see module docstring)."""
 
     name = "sim"
+    stages: tuple[Stage, ...] | None = None
+    """The task's curriculum stage table, for tasks that have one (the trainer advances
+    through it, ``stage`` in the task's config picks one)."""
     sections: Sections = OFF
     """Times the observation of each step when a profile sets a live one."""
+
+    def staged(self, cfg: C, stage: int) -> C:
+        """``cfg`` with the lattice of curriculum ``stage``; sets :attr:`stage`."""
+        assert self.stages is not None, f"{self.name} has no curriculum"
+        self.stage, staged = stage_config(cfg, self.stages, stage, self.name)
+        return staged
 
     def __init__(self, cfg: SimTaskConfig) -> None:
         self.cfg = cfg

@@ -40,7 +40,7 @@ from shared.geometry import wrap_angle
 from shared.lattice import Action
 from shared.tasks.base import StepResult
 from shared.tasks.curriculum import Stage, load_stages
-from shared.tasks.sim_task import SimTask, SimTaskConfig, stage_config
+from shared.tasks.sim_task import SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("stack_rect")
 
@@ -106,12 +106,11 @@ class StackRect(SimTask):
     """Rectangular blocks to be stacked in pairs, the top one taken away each time."""
 
     name = "stack-rect"
+    stages = STAGES
 
     def __init__(self, cfg: StackRectConfig | None = None) -> None:
         cfg = cfg or StackRectConfig()
-        self.stages = STAGES
-        """The curriculum this task's stages come from (the trainer advances through it)."""
-        self.stage, self.rcfg = stage_config(cfg, STAGES, cfg.stage, self.name)
+        self.rcfg = self.staged(cfg, cfg.stage)
         super().__init__(self.rcfg)
         self.sizes: dict[int, tuple[float, float, float]] = {}
         """Body id -> (short side, long side, height)."""
