@@ -42,6 +42,7 @@ def create_app(settings: ServerSettings, state: ServerState | None = None) -> Fa
             else await anyio.to_thread.run_sync(build_state, settings, metrics)
         )
         app.state.server = s
+        app.state.decoding = anyio.CapacityLimiter(settings.decode_concurrency)
         yield
 
     app = FastAPI(
@@ -54,6 +55,7 @@ def create_app(settings: ServerSettings, state: ServerState | None = None) -> Fa
         limit=settings.max_body_bytes,
         limits={("PUT", "/v1/policy"): settings.max_checkpoint_bytes},
         metrics=metrics,
+        drain_bytes=settings.drain_body_bytes,
     )
     app.add_middleware(RequestMetrics, metrics=metrics)
     for router in routers:

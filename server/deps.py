@@ -10,6 +10,7 @@ from __future__ import annotations
 import hmac
 from typing import Annotated
 
+from anyio import CapacityLimiter
 from fastapi import Depends, Request
 
 from server.policy import LoadedPolicy
@@ -25,6 +26,16 @@ def get_state(request: Request) -> ServerState:
 
 
 State = Annotated[ServerState, Depends(get_state)]
+
+
+def decode_limiter(request: Request) -> CapacityLimiter:
+    """How many request bodies may be decoded at once (``decode_concurrency``)."""
+    limiter: CapacityLimiter = request.app.state.decoding
+    return limiter
+
+
+Decoding = Annotated[CapacityLimiter, Depends(decode_limiter)]
+"""The worker-thread limiter of heightmap decoding, made in the lifespan (it needs a loop)."""
 
 
 def get_settings(state: State) -> ServerSettings:

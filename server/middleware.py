@@ -12,6 +12,7 @@ import logging
 import time
 from collections.abc import Mapping
 
+import anyio
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.errors import status_of
@@ -82,6 +83,9 @@ class BodyLimit(_HttpMiddleware):
     """413 for bodies above the limit: by Content-Length, then by counting the stream.
 
     ``limit`` bytes for every route but those ``(method, path)`` in ``limits``.
+    Before it answers, the rest of a refused body (up to ``drain_bytes``, for
+    at most ``drain_s``) is read and dropped: closing a socket with unread bytes
+    sends a reset, and a client still sending would lose the 413 with it.
     """
 
     def __init__(
@@ -90,11 +94,15 @@ class BodyLimit(_HttpMiddleware):
         limit: int,
         limits: Mapping[tuple[str, str], int],
         metrics: Metrics,
+        drain_bytes: int = 0,
+        drain_s: float = 10.0,
     ) -> None:
         super().__init__(app)
         self.limit = limit
         self.limits = dict(limits)
         self.metrics = metrics
+        self.drain_bytes = drain_bytes
+        self.drain_s = drain_s
 
     async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         limit = self.limits.get((scope["method"], scope["path"]), self.limit)
@@ -106,6 +114,8 @@ class BodyLimit(_HttpMiddleware):
                 await self._reject(send, "bad_request", "Content-Length is not a number")
                 return
             if declared > limit:
+                if declared <= self.drain_bytes:
+                    await self._drain(receive, 0)
                 await self._reject(send, "body_too_large", _too_large(declared, limit))
                 return
         seen = 0
@@ -117,7 +127,7 @@ class BodyLimit(_HttpMiddleware):
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > limit:
-                    raise _TooLarge
+                    raise _TooLarge(not msg.get("more_body", False))
             return msg
 
         async def tracked(msg: Message) -> None:
@@ -128,10 +138,21 @@ class BodyLimit(_HttpMiddleware):
 
         try:
             await self.app(scope, counted, tracked)
-        except _TooLarge:
+        except _TooLarge as e:
             if started:
                 raise
+            if not e.args[0]:
+                await self._drain(receive, seen)
             await self._reject(send, "body_too_large", _too_large(seen, limit))
+
+    async def _drain(self, receive: Receive, seen: int) -> None:
+        """Read and drop the body's rest, while ``seen`` stays within ``drain_bytes``."""
+        with anyio.move_on_after(self.drain_s):
+            while seen <= self.drain_bytes:
+                msg = await receive()
+                if msg["type"] != "http.request" or not msg.get("more_body", False):
+                    return
+                seen += len(msg.get("body", b""))
 
     async def _reject(self, send: Send, kind: str, detail: str) -> None:
         """The error answer, written here: the app (and its error handlers) never ran."""

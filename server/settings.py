@@ -36,12 +36,18 @@ class ServerSettings(BaseSettings):
     """Largest request body of /v1/act (and everything but checkpoint uploads)."""
     max_checkpoint_bytes: int = Field(64 * 1024 * 1024, ge=1)
     """Largest checkpoint upload (PUT /v1/policy)."""
+    drain_body_bytes: int = Field(256 * 1024 * 1024, ge=0)
+    """A body over its limit is read and dropped up to this size before the 413, so the
+    client can read the answer; a larger one is cut off (the client may see a reset)."""
     keep_versions: int = Field(3, ge=1)
     """Policy versions kept for rollback, the serving one included."""
     torch_threads: int = Field(2, ge=1)
     """torch CPU threads for inference."""
     inference_concurrency: int = Field(1, ge=1)
     """Forward passes run at once (more only helps with spare cores or a GPU)."""
+    decode_concurrency: int = Field(2, ge=1)
+    """Request bodies decoded at once in worker threads; more wait (hostile uploads
+    cannot take every thread)."""
     device: str = "cpu"
     """torch device: cpu, cuda, cuda:N or auto."""
     log_level: str = "info"

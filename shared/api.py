@@ -18,7 +18,9 @@ import base64
 import binascii
 import io
 import math
-from typing import Any, Literal
+import re
+import zlib
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,7 +56,9 @@ class ApiError(ValueError):
 class HeightmapDecodeError(ApiError):
     """A heightmap payload that cannot be turned into a finite float32 (H, W) array.
 
-    Kinds: bad_base64, bad_shape, bad_npy, bad_png, bad_dtype, non_finite.
+    Kinds: bad_base64, bad_shape, bad_npy, bad_png, bad_dtype, non_finite, and
+    contract_mismatch when a decoder is told the contract's shape and the
+    payload's header declares another.
     """
 
 
@@ -182,11 +186,24 @@ def encode_heightmap(data: NDArray[np.floating]) -> HeightmapPayload:
     )
 
 
-def _check_array(arr: NDArray[Any]) -> NDArray[np.float32]:
-    if arr.ndim != 2 or not (1 <= arr.shape[0] <= MAX_SIDE and 1 <= arr.shape[1] <= MAX_SIDE):
+def _check_sides(shape: tuple[int, ...], expect: tuple[int, int] | None) -> tuple[int, int]:
+    """``shape`` as (H, W) if it is one the wire accepts and ``expect`` (the contract) allows."""
+    if len(shape) != 2 or not all(1 <= s <= MAX_SIDE for s in shape):
         raise HeightmapDecodeError(
-            "bad_shape", f"heightmap must be 2-D with sides 1..{MAX_SIDE}, got {arr.shape}"
+            "bad_shape", f"heightmap must be 2-D with sides 1..{MAX_SIDE}, got {tuple(shape)}"
         )
+    h, w = int(shape[0]), int(shape[1])
+    if expect is not None and (h, w) != tuple(expect):
+        raise HeightmapDecodeError(
+            "contract_mismatch",
+            f"heightmap shape {h}x{w} differs from the policy's {expect[0]}x{expect[1]}; "
+            "heightmaps are never resampled",
+        )
+    return h, w
+
+
+def _check_array(arr: NDArray[Any]) -> NDArray[np.float32]:
+    _check_sides(arr.shape, None)
     out = np.array(arr, dtype=np.float32, order="C", copy=True)  # writable, for torch
     if not np.isfinite(out).all():
         bad = int((~np.isfinite(out)).sum())
@@ -194,20 +211,30 @@ def _check_array(arr: NDArray[Any]) -> NDArray[np.float32]:
     return out
 
 
-def decode_heightmap(payload: HeightmapPayload) -> NDArray[np.float32]:
-    """The (H, W) float32 array of a JSON payload, or HeightmapDecodeError."""
+def decode_heightmap(
+    payload: HeightmapPayload, expect: tuple[int, int] | None = None
+) -> NDArray[np.float32]:
+    """The (H, W) float32 array of a JSON payload, or HeightmapDecodeError.
+
+    The shape, the data's length and ``expect`` (the contract's shape, if given)
+    are checked before the base64 is decoded.
+    """
+    h, w = _check_sides(payload.shape, None)
+    text = payload.data
+    if len(text) % 4:
+        raise HeightmapDecodeError("bad_base64", "heightmap data is not padded base64")
+    n = len(text) // 4 * 3 - (text[-2:].count("=") if text else 0)
+    if n != h * w * 4:
+        raise HeightmapDecodeError(
+            "bad_shape", f"shape {h}x{w} needs {h * w * 4} bytes of float32, the data has {n}"
+        )
+    _check_sides((h, w), expect)
     try:
-        raw = base64.b64decode(payload.data, validate=True)
+        raw = base64.b64decode(text, validate=True)
     except (binascii.Error, ValueError) as e:
         raise HeightmapDecodeError("bad_base64", f"heightmap data is not base64: {e}") from None
-    h, w = payload.shape
-    if not (1 <= h <= MAX_SIDE and 1 <= w <= MAX_SIDE):
-        raise HeightmapDecodeError("bad_shape", f"shape sides must be 1..{MAX_SIDE}, got {(h, w)}")
-    if len(raw) != h * w * 4:
-        raise HeightmapDecodeError(
-            "bad_shape",
-            f"shape {h}x{w} needs {h * w * 4} bytes of float32, the data has {len(raw)}",
-        )
+    if len(raw) != h * w * 4:  # '=' inside the text
+        raise HeightmapDecodeError("bad_base64", "heightmap data is not base64: misplaced '='")
     return _check_array(np.frombuffer(raw, dtype="<f4").reshape(h, w))
 
 
@@ -218,19 +245,80 @@ def encode_npy(data: NDArray[np.floating]) -> bytes:
     return buf.getvalue()
 
 
-def decode_npy(raw: bytes) -> NDArray[np.float32]:
-    """A ``.npy`` upload (float32 or float64 metres), never unpickled."""
+NPY_HEADER_BYTES = 4096
+"""Longest ``.npy`` header read (np.save writes about 128 bytes for a 2-D array)."""
+_NPY_ITEM = (
+    r"'(descr|fortran_order|shape)'\s*:\s*"
+    r"('[<>|=]?[a-zA-Z]\d{0,2}'|True|False|\((?:\s*\d{1,12}\s*,)*\s*(?:\d{1,12}\s*)?\))"
+)
+_NPY_DICT = re.compile(rf"\{{\s*{_NPY_ITEM}(?:\s*,\s*{_NPY_ITEM})*\s*,?\s*\}}\s*")
+_NPY_ITEMS = re.compile(_NPY_ITEM)
+
+
+class NpyHeader(NamedTuple):
+    """What a ``.npy`` header declares, and where its data starts."""
+
+    dtype: np.dtype[Any]
+    fortran: bool
+    shape: tuple[int, ...]
+    offset: int
+
+
+def npy_header(raw: bytes) -> NpyHeader:
+    """Parse a ``.npy`` header (format 1.0 to 3.0) without numpy's literal evaluator.
+
+    Only the dictionary np.save writes is read: the keys descr (a simple type
+    string), fortran_order and shape (a tuple of integers), each once. Anything
+    else is HeightmapDecodeError ``bad_npy``; nothing is allocated for the data.
+    """
+    magic, version = raw[:6], raw[6:8]
+    if magic != b"\x93NUMPY" or version not in (b"\x01\x00", b"\x02\x00", b"\x03\x00"):
+        raise HeightmapDecodeError("bad_npy", "not a .npy file of format 1.0 to 3.0")
+    width = 2 if version == b"\x01\x00" else 4
+    start = 8 + width
+    size = int.from_bytes(raw[8:start], "little")
+    text = raw[start : start + size].decode("latin1")
+    if len(raw) < start or size > NPY_HEADER_BYTES or len(text) != size:
+        raise HeightmapDecodeError("bad_npy", f".npy header of {size} bytes is cut or too long")
+    if _NPY_DICT.fullmatch(text) is None:
+        raise HeightmapDecodeError("bad_npy", "the .npy header is not the dictionary np.save writes")
+    items = dict(m.groups() for m in _NPY_ITEMS.finditer(text))
+    if len(items) != 3 or len(_NPY_ITEMS.findall(text)) != 3:
+        raise HeightmapDecodeError("bad_npy", "the .npy header must name descr, fortran_order, shape")
+    descr, fortran, shape = items["descr"], items["fortran_order"], items["shape"]
+    if descr[0] != "'" or fortran not in ("True", "False") or shape[0] != "(":
+        raise HeightmapDecodeError("bad_npy", "the .npy header's values have the wrong types")
     try:
-        arr = np.load(io.BytesIO(raw), allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise HeightmapDecodeError("bad_npy", f"not a readable .npy array: {e}") from None
-    if not isinstance(arr, np.ndarray):
-        raise HeightmapDecodeError("bad_npy", "a .npy file holding one array is expected")
-    if arr.dtype not in (np.float32, np.float64):
+        dtype = np.dtype(descr.strip("'"))
+    except (TypeError, ValueError):
+        raise HeightmapDecodeError("bad_npy", f".npy dtype {descr} is unknown") from None
+    dims = tuple(int(d) for d in shape.strip("()").split(",") if d.strip())
+    return NpyHeader(dtype, fortran == "True", dims, start + size)
+
+
+def decode_npy(raw: bytes, expect: tuple[int, int] | None = None) -> NDArray[np.float32]:
+    """A ``.npy`` upload (float32 or float64 metres), never unpickled.
+
+    The header is parsed first (:func:`npy_header`); its dtype, shape and
+    ``expect`` (the contract's shape) are checked, and the data's length against
+    them, before any array is made.
+    """
+    head = npy_header(raw)
+    dtype = head.dtype
+    if dtype.hasobject:
+        raise HeightmapDecodeError("bad_npy", "object (pickled) .npy arrays are refused")
+    if dtype.kind != "f" or dtype.itemsize not in (4, 8):
         raise HeightmapDecodeError(
-            "bad_dtype", f".npy heightmap must be float32 (or float64) metres, got {arr.dtype}"
+            "bad_dtype", f".npy heightmap must be float32 (or float64) metres, got {dtype}"
         )
-    return _check_array(arr)
+    h, w = _check_sides(head.shape, expect)
+    need = h * w * dtype.itemsize
+    if len(raw) - head.offset != need:
+        raise HeightmapDecodeError(
+            "bad_npy", f".npy data holds {len(raw) - head.offset} bytes, its header declares {need}"
+        )
+    arr = np.frombuffer(raw, dtype=dtype, count=h * w, offset=head.offset)
+    return _check_array(arr.reshape((h, w), order="F" if head.fortran else "C"))
 
 
 def encode_png_mm(data: NDArray[np.floating]) -> bytes:
@@ -243,23 +331,57 @@ def encode_png_mm(data: NDArray[np.floating]) -> bytes:
     return buf.getvalue()
 
 
-def decode_png_mm(raw: bytes) -> NDArray[np.float32]:
-    """Metres from a 16-bit greyscale PNG in millimetres, or HeightmapDecodeError."""
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_header(raw: bytes) -> tuple[int, int, int, int]:
+    """(height, width, bit depth, colour type) from a PNG's IHDR chunk, CRC checked.
+
+    Reads 33 bytes and decodes nothing; HeightmapDecodeError ``bad_png`` if they
+    are not a PNG signature and a well-formed IHDR.
+    """
+    ihdr = raw[8:33]
+    if raw[:8] != PNG_SIGNATURE or len(ihdr) != 25 or ihdr[:8] != b"\x00\x00\x00\x0dIHDR":
+        raise HeightmapDecodeError("bad_png", "unreadable PNG: no IHDR chunk after the signature")
+    if zlib.crc32(ihdr[4:21]) != int.from_bytes(ihdr[21:25], "big"):
+        raise HeightmapDecodeError("bad_png", "unreadable PNG: IHDR checksum mismatch")
+    w, h = int.from_bytes(ihdr[8:12], "big"), int.from_bytes(ihdr[12:16], "big")
+    return h, w, ihdr[16], ihdr[17]
+
+
+def decode_png_mm(raw: bytes, expect: tuple[int, int] | None = None) -> NDArray[np.float32]:
+    """Metres from a 16-bit greyscale PNG in millimetres, or HeightmapDecodeError.
+
+    The IHDR's size, bit depth and colour type, and ``expect`` (the contract's
+    shape), are checked before Pillow sees the file, so nothing larger than the
+    contract is ever decompressed.
+    """
     from PIL import Image, UnidentifiedImageError
 
+    h, w, depth, colour = png_header(raw)
+    if (depth, colour) != (16, 0):
+        raise HeightmapDecodeError(
+            "bad_dtype",
+            f"PNG heightmap must be 16-bit greyscale, got {depth}-bit colour type {colour}",
+        )
+    _check_sides((h, w), expect)
     try:
-        with Image.open(io.BytesIO(raw)) as im:
-            if im.format != "PNG":
-                raise HeightmapDecodeError("bad_png", f"expected a PNG, got {im.format}")
-            if im.mode not in ("I;16", "I;16B", "I;16L", "I"):
-                raise HeightmapDecodeError(
-                    "bad_dtype", f"PNG heightmap must be 16-bit greyscale, got mode {im.mode}"
-                )
+        with Image.open(io.BytesIO(raw), formats=["PNG"]) as im:
+            if im.size != (w, h) or im.mode not in ("I;16", "I;16B", "I;16L", "I"):
+                raise HeightmapDecodeError("bad_png", "unreadable PNG: IHDR and image disagree")
             im.load()
             arr = np.array(im)
     except HeightmapDecodeError:
         raise
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError) as e:
+    except (
+        UnidentifiedImageError,
+        Image.DecompressionBombError,
+        OSError,
+        SyntaxError,
+        ValueError,
+        EOFError,
+        zlib.error,
+    ) as e:
         raise HeightmapDecodeError("bad_png", f"unreadable PNG: {e}") from None
     return _check_array(arr.astype(np.float32) / np.float32(PNG_SCALE))
 

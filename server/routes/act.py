@@ -9,11 +9,14 @@ from __future__ import annotations
 from typing import Any
 
 import anyio
+import numpy as np
+from anyio import CapacityLimiter
 from fastapi import APIRouter, Request
+from numpy.typing import NDArray
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from server.deps import Actor, Media, Serving, State
+from server.deps import Actor, Decoding, Media, Serving, State
 from server.errors import error_docs, validation_detail
 from server.openapi import ACT_BODY
 from server.policy import ActInput
@@ -30,18 +33,39 @@ from shared.api import (
 router = APIRouter()
 
 
-def parse_json_act(body: bytes) -> ActInput:
-    """An :class:`ActRequest` body; ApiError (validation or a decode kind) if bad."""
+def parse_json_act(body: bytes, expect: tuple[int, int]) -> ActInput:
+    """An :class:`ActRequest` body; ApiError (validation or a decode kind) if bad.
+
+    ``expect`` is the serving contract's shape, checked before the data is decoded.
+    """
     try:
         req = ActRequest.model_validate_json(body)
     except ValidationError as e:
         raise ApiError("validation", validation_detail(e)) from None
-    image = decode_heightmap(req.heightmap)
+    image = decode_heightmap(req.heightmap, expect)
     return ActInput(image, req.pixel_size, req.origin, req.holding, req.state_token, req.top_k)
 
 
-async def parse_multipart_act(request: Request) -> ActInput:
-    """An :class:`shared.api.ActUpload` form: one ``heightmap`` file (.npy or PNG), fields."""
+def decode_upload(raw: bytes, expect: tuple[int, int]) -> NDArray[np.float32]:
+    """The heightmap of a multipart file part, told by its first bytes (.npy or PNG).
+
+    Each decoder reads its header's size first and refuses one off ``expect``
+    (the serving contract's shape), so no upload is decoded beyond the contract.
+    """
+    if raw.startswith(b"\x93NUMPY"):
+        return decode_npy(raw, expect)
+    if raw.startswith(b"\x89PNG"):
+        return decode_png_mm(raw, expect)
+    raise ApiError("unknown_format", "heightmap file is neither .npy nor PNG")
+
+
+async def parse_multipart_act(
+    request: Request, expect: tuple[int, int], limiter: CapacityLimiter
+) -> ActInput:
+    """An :class:`shared.api.ActUpload` form: one ``heightmap`` file (.npy or PNG), fields.
+
+    The file is decoded in a worker thread, at most ``limiter``'s count at once.
+    """
     form = await request.form(max_files=1, max_fields=8)
     fields: dict[str, Any] = {}
     upload: UploadFile | None = None
@@ -63,12 +87,7 @@ async def parse_multipart_act(request: Request) -> ActInput:
     except ValidationError as e:
         raise ApiError("validation", validation_detail(e)) from None
     raw = await upload.read()
-    if raw.startswith(b"\x93NUMPY"):
-        image = decode_npy(raw)
-    elif raw.startswith(b"\x89PNG"):
-        image = decode_png_mm(raw)
-    else:
-        raise ApiError("unknown_format", "heightmap file is neither .npy nor PNG")
+    image = await anyio.to_thread.run_sync(decode_upload, raw, expect, limiter=limiter)
     origin = (meta.origin_x, meta.origin_y)
     return ActInput(image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k)
 
@@ -90,14 +109,17 @@ async def parse_multipart_act(request: Request) -> ActInput:
     openapi_extra=ACT_BODY,
     dependencies=[Actor],
 )
-async def act(request: Request, media: Media, state: State, policy: Serving) -> ActResponse:
+async def act(
+    request: Request, media: Media, state: State, policy: Serving, decoding: Decoding
+) -> ActResponse:
+    expect = policy.heightmap.shape
     if media == "multipart/form-data":
-        inp = await parse_multipart_act(request)
+        inp = await parse_multipart_act(request, expect, decoding)
     elif media in ("application/json", ""):
         body = await request.body()
         if not body:
             raise ApiError("empty_body", "the request body is empty")
-        inp = await anyio.to_thread.run_sync(parse_json_act, body)
+        inp = await anyio.to_thread.run_sync(parse_json_act, body, expect, limiter=decoding)
     else:
         raise ApiError("unsupported_media_type", f"send JSON or multipart, not {media}")
     return await anyio.to_thread.run_sync(policy.answer, inp, state.codec)
