@@ -216,25 +216,20 @@ def decode_heightmap(
 ) -> NDArray[np.float32]:
     """The (H, W) float32 array of a JSON payload, or HeightmapDecodeError.
 
-    The shape, the data's length and ``expect`` (the contract's shape, if given)
-    are checked before the base64 is decoded.
+    The base64 is no larger than the request body; the shape, the data's length
+    and ``expect`` (the contract's shape, if given) are checked before an array is made.
     """
     h, w = _check_sides(payload.shape, None)
-    text = payload.data
-    if len(text) % 4:
-        raise HeightmapDecodeError("bad_base64", "heightmap data is not padded base64")
-    n = len(text) // 4 * 3 - (text[-2:].count("=") if text else 0)
-    if n != h * w * 4:
-        raise HeightmapDecodeError(
-            "bad_shape", f"shape {h}x{w} needs {h * w * 4} bytes of float32, the data has {n}"
-        )
-    _check_sides((h, w), expect)
     try:
-        raw = base64.b64decode(text, validate=True)
+        raw = base64.b64decode(payload.data, validate=True)
     except (binascii.Error, ValueError) as e:
         raise HeightmapDecodeError("bad_base64", f"heightmap data is not base64: {e}") from None
-    if len(raw) != h * w * 4:  # '=' inside the text
-        raise HeightmapDecodeError("bad_base64", "heightmap data is not base64: misplaced '='")
+    if len(raw) != h * w * 4:
+        raise HeightmapDecodeError(
+            "bad_shape",
+            f"shape {h}x{w} needs {h * w * 4} bytes of float32, the data has {len(raw)}",
+        )
+    _check_sides((h, w), expect)
     return _check_array(np.frombuffer(raw, dtype="<f4").reshape(h, w))
 
 
@@ -281,10 +276,14 @@ def npy_header(raw: bytes) -> NpyHeader:
     if len(raw) < start or size > NPY_HEADER_BYTES or len(text) != size:
         raise HeightmapDecodeError("bad_npy", f".npy header of {size} bytes is cut or too long")
     if _NPY_DICT.fullmatch(text) is None:
-        raise HeightmapDecodeError("bad_npy", "the .npy header is not the dictionary np.save writes")
-    items = dict(m.groups() for m in _NPY_ITEMS.finditer(text))
+        raise HeightmapDecodeError(
+            "bad_npy", "the .npy header is not the dictionary np.save writes"
+        )
+    items = {m[1]: m[2] for m in _NPY_ITEMS.finditer(text)}
     if len(items) != 3 or len(_NPY_ITEMS.findall(text)) != 3:
-        raise HeightmapDecodeError("bad_npy", "the .npy header must name descr, fortran_order, shape")
+        raise HeightmapDecodeError(
+            "bad_npy", "the .npy header must name descr, fortran_order, shape"
+        )
     descr, fortran, shape = items["descr"], items["fortran_order"], items["shape"]
     if descr[0] != "'" or fortran not in ("True", "False") or shape[0] != "(":
         raise HeightmapDecodeError("bad_npy", "the .npy header's values have the wrong types")
