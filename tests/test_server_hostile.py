@@ -4,6 +4,7 @@ leave the old version serving (a uvicorn server on a free loopback port)."""
 from __future__ import annotations
 
 import json
+import socket
 import struct
 import threading
 import time
@@ -88,15 +89,27 @@ def test_the_issues_inputs_get_their_4xx(url: str) -> None:
         ):
             r = _upload(c, raw)
             assert (r.status_code, r.json()["error"]) == (422, kind), (len(raw), r.text)
+        assert _send_all_then_read(url, "/v1/act", 64 << 20).startswith(b"HTTP/1.1 413 ")
         huge = b'{"heightmap": "' + b"A" * (64 << 20) + b'"}'
-        r = c.post("/v1/act", content=huge, headers={"content-type": "application/json"})
-        assert (r.status_code, r.json()["error"]) == (413, "body_too_large")
         chunks = (huge[i : i + (1 << 20)] for i in range(0, len(huge), 1 << 20))
         r = c.post("/v1/act", content=chunks, headers={"content-type": "application/json"})
         assert (r.status_code, r.json()["error"]) == (413, "body_too_large")
         r = c.put("/v1/policy", content=bytes(9 << 20), headers=AUTH)
         assert (r.status_code, r.json()["error"]) == (413, "body_too_large")
         assert c.get("/livez").status_code == 200
+
+
+def _send_all_then_read(url: str, path: str, n: int) -> bytes:
+    """POST ``n`` bytes, all of them before reading, as curl or requests do.
+
+    (httpx reads the answer when a write fails, so it would hide a reset.)
+    """
+    host, port = url.removeprefix("http://").split(":")
+    head = f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+    with socket.create_connection((host, int(port)), timeout=30) as s:
+        s.sendall(f"{head}Content-Length: {n}\r\n\r\n".encode())
+        s.sendall(bytes(n))
+        return s.recv(4096)
 
 
 def _mutants(rng: np.random.Generator, n: int) -> list[tuple[str, bytes]]:
