@@ -21,6 +21,11 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, help="TCP port (default 8000)")
     s.add_argument("--token-file", type=Path, help="file holding the management bearer token")
     s.add_argument("--threads", type=int, help="torch CPU threads for inference (default 2)")
+    s.add_argument(
+        "--store-dir",
+        type=Path,
+        help="keep pushed versions here across restarts (DEICTIC_STORE_DIR; default: memory only)",
+    )
     return s
 
 
@@ -42,6 +47,7 @@ def run_serve(a: argparse.Namespace) -> int:
         "port": a.port,
         "token_file": a.token_file,
         "torch_threads": a.threads,
+        "store_dir": a.store_dir,
     }
     for name in ("checkpoint", "token_file"):
         p = given[name]

@@ -1,7 +1,8 @@
 """The FastAPI policy server: heightmap in, best pick/place pose out; hot-swapped checkpoints.
 
 ``create_app`` only assembles: the lifespan that builds the serving state
-(``server.serving``), the error handlers and their one status table
+(``server.serving``) and starts the supervised monitor thread
+(``server.supervision``), the error handlers and their one status table
 (``server.errors``), the middleware (``server.middleware``), one router per
 resource (``server.routes``) and the live OpenAPI schema (``server.openapi``).
 Routes get what they need through the dependencies of ``server.deps``.
@@ -9,6 +10,7 @@ Routes get what they need through the dependencies of ``server.deps``.
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -22,6 +24,7 @@ from server.openapi import install_openapi
 from server.routes import act, health, policy
 from server.serving import ServerState, build_state
 from server.settings import ServerSettings
+from server.supervision import monitor
 
 DESCRIPTION = (
     "Deictic image mapping policies (Platt, Kohler, Gualtieri 2019) as a service. "
@@ -43,7 +46,15 @@ def create_app(settings: ServerSettings, state: ServerState | None = None) -> Fa
         )
         app.state.server = s
         app.state.decoding = anyio.CapacityLimiter(settings.decode_concurrency)
-        yield
+        loop = asyncio.get_running_loop()
+        watch = monitor(loop, s.supervisor, s.metrics, s.store.files, settings.monitor_interval_s)
+        s.supervisor.spawn("monitor", watch)
+        try:
+            yield
+        finally:
+            await anyio.to_thread.run_sync(s.supervisor.shutdown)
+            if s.store.files is not None:
+                s.store.files.close()
 
     app = FastAPI(
         title="deictic policy server", version="1", description=DESCRIPTION, lifespan=lifespan

@@ -36,6 +36,7 @@ STATUS: dict[str, int] = {
     "unsupported_media_type": 415,
     "validation": 422,
     "not_ready": 503,
+    "store_unavailable": 503,
     # Unreadable input.
     "empty_body": 400,
     "bad_base64": 400,

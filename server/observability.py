@@ -51,6 +51,12 @@ class Metrics:
             registry=self.registry,
         )
 
+        self.loop_lag = Gauge(
+            "deictic_event_loop_lag_seconds",
+            "how late the event loop last ran a callback the monitor thread scheduled",
+            registry=self.registry,
+        )
+
     def serving(self, version: str, serial: int, evaluation: str) -> None:
         """Point the policy gauges at the version now serving."""
         self.policy_info.clear()

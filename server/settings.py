@@ -41,6 +41,11 @@ class ServerSettings(BaseSettings):
     client can read the answer; a larger one is cut off (the client may see a reset)."""
     keep_versions: int = Field(3, ge=1)
     """Policy versions kept for rollback, the serving one included."""
+    store_dir: Path | None = None
+    """Directory that keeps those versions across restarts (made if missing; one server
+    each). None: they live in memory, and a restart serves the start checkpoint again."""
+    monitor_interval_s: float = Field(1.0, gt=0)
+    """Seconds between the monitor thread's checks (event-loop lag, store directory)."""
     torch_threads: int = Field(2, ge=1)
     """torch CPU threads for inference."""
     inference_concurrency: int = Field(1, ge=1)

@@ -1,31 +1,171 @@
-"""The policy store: the last K validated versions and an atomic current reference.
+"""The policy store: the last K validated versions, an atomic current reference, and
+(with a store directory) the same versions on disk, so a restart serves them again.
 
 A swap is a lock-protected reference assignment. A request reads the current
 policy once and keeps that object to the end, so requests in flight finish
 on the version they started with while new ones see the new version.
+
+On disk (:class:`VersionDir`) each kept checkpoint is a file named by the
+sha256 of its bytes, and ``versions.json`` lists the kept ones, oldest first,
+the last serving. Every file is written to a temporary name, fsynced and
+renamed, and the directory fsynced, so a crash (SIGKILL, power) leaves the old
+or the new state, never half of one. A change is on disk before it serves.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import re
 import threading
 from collections import deque
+from pathlib import Path
+from typing import IO
 
 from server.policy import LoadedPolicy
+from shared.api import ApiError
+
+log = logging.getLogger("deictic.server")
+
+MANIFEST = "versions.json"
+SUFFIX = ".safetensors"
+_NAME = re.compile(r"[0-9a-f]{64}")
 
 
 class NoPreviousVersion(LookupError):
     """Rollback asked for with nothing older kept."""
 
 
-class PolicyStore:
-    """Up to ``keep`` versions, oldest first; the newest is serving."""
+class StoreError(ApiError):
+    """The store directory cannot be written: kind ``store_unavailable`` (nothing changed)."""
 
-    def __init__(self, keep: int) -> None:
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """``path`` holds ``data`` or what it held before, whenever the process dies."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    _fsync_dir(path.parent)
+
+
+class VersionDir:
+    """Kept checkpoints in a directory one server owns (an exclusive lock on ``lock``)."""
+
+    def __init__(self, root: Path, keep: int) -> None:
+        self.root = root
+        self.keep = keep
+        root.mkdir(parents=True, exist_ok=True)
+        self._lock_file: IO[bytes] = open(root / "lock", "ab")  # noqa: SIM115 - held for life
+        try:
+            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock_file.close()
+            raise ValueError(f"store directory {root} is in use by another server") from None
+
+    def close(self) -> None:
+        """Release the directory."""
+        self._lock_file.close()
+
+    def path(self, sha: str) -> Path:
+        return self.root / f"{sha}{SUFFIX}"
+
+    def put(self, raw: bytes) -> str:
+        """Store checkpoint bytes (once per content); their sha256. OSError if it cannot."""
+        sha = hashlib.sha256(raw).hexdigest()
+        path = self.path(sha)
+        if not (path.is_file() and path.stat().st_size == len(raw)):
+            write_atomic(path, raw)
+        return sha
+
+    def commit(self, shas: list[str]) -> None:
+        """Make ``shas`` (oldest first) the kept list; drop files no longer listed."""
+        doc = {"format": 1, "versions": shas}
+        write_atomic(self.root / MANIFEST, json.dumps(doc, indent=1).encode())
+        for p in self.root.glob(f"*{SUFFIX}"):
+            if p.stem not in shas:
+                p.unlink(missing_ok=True)
+
+    def probe(self) -> None:
+        """Write, fsync and remove a small file: OSError if the directory cannot be written."""
+        write_atomic(self.root / ".probe", b"ok")
+        (self.root / ".probe").unlink()
+
+    def listed(self) -> list[str]:
+        """The manifest's shas, oldest first; from the files' times if it is unreadable."""
+        path = self.root / MANIFEST
+        if not path.exists():
+            return []
+        try:
+            doc = json.loads(path.read_bytes())
+            shas = doc["versions"]
+            if doc.get("format") != 1 or not all(
+                isinstance(s, str) and _NAME.fullmatch(s) for s in shas
+            ):
+                raise ValueError("not a format-1 list of sha256 names")
+            return list(shas)[-self.keep :]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            log.error(
+                "store manifest unreadable; ordering its files by time", extra={"error": str(e)}
+            )
+            files = [p for p in self.root.glob(f"*{SUFFIX}") if _NAME.fullmatch(p.stem)]
+            files.sort(key=lambda p: p.stat().st_mtime_ns)
+            return [p.stem for p in files][-self.keep :]
+
+    def read(self, sha: str) -> bytes | None:
+        """The bytes of a kept version if its file is whole (its sha256 is its name), else None.
+
+        A file that is not is renamed ``*.corrupt`` (kept for a look, never read again).
+        """
+        path = self.path(sha)
+        try:
+            raw = path.read_bytes()
+        except OSError as e:
+            log.error("store: skipping unreadable version", extra={"sha256": sha, "error": str(e)})
+            return None
+        if hashlib.sha256(raw).hexdigest() != sha:
+            log.error("store: skipping corrupt version (digest mismatch)", extra={"sha256": sha})
+            self.quarantine(sha)
+            return None
+        return raw
+
+    def quarantine(self, sha: str) -> None:
+        """Set a kept file aside as ``<sha>.corrupt``."""
+        with contextlib.suppress(OSError):
+            os.replace(self.path(sha), self.root / f"{sha}.corrupt")
+
+
+class PolicyStore:
+    """Up to ``keep`` versions, oldest first; the newest is serving.
+
+    With ``files`` every change is written there first; a write that fails
+    raises StoreError and changes nothing. Changes are serialized by the
+    caller (``ServerState``'s swap lock); reads may come from any thread.
+    """
+
+    def __init__(self, keep: int, files: VersionDir | None = None) -> None:
         if keep < 1:
             raise ValueError("keep at least one version")
+        self.files = files
         self._lock = threading.Lock()
         self._versions: deque[LoadedPolicy] = deque(maxlen=keep)
+        self._shas: deque[str] = deque(maxlen=keep)
         self._serial = 0
+        self._keep = keep
 
     def next_serial(self) -> int:
         """A fresh load number for a policy about to be validated."""
@@ -38,20 +178,45 @@ class PolicyStore:
         with self._lock:
             return self._versions[-1] if self._versions else None
 
-    def swap(self, policy: LoadedPolicy) -> LoadedPolicy | None:
-        """Make ``policy`` serve; returns the one it replaced. Drops the oldest beyond K."""
+    def _write(self, shas: list[str], raw: bytes | None = None) -> None:
+        if self.files is None:
+            return
+        try:
+            if raw is not None:
+                self.files.put(raw)
+            self.files.commit(shas)
+        except OSError as e:
+            raise StoreError(
+                "store_unavailable", f"the store directory cannot be written: {e}"
+            ) from e
+
+    def swap(self, policy: LoadedPolicy, raw: bytes) -> LoadedPolicy | None:
+        """Make ``policy`` (from checkpoint ``raw``) serve; the one it replaced. Drops beyond K."""
+        sha = hashlib.sha256(raw).hexdigest()
+        self._write([*self._shas, sha][-self._keep :], raw)
         with self._lock:
             old = self._versions[-1] if self._versions else None
             self._versions.append(policy)
+            self._shas.append(sha)
             return old
 
     def rollback(self) -> LoadedPolicy:
         """Drop the serving version and serve the one before it."""
+        if len(self._shas) < 2:
+            raise NoPreviousVersion("no previous version is kept")
+        self._write(list(self._shas)[:-1])
         with self._lock:
-            if len(self._versions) < 2:
-                raise NoPreviousVersion("no previous version is kept")
             self._versions.pop()
+            self._shas.pop()
             return self._versions[-1]
+
+    def restore(self, kept: list[tuple[LoadedPolicy, str]]) -> None:
+        """Start from versions read back from ``files`` (oldest first) and list only those."""
+        self._write([sha for _, sha in kept])
+        with self._lock:
+            for policy, sha in kept:
+                self._versions.append(policy)
+                self._shas.append(sha)
 
     def history(self) -> list[str]:
         """Kept versions, oldest first."""

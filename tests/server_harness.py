@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import torch
 import uvicorn
+from fastapi import FastAPI
 
 from server.app import create_app
 from server.settings import ServerSettings
@@ -68,16 +69,28 @@ def make_checkpoint(
 @contextmanager
 def serve(checkpoint: Path | None, **overrides: object) -> Iterator[str]:
     """A real uvicorn server on a free loopback port in a thread; yields its base URL."""
-    port = free_port()
+    with serve_app(lambda port: create_app(settings(checkpoint, port, **overrides))) as url:
+        yield url
+
+
+def settings(checkpoint: Path | None, port: int = 0, **overrides: object) -> ServerSettings:
+    """The test servers' settings: tokens, one torch thread, ``overrides``."""
     options: dict[str, object] = {
         "management_token": TOKEN,
         "state_key": STATE_KEY,
         "torch_threads": 1,
         **overrides,
     }
-    settings = ServerSettings(checkpoint=checkpoint, port=port, **options)  # type: ignore[arg-type]
-    app = create_app(settings)
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False)
+    return ServerSettings(checkpoint=checkpoint, port=port, **options)  # type: ignore[arg-type]
+
+
+@contextmanager
+def serve_app(make: Callable[[int], FastAPI]) -> Iterator[str]:
+    """Serve ``make(port)`` with uvicorn on a free loopback port in a thread; its base URL."""
+    port = free_port()
+    config = uvicorn.Config(
+        make(port), host="127.0.0.1", port=port, log_level="warning", access_log=False
+    )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()

@@ -1,4 +1,5 @@
-"""Operations: ``/livez`` (the process is up), ``/readyz`` (a policy serves), ``/metrics``."""
+"""Operations: ``/livez`` (the process is up), ``/readyz`` (a policy serves and no part of the
+server has failed), ``/metrics``."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from server.deps import Serving, State
+from server.deps import State, serving_policy
 from server.errors import error_docs
+from shared.api import ApiError
 
 router = APIRouter()
 
@@ -19,9 +21,16 @@ async def livez() -> dict[str, str]:
     return {"status": "alive"}
 
 
-@router.get("/readyz", summary="a policy is loaded", responses=error_docs(503))
-async def readyz(policy: Serving) -> dict[str, Any]:
-    return {"ready": True, "version": policy.version}
+@router.get(
+    "/readyz",
+    summary="a policy is loaded and no part of the server has failed",
+    responses=error_docs(special={503: "no policy loaded, or a part failed (named in detail)"}),
+)
+async def readyz(state: State) -> dict[str, Any]:
+    faults = state.supervisor.faults()
+    if faults:
+        raise ApiError("not_ready", "; ".join(f"{part}: {why}" for part, why in faults.items()))
+    return {"ready": True, "version": serving_policy(state).version}
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
