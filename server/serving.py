@@ -168,8 +168,6 @@ def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> Ser
             files = VersionDir(settings.store_dir, settings.keep_versions)
         except OSError as e:
             raise ValueError(f"cannot use store directory {settings.store_dir}: {e}") from e
-    else:
-        log.warning("no store_dir set: pushed policy versions live in memory only")
     state = ServerState(
         settings=settings,
         store=PolicyStore(settings.keep_versions, files),
@@ -198,4 +196,6 @@ def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> Ser
             raise ValueError(str(e.detail)) from None
     if settings.state_key is None:
         log.warning("no state_key set: state tokens only verify on this process")
+    if files is None:
+        log.warning("no store_dir set: pushed policy versions live in memory only")
     return state

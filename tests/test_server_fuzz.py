@@ -61,6 +61,7 @@ def _run(decode: Callable[[bytes], object], mutants: list[bytes], kinds: set[str
             assert np.isfinite(image).all()
             outcomes["decoded"] += 1
         slowest = max(slowest, time.perf_counter() - t0)
+    print(f"{len(mutants)} mutants, slowest {slowest * 1e3:.1f} ms:", dict(outcomes.most_common()))
     assert not unexpected, [(r[:80], repr(e)) for r, e in unexpected[:5]]
     assert sum(outcomes.values()) == len(mutants)
     assert slowest < 0.5, slowest
@@ -223,6 +224,7 @@ def test_checkpoint_mutants_load_or_are_refused_by_kind(
                 outcomes[e.kind] += 1
             except Exception as e:  # noqa: BLE001 - what the test counts
                 unexpected.append(repr(e))
+    print(f"{len(mutants)} checkpoint mutants:", dict(outcomes.most_common()))
     assert not unexpected, unexpected[:5]
     caught_all = [
         r for r in caplog.records if r.getMessage() in ("checkpoint load failed", "probe failed")

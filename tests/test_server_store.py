@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -38,7 +39,7 @@ def ckpts(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 @contextmanager
-def serve_process(ckpt: Path, store: Path) -> Iterator[tuple[str, subprocess.Popen[str]]]:
+def serve_process(ckpt: Path, store: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
     """``deictic serve --store-dir`` as its own process; killed with SIGKILL at the end."""
     port = free_port()
     proc = subprocess.Popen(
@@ -58,7 +59,7 @@ def serve_process(ckpt: Path, store: Path) -> Iterator[tuple[str, subprocess.Pop
         proc.wait(timeout=20)
 
 
-def _policy(url: str) -> dict:  # type: ignore[type-arg]
+def _policy(url: str) -> dict[str, Any]:
     return httpx.get(f"{url}/v1/policy", timeout=30).json()
 
 
