@@ -56,6 +56,7 @@ async def checkpoint_bytes(request: Request, media: Media, settings: Settings) -
             409: "heightmap contract would change",
             415: "neither octet-stream nor multipart",
             422: "the checkpoint was refused",
+            503: "the store directory cannot be written (nothing changed)",
         },
     ),
     openapi_extra=CHECKPOINT_BODY,
@@ -77,8 +78,16 @@ async def put_policy(
 @router.post(
     "/rollback",
     summary="serve the previous kept version again",
-    responses=error_docs(401, 403, special={409: "nothing to roll back to"}),
+    responses=error_docs(
+        401,
+        403,
+        special={
+            409: "nothing to roll back to",
+            503: "the store directory cannot be written (nothing changed)",
+        },
+    ),
     dependencies=[Manager],
 )
 async def rollback(state: State) -> PolicyInfo:
-    return await anyio.to_thread.run_sync(state.rollback)  # may wait for an upload's lock
+    # In a worker thread: the swap lock may be held by an upload being validated.
+    return await anyio.to_thread.run_sync(state.rollback)
