@@ -28,11 +28,16 @@ from numpy.typing import NDArray
 
 from server.state_token import HandState, StateTokenCodec, contract_id
 from shared.abstraction import SUPPORTED_K, action_patch
-from shared.api import ActionChoice, ActResponse, ApiError, PolicyInfo
+from shared.api import MAX_SIDE, ActionChoice, ActResponse, ApiError, PolicyInfo
 from shared.footprint import Footprint, pick_height, place_height, support_height
 from shared.heightmap import Heightmap
 from shared.lattice import Lattice, index_to_action
-from shared.learning.checkpoint import CheckpointError, CheckpointMeta, load_model
+from shared.learning.checkpoint import (
+    CheckpointError,
+    CheckpointMeta,
+    load_model,
+    read_checkpoint,
+)
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, QFunction, StateBatch
 from shared.learning.spec import Evaluator, evaluation_name, evaluator
@@ -283,6 +288,37 @@ def _probe(policy: LoadedPolicy) -> float:
     return (time.perf_counter() - t0) * 1000.0
 
 
+def _check_sizes(path: str) -> None:
+    """Refuse, before any weights are allocated, metadata that declares what the file lacks.
+
+    The declared network is built on the meta device (shapes, no memory) and its
+    tensors compared with the file's, so a small file whose metadata names a huge
+    network or heightmap cannot make the server allocate it.
+    """
+    tensors, meta = read_checkpoint(path)
+    h, w = meta.spec.heightmap.shape
+    if not (1 <= h <= MAX_SIDE and 1 <= w <= MAX_SIDE):
+        raise PolicyRejected(
+            "bad_contract", f"heightmap shape {(h, w)} has a side outside 1..{MAX_SIDE}"
+        )
+    try:
+        with torch.device("meta"):
+            declared = {k: tuple(v.shape) for k, v in meta.spec.build().state_dict().items()}
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise PolicyRejected(
+            "bad_checkpoint", f"the network its metadata declares cannot be built: {e}"
+        ) from None
+    held = {k: tuple(v.shape) for k, v in tensors.items()}
+    if declared != held:
+        wrong = sorted(set(declared) ^ set(held)) or sorted(
+            k for k in declared if declared[k] != held[k]
+        )
+        raise PolicyRejected(
+            "bad_checkpoint",
+            f"the checkpoint's tensors do not fit the network its metadata declares: {wrong[:4]}",
+        )
+
+
 def load_policy(
     raw: bytes,
     serial: int,
@@ -299,9 +335,12 @@ def load_policy(
         with os.fdopen(fd, "wb") as f:
             f.write(raw)
         try:
+            _check_sizes(tmp)
             model, meta = load_model(tmp, device)
         except CheckpointError as e:
             raise PolicyRejected("bad_checkpoint", str(e).replace(tmp, "the checkpoint")) from None
+        except PolicyRejected:
+            raise
         except Exception as e:  # untrusted bytes: any failure to load is the file's fault
             log.warning("checkpoint load failed", exc_info=True)
             raise PolicyRejected("bad_checkpoint", f"checkpoint does not load: {e}") from None

@@ -224,3 +224,29 @@ def test_mutated_checkpoints_get_their_4xx_and_the_old_version_keeps_serving(
             assert c.get("/v1/policy").json()["version"] == before
         assert c.post("/v1/act", **act).status_code == 200  # type: ignore[arg-type]
     assert refused > 80, (refused, accepted)
+
+
+@pytest.mark.parametrize(
+    "network",
+    [{"channels": [16, 8192], "hidden": 200_000}, {"channels": [4096, 4096, 4096]}],
+    ids=["huge fc", "huge convs"],
+)
+def test_a_small_checkpoint_declaring_a_huge_network_is_refused_unbuilt(
+    url: str, ckpt: Path, tmp_path: Path, network: dict[str, object]
+) -> None:
+    """Its weights would take gigabytes: refused from shapes alone (the meta device)."""
+    from safetensors.torch import save_file
+
+    from shared.learning.checkpoint import META_KEY, read_checkpoint
+
+    tensors, meta = read_checkpoint(ckpt)
+    doc = json.loads(meta.to_json())
+    doc["network"].update(network)
+    save_file(tensors, tmp_path / "bomb.safetensors", metadata={META_KEY: json.dumps(doc)})
+    with httpx.Client(base_url=url, timeout=30) as c:
+        before = c.get("/v1/policy").json()["version"]
+        t0 = time.perf_counter()
+        r = c.put("/v1/policy", content=(tmp_path / "bomb.safetensors").read_bytes(), headers=AUTH)
+        assert (r.status_code, r.json()["error"]) == (422, "bad_checkpoint"), r.text
+        assert time.perf_counter() - t0 < 5.0
+        assert c.get("/v1/policy").json()["version"] == before
