@@ -7,6 +7,7 @@ defaults of :class:`server.settings.ServerSettings`.
 from __future__ import annotations
 
 import argparse
+import gc
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +67,10 @@ def run_serve(a: argparse.Namespace) -> int:
         raise UsageError(f"{settings.checkpoint}: {e.detail}") from None
     except (ValueError, OSError) as e:
         raise UsageError(str(e)) from None
+    # What start-up made (torch, the policy) lives as long as the process: freeze it out
+    # of the collector's full passes, each of which would stop every thread for ~100 ms.
+    gc.collect()
+    gc.freeze()
     uvicorn.run(
         create_app(settings, state),
         host=settings.host,

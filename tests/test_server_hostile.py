@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 import zlib
@@ -20,8 +22,10 @@ from server_harness import TOKEN, make_checkpoint, serve
 
 from shared.api import act_request, encode_npy, encode_png_mm
 from shared.heightmap import centred_origin
+from shared.net import free_port, wait_ready
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
+DEICTIC = Path(sys.executable).with_name("deictic")
 SIDE = 32
 ORIGIN = centred_origin((SIDE, SIDE), 0.005)
 FORM = {
@@ -145,7 +149,27 @@ def test_mutated_uploads_over_http_get_200_or_their_4xx(url: str) -> None:
     assert statuses.get(200, 0) > 10 and sum(v for k, v in statuses.items() if k >= 400) > 100
 
 
-def test_livez_answers_within_100ms_while_hostile_uploads_are_in_flight(url: str) -> None:
+@pytest.fixture()
+def process_url(ckpt: Path) -> Iterator[str]:
+    """``deictic serve`` as its own process: /livez is timed apart from this test's heap."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [str(DEICTIC), "serve", "--checkpoint", str(ckpt), "--port", str(port), "--threads", "1"],
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url, proc, 60)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def test_livez_answers_within_100ms_while_hostile_uploads_are_in_flight(
+    process_url: str,
+) -> None:
+    url = process_url
     hostile = [
         ("file", png_declaring(20000, 20000)),
         ("file", big_png(4096)),
