@@ -76,7 +76,10 @@ class RequestMetrics(_HttpMiddleware):
 
 
 class _TooLarge(Exception):
-    pass
+    def __init__(self, ended: bool) -> None:
+        super().__init__()
+        self.ended = ended
+        """The message that crossed the limit was the body's last."""
 
 
 class BodyLimit(_HttpMiddleware):
@@ -106,7 +109,8 @@ class BodyLimit(_HttpMiddleware):
 
     async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         limit = self.limits.get((scope["method"], scope["path"]), self.limit)
-        length = dict(scope["headers"]).get(b"content-length")
+        headers = dict(scope["headers"])
+        length = headers.get(b"content-length")
         if length is not None:
             try:
                 declared = int(length)
@@ -114,7 +118,9 @@ class BodyLimit(_HttpMiddleware):
                 await self._reject(send, "bad_request", "Content-Length is not a number")
                 return
             if declared > limit:
-                if declared <= self.drain_bytes:
+                # A client that waits for "100 Continue" has sent nothing yet: nothing to drain.
+                waiting = headers.get(b"expect", b"").lower() == b"100-continue"
+                if declared <= self.drain_bytes and not waiting:
                     await self._drain(receive, 0)
                 await self._reject(send, "body_too_large", _too_large(declared, limit))
                 return
@@ -141,7 +147,7 @@ class BodyLimit(_HttpMiddleware):
         except _TooLarge as e:
             if started:
                 raise
-            if not e.args[0]:
+            if not e.ended:
                 await self._drain(receive, seen)
             await self._reject(send, "body_too_large", _too_large(seen, limit))
 

@@ -59,7 +59,7 @@ class ServerState:
         """Validate checkpoint bytes into a policy (not yet serving); PolicyRejected if bad."""
         return load_policy(raw, self.store.next_serial(), self.device, self.gate)
 
-    def install(self, policy: LoadedPolicy | None, raw: bytes = b"") -> PolicyInfo:
+    def install(self, policy: LoadedPolicy | None, raw: bytes | None = None) -> PolicyInfo:
         """Make ``policy`` (checkpoint bytes ``raw``) serve, or (None) the previous kept one.
 
         The one way the serving policy changes; returns what serves now.
@@ -71,6 +71,8 @@ class ServerState:
             try:
                 if policy is None:
                     policy, change = self.store.rollback(), "rolled_back"
+                elif raw is None:
+                    raise ValueError("a new policy is installed with its checkpoint bytes")
                 else:
                     self.store.swap(policy, raw)
                     change = "swapped"
