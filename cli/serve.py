@@ -7,6 +7,7 @@ defaults of :class:`server.settings.ServerSettings`.
 from __future__ import annotations
 
 import argparse
+import gc
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,11 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, help="TCP port (default 8000)")
     s.add_argument("--token-file", type=Path, help="file holding the management bearer token")
     s.add_argument("--threads", type=int, help="torch CPU threads for inference (default 2)")
+    s.add_argument(
+        "--store-dir",
+        type=Path,
+        help="keep pushed versions here across restarts (DEICTIC_STORE_DIR; default: memory only)",
+    )
     return s
 
 
@@ -42,6 +48,7 @@ def run_serve(a: argparse.Namespace) -> int:
         "port": a.port,
         "token_file": a.token_file,
         "torch_threads": a.threads,
+        "store_dir": a.store_dir,
     }
     for name in ("checkpoint", "token_file"):
         p = given[name]
@@ -60,6 +67,10 @@ def run_serve(a: argparse.Namespace) -> int:
         raise UsageError(f"{settings.checkpoint}: {e.detail}") from None
     except (ValueError, OSError) as e:
         raise UsageError(str(e)) from None
+    # What start-up made (torch, the policy) lives as long as the process: freeze it out
+    # of the collector's full passes, each of which would stop every thread for ~100 ms.
+    gc.collect()
+    gc.freeze()
     uvicorn.run(
         create_app(settings, state),
         host=settings.host,
