@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from workers.curves import plot_mean_std
-from workers.train import TrainConfig, train
+from workers.recipes import resolve
+from workers.train import train
 
 CURVES: tuple[tuple[str, int], ...] = (("dqn", 3), ("dqn", 4), ("dqn", 5), ("deictic", 5))
 TARGET = 0.9
@@ -63,20 +64,10 @@ class RunResult:
 
 def run_one(run: Run) -> RunResult:
     """Train one run; return its evaluation points and wall-clock."""
-    res = train(
-        TrainConfig(
-            task=f"grid-disk-{run.size}",
-            algo=run.algo,
-            episodes=run.episodes,
-            seed=run.seed,
-            out=run.out,
-            eval_every=run.eval_every,
-            eval_episodes=run.eval_episodes,
-            device="cpu",
-            threads=1,
-            progress=False,
-        )
-    )
+    settings = {"episodes": run.episodes, "eval_every": run.eval_every}
+    settings["eval_episodes"] = run.eval_episodes
+    where = {"seed": run.seed, "out": run.out, "device": "cpu", "threads": 1, "progress": False}
+    res = train(resolve(f"grid-disk-{run.size}", run.algo, settings, where))  # the task's recipe
     with open(run.out / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     return RunResult(

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import quick_run
 
 from shared.learning.qmodels import DeicticQ, FlatQ
 from workers.curriculum import Curriculum, CurriculumConfig
@@ -30,13 +31,11 @@ def test_advances_only_when_the_window_is_solved() -> None:
 
 @pytest.mark.parametrize("algo", ["deictic", "dqn"])
 def test_stage_switch_moves_the_policy_to_the_next_lattice(tmp_path: Path, algo: str) -> None:
-    cfg = TrainConfig(
-        task="block-align",
+    cfg = quick_run(
+        tmp_path,
+        "block-align",
         algo=algo,
         episodes=2,
-        out=tmp_path,
-        device="cpu",
-        progress=False,
         curriculum=CurriculumConfig(),
         eval_episodes=1,
     )
@@ -66,15 +65,7 @@ def test_stage_switch_moves_the_policy_to_the_next_lattice(tmp_path: Path, algo:
 
 def test_curriculum_needs_a_staged_task(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
-        train(
-            TrainConfig(
-                task="grid-disk-3",
-                episodes=1,
-                out=tmp_path,
-                progress=False,
-                curriculum=CurriculumConfig(),
-            )
-        )
+        train(quick_run(tmp_path, "grid-disk-3", episodes=1, curriculum=CurriculumConfig()))
 
 
 def test_watched_episodes_are_greedy_and_only_they_fill_the_window(tmp_path: Path) -> None:
@@ -82,16 +73,8 @@ def test_watched_episodes_are_greedy_and_only_they_fill_the_window(tmp_path: Pat
     assert [cfg.watches(e) for e in range(6)] == [False, False, True, False, False, True]
     assert all(CurriculumConfig(greedy_every=0).watches(e) for e in range(4))
     res = train(
-        TrainConfig(
-            task="block-align",
-            episodes=6,
-            out=tmp_path,
-            device="cpu",
-            progress=False,
-            eps_start=0.9,
-            eval_every=0,
-            eval_episodes=1,
-            curriculum=cfg,
+        quick_run(
+            tmp_path, "block-align", episodes=6, eps_start=0.9, eval_episodes=1, curriculum=cfg
         )
     )
     with open(res.out / "metrics.csv", newline="") as f:
@@ -101,13 +84,8 @@ def test_watched_episodes_are_greedy_and_only_they_fill_the_window(tmp_path: Pat
 
 def test_last_stage_shortens_the_curriculum(tmp_path: Path) -> None:
     def cfg(last: int) -> TrainConfig:
-        return TrainConfig(
-            task="block-align",
-            episodes=1,
-            out=tmp_path,
-            device="cpu",
-            progress=False,
-            curriculum=CurriculumConfig(last_stage=last),
+        return quick_run(
+            tmp_path, "block-align", episodes=1, curriculum=CurriculumConfig(last_stage=last)
         )
 
     run = Trainer(cfg(2))
@@ -127,15 +105,7 @@ def test_every_task_curriculum_starts_coarse_and_advances(
 ) -> None:
     """The trainer finds each task's stage table (``task.stages``) and moves along it."""
     run = Trainer(
-        TrainConfig(
-            task=task,
-            episodes=1,
-            out=tmp_path,
-            device="cpu",
-            progress=False,
-            curriculum=CurriculumConfig(),
-            eval_episodes=1,
-        )
+        quick_run(tmp_path, task, episodes=1, curriculum=CurriculumConfig(), eval_episodes=1)
     )
     try:
         assert run.curriculum is not None and run.curriculum.stage == 1

@@ -13,7 +13,7 @@ from shared.episode import run_episode
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.dqn import DQN, DQNConfig
+from shared.learning.dqn import DQN, DemoLoss, DQNConfig
 from shared.learning.networks import ConvConfig
 from shared.learning.policy import OraclePolicy
 from shared.learning.qmodels import StateBatch
@@ -35,7 +35,7 @@ def test_the_margin_loss_makes_the_demonstrated_action_the_best_through_dense() 
         "deictic", Lattice.rotated_grid(3, 3, 0.05, 2), image, 17, 1, ConvConfig(valid=True)
     )
     dense = DenseDeicticQ(spec.build())  # type: ignore[arg-type]
-    dqn = DQN(dense, DQNConfig(lr=3e-3, gamma=0.0, demo_weight=1.0), CPU)
+    dqn = DQN(dense, DQNConfig(lr=3e-3, gamma=0.0, demo=DemoLoss(weight=1.0)), CPU)
     rng = np.random.default_rng(0)
     img = (rng.random((4, side, side)) * 0.05).astype(np.float32)
     a_e = np.array([3, 11, 20, 30])

@@ -6,59 +6,27 @@ import csv
 from pathlib import Path
 
 import pytest
+from conftest import quick_run
 
-from workers.train import TrainConfig, train
+from workers.train import train
 
 
 def test_deictic_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
     res = train(
-        TrainConfig(
-            task="grid-disk-3",
-            algo="deictic",
-            episodes=250,
-            seed=1,
-            out=tmp_path,
-            eval_every=50,
-            eval_episodes=50,
-            device="cpu",
-            progress=False,
-        )
+        quick_run(tmp_path, "grid-disk-3", algo="deictic", episodes=250, seed=1, eval_every=50)
     )
     assert res.final_eval.success_rate >= 0.9
     assert res.final_eval.mean_steps <= 2.5  # pick, then place
 
 
 def test_deictic_k2_learns_grid_disk_3(tmp_path: Path) -> None:
-    res = train(
-        TrainConfig(
-            task="grid-disk-3",
-            algo="deictic",
-            k=2,
-            episodes=250,
-            seed=2,
-            out=tmp_path,
-            eval_every=0,
-            eval_episodes=50,
-            device="cpu",
-            progress=False,
-        )
-    )
+    res = train(quick_run(tmp_path, "grid-disk-3", algo="deictic", k=2, episodes=250, seed=2))
     assert res.final_eval.success_rate >= 0.9
 
 
 def test_flat_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
     res = train(
-        TrainConfig(
-            task="grid-disk-3",
-            algo="dqn",
-            episodes=1200,
-            seed=0,
-            out=tmp_path,
-            eval_every=200,
-            eval_episodes=50,
-            device="cpu",
-            progress=False,
-        )
+        quick_run(tmp_path, "grid-disk-3", algo="dqn", episodes=1200, seed=0, eval_every=200)
     )
     assert res.final_eval.success_rate >= 0.8
 
@@ -66,16 +34,8 @@ def test_flat_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
 @pytest.mark.parametrize("algo", ["deictic", "dqn"])
 def test_outputs(tmp_path: Path, algo: str) -> None:
     res = train(
-        TrainConfig(
-            task="grid-disk-4",
-            algo=algo,
-            episodes=12,
-            seed=0,
-            out=tmp_path,
-            eval_every=5,
-            eval_episodes=3,
-            device="cpu",
-            progress=False,
+        quick_run(
+            tmp_path, "grid-disk-4", algo=algo, episodes=12, seed=0, eval_every=5, eval_episodes=3
         )
     )
     with open(tmp_path / "metrics.csv") as f:
@@ -103,17 +63,7 @@ def test_an_interrupted_run_keeps_its_log(tmp_path: Path, monkeypatch: pytest.Mo
         return real(self, eps)
 
     monkeypatch.setattr(Trainer, "episode", flaky)
-    res = train(
-        TrainConfig(
-            task="grid-disk-3",
-            episodes=10,
-            out=tmp_path,
-            device="cpu",
-            progress=False,
-            eval_every=2,
-            eval_episodes=2,
-        )
-    )
+    res = train(quick_run(tmp_path, "grid-disk-3", episodes=10, eval_every=2, eval_episodes=2))
     # Ctrl-C during episode 4: the three finished episodes are kept, and so is the model.
     assert res.interrupted and res.episodes == 3
     with open(tmp_path / "metrics.csv") as f:

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import quick_run
 
 from shared.abstraction import AbstractState
 from shared.heightmap import HeightmapContract
@@ -18,7 +19,7 @@ from shared.learning.qmodels import StateBatch, state_batch
 from shared.learning.replay import Transitions
 from shared.learning.spec import ModelSpec
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig, GridState
-from workers.train import TrainConfig, train
+from workers.train import train
 
 CPU = torch.device("cpu")
 
@@ -123,17 +124,13 @@ def test_heuristic_off_and_flat_refuses_it() -> None:
 
 def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
     res = train(
-        TrainConfig(
-            task="grid-disk-4",
+        quick_run(
+            tmp_path,
+            "grid-disk-4",
             algo="deictic",
             episodes=250,
             seed=0,
-            out=tmp_path,
             eps_start=0.5,
-            eval_every=0,
-            eval_episodes=50,
-            device="cpu",
-            progress=False,
             min_patch_height=0.01,
             dqn=DQNConfig(prioritized=True, double=True),
         )
@@ -145,17 +142,13 @@ def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
 def test_value_target_learns_and_v_matches_the_optimal_values(tmp_path: Path, k: int) -> None:
     from workers.train import Trainer
 
-    cfg = TrainConfig(
-        task="grid-disk-3",
+    cfg = quick_run(
+        tmp_path,
+        "grid-disk-3",
         algo="deictic",
         k=k,
         episodes=300,
         seed=3,
-        out=tmp_path,
-        eval_every=0,
-        eval_episodes=50,
-        device="cpu",
-        progress=False,
         dqn=DQNConfig(value_target=True),
     )
     run = Trainer(cfg)
@@ -250,18 +243,7 @@ def test_q1_is_trained_on_the_same_targets(tmp_path: Path) -> None:
 
 def test_deictic_with_hierarchy_learns(tmp_path: Path) -> None:
     res = train(
-        TrainConfig(
-            task="grid-disk-4",
-            algo="deictic",
-            episodes=300,
-            seed=0,
-            out=tmp_path,
-            eval_every=0,
-            eval_episodes=50,
-            device="cpu",
-            progress=False,
-            hierarchy_eta=0.2,
-        )
+        quick_run(tmp_path, "grid-disk-4", algo="deictic", episodes=300, seed=0, hierarchy_eta=0.2)
     )
     assert res.final_eval.success_rate >= 0.9
 

@@ -110,7 +110,12 @@ def test_default_stage_is_the_last_and_stages_are_exposed(build: Build, name: st
     with pytest.raises(TaskConfigError):
         make_task(name, stage=len(stages) + 1)
     with pytest.raises(TaskConfigError):
-        make_task(name, stage=0)
+        make_task(name, stage=-1)
+    last = make_task(name, stage=0)  # 0 names the last stage, the full task
+    try:
+        assert last.stage == stages[-1]  # type: ignore[attr-defined]
+    finally:
+        last.close()
 
 
 @pytest.mark.parametrize("name", list(TABLES))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -21,6 +21,21 @@ from shared.learning.qmodels import QFunction, StateBatch
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.value import ValueLearner, ValueNet
 from shared.profiling import OFF, Sections
+
+
+@dataclass(frozen=True)
+class DemoLoss:
+    """Learning from demonstrations, as DQfD (Hester et al. 2018) does it.
+
+    ``batch`` demonstration transitions join each update's batch while there are any
+    (ours: 5); each gets the large-margin loss max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E),
+    l = ``margin`` for every action but the demonstrated one (DQfD's 0.8), weighted
+    by ``weight`` (DQfD's lambda_2 = 1).
+    """
+
+    batch: int = 5
+    margin: float = 0.8
+    weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -60,12 +75,8 @@ class DQNConfig:
     """Targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima (§4)."""
     value_buffer: int = 200
     """Most recent action-selection maxima V' trains on (older ones are stale)."""
-    demo_batch: int = 5
-    """Demonstration transitions added to each batch while there are any (ours)."""
-    demo_margin: float = 0.8
-    """Large-margin loss l(a_E, a) for every action but the demonstrated one (DQfD's 0.8)."""
-    demo_weight: float = 1.0
-    """Weight of the large-margin loss on demonstration rows (DQfD's lambda_2 = 1)."""
+    demo: DemoLoss = field(default_factory=lambda: DemoLoss())
+    """How demonstrations enter the update (when there are any)."""
 
 
 class UpdateResult(NamedTuple):
@@ -196,7 +207,7 @@ class DQN:
                 per_sample = per_sample * torch.from_numpy(weight).to(self.device)
             loss = per_sample.mean()
             if demo is not None and demo.any():
-                loss = loss + self.cfg.demo_weight * self._margin_loss(s, actions, demo)
+                loss = loss + self.cfg.demo.weight * self._margin_loss(s, actions, demo)
         with timed("backward"):
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -214,7 +225,7 @@ class DQN:
         held = None if s.held is None else s.held[rows]
         q_all = self.online.all_q(StateBatch(s.image[rows], s.hand[rows], held))
         a_e = actions[rows].long().unsqueeze(1)
-        margin = torch.full_like(q_all, self.cfg.demo_margin).scatter_(1, a_e, 0.0)
+        margin = torch.full_like(q_all, self.cfg.demo.margin).scatter_(1, a_e, 0.0)
         best = (q_all + margin).max(dim=1).values  # masked actions stay at -inf
         return (best - q_all.gather(1, a_e).squeeze(1)).mean()
 
@@ -236,7 +247,7 @@ class DQN:
                 weights.append(np.ones(n, np.float32) if sample.weight is None else sample.weight)
                 flags.append(np.zeros(n, np.bool_))
             if demos is not None and len(demos):
-                d = demos.sample(self.cfg.demo_batch, rng).batch
+                d = demos.sample(self.cfg.demo.batch, rng).batch
                 parts.append(d)
                 weights.append(np.ones(len(d), np.float32))
                 flags.append(np.ones(len(d), np.bool_))

@@ -52,8 +52,6 @@ then reaches one lattice step plus this, so every stage is solvable on its latti
 class BlockAlignConfig(SimTaskConfig):
     """block-align: curriculum stage and object sizes."""
 
-    stage: int = 8
-    """Curriculum stage 1-8 of Table 1."""
     block: tuple[float, float, float] = (0.025, 0.05, 0.025)
     """Block size (short side, long side, height) in metres."""
     disk_radius: float = 0.02
@@ -74,6 +72,7 @@ class BlockAlign(SimTask):
 
     def __init__(self, cfg: BlockAlignConfig | None = None) -> None:
         cfg = cfg or BlockAlignConfig()
+        cfg = replace(cfg, stage=cfg.stage or len(STAGES))
         if not 1 <= cfg.stage <= len(STAGES):
             raise ValueError(f"block-align has stages 1-{len(STAGES)}, got {cfg.stage}")
         self.stage = STAGES[cfg.stage - 1]

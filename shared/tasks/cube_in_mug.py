@@ -269,8 +269,6 @@ class MovePenalty:
 class CubeInMugConfig(SimTaskConfig):
     """cube-in-mug: object sizes, the mug-moved penalty and its thresholds."""
 
-    stage: int = 4
-    """Curriculum stage 1-4 (``curricula/cube_in_mug.json``); 4 is the full task."""
     cube_size: float = 0.03
     """Cube side in metres."""
     mug_mass: float = 0.3
@@ -293,7 +291,6 @@ class CubeInMug(SimTask):
     def __init__(self, cfg: CubeInMugConfig | None = None) -> None:
         cfg = cfg or CubeInMugConfig()
         self.ccfg = self.staged(cfg, cfg.stage)
-        super().__init__(self.ccfg)
         self.mugs = TEST_MUGS if self.cfg.split == "test" else TRAIN_MUGS
         self.mug_shape = self.mugs[0]
         self.feasible = True

@@ -64,8 +64,6 @@ row" then reaches one step plus this, so every stage is solvable on its lattice.
 class CubeTaskConfig(SimTaskConfig):
     """Cubes at one fixed orientation (paper §5.2)."""
 
-    stage: int = 4
-    """Curriculum stage 1-4 (``curricula/cubes.json``): lattice step 10, 5, 2.5, 1 cm."""
     n_cubes: int = 3
     """Number of cubes."""
     cube: float = 0.04
@@ -89,9 +87,7 @@ class CubeTask(SimTask):
     def __init__(self, cfg: CubeTaskConfig) -> None:
         if cfg.n_cubes < 2:
             raise ValueError(f"n_cubes must be at least 2, got {cfg.n_cubes}")
-        cfg = self.staged(cfg, cfg.stage)
-        self.ccfg = cfg
-        super().__init__(cfg)
+        self.ccfg = self.staged(cfg, cfg.stage)
         self.feasible = True
 
     def spawn(self, rng: np.random.Generator) -> None:

@@ -84,8 +84,6 @@ class FixtureShape:
 class PegInHoleConfig(SimTaskConfig):
     """peg-in-hole: peg and fixture sizes, and the two hole poses of Figure 1."""
 
-    stage: int = 4
-    """Curriculum stage 1-4 (``curricula/peg_in_hole.json``); 4 is the full task."""
     peg_side: float = 0.025
     peg_height: float = 0.06
     clearance: float = 0.004
@@ -116,7 +114,6 @@ class PegInHole(SimTask):
     def __init__(self, cfg: PegInHoleConfig | None = None) -> None:
         cfg = cfg or PegInHoleConfig()
         self.pcfg = self.staged(cfg, cfg.stage)
-        super().__init__(self.pcfg)
         self.hole_a = self._snap(self.pcfg.hole_a)
         self.hole_b = self._snap(self.pcfg.hole_b)
         self.hole: Pose2 = self.hole_a

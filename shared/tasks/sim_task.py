@@ -69,6 +69,9 @@ class SimTaskConfig:
     """Off-lattice test condition: objects spawn at continuous poses, as on a real table,
     each drawn lattice pose moved by up to half a lattice step in x and y and half an
     orientation step in yaw (uniformly); the lattice and the success test are unchanged."""
+    stage: int = 0
+    """Curriculum stage (1-based) of a task with a stage table (``shared/tasks/curricula``);
+    0, the default, is the last stage: the full task."""
     physics: bool = True
     """False builds the task's layout only (lattice, patch, stages, heightmap grid) and
     no simulator: what ``shared.tasks.task_layout`` reads; such a task cannot reset."""
@@ -104,6 +107,7 @@ def stage_config(cfg: C, stages: tuple[Stage, ...], stage: int, task: str) -> tu
     about the centre when the stage gives a step, else over the task's whole lattice
     region. A stage whose lattice is the task's own leaves ``cfg`` as it was.
     """
+    stage = stage or len(stages)
     if not 1 <= stage <= len(stages):
         raise ValueError(f"{task} has stages 1-{len(stages)}, got {stage}")
     s = stages[stage - 1]
@@ -145,9 +149,11 @@ class SimTask:
     """Times the observation of each step when a profile sets a live one."""
 
     def staged(self, cfg: C, stage: int) -> C:
-        """``cfg`` with the lattice of curriculum ``stage``; sets :attr:`stage`."""
+        """Build the task at curriculum ``stage``: sets :attr:`stage`, initialises the
+        base with ``cfg`` on that stage's lattice, and returns that config."""
         assert self.stages is not None, f"{self.name} has no curriculum"
         self.stage, staged = stage_config(cfg, self.stages, stage, self.name)
+        SimTask.__init__(self, staged)
         return staged
 
     def __init__(self, cfg: SimTaskConfig) -> None:

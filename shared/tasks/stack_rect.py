@@ -61,8 +61,6 @@ ON_TOP = 0.006
 class StackRectConfig(SimTaskConfig):
     """stack-rect: the blocks and how far apart they spawn."""
 
-    stage: int = 7
-    """Curriculum stage 1-7 (``curricula/stack_rect.json``); 7 is the paper's 51.2k lattice."""
     blocks: tuple[tuple[float, float, float], ...] = BLOCKS
     """(short side, long side, height) of each block in metres; the short side must fit the
     jaws."""
@@ -111,7 +109,6 @@ class StackRect(SimTask):
     def __init__(self, cfg: StackRectConfig | None = None) -> None:
         cfg = cfg or StackRectConfig()
         self.rcfg = self.staged(cfg, cfg.stage)
-        super().__init__(self.rcfg)
         self.sizes: dict[int, tuple[float, float, float]] = {}
         """Body id -> (short side, long side, height)."""
 
