@@ -110,10 +110,14 @@ services:
       - "8000"
       - --token-file
       - /run/secrets/management_token
+      # Pushed versions persist here: a restarted server serves the newest with its history.
+      - --store-dir
+      - /policy-store
     ports:
       - "8000:8000"
     volumes:
       - checkpoints:/checkpoints:ro
+      - policy-store:/policy-store
     secrets:
       - management_token
     depends_on:
@@ -123,6 +127,7 @@ services:
 
 volumes:
   checkpoints:
+  policy-store:
 
 secrets:
   management_token:
