@@ -158,6 +158,11 @@ def add_train_options(t: argparse.ArgumentParser) -> None:
             group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
         else:
             group.add_argument(flag, type=kind, help=f"{text} [{setting}]")
+    t.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its last saved progress (one process)",
+    )
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_task_options(t)
     add_device(t)
@@ -178,6 +183,7 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
         "device": a.device,
         "threads": a.threads,
         "progress": not a.no_progress,
+        "resume": getattr(a, "resume", False),
         "task_options": task_options(a),
     }
     try:

@@ -81,3 +81,24 @@ def test_named_generators_are_independent_and_repeatable() -> None:
     assert (a == seeding.generator(7, "explore").random(3)).all()
     assert not (a == seeding.generator(7, "replay").random(3)).any()
     assert seeding.int_seed(7, "worker", 0) != seeding.int_seed(7, "worker", 1)
+
+
+def test_a_resumed_run_continues_exactly_where_it_stood(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run stopped after 20 of 40 episodes and resumed writes what an unbroken run does."""
+    whole = _run(tmp_path / "whole", 3)
+    cfg = replace(SHORT, out=tmp_path / "parts", seed=3, save_every=10)
+    play = Trainer.episode
+
+    def stop_at_20(self: Trainer, eps: float) -> tuple[float, bool, list[float], int]:
+        if self.episodes_done == 20:
+            raise KeyboardInterrupt  # as Ctrl-C or SIGTERM would
+        return play(self, eps)
+
+    monkeypatch.setattr(Trainer, "episode", stop_at_20)
+    assert train(cfg).interrupted
+    monkeypatch.undo()
+    res = train(replace(cfg, resume=True))
+    assert not res.interrupted and res.episodes == 40
+    assert (tmp_path / "parts" / "metrics.csv").read_text() == whole

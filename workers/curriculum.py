@@ -16,7 +16,8 @@ episodes. ``greedy_every=0`` watches every episode as played.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,20 @@ class Curriculum:
         self.last = last
         self.switches: list[StageSwitch] = []
         self._recent: deque[float] = deque(maxlen=cfg.window)
+
+    def state(self) -> dict[str, Any]:
+        """What a resumed run needs to continue exactly: stage, window, switches."""
+        return {
+            "stage": self.stage,
+            "recent": list(self._recent),
+            "switches": [asdict(s) for s in self.switches],
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`state`."""
+        self.stage = int(state["stage"])
+        self._recent = deque((float(x) for x in state["recent"]), maxlen=self.cfg.window)
+        self.switches = [StageSwitch(**s) for s in state["switches"]]
 
     def record(self, episode: int, success: bool) -> StageSwitch | None:
         """Log one finished training episode; returns the switch if the stage changes."""

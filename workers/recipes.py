@@ -51,6 +51,8 @@ NOT_SETTINGS = (
     "device",
     "threads",
     "progress",
+    "resume",
+    "save_every",
     "task_options",
     "recipe",
     "dqn",

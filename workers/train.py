@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -39,11 +40,16 @@ from shared.tasks import Task, TaskLayout, make_task, task_layout
 from workers.curriculum import Curriculum, CurriculumConfig
 from workers.curves import plot_training_curve
 from workers.evaluate import EvalResult, rollout
+from workers.learner_state import Counters, load_replay, load_state, save_replay, save_state
 
 METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps", "stage")
 DEMO_INDEX = 1 << 40
 """Demonstration episodes take training-stream seeds from this index on (training
 episodes count from 0, so the two never share a start state in practice)."""
+PROGRESS_FILE = "progress.json"
+"""What a resumed run continues from (with PROGRESS_STATE and PROGRESS_REPLAY)."""
+PROGRESS_STATE = "progress_state.safetensors"
+PROGRESS_REPLAY = "progress_replay.safetensors"
 BEST_FILE = "best.safetensors"
 """The model of the best validation evaluation (``Trainer._keep_if_best``)."""
 EVAL_EPISODE_FIELDS = ("episode", "stage", "seed", "scene_hash", "success", "steps")
@@ -98,6 +104,11 @@ class TrainConfig:
     """Task config overrides, e.g. split and stage of a simulated task."""
     dqn: DQNConfig = field(default_factory=DQNConfig)
     conv: ConvConfig = field(default_factory=ConvConfig)
+    resume: bool = False
+    """Continue the run in ``out`` from its last saved progress (``progress.json`` and
+    the state beside it), exactly where it stood; without it a run starts afresh."""
+    save_every: int = 100
+    """Training episodes between saves of the resumable progress (and at the end)."""
     demos: int = 0
     """Oracle demonstration episodes played at the start of each stage, kept in their
     own replay and learned from with DQfD's large-margin loss (0: none)."""
@@ -172,6 +183,11 @@ class Trainer:
         self.task: Task | None = None
         self.eval_task: Task | None = None
         self.curriculum: Curriculum | None = None
+        self.out: Path = Path(cfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        saved = self._saved_progress()
+        if saved is not None:
+            self.options = dict(saved["options"])  # the stage (and patch) it had reached
         layout = task_layout(cfg.task, **self.options)
         if cfg.dense:
             self.conv, crop = dense_network(cfg.conv, layout.crop_size)
@@ -211,16 +227,17 @@ class Trainer:
         self.ep_rows: list[dict[str, float | int | str]] = []
         self.eval_rows: list[dict[str, float | int | str]] = []
         # Rows reach disk as they are made, so an interrupted run keeps its log.
-        self.out: Path = Path(cfg.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self._metrics: _CsvLog = _CsvLog(self.out / "metrics.csv", METRICS_FIELDS)
-        self._evals: _CsvLog = _CsvLog(self.out / "eval.csv", EVAL_FIELDS)
-        self._eval_episodes = _CsvLog(self.out / "eval_episodes.csv", EVAL_EPISODE_FIELDS)
+        again = saved is not None
+        self._metrics: _CsvLog = _CsvLog(self.out / "metrics.csv", METRICS_FIELDS, again)
+        self._evals: _CsvLog = _CsvLog(self.out / "eval.csv", EVAL_FIELDS, again)
+        self._eval_episodes = _CsvLog(self.out / "eval_episodes.csv", EVAL_EPISODE_FIELDS, again)
         self._write_settings()
         self.best_key: tuple[int, float] | None = None
         """(stage, validation success) of the best evaluation so far."""
         self.demo_steps = 0
         """Environment steps spent on demonstrations (not counted in env_steps)."""
+        if saved is not None:
+            self._restore(saved)
         self.play_demos()
         self.env_steps: int = 0
 
@@ -285,6 +302,73 @@ class Trainer:
     def lattice_size(self) -> int:
         return self.spec.lattice.size
 
+    def _modules(self) -> tuple[dict[str, torch.nn.Module], dict[str, torch.optim.Optimizer]]:
+        dqn = self.dqn
+        modules: dict[str, torch.nn.Module] = {
+            "online": trainable(dqn.online),
+            "target": trainable(dqn.target),
+        }
+        optimizers: dict[str, torch.optim.Optimizer] = {"q": dqn.optimizer}
+        if dqn.value is not None:
+            modules["value"] = dqn.value.net
+            optimizers["value"] = dqn.value.optimizer
+        return modules, optimizers
+
+    def save_progress(self) -> None:
+        """Write what :attr:`TrainConfig.resume` continues from: weights, optimizers,
+        replay, random streams, curriculum and counters, each file atomically."""
+        counters = Counters(
+            updates=self.dqn.updates,
+            episodes=self.episodes_done,
+            env_steps=self.env_steps,
+            stage=self.stage if isinstance(self.stage, int) else None,
+            epsilon=0.0,
+            weights_version=0,
+        )
+        modules, optimizers = self._modules()
+        save_state(self.out / PROGRESS_STATE, modules, optimizers, counters)
+        save_replay(self.out / PROGRESS_REPLAY, self.replay.state_dict(), counters)
+        doc = {
+            "episodes_done": self.episodes_done,
+            "env_steps": self.env_steps,
+            "updates": self.dqn.updates,
+            "options": self.options,
+            "curriculum": None if self.curriculum is None else self.curriculum.state(),
+            "rng": {
+                "explore": self.explore_rng.bit_generator.state,
+                "replay": self.replay_rng.bit_generator.state,
+            },
+            "best_key": self.best_key,
+        }
+        tmp = self.out / (PROGRESS_FILE + ".tmp")
+        tmp.write_text(json.dumps(doc, default=str) + "\n")
+        os.replace(tmp, self.out / PROGRESS_FILE)
+
+    def _saved_progress(self) -> dict[str, Any] | None:
+        path = self.out / PROGRESS_FILE
+        if not self.cfg.resume or not path.is_file():
+            return None
+        doc: dict[str, Any] = json.loads(path.read_text())
+        return doc
+
+    def _restore(self, saved: dict[str, Any]) -> None:
+        state = load_state(self.out / PROGRESS_STATE)
+        modules, optimizers = self._modules()
+        state.restore(modules, optimizers)
+        arrays, _ = load_replay(self.out / PROGRESS_REPLAY)
+        self.replay.load_state_dict(arrays)
+        self.restore_counters(int(saved["updates"]), int(saved["env_steps"]))
+        self.episodes_done = int(saved["episodes_done"])
+        if self.curriculum is not None and saved["curriculum"] is not None:
+            self.curriculum.restore(saved["curriculum"])
+        self.explore_rng.bit_generator.state = saved["rng"]["explore"]
+        self.replay_rng.bit_generator.state = saved["rng"]["replay"]
+        key = saved.get("best_key")
+        self.best_key = None if key is None else (int(key[0]), float(key[1]))
+        for name, rows in (("metrics.csv", self.ep_rows), ("eval.csv", self.eval_rows)):
+            with (self.out / name).open(newline="") as f:
+                rows.extend(dict(r) for r in csv.DictReader(f))
+
     def profile(self, sections: Sections) -> None:
         """Time the parts of every training step into ``sections`` from now on."""
         self.sections = sections
@@ -321,8 +405,9 @@ class Trainer:
             seed = seeding.episode_seed(self.cfg.seed, "train", DEMO_INDEX + stage * n + i)
             self.demo_steps += run_episode(task, policy, self.tracker, (adder,), seed=seed).steps
         self.demo_replay = demos
-        for _ in range(self.cfg.demo_pretrain):
-            self.dqn.learn(self.replay, self.replay_rng, demos)
+        if self.dqn.updates == 0:  # a resumed run was pre-trained already
+            for _ in range(self.cfg.demo_pretrain):
+                self.dqn.learn(self.replay, self.replay_rng, demos)
 
     def count_env_steps(self, n: int) -> None:
         """``n`` more environment steps went into replay (from any actor)."""
@@ -448,11 +533,16 @@ class Trainer:
     def train(self) -> TrainResult:
         cfg = self.cfg
         recent: deque[float] = deque(maxlen=100)
+        start = self.episodes_done  # 0 unless resumed
         bar = tqdm(
-            range(cfg.episodes), desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, unit="ep"
+            range(start, cfg.episodes),
+            desc=f"{cfg.algo} {cfg.task}",
+            disable=not cfg.progress,
+            unit="ep",
+            initial=start,
+            total=cfg.episodes,
         )
         last_eval: EvalResult | None = None
-        self.episodes_done = 0
         try:
             for ep in bar:
                 eps = linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
@@ -490,6 +580,8 @@ class Trainer:
                     postfix["greedy"] = f"{last_eval.success_rate:.2f}"
                 bar.set_postfix(postfix, refresh=False)
                 self.episodes_done = ep + 1
+                if cfg.save_every and self.episodes_done % cfg.save_every == 0:
+                    self.save_progress()
         except KeyboardInterrupt:
             # Ctrl-C or SIGTERM (the CLI turns it into this): keep what was learned.
             self.interrupted = True
@@ -500,7 +592,9 @@ class Trainer:
         elif not self.eval_rows or self.eval_rows[-1]["episode"] != self.episodes_done:
             last_eval = self.evaluate(self.episodes_done)
         assert last_eval is not None
-        return self.finish(last_eval)
+        result = self.finish(last_eval)
+        self.save_progress()  # a later run with more episodes (resume) continues from here
+        return result
 
     def finish(self, last_eval: EvalResult) -> TrainResult:
         """Write checkpoint, stages and curve; the run's result."""
@@ -565,12 +659,15 @@ class _ReplayAdder(PassiveObserver):
 
 
 class _CsvLog:
-    """A CSV file written row by row and flushed, so nothing is lost if the run stops."""
+    """A CSV file written row by row and flushed, so nothing is lost if the run stops;
+    a resumed run appends."""
 
-    def __init__(self, path: Path, fields: tuple[str, ...]) -> None:
-        self._file = open(path, "w", newline="")  # noqa: SIM115 (closed by close())
+    def __init__(self, path: Path, fields: tuple[str, ...], append: bool = False) -> None:
+        append = append and path.is_file() and path.stat().st_size > 0
+        self._file = open(path, "a" if append else "w", newline="")  # noqa: SIM115
         self._writer = csv.DictWriter(self._file, fieldnames=fields)
-        self._writer.writeheader()
+        if not append:
+            self._writer.writeheader()
         self._file.flush()
 
     def write(self, row: Mapping[str, object]) -> None:
