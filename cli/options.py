@@ -127,6 +127,7 @@ SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--hand-mask", "hand_mask", ON_OFF, "only picks with an empty hand and places holding"),
     ("--eta", "hierarchy_eta", unit_float, "Q1'/Q2' hierarchy: share of positions Q2' sees"),
     ("--dense", "dense", ON_OFF, "exact dense evaluation (rotated lattice, valid convs)"),
+    ("--symmetric", "symmetric", ON_OFF, "Q' invariant to a half turn of the patch (gripper)"),
     ("--curriculum", "curriculum", ON_OFF, "advance through the task's stages as each is solved"),
     ("--stage-threshold", "curriculum.threshold", unit_float, "watched success that ends a stage"),
     ("--stage-window", "curriculum.window", positive_int, "watched episodes in that window"),

@@ -11,7 +11,7 @@ import json
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +92,9 @@ class TrainConfig:
     """Score every action with exact dense evaluation (deictic on a simulated task): the
     task gets a rotated lattice, and Q' valid convolutions on the smallest patch at least
     the task's crop that they see whole (shared.learning.dense.dense_network)."""
+    symmetric: bool = False
+    """Gripper symmetry: Q' exactly invariant to a half turn of its patch, the same grasp
+    (sets ``conv.symmetric``; shared.learning.networks)."""
     curriculum: CurriculumConfig | None = None
     """Advance through the task's stage table (from ``stage``, default 1) as stages are solved."""
     task_options: Mapping[str, Any] = field(default_factory=dict)
@@ -162,7 +165,7 @@ class Trainer:
         self.replay_rng = seeding.generator(cfg.seed, "replay")
         """Replay sampling and V' batches."""
         self.options = dict(cfg.task_options)
-        self.conv = cfg.conv
+        self.conv = replace(cfg.conv, symmetric=True) if cfg.symmetric else cfg.conv
         if cfg.dense:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
                 raise ValueError("dense evaluation is for deictic Q' without the hierarchy")

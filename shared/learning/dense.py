@@ -39,6 +39,10 @@ faster than a one-channel k x k convolution; maps stay channels-last; relu
 follows each max-pool (they commute) on 9x fewer pixels; stride-1 pooling is
 two passes of elementwise maxima; the fully connected layer's stride picks only
 the lattice positions, with the per-state offset as its bias for one state.
+
+With gripper symmetry (``ConvConfig.symmetric``) the pass runs twice, on the
+rotated images and on their half turns (flipped in both axes, no new
+sampling), and the second's output grid is flipped back: still exact.
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ from torch import Tensor, nn
 from shared.geometry import sample_points
 from shared.heightmap import HeightmapContract, world_to_pixel
 from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig, covering_size
+from shared.learning.networks import ConvConfig, covering_size, half_turn
 from shared.learning.qmodels import (
     DeicticQ,
     StateBatch,
@@ -203,10 +207,28 @@ class DenseDeicticQ(nn.Module):
         return x.to(image.dtype).reshape(b, self.lattice.n_orientations, self.big, self.big)
 
     def all_q(self, states: StateBatch) -> Tensor:
-        net = self.q.net
         b, o_n, n = states.image.shape[0], self.lattice.n_orientations, self.side
         x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
         mask = self._mask(x, b, states.hand)
+        q = self._window_q(x, states.hand, states.held, b)
+        if self.q.net.cfg.symmetric:
+            # Gripper symmetry (shared.learning.networks): the half turn of the big crop,
+            # centred on the grid's centre (grid_of checks the grid is symmetric about
+            # it), is the big crop at theta + pi, and it takes window (i, j) to window
+            # (n-1-i, n-1-j) half-turned. So the half-turned patches' Q' are the dense
+            # pass on the flipped images, flipped back; the held patch turns with them.
+            held = None if states.held is None else half_turn(states.held)
+            turned = self._window_q(half_turn(x), states.hand, held, b)
+            q = (q + turned.flip(1, 2)) / 2
+        e_n = q.shape[-1]
+        # Lattice order: index = e * (O * P) + o * P + p, with p row-major.
+        q = q.reshape(b, o_n, n * n, e_n).permute(0, 3, 1, 2).reshape(b, -1)
+        return q if mask is None else q.masked_fill(~mask, float("-inf"))
+
+    def _window_q(self, x: Tensor, hand: Tensor, held: Tensor | None, b: int) -> Tensor:
+        """(B*O, n, n, E): the plain Q' of every window of (B*O, 1, L, L) rotated images."""
+        net = self.q.net
+        o_n, n = self.lattice.n_orientations, self.side
         z = x
         scale = net.cfg.height_scale
         relu_due = False
@@ -228,7 +250,7 @@ class DenseDeicticQ(nn.Module):
         c = z.shape[1]
         f = math.isqrt(net.action_features // c)
         w_action = net.fc.weight[:, : net.action_features].reshape(-1, c, f, f)
-        state = net.state_features(states.hand, states.held)
+        state = net.state_features(hand, held)
         offset = state @ net.fc.weight[:, net.action_features :].T + net.fc.bias  # (B, hidden)
         stride = self.step // self._real
         z = z.contiguous(memory_format=torch.channels_last)
@@ -237,14 +259,12 @@ class DenseDeicticQ(nn.Module):
         else:
             h = F.conv2d(z, w_action, stride=stride, dilation=self._dil)
             h = (h.reshape(b, o_n, *h.shape[1:]) + offset[:, None, :, None, None]).flatten(0, 1)
-        if h.shape[-1] != n or h.shape[-2] != n:
+        # The windows must span the map end to end, so the half turn maps windows onto windows.
+        span = self._dil * (f - 1) + 1 + stride * (n - 1)
+        if h.shape[-2:] != (n, n) or z.shape[-2:] != (span, span):
             raise RuntimeError(f"dense output grid {tuple(h.shape[-2:])} does not cover {n}x{n}")
         # (B*O, n, n, hidden) @ (hidden, E): channels-last h makes this one matmul.
-        q = torch.relu(h).permute(0, 2, 3, 1) @ net.out.weight.T + net.out.bias
-        e_n = q.shape[-1]
-        # Lattice order: index = e * (O * P) + o * P + p, with p row-major.
-        q = q.reshape(b, o_n, n * n, e_n).permute(0, 3, 1, 2).reshape(b, -1)
-        return q if mask is None else q.masked_fill(~mask, float("-inf"))
+        return torch.relu(h).permute(0, 2, 3, 1) @ net.out.weight.T + net.out.bias
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
         """The height heuristic from window maxima of the rotated images (as exact as crops)."""

@@ -16,6 +16,21 @@ map with nothing left over: with 3 x 3 kernels and pools that is a patch side of
 17, 26, 35, ... (26 -> 24 -> 8 -> 6 -> 2), never 24 (24 -> 22 -> 7 -> 5 -> 1
 sees rows 0-16 only). :func:`check_sees_whole` refuses any other size, and
 :func:`covering_size` picks the smallest one at least as large as a task's crop.
+
+Gripper symmetry (``ConvConfig.symmetric``). A parallel-jaw gripper at theta and
+at theta + pi is the same physical grasp, and the lattice's orientations span
+[0, pi) only, so a scene turned by a multiple of the orientation step past pi
+shows the policy each patch half-turned. With the option, Q' is symmetrised,
+Q'_sym(p) = (Q'(p) + Q'(rot180(p))) / 2, and so exactly invariant to the half
+turn: shared.geometry's crops are centred on the pose with offsets symmetric
+about it, so rot180 of a patch (both axes flipped) is the crop at theta + pi,
+and the policy is exactly equivariant to scene rotations by any multiple of the
+orientation step. For k = 2 the held-object patch, taken in the jaws' frame,
+turns with the jaws: the half turn flips it too, Q'_sym(p, h) = (Q'(p, h) +
+Q'(rot180(p), rot180(h))) / 2 (the same grasp holding the same object; flipping
+the action patch alone would place the object turned by pi). The option lives in
+ConvConfig, so it travels in a model spec's ``network`` (checkpoints, the wire)
+with no new field; dense evaluation (shared.learning.dense) keeps it exact.
 """
 
 from __future__ import annotations
@@ -45,6 +60,9 @@ class ConvConfig:
     """Unpadded convolutions and floor pooling: what exact dense evaluation of every
     action needs (shared.learning.dense), on a patch side they tile exactly
     (:func:`covering_size`). Same padding suits tiny patches (grid-disk)."""
+    symmetric: bool = False
+    """Q' of a deictic patch averaged with that of its half turn (the same grasp of a
+    parallel-jaw gripper): exactly invariant to it (see the module docstring)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -54,6 +72,11 @@ class ConvConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ConvConfig:
         return cls(**{**d, "channels": tuple(d["channels"])})
+
+
+def half_turn(patch: Tensor) -> Tensor:
+    """rot180 of (..., S, S) patches about their centre: the crop at theta + pi."""
+    return patch.flip(-2, -1)
 
 
 def _layers(cfg: ConvConfig) -> list[tuple[int, int, int, bool]]:
@@ -188,7 +211,22 @@ class DeicticQNet(nn.Module):
         return torch.cat(parts, dim=1)
 
     def all_effectors(self, patch: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
-        """(B, S, S) action patches, (B,) hand, (B, S, S) held -> (B, n_effectors)."""
+        """(B, S, S) action patches, (B,) hand, (B, S, S) held -> (B, n_effectors).
+
+        With ``cfg.symmetric``, the mean over the patch and its half turn (the held
+        patch turned with it), both in one batch.
+        """
+        if not self.cfg.symmetric:
+            return self._all_effectors(patch, hand, held)
+        b = patch.shape[0]
+        q = self._all_effectors(
+            torch.cat([patch, half_turn(patch)]),
+            hand.repeat(2),
+            None if held is None else torch.cat([held, half_turn(held)]),
+        )
+        return (q[:b] + q[b:]) / 2
+
+    def _all_effectors(self, patch: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
         z = self.trunk(patch.unsqueeze(1) * self.cfg.height_scale)
         h = torch.relu(self.fc(torch.cat([z, self.state_features(hand, held)], dim=1)))
         return self.out(h)

@@ -80,6 +80,8 @@ class ModelSpec:
                     "the height heuristic and the hierarchy need deictic patches; "
                     "the flat DQN has none"
                 )
+            if self.network.symmetric:
+                raise ValueError("gripper symmetry turns deictic patches; the flat DQN has none")
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (checkpoint metadata keys)."""
