@@ -17,7 +17,20 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     s: argparse.ArgumentParser = sub.add_parser(
         "serve", help="run the HTTP policy server (uvicorn); settings also from DEICTIC_* env"
     )
-    s.add_argument("--checkpoint", type=Path, help="checkpoint to serve (DEICTIC_CHECKPOINT)")
+    s.add_argument(
+        "--checkpoint", type=Path, help="the default policy's checkpoint (DEICTIC_CHECKPOINT)"
+    )
+    s.add_argument(
+        "--policy",
+        action="append",
+        metavar="NAME=PATH",
+        help="also serve checkpoint PATH as policy NAME (repeatable; DEICTIC_POLICIES as JSON)",
+    )
+    s.add_argument(
+        "--default-policy",
+        metavar="NAME",
+        help="name of the --checkpoint policy, which requests naming none get (default: default)",
+    )
     s.add_argument("--host", help="interface (default 127.0.0.1)")
     s.add_argument("--port", type=int, help="TCP port (default 8000)")
     s.add_argument("--token-file", type=Path, help="file holding the management bearer token")
@@ -42,16 +55,25 @@ def run_serve(a: argparse.Namespace) -> int:
     from server.serving import build_state
     from server.settings import ServerSettings
 
+    policies: dict[str, Path] = {}
+    for item in a.policy or ():
+        name, sep, path = item.partition("=")
+        if not (sep and name and path):
+            raise UsageError(f"--policy wants NAME=PATH, not {item!r}")
+        if name in policies:
+            raise UsageError(f"--policy {name} given twice")
+        policies[name] = Path(path)
     given = {
         "checkpoint": a.checkpoint,
+        "policies": policies or None,
+        "default_policy": a.default_policy,
         "host": a.host,
         "port": a.port,
         "token_file": a.token_file,
         "torch_threads": a.threads,
         "store_dir": a.store_dir,
     }
-    for name in ("checkpoint", "token_file"):
-        p = given[name]
+    for p in (a.checkpoint, a.token_file, *policies.values()):
         if p is not None and not Path(p).is_file():
             raise UsageError(f"no such file: {p}")
     try:

@@ -47,14 +47,15 @@ def create_app(settings: ServerSettings, state: ServerState | None = None) -> Fa
         app.state.server = s
         app.state.decoding = anyio.CapacityLimiter(settings.decode_concurrency)
         loop = asyncio.get_running_loop()
-        watch = monitor(loop, s.supervisor, s.metrics, s.store.files, settings.monitor_interval_s)
+        # The default policy's directory is the store directory's top: probing it probes the store.
+        root = s.store_of().files
+        watch = monitor(loop, s.supervisor, s.metrics, root, settings.monitor_interval_s)
         s.supervisor.spawn("monitor", watch)
         try:
             yield
         finally:
             await anyio.to_thread.run_sync(s.supervisor.shutdown)
-            if s.store.files is not None:
-                s.store.files.close()
+            s.close()
 
     app = FastAPI(
         title="deictic policy server", version="1", description=DESCRIPTION, lifespan=lifespan

@@ -1,5 +1,6 @@
-"""The routes' dependencies, as ``Annotated`` types: the state, the settings, the serving
-policy, and the bearer-token checks (constant-time compares).
+"""The routes' dependencies, as ``Annotated`` types: the state, the settings, the policy a
+request names (``?policy=NAME``, on every route that acts on one) and its serving version,
+and the bearer-token checks (constant-time compares).
 
 The state is built in the app's lifespan and read from ``app.state``; nothing
 here is global.
@@ -11,12 +12,12 @@ import hmac
 from typing import Annotated
 
 from anyio import CapacityLimiter
-from fastapi import Depends, Request
+from fastapi import Depends, Query, Request
 
 from server.policy import LoadedPolicy
 from server.serving import ServerState
 from server.settings import ServerSettings
-from shared.api import ApiError
+from shared.api import POLICY_NAME, ApiError
 
 
 def get_state(request: Request) -> ServerState:
@@ -46,12 +47,23 @@ def get_settings(state: State) -> ServerSettings:
 Settings = Annotated[ServerSettings, Depends(get_settings)]
 
 
-def serving_policy(state: State) -> LoadedPolicy:
-    """The serving policy, read once for the whole request (a swap never changes it halfway)."""
-    policy = state.store.current()
-    if policy is None:
-        raise ApiError("not_ready", "no policy is loaded yet")
+def policy_name(
+    policy: Annotated[
+        str | None,
+        Query(pattern=POLICY_NAME, description="which served policy (default: the default one)"),
+    ] = None,
+) -> str | None:
+    """The ``?policy=NAME`` of the request (None: the default policy)."""
     return policy
+
+
+PolicyName = Annotated[str | None, Depends(policy_name)]
+
+
+def serving_policy(state: State, name: PolicyName) -> LoadedPolicy:
+    """The named policy's serving version, read once for the whole request (a swap never
+    changes it halfway); 404 ``unknown_policy`` for a name not served."""
+    return state.serving(name)
 
 
 Serving = Annotated[LoadedPolicy, Depends(serving_policy)]

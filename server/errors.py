@@ -46,6 +46,7 @@ STATUS: dict[str, int] = {
     "bad_state_token": 400,
     "state_token_expired": 400,
     "management_disabled": 403,
+    "unknown_policy": 404,
     # Conflicts with what is serving.
     "state_token_mismatch": 409,
     "contract_change": 409,
@@ -74,6 +75,7 @@ DOCS = {
     400: "unreadable input",
     401: "missing or wrong bearer token",
     403: "management disabled (no token configured)",
+    404: "no policy of that name is served (the detail lists the served names)",
     413: "body too large",
     422: "input does not validate or does not fit the policy's contract",
     503: "no policy loaded",

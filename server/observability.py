@@ -33,21 +33,34 @@ class Metrics:
         self.errors = Counter(
             "deictic_errors", "error answers by kind", ["kind"], registry=self.registry
         )
+        # The unlabelled series describe the default policy, as on a single-policy server.
         self.policy_serial = Gauge(
             "deictic_policy_serial",
-            "load number of the serving policy on this server (0: none)",
+            "load number of the default policy's serving version (0: none)",
             registry=self.registry,
         )
         self.policy_info = Gauge(
             "deictic_policy_info",
-            "1 for the serving policy's version digest",
+            "1 for the default policy's serving version digest",
             ["version", "evaluation"],
             registry=self.registry,
         )
         self.swaps = Counter(
             "deictic_policy_swaps",
-            "policy changes by outcome (swapped, rolled_back, rejected)",
+            "default policy changes by outcome (swapped, rolled_back, restored, rejected)",
             ["outcome"],
+            registry=self.registry,
+        )
+        self.named_serving = Gauge(
+            "deictic_named_policy_serial",
+            "load number of each policy's serving version, by policy name",
+            ["policy"],
+            registry=self.registry,
+        )
+        self.named_swaps = Counter(
+            "deictic_named_policy_swaps",
+            "policy changes by policy name and outcome",
+            ["policy", "outcome"],
             registry=self.registry,
         )
 
@@ -57,11 +70,21 @@ class Metrics:
             registry=self.registry,
         )
 
-    def serving(self, version: str, serial: int, evaluation: str) -> None:
-        """Point the policy gauges at the version now serving."""
-        self.policy_info.clear()
-        self.policy_info.labels(version=version, evaluation=evaluation).set(1)
-        self.policy_serial.set(serial)
+    def serving(
+        self, policy: str, default: bool, version: str, serial: int, evaluation: str
+    ) -> None:
+        """Point the gauges of ``policy`` (the ``default`` one?) at the version now serving."""
+        self.named_serving.labels(policy=policy).set(serial)
+        if default:
+            self.policy_info.clear()
+            self.policy_info.labels(version=version, evaluation=evaluation).set(1)
+            self.policy_serial.set(serial)
+
+    def changed(self, policy: str, default: bool, outcome: str) -> None:
+        """Count a change (or a refused one) of ``policy`` (the ``default`` one?)."""
+        self.named_swaps.labels(policy=policy, outcome=outcome).inc()
+        if default:
+            self.swaps.labels(outcome=outcome).inc()
 
 
 _RESERVED = set(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {"message", "asctime"}

@@ -1,7 +1,7 @@
 """The live OpenAPI schema: request bodies of the hand-parsed routes and a working example.
 
 ``POST /v1/act`` and ``PUT /v1/policy`` parse their bodies themselves, so
-their body schemas are declared here. Its example is a complete request built for the *serving*
+their body schemas are declared here. Its example is a complete request built for the *default*
 policy's heightmap contract (one 4 cm block on an empty table), with the
 answer that policy gives to it; the schema is rebuilt when the version changes.
 """
@@ -75,8 +75,8 @@ def _add_model(schemas: dict[str, Any], model: type[BaseModel]) -> None:
 
 
 def live_example(state: ServerState | None) -> tuple[str, Example] | None:
-    """(serving version, its example), or None before the state or a policy is there."""
-    policy = state.store.current() if state is not None else None
+    """(the default policy's version, its example), or None before the state or it is there."""
+    policy = state.store_of().current() if state is not None else None
     if state is None or policy is None:
         return None
     grid = policy.heightmap

@@ -11,14 +11,22 @@ file, or one the store cannot write, leaves all as it was.
 With a store directory, start-up serves what the store kept (each file
 checked against its digest and validated again; one that fails is skipped
 with a log line) and the start checkpoint only seeds an empty store.
+
+Several named policies may serve at once, each with its own store (versions,
+swap, rollback); a request that names none gets the default one. The default
+policy keeps the store directory's top level (the layout of a single-policy
+server, so its stores stay readable) and each other policy ``NAME`` its own
+``policies/NAME`` below it, found again at restart.
 """
 
 from __future__ import annotations
 
 import logging
+import re
 import secrets
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import torch
@@ -29,99 +37,209 @@ from server.settings import ServerSettings
 from server.state_token import StateTokenCodec
 from server.store import NoPreviousVersion, PolicyStore, StoreError, VersionDir
 from server.supervision import Supervisor
-from shared.api import ApiError, PolicyInfo
+from shared.api import POLICY_NAME, ApiError, PolicyInfo, PolicyList
 from shared.learning.device import resolve_device
 
 log = logging.getLogger("deictic.server")
 
 Change = Literal["swapped", "rolled_back", "restored"]
+POLICIES_DIR = "policies"
+"""Subdirectory of the store directory that holds one directory per non-default policy."""
+
+
+def policy_dir(root: Path, name: str, default: str) -> Path:
+    """Where policy ``name`` keeps its versions under store directory ``root``."""
+    return root if name == default else root / POLICIES_DIR / name
+
+
+def kept_names(root: Path, default: str) -> list[str]:
+    """The non-default policies a store directory keeps versions of, sorted."""
+    sub = root / POLICIES_DIR
+    if not sub.is_dir():
+        return []
+    return sorted(
+        p.name
+        for p in sub.iterdir()
+        if p.is_dir() and p.name != default and re.fullmatch(POLICY_NAME, p.name)
+    )
 
 
 @dataclass
 class ServerState:
-    """What the routes share: settings, versions, metrics, token codec, secrets."""
+    """What the routes share: settings, each policy's versions, metrics, token codec, secrets."""
 
     settings: ServerSettings
-    store: PolicyStore
+    stores: dict[str, PolicyStore]
+    """Each policy's versions by name. Replaced whole (never changed in place) when a policy
+    is added, so requests read it without a lock."""
+    default: str
+    """The policy of requests that name none (``default_policy``)."""
     metrics: Metrics
     codec: StateTokenCodec
     device: torch.device
     gate: threading.Semaphore
-    """Forward passes allowed at once (``inference_concurrency``)."""
+    """Forward passes allowed at once (``inference_concurrency``), over all policies."""
     management_token: str | None
     act_token: str | None
     swap_lock: threading.RLock = field(default_factory=threading.RLock)
-    """Held from validation to swap, so uploads and rollbacks run one at a time."""
+    """Held from validation to swap, so uploads and rollbacks (of any policy) run one at a time."""
     supervisor: Supervisor = field(default_factory=Supervisor)
     """Faults of the server's parts and its threads, for /readyz."""
 
-    def load(self, raw: bytes) -> LoadedPolicy:
+    def store_of(self, name: str | None = None) -> PolicyStore:
+        """The store of policy ``name`` (None: the default); ApiError ``unknown_policy`` if none."""
+        stores = self.stores
+        store = stores.get(self.default if name is None else name)
+        if store is None:
+            raise ApiError(
+                "unknown_policy",
+                f"no policy named {name!r} is served; served: {', '.join(sorted(stores))}",
+            )
+        return store
+
+    def serving(self, name: str | None = None) -> LoadedPolicy:
+        """The serving version of policy ``name``; ApiError ``not_ready`` before its first load."""
+        policy = self.store_of(name).current()
+        if policy is None:
+            raise ApiError("not_ready", f"policy {name or self.default!r} is not loaded yet")
+        return policy
+
+    def listing(self) -> PolicyList:
+        """``GET /v1/policies``: every loaded policy's info, by name."""
+        infos = {}
+        for name, store in sorted(self.stores.items()):
+            policy = store.current()
+            if policy is not None:
+                infos[name] = policy.info(store.history())
+        return PolicyList(default=self.default, policies=infos)
+
+    def load(self, raw: bytes, name: str | None = None) -> LoadedPolicy:
         """Validate checkpoint bytes into a policy (not yet serving); PolicyRejected if bad."""
-        return load_policy(raw, self.store.next_serial(), self.device, self.gate)
+        return load_policy(raw, self.store_of(name).next_serial(), self.device, self.gate)
 
-    def install(self, policy: LoadedPolicy | None, raw: bytes | None = None) -> PolicyInfo:
-        """Make ``policy`` (checkpoint bytes ``raw``) serve, or (None) the previous kept one.
+    def install(
+        self, policy: LoadedPolicy | None, raw: bytes | None = None, name: str | None = None
+    ) -> PolicyInfo:
+        """Make ``policy`` (checkpoint bytes ``raw``) serve as ``name``, or (None) its previous one.
 
-        The one way the serving policy changes; returns what serves now.
+        The one way a serving policy changes; returns what serves now.
         NoPreviousVersion when a rollback finds nothing older kept; StoreError
         (nothing changed) when the store directory cannot be written.
         """
+        name = self.default if name is None else name
         change: Change
         with self.swap_lock:
+            store = self.store_of(name)
             try:
                 if policy is None:
-                    policy, change = self.store.rollback(), "rolled_back"
+                    policy, change = store.rollback(), "rolled_back"
                 elif raw is None:
                     raise ValueError("a new policy is installed with its checkpoint bytes")
                 else:
-                    self.store.swap(policy, raw)
+                    store.swap(policy, raw)
                     change = "swapped"
             except StoreError as e:
                 self.supervisor.fault("store", str(e.detail))
                 raise
-            if self.store.files is not None:
+            if store.files is not None:
                 self.supervisor.clear("store")
-            return self._serving(policy, change)
+            return self._serving(name, policy, change)
 
-    def _serving(self, policy: LoadedPolicy, change: Change) -> PolicyInfo:
-        self.metrics.swaps.labels(outcome=change).inc()
-        self.metrics.serving(policy.version, policy.serial, policy.evaluation)
+    def _serving(self, name: str, policy: LoadedPolicy, change: Change) -> PolicyInfo:
+        history = self.store_of(name).history()
+        self.metrics.changed(name, name == self.default, change)
+        self.metrics.serving(
+            name, name == self.default, policy.version, policy.serial, policy.evaluation
+        )
         log.info(
             "policy serving",
             extra={
+                "policy": name,
                 "version": policy.version,
                 "serial": policy.serial,
                 "evaluation": policy.evaluation,
                 "change": change,
-                "history": self.store.history(),
+                "history": history,
             },
         )
-        return policy.info(self.store.history())
+        return policy.info(history)
 
-    def upload(self, raw: bytes, allow_contract_change: bool = False) -> PolicyInfo:
-        """Validate-then-swap checkpoint bytes; ApiError (refused, nothing changes) if bad."""
-        with self.swap_lock:
+    def add(self, name: str) -> PolicyStore:
+        """A new, empty policy ``name`` (its directory made with a store directory).
+
+        ValueError if the directory cannot be used; the caller holds the swap lock
+        or builds the state.
+        """
+        files = None
+        root = self.settings.store_dir
+        if root is not None:
+            path = policy_dir(root, name, self.default)
             try:
-                new = self.load(raw)
-            except PolicyRejected as e:
-                self.metrics.swaps.labels(outcome="rejected").inc()
-                log.warning("checkpoint refused", extra={"kind": e.kind, "detail": e.detail})
-                raise
-            old = self.store.current()
-            if old is not None and not allow_contract_change and old.heightmap != new.heightmap:
-                self.metrics.swaps.labels(outcome="rejected").inc()
-                a, b = new.heightmap, old.heightmap
-                raise ApiError(
-                    "contract_change",
-                    f"new heightmap contract {a.shape} @ {a.pixel_size} m, origin {a.origin} "
-                    f"differs from the serving {b.shape} @ {b.pixel_size} m, origin {b.origin}; "
-                    "pass allow_contract_change=true",
-                )
-            return self.install(new, raw)
+                files = VersionDir(path, self.settings.keep_versions)
+            except OSError as e:
+                raise ValueError(f"cannot use store directory {path}: {e}") from e
+        store = PolicyStore(self.settings.keep_versions, files)
+        self.stores = {**self.stores, name: store}
+        return store
 
-    def restore(self) -> bool:
-        """Serve what the store directory kept, skipping versions that fail; False if none."""
-        files = self.store.files
+    def drop(self, name: str) -> None:
+        """Serve ``name`` no longer (a policy added for an upload that was refused)."""
+        store = self.stores[name]
+        self.stores = {k: v for k, v in self.stores.items() if k != name}
+        if store.files is not None:
+            store.files.close()
+
+    def upload(
+        self, raw: bytes, allow_contract_change: bool = False, name: str | None = None
+    ) -> PolicyInfo:
+        """Validate-then-swap checkpoint bytes into policy ``name`` (new: added).
+
+        ApiError (refused, nothing changes) if bad.
+        """
+        name = self.default if name is None else name
+        with self.swap_lock:
+            added = name not in self.stores
+            if added:
+                try:
+                    self.add(name)
+                except ValueError as e:
+                    raise StoreError("store_unavailable", str(e)) from None
+            try:
+                return self._upload(raw, allow_contract_change, name)
+            except BaseException:
+                if added:
+                    self.drop(name)
+                raise
+
+    def _upload(self, raw: bytes, allow_contract_change: bool, name: str) -> PolicyInfo:
+        try:
+            new = self.load(raw, name)
+        except PolicyRejected as e:
+            self.metrics.changed(name, name == self.default, "rejected")
+            log.warning(
+                "checkpoint refused", extra={"policy": name, "kind": e.kind, "detail": e.detail}
+            )
+            raise
+        old = self.store_of(name).current()
+        if old is not None and not allow_contract_change and old.heightmap != new.heightmap:
+            self.metrics.changed(name, name == self.default, "rejected")
+            a, b = new.heightmap, old.heightmap
+            raise ApiError(
+                "contract_change",
+                f"new heightmap contract {a.shape} @ {a.pixel_size} m, origin {a.origin} "
+                f"differs from the serving {b.shape} @ {b.pixel_size} m, origin {b.origin}; "
+                "pass allow_contract_change=true",
+            )
+        return self.install(new, raw, name)
+
+    def restore(self, name: str | None = None) -> bool:
+        """Serve what policy ``name``'s store directory kept, skipping versions that fail.
+
+        False if nothing valid was kept.
+        """
+        name = self.default if name is None else name
+        store = self.store_of(name)
+        files = store.files
         if files is None:
             return False
         kept = []
@@ -130,30 +248,36 @@ class ServerState:
             if raw is None:
                 continue
             try:
-                kept.append((self.load(raw), sha))
+                kept.append((self.load(raw, name), sha))
             except PolicyRejected as e:
                 log.error(
                     "store: skipping invalid version",
-                    extra={"sha256": sha, "kind": e.kind, "detail": e.detail},
+                    extra={"policy": name, "sha256": sha, "kind": e.kind, "detail": e.detail},
                 )
                 files.quarantine(sha)
         if not kept:
             return False
         with self.swap_lock:
-            self.store.restore(kept)
-            self._serving(kept[-1][0], "restored")
+            store.restore(kept)
+            self._serving(name, kept[-1][0], "restored")
         return True
 
-    def rollback(self) -> PolicyInfo:
-        """Serve the previous kept version again; ApiError ``no_previous_version`` if none."""
+    def rollback(self, name: str | None = None) -> PolicyInfo:
+        """Serve ``name``'s previous kept version; ApiError ``no_previous_version`` if none."""
         try:
-            return self.install(None)
+            return self.install(None, name=name)
         except NoPreviousVersion as e:
             raise ApiError("no_previous_version", str(e)) from None
 
+    def close(self) -> None:
+        """Release every store directory."""
+        for store in self.stores.values():
+            if store.files is not None:
+                store.files.close()
+
 
 def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> ServerState:
-    """Settings to a ready state: secrets read, the start checkpoint validated and serving.
+    """Settings to a ready state: secrets read, the start checkpoints validated and serving.
 
     Raises ValueError (bad settings or token file) or PolicyRejected (bad checkpoint).
     """
@@ -164,15 +288,10 @@ def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> Ser
         key = settings.state_key.get_secret_value().encode()
     else:
         key = secrets.token_bytes(32)
-    files = None
-    if settings.store_dir is not None:
-        try:
-            files = VersionDir(settings.store_dir, settings.keep_versions)
-        except OSError as e:
-            raise ValueError(f"cannot use store directory {settings.store_dir}: {e}") from e
     state = ServerState(
         settings=settings,
-        store=PolicyStore(settings.keep_versions, files),
+        stores={},
+        default=settings.default_policy,
         metrics=metrics if metrics is not None else Metrics(),
         codec=StateTokenCodec(key, settings.state_token_ttl_s),
         device=device,
@@ -180,24 +299,47 @@ def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> Ser
         management_token=settings.management_secret(),
         act_token=settings.act_token.get_secret_value() if settings.act_token else None,
     )
-    if state.restore():
-        if settings.checkpoint is not None:
-            log.info(
-                "the store's versions serve; the start checkpoint only seeds an empty store",
-                extra={"checkpoint": str(settings.checkpoint)},
-            )
-    elif settings.checkpoint is not None:
-        try:
-            raw = settings.checkpoint.read_bytes()
-        except OSError as e:
-            raise ValueError(f"cannot read checkpoint {settings.checkpoint}: {e}") from e
-        # Not upload(): a refused start checkpoint is the command line's one-line error.
-        try:
-            state.install(state.load(raw), raw)
-        except StoreError as e:
-            raise ValueError(str(e.detail)) from None
+    try:
+        _start(state)
+    except BaseException:
+        state.close()
+        raise
     if settings.state_key is None:
         log.warning("no state_key set: state tokens only verify on this process")
-    if files is None:
+    if settings.store_dir is None:
         log.warning("no store_dir set: pushed policy versions live in memory only")
     return state
+
+
+def _start(state: ServerState) -> None:
+    """Serve each policy what its store kept, else its start checkpoint (the default first)."""
+    settings = state.settings
+    seeds = {state.default: settings.checkpoint, **settings.policies}
+    kept = kept_names(settings.store_dir, state.default) if settings.store_dir else []
+    for name in [state.default, *sorted(set(settings.policies) | set(kept))]:
+        state.add(name)
+        seed = seeds.get(name)
+        if state.restore(name):
+            if seed is not None:
+                log.info(
+                    "the store's versions serve; the start checkpoint only seeds an empty store",
+                    extra={"policy": name, "checkpoint": str(seed)},
+                )
+            continue
+        if seed is None:
+            if name != state.default:
+                state.drop(name)  # a kept directory with no valid version left
+            continue
+        try:
+            raw = seed.read_bytes()
+        except OSError as e:
+            raise ValueError(f"cannot read checkpoint {seed}: {e}") from e
+        # Not upload(): a refused start checkpoint is the command line's one-line error.
+        try:
+            state.install(state.load(raw, name), raw, name)
+        except StoreError as e:
+            raise ValueError(str(e.detail)) from None
+        except PolicyRejected as e:
+            if name == state.default:
+                raise
+            raise ValueError(f"policy {name!r}, {seed}: {e.detail}") from None

@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, StringConstraints, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from shared.api import POLICY_NAME
+
+PolicyName = Annotated[str, StringConstraints(pattern=POLICY_NAME)]
 
 
 class ServerSettings(BaseSettings):
@@ -14,7 +19,11 @@ class ServerSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="DEICTIC_", extra="forbid")
 
     checkpoint: Path | None = None
-    """Checkpoint to serve at start; without one the server waits for PUT /v1/policy."""
+    """Checkpoint the default policy serves at start; without one it waits for PUT /v1/policy."""
+    default_policy: PolicyName = "default"
+    """Name of the policy ``checkpoint`` seeds, which every request that names none gets."""
+    policies: dict[PolicyName, Path] = {}
+    """More policies served beside the default: name to start checkpoint (env: JSON)."""
     host: str = "127.0.0.1"
     """Interface to listen on."""
     port: int = Field(8000, ge=0, le=65535)
@@ -57,6 +66,15 @@ class ServerSettings(BaseSettings):
     """torch device: cpu, cuda, cuda:N or auto."""
     log_level: str = "info"
     """Log level of the JSON logs."""
+
+    @model_validator(mode="after")
+    def _default_named_once(self) -> ServerSettings:
+        if self.default_policy in self.policies:
+            raise ValueError(
+                f"policy {self.default_policy!r} is the default one: give its checkpoint "
+                "as checkpoint"
+            )
+        return self
 
     def management_secret(self) -> str | None:
         """The management token from the setting or the token file, if any."""

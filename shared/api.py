@@ -32,6 +32,8 @@ MAX_TOP_K = 32
 """Most ranked actions one /v1/act call returns."""
 MAX_SIDE = 4096
 """Largest heightmap side the wire format accepts (the policy's contract decides)."""
+POLICY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+"""A policy's name (``?policy=NAME``): also its store subdirectory, so no path separators."""
 PNG_SCALE = 1000.0
 """16-bit PNG heightmaps hold millimetres: metres = value / PNG_SCALE."""
 
@@ -166,6 +168,15 @@ class PolicyInfo(_Strict):
     code_version: str
     loaded_at: float = Field(description="unix time the version was loaded")
     history: list[str] = Field(description="kept versions, oldest first; the last is serving")
+
+
+class PolicyList(_Strict):
+    """``GET /v1/policies``: every serving policy by name, and the one requests naming none get."""
+
+    default: str = Field(description="the policy of requests that name none")
+    policies: dict[str, PolicyInfo] = Field(
+        description="each policy that serves now, by name (the default too, once loaded)"
+    )
 
 
 class ErrorBody(BaseModel):

@@ -5,7 +5,9 @@ Two services talk to the server through it: the robot client asks ``POST
 something, and the ``state_token`` of the previous answer, ``None`` at the
 start of an episode), and the learner pushes each checkpoint with ``PUT
 /v1/policy``. The server validates an uploaded file and swaps it in
-atomically; a refused file leaves the serving policy as it was. Every call is
+atomically; a refused file leaves the serving policy as it was. A client
+talks to one of the server's named policies (``PolicyClientConfig.policy``,
+sent as ``?policy=NAME``), or to its default one. Every call is
 one request with the configured timeout and no retry; a failure raises
 :class:`PolicyServerError`.
 """
@@ -19,7 +21,7 @@ from typing import Any, TypeVar
 import httpx
 from pydantic import BaseModel, ValidationError
 
-from shared.api import ActResponse, ApiError, PolicyInfo, heightmap_request
+from shared.api import ActResponse, ApiError, PolicyInfo, PolicyList, heightmap_request
 from shared.heightmap import Heightmap
 
 POLICY_PATH = "/v1/policy"
@@ -52,6 +54,8 @@ class PolicyClientConfig:
     """Seconds per request."""
     token: str | None = None
     """Bearer token sent with every call (management calls need one); None: no header."""
+    policy: str | None = None
+    """Which of the server's policies to act with, read or publish to; None: its default."""
 
 
 class PolicyClient:
@@ -62,17 +66,22 @@ class PolicyClient:
         base = cfg.url.rstrip("/").removesuffix(POLICY_PATH)
         headers = {"Authorization": f"Bearer {cfg.token}"} if cfg.token is not None else None
         self._http = httpx.Client(base_url=base, timeout=cfg.timeout, headers=headers)
+        self._which = {"policy": cfg.policy} if cfg.policy is not None else {}
 
     def act(
         self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
     ) -> ActResponse:
         """The policy's ``top_k`` best actions for this heightmap and gripper state."""
         body = heightmap_request(hm, holding, state_token, top_k).model_dump(mode="json")
-        return self._call(ActResponse, "POST", "/v1/act", json=body)
+        return self._call(ActResponse, "POST", "/v1/act", json=body, params=self._which)
 
     def policy(self) -> PolicyInfo:
-        """``GET /v1/policy``: what the server is serving (task, options, heightmap contract)."""
-        return self._call(PolicyInfo, "GET", POLICY_PATH)
+        """``GET /v1/policy``: what the policy serves (task, options, heightmap contract)."""
+        return self._call(PolicyInfo, "GET", POLICY_PATH, params=self._which)
+
+    def policies(self) -> PolicyList:
+        """``GET /v1/policies``: every policy the server serves, by name."""
+        return self._call(PolicyList, "GET", "/v1/policies")
 
     def publish(self, path: str | Path, allow_contract_change: bool = False) -> PolicyInfo:
         """Upload checkpoint ``path`` (``PUT /v1/policy``); the new version's info.
@@ -84,7 +93,10 @@ class PolicyClient:
             "PUT",
             POLICY_PATH,
             content=Path(path).read_bytes(),
-            params={"allow_contract_change": "true"} if allow_contract_change else None,
+            params={
+                **self._which,
+                **({"allow_contract_change": "true"} if allow_contract_change else {}),
+            },
             headers={"Content-Type": "application/octet-stream"},
         )
 
@@ -123,11 +135,13 @@ def publish_checkpoint(
     token: str,
     timeout: float = 60.0,
     allow_contract_change: bool = False,
+    policy: str | None = None,
 ) -> dict[str, Any]:
     """Upload checkpoint ``path`` to the server at ``url``; the new ``GET /v1/policy`` JSON.
 
     ``token`` is the server's management bearer token; the learner calls this
-    as ``fn(url, path, token)`` after each checkpoint.
+    as ``fn(url, path, token)`` after each checkpoint. ``policy``: which named
+    policy it replaces (a new name adds one); None: the default.
     """
-    with PolicyClient(PolicyClientConfig(url, timeout, token)) as client:
+    with PolicyClient(PolicyClientConfig(url, timeout, token, policy)) as client:
         return client.publish(path, allow_contract_change).model_dump(mode="json")

@@ -1,5 +1,7 @@
 """``POST /v1/act``: a heightmap (JSON or multipart) in, the best pick/place poses out.
 
+``?policy=NAME`` picks the policy (default: the default one), for both encodings.
+
 The body is parsed here, by hand, so that both encodings share one route and
 every refusal has its own kind; the computation is ``LoadedPolicy.answer``.
 """
@@ -98,6 +100,7 @@ async def parse_multipart_act(
     responses=error_docs(
         400,
         401,
+        404,
         413,
         422,
         503,

@@ -1,5 +1,5 @@
-"""Operations: ``/livez`` (the process is up), ``/readyz`` (a policy serves and no part of the
-server has failed), ``/metrics``."""
+"""Operations: ``/livez`` (the process is up), ``/readyz`` (the default policy serves and no
+part of the server has failed), ``/metrics``."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from server.deps import State, serving_policy
+from server.deps import State
 from server.errors import error_docs
 from shared.api import ApiError
 
@@ -23,14 +23,14 @@ async def livez() -> dict[str, str]:
 
 @router.get(
     "/readyz",
-    summary="a policy is loaded and no part of the server has failed",
+    summary="the default policy is loaded and no part of the server has failed",
     responses=error_docs(special={503: "no policy loaded, or a part failed (named in detail)"}),
 )
 async def readyz(state: State) -> dict[str, Any]:
     faults = state.supervisor.faults()
     if faults:
         raise ApiError("not_ready", "; ".join(f"{part}: {why}" for part, why in faults.items()))
-    return {"ready": True, "version": serving_policy(state).version}
+    return {"ready": True, "version": state.serving().version}
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)

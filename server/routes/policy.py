@@ -1,7 +1,10 @@
-"""Policy management: ``GET``/``PUT /v1/policy`` and ``POST /v1/policy/rollback``.
+"""Policy management: ``GET``/``PUT /v1/policy``, ``POST /v1/policy/rollback`` and
+``GET /v1/policies``.
 
-Uploads and rollbacks need the management token; both go through the serving
-state's one install path (``server.serving``).
+Each acts on the policy named by ``?policy=NAME`` (default: the default policy);
+a ``PUT`` with a new name adds a policy. Uploads and rollbacks need the
+management token; both go through the serving state's one install path
+(``server.serving``).
 """
 
 from __future__ import annotations
@@ -12,17 +15,26 @@ import anyio
 from fastapi import APIRouter, Query, Request
 from starlette.datastructures import UploadFile
 
-from server.deps import Manager, Media, Serving, Settings, State
+from server.deps import Manager, Media, PolicyName, Serving, Settings, State
 from server.errors import error_docs
 from server.openapi import CHECKPOINT_BODY
-from shared.api import ApiError, PolicyInfo
+from shared.api import ApiError, PolicyInfo, PolicyList
 
-router = APIRouter(prefix="/v1/policy")
+router = APIRouter()
 
 
-@router.get("", summary="the serving version and its metadata", responses=error_docs(503))
-async def get_policy(state: State, policy: Serving) -> PolicyInfo:
-    return policy.info(state.store.history())
+@router.get(
+    "/v1/policy",
+    summary="a policy's serving version and its metadata",
+    responses=error_docs(404, 422, 503),
+)
+async def get_policy(state: State, name: PolicyName, policy: Serving) -> PolicyInfo:
+    return policy.info(state.store_of(name).history())
+
+
+@router.get("/v1/policies", summary="every serving policy by name, and the default one")
+async def list_policies(state: State) -> PolicyList:
+    return state.listing()
 
 
 async def checkpoint_bytes(request: Request, media: Media, settings: Settings) -> bytes:
@@ -45,8 +57,8 @@ async def checkpoint_bytes(request: Request, media: Media, settings: Settings) -
 
 
 @router.put(
-    "",
-    summary="upload a checkpoint; validated, then swapped in atomically",
+    "/v1/policy",
+    summary="upload a checkpoint; validated, then swapped in atomically (a new name adds one)",
     responses=error_docs(
         400,
         401,
@@ -67,20 +79,23 @@ async def put_policy(
     media: Media,
     settings: Settings,
     state: State,
+    name: PolicyName,
     allow_contract_change: Annotated[
         bool, Query(description="accept a new heightmap contract (clients must follow)")
     ] = False,
 ) -> PolicyInfo:
     raw = await checkpoint_bytes(request, media, settings)
-    return await anyio.to_thread.run_sync(state.upload, raw, allow_contract_change)
+    return await anyio.to_thread.run_sync(state.upload, raw, allow_contract_change, name)
 
 
 @router.post(
-    "/rollback",
-    summary="serve the previous kept version again",
+    "/v1/policy/rollback",
+    summary="serve the policy's previous kept version again",
     responses=error_docs(
         401,
         403,
+        404,
+        422,
         special={
             409: "nothing to roll back to",
             503: "the store directory cannot be written (nothing changed)",
@@ -88,6 +103,6 @@ async def put_policy(
     ),
     dependencies=[Manager],
 )
-async def rollback(state: State) -> PolicyInfo:
+async def rollback(state: State, name: PolicyName) -> PolicyInfo:
     # In a worker thread: the swap lock may be held by an upload being validated.
-    return await anyio.to_thread.run_sync(state.rollback)
+    return await anyio.to_thread.run_sync(state.rollback, name)
