@@ -1,7 +1,7 @@
 """``deictic robot``: its argument parser (light) and handler (imports the client).
 
 ``deictic robot --server URL --backend {ur,sim} [--robot-ip IP] --task T
---episodes N --calibration FILE`` runs the client loop against a policy server
+--episodes N --calibration FILE [--out DIR [--gif]]`` runs the client loop against a policy server
 and prints ``{"success_rate", "episodes", "mean_steps", ...}`` as JSON.
 """
 
@@ -58,8 +58,11 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         help="calibration TOML (default for --backend sim: robot_client/calibration.sim.toml)",
     )
     r.add_argument(
-        "--out", type=Path, help="write steps.csv, episodes.csv and each step's heightmap here"
+        "--out",
+        type=Path,
+        help="write steps.csv, episodes.csv and each step's picture (heightmap and pose) here",
     )
+    r.add_argument("--gif", action="store_true", help="also write one GIF per episode under --out")
     return r
 
 
@@ -87,6 +90,8 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
     options = {k: v for k, v in (("stage", a.stage), ("split", a.split)) if v is not None}
     if options and a.backend != "sim":
         raise UsageError("--stage and --split choose the simulated scene (--backend sim)")
+    if a.gif and a.out is None:
+        raise UsageError("--gif needs --out (the folder the GIFs go to)")
     cal = a.calibration
     if cal is None:
         if a.backend == "ur":
@@ -107,6 +112,7 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         a.seed,
         cal,
         a.out,
+        gif=a.gif,
     )
 
 

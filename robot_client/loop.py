@@ -9,7 +9,7 @@ training, the actors and evaluation use, with three robot-side roles:
 - :class:`ServerPolicy`, the policy server as a ``Policy``: it asks
   ``POST /v1/act`` and carries the ``state_token`` of each executed answer;
 - :class:`StepLog`, an ``Observer`` that writes the step and episode rows and
-  calls the ``on_step`` hook (the heightmap saver).
+  calls the ``on_step`` hook (the step pictures).
 
 A step at the cell (paper §5, the robot experiments):
 
@@ -152,6 +152,10 @@ class LoopResult:
             "policy_versions": sorted({s.policy_version for s in self.steps}),
             "wall_s": round(self.wall_s, 2),
         }
+
+
+OnStep = Callable[[StepRecord, Heightmap, ActResponse], None]
+"""A hook seeing each step's row, the heightmap it acted on and the server's answer."""
 
 
 def equivalent_theta(theta: float, current: float) -> float:
@@ -329,15 +333,15 @@ class ServerPolicy:
 
 class StepLog:
     """An ``Observer`` writing one episode's :class:`StepRecord` rows and its
-    :class:`EpisodeRecord` into ``out``; ``on_step`` sees each row and the heightmap
-    the step acted on."""
+    :class:`EpisodeRecord` into ``out``; ``on_step`` sees each row, the heightmap
+    the step acted on and the server's answer (its ranked ``top_k``)."""
 
     def __init__(
         self,
         out: LoopResult,
         episode: int,
         seed: int,
-        on_step: Callable[[StepRecord, Heightmap], None] | None = None,
+        on_step: OnStep | None = None,
     ) -> None:
         self.out = out
         self.episode = episode
@@ -366,7 +370,7 @@ class StepLog:
         )
         self.out.steps.append(record)
         if self.on_step is not None:
-            self.on_step(record, step.observation.heightmap)
+            self.on_step(record, step.observation.heightmap, d.info["answer"])
         if step.done:
             self.out.episodes.append(
                 EpisodeRecord(self.episode, self.seed, record.step, r.info["success"], r.reward)
@@ -377,7 +381,7 @@ def run_loop(
     env: CellEnvironment,
     server: PolicyServer,
     cfg: LoopConfig,
-    on_step: Callable[[StepRecord, Heightmap], None] | None = None,
+    on_step: OnStep | None = None,
 ) -> LoopResult:
     """Run ``cfg.episodes`` episodes of the policy ``server`` at the cell ``env``."""
     policy = ServerPolicy(server, cfg.top_k)

@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import csv
 import sys
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from PIL import Image
+
     from robot_client.calibration import Calibration
     from robot_client.loop import LoopResult, StepRecord
+    from shared.api import ActResponse
     from shared.heightmap import Heightmap
 
 SIM_CALIBRATION = Path(__file__).with_name("calibration.sim.toml")
@@ -39,6 +41,8 @@ class RobotRunConfig:
     seed: int
     calibration: Path
     out: Path | None
+    gif: bool = False
+    """Write one GIF per episode under ``out`` (with the step pictures)."""
 
 
 class OperatorEpisodes:
@@ -78,21 +82,59 @@ def write_outputs(out: Path, result: LoopResult) -> None:
     _write_csv(out / "episodes.csv", result.episodes)
 
 
-def heightmap_saver(out: Path) -> Callable[[StepRecord, Heightmap], None]:
-    """An ``on_step`` hook writing each step's stitched heightmap as a PNG under ``out``."""
-    import matplotlib
+class StepPictures:
+    """The ``on_step`` hook of ``--out``: each step's picture, and with ``gif`` an episode GIF.
 
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
+    ``heightmaps/episodeNNN_stepMM.png`` is the heightmap the step sent to the server,
+    upscaled, with the executed (or, for a no-op, the best) answer drawn, the other
+    ranked answers faint, and step, action, Q, reward and executed/no-op in the caption
+    (``shared.pictures``). ``episodeNNN.gif`` holds the episode's start (the first
+    heightmap, no marks) and then one frame per step; an episode's GIF is written when
+    the next episode begins and by :meth:`close`.
+    """
 
-    folder = out / "heightmaps"
-    folder.mkdir(parents=True, exist_ok=True)
+    def __init__(self, out: Path, gif: bool = False, vmax: float = 0.1) -> None:
+        self.out = out
+        self.folder = out / "heightmaps"
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.gif = gif
+        self.vmax = vmax
+        """Top of the height scale in metres, fixed so that an episode's frames compare."""
+        self.gifs: list[Path] = []
+        self._episode = -1
+        self._frames: list[Image.Image] = []
 
-    def save(record: StepRecord, hm: Heightmap) -> None:
-        name = f"episode{record.episode:03d}_step{record.step:02d}.png"
-        plt.imsave(folder / name, hm.data, cmap="viridis", vmin=0.0, vmax=0.1)
+    def __call__(self, record: StepRecord, hm: Heightmap, answer: ActResponse) -> None:
+        from shared.pictures import Mark, draw_step, step_caption
 
-    return save
+        if record.episode != self._episode:
+            self._flush()
+            self._episode = record.episode
+            if self.gif:
+                start = f"episode {record.episode}: start"
+                self._frames.append(draw_step(hm, start, vmax=self.vmax))
+        chosen = Mark(record.action, record.x, record.y, record.theta)
+        ranked = (Mark(c.action, c.x, c.y, c.theta) for c in answer.top_k)
+        others = [m for m in ranked if m != chosen]
+        label = f"episode {record.episode} step {record.step}"
+        caption = step_caption(label, record.action, record.q, record.reward, record.executed)
+        picture = draw_step(hm, caption, chosen, others, self.vmax)
+        picture.save(self.folder / f"episode{record.episode:03d}_step{record.step:02d}.png")
+        if self.gif:
+            self._frames.append(picture)
+
+    def _flush(self) -> None:
+        if self._frames:
+            from shared.pictures import write_gif
+
+            path = self.out / f"episode{self._episode:03d}.gif"
+            self.gifs.append(write_gif(self._frames, path))
+            self._frames = []
+
+    def close(self) -> list[Path]:
+        """Write the last episode's GIF; every GIF written."""
+        self._flush()
+        return self.gifs
 
 
 def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
@@ -106,7 +148,7 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
     from shared.policy_client import PolicyClient, PolicyClientConfig
 
     policy = PolicyClient(PolicyClientConfig(cfg.server))
-    on_step = heightmap_saver(cfg.out) if cfg.out is not None else None
+    on_step = StepPictures(cfg.out, cfg.gif) if cfg.out is not None else None
     try:
         if cfg.backend == "sim":
             from robot_client.sim_backend import make_sim_cell
@@ -145,4 +187,6 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
                 realsense.stop()
     finally:
         policy.close()
+        if on_step is not None:
+            on_step.close()
     return result

@@ -85,6 +85,7 @@ def main() -> None:
             "robot",
             *("--server", url, "--backend", "sim", "--task", "block-align"),
             *("--episodes", str(a.robot_episodes), "--seed", "500", "--out", str(robot_out)),
+            "--gif",
         ]
         print("$ " + " ".join(cmd), flush=True)
         proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -105,10 +106,16 @@ def main() -> None:
     print(f"learning curve:        {train / 'curve.png'}")
     print(f"training metrics:      {train / 'metrics.csv'} (stage switches: stages.csv)")
     print(f"checkpoint:            {checkpoint}")
-    print(f"robot heightmaps:      {robot_out / 'heightmaps'}/ (steps.csv, episodes.csv)")
+    print(f"robot step pictures:   {robot_out / 'heightmaps'}/ (steps.csv, episodes.csv)")
+    picture = robot_out / "heightmaps" / "episode000_step01.png"
+    gif = robot_out / "episode000.gif"
+    print(f"a robot step picture:  {picture} (chosen pose, faint top-k, Q and reward)")
+    print(f"a robot episode GIF:   {gif} (one per episode)")
     summary = {
         "success_rate": result["success_rate"],
         "robot_episodes": result["episodes"],
+        "picture": str(picture),
+        "gif": str(gif),
         "train_wall_s": round(train_s, 1),
         "wall_s": round(wall, 1),
     }

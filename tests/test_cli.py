@@ -198,7 +198,8 @@ def test_render_writes_a_gif(tmp_path: Path) -> None:
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["success"] and res["frames"] == res["steps"] + 1
     with Image.open(out) as im:
-        assert im.n_frames == res["frames"] and im.size == (640, 320)  # scene | heightmap
+        # scene | heightmap picture (400 px, height scale, caption band)
+        assert im.n_frames == res["frames"] and im.size == (864, 436)
     p = run("render", "--task", "grid-disk-3", "--out", str(tmp_path / "x.png"))
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
 

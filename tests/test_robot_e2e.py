@@ -65,6 +65,7 @@ def test_sim_client_solves_block_align_through_the_server(server: str, tmp_path:
         str(EPISODES),
         "--out",
         str(tmp_path),
+        "--gif",
     )
     wall = time.monotonic() - t0
     assert p.returncode == 0, p.stderr
@@ -81,6 +82,7 @@ def test_sim_client_solves_block_align_through_the_server(server: str, tmp_path:
     pictures = sorted((tmp_path / "heightmaps").glob("*.png"))
     assert len(pictures) == len(steps) - 1
     assert pictures[0].name == "episode000_step01.png"
+    assert len(list(tmp_path.glob("episode*.gif"))) == EPISODES
 
 
 def test_unreachable_server_stops_in_one_line() -> None:
@@ -112,6 +114,7 @@ def test_unreachable_server_stops_in_one_line() -> None:
             "--gripper must be HOST:PORT",
         ),
         (["--backend", "sim", "--task", "block-align", "--episodes", "0"], "--episodes"),
+        (["--backend", "sim", "--task", "block-align", "--gif"], "--gif needs --out"),
         (
             ["--backend", "sim", "--task", "block-align", "--calibration", "missing.toml"],
             "no such file: missing.toml",

@@ -1,25 +1,24 @@
-"""Episode GIFs: what the scene looks like beside what the agent sees (its heightmap)."""
+"""Episode GIFs: what the scene looks like beside what the agent sees (its heightmap).
+
+Each step's frame is the scene and the heightmap the step acted on, drawn by
+``shared.pictures`` with the chosen pose on it (the robot client's pictures);
+a last frame shows the end of the episode.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from numpy.typing import NDArray
+from PIL import Image
 
-matplotlib.use("Agg")
-import numpy as np  # noqa: E402
-from matplotlib import colormaps  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-from PIL import Image, ImageDraw  # noqa: E402
-
-from shared.abstraction import HistoryTracker  # noqa: E402
-from shared.episode import Policy, Step, run_episode  # noqa: E402
-from shared.heightmap import Heightmap  # noqa: E402
-from shared.tasks.base import Observation, Task  # noqa: E402
-
-SIDE = 320
-"""Pixel height of each panel."""
+from shared.abstraction import HistoryTracker
+from shared.episode import Policy, Step, run_episode
+from shared.heightmap import Heightmap
+from shared.pictures import SCALE, Mark, draw_step, step_caption, write_gif
+from shared.tasks.base import Observation, Task
 
 
 @dataclass(frozen=True)
@@ -32,52 +31,61 @@ class RenderResult:
     steps: int
 
 
-def heightmap_image(hm: Heightmap, vmax: float, side: int = SIDE) -> NDArray[np.uint8]:
-    """The heightmap as a colour image (viridis, 0 to ``vmax`` metres), ``side`` tall."""
-    rgb = colormaps["viridis"](np.clip(hm.data / max(vmax, 1e-6), 0.0, 1.0))[..., :3]
-    img = Image.fromarray((rgb * 255).astype(np.uint8)).resize(
-        (side, side), Image.Resampling.NEAREST
-    )
-    return np.asarray(img)
-
-
-def _scene_image(task: Task) -> NDArray[np.uint8] | None:
+def _scene_image(task: Task, side: int) -> NDArray[np.uint8] | None:
     scene = getattr(task, "scene", None)
     if scene is None:
         return None
     from shared.sim.camera import render_rgb
 
-    return render_rgb(scene.client, SIDE, SIDE)
+    return render_rgb(scene.client, side, side)
 
 
-def _frame(task: Task, hm: Heightmap, vmax: float, caption: str) -> Image.Image:
-    panels = [p for p in (_scene_image(task), heightmap_image(hm, vmax)) if p is not None]
-    img = Image.fromarray(np.concatenate(panels, axis=1))
-    ImageDraw.Draw(img).text((6, 6), caption, fill=(255, 255, 255))
+def _frame(scene: NDArray[np.uint8] | None, picture: Image.Image) -> Image.Image:
+    if scene is None:
+        return picture
+    img = Image.new("RGB", (scene.shape[1] + picture.width, max(scene.shape[0], picture.height)))
+    img.paste(Image.fromarray(scene), (0, 0))
+    img.paste(picture, (scene.shape[1], 0))
     return img
 
 
 class _Frames:
-    """An observer drawing one frame per step: scene (if simulated) | heightmap."""
+    """An observer drawing one frame per step, scene (if simulated) | picture, and the end."""
 
     def __init__(self, task: Task, seed: int) -> None:
         self.task, self.seed = task, seed
         self.frames: list[Image.Image] = []
         self.vmax = 0.01
+        self._scene: NDArray[np.uint8] | None = None
+
+    def _look(self, hm: Heightmap) -> None:
+        # The scene before the next step: that step's frame shows what it acted on.
+        self._scene = _scene_image(self.task, hm.shape[0] * SCALE)
 
     def first(self, observation: Observation) -> None:
-        hm = observation.heightmap
-        self.vmax = max(float(hm.data.max()), 0.01)
-        caption = f"{self.task.name} seed {self.seed}: start"
-        self.frames.append(_frame(self.task, hm, self.vmax, caption))
+        self.vmax = max(float(observation.heightmap.data.max()), 0.01)
+        self._look(observation.heightmap)
 
     def step(self, step: Step) -> None:
-        a, res = step.decision.action, step.result
-        caption = (
-            f"step {step.index + 1}: {a.effector} x={a.x:+.3f} y={a.y:+.3f} "
-            f"th={np.degrees(a.theta):.0f}deg r={res.reward:g}"
+        d, res = step.decision, step.result
+        a = d.action
+        noop = res.info.get("noop")
+        caption = step_caption(
+            f"{self.task.name} seed {self.seed} step {step.index + 1}",
+            a.effector,
+            d.q,
+            res.reward,
+            None if noop is None else not noop,
         )
-        self.frames.append(_frame(self.task, res.observation.heightmap, self.vmax, caption))
+        hm = step.observation.heightmap
+        picture = draw_step(hm, caption, Mark(a.effector, a.x, a.y, a.theta), vmax=self.vmax)
+        self.frames.append(_frame(self._scene, picture))
+        self._look(res.observation.heightmap)
+        if step.done:
+            verdict = "solved" if res.info.get("success") else "not solved"
+            end = f"{self.task.name} seed {self.seed}: end, {verdict} in {step.index + 1} steps"
+            last = draw_step(res.observation.heightmap, end, vmax=self.vmax)
+            self.frames.append(_frame(self._scene, last))
 
 
 def render_episode(
@@ -88,10 +96,9 @@ def render_episode(
     out: Path,
     ms_per_frame: int = 700,
 ) -> RenderResult:
-    """Run one episode and write it as a GIF: scene (if simulated) | heightmap per step."""
+    """Run one episode and write it as a GIF: scene (if simulated) | picture per step, then
+    the end."""
     frames = _Frames(task, seed)
     summary = run_episode(task, policy, tracker, (frames,), seed=seed)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    first, *rest = frames.frames
-    first.save(out, save_all=True, append_images=rest, duration=ms_per_frame, loop=0)
+    write_gif(frames.frames, out, ms_per_frame)
     return RenderResult(out, len(frames.frames), summary.success, summary.steps)
