@@ -270,16 +270,8 @@ def cmd_worker(a: argparse.Namespace) -> int:
     kwargs: dict[str, Any] = {} if a.id is None else {"worker_id": a.id}
     if a.id is not None:
         Keys(a.run).transitions(a.id)
-    cfg = ActorConfig(
-        transport=transport,
-        run=a.run,
-        seed=a.seed,
-        device=a.device,
-        threads=a.threads,
-        max_episodes=a.episodes,
-        parent_pid=a.parent_pid,
-        **kwargs,
-    )
+    same = {name: getattr(a, name) for name in ("run", "seed", "device", "threads", "parent_pid")}
+    cfg = ActorConfig(transport, max_episodes=a.episodes, **same, **kwargs)
     episodes = run_actor(cfg)
     print(json.dumps({"worker": cfg.worker_id, "episodes": episodes}))
     return 0

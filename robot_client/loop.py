@@ -331,22 +331,16 @@ class ServerPolicy:
             self._token = step.decision.info["choice"].state_token
 
 
+@dataclass
 class StepLog:
     """An ``Observer`` writing one episode's :class:`StepRecord` rows and its
     :class:`EpisodeRecord` into ``out``; ``on_step`` sees each row, the heightmap
     the step acted on and the server's answer (its ranked ``top_k``)."""
 
-    def __init__(
-        self,
-        out: LoopResult,
-        episode: int,
-        seed: int,
-        on_step: OnStep | None = None,
-    ) -> None:
-        self.out = out
-        self.episode = episode
-        self.seed = seed
-        self.on_step = on_step
+    out: LoopResult
+    episode: int
+    seed: int
+    on_step: OnStep | None = None
 
     def first(self, observation: Observation) -> None:
         return None

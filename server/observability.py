@@ -33,35 +33,40 @@ class Metrics:
         self.errors = Counter(
             "deictic_errors", "error answers by kind", ["kind"], registry=self.registry
         )
-        # The unlabelled series describe the default policy, as on a single-policy server.
-        self.policy_serial = Gauge(
-            "deictic_policy_serial",
-            "load number of the default policy's serving version (0: none)",
-            registry=self.registry,
+
+        # The unlabelled series describe the default policy, as on a single-policy server;
+        # the deictic_named_* ones every policy, by name.
+        def metric(kind: Any, name: str, text: str, *labels: str) -> Any:
+            return kind(name, text, list(labels), registry=self.registry)
+
+        self.policy_serial = metric(
+            Gauge, "deictic_policy_serial", "load number of the default policy's version (0: none)"
         )
-        self.policy_info = Gauge(
+        self.policy_info = metric(
+            Gauge,
             "deictic_policy_info",
-            "1 for the default policy's serving version digest",
-            ["version", "evaluation"],
-            registry=self.registry,
+            "1 for the default policy's version digest",
+            "version",
+            "evaluation",
         )
-        self.swaps = Counter(
+        self.swaps = metric(
+            Counter,
             "deictic_policy_swaps",
             "default policy changes by outcome (swapped, rolled_back, restored, rejected)",
-            ["outcome"],
-            registry=self.registry,
+            "outcome",
         )
-        self.named_serving = Gauge(
+        self.named_serving = metric(
+            Gauge,
             "deictic_named_policy_serial",
-            "load number of each policy's serving version, by policy name",
-            ["policy"],
-            registry=self.registry,
+            "load number of each policy's serving version",
+            "policy",
         )
-        self.named_swaps = Counter(
+        self.named_swaps = metric(
+            Counter,
             "deictic_named_policy_swaps",
-            "policy changes by policy name and outcome",
-            ["policy", "outcome"],
-            registry=self.registry,
+            "policy changes by name and outcome",
+            "policy",
+            "outcome",
         )
 
         self.loop_lag = Gauge(
