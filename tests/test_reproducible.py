@@ -30,8 +30,18 @@ def _run(out: Path, seed: int) -> str:
     return (out / "metrics.csv").read_text()
 
 
-def test_the_same_seed_writes_the_same_metrics_and_another_seed_does_not(tmp_path: Path) -> None:
-    a = _run(tmp_path / "a", 3)
+@pytest.fixture(scope="module")
+def seed3(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One short run with seed 3, shared by the tests below."""
+    out = tmp_path_factory.mktemp("seed3")
+    _run(out, 3)
+    return out
+
+
+def test_the_same_seed_writes_the_same_metrics_and_another_seed_does_not(
+    tmp_path: Path, seed3: Path
+) -> None:
+    a = (seed3 / "metrics.csv").read_text()
     b = _run(tmp_path / "b", 3)
     c = _run(tmp_path / "c", 4)
     assert a == b
@@ -39,9 +49,8 @@ def test_the_same_seed_writes_the_same_metrics_and_another_seed_does_not(tmp_pat
     assert len(a.splitlines()) == 41  # header + one row per episode
 
 
-def test_evaluation_episodes_are_recorded_from_the_validation_stream(tmp_path: Path) -> None:
-    _run(tmp_path / "a", 3)
-    with (tmp_path / "a" / "eval_episodes.csv").open() as f:
+def test_evaluation_episodes_are_recorded_from_the_validation_stream(seed3: Path) -> None:
+    with (seed3 / "eval_episodes.csv").open() as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * 5  # two evaluations of five episodes
     assert {seeding.stream_of(int(r["seed"])) for r in rows} == {"validation"}
@@ -84,10 +93,10 @@ def test_named_generators_are_independent_and_repeatable() -> None:
 
 
 def test_a_resumed_run_continues_exactly_where_it_stood(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, seed3: Path
 ) -> None:
     """A run stopped after 20 of 40 episodes and resumed writes what an unbroken run does."""
-    whole = _run(tmp_path / "whole", 3)
+    whole = (seed3 / "metrics.csv").read_text()
     cfg = replace(SHORT, out=tmp_path / "parts", seed=3, save_every=10)
     play = Trainer.episode
 
