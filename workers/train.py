@@ -193,7 +193,7 @@ class Trainer:
             self.options = dict(saved["options"])  # the stage (and patch) it had reached
         layout = task_layout(cfg.task, **self.options)
         if cfg.dense:
-            self.conv, crop = dense_network(cfg.conv, layout.crop_size)
+            self.conv, crop = dense_network(self.conv, layout.crop_size)
             if crop != layout.crop_size:
                 # The task's patch is what Q' sees, the height heuristic tests and
                 # the checkpoint declares; task_options carry it to eval and server.
