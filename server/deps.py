@@ -14,7 +14,7 @@ from typing import Annotated
 from anyio import CapacityLimiter
 from fastapi import Depends, Query, Request
 
-from server.policy import LoadedPolicy
+from server.policy import ServedModel
 from server.serving import ServerState
 from server.settings import ServerSettings
 from shared.api import POLICY_NAME, ApiError
@@ -60,13 +60,13 @@ def policy_name(
 PolicyName = Annotated[str | None, Depends(policy_name)]
 
 
-def serving_policy(state: State, name: PolicyName) -> LoadedPolicy:
+def serving_policy(state: State, name: PolicyName) -> ServedModel:
     """The named policy's serving version, read once for the whole request (a swap never
     changes it halfway); 404 ``unknown_policy`` for a name not served."""
     return state.serving(name)
 
 
-Serving = Annotated[LoadedPolicy, Depends(serving_policy)]
+Serving = Annotated[ServedModel, Depends(serving_policy)]
 
 
 def _bearer(request: Request) -> str | None:

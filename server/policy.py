@@ -69,7 +69,7 @@ class ActInput:
     top_k: int
 
 
-class LoadedPolicy:
+class ServedModel:
     """A validated checkpoint ready to answer /v1/act; immutable once built."""
 
     def __init__(
@@ -265,7 +265,7 @@ def _check_meta(meta: CheckpointMeta, model: QFunction) -> None:
         raise PolicyRejected("bad_contract", "; ".join(problems))
 
 
-def _probe(policy: LoadedPolicy) -> float:
+def _probe(policy: ServedModel) -> float:
     """Milliseconds of a probe pass; PolicyRejected unless Q is finite where defined."""
     rng = np.random.default_rng(0)
     shape = policy.heightmap.shape
@@ -325,7 +325,7 @@ def load_policy(
     device: torch.device,
     concurrency: threading.Semaphore,
     spool: Path | None = None,
-) -> LoadedPolicy:
+) -> ServedModel:
     """Validate checkpoint bytes and build the policy; PolicyRejected if anything is off."""
     if not raw:
         raise PolicyRejected("bad_checkpoint", "the checkpoint is empty")
@@ -348,7 +348,7 @@ def load_policy(
         os.unlink(tmp)
     _check_meta(meta, model)
     try:
-        policy = LoadedPolicy(model, meta, digest, serial, device, concurrency)
+        policy = ServedModel(model, meta, digest, serial, device, concurrency)
         probe_ms = _probe(policy)
     except PolicyRejected:
         raise

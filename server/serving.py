@@ -32,7 +32,7 @@ from typing import Literal
 import torch
 
 from server.observability import Metrics
-from server.policy import LoadedPolicy, PolicyRejected, load_policy
+from server.policy import PolicyRejected, ServedModel, load_policy
 from server.settings import ServerSettings
 from server.state_token import StateTokenCodec
 from server.store import NoPreviousVersion, PolicyStore, StoreError, VersionDir
@@ -97,7 +97,7 @@ class ServerState:
             )
         return store
 
-    def serving(self, name: str | None = None) -> LoadedPolicy:
+    def serving(self, name: str | None = None) -> ServedModel:
         """The serving version of policy ``name``; ApiError ``not_ready`` before its first load."""
         policy = self.store_of(name).current()
         if policy is None:
@@ -113,12 +113,12 @@ class ServerState:
                 infos[name] = policy.info(store.history())
         return PolicyList(default=self.default, policies=infos)
 
-    def load(self, raw: bytes, name: str | None = None) -> LoadedPolicy:
+    def load(self, raw: bytes, name: str | None = None) -> ServedModel:
         """Validate checkpoint bytes into a policy (not yet serving); PolicyRejected if bad."""
         return load_policy(raw, self.store_of(name).next_serial(), self.device, self.gate)
 
     def install(
-        self, policy: LoadedPolicy | None, raw: bytes | None = None, name: str | None = None
+        self, policy: ServedModel | None, raw: bytes | None = None, name: str | None = None
     ) -> PolicyInfo:
         """Make ``policy`` (checkpoint bytes ``raw``) serve as ``name``, or (None) its previous one.
 
@@ -145,7 +145,7 @@ class ServerState:
                 self.supervisor.clear("store")
             return self._serving(name, policy, change)
 
-    def _serving(self, name: str, policy: LoadedPolicy, change: Change) -> PolicyInfo:
+    def _serving(self, name: str, policy: ServedModel, change: Change) -> PolicyInfo:
         history = self.store_of(name).history()
         self.metrics.changed(name, name == self.default, change)
         self.metrics.serving(

@@ -26,7 +26,7 @@ from collections import deque
 from pathlib import Path
 from typing import IO
 
-from server.policy import LoadedPolicy
+from server.policy import ServedModel
 from shared.api import ApiError
 
 log = logging.getLogger("deictic.server")
@@ -162,7 +162,7 @@ class PolicyStore:
             raise ValueError("keep at least one version")
         self.files = files
         self._lock = threading.Lock()
-        self._versions: deque[LoadedPolicy] = deque(maxlen=keep)
+        self._versions: deque[ServedModel] = deque(maxlen=keep)
         self._shas: deque[str] = deque(maxlen=keep)
         self._serial = 0
         self._keep = keep
@@ -173,7 +173,7 @@ class PolicyStore:
             self._serial += 1
             return self._serial
 
-    def current(self) -> LoadedPolicy | None:
+    def current(self) -> ServedModel | None:
         """The serving policy (None before the first load)."""
         with self._lock:
             return self._versions[-1] if self._versions else None
@@ -190,7 +190,7 @@ class PolicyStore:
                 "store_unavailable", f"the store directory cannot be written: {e}"
             ) from e
 
-    def swap(self, policy: LoadedPolicy, raw: bytes) -> LoadedPolicy | None:
+    def swap(self, policy: ServedModel, raw: bytes) -> ServedModel | None:
         """Make ``policy`` (from checkpoint ``raw``) serve; the one it replaced. Drops beyond K."""
         sha = hashlib.sha256(raw).hexdigest()
         self._write([*self._shas, sha][-self._keep :], raw)
@@ -200,7 +200,7 @@ class PolicyStore:
             self._shas.append(sha)
             return old
 
-    def rollback(self) -> LoadedPolicy:
+    def rollback(self) -> ServedModel:
         """Drop the serving version and serve the one before it."""
         if len(self._shas) < 2:
             raise NoPreviousVersion("no previous version is kept")
@@ -210,7 +210,7 @@ class PolicyStore:
             self._shas.pop()
             return self._versions[-1]
 
-    def restore(self, kept: list[tuple[LoadedPolicy, str]]) -> None:
+    def restore(self, kept: list[tuple[ServedModel, str]]) -> None:
         """Start from versions read back from ``files`` (oldest first) and list only those."""
         self._write([sha for _, sha in kept])
         with self._lock:

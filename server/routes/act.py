@@ -3,7 +3,7 @@
 ``?policy=NAME`` picks the policy (default: the default one), for both encodings.
 
 The body is parsed here, by hand, so that both encodings share one route and
-every refusal has its own kind; the computation is ``LoadedPolicy.answer``.
+every refusal has its own kind; the computation is ``ServedModel.answer``.
 """
 
 from __future__ import annotations
