@@ -1,14 +1,48 @@
-# One image for every role: learner, worker and policy server (docker-compose.yml).
-FROM python:3.11-slim
+# One image for every role: learner, worker, policy server and, where the official
+# zenohd image cannot be pulled, the Zenoh router (docker-compose.yml, docs/deploy.md).
+#
+# Build arguments:
+#   BASE_IMAGE       any image with python3.11 and its venv module (default
+#                    python:3.11-slim; scripts/base-image.sh makes one without a registry)
+#   TORCH_INDEX_URL  extra index for torch's CPU wheel (default PyTorch's CPU index;
+#                    empty: none, e.g. when the wheelhouse holds torch)
+#   WHEELHOUSE       folder of the build context whose wheels pip prefers
+#                    (default compose/wheelhouse; scripts/wheelhouse.sh fills it)
+#   PIP_INDEX_URL, PIP_NO_INDEX   pip's own settings for the build (PIP_NO_INDEX=1:
+#                    the wheelhouse only, no network)
+#   DEICTIC_UID      the uid of the unprivileged user the services run as (10001)
+ARG BASE_IMAGE=python:3.11-slim
 
-ENV PIP_NO_CACHE_DIR=1 PYTHONUNBUFFERED=1
-WORKDIR /app
+FROM ${BASE_IMAGE} AS build
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG WHEELHOUSE=compose/wheelhouse
+ARG PIP_INDEX_URL
+ARG PIP_NO_INDEX
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY ${WHEELHOUSE} /wheelhouse
+WORKDIR /src
 COPY pyproject.toml constraints.txt README.md ./
 COPY shared ./shared
 COPY workers ./workers
 COPY server ./server
 COPY robot_client ./robot_client
-# constraints.txt pins torch to the CPU wheel; the index URL keeps pip off the CUDA build.
-RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -c constraints.txt .
+COPY cli ./cli
+# constraints.txt pins torch to the CPU wheel; the index (or the wheelhouse) keeps
+# pip off the multi-GB CUDA build.
+RUN python3 -m venv /opt/venv \
+ && /opt/venv/bin/pip install --find-links /wheelhouse \
+      ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -c constraints.txt .
+
+# The venv alone: no wheelhouse, no sources, no pip cache in the final image.
+FROM ${BASE_IMAGE}
+ARG DEICTIC_UID=10001
+ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 MPLCONFIGDIR=/tmp/matplotlib
+COPY --from=build /opt/venv /opt/venv
+# Named volumes start as copies of these folders, so they belong to the user too.
+RUN useradd --uid "$DEICTIC_UID" --user-group --no-create-home --home-dir /app deictic \
+ && mkdir -p /app /checkpoints /policy-store \
+ && chown deictic:deictic /app /checkpoints /policy-store
+USER deictic
+WORKDIR /app
 ENTRYPOINT []
 CMD ["deictic", "--help"]

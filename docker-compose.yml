@@ -9,6 +9,20 @@
 # with a user and password, and the router's access control lets only the learner
 # publish weights and control, and the workers only transitions. Make the secrets once:
 #   scripts/zenoh-secrets.sh        # deploy/zenoh/: CA, router certificate, passwords
+# The services run as uid 10001 (Dockerfile), so that user must read the secrets:
+#   chown -R 10001:10001 deploy
+# Build arguments (Dockerfile; docs/deploy.md) come from the environment, e.g. where no
+# image registry answers: scripts/base-image.sh && scripts/wheelhouse.sh, then
+#   DEICTIC_BASE_IMAGE=deictic-base:bookworm DEICTIC_TORCH_INDEX_URL= DEICTIC_PIP_NO_INDEX=1 \
+#     docker compose -f docker-compose.yml -f compose/router-local.yml up --build
+x-build: &build
+  context: .
+  args:
+    BASE_IMAGE: ${DEICTIC_BASE_IMAGE:-python:3.11-slim}
+    TORCH_INDEX_URL: ${DEICTIC_TORCH_INDEX_URL-https://download.pytorch.org/whl/cpu}
+    WHEELHOUSE: ${DEICTIC_WHEELHOUSE:-compose/wheelhouse}
+    PIP_NO_INDEX: ${DEICTIC_PIP_NO_INDEX:-0}
+
 services:
   router:
     # Same Zenoh protocol line as the eclipse-zenoh Python package (1.x).
@@ -35,7 +49,8 @@ services:
       retries: 10
 
   learner:
-    build: .
+    build: *build
+    image: deictic:${DEICTIC_TAG:-local}
     command:
       - deictic
       - learner
@@ -71,11 +86,24 @@ services:
     depends_on:
       router:
         condition: service_healthy
+    # Alive: the learner's main loop writes a learner.csv row every second, also while
+    # it waits for episodes (an evaluation pauses it for a while).
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import os, sys, time; p = '/checkpoints/block-align/learner.csv'; sys.exit(time.time() - os.stat(p).st_mtime > 120)"
+      interval: 15s
+      timeout: 5s
+      retries: 3
+      start_period: 120s
     restart: on-failure
 
   worker:
     # Scaled with --scale worker=N: no name, no ports; ids default to <hostname>-<pid>.
-    build: .
+    build: *build
+    image: deictic:${DEICTIC_TAG:-local}
     command:
       - deictic
       - worker
@@ -95,10 +123,13 @@ services:
     depends_on:
       router:
         condition: service_healthy
-    restart: on-failure
+    # A learner that stops (restarted, or its run done) tells its workers to stop, and
+    # they exit 0: they come back and wait for the next learner.
+    restart: unless-stopped
 
   policy:
-    build: .
+    build: *build
+    image: deictic:${DEICTIC_TAG:-local}
     command:
       - deictic
       - serve
@@ -114,7 +145,7 @@ services:
       - --store-dir
       - /policy-store
     ports:
-      - "8000:8000"
+      - "${DEICTIC_POLICY_PORT:-8000}:8000"
     volumes:
       - checkpoints:/checkpoints:ro
       - policy-store:/policy-store
@@ -122,6 +153,17 @@ services:
       - management_token
     depends_on:
       - learner
+    # Ready: the default policy serves and no part of the server has failed.
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"
+      interval: 10s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
     # Restarts until the learner's first checkpoint exists.
     restart: on-failure
 

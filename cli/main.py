@@ -27,6 +27,7 @@ from cli.options import (
     task_name,
 )
 from cli.robot import add_robot_parser, run_robot
+from cli.router import add_router_parser, cmd_router
 from cli.serve import add_serve_parser, run_serve
 from shared.seeding import STREAMS
 from shared.tasks import TaskConfigError
@@ -80,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_serve_parser(sub)
     add_robot_parser(sub)
+    add_router_parser(sub)
     return parser
 
 
@@ -93,6 +95,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "robot": run_robot,
     "learner": dcli.cmd_learner,
     "worker": dcli.cmd_worker,
+    "router": cmd_router,
 }
 
 

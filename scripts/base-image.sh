@@ -1,0 +1,21 @@
+#!/usr/bin/env sh
+# A local python3.11 base image for hosts where no image registry answers
+# (docs/deploy.md): Debian bookworm made with debootstrap, python3 and venv from
+# Debian's packages, and this host's CA bundle (so pip inside a build trusts the
+# same registry proxy pip trusts here). Build the project image on it with
+#   docker build --build-arg BASE_IMAGE=deictic-base:bookworm .
+# Usage: scripts/base-image.sh [TAG] [MIRROR]   (root; needs debootstrap and docker)
+set -eu
+tag="${1:-deictic-base:bookworm}"
+mirror="${2:-http://deb.debian.org/debian}"
+ca="${CA_BUNDLE:-/etc/ssl/certs/ca-certificates.crt}"
+root="$(mktemp -d /tmp/deictic-rootfs.XXXXXX)"
+trap 'rm -rf "$root"' EXIT
+debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates \
+  bookworm "$root" "$mirror"
+cp "$ca" "$root/etc/ssl/certs/ca-certificates.crt"
+rm -rf "$root"/var/cache/apt/archives/*.deb "$root"/var/lib/apt/lists/*
+tar -C "$root" -c . | docker import \
+  -c 'ENV LANG=C.UTF-8 PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
+  -c 'CMD ["python3"]' - "$tag"
+echo "made $tag"
