@@ -44,5 +44,4 @@ RUN useradd --uid "$DEICTIC_UID" --user-group --no-create-home --home-dir /app d
  && chown deictic:deictic /app /checkpoints /policy-store
 USER deictic
 WORKDIR /app
-ENTRYPOINT []
 CMD ["deictic", "--help"]

@@ -10,6 +10,7 @@ tag="${1:-deictic-base:bookworm}"
 mirror="${2:-http://deb.debian.org/debian}"
 ca="${CA_BUNDLE:-/etc/ssl/certs/ca-certificates.crt}"
 root="$(mktemp -d /tmp/deictic-rootfs.XXXXXX)"
+chmod 755 "$root"  # the image's /: mktemp makes it 0700, which locks out non-root users
 trap 'rm -rf "$root"' EXIT
 debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates \
   bookworm "$root" "$mirror"

@@ -141,6 +141,7 @@ def test_deictic_router_routes_with_the_compose_router_config(tmp_path: Path) ->
         stderr=subprocess.PIPE,
         text=True,
     )
+    sessions: list[Any] = []  # closed before the router stops, or they retry for ever
     try:
         ca = secrets / "ca.pem"
         password = {
@@ -150,12 +151,14 @@ def test_deictic_router_routes_with_the_compose_router_config(tmp_path: Path) ->
         while True:
             try:
                 learner = client(endpoint, ca, "learner", password["learner"], tmp_path)
+                sessions.append(learner)
                 break
             except Exception:
                 if time.monotonic() > deadline or router.poll() is not None:
                     raise
                 time.sleep(0.2)
         worker = client(endpoint, ca, "worker", password["worker"], tmp_path)
+        sessions.append(worker)
         weights, episodes = (
             Inbox(worker, "deictic/t/weights"),
             Inbox(learner, "deictic/t/transitions/*"),
@@ -165,13 +168,14 @@ def test_deictic_router_routes_with_the_compose_router_config(tmp_path: Path) ->
         worker.put("deictic/t/transitions/w", b"e1")
         assert weights.has(b"w1") and episodes.has(b"e1")
         other = client(endpoint, ca, "worker", password["worker"], tmp_path)
+        sessions.append(other)
         heard = Inbox(other, "deictic/t/weights")
         time.sleep(0.5)
         worker.put("deictic/t/weights", b"forged")  # access control: only the learner
         assert not heard.has(b"forged", timeout=1.0)
-        for session in (learner, worker, other):
-            session.close()
     finally:
+        for session in sessions:
+            session.close()
         router.terminate()
         _, err = router.communicate(timeout=20)
     assert router.returncode == 0, err
