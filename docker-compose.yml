@@ -98,6 +98,8 @@ services:
       timeout: 5s
       retries: 3
       start_period: 120s
+    # On SIGTERM the learner writes its checkpoint, state and replay before it exits.
+    stop_grace_period: 60s
     restart: on-failure
 
   worker:

@@ -238,7 +238,9 @@ def short_learner(base: dict[str, Any]) -> list[str]:
     cmd = list(base["services"]["learner"]["command"])
     cmd[cmd.index("--checkpoint-every") + 1] = "30"
     assert cmd[cmd.index("--out") + 1] == OUT
-    extra = ["--no-curriculum", "--stage", "1", "--episodes", "100000", "--eval-every", "0"]
+    extra = ["--no-curriculum", "--stage", "1", "--episodes", "100000"]
+    # No evaluations; the one a stopped learner runs before its last checkpoint is short.
+    extra += ["--eval-every", "0", "--eval-episodes", "1"]
     return [*cmd, *extra, "--publish-every", "10", "--no-tensorboard"]
 
 
