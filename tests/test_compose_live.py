@@ -402,15 +402,16 @@ def test_the_act_poller_saw_the_version_change_with_no_failures(
 
 
 def test_a_restarted_policy_server_serves_the_newest_pushed_version(stack: Stack) -> None:
+    # The learner pushes every few seconds: stop it (its last checkpoint is pushed too),
+    # so that "the newest pushed version" holds still.
+    stack.compose("stop", "learner", timeout=180)
     before = httpx.get(stack.url("/v1/policy"), timeout=10).json()
     stack.compose("restart", "policy", timeout=180)
     wait_for("a healthy policy server again", lambda: stack.healthy("policy"), 240, 3)
     after = httpx.get(stack.url("/v1/policy"), timeout=10).json()
-    history = after["history"]
-    assert after["version"] == history[-1]
-    # The newest push before the restart, or one the learner pushed since.
-    assert before["version"] in history
-    assert history.index(after["version"]) >= history.index(before["version"])
+    assert after["version"] == before["version"] == after["history"][-1]
+    # From the store, with its history: a start from the checkpoint alone has one version.
+    assert after["history"] == before["history"] and len(after["history"]) > 1
     stack.timings.mark("policy restart")
 
 
