@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
 
-def _usage_errors(cmd: Callable[..., int]) -> Callable[..., int]:
+def usage_errors(cmd: Callable[..., int]) -> Callable[..., int]:
     """A handler whose ValueErrors (bad combinations of settings) are usage errors."""
 
     @wraps(cmd)
@@ -69,7 +69,7 @@ def add_train_distributed_args(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _add_security(p: argparse.ArgumentParser, router: bool) -> None:
+def add_security(p: argparse.ArgumentParser, router: bool) -> None:
     """Zenoh authentication, TLS and access control (docs/distributed.md, "Security")."""
     g = p.add_argument_group("Zenoh security (see docs/distributed.md)")
     g.add_argument("--user", default="", help="user name for Zenoh user/password auth")
@@ -94,7 +94,7 @@ def _add_security(p: argparse.ArgumentParser, router: bool) -> None:
         )
 
 
-def _security(a: argparse.Namespace) -> Any:
+def security_from(a: argparse.Namespace) -> Any:
     from workers.transport import Security
 
     learners = getattr(a, "learner_user", None)
@@ -111,7 +111,7 @@ def _security(a: argparse.Namespace) -> Any:
     )
 
 
-def _warn_if_open(transport: Any) -> None:
+def warn_if_open(transport: Any) -> None:
     """Say so when a session listens beyond loopback without any security."""
     sec = transport.security
     exposed = [e for e in transport.listen if "127.0.0.1" not in e and "localhost" not in e]
@@ -140,7 +140,7 @@ def add_learner_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard scalars")
     p.add_argument("--publish-to", help="policy server URL to push each checkpoint to")
     p.add_argument("--publish-token-file", type=Path, help="file holding that server's token")
-    _add_security(p, router=True)
+    add_security(p, router=True)
 
 
 def add_worker_args(p: argparse.ArgumentParser) -> None:
@@ -165,7 +165,7 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
         default=0,
         help="exit once this process is no longer the parent (set by an embedded launcher)",
     )
-    _add_security(p, router=False)
+    add_security(p, router=False)
 
 
 def _summary(res: TrainResult) -> str:
@@ -192,7 +192,7 @@ def _rate(a: argparse.Namespace, cfg: TrainConfig) -> Any:
     return RateLimitConfig(a.spi, max(d.learning_starts, d.batch_size), 200.0 * d.batch_size)
 
 
-@_usage_errors
+@usage_errors
 def cmd_train_workers(a: argparse.Namespace, cfg: TrainConfig) -> int:
     """``deictic train --workers N``: learner, loopback router and N worker processes."""
     from workers.launch import LaunchConfig, launch
@@ -229,20 +229,20 @@ def _publisher(
     return url, publish_checkpoint, token
 
 
-@_usage_errors
+@usage_errors
 def cmd_learner(a: argparse.Namespace) -> int:
     """``deictic learner``: the learner as a service for workers on other hosts."""
     cfg = train_config(a)
     from workers.learner import LearnerConfig, run_learner
     from workers.transport import TransportConfig
 
-    security = _security(a)
+    security = security_from(a)
     if a.connect:
         transport = TransportConfig(mode="client", connect=tuple(a.connect), security=security)
     else:
         listen = tuple(a.listen or [DEFAULT_LISTEN])
         transport = TransportConfig(mode="router", listen=listen, security=security)
-        _warn_if_open(transport)
+        warn_if_open(transport)
     lcfg = LearnerConfig(
         train=cfg,
         transport=transport,
@@ -259,13 +259,13 @@ def cmd_learner(a: argparse.Namespace) -> int:
     return 130 if res.interrupted else 0
 
 
-@_usage_errors
+@usage_errors
 def cmd_worker(a: argparse.Namespace) -> int:
     """``deictic worker``: act for a learner until it says stop."""
     from workers.actor import ActorConfig, run_actor
     from workers.transport import Keys, TransportConfig
 
-    transport = TransportConfig(mode="client", connect=tuple(a.connect), security=_security(a))
+    transport = TransportConfig(mode="client", connect=tuple(a.connect), security=security_from(a))
     Keys(a.run)
     kwargs: dict[str, Any] = {} if a.id is None else {"worker_id": a.id}
     if a.id is not None:

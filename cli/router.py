@@ -19,7 +19,7 @@ import threading
 from types import FrameType
 from typing import Any
 
-from cli.distributed import DEFAULT_LISTEN, _add_security, _security, _usage_errors, _warn_if_open
+from cli.distributed import DEFAULT_LISTEN, add_security, security_from, usage_errors, warn_if_open
 
 
 def add_router_parser(sub: Any) -> argparse.ArgumentParser:
@@ -35,11 +35,11 @@ def add_router_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument(
         "--connect", action="append", default=[], help="another router to join (repeatable)"
     )
-    _add_security(r, router=True)
+    add_security(r, router=True)
     return r
 
 
-@_usage_errors
+@usage_errors
 def cmd_router(a: argparse.Namespace) -> int:
     """Open the router session and keep it until told to stop."""
     from workers.transport import TransportConfig, open_session
@@ -48,9 +48,9 @@ def cmd_router(a: argparse.Namespace) -> int:
         mode="router",
         listen=tuple(a.listen or [DEFAULT_LISTEN]),
         connect=tuple(a.connect),
-        security=_security(a),
+        security=security_from(a),
     )
-    _warn_if_open(transport)
+    warn_if_open(transport)
     stop = threading.Event()
 
     def handle(signum: int, frame: FrameType | None) -> None:

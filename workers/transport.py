@@ -198,6 +198,9 @@ def access_control(learners: list[str], workers: list[str]) -> dict[str, Any]:
         _rule("learner-listen", "ingress", ["declare_subscriber"], [k["transitions"]]),
         _rule("learner-receive", "egress", ["put"], [k["transitions"]]),
         _rule("learner-asked", "egress", ["query"], [k["weights"]]),
+        # A learner that is a client of the router publishes only where it is told a
+        # subscriber is: it must see the workers' subscriptions to weights and control.
+        _rule("learner-heard", "egress", ["declare_subscriber"], [k["weights"], k["control"]]),
         _rule("worker-send", "ingress", ["put"], [k["transitions"]]),
         _rule("worker-listen", "ingress", ["declare_subscriber"], [k["weights"], k["control"]]),
         _rule("worker-ask", "ingress", ["query"], [k["weights"]]),
