@@ -92,17 +92,24 @@ def episode_msg(seq: int, image_side: int = 9, steps: int = 2) -> bytes:
     return encode_transitions(meta, t, np.ones(steps, np.float32))
 
 
+def worker_publisher(port: int) -> tuple[zenoh.Session, zenoh.Publisher]:
+    """A client session on the learner's router and a reliable, blocking publisher on
+    worker w9's transitions key, as a worker declares it."""
+    client = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
+    pub = client.declare_publisher(
+        Keys("t").transitions("w9"),
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )
+    return client, pub
+
+
 def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
         side = lrn.trainer.spec.heightmap.shape[0]
-        client = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
-        pub = client.declare_publisher(
-            Keys("t").transitions("w9"),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
+        client, pub = worker_publisher(port)
         time.sleep(0.5)
         good = [episode_msg(i, side) for i in range(3)]
         future = msgpack.unpackb(good[0], raw=False)
@@ -207,12 +214,7 @@ def test_an_exception_while_ingesting_is_logged_counted_and_survived(tmp_path: P
             real(msg)  # type: ignore[arg-type]
 
         lrn._insert = flaky  # type: ignore[method-assign]
-        client = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",)))
-        pub = client.declare_publisher(
-            Keys("t").transitions("w9"),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE,
-        )
+        client, pub = worker_publisher(port)
         time.sleep(0.5)
         for i in range(3):
             pub.put(episode_msg(i, side))
