@@ -111,3 +111,27 @@ def test_a_resumed_run_continues_exactly_where_it_stood(
     res = train(replace(cfg, resume=True))
     assert not res.interrupted and res.episodes == 40
     assert (tmp_path / "parts" / "metrics.csv").read_text() == whole
+
+
+def test_a_compressed_replay_file_reads_back_exactly_and_rejects_damage(tmp_path: Path) -> None:
+    """progress_replay.npz: lossless, far smaller than the buffer, damage is a clear error."""
+    import numpy as np
+
+    from workers.learner_state import Counters, LearnerStateError, load_replay, save_replay
+
+    rng = np.random.default_rng(0)
+    image = np.zeros((50, 100, 100), np.float32)
+    image[:, 40:50, 40:45] = rng.random((50, 10, 5), dtype=np.float32)  # a block on a table
+    state = {"image": image, "action": rng.integers(0, 1000, 50), "reward": rng.random(50)}
+    counters = Counters(7, 3, 50, 2, 0.0, 0)
+    path = tmp_path / "progress_replay.npz"
+    save_replay(path, state, counters)
+    arrays, back = load_replay(path)
+    assert back == counters
+    assert set(arrays) == set(state)
+    for k, v in state.items():
+        assert arrays[k].dtype == v.dtype and np.array_equal(arrays[k], v)
+    assert path.stat().st_size < image.nbytes / 10
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(LearnerStateError, match="progress_replay.npz"):
+        load_replay(path)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,6 +38,8 @@ STATE_KEY = "deictic_learner"
 STATE_VERSION = 1
 REPLAY_KEY = "deictic_replay"
 REPLAY_VERSION = 1
+COMPRESSED_SUFFIX = ".npz"
+"""Replay files with this suffix are written compressed (:func:`save_replay`)."""
 
 
 class LearnerStateError(ValueError):
@@ -120,22 +123,55 @@ def _atomic(path: Path, write: Callable[[str], None]) -> None:
 
 
 def save_replay(path: Path, state: dict[str, NDArray[Any]], counters: Counters) -> None:
-    """Write a replay buffer's ``state_dict()`` atomically, tagged with ``counters``."""
+    """Write a replay buffer's ``state_dict()`` atomically, tagged with ``counters``.
+
+    A ``.npz`` path is written deflate-compressed (:data:`COMPRESSED_SUFFIX`): heightmaps
+    of a few objects on a bare table shrink about 80-fold, so a 10k-transition buffer
+    of 100 x 100 heightmaps (800 MB in memory) takes about 10 MB on disk. Any other
+    path is written as safetensors. Both are lossless and read back by :func:`load_replay`.
+    """
     meta = {"version": REPLAY_VERSION, "counters": asdict(counters)}
     arrays = {k: np.ascontiguousarray(v) for k, v in state.items()}
+    if path.suffix == COMPRESSED_SUFFIX:
+        if REPLAY_KEY in arrays:
+            raise ValueError(f"replay column name {REPLAY_KEY!r} is reserved")
+        header = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+
+        def write(tmp: str) -> None:
+            with open(tmp, "wb") as f:  # a file object: savez would append ".npz"
+                np.savez_compressed(f, **arrays, **{REPLAY_KEY: header})
+
+        _atomic(path, write)
+        return
     _atomic(path, lambda tmp: save_numpy(arrays, tmp, metadata={REPLAY_KEY: json.dumps(meta)}))
 
 
 def load_replay(path: Path) -> tuple[dict[str, NDArray[Any]], Counters]:
     """A replay state file's arrays and counters, or raise LearnerStateError."""
     try:
-        with safe_open(str(path), framework="np") as f:
-            header = f.metadata() or {}
-        meta = json.loads(header[REPLAY_KEY])
+        if path.suffix == COMPRESSED_SUFFIX:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            meta = json.loads(arrays.pop(REPLAY_KEY).tobytes().decode())
+        else:
+            with safe_open(str(path), framework="np") as f:
+                header = f.metadata() or {}
+            meta = json.loads(header[REPLAY_KEY])
+            arrays = load_numpy(str(path))
         if meta.get("version") != REPLAY_VERSION:
             raise LearnerStateError(f"replay state version {meta.get('version')!r}")
-        return load_numpy(str(path)), Counters(**meta["counters"])
-    except (SafetensorError, OSError, KeyError, TypeError, json.JSONDecodeError) as e:
+        return arrays, Counters(**meta["counters"])
+    except (
+        SafetensorError,
+        OSError,
+        KeyError,
+        TypeError,
+        ValueError,
+        zipfile.BadZipFile,
+        json.JSONDecodeError,
+    ) as e:
+        if isinstance(e, LearnerStateError):
+            raise
         raise LearnerStateError(f"{path}: {e}") from e
 
 
