@@ -135,11 +135,14 @@ def save_replay(path: Path, state: dict[str, NDArray[Any]], counters: Counters) 
     if path.suffix == COMPRESSED_SUFFIX:
         if REPLAY_KEY in arrays:
             raise ValueError(f"replay column name {REPLAY_KEY!r} is reserved")
-        header = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+        columns: dict[str, Any] = {
+            **arrays,
+            REPLAY_KEY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+        }
 
         def write(tmp: str) -> None:
             with open(tmp, "wb") as f:  # a file object: savez would append ".npz"
-                np.savez_compressed(f, **arrays, **{REPLAY_KEY: header})
+                np.savez_compressed(f, **columns)
 
         _atomic(path, write)
         return
