@@ -165,6 +165,12 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
         default=0,
         help="exit once this process is no longer the parent (set by an embedded launcher)",
     )
+    p.add_argument(
+        "--ledger",
+        type=Path,
+        default=None,
+        help="append a CSV row per published episode here (worker, incarnation, seq, time)",
+    )
     add_security(p, router=False)
 
 
@@ -270,7 +276,8 @@ def cmd_worker(a: argparse.Namespace) -> int:
     kwargs: dict[str, Any] = {} if a.id is None else {"worker_id": a.id}
     if a.id is not None:
         Keys(a.run).transitions(a.id)
-    same = {name: getattr(a, name) for name in ("run", "seed", "device", "threads", "parent_pid")}
+    names = ("run", "seed", "device", "threads", "parent_pid", "ledger")
+    same = {name: getattr(a, name) for name in names}
     cfg = ActorConfig(transport, max_episodes=a.episodes, **same, **kwargs)
     episodes = run_actor(cfg)
     print(json.dumps({"worker": cfg.worker_id, "episodes": episodes}))

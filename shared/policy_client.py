@@ -100,6 +100,13 @@ class PolicyClient:
             headers={"Content-Type": "application/octet-stream"},
         )
 
+    def rollback(self) -> PolicyInfo:
+        """``POST /v1/policy/rollback``: serve the version before the current one again.
+
+        Needs the server's management token in ``cfg.token``.
+        """
+        return self._call(PolicyInfo, "POST", f"{POLICY_PATH}/rollback", params=self._which)
+
     def _call(self, model: type[M], method: str, path: str, **request: Any) -> M:
         """One request; its 200 answer as ``model``, or PolicyServerError."""
         call = f"{method} {self._http.base_url.join(path)}"

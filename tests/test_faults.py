@@ -22,6 +22,8 @@ import pytest
 import zenoh
 
 from shared.net import free_port
+from workers.actor import FollowConfig
+from workers.audit import AuditReport, Fault, audit, read_learner, read_ledgers
 from workers.learner_state import load_state
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
@@ -96,7 +98,21 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
     ]  # fmt: skip
 
     def worker_cmd(wid: str) -> list[str]:
-        return [DEICTIC, "worker", "--connect", endpoint, "--run", RUN, "--id", wid]
+        ledger = str(tmp_path / f"{wid}.ledger.csv")
+        return [
+            DEICTIC,
+            "worker",
+            "--connect",
+            endpoint,
+            "--run",
+            RUN,
+            "--id",
+            wid,
+            "--ledger",
+            ledger,
+        ]
+
+    faults: list[Fault] = []  # what may take an episode in flight with it
 
     procs: list[subprocess.Popen[bytes]] = []
     watch = Watch()
@@ -123,6 +139,7 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         wait_for("training", lambda: updates() > 100, 60)
 
         # 1. kill -9 a worker mid-episode: the learner trains on; the restarted one rejoins.
+        faults.append(Fault(time.time(), "wa", "kill -9 wa"))
         kill9(workers["wa"])
         u = updates()
         wait_for("updates without wa", lambda: updates() > u + 50)
@@ -138,6 +155,7 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
 
         # 2. kill -9 the learner: workers act on; the restart resumes its checkpoint.
         wait_for("a checkpoint", lambda: (out / "learner_state.safetensors").is_file())
+        faults.append(Fault(time.time(), None, "kill -9 learner"))
         kill9(learner)
         saved = load_state(out / "learner_state.safetensors").counters
         assert any(
@@ -145,8 +163,8 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         )
         with watch.lock:
             published = sum(m.steps for m in watch.episodes)
-        # Without a learner the workers stop acting (an episode in hand may still go out)
-        # and idle at near-zero CPU instead of burning a core.
+        # Without a learner the workers stop acting (an episode in hand waits for the next
+        # learner) and idle at near-zero CPU instead of burning a core.
         time.sleep(3.0)  # control goes stale after 2 s
         n = len(watch.episodes)
         idle = cpu_share(workers["wb"].pid)
@@ -181,6 +199,7 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
 
         # 3. restart the router: every session reconnects by itself.
         wa_seq = watch.since(0, "wa")[-1].seq
+        faults.append(Fault(time.time(), None, "kill -9 router"))
         kill9(router)
         time.sleep(1.0)
         router = spawn(router_cmd, tmp_path / "router.log")
@@ -197,6 +216,26 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         pub = me.declare_publisher(keys.transitions("wb"))
         pub.put(watch.raw["wb"])
         wait_for("the duplicate counted", lambda: _last_row(out).get("duplicates", "0") != "0", 10)
+
+        # 5. the books balance: every episode a worker had published by now reaches a
+        # learner (a resend covers the learner and router faults), except those the
+        # killed worker had in flight, and none is accepted twice.
+        until = time.time()
+
+        def books() -> AuditReport:
+            published = [p for p in read_ledgers(tmp_path.glob("w*.ledger.csv")) if p.time <= until]
+            return audit(published, read_learner(out / "episodes.csv"), faults)
+
+        try:
+            wait_for("the learner's books to balance", lambda: books().lost == 0, 30)
+        finally:
+            print(f"faults: {faults}\naudit: {books()}")
+        rep = books()
+        assert rep.accepted_twice == 0, rep
+        assert rep.lost_in_flight <= FollowConfig().window + 1, rep  # the killed worker's
+        assert rep.outcomes.get("duplicates", 0) >= 1, rep  # the one this test sent again
+        assert rep.received > 50, rep
+
     finally:
         if me is not None:  # an open session left to interpreter exit can hang it
             for sub in subs:

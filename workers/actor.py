@@ -16,6 +16,7 @@ cannot keep up slows its actors down instead of losing their data.
 
 from __future__ import annotations
 
+import csv
 import os
 import random
 import re
@@ -24,6 +25,8 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
 
 import numpy as np
 import torch
@@ -89,6 +92,16 @@ class ActorConfig:
     """Weight queries, flow-control credit and back-off without a learner."""
     parent_pid: int = 0
     """Exit once this process is no longer our parent (an embedded launcher); 0: never."""
+    ledger: Path | None = None
+    """Append one CSV row per published episode here (:data:`LEDGER_FIELDS`): what an
+    audit counts against the learner's ``episodes.csv`` (benchmarks/soak.py)."""
+
+
+UNACKED_MAX = 64
+"""Published episodes kept for a resend until a learner acknowledges them (the flow
+control window keeps far fewer in flight; this bounds memory should acks stop)."""
+LEDGER_FIELDS = ("worker_id", "incarnation", "seq", "stage", "steps", "time")
+"""Columns of a worker's ledger; ``time`` is the Unix time of the publish."""
 
 
 def default_worker_id() -> str:
@@ -185,7 +198,13 @@ class Actor:
         self._control_at = 0.0
         self._learner_id = ""
         self._base = 0
+        self._unacked: dict[int, bytes] = {}
+        """seq -> message of the published episodes no learner has acknowledged yet."""
+        self._lost_sight = False
+        """The learner's control went stale since we last published: resend on return."""
+        self.resent = 0
         self.credit_timeouts = 0
+        self._ledger_file = None if cfg.ledger is None else _open_ledger(cfg.ledger)
         self.session = open_session(cfg.transport)
         self._subs = [
             self.session.declare_subscriber(self.keys.control, self._on_control),
@@ -218,6 +237,8 @@ class Actor:
         if self.task is not None:
             self.task.close()
             self.task = None
+        if self._ledger_file is not None:
+            self._ledger_file.close()
         self.session.close()
 
     def poll(self) -> None:
@@ -283,6 +304,15 @@ class Actor:
             and time.monotonic() - self._control_at <= self.cfg.follow.control_stale_s
         )
 
+    def heard(self) -> bool:
+        """Someone (the learner) subscribes to our transitions, as far as Zenoh knows.
+
+        False from the moment the router or the learner goes until its return, even
+        when that is quicker than ``control_stale_s``: a publish then goes nowhere.
+        """
+        status: Any = self.publisher.matching_status  # a MatchingStatus (the stub says bool)
+        return bool(status.matching)
+
     def orphaned(self) -> bool:
         """The launcher that started us (``parent_pid``) is gone."""
         return bool(self.cfg.parent_pid) and os.getppid() != self.cfg.parent_pid
@@ -305,6 +335,7 @@ class Actor:
             if self.control is not None and self.control.stop:
                 return self.episodes
             if not self.learner_alive() or not self._ready():
+                self._lost_sight |= not self.learner_alive() or not self.heard()
                 if not waiting and not self.learner_alive():
                     print(f"worker {self.cfg.worker_id}: waiting for the learner", file=sys.stderr)
                     waiting = True
@@ -314,6 +345,7 @@ class Actor:
             if waiting:
                 print(f"worker {self.cfg.worker_id}: learner found, acting", file=sys.stderr)
             idle, waiting = 0.0, False
+            self._follow(self.control)
             self.run_episode()
             if self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes:
                 return self.episodes
@@ -332,7 +364,8 @@ class Actor:
         summary = run_episode(task, policy, tracker, (episode,), seed=start)
         if summary.stopped:
             return
-        self._await_credit()
+        if not self._await_credit():
+            return  # the run ended while the episode waited for a learner
         meta = TransitionsMeta(
             worker_id=self.cfg.worker_id,
             incarnation=self.incarnation,
@@ -346,37 +379,97 @@ class Actor:
         )
         transitions = Transitions.of_steps(episode.steps)
         q_max = np.asarray([s.decision.info["q_max"] for s in episode.steps])
-        self.publisher.put(
-            encode_transitions(meta, transitions, np.asarray(episode.priority), q_max)
-        )
+        raw = encode_transitions(meta, transitions, np.asarray(episode.priority), q_max)
+        self.publisher.put(raw)
+        self._unacked[self.seq] = raw
+        while len(self._unacked) > UNACKED_MAX:
+            del self._unacked[next(iter(self._unacked))]
+        if self._ledger_file is not None:
+            row = (self.cfg.worker_id, self.incarnation, self.seq, stage, summary.steps)
+            csv.writer(self._ledger_file).writerow((*row, time.time()))
+            self._ledger_file.flush()
         self.seq += 1
         self.episodes += 1
 
-    def _await_credit(self) -> None:
+    def _await_credit(self) -> bool:
         """Hold the next episode while ``window`` are in flight beyond the learner's ack.
 
         Zenoh's blocking congestion control alone pushes back only once socket
         and queue buffers (megabytes) are full, by which time the queued
-        episodes are stale; this keeps the pipe a few episodes deep.
+        episodes are stale; this keeps the pipe a few episodes deep. With no
+        learner in sight (it or the router restarts: no control, or no subscriber
+        to our key) the episode is held, not published into the void, and goes
+        out once one is back, after the unacknowledged ones (:meth:`_follow`). False: the run
+        ended meanwhile (stop, or our launcher is gone), so it is not published.
         """
-        t0 = time.monotonic()
+        t0, idle = time.monotonic(), 0.0
         while True:
             c, now = self.control, time.monotonic()
-            if c is None or now - self._control_at > self.cfg.follow.control_stale_s:
-                return  # no learner in sight: publish anyway (into the void if it is down)
-            if c.learner_id != self._learner_id:
-                self._learner_id, self._base = c.learner_id, self.seq
-            ack = c.acks.get(self.cfg.worker_id)
-            mine = ack is not None and ack[0] == self.incarnation
-            acked = max(ack[1] if mine and ack is not None else -1, self._base - 1)
+            if (c is not None and c.stop) or self.orphaned():
+                return False
+            gone = c is None or now - self._control_at > self.cfg.follow.control_stale_s
+            if gone or not self.heard():
+                idle = min(max(2 * idle, 0.02), self.cfg.follow.idle_max_s)
+                self._inbox.arrived.clear()
+                self.poll()
+                self._inbox.arrived.wait(idle)
+                self._lost_sight = True
+                t0 = time.monotonic()  # the credit timeout counts from the learner's return
+                continue
+            assert c is not None
+            idle = 0.0
+            self._follow(c)
+            acked = max(self._acked(c), self._base - 1)
             if self.seq - acked <= self.cfg.follow.window:
-                return
+                return True
             if now - t0 > self.cfg.follow.credit_timeout_s:
                 self.credit_timeouts += 1
-                return
+                return True
             self._inbox.arrived.clear()
             self.poll()
             self._inbox.arrived.wait(0.05)  # credit comes with the next control message
+
+    def _acked(self, c: ControlMeta) -> int:
+        """The last seq of this incarnation that ``c``'s learner acknowledged (-1: none)."""
+        ack = c.acks.get(self.cfg.worker_id)
+        return ack[1] if ack is not None and ack[0] == self.incarnation else -1
+
+    def _follow(self, c: ControlMeta | None) -> None:
+        """Keep the unacknowledged episodes in step with the learner we hear.
+
+        Drops what it acknowledged. A new learner (restarted from its checkpoint)
+        never had them, and one we lost sight of (a router restart) may have
+        missed them: both get them again. The learner drops what it has already
+        seen (same worker, incarnation and seq), so a resend never counts twice.
+        """
+        if c is None:
+            return
+        if not self.heard():
+            self._lost_sight = True  # nobody would get a resend now: later
+            return
+        acked = self._acked(c)
+        for seq in [s for s in self._unacked if s <= acked]:
+            del self._unacked[seq]
+        new = c.learner_id != self._learner_id
+        if new:
+            self._learner_id = c.learner_id
+            self._base = min(self._unacked, default=self.seq)
+        if (new or self._lost_sight) and self._unacked:
+            for raw in self._unacked.values():
+                self.publisher.put(raw)
+            self.resent += len(self._unacked)
+        self._lost_sight = False
+
+
+def _open_ledger(path: Path) -> TextIO:
+    """The ledger, opened for appending (header first when it is new)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    new = not path.is_file() or path.stat().st_size == 0
+    f = path.open("a", newline="")
+    if new:
+        csv.writer(f).writerow(LEDGER_FIELDS)
+        f.flush()
+    return f
 
 
 def run_actor(cfg: ActorConfig) -> int:

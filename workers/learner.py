@@ -77,6 +77,11 @@ from workers.wire import (
 STATE_FILE = "learner_state.safetensors"
 POLICY_FILE = "checkpoint.safetensors"
 REPLAY_FILE = "replay.safetensors"
+EPISODES_FILE = "episodes.csv"
+"""One row per decoded transitions message and what became of it (appended across
+restarts): the learner's side of an episode audit (benchmarks/soak.py)."""
+EPISODE_FIELDS = ("time", "worker_id", "incarnation", "seq", "stage", "steps", "outcome", "episode")
+"""``episode``: the learner's episode count after the message (accepted ones count)."""
 LEARNER_FIELDS = (
     "wall_s",
     "updates",
@@ -237,6 +242,7 @@ class Learner:
         self.learner_id = f"{random.SystemRandom().getrandbits(48):012x}"
         self.keys = Keys(cfg.run)
         self._log = _AppendCsv(self.out / "learner.csv", LEARNER_FIELDS)
+        self._episodes_log = _AppendCsv(self.out / EPISODES_FILE, EPISODE_FIELDS)
         self._tb: Any = None
         if cfg.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -331,7 +337,11 @@ class Learner:
                 )
 
     def handle(self, raw: bytes) -> bool:
-        """Decode, check and insert one transitions message; True when it was accepted."""
+        """Decode, check and insert one transitions message; True when it was accepted.
+
+        Every decoded episode gets a row in ``episodes.csv`` (:data:`EPISODE_FIELDS`)
+        with what became of it, so an audit can match it against the worker's ledger.
+        """
         s = self.stats
         s["received"] += 1
         try:
@@ -342,29 +352,50 @@ class Learner:
         except WireError:
             s["malformed"] += 1
             return False
+        outcome = self._take(msg)
         m = msg.meta
-        self._acks[m.worker_id] = (m.incarnation, m.seq)
+        self._episodes_log.write(
+            {
+                "time": f"{time.time():.3f}",
+                "worker_id": m.worker_id,
+                "incarnation": m.incarnation,
+                "seq": m.seq,
+                "stage": "" if m.stage is None else m.stage,
+                "steps": m.steps,
+                "outcome": outcome,
+                "episode": self.episodes,
+            }
+        )
+        return outcome == "accepted"
+
+    def _take(self, msg: TransitionsMsg) -> str:
+        """Insert a decoded episode if it is new, due and fits; the :data:`STATS` name of
+        what became of it ('accepted', 'duplicates', 'late', 'stale', 'malformed'), or
+        'stopped' when the run ended while it waited for room."""
+        s, m = self.stats, msg.meta
+        prev = self._acks.get(m.worker_id)
+        if prev is None or prev[0] != m.incarnation or m.seq > prev[1]:
+            self._acks[m.worker_id] = (m.incarnation, m.seq)  # a resend never acks backwards
         if not self._seen.setdefault((m.worker_id, m.incarnation), _Seen()).add(m.seq):
-            s["duplicates"] += 1
-            return False
-        if self.episodes >= self.cfg.train.episodes:
-            s["late"] += 1
-            return False
-        if m.stage != self.stage:
-            s["stale"] += 1
-            return False
-        if not self._fits(msg):
-            s["malformed"] += 1
-            return False
-        while not self.limiter.await_insert(0.2):
-            if self._stop.is_set():
-                return False
-        with self.lock:
-            if m.stage != self.stage:  # the curriculum moved on while we waited
-                s["stale"] += 1
-                return False
-            self._insert(msg)
-        return True
+            outcome = "duplicates"
+        elif self.episodes >= self.cfg.train.episodes:
+            outcome = "late"
+        elif m.stage != self.stage:
+            outcome = "stale"
+        elif not self._fits(msg):
+            outcome = "malformed"
+        else:
+            while not self.limiter.await_insert(0.2):
+                if self._stop.is_set():
+                    return "stopped"
+            with self.lock:
+                if m.stage != self.stage:  # the curriculum moved on while we waited
+                    outcome = "stale"
+                else:
+                    self._insert(msg)
+                    return "accepted"
+        s[outcome] += 1
+        return outcome
 
     def _fits(self, msg: TransitionsMsg) -> bool:
         t, spec = msg.transitions, self.trainer.spec
@@ -463,9 +494,7 @@ class Learner:
                 epsilon=self.epsilon,
                 weights_version=self.weights_version,
             )
-            save_state(
-                self.out / STATE_FILE, self._modules(), self._optimizers(), counters
-            )
+            save_state(self.out / STATE_FILE, self._modules(), self._optimizers(), counters)
             replay = self.trainer.replay
             rows = int(self.cfg.replay_checkpoint_mb * 2**20) // max(replay.row_nbytes, 1)
             rows_state = replay.state_dict(rows) if rows > 0 else None
@@ -623,6 +652,7 @@ class Learner:
             self.session.close()
         finally:
             self._log.close()
+            self._episodes_log.close()
             if self._tb is not None:
                 self._tb.close()
             self.trainer.close()
