@@ -72,9 +72,7 @@ def add_task_options(p: argparse.ArgumentParser) -> None:
         choices=("train", "test", "pose-train", "pose-test"),
         help="generalisation split (simulated tasks; default train)",
     )
-    p.add_argument(
-        "--stage", type=positive_int, help="curriculum stage (default: the task's last)"
-    )
+    p.add_argument("--stage", type=positive_int, help="curriculum stage (default: the task's last)")
     p.add_argument(
         "--robot",
         choices=("floating", "ur5"),
@@ -82,7 +80,7 @@ def add_task_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--off-lattice",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
         default=None,
         help="objects at continuous poses and yaws, as on a real table (docs/evaluation.md)",
     )
@@ -133,6 +131,12 @@ SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--stage-window", "curriculum.window", positive_int, "watched episodes in that window"),
     ("--last-stage", "curriculum.last_stage", positive_int, "stop the curriculum at this stage"),
     ("--stage-greedy-every", "curriculum.greedy_every", non_negative_int, "watch every n-th"),
+    (
+        "--off-lattice-from",
+        "curriculum.off_lattice_from",
+        non_negative_int,
+        "objects off the lattice from this stage on (0: never)",
+    ),
     ("--demos", "demos", non_negative_int, "oracle demonstration episodes per stage (DQfD)"),
     ("--demo-pretrain", "demo_pretrain", non_negative_int, "updates on demos before acting"),
 )

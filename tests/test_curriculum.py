@@ -114,3 +114,35 @@ def test_every_task_curriculum_starts_coarse_and_advances(
         assert run.task.lattice.size == second and run.dqn.online.lattice.size == second
     finally:
         run.close()
+
+
+def test_off_lattice_from_a_stage_on_reaches_training_validation_and_checkpoint(
+    tmp_path: Path,
+) -> None:
+    """curriculum.off_lattice_from: coarse stages on the lattice, the later ones off it."""
+    cfg = quick_run(
+        tmp_path,
+        "block-align",
+        episodes=2,
+        curriculum=CurriculumConfig(off_lattice_from=2),
+        eval_episodes=1,
+    )
+    run = Trainer(cfg)
+    try:
+        assert run.task is not None and not run.task.cfg.off_lattice  # type: ignore[attr-defined]
+        run.advance(2)
+        assert run.task.cfg.off_lattice  # type: ignore[attr-defined]
+        assert run.checkpoint_meta().task_options["off_lattice"] is True
+        run.evaluate(1)
+        assert run.eval_task is not None and run.eval_task.cfg.off_lattice  # type: ignore[attr-defined]
+        # Off the lattice, some object pose is no lattice pose (on it, all are).
+        task = run.task
+        task.reset(seed=3)
+        lat = task.lattice
+        pts = lat.positions.reshape(-1, 2)
+        gaps = [min(((pts - (x, y)) ** 2).sum(1)) ** 0.5 for x, y, _ in task.initial_poses]
+        assert max(gaps) > 1e-4
+    finally:
+        run.close()
+    with pytest.raises(ValueError):
+        Curriculum(1, 3, CurriculumConfig(off_lattice_from=-1))

@@ -32,6 +32,15 @@ class CurriculumConfig:
     """Stop advancing at this stage (a short curriculum); None: the task's last."""
     greedy_every: int = 4
     """Play every n-th training episode greedily and watch only those; 0 watches all."""
+    off_lattice_from: int = 0
+    """From this stage on, objects spawn off the lattice (continuous poses and yaws, as
+    on a real table; the lattice stays), in training and validation; 0: never. The
+    coarse stages need objects on their lattice: a step of several centimetres is far
+    wider than a grasp tolerates."""
+
+    def off_lattice(self, stage: int) -> bool:
+        """Whether ``stage``'s objects spawn off the lattice."""
+        return 0 < self.off_lattice_from <= stage
 
     def watches(self, episode: int) -> bool:
         """Whether 0-based training ``episode`` counts toward the window (and is greedy)."""
@@ -57,7 +66,12 @@ class Curriculum:
             raise ValueError(
                 f"curriculum stages must satisfy 1 <= first <= last, got {first}, {last}"
             )
-        if not 0 < cfg.threshold <= 1 or cfg.window < 1 or cfg.greedy_every < 0:
+        if (
+            not 0 < cfg.threshold <= 1
+            or cfg.window < 1
+            or cfg.greedy_every < 0
+            or cfg.off_lattice_from < 0
+        ):
             raise ValueError(f"bad curriculum config {cfg}")
         self.cfg = cfg
         self.stage = first

@@ -208,6 +208,7 @@ class Trainer:
             if not 1 <= last <= len(stages):
                 raise ValueError(f"{cfg.task} has stages 1-{len(stages)}, not a last stage {last}")
             self.curriculum = Curriculum(int(self.options["stage"]), last, cfg.curriculum)
+            self._stage_conditions()
         self._open_tasks()
         layout = self.layout
         self.spec = ModelSpec(
@@ -244,6 +245,13 @@ class Trainer:
             self._restore(saved)
         self.play_demos()
         self.env_steps: int = 0
+
+    def _stage_conditions(self) -> None:
+        """The curriculum's spawn condition for the current stage, in the task options
+        (training, validation, the checkpoint and the workers all read them there)."""
+        cur = self.curriculum
+        if cur is not None and cur.cfg.off_lattice(int(self.options["stage"])):
+            self.options["off_lattice"] = True
 
     def _write_settings(self) -> None:
         """settings.json: what this run resolved, so it can be audited and repeated."""
@@ -517,6 +525,7 @@ class Trainer:
         Replay is emptied because stored action indices belong to the old lattice.
         """
         self.options["stage"] = stage
+        self._stage_conditions()
         self._open_tasks()
         lattice = self.layout.lattice
         image = self.spec.heightmap  # the workspace grid does not change with the stage
