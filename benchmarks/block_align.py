@@ -1,25 +1,31 @@
-"""Block alignment through the Table 1 curriculum: the paper's Figures 4, 5a and 5b.
+"""block-align under the evaluation protocol: Table 1's curriculum, the pose study, ablations.
 
-Arms (each a ``deictic train`` run in its own directory under ``--out``):
+Every run is ``deictic train --task block-align --algo ARM --seed S`` with the
+task's recipe (``deictic recipes``) plus the condition's few flags, in its own
+directory ``--runs/<condition>/<arm>-seed<S>``, resumable (``--resume``). The
+policy a run ships is its ``best.safetensors``, chosen on validation episodes;
+this script evaluates it on the ``test`` stream only (docs/evaluation.md):
 
-- ``deictic``: deictic DQN through all 8 stages (Figure 4), with dense exact
-  evaluation of every action, a V' target network, prioritized replay, the
-  height heuristic, the hand mask and epsilon from 0.5; then 200 greedy
-  episodes at stage 8.
-- ``flat``: the flat dueling DQN on the same curriculum (a new output head per
-  stage), beside it.
-- ``scratch-4`` / ``scratch-5``: stage 4 and stage 5 from a fresh network
-  (Figure 5a), compared with the ``deictic`` arm's episodes in those stages.
-- ``hier`` / ``nohier``: stage 5 from scratch with the Q1'/Q2' hierarchy (eta)
-  and without it, both on the crop-and-batch path (Figure 5b).
+- ``table1``: the recipe through all eight stages (paper Figure 4). Evaluated at
+  stage 8 on the ``test`` split, on the lattice and off it (objects at
+  continuous poses and yaws). Stability: the standard deviation of the periodic
+  validation evaluations in the last third of the run after stage 8 was reached.
+- ``pose``: trained on ``pose-train`` through stage 6 (paper §5: the patch
+  abstraction should carry what it learned to poses it never saw), evaluated at
+  stage 6 on ``pose-train`` and ``pose-test``.
+- ``scratch4`` / ``scratch5``: stage 4 or 5 from a fresh network without the
+  curriculum (Figure 5a); ``hier`` / ``nohier``: stage 5 with the Q1'/Q2'
+  hierarchy (eta 0.2, as the paper) and without, on the crop-and-batch path
+  (Figure 5b).
 
-Writes ``summary.csv``, ``fig4_curriculum.png``, ``fig5a_scratch.png`` and
-``fig5b_hierarchy.png`` under ``--out`` and prints one JSON object last. Arms
-that already finished (``result.json`` present) are read back, not rerun, so
-an interrupted benchmark resumes where it stopped.
+A flat-DQN arm (``dqn``) runs the same recipe minus what needs patches, so the
+two arms differ in the representation only. Writes ``runs.csv`` (one row per
+run and test condition), ``summary.csv`` (mean over seeds with a t-interval),
+``curves_<condition>.png`` (training success, moving average, band over seeds)
+under ``--out`` and prints one JSON object last.
 
-    python benchmarks/block_align.py                       # all arms (hours on 2 cores)
-    python benchmarks/block_align.py --arms deictic flat   # Figure 4 only
+    python benchmarks/block_align.py --conditions table1 pose --seeds 0 1 2 --jobs 2
+    python benchmarks/block_align.py --conditions table1 --arms deictic --eval-only
 """
 
 from __future__ import annotations
@@ -27,11 +33,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
+import os
 import platform
+import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,50 +52,52 @@ import numpy as np  # noqa: E402
 
 from workers.curves import moving_average  # noqa: E402
 
-COMMON = ("--task", "block-align", "--prioritized", "--eps-start", "0.5", "--no-progress")
-DEICTIC = ("--dense", "--value-target", "--hand-mask", "--min-patch-height", "0.01")
-HEURISTICS = ("--value-target", "--hand-mask", "--min-patch-height", "0.01")
-"""The hierarchy arms: as DEICTIC, on the crop-and-batch path."""
-WINDOW = 100
-
 
 @dataclass(frozen=True)
-class Arm:
-    """One training run of the benchmark."""
+class Condition:
+    """What a run trains on, beyond the recipe, and where its policy is tested."""
 
-    name: str
-    args: tuple[str, ...]
-    """``deictic train`` arguments besides task, seed, out and episodes."""
-    episodes: int
-    final_stage: int
-    """Stage of the closing greedy evaluation."""
+    train_args: tuple[str, ...]
+    """``deictic train`` flags on top of the recipe."""
+    tests: tuple[tuple[str, tuple[str, ...]], ...]
+    """(name, ``deictic eval`` flags) of each test condition."""
 
 
-def arms(a: argparse.Namespace) -> dict[str, Arm]:
-    """The benchmark's arms with this invocation's episode budgets."""
-    cur = (
-        *("--curriculum", "--stage-threshold", "0.8", "--stage-window", "50"),
-        *("--eval-every", "250", "--eval-episodes", "50"),
-    )
-    one = ("--eval-every", "100", "--eval-episodes", "50")
-    return {
-        "deictic": Arm("deictic", (*DEICTIC, *cur), a.episodes, 8),
-        "flat": Arm("flat", ("--algo", "dqn", *cur), a.flat_episodes, 8),
-        "scratch-4": Arm("scratch-4", (*DEICTIC, "--stage", "4", *one), a.ablation_episodes, 4),
-        "scratch-5": Arm("scratch-5", (*DEICTIC, "--stage", "5", *one), a.ablation_episodes, 5),
-        "hier": Arm(
-            "hier",
-            (*HEURISTICS, "--eta", "0.1", "--stage", "5", *one),
-            a.ablation_episodes,
-            5,
+CONDITIONS = {
+    "table1": Condition(
+        (),
+        (
+            ("on-lattice", ("--split", "test", "--stage", "8", "--no-off-lattice")),
+            ("off-lattice", ("--split", "test", "--stage", "8", "--off-lattice")),
         ),
-        "nohier": Arm(
-            "nohier",
-            (*HEURISTICS, "--stage", "5", *one),
-            a.ablation_episodes,
-            5,
+    ),
+    "pose": Condition(
+        ("--split", "pose-train", "--last-stage", "6", "--episodes", "2000"),
+        (
+            ("pose-train", ("--split", "pose-train", "--stage", "6")),
+            ("pose-test", ("--split", "pose-test", "--stage", "6")),
         ),
-    }
+    ),
+    "scratch4": Condition(
+        ("--no-curriculum", "--stage", "4", "--episodes", "1000"),
+        (("stage4", ("--split", "test", "--stage", "4")),),
+    ),
+    "scratch5": Condition(
+        ("--no-curriculum", "--stage", "5", "--episodes", "1000"),
+        (("stage5", ("--split", "test", "--stage", "5")),),
+    ),
+    "hier": Condition(
+        ("--no-curriculum", "--stage", "5", "--episodes", "1000", "--no-dense", "--eta", "0.2"),
+        (("stage5", ("--split", "test", "--stage", "5")),),
+    ),
+    "nohier": Condition(
+        ("--no-curriculum", "--stage", "5", "--episodes", "1000", "--no-dense"),
+        (("stage5", ("--split", "test", "--stage", "5")),),
+    ),
+}
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+"""Two-sided 95% Student t quantiles by degrees of freedom (seeds - 1)."""
+WINDOW = 100
 
 
 def deictic_cmd() -> list[str]:
@@ -96,214 +106,226 @@ def deictic_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else ["deictic"]
 
 
-def run_arm(arm: Arm, out: Path, seed: int, eval_episodes: int) -> dict[str, object]:
-    """Train one arm (unless already done) and evaluate it greedily; returns its result."""
-    d = out / arm.name
-    done = d / "result.json"
+def train_command(cond: str, arm: str, seed: int, d: Path) -> list[str]:
+    """The ``deictic train`` command line of one run."""
+    return [
+        *deictic_cmd(), "train", "--task", "block-align", "--algo", arm, "--seed", str(seed),
+        *CONDITIONS[cond].train_args,
+        "--threads", "1", "--out", str(d), "--resume", "--no-progress",
+    ]  # fmt: skip
+
+
+def train(cond: str, arm: str, seed: int, d: Path) -> dict[str, object]:
+    """Train one run unless it finished before (``train.json``); its summary."""
+    done = d / "train.json"
     if done.exists():
         return dict(json.loads(done.read_text()))
     d.mkdir(parents=True, exist_ok=True)
+    cmd = train_command(cond, arm, seed, d)
+    t0 = time.perf_counter()
+    with open(d / "train.log", "a") as log:
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=log, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode} (see {d / 'train.log'})")
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    summary = {**result, "command": " ".join(cmd), "run_wall_s": round(time.perf_counter() - t0)}
+    done.write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def evaluate(d: Path, seed: int, flags: tuple[str, ...], episodes: int) -> dict[str, object]:
+    """``deictic eval`` of the run's shipped policy on the test stream."""
     cmd = [
-        *deictic_cmd(),
-        "train",
-        *COMMON,
-        *arm.args,
-        "--episodes",
-        str(arm.episodes),
-        "--seed",
-        str(seed),
-        "--out",
-        str(d),
-    ]
-    summary = d / "train.json"
-    if summary.exists():  # trained before, not yet evaluated: evaluate only
-        train_s = float(json.loads(summary.read_text())["train_wall_s"])
-    else:
-        t0 = time.perf_counter()
-        with open(d / "train.log", "w") as log:
-            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT)
-        train_s = time.perf_counter() - t0
-        summary.write_text(json.dumps({"train_wall_s": round(train_s, 1)}))
-    # A run that stopped short of its final stage (the flat DQN) is judged where it got to:
-    # its policy only acts on the lattice of the stage it was trained on last.
-    stage = min(arm.final_stage, int(read_metrics(d)[2].max()))
-    ev = [
-        *deictic_cmd(),
-        "eval",
-        "--checkpoint",
-        str(d / "checkpoint.safetensors"),
-        "--task",
-        "block-align",
-        "--stage",
-        str(stage),
-        "--episodes",
-        str(eval_episodes),
-        "--seed",
-        "1000",
-    ]
-    proc = subprocess.run(ev, check=True, capture_output=True, text=True)
-    greedy = json.loads(proc.stdout.strip().splitlines()[-1])
-    result: dict[str, object] = {
-        "arm": arm.name,
-        "command": " ".join(cmd),
-        "eval_command": " ".join(ev),
-        "train_wall_s": round(train_s, 1),
-        "final_stage": stage,
-        "greedy_success": greedy["success_rate"],
-        "greedy_episodes": greedy["episodes"],
-    }
-    done.write_text(json.dumps(result, indent=1))
-    return result
+        *deictic_cmd(), "eval", "--checkpoint", str(d / "best.safetensors"),
+        "--stream", "test", "--seed", str(seed), "--episodes", str(episodes), *flags,
+        "--threads", "1",
+    ]  # fmt: skip
+    name = "_".join(f.lstrip("-") for f in flags)
+    proc = subprocess.run(
+        [*cmd, "--episodes-csv", str(d / f"test_{name}.csv")],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return {**json.loads(proc.stdout.strip().splitlines()[-1]), "command": " ".join(cmd)}
 
 
-def read_metrics(d: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(episode, success, stage) of every training episode of a run."""
-    with open(d / "metrics.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    ep = np.array([int(r["episode"]) for r in rows])
-    ok = np.array([float(r["success"]) for r in rows])
-    st = np.array([int(r["stage"]) for r in rows])
-    return ep, ok, st
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
 
 
-def read_switches(d: Path) -> list[tuple[int, int]]:
-    """(episode, new stage) of each curriculum switch of a run."""
-    p = d / "stages.csv"
-    if not p.exists():
-        return []
-    with open(p, newline="") as f:
-        return [(int(r["episode"]), int(r["to_stage"])) for r in csv.DictReader(f)]
+def stability(d: Path, final_stage: int) -> tuple[float | None, float | None, int | None]:
+    """(mean, sd, first episode) of the validation evaluations in the last third of the
+    run after ``final_stage`` was reached; Nones if it never was."""
+    rows = [r for r in read_csv(d / "eval.csv") if r["stage"] == str(final_stage)]
+    if len(rows) < 3:
+        return None, None, None
+    tail = rows[len(rows) - max(len(rows) // 3, 2) :]
+    vals = [float(r["greedy_success"]) for r in tail]
+    return statistics.fmean(vals), statistics.stdev(vals), int(tail[0]["episode"])
 
 
-def stage_curve(d: Path, stage: int) -> np.ndarray:
-    """Training success of the episodes a run spent in ``stage``, in order."""
-    _, ok, st = read_metrics(d)
-    return ok[st == stage]
+def stage_reached(d: Path) -> tuple[int, dict[int, int], float]:
+    """(last stage, first episode of each stage, wall seconds when the last was reached)."""
+    first: dict[int, int] = {}
+    for r in read_csv(d / "metrics.csv"):
+        first.setdefault(int(r["stage"] or 0), int(r["episode"]))
+    last = max(first)
+    evals = [r for r in read_csv(d / "eval.csv") if int(r["stage"] or 0) == last]
+    wall = float(evals[0]["wall_s"]) if evals else float("nan")
+    return last, first, wall
 
 
-def episodes_to(curve: np.ndarray, level: float) -> int | None:
-    """First episode count whose trailing-window success reaches ``level``."""
-    if curve.size < WINDOW:
-        return None
-    ma = moving_average(curve, WINDOW)
-    hit = np.nonzero((ma >= level) & (np.arange(1, curve.size + 1) >= WINDOW))[0]
-    return int(hit[0]) + 1 if hit.size else None
+def judged_at(flags: tuple[str, ...], last: int) -> tuple[str, ...]:
+    """The test flags with ``--stage`` no later than the run's last stage: a run that
+    stopped short (the flat DQN) is judged where it got to, on the lattice it knows."""
+    out = list(flags)
+    if "--stage" in out:
+        i = out.index("--stage") + 1
+        out[i] = str(min(int(out[i]), last))
+    return tuple(out)
 
 
-def fig4(out: Path, done: Sequence[str]) -> None:
-    fig, ax = plt.subplots(figsize=(8, 4.2))
-    for name, color in (("deictic", "tab:blue"), ("flat", "tab:orange")):
-        if name not in done:
+def run_one(cond: str, arm: str, seed: int, a: argparse.Namespace) -> list[dict[str, object]]:
+    """Train (or read back) one run and test its policy under each test condition."""
+    d = a.runs / cond / f"{arm}-seed{seed}"
+    summary = (
+        dict(json.loads((d / "train.json").read_text()))
+        if a.eval_only
+        else train(cond, arm, seed, d)
+    )
+    last, first, wall_last = stage_reached(d)
+    mean, sd, since = stability(d, last)
+    rows = []
+    for test, flags in CONDITIONS[cond].tests:
+        res = evaluate(d, seed, judged_at(flags, last), a.test_episodes)
+        rows.append(
+            {
+                "condition": cond,
+                "arm": arm,
+                "seed": seed,
+                "test": test,
+                "success": res["success_rate"],
+                "ci_low": round(float(str(res["ci_low"])), 4),
+                "ci_high": round(float(str(res["ci_high"])), 4),
+                "episodes": res["episodes"],
+                "last_stage": last,
+                "stage_starts": " ".join(f"{k}:{v}" for k, v in sorted(first.items())),
+                "wall_s_to_last_stage": round(wall_last),
+                "train_wall_s": summary.get("wall_s"),
+                "train_episodes": summary.get("episodes_done"),
+                "env_steps": summary.get("env_steps"),
+                "late_validation_mean": None if mean is None else round(mean, 4),
+                "late_validation_sd": None if sd is None else round(sd, 4),
+                "late_from_episode": since,
+                "train_command": summary.get("command"),
+                "eval_command": res["command"],
+            }
+        )
+    return rows
+
+
+def t_interval(values: list[float]) -> tuple[float, float, float]:
+    """(mean, low, high): a 95% t-interval across seeds (a point with one seed)."""
+    m = statistics.fmean(values)
+    if len(values) < 2:
+        return m, m, m
+    h = T95[min(len(values) - 1, max(T95))] * statistics.stdev(values) / math.sqrt(len(values))
+    return m, max(m - h, 0.0), min(m + h, 1.0)
+
+
+def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
+    out = []
+    keys = sorted({(str(r["condition"]), str(r["arm"]), str(r["test"])) for r in rows})
+    for cond, arm, test in keys:
+        mine = [r for r in rows if (r["condition"], r["arm"], r["test"]) == (cond, arm, test)]
+        vals = [float(str(r["success"])) for r in mine]
+        m, lo, hi = t_interval(vals)
+        sds = [float(str(r["late_validation_sd"])) for r in mine if r["late_validation_sd"]]
+        out.append(
+            {
+                "condition": cond,
+                "arm": arm,
+                "test": test,
+                "seeds": len(mine),
+                "mean": round(m, 4),
+                "t95_low": round(lo, 4),
+                "t95_high": round(hi, 4),
+                "min_seed": round(min(vals), 4),
+                "episodes_per_seed": mine[0]["episodes"],
+                "max_late_validation_sd": round(max(sds), 4) if sds else None,
+            }
+        )
+    return out
+
+
+def plot(cond: str, runs: Path, arms: list[str], seeds: list[int], out: Path) -> None:
+    """Training success (moving average over WINDOW episodes), mean and band over seeds."""
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for arm in arms:
+        curves = []
+        for seed in seeds:
+            p = runs / cond / f"{arm}-seed{seed}" / "metrics.csv"
+            if p.exists():
+                curves.append(moving_average([float(r["success"]) for r in read_csv(p)], WINDOW))
+        if not curves:
             continue
-        ep, ok, _ = read_metrics(out / name)
-        ax.plot(ep, moving_average(ok, WINDOW), color=color, label=f"{name} ({WINDOW}-ep mean)")
-        for e, s in read_switches(out / name):
-            ax.axvline(e, color=color, lw=0.7, ls=":")
-            ax.text(e, 1.03, str(s), color=color, fontsize=7, ha="center")
-    ax.set_xlabel("training episode (dotted: curriculum switch to the stage above it)")
-    ax.set_ylabel("training success rate (ε-greedy)")
-    ax.set_ylim(-0.02, 1.08)
-    ax.set_title("block-align, Table 1 curriculum (Figure 4)")
-    ax.legend(loc="center right")
+        n = min(len(c) for c in curves)
+        y = np.stack([c[:n] for c in curves])
+        x = np.arange(1, n + 1)
+        ax.plot(x, y.mean(0), label=f"{arm} ({len(curves)} seeds)")
+        ax.fill_between(x, y.min(0), y.max(0), alpha=0.25)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(f"success (moving average, {WINDOW})")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"block-align, {cond}: mean over seeds, band = min-max")
+    ax.legend()
     fig.tight_layout()
-    fig.savefig(out / "fig4_curriculum.png", dpi=120)
+    fig.savefig(out / f"curves_{cond}.png", dpi=120)
     plt.close(fig)
 
 
-def fig_pairs(out: Path, name: str, title: str, pairs: Sequence[tuple[str, np.ndarray]]) -> None:
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for label, curve in pairs:
-        if curve.size:
-            ax.plot(np.arange(1, curve.size + 1), moving_average(curve, WINDOW), label=label)
-    ax.set_xlabel("training episode in the stage")
-    ax.set_ylabel(f"training success rate ({WINDOW}-ep mean)")
-    ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(out / name, dpi=120)
-    plt.close(fig)
+def write_csv(path: Path, rows: list[dict[str, object]]) -> None:
+    if not rows:
+        return
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("runs/bench/block_align"))
-    ap.add_argument("--arms", nargs="+", default=None, help="subset of arms to run")
-    ap.add_argument("--episodes", type=int, default=6000, help="deictic curriculum budget")
-    ap.add_argument("--flat-episodes", type=int, default=3000)
-    ap.add_argument("--ablation-episodes", type=int, default=1500)
-    ap.add_argument("--eval-episodes", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--jobs", type=int, default=1, help="arms trained at once")
+    ap.add_argument("--conditions", nargs="+", default=["table1", "pose"], choices=CONDITIONS)
+    ap.add_argument("--arms", nargs="+", default=["deictic", "dqn"], choices=["deictic", "dqn"])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--runs", type=Path, default=Path("benchmarks/out/block_align/runs"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/out/block_align"))
+    ap.add_argument("--test-episodes", type=int, default=200)
+    ap.add_argument("--jobs", type=int, default=2, help="runs at once (one core each)")
+    ap.add_argument("--eval-only", action="store_true", help="test finished runs; train none")
     a = ap.parse_args()
-    table = arms(a)
-    chosen = a.arms or list(table)
-    unknown = [n for n in chosen if n not in table]
-    if unknown:
-        ap.error(f"unknown arms {unknown}; choose from {list(table)}")
     a.out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
-        futures = {
-            n: pool.submit(run_arm, table[n], a.out, a.seed, a.eval_episodes) for n in chosen
-        }
-        results = {n: f.result() for n, f in futures.items()}
-    wall = time.perf_counter() - t0
-
-    done = list(results)
-    with open(a.out / "summary.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["arm", "train_wall_s", "final_stage", "stage_reached", "greedy_success"])
-        for n, r in results.items():
-            _, _, st = read_metrics(a.out / n)
-            w.writerow([n, r["train_wall_s"], r["final_stage"], int(st.max()), r["greedy_success"]])
-    fig4(a.out, done)
-    headline: dict[str, object] = {"machine": platform.processor() or platform.machine()}
-    if "deictic" in results:
-        r = results["deictic"]
-        _, _, st = read_metrics(a.out / "deictic")
-        headline |= {
-            "deictic_stage_reached": int(st.max()),
-            "deictic_stage8_greedy_success": r["greedy_success"],
-            "deictic_greedy_episodes": r["greedy_episodes"],
-            "deictic_train_wall_min": round(float(str(r["train_wall_s"])) / 60, 1),
-            "deictic_switch_episodes": [e for e, _ in read_switches(a.out / "deictic")],
-        }
-    if "flat" in results:
-        _, ok, st = read_metrics(a.out / "flat")
-        headline |= {
-            "flat_stage_reached": int(st.max()),
-            "flat_greedy_success": results["flat"]["greedy_success"],
-            "flat_greedy_stage": results["flat"]["final_stage"],
-            "flat_last_window_success": round(float(ok[-WINDOW:].mean()), 3),
-        }
-    for s in (4, 5):
-        if f"scratch-{s}" in results and "deictic" in results:
-            cur = stage_curve(a.out / "deictic", s)
-            scr = stage_curve(a.out / f"scratch-{s}", s)
-            fig_pairs(
-                a.out,
-                f"fig5a_stage{s}.png",
-                f"stage {s}: curriculum vs from scratch (Figure 5a)",
-                [(f"after stages 1-{s - 1}", cur), ("from scratch", scr)],
-            )
-            headline[f"stage{s}_episodes_to_0.8_curriculum"] = episodes_to(cur, 0.8)
-            headline[f"stage{s}_episodes_to_0.8_scratch"] = episodes_to(scr, 0.8)
-    if "hier" in results and "nohier" in results:
-        h, nh = stage_curve(a.out / "hier", 5), stage_curve(a.out / "nohier", 5)
-        fig_pairs(
-            a.out,
-            "fig5b_hierarchy.png",
-            "stage 5: with vs without the Q1'/Q2' hierarchy (Figure 5b)",
-            [("hierarchy (eta 0.1)", h), ("no hierarchy", nh)],
-        )
-        headline |= {
-            "hier_greedy_success": results["hier"]["greedy_success"],
-            "nohier_greedy_success": results["nohier"]["greedy_success"],
-            "hier_last_window_success": round(float(h[-WINDOW:].mean()), 3),
-            "nohier_last_window_success": round(float(nh[-WINDOW:].mean()), 3),
-        }
-    headline["benchmark_wall_min"] = round(wall / 60, 1)
+    jobs = [(c, arm, s) for c in a.conditions for arm in a.arms for s in a.seeds]
+    with ThreadPoolExecutor(a.jobs) as pool:
+        results = list(pool.map(lambda j: run_one(j[0], j[1], j[2], a), jobs))
+    rows = [r for rs in results for r in rs]
+    write_csv(a.out / "runs.csv", rows)
+    summary = summarise(rows)
+    write_csv(a.out / "summary.csv", summary)
+    for cond in a.conditions:
+        plot(cond, a.runs, a.arms, a.seeds, a.out)
+    headline = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        **{
+            f"{s['condition']}/{s['arm']}/{s['test']}": [s["mean"], s["t95_low"], s["t95_high"]]
+            for s in summary
+        },
+        "max_late_validation_sd": {
+            f"{s['condition']}/{s['arm']}": s["max_late_validation_sd"] for s in summary
+        },
+    }
     print(json.dumps(headline))
 
 
