@@ -100,6 +100,14 @@ class PolicyClient:
             headers={"Content-Type": "application/octet-stream"},
         )
 
+    def ready(self) -> bool:
+        """``GET /readyz``: whether the default policy serves and no part of the server
+        has failed (False too when the server cannot be reached)."""
+        try:
+            return self._http.get("/readyz").status_code == 200
+        except httpx.HTTPError:
+            return False
+
     def rollback(self) -> PolicyInfo:
         """``POST /v1/policy/rollback``: serve the version before the current one again.
 

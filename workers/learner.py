@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import os
 import queue
 import random
 import signal
@@ -107,7 +108,11 @@ LEARNER_FIELDS = (
     "ingest_errors",
     "workers_alive",
     "worker_restarts",
+    "rss_mb",
+    "replay_mb",
 )
+"""``rss_mb``: the learner's resident memory; ``replay_mb``: what the replay's rows take of
+it (growth beyond it is a leak, benchmarks/soak.py)."""
 ACK_EVERY_S = 0.02
 """Shortest interval between control messages sent to return credit after an insert."""
 PublishFn = Callable[[str, Path, str], Any]
@@ -587,7 +592,7 @@ class Learner:
         self._extra = extra
 
     def _status(self, bar: tqdm, ups: float, eps: float) -> None:
-        s = self.stats
+        s, replay = self.stats, self.trainer.replay
         success = float(np.mean(self._recent)) if self._recent else 0.0
         greedy = "" if self._last_eval is None else f"{self._last_eval.success_rate:.2f}"
         row: dict[str, float | int | str] = {
@@ -605,6 +610,8 @@ class Learner:
             "weights_version": self.weights_version,
             "queue_depth": self._queue.qsize(),
             "replay": len(self.trainer.replay),
+            "rss_mb": resident_mb(),
+            "replay_mb": round(len(replay) * replay.row_nbytes / 2**20, 1),
             **{k: v for k, v in s.items() if k in LEARNER_FIELDS},
         }
         extra = dict(self._extra()) if self._extra is not None else {}
@@ -698,6 +705,15 @@ def _keep_old_logs(out: Path, updates: int) -> None:
         p = out / name
         if p.is_file():
             p.replace(out / f"{p.stem}.before-{updates}{p.suffix}")
+
+
+def resident_mb() -> float | str:
+    """This process's resident memory in MB ('' where /proc is not there)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return ""
+    return round(pages * os.sysconf("SC_PAGE_SIZE") / 2**20, 1)
 
 
 class _AppendCsv:
