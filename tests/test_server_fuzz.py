@@ -28,8 +28,8 @@ from server.routes.act import decode_upload, parse_json_act
 from shared.api import ApiError, act_request, encode_npy, encode_png_mm
 
 N = 10_000
-N_CHECKPOINTS = 2_000
-"""Checkpoints take about 4 ms each to refuse or load, so fewer of them."""
+N_CHECKPOINTS = N
+"""Checkpoints take about 1.6 ms each to refuse or load (16 s for all of them here)."""
 SHAPE = (24, 32)
 FILE_KINDS = {"bad_png", "bad_npy", "bad_dtype", "bad_shape", "contract_mismatch", "non_finite"}
 JSON_KINDS = {"validation", "bad_base64", "bad_shape", "contract_mismatch", "non_finite"}
@@ -204,7 +204,7 @@ def test_headers_are_refused_before_anything_is_decoded(raw: bytes, kind: str) -
 def test_checkpoint_mutants_load_or_are_refused_by_kind(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    """load_policy, the validation of PUT /v1/policy, on 2,000 mutated safetensors files.
+    """load_policy, the validation of PUT /v1/policy, on N_CHECKPOINTS mutated safetensors.
 
     Besides the kinds, no mutant may reach load_policy's catch-all (its log line).
     """
