@@ -63,7 +63,7 @@ class FollowConfig:
     window: int = 4
     """Flow control: episodes in flight beyond the learner's last acknowledgement."""
     credit_timeout_s: float = 5.0
-    """Publish anyway after waiting this long for credit (episodes lost with a router)."""
+    """Publish anyway after waiting this long for credit from a learner we still hear."""
     control_stale_s: float = 2.0
     """Without control for this long the learner counts as gone: wait for it, idle."""
     idle_max_s: float = 1.0
