@@ -122,6 +122,8 @@ class Report:
     server_ready_at_end: bool = False
     orphans: list[int] = field(default_factory=list)
     learner_exit: int | None = None
+    faults: list[str] = field(default_factory=list)
+    """Each kill and restart, seconds into the run."""
     memory_growth_pct: dict[str, float] = field(default_factory=dict)
     """Per long-lived process: RSS at the end against RSS once warm (a third in)."""
     ok_no_loss: bool = False
@@ -344,6 +346,8 @@ def soak(cfg: SoakConfig) -> Report:
                     rep.worker_back_s.append(round(back, 2))
                     pending.remove(item)
         rep.duration_s = round(time.monotonic() - t0, 1)
+        start = time.time() - rep.duration_s
+        rep.faults = [f"{f.time - start:.0f} s: {f.what}" for f in faults]
         # The books: everything published by now must reach the learner.
         until = time.time()
 

@@ -51,6 +51,24 @@ def lattice_taps(
     return crop_taps(centers, thetas, crop_size, shape)
 
 
+def pose_taps(
+    lattice: Lattice,
+    poses: NDArray[np.integer],
+    shape: tuple[int, int],
+    pixel_size: float,
+    origin: tuple[float, float],
+    crop_size: int,
+) -> BilinearTaps:
+    """Taps of the crops of the given lattice poses (flat indices, any shape): the rows
+    of :func:`lattice_taps` at ``poses``, without building the others."""
+    flat = np.asarray(poses, dtype=np.int64).ravel()
+    centers = world_to_pixel(lattice.positions.reshape(-1, 2)[flat], origin, pixel_size)
+    taps = crop_taps(centers, lattice.thetas[flat // lattice.n_positions], crop_size, shape)
+    tail = taps.pixel.shape[1:]
+    shaped = (*np.shape(poses), *tail)
+    return BilinearTaps(taps.pixel.reshape(shaped), taps.weight.reshape(shaped))
+
+
 def action_patches(hm: Heightmap, lattice: Lattice, crop_size: int) -> NDArray[np.float32]:
     """(n_poses, crop, crop) patches; action i uses patch ``i % lattice.n_poses``."""
     taps = lattice_taps(lattice, hm.shape, hm.pixel_size, hm.origin, crop_size)

@@ -127,3 +127,18 @@ def test_trainer_runs_dense_through_a_stage_switch(tmp_path: Path) -> None:
     assert meta.task_options["rotated_lattice"] is True
     assert meta.crop_size == meta.task_options["crop_size"] == 26 == model.crop_size
     DenseDeicticQ(model)  # the saved lattice still admits dense evaluation
+
+
+def test_taken_q_reads_its_poses_without_building_the_lattices_taps() -> None:
+    """Training's taken_q crops only the batch's poses, equal to the lattice-wide taps."""
+    q, _ = _models(17, 6, 8, 2, 26, seed=4)
+    states = _states(2, 26, seed=5)
+    actions = torch.tensor([5, 2 * 17 * 17 * 8 - 1, 1000])
+    with torch.no_grad():
+        few = q.taken_q(states, actions)
+        assert q._taps is None  # noqa: SLF001 (what the test is about: no lattice-wide taps)
+        poses = actions % q.lattice.n_poses
+        small = q.patches(states.image, poses)
+        q.taps()  # now the lattice's, as all_q builds them
+        torch.testing.assert_close(q.patches(states.image, poses), small, rtol=0, atol=0)
+        torch.testing.assert_close(q.taken_q(states, actions), few, rtol=0, atol=0)

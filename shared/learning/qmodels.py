@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from shared.abstraction import AbstractState, lattice_taps
+from shared.abstraction import AbstractState, lattice_taps, pose_taps
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.networks import ConvConfig, DeicticQNet, FlatDuelingQNet
@@ -35,6 +35,11 @@ class StateBatch(NamedTuple):
     """(B,) gripper state theta."""
     held: Tensor | None
     """(B, S, S) held-object patches (k = 2) or None."""
+
+
+POSE_TAPS_MAX = 4096
+"""Up to this many poses per call, :meth:`DeicticQ.patches` builds their taps on the spot
+instead of the lattice's (whose cost is paid once, then kept)."""
 
 
 def read_taps(image: Tensor, index: Tensor, weight: Tensor, batched: bool = False) -> Tensor:
@@ -208,7 +213,19 @@ class DeicticQ(nn.Module):
         )
 
     def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
-        """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M) poses."""
+        """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M) poses.
+
+        A few given poses (a training batch's taken actions) get taps of their own
+        (:func:`shared.abstraction.pose_taps`), so training never builds the whole
+        lattice's (about 370 MB at stage 8); the same numbers either way.
+        """
+        if poses is not None and self._taps is None and poses.numel() <= POSE_TAPS_MAX:
+            im, at = self.image, poses.cpu().numpy()
+            taps = pose_taps(self.lattice, at, im.shape, im.pixel_size, im.origin, self.crop_size)
+            param = next(self.net.parameters())
+            index = torch.from_numpy(taps.pixel).to(param.device)
+            weight = torch.from_numpy(taps.weight).to(param.device, param.dtype)
+            return read_taps(image, index, weight, batched=True)
         index, weight = self.taps()
         if poses is None:
             return read_taps(image, index, weight)
