@@ -295,6 +295,48 @@ def write_csv(path: Path, rows: list[dict[str, object]]) -> None:
         w.writerows(rows)
 
 
+def ship(rows: list[dict[str, object]], runs: Path) -> dict[str, object]:
+    """Ship the table1 deictic policy chosen on validation as shared/policies/block-align,
+    its card holding its test figures; returns the card."""
+    from shared.learning.checkpoint import read_checkpoint, with_card
+    from shared.policies import POLICY_DIR
+
+    seeds = sorted({int(str(r["seed"])) for r in rows if r["condition"] == "table1"})
+    best = {
+        s: json.loads((runs / "table1" / f"deictic-seed{s}" / "best.json").read_text())
+        for s in seeds
+    }
+    seed = max(seeds, key=lambda s: (best[s]["stage"], best[s]["validation_success"], -s))
+    d = runs / "table1" / f"deictic-seed{seed}"
+    mine = {
+        str(r["test"]): r
+        for r in rows
+        if (r["condition"], r["arm"], r["seed"]) == ("table1", "deictic", seed)
+    }
+    meta = read_checkpoint(d / "best.safetensors")[1]
+    settings = json.loads((d / "settings.json").read_text())
+    on, off = mine["on-lattice"], mine["off-lattice"]
+    card: dict[str, object] = {
+        "task": "block-align",
+        "stage": meta.task_options.get("stage"),
+        "recipe": settings["recipe"]["name"],
+        "seed": seed,
+        "train_command": on["train_command"],
+        "code_version": meta.code_version,
+        "test_success": on["success"],
+        "test_ci95": [on["ci_low"], on["ci_high"]],
+        "test_episodes": on["episodes"],
+        "test_condition": "split test, stream test, stage 8, objects on the lattice",
+        "off_lattice_success": off["success"],
+        "off_lattice_ci95": [off["ci_low"], off["ci_high"]],
+        "chosen_on": f"validation: {json.dumps(best[seed])}",
+        "train_episodes": on["train_episodes"],
+        "env_steps": on["env_steps"],
+    }
+    with_card(d / "best.safetensors", POLICY_DIR / "block-align.safetensors", card)
+    return card
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--conditions", nargs="+", default=["table1", "pose"], choices=CONDITIONS)
@@ -305,6 +347,9 @@ def main() -> None:
     ap.add_argument("--test-episodes", type=int, default=200)
     ap.add_argument("--jobs", type=int, default=2, help="runs at once (one core each)")
     ap.add_argument("--eval-only", action="store_true", help="test finished runs; train none")
+    ap.add_argument(
+        "--ship", action="store_true", help="ship table1's deictic policy in shared/policies"
+    )
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     jobs = [(c, arm, s) for c in a.conditions for arm in a.arms for s in a.seeds]
@@ -326,6 +371,8 @@ def main() -> None:
             f"{s['condition']}/{s['arm']}": s["max_late_validation_sd"] for s in summary
         },
     }
+    if a.ship:
+        headline["shipped"] = ship(rows, a.runs)
     print(json.dumps(headline))
 
 

@@ -113,6 +113,15 @@ def cmd_eval(a: argparse.Namespace) -> int:
     from shared.tasks import make_task
     from workers.evaluate import rollout
 
+    if a.policy is None and a.checkpoint is None:
+        from shared.policies import shipped_policy
+
+        if a.task is None:
+            raise UsageError("give --checkpoint, --policy oracle, or --task (its shipped policy)")
+        try:
+            a.checkpoint = shipped_policy(a.task)
+        except LookupError as e:
+            raise UsageError(str(e)) from None
     if a.policy == "oracle":
         if a.task is None:
             raise UsageError("--policy oracle needs --task")

@@ -46,8 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     dcli.add_worker_args(sub.add_parser("worker", help="an actor: acts for a learner over Zenoh"))
 
     e = sub.add_parser("eval", help="greedy rollouts; prints JSON")
-    src = e.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", type=existing_file)
+    src = e.add_mutually_exclusive_group()
+    src.add_argument(
+        "--checkpoint", type=existing_file, help="default: the policy shipped for --task"
+    )
     src.add_argument(
         "--policy", choices=("oracle",), help="a built-in policy instead of a checkpoint"
     )

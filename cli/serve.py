@@ -21,6 +21,10 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
         "--checkpoint", type=Path, help="the default policy's checkpoint (DEICTIC_CHECKPOINT)"
     )
     s.add_argument(
+        "--task",
+        help="serve the policy shipped for this task (shared/policies) when no --checkpoint",
+    )
+    s.add_argument(
         "--policy",
         action="append",
         metavar="NAME=PATH",
@@ -55,6 +59,13 @@ def run_serve(a: argparse.Namespace) -> int:
     from server.serving import build_state
     from server.settings import ServerSettings
 
+    if a.task is not None and a.checkpoint is None:
+        from shared.policies import shipped_policy
+
+        try:
+            a.checkpoint = shipped_policy(a.task)
+        except LookupError as e:
+            raise UsageError(str(e)) from None
     policies: dict[str, Path] = {}
     for item in a.policy or ():
         name, sep, path = item.partition("=")

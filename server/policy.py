@@ -118,6 +118,7 @@ class ServedModel:
             heightmap=self.heightmap,
             loaded_at=self.loaded_at,
             history=history,
+            card=self.meta.card,
         )
 
     def answer(self, inp: ActInput, codec: StateTokenCodec) -> ActResponse:

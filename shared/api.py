@@ -168,6 +168,11 @@ class PolicyInfo(_Strict):
     code_version: str
     loaded_at: float = Field(description="unix time the version was loaded")
     history: list[str] = Field(description="kept versions, oldest first; the last is serving")
+    card: dict[str, Any] | None = Field(
+        default=None,
+        description="model card of a shipped policy (task, stage, recipe, seed, training "
+        "command, code version, held-out success with its interval); null for others",
+    )
 
 
 class PolicyList(_Strict):

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +51,9 @@ class CheckpointMeta:
     """Options the task was built with (e.g. its curriculum stage)."""
     code_version: str = __version__
     format_version: int = FORMAT_VERSION
+    card: dict[str, Any] | None = None
+    """A shipped policy's model card (task, stage, recipe, seed, training command, code
+    version, held-out success with its interval; :func:`with_card`); None otherwise."""
 
     # The spec's fields, read through (what most consumers look at).
     @property
@@ -67,6 +70,8 @@ class CheckpointMeta:
 
     def to_json(self) -> str:
         d = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "spec"}
+        if d["card"] is None:
+            del d["card"]  # a training checkpoint's header is as it always was
         return json.dumps({**self.spec.to_dict(), **d}, separators=(",", ":"))
 
     @classmethod
@@ -88,17 +93,30 @@ class CheckpointMeta:
 
 def save_checkpoint(path: str | Path, model: QFunction, meta: CheckpointMeta) -> None:
     """Write weights and metadata atomically: a reader never sees half a file."""
-    path = Path(path)
+    _write(
+        Path(path), {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}, meta
+    )
+
+
+def _write(path: Path, tensors: dict[str, torch.Tensor], meta: CheckpointMeta) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         save_file(tensors, tmp, metadata={META_KEY: meta.to_json()})
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600: others (a server's user) read it too
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def with_card(src: str | Path, dst: str | Path, card: dict[str, Any]) -> CheckpointMeta:
+    """Copy checkpoint ``src`` to ``dst`` with ``card`` in its metadata (a shipped policy)."""
+    tensors, meta = read_checkpoint(src)
+    meta = replace(meta, card=dict(card))
+    _write(Path(dst), tensors, meta)
+    return meta
 
 
 def read_checkpoint(path: str | Path) -> tuple[dict[str, torch.Tensor], CheckpointMeta]:
