@@ -77,6 +77,9 @@ class SoakConfig:
     checkpoint_every: int = 150
     """Learner updates between checkpoints (each one pushed to the server)."""
     seed: int = 0
+    stage: int = 0
+    """Train one stage without the curriculum (a constant workload, for memory); 0: the
+    recipe's curriculum, whose growing lattices legitimately grow every process."""
     out: Path = Path("benchmarks/out/soak")
 
 
@@ -102,6 +105,10 @@ class Report:
     published: int = 0
     received: int = 0
     accepted_twice: int = 0
+    """Episodes one learner process accepted twice."""
+    recovered: int = 0
+    """Episodes a restarted learner took again: the dead one had them after its last
+    checkpoint (so not in the restored replay) and their workers sent them again."""
     lost_in_flight: int = 0
     lost: int = 0
     outcomes: dict[str, int] = field(default_factory=dict)
@@ -188,6 +195,7 @@ class Stack:
                 "--checkpoint-every", str(c.checkpoint_every), "--no-tensorboard",
                 "--no-progress", "--publish-to", self.url,
                 "--publish-token-file", str(self.token_file),
+                *(("--no-curriculum", "--stage", str(c.stage)) if c.stage else ()),
             ],
         )  # fmt: skip
 
@@ -360,7 +368,8 @@ def soak(cfg: SoakConfig) -> Report:
         with contextlib.suppress(RuntimeError):  # what is still missing is reported below
             wait_for("the learner's books to balance", lambda: books().lost == 0, 60)
         books_now = books()
-        for name in ("published", "received", "accepted_twice", "lost_in_flight", "lost"):
+        names = ("published", "received", "accepted_twice", "recovered", "lost_in_flight", "lost")
+        for name in names:
             setattr(rep, name, getattr(books_now, name))
         rep.outcomes = books_now.outcomes
         rep.worker_back_s += [float("inf")] * len(pending)
@@ -525,6 +534,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=SoakConfig.workers)
     ap.add_argument("--duration", type=float, default=SoakConfig.duration_s)
     ap.add_argument("--worker-kill-mean", type=float, default=SoakConfig.worker_kill_mean_s)
+    ap.add_argument("--stage", type=int, default=SoakConfig.stage)
     ap.add_argument("--out", type=Path, default=SoakConfig.out)
     a = ap.parse_args()
     cfg = SoakConfig(
@@ -532,6 +542,7 @@ def main() -> int:
         workers=a.workers,
         duration_s=a.duration,
         worker_kill_mean_s=a.worker_kill_mean,
+        stage=a.stage,
         out=a.out,
     )
     cfg.out.mkdir(parents=True, exist_ok=True)

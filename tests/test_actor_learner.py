@@ -150,6 +150,7 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
         counters = (lrn.trainer.dqn.updates, lrn.episodes, lrn.trainer.env_steps)
         version = lrn.weights_version
         replay = lrn.trainer.replay.state_dict()
+        assert lrn.handle(episode_msg(20, side, steps=5))  # after the checkpoint: lost below
     finally:
         lrn.close()
     again = learner(tmp_path, free_port())
@@ -171,6 +172,11 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
         for k, v in replay.items():
             np.testing.assert_array_equal(restored[k], v)
         again.trainer.replay.sample(10, np.random.default_rng(0))
+        # A worker resends what it has no ack for: the restored replay's episodes are
+        # duplicates, the one taken after the checkpoint (lost with it) is taken again.
+        assert not again.handle(episode_msg(19, side, steps=5))
+        assert again.stats["duplicates"] == 1
+        assert again.handle(episode_msg(20, side, steps=5))
     finally:
         again.close()
     assert (tmp_path / "metrics.before-30.csv").is_file()  # the old episode log is kept

@@ -5,7 +5,10 @@ Each worker started with ``--ledger`` writes one row per episode it published
 decoded and what became of it (``workers.learner.EPISODE_FIELDS``), appended
 across restarts. :func:`audit` matches the two by (worker id, incarnation, seq):
 an episode is *lost* when it was published and never reached any learner, a
-*duplicate* when a learner accepted it more than once. A publish within
+*duplicate* when one learner process accepted it more than once. An episode a
+restarted learner accepts again was lost with the dead one's replay (taken
+after its last checkpoint, which holds what its replay had) and sent again by
+its worker: *recovered*, not a duplicate. A publish within
 ``grace_s`` of a fault (:class:`Fault`) may die with it: just before, in the
 sockets of a killed process; just after a learner or router went, until the
 workers notice its control has stopped (``FollowConfig.control_stale_s``) and
@@ -55,7 +58,9 @@ class AuditReport:
     outcomes: dict[str, int] = field(default_factory=dict)
     """Learner rows by outcome ('accepted', 'stale', 'duplicates', ...)."""
     accepted_twice: int = 0
-    """Episodes accepted more than once (0 when deduplication works)."""
+    """Episodes one learner process accepted more than once (0 when dedup works)."""
+    recovered: int = 0
+    """Episodes a later learner process accepted again (resent after a restart)."""
     lost_in_flight: int = 0
     """Published within ``grace_s`` of a fault that could take them, never received."""
     lost: int = 0
@@ -78,8 +83,8 @@ def read_ledgers(paths: Iterable[Path]) -> list[Published]:
     return rows
 
 
-def read_learner(path: Path) -> list[tuple[EpisodeId, str]]:
-    """(episode id, outcome) of every complete row of a learner's ``episodes.csv``."""
+def read_learner(path: Path) -> list[tuple[EpisodeId, str, str]]:
+    """(episode id, outcome, learner id) of every complete row of ``episodes.csv``."""
     rows = []
     with path.open(newline="") as f:
         for r in csv.DictReader(f):
@@ -88,25 +93,30 @@ def read_learner(path: Path) -> list[tuple[EpisodeId, str]]:
             except (KeyError, TypeError, ValueError):
                 continue
             if r.get("outcome"):
-                rows.append((ident, r["outcome"]))
+                rows.append((ident, r["outcome"], r.get("learner_id") or ""))
     return rows
 
 
 def audit(
     published: list[Published],
-    learner: list[tuple[EpisodeId, str]],
+    learner: list[tuple[EpisodeId, str, str]],
     faults: Iterable[Fault] = (),
     grace_s: float = 3.0,
 ) -> AuditReport:
     """Match published against received episodes; see the module docstring."""
     faults = list(faults)
-    seen = {ident for ident, _ in learner}
-    accepted = Counter(ident for ident, outcome in learner if outcome == "accepted")
+    seen = {ident for ident, _, _ in learner}
+    taken = [(ident, who) for ident, outcome, who in learner if outcome == "accepted"]
+    by_learner = Counter(taken)
+    learners: dict[EpisodeId, set[str]] = {}
+    for ident, who in taken:
+        learners.setdefault(ident, set()).add(who)
     rep = AuditReport(
         published=len(published),
         received=sum(p.id in seen for p in published),
-        outcomes=dict(Counter(outcome for _, outcome in learner)),
-        accepted_twice=sum(n > 1 for n in accepted.values()),
+        outcomes=dict(Counter(outcome for _, outcome, _ in learner)),
+        accepted_twice=sum(n > 1 for n in by_learner.values()),
+        recovered=sum(len(w) - 1 for w in learners.values()),
     )
     for p in published:
         if p.id in seen:

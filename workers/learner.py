@@ -78,10 +78,22 @@ from workers.wire import (
 STATE_FILE = "learner_state.safetensors"
 POLICY_FILE = "checkpoint.safetensors"
 REPLAY_FILE = "replay.safetensors"
+STREAM_SEP = "|"
+"""Between worker id and incarnation in the saved dedup state (ids are key-safe)."""
 EPISODES_FILE = "episodes.csv"
 """One row per decoded transitions message and what became of it (appended across
 restarts): the learner's side of an episode audit (benchmarks/soak.py)."""
-EPISODE_FIELDS = ("time", "worker_id", "incarnation", "seq", "stage", "steps", "outcome", "episode")
+EPISODE_FIELDS = (
+    "time",
+    "worker_id",
+    "incarnation",
+    "seq",
+    "stage",
+    "steps",
+    "outcome",
+    "episode",
+    "learner_id",
+)
 """``episode``: the learner's episode count after the message (accepted ones count)."""
 LEARNER_FIELDS = (
     "wall_s",
@@ -181,6 +193,13 @@ class _Seen:
 
     WINDOW = 4096
 
+    def to_json(self) -> list[Any]:
+        return [self.top, sorted(self.recent)]
+
+    @classmethod
+    def from_json(cls, d: list[Any]) -> _Seen:
+        return cls(int(d[0]), {int(x) for x in d[1]})
+
     def add(self, seq: int) -> bool:
         """True when ``seq`` is new."""
         if seq in self.recent or seq <= self.top - self.WINDOW:
@@ -233,7 +252,18 @@ class Learner:
         # Restored rows were sampled before: they pass learning-starts, not the target.
         self.limiter.inserted(min(self.replay_restored, rate.min_inserts))
         self.stats: Counter[str] = new_stats()
-        self._seen: dict[tuple[str, int], _Seen] = {}
+        self._inserted: dict[tuple[str, int], _Seen] = {}
+        """The episodes the replay holds, by stream: saved with each checkpoint, so a
+        restarted learner drops a resent episode its restored replay has and takes one
+        the dead learner had taken after its last checkpoint (lost with it)."""
+        if state is not None:
+            for key, d in state.extra.get("inserted", {}).items():
+                worker, _, inc = key.rpartition(STREAM_SEP)
+                self._inserted[(worker, int(inc))] = _Seen.from_json(d)
+        self._seen: dict[tuple[str, int], _Seen] = {
+            k: _Seen.from_json(v.to_json()) for k, v in self._inserted.items()
+        }
+        """Every episode decoded since start (and those restored): the dedup on arrival."""
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
         self._interrupted = threading.Event()
@@ -369,6 +399,7 @@ class Learner:
                 "steps": m.steps,
                 "outcome": outcome,
                 "episode": self.episodes,
+                "learner_id": self.learner_id,
             }
         )
         return outcome == "accepted"
@@ -417,6 +448,7 @@ class Learner:
     def _insert(self, msg: TransitionsMsg) -> None:
         m, t = msg.meta, self.trainer
         t.replay.add(msg.transitions, msg.priority)
+        self._inserted.setdefault((m.worker_id, m.incarnation), _Seen()).add(m.seq)
         t.observe_selections(msg.transitions, msg.q_max)
         self.limiter.inserted(m.steps)
         self.stats["accepted"] += 1
@@ -499,7 +531,14 @@ class Learner:
                 epsilon=self.epsilon,
                 weights_version=self.weights_version,
             )
-            save_state(self.out / STATE_FILE, self._modules(), self._optimizers(), counters)
+            inserted = {f"{w}{STREAM_SEP}{i}": v.to_json() for (w, i), v in self._inserted.items()}
+            save_state(
+                self.out / STATE_FILE,
+                self._modules(),
+                self._optimizers(),
+                counters,
+                {"inserted": inserted},
+            )
             replay = self.trainer.replay
             rows = int(self.cfg.replay_checkpoint_mb * 2**20) // max(replay.row_nbytes, 1)
             rows_state = replay.state_dict(rows) if rows > 0 else None

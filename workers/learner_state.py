@@ -22,7 +22,7 @@ import os
 import tempfile
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -94,8 +94,9 @@ def save_state(
     modules: dict[str, torch.nn.Module],
     optimizers: dict[str, torch.optim.Optimizer],
     counters: Counters,
+    extra: dict[str, Any] | None = None,
 ) -> None:
-    """Write modules, optimizers and counters atomically to ``path``."""
+    """Write modules, optimizers, counters and ``extra`` (JSON) atomically to ``path``."""
     tensors: dict[str, torch.Tensor] = {}
     for name, m in modules.items():
         for k, v in m.state_dict().items():
@@ -105,7 +106,12 @@ def save_state(
         t, rest = flatten_optimizer(name, opt)
         tensors.update(t)
         optim[name] = rest
-    meta = {"version": STATE_VERSION, "counters": asdict(counters), "optim": optim}
+    meta = {
+        "version": STATE_VERSION,
+        "counters": asdict(counters),
+        "optim": optim,
+        "extra": extra or {},
+    }
     _atomic(path, lambda tmp: save_file(tensors, tmp, metadata={STATE_KEY: json.dumps(meta)}))
 
 
@@ -185,6 +191,8 @@ class LoadedState:
     counters: Counters
     tensors: dict[str, torch.Tensor]
     optim: dict[str, Any]
+    extra: dict[str, Any] = field(default_factory=dict)
+    """What the writer added as JSON (the learner: the episodes its replay holds)."""
 
     def module(self, name: str) -> dict[str, torch.Tensor]:
         prefix = f"{name}/"
@@ -215,6 +223,7 @@ def load_state(path: Path) -> LoadedState:
         meta = json.loads(header[STATE_KEY])
         if meta.get("version") != STATE_VERSION:
             raise LearnerStateError(f"learner state version {meta.get('version')!r}")
-        return LoadedState(Counters(**meta["counters"]), tensors, meta["optim"])
+        extra = meta.get("extra") or {}
+        return LoadedState(Counters(**meta["counters"]), tensors, meta["optim"], dict(extra))
     except (SafetensorError, OSError, KeyError, TypeError, json.JSONDecodeError) as e:
         raise LearnerStateError(f"{path}: {e}") from e
