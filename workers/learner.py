@@ -294,6 +294,9 @@ class Learner:
         self._sub = self.session.declare_subscriber(self.keys.all_transitions, self._on_sample)
         self._ingest = threading.Thread(target=self._ingest_loop, name="ingest", daemon=True)
         self._ingest.start()
+        self._said_stop = False
+        self._heartbeat = threading.Thread(target=self._control_loop, name="control", daemon=True)
+        self._heartbeat.start()
 
     # ----- Zenoh callbacks: hand over bytes, nothing else -----
     def _on_sample(self, sample: zenoh.Sample) -> None:
@@ -389,6 +392,11 @@ class Learner:
             return False
         outcome = self._take(msg)
         m = msg.meta
+        # Acknowledged once handled, not on arrival: an episode still waiting for room
+        # when the learner dies must stay unacknowledged, so its worker sends it again.
+        prev = self._acks.get(m.worker_id)
+        if prev is None or prev[0] != m.incarnation or m.seq > prev[1]:
+            self._acks[m.worker_id] = (m.incarnation, m.seq)  # a resend never acks backwards
         self._episodes_log.write(
             {
                 "time": f"{time.time():.3f}",
@@ -409,9 +417,6 @@ class Learner:
         what became of it ('accepted', 'duplicates', 'late', 'stale', 'malformed'), or
         'stopped' when the run ended while it waited for room."""
         s, m = self.stats, msg.meta
-        prev = self._acks.get(m.worker_id)
-        if prev is None or prev[0] != m.incarnation or m.seq > prev[1]:
-            self._acks[m.worker_id] = (m.incarnation, m.seq)  # a resend never acks backwards
         if not self._seen.setdefault((m.worker_id, m.incarnation), _Seen()).add(m.seq):
             outcome = "duplicates"
         elif self.episodes >= self.cfg.train.episodes:
@@ -497,7 +502,21 @@ class Learner:
         self._weights_pub.put(raw)
         self.publish_control()
 
+    def _control_loop(self) -> None:
+        """Control every ``control_every_s``, from its own thread: a checkpoint, a push to
+        the policy server or an evaluation in the main loop never silences it (workers
+        take 2 s without control for a learner gone)."""
+        while not self._stop.wait(self.cfg.control_every_s):
+            try:
+                self.publish_control()
+            except Exception:  # a glitch must not end the heartbeat
+                log.exception("control: unexpected error publishing control (going on)")
+
     def publish_control(self, stop: bool = False) -> None:
+        """Tell the workers task, stage, epsilon, progress and acks; once ``stop`` was
+        said, every later control says it too."""
+        self._said_stop = self._said_stop or stop
+        stop = self._said_stop
         t = self.cfg.train
         meta = ControlMeta(
             learner_id=self.learner_id,
@@ -573,7 +592,7 @@ class Learner:
             unit="ep",
             disable=not tcfg.progress,
         )
-        last_control = last_status = time.monotonic()
+        last_status = time.monotonic()
         last_counts = (self.trainer.dqn.updates, self.trainer.env_steps)
         evals_done = self.episodes // tcfg.eval_every if tcfg.eval_every else 0
         try:
@@ -592,9 +611,8 @@ class Learner:
                     with self.lock:
                         self._last_eval = self.trainer.evaluate(self.episodes)
                 now = time.monotonic()
-                if now - last_control >= self.cfg.control_every_s:
-                    last_control = now
-                    self.publish_control()
+                if not self._heartbeat.is_alive():
+                    raise RuntimeError("the control thread ended: workers would think us gone")
                 if now - last_status >= self.cfg.status_every_s:
                     counts = (self.trainer.dqn.updates, self.trainer.env_steps)
                     rates = [
@@ -694,6 +712,7 @@ class Learner:
         self._stop.set()
         self.limiter.close()
         self._ingest.join(timeout=5)
+        self._heartbeat.join(timeout=5)
         try:
             self.session.close()
         finally:
