@@ -14,15 +14,14 @@ import torch
 from server_harness import make_checkpoint
 
 from shared.abstraction import HistoryTracker
-from shared.learning.checkpoint import read_checkpoint, with_card
+from shared.heightmap import HeightmapContract
+from shared.learning.checkpoint import load_model, read_checkpoint, with_card
 from shared.learning.policy import QPolicy
 from shared.learning.qmodels import retarget
 from shared.learning.spec import evaluator
 from shared.net import free_port, wait_ready
 from shared.policies import shipped_policy, shipped_tasks
 from shared.tasks import TASKS, make_task
-from shared.heightmap import HeightmapContract
-from shared.learning.checkpoint import load_model
 from workers.evaluate import rollout
 
 DEICTIC = Path(sys.executable).with_name("deictic")
@@ -53,7 +52,7 @@ def test_a_shipped_policy_matches_its_card_and_solves_its_task(task: str) -> Non
     assert task in TASKS and TASKS[task].simulated
     model, meta = load_model(shipped_policy(task))
     card = meta.card
-    assert card is not None and CARD_KEYS <= set(card), card
+    assert card is not None and set(card) >= CARD_KEYS, card
     assert card["task"] == meta.task == task
     assert card["stage"] == meta.task_options.get("stage")
     assert card["code_version"] == meta.code_version
