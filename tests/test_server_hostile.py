@@ -3,6 +3,7 @@ leave the old version serving (a uvicorn server on a free loopback port)."""
 
 from __future__ import annotations
 
+import gc
 import json
 import socket
 import struct
@@ -203,6 +204,10 @@ def test_livez_answers_within_100ms_while_hostile_uploads_are_in_flight(
     for t in threads:
         t.start()
     latencies = []
+    # The server's latency, not this process's: a full collection of the test run's
+    # heap (hundreds of ms after minutes of tests) would stall the sampling thread.
+    gc.collect()
+    gc.disable()
     try:
         time.sleep(0.3)
         with httpx.Client(base_url=url, timeout=5) as c:
@@ -213,6 +218,7 @@ def test_livez_answers_within_100ms_while_hostile_uploads_are_in_flight(
                 latencies.append(time.perf_counter() - t0)
                 time.sleep(0.02)
     finally:
+        gc.enable()
         stop.set()
         for t in threads:
             t.join()
