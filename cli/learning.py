@@ -8,7 +8,7 @@ import signal
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from cli.options import UsageError, task_options, train_config
+from cli.options import UsageError, shipped_checkpoint, task_options, train_config
 from shared.heightmap import HeightmapContract
 from shared.tasks import TASKS
 
@@ -114,14 +114,9 @@ def cmd_eval(a: argparse.Namespace) -> int:
     from workers.evaluate import rollout
 
     if a.policy is None and a.checkpoint is None:
-        from shared.policies import shipped_policy
-
         if a.task is None:
             raise UsageError("give --checkpoint, --policy oracle, or --task (its shipped policy)")
-        try:
-            a.checkpoint = shipped_policy(a.task)
-        except LookupError as e:
-            raise UsageError(str(e)) from None
+        a.checkpoint = shipped_checkpoint(a.task)
     if a.policy == "oracle":
         if a.task is None:
             raise UsageError("--policy oracle needs --task")

@@ -102,6 +102,16 @@ def task_options(a: argparse.Namespace) -> dict[str, object]:
     return opts
 
 
+def shipped_checkpoint(task: str) -> Path:
+    """The policy shipped for ``task`` (shared/policies); UsageError naming those there are."""
+    from shared.policies import shipped_policy
+
+    try:
+        return shipped_policy(task)
+    except LookupError as e:
+        raise UsageError(str(e)) from None
+
+
 def add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help="auto (GPU if present), cpu or cuda")
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")

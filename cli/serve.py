@@ -52,7 +52,7 @@ def run_serve(a: argparse.Namespace) -> int:
     import uvicorn
     from pydantic import ValidationError
 
-    from cli.options import UsageError
+    from cli.options import UsageError, shipped_checkpoint
     from server.app import create_app
     from server.observability import configure_json_logging
     from server.policy import PolicyRejected
@@ -60,12 +60,7 @@ def run_serve(a: argparse.Namespace) -> int:
     from server.settings import ServerSettings
 
     if a.task is not None and a.checkpoint is None:
-        from shared.policies import shipped_policy
-
-        try:
-            a.checkpoint = shipped_policy(a.task)
-        except LookupError as e:
-            raise UsageError(str(e)) from None
+        a.checkpoint = shipped_checkpoint(a.task)
     policies: dict[str, Path] = {}
     for item in a.policy or ():
         name, sep, path = item.partition("=")

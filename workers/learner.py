@@ -200,6 +200,9 @@ class _Seen:
     def from_json(cls, d: list[Any]) -> _Seen:
         return cls(int(d[0]), {int(x) for x in d[1]})
 
+    def copy(self) -> _Seen:
+        return _Seen(self.top, set(self.recent))
+
     def add(self, seq: int) -> bool:
         """True when ``seq`` is new."""
         if seq in self.recent or seq <= self.top - self.WINDOW:
@@ -260,9 +263,7 @@ class Learner:
             for key, d in state.extra.get("inserted", {}).items():
                 worker, _, inc = key.rpartition(STREAM_SEP)
                 self._inserted[(worker, int(inc))] = _Seen.from_json(d)
-        self._seen: dict[tuple[str, int], _Seen] = {
-            k: _Seen.from_json(v.to_json()) for k, v in self._inserted.items()
-        }
+        self._seen: dict[tuple[str, int], _Seen] = {k: v.copy() for k, v in self._inserted.items()}
         """Every episode decoded since start (and those restored): the dedup on arrival."""
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=cfg.queue_size)
         self._stop = threading.Event()
@@ -666,7 +667,7 @@ class Learner:
             "loss": f"{np.mean(self._losses):.6g}" if self._losses else "",
             "weights_version": self.weights_version,
             "queue_depth": self._queue.qsize(),
-            "replay": len(self.trainer.replay),
+            "replay": len(replay),
             "rss_mb": resident_mb(),
             "replay_mb": round(len(replay) * replay.row_nbytes / 2**20, 1),
             **{k: v for k, v in s.items() if k in LEARNER_FIELDS},

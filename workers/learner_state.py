@@ -18,10 +18,7 @@ that arrived after the last checkpoint.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +30,8 @@ from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load_file as load_numpy
 from safetensors.numpy import save_file as save_numpy
 from safetensors.torch import load_file, save_file
+
+from shared.atomic import atomic_write
 
 STATE_KEY = "deictic_learner"
 STATE_VERSION = 1
@@ -112,20 +111,7 @@ def save_state(
         "optim": optim,
         "extra": extra or {},
     }
-    _atomic(path, lambda tmp: save_file(tensors, tmp, metadata={STATE_KEY: json.dumps(meta)}))
-
-
-def _atomic(path: Path, write: Callable[[str], None]) -> None:
-    """``write`` a temporary file beside ``path`` and move it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata={STATE_KEY: json.dumps(meta)}))
 
 
 def save_replay(path: Path, state: dict[str, NDArray[Any]], counters: Counters) -> None:
@@ -150,9 +136,9 @@ def save_replay(path: Path, state: dict[str, NDArray[Any]], counters: Counters) 
             with open(tmp, "wb") as f:  # a file object: savez would append ".npz"
                 np.savez_compressed(f, **columns)
 
-        _atomic(path, write)
+        atomic_write(path, write)
         return
-    _atomic(path, lambda tmp: save_numpy(arrays, tmp, metadata={REPLAY_KEY: json.dumps(meta)}))
+    atomic_write(path, lambda tmp: save_numpy(arrays, tmp, metadata={REPLAY_KEY: json.dumps(meta)}))
 
 
 def load_replay(path: Path) -> tuple[dict[str, NDArray[Any]], Counters]:
@@ -167,9 +153,7 @@ def load_replay(path: Path) -> tuple[dict[str, NDArray[Any]], Counters]:
                 header = f.metadata() or {}
             meta = json.loads(header[REPLAY_KEY])
             arrays = load_numpy(str(path))
-        if meta.get("version") != REPLAY_VERSION:
-            raise LearnerStateError(f"replay state version {meta.get('version')!r}")
-        return arrays, Counters(**meta["counters"])
+        version, counters = meta.get("version"), Counters(**meta["counters"])
     except (
         SafetensorError,
         OSError,
@@ -177,11 +161,11 @@ def load_replay(path: Path) -> tuple[dict[str, NDArray[Any]], Counters]:
         TypeError,
         ValueError,
         zipfile.BadZipFile,
-        json.JSONDecodeError,
     ) as e:
-        if isinstance(e, LearnerStateError):
-            raise
         raise LearnerStateError(f"{path}: {e}") from e
+    if version != REPLAY_VERSION:
+        raise LearnerStateError(f"replay state version {version!r}")
+    return arrays, counters
 
 
 @dataclass(frozen=True, eq=False)

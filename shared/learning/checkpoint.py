@@ -10,8 +10,6 @@ from a stranger cannot execute code.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -21,6 +19,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from shared import __version__
+from shared.atomic import atomic_write
 from shared.learning.qmodels import QFunction
 from shared.learning.spec import ModelSpec
 
@@ -99,16 +98,9 @@ def save_checkpoint(path: str | Path, model: QFunction, meta: CheckpointMeta) ->
 
 
 def _write(path: Path, tensors: dict[str, torch.Tensor], meta: CheckpointMeta) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={META_KEY: meta.to_json()})
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600: others (a server's user) read it too
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    header = {META_KEY: meta.to_json()}
+    # 0644: others (a server running as its own user) read it too.
+    atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=header), 0o644)
 
 
 def with_card(src: str | Path, dst: str | Path, card: dict[str, Any]) -> CheckpointMeta:
