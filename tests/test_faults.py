@@ -22,7 +22,7 @@ import pytest
 import zenoh
 
 from shared.net import free_port
-from workers.actor import FollowConfig
+from workers.actor import UNACKED_MAX
 from workers.audit import AuditReport, Fault, audit, read_learner, read_ledgers
 from workers.learner_state import load_state
 from workers.transport import Keys, TransportConfig, open_session
@@ -232,7 +232,9 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
             print(f"faults: {faults}\naudit: {books()}")
         rep = books()
         assert rep.accepted_twice == 0, rep
-        assert rep.lost_in_flight <= FollowConfig().window + 1, rep  # the killed worker's
+        # Only the killed worker's unacknowledged episodes (past the credit window after a
+        # credit timeout, so bounded by what a worker keeps for a resend).
+        assert rep.lost_in_flight <= UNACKED_MAX, rep
         assert rep.outcomes.get("duplicates", 0) >= 1, rep  # the one this test sent again
         assert rep.received > 50, rep
 
