@@ -245,8 +245,10 @@ def test_embedded_train_with_two_workers_learns_grid_disk(tmp_path: Path) -> Non
             "grid-disk-5",
             "--workers",
             "2",
+            # 600, not 300: at 300 the greedy policy still fails one scene in ten on some
+            # schedules of the two workers (0.88-0.90 in 2 of 6 runs); at 600, 1.00 in 5 of 5.
             "--episodes",
-            "300",
+            "600",
             "--eval-every",
             "100",
             "--out",
