@@ -31,15 +31,11 @@ under ``--out`` and prints one JSON object last.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
 import os
 import platform
 import statistics
 import subprocess
-import sys
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +45,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import run_dirs  # noqa: E402
+from run_dirs import deictic_cmd, read_csv, stage_reached, t_interval, write_csv  # noqa: E402
 
 from workers.curves import moving_average  # noqa: E402
 
@@ -95,15 +93,7 @@ CONDITIONS = {
         (("stage5", ("--split", "test", "--stage", "5")),),
     ),
 }
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
-"""Two-sided 95% Student t quantiles by degrees of freedom (seeds - 1)."""
 WINDOW = 100
-
-
-def deictic_cmd() -> list[str]:
-    """The console script next to this interpreter (the venv's), else on PATH."""
-    exe = Path(sys.executable).parent / "deictic"
-    return [str(exe)] if exe.exists() else ["deictic"]
 
 
 def train_command(cond: str, arm: str, seed: int, d: Path) -> list[str]:
@@ -117,20 +107,7 @@ def train_command(cond: str, arm: str, seed: int, d: Path) -> list[str]:
 
 def train(cond: str, arm: str, seed: int, d: Path) -> dict[str, object]:
     """Train one run unless it finished before (``train.json``); its summary."""
-    done = d / "train.json"
-    if done.exists():
-        return dict(json.loads(done.read_text()))
-    d.mkdir(parents=True, exist_ok=True)
-    cmd = train_command(cond, arm, seed, d)
-    t0 = time.perf_counter()
-    with open(d / "train.log", "a") as log:
-        proc = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=log, text=True, check=False)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode} (see {d / 'train.log'})")
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
-    summary = {**result, "command": " ".join(cmd), "run_wall_s": round(time.perf_counter() - t0)}
-    done.write_text(json.dumps(summary, indent=1) + "\n")
-    return summary
+    return run_dirs.train(train_command(cond, arm, seed, d), d)
 
 
 def evaluate(d: Path, seed: int, flags: tuple[str, ...], episodes: int) -> dict[str, object]:
@@ -150,11 +127,6 @@ def evaluate(d: Path, seed: int, flags: tuple[str, ...], episodes: int) -> dict[
     return {**json.loads(proc.stdout.strip().splitlines()[-1]), "command": " ".join(cmd)}
 
 
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def stability(d: Path, final_stage: int) -> tuple[float | None, float | None, int | None]:
     """(mean, sd, first episode) of the validation evaluations in the last third of the
     run after ``final_stage`` was reached; Nones if it never was."""
@@ -164,17 +136,6 @@ def stability(d: Path, final_stage: int) -> tuple[float | None, float | None, in
     tail = rows[len(rows) - max(len(rows) // 3, 2) :]
     vals = [float(r["greedy_success"]) for r in tail]
     return statistics.fmean(vals), statistics.stdev(vals), int(tail[0]["episode"])
-
-
-def stage_reached(d: Path) -> tuple[int, dict[int, int], float]:
-    """(last stage, first episode of each stage, wall seconds when the last was reached)."""
-    first: dict[int, int] = {}
-    for r in read_csv(d / "metrics.csv"):
-        first.setdefault(int(r["stage"] or 0), int(r["episode"]))
-    last = max(first)
-    evals = [r for r in read_csv(d / "eval.csv") if int(r["stage"] or 0) == last]
-    wall = float(evals[0]["wall_s"]) if evals else float("nan")
-    return last, first, wall
 
 
 def judged_at(flags: tuple[str, ...], last: int) -> tuple[str, ...]:
@@ -226,15 +187,6 @@ def run_one(cond: str, arm: str, seed: int, a: argparse.Namespace) -> list[dict[
     return rows
 
 
-def t_interval(values: list[float]) -> tuple[float, float, float]:
-    """(mean, low, high): a 95% t-interval across seeds (a point with one seed)."""
-    m = statistics.fmean(values)
-    if len(values) < 2:
-        return m, m, m
-    h = T95[min(len(values) - 1, max(T95))] * statistics.stdev(values) / math.sqrt(len(values))
-    return m, max(m - h, 0.0), min(m + h, 1.0)
-
-
 def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
     out = []
     keys = sorted({(str(r["condition"]), str(r["arm"]), str(r["test"])) for r in rows})
@@ -284,15 +236,6 @@ def plot(cond: str, runs: Path, arms: list[str], seeds: list[int], out: Path) ->
     fig.tight_layout()
     fig.savefig(out / f"curves_{cond}.png", dpi=120)
     plt.close(fig)
-
-
-def write_csv(path: Path, rows: list[dict[str, object]]) -> None:
-    if not rows:
-        return
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
 
 
 def ship(rows: list[dict[str, object]], runs: Path) -> dict[str, object]:

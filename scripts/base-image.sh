@@ -4,7 +4,7 @@
 # Debian's packages, and this host's CA bundle (so pip inside a build trusts the
 # same registry proxy pip trusts here). Build the project image on it with
 #   docker build --build-arg BASE_IMAGE=deictic-base:bookworm .
-# Usage: scripts/base-image.sh [TAG] [MIRROR]   (root; needs debootstrap and docker)
+# Usage: scripts/base-image.sh [TAG] [MIRROR]   (root; needs docker, and debootstrap, which it installs with apt-get when missing)
 set -eu
 tag="${1:-deictic-base:bookworm}"
 mirror="${2:-http://deb.debian.org/debian}"
@@ -12,6 +12,11 @@ ca="${CA_BUNDLE:-/etc/ssl/certs/ca-certificates.crt}"
 root="$(mktemp -d /tmp/deictic-rootfs.XXXXXX)"
 chmod 755 "$root"  # the image's /: mktemp makes it 0700, which locks out non-root users
 trap 'rm -rf "$root"' EXIT
+if ! command -v debootstrap >/dev/null 2>&1; then
+  # A fresh Debian host has apt but not debootstrap (root's apt-get installs it).
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >/dev/null \
+    || { apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >/dev/null; }
+fi
 debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates \
   bookworm "$root" "$mirror"
 cp "$ca" "$root/etc/ssl/certs/ca-certificates.crt"

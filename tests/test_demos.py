@@ -56,9 +56,9 @@ def test_oracle_demonstrations_snap_to_the_lattice_and_fill_their_own_replay() -
     try:
         replay = ReplayBuffer(50, (100, 100), None)
         policy = OraclePolicy(task, task.lattice)
-        res = run_episode(
-            task, policy, HistoryTracker(1, task.crop_size), (DemoAdder(replay),), seed=1
-        )
+        adder = DemoAdder()
+        res = run_episode(task, policy, HistoryTracker(1, task.crop_size), (adder,), seed=1)
+        replay.add(Transitions.of_steps(adder.steps))
     finally:
         task.close()
     assert res.success and len(replay) == res.steps
@@ -72,3 +72,29 @@ def test_a_few_demonstrations_make_grid_disk_learn_in_forty_episodes(tmp_path: P
     res = train(replace(cfg, out=tmp_path, progress=False))
     assert res.final_eval.success_rate >= 0.7
     assert res.env_steps <= 400
+
+
+def test_zenoh_workers_play_the_demonstrations_the_learner_asks_for(tmp_path: Path) -> None:
+    """With --workers the learner asks one worker for the stage's demonstrations: they
+    arrive once each, go to the demonstrations' replay (not the training episodes), and
+    the run learns from them."""
+    import csv
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    cmd = [str(Path(sys.executable).parent / "deictic"), "train", "--task", "grid-disk-5"]
+    cmd += ["--workers", "2", "--demos", "20", "--demo-pretrain", "300", "--episodes", "150"]
+    cmd += ["--eps-start", "0.2", "--eval-every", "0", "--eval-episodes", "50"]
+    p = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-2000:]
+    with (out / "episodes.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    demos = [r for r in rows if r["outcome"] == "demo"]
+    assert len(demos) == 20 and len({r["worker_id"] for r in demos}) == 1
+    with (out / "learner.csv").open(newline="") as f:
+        assert list(csv.DictReader(f))[-1]["demos"] == "20"
+    with (out / "metrics.csv").open(newline="") as f:
+        assert len(list(csv.DictReader(f))) == 150  # demonstrations are no training episodes
+    assert json.loads(p.stdout.strip().splitlines()[-1])["success_rate"] >= 0.7

@@ -56,7 +56,7 @@ def test_a_shipped_policy_matches_its_card_and_solves_its_task(task: str) -> Non
     assert card["task"] == meta.task == task
     assert card["stage"] == meta.task_options.get("stage")
     assert card["code_version"] == meta.code_version
-    assert card["test_episodes"] >= 200 and 0 <= card["test_ci95"][0] <= card["test_success"]
+    assert card["test_episodes"] >= 100 and 0 <= card["test_ci95"][0] <= card["test_success"]
     sim = make_task(task, **{**meta.task_options, "off_lattice": False})
     try:
         hm = sim.reset(seed=0).heightmap

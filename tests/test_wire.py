@@ -20,9 +20,11 @@ from shared.learning.networks import ConvConfig
 from shared.learning.replay import Transitions
 from shared.learning.spec import ModelSpec
 from workers.wire import (
+    MAX_DEMOS,
     MAX_MESSAGE_BYTES,
     WIRE_VERSION,
     ControlMeta,
+    DemoRequest,
     TransitionsMeta,
     UnknownVersion,
     WeightsMeta,
@@ -116,8 +118,11 @@ def test_weights_and_control_round_trip() -> None:
         updates=60,
         episodes=10,
         acks={"w0": (7, 4)},
+        demos=DemoRequest(worker_id="w0", stage=1, indices=[2, 5], seeds=list(range(8))),
     )
     assert decode_control(encode_control(cm)) == cm
+    with pytest.raises(ValueError, match="demonstration indices"):
+        DemoRequest(worker_id="w0", indices=[MAX_DEMOS], seeds=[])
 
 
 def _envelope(**over: object) -> bytes:
@@ -208,6 +213,7 @@ def _valid_messages() -> dict[str, bytes]:
     control = ControlMeta(
         learner_id="abc", task="grid-disk-5", task_options={"stage": 1}, epsilon=0.5, gamma=0.9,
         weights_version=3, updates=60, episodes=10, acks={"w0": (7, 4)},
+        demos=DemoRequest(worker_id="w0", stage=1, indices=[0, 3], seeds=[11, 12, 13, 14]),
     )  # fmt: skip
     return {
         "transitions": encode(meta(), episode(k2=True)),

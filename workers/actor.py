@@ -24,6 +24,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -31,17 +32,19 @@ from typing import Any, TextIO
 import numpy as np
 import torch
 import zenoh
+from numpy.typing import NDArray
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 
 from shared import seeding
 from shared.abstraction import HistoryTracker
-from shared.episode import PassiveObserver, Step, StopEpisode, run_episode
+from shared.episode import EpisodeSummary, PassiveObserver, Step, StopEpisode, run_episode
 from shared.learning.device import resolve_device
-from shared.learning.policy import QPolicy
+from shared.learning.policy import OraclePolicy, QPolicy
 from shared.learning.replay import Transitions
 from shared.learning.spec import Evaluator, evaluator, trainable
 from shared.tasks import Task, make_task
+from workers.train import DemoAdder
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import (
     ControlMeta,
@@ -204,6 +207,10 @@ class Actor:
         """The learner's control went stale since we last published: resend on return."""
         self.resent = 0
         self.credit_timeouts = 0
+        self.demos = 0
+        """Oracle demonstrations played for a learner that asked (wire.DemoRequest)."""
+        self._demos_played: set[tuple[str, int | None, int]] = set()
+        """(learner id, stage, index) of the demonstrations played: each once per learner."""
         self._ledger_file = None if cfg.ledger is None else _open_ledger(cfg.ledger)
         self.session = open_session(cfg.transport)
         self._subs = [
@@ -346,6 +353,10 @@ class Actor:
                 print(f"worker {self.cfg.worker_id}: learner found, acting", file=sys.stderr)
             idle, waiting = 0.0, False
             self._follow(self.control)
+            due = self._demo_due()
+            if due is not None:
+                self.play_demo(*due)
+                continue
             self.run_episode()
             if self.cfg.max_episodes and self.episodes >= self.cfg.max_episodes:
                 return self.episodes
@@ -364,22 +375,67 @@ class Actor:
         summary = run_episode(task, policy, tracker, (episode,), seed=start)
         if summary.stopped:
             return
+        q_max = np.asarray([s.decision.info["q_max"] for s in episode.steps])
+        if self._publish(episode.steps, summary, stage, copy.version, eps, episode.priority, q_max):
+            self.episodes += 1
+
+    def _demo_due(self) -> tuple[int, int] | None:
+        """(index, reset seed) of the next demonstration the learner asks of us, if any."""
+        c = self.control
+        r = None if c is None else c.demos
+        if c is None or r is None or r.worker_id != self.cfg.worker_id or r.stage != c.stage:
+            return None
+        for i in r.indices:
+            if i < len(r.seeds) and (c.learner_id, r.stage, i) not in self._demos_played:
+                return i, r.seeds[i]
+        return None
+
+    def play_demo(self, index: int, seed: int) -> None:
+        """Play demonstration ``index`` with the task's oracle on the current lattice and
+        publish it like an episode (acknowledged, resent), marked as a demonstration."""
+        c, copy, task = self.control, self.model, self.task
+        assert c is not None and copy is not None and task is not None
+        self._demos_played.add((c.learner_id, c.stage, index))
+        adder = DemoAdder()
+        policy = OraclePolicy(task, copy.spec.lattice)
+        tracker = HistoryTracker(copy.spec.k, task.crop_size)
+        summary = run_episode(task, policy, tracker, (adder,), seed=seed)
+        if summary.stopped or not adder.steps:
+            return
+        n = len(adder.steps)
+        ones, zeros = np.ones(n, np.float32), np.zeros(n, np.float32)
+        if self._publish(adder.steps, summary, c.stage, copy.version, 0.0, ones, zeros, index):
+            self.demos += 1
+
+    def _publish(
+        self,
+        steps: list[Step],
+        summary: EpisodeSummary,
+        stage: int | None,
+        version: int,
+        eps: float,
+        priority: Sequence[float] | NDArray[np.float32],
+        q_max: NDArray[np.float32],
+        demo: int = -1,
+    ) -> bool:
+        """Send one episode once there is credit, keep it for a resend, log it; False
+        when the run ended while it waited for a learner (it is not sent)."""
         if not self._await_credit():
-            return  # the run ended while the episode waited for a learner
+            return False
         meta = TransitionsMeta(
             worker_id=self.cfg.worker_id,
             incarnation=self.incarnation,
             seq=self.seq,
             stage=stage,
-            weights_version=copy.version,
+            weights_version=version,
             epsilon=eps,
             episode_return=summary.reward,
             success=summary.success,
             steps=summary.steps,
+            demo=demo,
         )
-        transitions = Transitions.of_steps(episode.steps)
-        q_max = np.asarray([s.decision.info["q_max"] for s in episode.steps])
-        raw = encode_transitions(meta, transitions, np.asarray(episode.priority), q_max)
+        transitions = Transitions.of_steps(steps)
+        raw = encode_transitions(meta, transitions, np.asarray(priority), q_max)
         self.publisher.put(raw)
         self._unacked[self.seq] = raw
         while len(self._unacked) > UNACKED_MAX:
@@ -389,7 +445,7 @@ class Actor:
             csv.writer(self._ledger_file).writerow((*row, time.time()))
             self._ledger_file.flush()
         self.seq += 1
-        self.episodes += 1
+        return True
 
     def _await_credit(self) -> bool:
         """Hold the next episode while ``window`` are in flight beyond the learner's ack.

@@ -66,6 +66,7 @@ from workers.train import TrainConfig, Trainer, TrainResult
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import (
     ControlMeta,
+    DemoRequest,
     TransitionsMsg,
     UnknownVersion,
     WeightsMeta,
@@ -115,6 +116,7 @@ LEARNER_FIELDS = (
     "duplicates",
     "stale",
     "late",
+    "demos",
     "queue_depth",
     "replay",
     "ingest_errors",
@@ -127,6 +129,8 @@ LEARNER_FIELDS = (
 it (growth beyond it is a leak, benchmarks/soak.py)."""
 ACK_EVERY_S = 0.02
 """Shortest interval between control messages sent to return credit after an insert."""
+DEMO_WORKER_QUIET_S = 30.0
+"""A worker asked for demonstrations that sends nothing for this long is replaced."""
 PublishFn = Callable[[str, Path, str], Any]
 StatusFn = Callable[[], Mapping[str, int]]
 """Extra counters for the status row and bar (the embedded launcher's worker restarts)."""
@@ -173,6 +177,7 @@ STATS = {
     "duplicates": "episodes seen before (same worker, incarnation and seq)",
     "stale": "episodes of another curriculum stage than the current one",
     "late": "episodes that arrived after the run had all it needed",
+    "demos": "oracle demonstrations taken into the demonstrations' replay",
     "backpressure_waits": "times the Zenoh callback waited for room in the queue",
     "ingest_errors": "unexpected exceptions while handling a message (logged; dropped)",
 }
@@ -274,6 +279,14 @@ class Learner:
         self._last_eval: EvalResult | None = None
         self._weights_raw: bytes | None = None
         self._acks: dict[str, tuple[int, int]] = {}
+        self._heard_at: dict[str, float] = {}
+        """worker id -> when its last message arrived (who can play demonstrations)."""
+        self._demo_got: set[int] = set()
+        """Indices of this stage's demonstrations in the trainer's demonstrations' replay."""
+        self._demo_worker: str | None = None
+        self._demo_seeds: tuple[int | None, list[int]] | None = None
+        """(stage, the reset seeds of its demonstrations), made on first request."""
+        self._pretrain_due = False
         self._last_control = 0.0
         self.learner_id = f"{random.SystemRandom().getrandbits(48):012x}"
         self.keys = Keys(cfg.run)
@@ -391,8 +404,9 @@ class Learner:
         except WireError:
             s["malformed"] += 1
             return False
-        outcome = self._take(msg)
         m = msg.meta
+        self._heard_at[m.worker_id] = time.monotonic()
+        outcome = self._take(msg)
         # Acknowledged once handled, not on arrival: an episode still waiting for room
         # when the learner dies must stay unacknowledged, so its worker sends it again.
         prev = self._acks.get(m.worker_id)
@@ -426,6 +440,8 @@ class Learner:
             outcome = "stale"
         elif not self._fits(msg):
             outcome = "malformed"
+        elif m.demo >= 0:
+            return self._take_demo(msg)
         else:
             while not self.limiter.await_insert(0.2):
                 if self._stop.is_set():
@@ -438,6 +454,48 @@ class Learner:
                     return "accepted"
         s[outcome] += 1
         return outcome
+
+    def _take_demo(self, msg: TransitionsMsg) -> str:
+        """A demonstration we asked for into the trainer's demonstrations (not replay: no
+        training episode, no curriculum record); its :data:`STATS` name, or 'demo'."""
+        m = msg.meta
+        with self.lock:
+            if m.stage != self.stage:
+                outcome = "stale"
+            elif m.demo >= self.cfg.train.demos or m.demo in self._demo_got:
+                outcome = "duplicates"  # a replay of one we have (the worker was replaced)
+            else:
+                self.trainer.add_demo(msg.transitions)
+                self.trainer.demo_steps += m.steps
+                self._demo_got.add(m.demo)
+                self.stats["demos"] += 1
+                self._pretrain_due = len(self._demo_got) == self.cfg.train.demos
+                return "demo"
+        self.stats[outcome] += 1
+        return outcome
+
+    def _demo_request(self) -> DemoRequest | None:
+        """The demonstrations of this stage still missing, asked of the worker heard most
+        recently (another once it goes quiet); None when all are in or none is asked."""
+        n = self.cfg.train.demos
+        with self.lock:
+            if n <= 0 or len(self._demo_got) >= n:
+                return None
+            now = time.monotonic()
+            live = {w: t for w, t in self._heard_at.items() if now - t < DEMO_WORKER_QUIET_S}
+            if self._demo_worker not in live:
+                self._demo_worker = max(live, key=lambda w: live[w]) if live else None
+            if self._demo_worker is None:
+                return None
+            if self._demo_seeds is None or self._demo_seeds[0] != self.stage:
+                self._demo_seeds = (self.stage, self.trainer.demo_seeds())
+            missing = [i for i in range(n) if i not in self._demo_got]
+            return DemoRequest(
+                worker_id=self._demo_worker,
+                stage=self.stage,
+                indices=missing,
+                seeds=self._demo_seeds[1],
+            )
 
     def _fits(self, msg: TransitionsMsg) -> bool:
         t, spec = msg.transitions, self.trainer.spec
@@ -481,6 +539,7 @@ class Learner:
                     f"{switch.episode} (window success {switch.window_success:.2f})"
                 )
                 t.advance(switch.to_stage)
+                self._demo_got, self._demo_worker = set(), None  # the new stage's, anew
                 self.limiter.reset()
                 self._recent.clear()
                 self.publish_weights()
@@ -531,6 +590,7 @@ class Learner:
             episodes=self.episodes,
             greedy_every=0 if t.curriculum is None else t.curriculum.greedy_every,
             stop=stop,
+            demos=None if stop else self._demo_request(),
             acks=dict(self._acks),
         )
         self._last_control = time.monotonic()
@@ -600,6 +660,11 @@ class Learner:
             while self.episodes < tcfg.episodes and not self._interrupted.is_set():
                 if not self._ingest.is_alive():
                     raise RuntimeError("the ingest thread ended: nothing more can be learned")
+                if self._pretrain_due:
+                    with self.lock:
+                        self.trainer.pretrain_on_demos()
+                        self._pretrain_due = False
+                    self.publish_weights()
                 if self.limiter.await_sample(0.05):
                     self._update()
                     u = self.trainer.dqn.updates

@@ -401,25 +401,43 @@ class Trainer:
         """One update from replay (and the demonstrations); returns its loss."""
         return self.dqn.learn(self.replay, self.replay_rng, self.demo_replay).loss
 
-    def play_demos(self) -> None:
-        """Play ``cfg.demos`` oracle episodes on this stage's lattice into ``demo_replay``,
-        seeded from the training stream, then ``cfg.demo_pretrain`` updates on them."""
-        task, n = self.task, self.cfg.demos
-        if n <= 0 or task is None:
-            return
+    def demo_seeds(self) -> list[int]:
+        """Reset seeds of this stage's ``cfg.demos`` oracle demonstrations, from the
+        training stream (a Zenoh learner hands them to the worker that plays them)."""
         stage = self.stage if isinstance(self.stage, int) else 0
-        crop = self.spec.crop_size
-        held = (crop, crop) if self.cfg.k == 2 else None
-        demos = ReplayBuffer(n * task.max_steps, self.spec.heightmap.shape, held)
+        n = self.cfg.demos
+        first = DEMO_INDEX + stage * n
+        return seeding.episode_seeds(self.cfg.seed, "train", n, start=first)
+
+    def add_demo(self, t: Transitions) -> None:
+        """A demonstration's steps into ``demo_replay`` (made for the stage on first use)."""
+        if self.demo_replay is None:
+            crop = self.spec.crop_size
+            held = (crop, crop) if self.cfg.k == 2 else None
+            size = max(self.cfg.demos, 1) * self.layout.max_steps
+            self.demo_replay = ReplayBuffer(size, self.spec.heightmap.shape, held)
+        self.demo_replay.add(t)
+
+    def pretrain_on_demos(self) -> None:
+        """``cfg.demo_pretrain`` updates on the demonstrations alone (DQfD's pre-training),
+        before the run's first update only: a resumed or advanced run has learned already."""
+        if self.demo_replay is None or self.dqn.updates > 0:
+            return
+        for _ in range(self.cfg.demo_pretrain):
+            self.dqn.learn(self.replay, self.replay_rng, self.demo_replay)
+
+    def play_demos(self) -> None:
+        """Play ``cfg.demos`` oracle episodes on this stage's lattice into ``demo_replay``
+        (:meth:`demo_seeds`), then pre-train on them (:meth:`pretrain_on_demos`)."""
+        task = self.task
+        if self.cfg.demos <= 0 or task is None:
+            return
         policy = OraclePolicy(task, self.spec.lattice)
-        adder = DemoAdder(demos)
-        for i in range(n):
-            seed = seeding.episode_seed(self.cfg.seed, "train", DEMO_INDEX + stage * n + i)
+        for seed in self.demo_seeds():
+            adder = DemoAdder()
             self.demo_steps += run_episode(task, policy, self.tracker, (adder,), seed=seed).steps
-        self.demo_replay = demos
-        if self.dqn.updates == 0:  # a resumed run was pre-trained already
-            for _ in range(self.cfg.demo_pretrain):
-                self.dqn.learn(self.replay, self.replay_rng, demos)
+            self.add_demo(Transitions.of_steps(adder.steps))
+        self.pretrain_on_demos()
 
     def count_env_steps(self, n: int) -> None:
         """``n`` more environment steps went into replay (from any actor)."""
@@ -645,13 +663,13 @@ class Trainer:
 
 
 class DemoAdder(PassiveObserver):
-    """Stores each demonstration step in the demonstrations' replay."""
+    """Keeps the steps of a demonstration episode (a worker's or the trainer's)."""
 
-    def __init__(self, replay: ReplayBuffer) -> None:
-        self.replay = replay
+    def __init__(self) -> None:
+        self.steps: list[Step] = []
 
     def step(self, step: Step) -> None:
-        self.replay.add(Transitions.of_steps([step]))
+        self.steps.append(step)
 
 
 class _ReplayAdder(PassiveObserver):

@@ -47,6 +47,8 @@ MAX_NDIM = 8
 """Most dimensions one array may declare."""
 MAX_DIM = 2**31 - 1
 """Largest extent of one dimension."""
+MAX_DEMOS = 1000
+"""Most oracle demonstrations per curriculum stage one request may ask for."""
 
 
 class WireError(ValueError):
@@ -77,6 +79,9 @@ class TransitionsMeta(_Meta):
     episode_return: float
     success: bool
     steps: int = Field(ge=1)
+    demo: int = Field(default=-1, ge=-1, le=MAX_DEMOS - 1)
+    """Index of the oracle demonstration this episode is (a :class:`DemoRequest`'s), for
+    the learner's demonstrations, not its replay; -1: a training episode."""
 
 
 class WeightsMeta(_Meta):
@@ -93,6 +98,25 @@ class WeightsMeta(_Meta):
     def _buildable(cls, spec: ModelSpec) -> ModelSpec:
         spec.check()
         return spec
+
+
+class DemoRequest(_Meta):
+    """The learner asks one worker to play oracle demonstrations of the current stage."""
+
+    worker_id: str = Field(min_length=1, max_length=200)
+    """The worker that plays them (the others ignore the request)."""
+    stage: int | None = None
+    indices: list[int] = Field(max_length=MAX_DEMOS)
+    """Demonstrations still missing at the learner: index i is played from ``seeds[i]``."""
+    seeds: list[int] = Field(max_length=MAX_DEMOS)
+    """Reset seed of each demonstration of the stage (the run's training stream)."""
+
+    @field_validator("indices")
+    @classmethod
+    def _in_range(cls, v: list[int]) -> list[int]:
+        if any(not 0 <= i < MAX_DEMOS for i in v):
+            raise ValueError(f"demonstration indices lie in [0, {MAX_DEMOS})")
+        return v
 
 
 class ControlMeta(_Meta):
@@ -113,6 +137,8 @@ class ControlMeta(_Meta):
     watches (workers.curriculum); 0: none."""
     stop: bool = False
     """The run is over: workers exit."""
+    demos: DemoRequest | None = None
+    """Oracle demonstrations the learner still needs for this stage, and who plays them."""
     acks: dict[str, tuple[int, int]] = Field(default_factory=dict)
     """worker id -> (incarnation, seq) of the last episode the learner took off its queue:
     a worker keeps at most a few episodes in flight beyond it (flow control)."""

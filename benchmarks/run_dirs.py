@@ -1,0 +1,82 @@
+"""What the learning benchmarks share: resumable run directories, intervals, CSVs.
+
+A run is one ``deictic train`` in its own directory. :func:`train` runs it unless
+``train.json`` says it finished (``--resume`` continues an interrupted one), so a
+benchmark can be stopped and started again and only redoes what is missing.
+Imported by ``block_align.py`` and ``paper_tasks.py`` (run as scripts, this
+directory is on ``sys.path``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+"""Two-sided 95% Student t quantiles by degrees of freedom (seeds - 1)."""
+
+
+def deictic_cmd() -> list[str]:
+    """The console script next to this interpreter (the venv's), else on PATH."""
+    exe = Path(sys.executable).parent / "deictic"
+    return [str(exe)] if exe.exists() else ["deictic"]
+
+
+def train(cmd: Sequence[str], d: Path) -> dict[str, object]:
+    """Run ``deictic train`` command ``cmd`` into ``d`` unless it finished before
+    (``train.json``); its summary (the command's last JSON line, the command, wall)."""
+    done = d / "train.json"
+    if done.exists():
+        return dict(json.loads(done.read_text()))
+    d.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(d / "train.log", "a") as log:
+        proc = subprocess.run(list(cmd), stdout=subprocess.PIPE, stderr=log, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode} (see {d / 'train.log'})")
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    summary = {**result, "command": " ".join(cmd), "run_wall_s": round(time.perf_counter() - t0)}
+    done.write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_csv(path: Path, rows: Sequence[dict[str, object]]) -> None:
+    if not rows:
+        return
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float, float]:
+    """(mean, low, high): a 95% t-interval across seeds (a point with one seed)."""
+    m = statistics.fmean(values)
+    if len(values) < 2:
+        return m, m, m
+    h = T95[min(len(values) - 1, max(T95))] * statistics.stdev(values) / math.sqrt(len(values))
+    return m, max(m - h, 0.0), min(m + h, 1.0)
+
+
+def stage_reached(d: Path) -> tuple[int, dict[int, int], float]:
+    """(last stage, first episode of each stage, wall seconds when the last was reached,
+    from its first evaluation)."""
+    first: dict[int, int] = {}
+    for r in read_csv(d / "metrics.csv"):
+        first.setdefault(int(r["stage"] or 0), int(r["episode"]))
+    last = max(first)
+    evals = [r for r in read_csv(d / "eval.csv") if int(r["stage"] or 0) == last]
+    wall = float(evals[0]["wall_s"]) if evals else float("nan")
+    return last, first, wall
