@@ -112,6 +112,12 @@ def test_a_resumed_run_continues_exactly_where_it_stood(
     assert not res.interrupted and res.episodes == 40
     assert (tmp_path / "parts" / "metrics.csv").read_text() == whole
 
+    def counts(d: Path) -> list[list[str]]:  # eval.csv without its clock
+        return [r.split(",")[:-1] for r in (d / "eval.csv").read_text().splitlines()]
+
+    assert counts(tmp_path / "parts") == counts(seed3)  # env steps and updates go on
+    assert res.env_steps == int(counts(seed3)[-1][4])
+
 
 def test_a_compressed_replay_file_reads_back_exactly_and_rejects_damage(tmp_path: Path) -> None:
     """progress_replay.npz: lossless, far smaller than the buffer, damage is a clear error."""

@@ -241,10 +241,10 @@ class Trainer:
         """(stage, validation success) of the best evaluation so far."""
         self.demo_steps = 0
         """Environment steps spent on demonstrations (not counted in env_steps)."""
-        if saved is not None:
-            self._restore(saved)
-        self.play_demos()
         self.env_steps: int = 0
+        if saved is not None:
+            self._restore(saved)  # before: a resumed run's counts and clock go on
+        self.play_demos()
 
     def _stage_conditions(self) -> None:
         """The curriculum's spawn condition for the current stage, in the task options
@@ -351,6 +351,7 @@ class Trainer:
                 "replay": self.replay_rng.bit_generator.state,
             },
             "best_key": self.best_key,
+            "wall_s": round(time.perf_counter() - self.t0, 3),
         }
         tmp = self.out / (PROGRESS_FILE + ".tmp")
         tmp.write_text(json.dumps(doc, default=str) + "\n")
@@ -375,6 +376,7 @@ class Trainer:
             self.curriculum.restore(saved["curriculum"])
         self.explore_rng.bit_generator.state = saved["rng"]["explore"]
         self.replay_rng.bit_generator.state = saved["rng"]["replay"]
+        self.t0 -= float(saved.get("wall_s", 0.0))  # wall_s counts every part of the run
         key = saved.get("best_key")
         self.best_key = None if key is None else (int(key[0]), float(key[1]))
         for name, rows in (("metrics.csv", self.ep_rows), ("eval.csv", self.eval_rows)):
