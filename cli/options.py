@@ -53,6 +53,14 @@ unit_float = number(float, "a number in [0, 1]", 0.0, 1.0)
 non_negative_float = number(float, "a number >= 0", 0.0)
 
 
+def fovea_spacing(text: str) -> int:
+    """An argparse type: 0 (no foveated patch) or a sample spacing >= 2."""
+    v = int(non_negative_int(text))
+    if v == 1:
+        raise argparse.ArgumentTypeError("expected 0 (off) or a spacing >= 2, got 1")
+    return v
+
+
 def task_name(text: str) -> str:
     if text not in TASKS:
         raise argparse.ArgumentTypeError(f"unknown task {text!r}; known tasks: {', '.join(TASKS)}")
@@ -136,6 +144,7 @@ SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--eta", "hierarchy_eta", unit_float, "Q1'/Q2' hierarchy: share of positions Q2' sees"),
     ("--dense", "dense", ON_OFF, "exact dense evaluation (rotated lattice, valid convs)"),
     ("--symmetric", "symmetric", ON_OFF, "Q' invariant to a half turn of the patch (gripper)"),
+    ("--fovea", "fovea", fovea_spacing, "M: also a foveated patch, samples M px apart (0: off)"),
     ("--curriculum", "curriculum", ON_OFF, "advance through the task's stages as each is solved"),
     ("--stage-threshold", "curriculum.threshold", unit_float, "watched success that ends a stage"),
     ("--stage-window", "curriculum.window", positive_int, "watched episodes in that window"),

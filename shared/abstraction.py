@@ -44,11 +44,13 @@ def lattice_taps(
     pixel_size: float,
     origin: tuple[float, float],
     crop_size: int,
+    spacing: float = 1.0,
 ) -> BilinearTaps:
-    """Taps of every (orientation, position) crop, in lattice pose order."""
+    """Taps of every (orientation, position) crop, in lattice pose order (samples
+    ``spacing`` px apart: 1 for the patch, more for a foveated patch's context)."""
     centers = world_to_pixel(lattice.positions.reshape(-1, 2), origin, pixel_size)
     thetas = np.repeat(lattice.thetas, lattice.n_positions)
-    return crop_taps(centers, thetas, crop_size, shape)
+    return crop_taps(centers, thetas, crop_size, shape, spacing)
 
 
 def pose_taps(
@@ -58,12 +60,14 @@ def pose_taps(
     pixel_size: float,
     origin: tuple[float, float],
     crop_size: int,
+    spacing: float = 1.0,
 ) -> BilinearTaps:
     """Taps of the crops of the given lattice poses (flat indices, any shape): the rows
     of :func:`lattice_taps` at ``poses``, without building the others."""
     flat = np.asarray(poses, dtype=np.int64).ravel()
     centers = world_to_pixel(lattice.positions.reshape(-1, 2)[flat], origin, pixel_size)
-    taps = crop_taps(centers, lattice.thetas[flat // lattice.n_positions], crop_size, shape)
+    thetas = lattice.thetas[flat // lattice.n_positions]
+    taps = crop_taps(centers, thetas, crop_size, shape, spacing)
     tail = taps.pixel.shape[1:]
     shaped = (*np.shape(poses), *tail)
     return BilinearTaps(taps.pixel.reshape(shaped), taps.weight.reshape(shaped))

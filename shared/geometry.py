@@ -53,12 +53,16 @@ def patch_offsets(size: int) -> NDArray[np.float64]:
 
 
 def sample_points(
-    centers_rc: NDArray[np.floating], thetas: NDArray[np.floating], size: int
+    centers_rc: NDArray[np.floating],
+    thetas: NDArray[np.floating],
+    size: int,
+    spacing: float = 1.0,
 ) -> NDArray[np.float64]:
-    """(n, size, size, 2) fractional (row, col) image points sampled by n crops."""
+    """(n, size, size, 2) fractional (row, col) image points sampled by n crops whose
+    samples lie ``spacing`` pixels apart (a foveated patch's coarse context: > 1)."""
     centers = np.asarray(centers_rc, dtype=np.float64).reshape(-1, 2)
     th = np.broadcast_to(np.asarray(thetas, dtype=np.float64), (centers.shape[0],))
-    d = patch_offsets(size)
+    d = patch_offsets(size) * spacing
     u, v = d[..., 0], d[..., 1]
     c = np.cos(th)[:, None, None]
     s = np.sin(th)[:, None, None]
@@ -99,9 +103,11 @@ def crop_taps(
     thetas: NDArray[np.floating],
     size: int,
     shape: tuple[int, int],
+    spacing: float = 1.0,
 ) -> BilinearTaps:
-    """Taps of n rotated crops of side ``size`` from an image of ``shape``."""
-    return bilinear_taps(sample_points(centers_rc, thetas, size), shape)
+    """Taps of n rotated crops of side ``size`` (samples ``spacing`` px apart) from an
+    image of ``shape``."""
+    return bilinear_taps(sample_points(centers_rc, thetas, size, spacing), shape)
 
 
 def apply_taps(image: NDArray[np.floating], taps: BilinearTaps) -> NDArray[np.float32]:

@@ -4,6 +4,7 @@ network the CLI can build; measured with input gradients over random inputs."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -35,6 +36,9 @@ def _cli_networks() -> list[tuple[str, ConvConfig, int]]:
         out.append((f"{task}-padded-{crop}", ConvConfig(), crop))
         cfg, side = dense_network(ConvConfig(), crop)
         out.append((f"{task}-dense-{side}", cfg, side))
+        # --fovea M: the foveated patch has the patch's side and its own trunk.
+        out.append((f"{task}-dense-{side}-fovea3", replace(cfg, fovea=3), side))
+    out.append((f"sim-padded-{SIM_CROP}-fovea2", ConvConfig(fovea=2), SIM_CROP))
     return out
 
 
@@ -67,11 +71,19 @@ def test_q_sees_every_patch_pixel_centred(name: str, cfg: ConvConfig, side: int,
     net = DeicticQNet(side, k, 2, cfg).double()
     held = torch.rand(32, side, side, dtype=torch.float64) * 0.05 if k == 2 else None
     hand = torch.zeros(32, dtype=torch.float64)
-    _assert_whole_and_centred(_influence(lambda p: net.all_effectors(p, hand, held), (side, side)))
+    fovea = torch.rand(32, side, side, dtype=torch.float64) * 0.08 if cfg.fovea else None
+    _assert_whole_and_centred(
+        _influence(lambda p: net.all_effectors(p, hand, held, fovea), (side, side))
+    )
+    if cfg.fovea:
+        patch = torch.rand(32, side, side, dtype=torch.float64) * 0.08
+        _assert_whole_and_centred(
+            _influence(lambda f: net.all_effectors(patch, hand, held, f), (side, side), seed=3)
+        )
     if k == 2:
         patch = torch.rand(32, side, side, dtype=torch.float64) * 0.08
         _assert_whole_and_centred(
-            _influence(lambda h: net.all_effectors(patch, hand, h), (side, side), seed=1)
+            _influence(lambda h: net.all_effectors(patch, hand, h, fovea), (side, side), seed=1)
         )
         value = ValueNet(k, side, cfg).double()
         _assert_whole_and_centred(_influence(lambda h: value(hand, h), (side, side), seed=2))

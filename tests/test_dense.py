@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from shared.heightmap import HeightmapContract, centred_origin
+from shared.heightmap import HeightmapContract, centred_origin, world_to_pixel
 from shared.lattice import Lattice
 from shared.learning.dense import DenseDeicticQ, grid_of
 from shared.learning.networks import ConvConfig, DeicticQNet
@@ -18,10 +18,12 @@ PS = 0.005
 IMAGE = HeightmapContract((100, 100), PS, centred_origin((100, 100), PS))
 
 
-def _models(n: int, step_px: int, n_o: int, k: int, crop: int, seed: int, height: float = 0.0):  # type: ignore[no-untyped-def]
+def _models(
+    n: int, step_px: int, n_o: int, k: int, crop: int, seed: int, height: float = 0.0, **conv
+):  # type: ignore[no-untyped-def]
     torch.manual_seed(seed)
     lat = Lattice.rotated_grid(n, n, step_px * PS, n_o, center=(0.01, -0.02))
-    net = DeicticQNet(crop, k, 2, ConvConfig(valid=True)).double()
+    net = DeicticQNet(crop, k, 2, ConvConfig(valid=True, **conv)).double()
     q = DeicticQ(net, lat, IMAGE, crop, height).double()
     return q, DenseDeicticQ(q).double()
 
@@ -46,6 +48,53 @@ def test_dense_equals_crop_and_batch(n: int, step: int, n_o: int, k: int, crop: 
     assert got.shape == (3, 2 * n_o * n * n)
     rel = ((got - ref).abs() / ref.abs().clamp_min(1e-12)).max().item()
     assert rel <= 1e-5, rel
+
+
+@pytest.mark.parametrize(
+    "n,step,n_o,k,crop,m,sym",
+    [
+        (29, 3, 16, 1, 26, 3, False),  # m divides the step: thinned to step 1
+        (17, 6, 8, 2, 26, 4, False),  # gcd 2: thinned by 2, dilated by 2
+        (9, 5, 4, 1, 26, 2, True),  # coprime: dilated only; with gripper symmetry
+        (7, 9, 3, 2, 17, 4, True),
+    ],
+)
+def test_foveated_dense_equals_crop_and_batch(
+    n: int, step: int, n_o: int, k: int, crop: int, m: int, sym: bool
+) -> None:
+    """A foveated Q' (m times the context at 1/m the resolution) stays exact densely."""
+    q, dense = _models(n, step, n_o, k, crop, seed=n + m, fovea=m, symmetric=sym)
+    states = _states(k, crop, seed=n)
+    with torch.no_grad():
+        ref, got = q.all_q(states), dense.all_q(states)
+        plain = q.net.all_effectors(
+            torch.zeros(1, crop, crop, dtype=torch.float64),
+            torch.zeros(1, dtype=torch.float64),
+            None if k == 1 else torch.zeros(1, crop, crop, dtype=torch.float64),
+            torch.ones(1, crop, crop, dtype=torch.float64),
+        )
+    assert got.shape == (3, 2 * n_o * n * n) and torch.isfinite(plain).all()
+    rel = ((got - ref).abs() / ref.abs().clamp_min(1e-12)).max().item()
+    assert rel <= 1e-5, rel
+
+
+def test_the_fovea_sees_what_the_patch_does_not() -> None:
+    """A height change outside the patch but inside the foveated patch moves Q'."""
+    q, dense = _models(5, 10, 2, 1, 26, seed=3, fovea=3)
+    states = _states(1, 26, seed=4)
+    moved = StateBatch(states.image.clone(), states.hand, None)
+    # Pose 0 (orientation 0) at its centre; 20 px to the right is off its 26 px patch
+    # and inside its 3 x 26 px foveated patch.
+    rc = world_to_pixel(q.lattice.positions[0, :1], IMAGE.origin, PS)[0]
+    r, c = (int(v) for v in np.round(rc))
+    moved.image[:, r, c + 20] += 0.3  # above every random height: a pooling maximum
+    with torch.no_grad():
+        pose0 = torch.zeros(3, dtype=torch.long)
+        p0, p1 = q.patches(states.image, pose0), q.patches(moved.image, pose0)
+        assert torch.equal(p0, p1)
+        both = [0, q.lattice.n_poses]  # pick and place at pose 0
+        a, b = dense.all_q(states)[:, both], dense.all_q(moved)[:, both]
+    assert ((a - b).abs().amax(dim=1) > 0).all()
 
 
 def test_dense_height_heuristic_matches_crops() -> None:
@@ -136,7 +185,7 @@ def test_taken_q_reads_its_poses_without_building_the_lattices_taps() -> None:
     actions = torch.tensor([5, 2 * 17 * 17 * 8 - 1, 1000])
     with torch.no_grad():
         few = q.taken_q(states, actions)
-        assert q._taps is None  # noqa: SLF001 (what the test is about: no lattice-wide taps)
+        assert not q._taps  # noqa: SLF001 (what the test is about: no lattice-wide taps)
         poses = actions % q.lattice.n_poses
         small = q.patches(states.image, poses)
         q.taps()  # now the lattice's, as all_q builds them

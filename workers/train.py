@@ -102,6 +102,9 @@ class TrainConfig:
     symmetric: bool = False
     """Gripper symmetry: Q' exactly invariant to a half turn of its patch, the same grasp
     (sets ``conv.symmetric``; shared.learning.networks)."""
+    fovea: int = 0
+    """m >= 2: Q' also sees a foveated patch, m times the context at 1/m the resolution
+    (sets ``conv.fovea``; shared.learning.networks); 0: off."""
     curriculum: CurriculumConfig | None = None
     """Advance through the task's stage table (from ``stage``, default 1) as stages are solved."""
     task_options: Mapping[str, Any] = field(default_factory=dict)
@@ -178,6 +181,8 @@ class Trainer:
         """Replay sampling and V' batches."""
         self.options = dict(cfg.task_options)
         self.conv = replace(cfg.conv, symmetric=True) if cfg.symmetric else cfg.conv
+        if cfg.fovea:
+            self.conv = replace(self.conv, fovea=cfg.fovea)
         if cfg.dense:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
                 raise ValueError("dense evaluation is for deictic Q' without the hierarchy")

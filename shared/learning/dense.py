@@ -43,6 +43,15 @@ the lattice positions, with the per-state offset as its bias for one state.
 With gripper symmetry (``ConvConfig.symmetric``) the pass runs twice, on the
 rotated images and on their half turns (flipped in both axes, no new
 sampling), and the second's output grid is flipped back: still exact.
+
+A foveated patch (``ConvConfig.fovea`` = m) is a window too: of a second rotated
+image, sampled at unit spacing from the max-filtered heightmap
+(``networks.fovea_source``), m (S - 1) + 1 + step (n - 1) pixels on a side, in
+which window (i, j) reads every m-th sample from (step i, step j). The image is
+first thinned to every g-th sample, g = gcd(m, step); the fovea trunk then runs
+on it as on the patch, with its convolutions and pools dilated by m / g from the
+start, and its fully connected columns add a second convolution to the same
+output grid.
 """
 
 from __future__ import annotations
@@ -58,7 +67,7 @@ from torch import Tensor, nn
 from shared.geometry import sample_points
 from shared.heightmap import HeightmapContract, world_to_pixel
 from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig, covering_size, half_turn
+from shared.learning.networks import ConvConfig, covering_size, fovea_source, half_turn
 from shared.learning.qmodels import (
     DeicticQ,
     StateBatch,
@@ -142,15 +151,30 @@ class DenseDeicticQ(nn.Module):
         self.side, self.step = n, step
         self.big = q.crop_size + step * (n - 1)
         rc = world_to_pixel(np.asarray([center]), q.image.origin, q.image.pixel_size)
-        rcs = np.repeat(rc, q.lattice.n_orientations, axis=0)
-        # The crops' own sample points (shared.geometry), as one grid_sample grid for all
-        # orientations. Kept in float64 and out of the module's buffers so that .float()
-        # cannot round it: float32 coordinates would move samples by up to 1e-5 px.
-        pts = sample_points(rcs, q.lattice.thetas, self.big)  # (O, L, L, (row, col))
-        h, w = (max(side - 1, 1) for side in q.image.shape)
+        self._centers = np.repeat(rc, q.lattice.n_orientations, axis=0)
+        self._grid = self._sampling_grid(self.big)
+        self._plan, self._real, self._dil = self._layer_plan(q.net.trunk, step, 1)
+        self.fovea = q.fovea
+        if self.fovea:
+            m = self.fovea
+            self.big_f = m * (q.crop_size - 1) + 1 + step * (n - 1)
+            self._thin = math.gcd(m, step)
+            self._fgrid = self._sampling_grid(self.big_f)
+            trunk = q.net.fovea_trunk
+            assert trunk is not None
+            self._fplan, self._freal, self._fdil = self._layer_plan(
+                trunk, step // self._thin, m // self._thin
+            )
+
+    def _sampling_grid(self, side: int) -> Tensor:
+        """The crops' own sample points (shared.geometry) of a ``side`` window about the
+        grid's centre, as one grid_sample grid for all orientations. Kept in float64 and
+        out of the module's buffers so that .float() cannot round it: float32 coordinates
+        would move samples by up to 1e-5 px."""
+        pts = sample_points(self._centers, self.lattice.thetas, side)  # (O, L, L, (row, col))
+        h, w = (max(s - 1, 1) for s in self.image.shape)
         xy = np.stack([pts[..., 1] * (2 / w) - 1, pts[..., 0] * (2 / h) - 1], axis=-1)
-        self._grid = torch.from_numpy(xy.reshape(1, -1, self.big, 2))
-        self._plan = self._layer_plan()
+        return torch.from_numpy(xy.reshape(1, -1, side, 2))
 
     @staticmethod
     def applies(q: DeicticQ) -> bool:
@@ -167,11 +191,16 @@ class DenseDeicticQ(nn.Module):
     def net(self) -> nn.Module:
         return self.q.net
 
-    def _layer_plan(self) -> list[tuple[str, nn.Module, int, int, int]]:
-        """(kind, module, kernel, stride, dilation) for each trunk layer, run densely."""
+    @staticmethod
+    def _layer_plan(
+        trunk: nn.Sequential, step: int, dil: int
+    ) -> tuple[list[tuple[str, nn.Module, int, int, int]], int, int]:
+        """(kind, module, kernel, stride, dilation) for each layer of ``trunk``, run densely
+        over windows ``step`` px apart whose samples lie ``dil`` px apart; with the
+        resolution (real) and dilation the last layer leaves."""
         plan: list[tuple[str, nn.Module, int, int, int]] = []
-        real, dil = 1, 1
-        for m in self.q.net.trunk:
+        real = 1
+        for m in trunk:
             if isinstance(m, nn.Conv2d):
                 plan.append(("conv", m, 0, 1, dil))
             elif isinstance(m, nn.ReLU):
@@ -179,60 +208,96 @@ class DenseDeicticQ(nn.Module):
             elif isinstance(m, nn.MaxPool2d):
                 ks = m.kernel_size
                 k = int(ks) if isinstance(ks, int) else int(ks[0])
-                if dil == 1 and self.step % (real * k) == 0:
+                if dil == 1 and step % (real * k) == 0:
                     plan.append(("pool", m, k, k, 1))
                     real *= k
                 else:
                     plan.append(("pool", m, k, 1, dil))
                     dil *= k
-        self._real, self._dil = real, dil
-        return plan
+        return plan, real, dil
 
-    def rotated_images(self, image: Tensor) -> Tensor:
-        """(B, O, L, L): for each orientation, the big crop holding all its windows.
+    def rotated_images(self, image: Tensor, fovea: bool = False) -> Tensor:
+        """(B, O, L, L): for each orientation, the big crop holding all its windows (with
+        ``fovea``, of the foveated patches, from the max-filtered heights).
 
         One bilinear grid_sample for every orientation, zero outside the image, with
         the same sample points and taps as the crops (shared.geometry), in float64.
         """
-        if self._grid.device != image.device:
-            self._grid = self._grid.to(image.device)
+        grid, side = (self._fgrid, self.big_f) if fovea else (self._grid, self.big)
+        if grid.device != image.device:
+            grid = grid.to(image.device)
+            if fovea:
+                self._fgrid = grid
+            else:
+                self._grid = grid
+        if fovea:
+            image = fovea_source(image, self.fovea)
         b = image.shape[0]
         x = F.grid_sample(
             image.unsqueeze(1).double(),
-            self._grid.expand(b, -1, -1, -1),
+            grid.expand(b, -1, -1, -1),
             mode="bilinear",
             padding_mode="zeros",
             align_corners=True,
         )
-        return x.to(image.dtype).reshape(b, self.lattice.n_orientations, self.big, self.big)
+        return x.to(image.dtype).reshape(b, self.lattice.n_orientations, side, side)
 
     def all_q(self, states: StateBatch) -> Tensor:
         b, o_n, n = states.image.shape[0], self.lattice.n_orientations, self.side
         x = self.rotated_images(states.image).reshape(b * o_n, 1, self.big, self.big)
         mask = self._mask(x, b, states.hand)
-        q = self._window_q(x, states.hand, states.held, b)
+        xf = None
+        if self.fovea:
+            t = self._thin
+            xf = self.rotated_images(states.image, fovea=True)[..., ::t, ::t]
+            xf = xf.reshape(b * o_n, 1, *xf.shape[-2:])
+        q = self._window_q(x, xf, states.hand, states.held, b)
         if self.q.net.cfg.symmetric:
             # Gripper symmetry (shared.learning.networks): the half turn of the big crop,
             # centred on the grid's centre (grid_of checks the grid is symmetric about
             # it), is the big crop at theta + pi, and it takes window (i, j) to window
             # (n-1-i, n-1-j) half-turned. So the half-turned patches' Q' are the dense
-            # pass on the flipped images, flipped back; the held patch turns with them.
+            # pass on the flipped images, flipped back; the held and foveated patches
+            # turn with them (the thinned fovea image spans its windows end to end too).
             held = None if states.held is None else half_turn(states.held)
-            turned = self._window_q(half_turn(x), states.hand, held, b)
+            turned_f = None if xf is None else half_turn(xf)
+            turned = self._window_q(half_turn(x), turned_f, states.hand, held, b)
             q = (q + turned.flip(1, 2)) / 2
         e_n = q.shape[-1]
         # Lattice order: index = e * (O * P) + o * P + p, with p row-major.
         q = q.reshape(b, o_n, n * n, e_n).permute(0, 3, 1, 2).reshape(b, -1)
         return q if mask is None else q.masked_fill(~mask, float("-inf"))
 
-    def _window_q(self, x: Tensor, hand: Tensor, held: Tensor | None, b: int) -> Tensor:
-        """(B*O, n, n, E): the plain Q' of every window of (B*O, 1, L, L) rotated images."""
+    def _window_q(
+        self, x: Tensor, xf: Tensor | None, hand: Tensor, held: Tensor | None, b: int
+    ) -> Tensor:
+        """(B*O, n, n, E): the plain Q' of every window of (B*O, 1, L, L) rotated images
+        (and of the thinned foveated ones)."""
         net = self.q.net
-        o_n, n = self.lattice.n_orientations, self.side
+        o_n = self.lattice.n_orientations
+        fa = net.action_features
+        z = self._trunk_map(x, self._plan)
+        # The fully connected layer over each window's C x f x f features, as a conv whose
+        # stride picks the lattice positions, plus the per-state offset.
+        h = self._fc_map(z, net.fc.weight[:, :fa], self.step // self._real, self._dil)
+        if xf is not None:
+            zf = self._trunk_map(xf, self._fplan)
+            w_f = net.fc.weight[:, fa : fa + net.fovea_features]
+            h = h + self._fc_map(zf, w_f, self.step // self._thin // self._freal, self._fdil)
+        state = net.state_features(hand, held)
+        w_state = net.fc.weight[:, fa + net.fovea_features :]
+        offset = state @ w_state.T + net.fc.bias  # (B, hidden)
+        h = (h.reshape(b, o_n, *h.shape[1:]) + offset[:, None, :, None, None]).flatten(0, 1)
+        # (B*O, n, n, hidden) @ (hidden, E): channels-last h makes this one matmul.
+        h = h.contiguous(memory_format=torch.channels_last)
+        return torch.relu(h).permute(0, 2, 3, 1) @ net.out.weight.T + net.out.bias
+
+    def _trunk_map(self, x: Tensor, plan: list[tuple[str, nn.Module, int, int, int]]) -> Tensor:
+        """A trunk run densely over (N, 1, L, L) images by ``plan`` (:meth:`_layer_plan`)."""
         z = x
-        scale = net.cfg.height_scale
+        scale = self.q.net.cfg.height_scale
         relu_due = False
-        for kind, m, k, stride, dil in self._plan:
+        for kind, m, k, stride, dil in plan:
             if kind == "conv":
                 assert isinstance(m, nn.Conv2d)
                 z = _conv(z, m.weight * scale, m.bias, dil)
@@ -245,26 +310,20 @@ class DenseDeicticQ(nn.Module):
                     z, relu_due = torch.relu(z), False
         if relu_due:
             z = torch.relu(z)
-        # The fully connected layer over each window's C x f x f features, as a conv whose
-        # stride picks the lattice positions, with the per-state offset as its bias.
-        c = z.shape[1]
-        f = math.isqrt(net.action_features // c)
-        w_action = net.fc.weight[:, : net.action_features].reshape(-1, c, f, f)
-        state = net.state_features(hand, held)
-        offset = state @ net.fc.weight[:, net.action_features :].T + net.fc.bias  # (B, hidden)
-        stride = self.step // self._real
+        return z
+
+    def _fc_map(self, z: Tensor, w: Tensor, stride: int, dil: int) -> Tensor:
+        """(N, hidden, n, n): the fully connected columns ``w`` over every window's
+        C x f x f features of map ``z``, a (dilated) convolution, no bias."""
+        n, c = self.side, z.shape[1]
+        f = math.isqrt(w.shape[1] // c)
         z = z.contiguous(memory_format=torch.channels_last)
-        if b == 1:
-            h = F.conv2d(z, w_action, offset[0], stride=stride, dilation=self._dil)
-        else:
-            h = F.conv2d(z, w_action, stride=stride, dilation=self._dil)
-            h = (h.reshape(b, o_n, *h.shape[1:]) + offset[:, None, :, None, None]).flatten(0, 1)
+        h = F.conv2d(z, w.reshape(-1, c, f, f), stride=stride, dilation=dil)
         # The windows must span the map end to end, so the half turn maps windows onto windows.
-        span = self._dil * (f - 1) + 1 + stride * (n - 1)
+        span = dil * (f - 1) + 1 + stride * (n - 1)
         if h.shape[-2:] != (n, n) or z.shape[-2:] != (span, span):
             raise RuntimeError(f"dense output grid {tuple(h.shape[-2:])} does not cover {n}x{n}")
-        # (B*O, n, n, hidden) @ (hidden, E): channels-last h makes this one matmul.
-        return torch.relu(h).permute(0, 2, 3, 1) @ net.out.weight.T + net.out.bias
+        return h
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
         """The height heuristic from window maxima of the rotated images (as exact as crops)."""

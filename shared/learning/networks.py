@@ -31,6 +31,15 @@ Q'(rot180(p), rot180(h))) / 2 (the same grasp holding the same object; flipping
 the action patch alone would place the object turned by pi). The option lives in
 ConvConfig, so it travels in a model spec's ``network`` (checkpoints, the wire)
 with no new field; dense evaluation (shared.learning.dense) keeps it exact.
+
+Foveated patch (``ConvConfig.fovea`` = m >= 2; the paper's §7 proposal). Beside
+the patch, Q' sees a second one of the same side, centred on and aligned with
+the same pose, whose samples lie m pixels apart: m times the context at 1/m the
+resolution. It samples the heightmap after a centred max filter of side
+2 (m // 2) + 1 (:func:`fovea_source`), so a thin wall or rim between two samples
+still shows. It has a trunk of its own (the same shape) whose features join the
+patch's before the fully connected layer; it half-turns with the patch under
+gripper symmetry; dense evaluation stays exact.
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -63,6 +73,13 @@ class ConvConfig:
     symmetric: bool = False
     """Q' of a deictic patch averaged with that of its half turn (the same grasp of a
     parallel-jaw gripper): exactly invariant to it (see the module docstring)."""
+    fovea: int = 0
+    """m >= 2: Q' also sees a foveated patch, the same side with samples m px apart (see
+    the module docstring); 0: the patch alone."""
+
+    def __post_init__(self) -> None:
+        if self.fovea == 1 or self.fovea < 0:
+            raise ValueError(f"fovea is 0 (off) or a spacing >= 2, got {self.fovea}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -72,6 +89,13 @@ class ConvConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ConvConfig:
         return cls(**{**d, "channels": tuple(d["channels"])})
+
+
+def fovea_source(image: Tensor, m: int) -> Tensor:
+    """The (B, H, W) heights a foveated patch of spacing ``m`` samples: each pixel the
+    maximum of the centred (2 (m // 2) + 1)-pixel square around it (inside the image)."""
+    r = m // 2
+    return F.max_pool2d(image.unsqueeze(1), 2 * r + 1, stride=1, padding=r).squeeze(1)
 
 
 def half_turn(patch: Tensor) -> Tensor:
@@ -197,8 +221,13 @@ class DeicticQNet(nn.Module):
         self.trunk = conv_trunk(1, cfg)
         feats = trunk_features(1, (crop_size, crop_size), cfg)
         self.held_trunk = conv_trunk(1, cfg) if k == 2 else None
+        self.fovea_trunk = conv_trunk(1, cfg) if cfg.fovea else None
         self.action_features = feats
-        self.fc = nn.Linear(feats + (feats if k == 2 else 0) + 1, cfg.hidden)
+        """Features of the action patch: the first columns of ``fc``."""
+        self.fovea_features = feats if cfg.fovea else 0
+        """Features of the foveated patch (0 without one): the next columns of ``fc``."""
+        state = (feats if k == 2 else 0) + 1
+        self.fc = nn.Linear(feats + self.fovea_features + state, cfg.hidden)
         self.out = nn.Linear(cfg.hidden, n_effectors)
 
     def state_features(self, hand: Tensor, held: Tensor | None) -> Tensor:
@@ -210,28 +239,41 @@ class DeicticQNet(nn.Module):
             parts.insert(0, self.held_trunk(held.unsqueeze(1) * self.cfg.height_scale))
         return torch.cat(parts, dim=1)
 
-    def all_effectors(self, patch: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
-        """(B, S, S) action patches, (B,) hand, (B, S, S) held -> (B, n_effectors).
+    def all_effectors(
+        self, patch: Tensor, hand: Tensor, held: Tensor | None, fovea: Tensor | None = None
+    ) -> Tensor:
+        """(B, S, S) action patches, (B,) hand, (B, S, S) held, (B, S, S) foveated patches
+        (with ``cfg.fovea``) -> (B, n_effectors).
 
-        With ``cfg.symmetric``, the mean over the patch and its half turn (the held
-        patch turned with it), both in one batch.
+        With ``cfg.symmetric``, the mean over the patch and its half turn (the held and
+        foveated patches turned with it), both in one batch.
         """
+        if (fovea is None) != (self.fovea_trunk is None):
+            raise ValueError("a foveated Q' needs the foveated patch, and only it does")
         if not self.cfg.symmetric:
-            return self._all_effectors(patch, hand, held)
+            return self._all_effectors(patch, hand, held, fovea)
         b = patch.shape[0]
-        q = self._all_effectors(
-            torch.cat([patch, half_turn(patch)]),
-            hand.repeat(2),
-            None if held is None else torch.cat([held, half_turn(held)]),
-        )
+        held2, fovea2 = (None if t is None else torch.cat([t, half_turn(t)]) for t in (held, fovea))
+        q = self._all_effectors(torch.cat([patch, half_turn(patch)]), hand.repeat(2), held2, fovea2)
         return (q[:b] + q[b:]) / 2
 
-    def _all_effectors(self, patch: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
-        z = self.trunk(patch.unsqueeze(1) * self.cfg.height_scale)
-        h = torch.relu(self.fc(torch.cat([z, self.state_features(hand, held)], dim=1)))
-        return self.out(h)
+    def _all_effectors(
+        self, patch: Tensor, hand: Tensor, held: Tensor | None, fovea: Tensor | None
+    ) -> Tensor:
+        parts = [self.trunk(patch.unsqueeze(1) * self.cfg.height_scale)]
+        if self.fovea_trunk is not None and fovea is not None:
+            parts.append(self.fovea_trunk(fovea.unsqueeze(1) * self.cfg.height_scale))
+        parts.append(self.state_features(hand, held))
+        return self.out(torch.relu(self.fc(torch.cat(parts, dim=1))))
 
-    def forward(self, patch: Tensor, effector: Tensor, hand: Tensor, held: Tensor | None) -> Tensor:
+    def forward(
+        self,
+        patch: Tensor,
+        effector: Tensor,
+        hand: Tensor,
+        held: Tensor | None,
+        fovea: Tensor | None = None,
+    ) -> Tensor:
         """Q' of each (patch, effector) row: (B,)."""
-        q = self.all_effectors(patch, hand, held)
+        q = self.all_effectors(patch, hand, held, fovea)
         return q.gather(1, effector.long().unsqueeze(1)).squeeze(1)

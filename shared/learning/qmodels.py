@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from shared.abstraction import AbstractState, lattice_taps, pose_taps
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig, DeicticQNet, FlatDuelingQNet
+from shared.learning.networks import ConvConfig, DeicticQNet, FlatDuelingQNet, fovea_source
 from shared.tasks.base import Observation
 
 ALGOS = ("deictic", "dqn")
@@ -185,26 +185,32 @@ class DeicticQ(nn.Module):
         self.min_patch_height = min_patch_height
         self.hand_mask = hand_mask
         """Allow only the effectors the gripper state makes sense of (:func:`hand_keep`)."""
-        self._taps: tuple[Tensor, Tensor] | None = None
+        self._taps: dict[int, tuple[Tensor, Tensor]] = {}
+        """Lattice-wide taps by sample spacing (1: the patch; ``fovea``: its context)."""
+        self.fovea = net.cfg.fovea
+        """Sample spacing of the foveated patch (networks.ConvConfig.fovea); 0: none."""
 
     def _apply(self, fn: Any, recurse: bool = True) -> DeicticQ:
         # .to()/.cuda(): built taps would stay behind; rebuild them where the net now is.
-        self._taps = None
+        self._taps = {}
         return super()._apply(fn, recurse)
 
-    def taps(self) -> tuple[Tensor, Tensor]:
-        """(pixel index, bilinear weight) of every pose's crop, built on first use."""
-        if self._taps is None:
+    def taps(self, spacing: int = 1) -> tuple[Tensor, Tensor]:
+        """(pixel index, bilinear weight) of every pose's crop with samples ``spacing`` px
+        apart, built on first use."""
+        if spacing not in self._taps:
             im = self.image
-            taps = lattice_taps(self.lattice, im.shape, im.pixel_size, im.origin, self.crop_size)
+            taps = lattice_taps(
+                self.lattice, im.shape, im.pixel_size, im.origin, self.crop_size, spacing
+            )
             param = next(self.net.parameters())
             # Weights in the network's precision: a float64 Q' reads float64 taps, as
             # dense evaluation's float64 sampling does (shared.learning.dense).
-            self._taps = (
+            self._taps[spacing] = (
                 torch.from_numpy(taps.pixel).to(param.device),
                 torch.from_numpy(taps.weight).to(param.device, param.dtype),
             )
-        return self._taps
+        return self._taps[spacing]
 
     def on_lattice(self, lattice: Lattice, image: HeightmapContract) -> DeicticQ:
         """The same Q' network acting over another lattice or heightmap grid."""
@@ -212,24 +218,33 @@ class DeicticQ(nn.Module):
             self.net, lattice, image, self.crop_size, self.min_patch_height, self.hand_mask
         )
 
-    def patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor:
-        """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M) poses.
+    def patches(self, image: Tensor, poses: Tensor | None = None, spacing: int = 1) -> Tensor:
+        """Crops of a (B, H, W) batch: all poses (B, P, S, S), or the given (B,) or (B, M)
+        poses; with ``spacing`` > 1 the foveated patches (of :func:`fovea_source`).
 
         A few given poses (a training batch's taken actions) get taps of their own
         (:func:`shared.abstraction.pose_taps`), so training never builds the whole
         lattice's (about 370 MB at stage 8); the same numbers either way.
         """
-        if poses is not None and self._taps is None and poses.numel() <= POSE_TAPS_MAX:
+        if spacing > 1:
+            image = fovea_source(image, spacing)
+        if poses is not None and spacing not in self._taps and poses.numel() <= POSE_TAPS_MAX:
             im, at = self.image, poses.cpu().numpy()
-            taps = pose_taps(self.lattice, at, im.shape, im.pixel_size, im.origin, self.crop_size)
+            taps = pose_taps(
+                self.lattice, at, im.shape, im.pixel_size, im.origin, self.crop_size, spacing
+            )
             param = next(self.net.parameters())
             index = torch.from_numpy(taps.pixel).to(param.device)
             weight = torch.from_numpy(taps.weight).to(param.device, param.dtype)
             return read_taps(image, index, weight, batched=True)
-        index, weight = self.taps()
+        index, weight = self.taps(spacing)
         if poses is None:
             return read_taps(image, index, weight)
         return read_taps(image, index[poses], weight[poses], batched=True)
+
+    def fovea_patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor | None:
+        """The foveated patches of :meth:`patches`' poses, or None without a fovea."""
+        return self.patches(image, poses, self.fovea) if self.fovea else None
 
     def all_q(self, states: StateBatch) -> Tensor:
         b = states.image.shape[0]
@@ -238,7 +253,9 @@ class DeicticQ(nn.Module):
         hand = states.hand.repeat_interleave(p)
         held = None if states.held is None else states.held.repeat_interleave(p, dim=0)
         flat = patches.reshape(b * p, self.crop_size, self.crop_size)
-        q = self.net.all_effectors(flat, hand, held)  # (B*P, E)
+        fov = self.fovea_patches(states.image)
+        fovea = None if fov is None else fov.reshape(b * p, self.crop_size, self.crop_size)
+        q = self.net.all_effectors(flat, hand, held, fovea)  # (B*P, E)
         # Lattice order is effector-major: index = e * P + pose.
         q = q.reshape(b, p, -1).transpose(1, 2).reshape(b, -1)
         mask = self._mask(patches, states.hand)
@@ -276,7 +293,8 @@ class DeicticQ(nn.Module):
             (actions % self.lattice.n_poses),
         )
         patch = self.patches(states.image, pose)
-        return self.net(patch, effector, states.hand, states.held)
+        fovea = self.fovea_patches(states.image, pose)
+        return self.net(patch, effector, states.hand, states.held, fovea)
 
 
 class HierarchicalQ(nn.Module):

@@ -80,8 +80,12 @@ class ModelSpec:
                     "the height heuristic and the hierarchy need deictic patches; "
                     "the flat DQN has none"
                 )
+            if self.network.fovea:
+                raise ValueError("a foveated patch is a deictic patch; the flat DQN has none")
             if self.network.symmetric:
                 raise ValueError("gripper symmetry turns deictic patches; the flat DQN has none")
+        if self.hierarchy_eta > 0 and self.network.fovea:
+            raise ValueError("the Q1'/Q2' hierarchy does not take a foveated patch")
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON form (checkpoint metadata keys)."""
