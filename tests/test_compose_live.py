@@ -1,6 +1,7 @@
 """The compose stack for real: router, learner, three workers and the policy server.
 
-Runs only with ``DEICTIC_LIVE_COMPOSE=1`` (it takes minutes and root). It installs
+Runs in every ``make test`` (CI's command) unless ``DEICTIC_LIVE_COMPOSE=0``; it
+takes minutes, and root for what it installs and starts. It installs
 Debian's ``docker.io`` and ``docker-compose`` when they are missing, starts a
 ``dockerd`` when none answers (and stops only that one), builds the image from the
 local wheelhouse (``scripts/wheelhouse.sh``) on ``python:3.11-slim`` or, where no
@@ -36,9 +37,9 @@ from shared.api import act_request
 from shared.net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-LIVE = os.environ.get("DEICTIC_LIVE_COMPOSE") == "1"
+LIVE = os.environ.get("DEICTIC_LIVE_COMPOSE", "1") != "0"
 pytestmark = [
-    pytest.mark.skipif(not LIVE, reason="live compose test: set DEICTIC_LIVE_COMPOSE=1"),
+    pytest.mark.skipif(not LIVE, reason="live compose test: DEICTIC_LIVE_COMPOSE=0 turns it off"),
     pytest.mark.timeout(900),
 ]
 TAG = "live"
