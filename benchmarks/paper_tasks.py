@@ -22,6 +22,7 @@ seeds with a 95% t-interval, beside the paper's figure), ``curves_<task>.png``
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -79,9 +80,19 @@ def train_command(task: str, arm: str, seed: int, d: Path) -> list[str]:
     ]  # fmt: skip
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object]:
-    """Serve the run's shipped policy and run the sim UR5 client on the test split."""
+    """Serve the run's shipped policy and run the sim UR5 client on the test split; the
+    figures are kept in ``robot_test.json`` and read back while the policy is unchanged."""
     ckpt, out = d / "best.safetensors", d / "robot_test"
+    done = d / "robot_test.json"
+    if done.exists():
+        kept = dict(json.loads(done.read_text()))
+        if kept.get("episodes") == episodes and kept.get("policy_sha256") == _sha256(ckpt):
+            return kept
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     serve = [*deictic_cmd(), "serve", "--checkpoint", str(ckpt), "--port", str(port)]
@@ -110,7 +121,7 @@ def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object
     else:
         trials, wins = len(eps), sum(e["success"] == "True" for e in eps)
     low, high = wilson_interval(wins, trials)
-    return {
+    res: dict[str, object] = {
         "success": wins / max(trials, 1),
         "ci_low": round(low, 4),
         "ci_high": round(high, 4),
@@ -118,7 +129,10 @@ def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object
         "episodes": len(eps),
         "robot_command": " ".join(robot),
         "serve_command": " ".join(serve),
+        "policy_sha256": _sha256(ckpt),
     }
+    done.write_text(json.dumps(res, indent=1) + "\n")
+    return res
 
 
 def run_one(task: str, arm: str, seed: int, a: argparse.Namespace) -> dict[str, object]:
