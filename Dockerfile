@@ -19,29 +19,27 @@ ARG WHEELHOUSE=compose/wheelhouse
 ARG PIP_INDEX_URL
 ARG PIP_NO_INDEX
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY ${WHEELHOUSE} /wheelhouse
+# One COPY of the whole context (.dockerignore keeps it to the sources and the
+# wheelhouse): every layer is a full copy of the file system under the vfs
+# storage driver, so fewer layers build much faster there.
+COPY . /src
 WORKDIR /src
-COPY pyproject.toml constraints.txt README.md ./
-COPY shared ./shared
-COPY workers ./workers
-COPY server ./server
-COPY robot_client ./robot_client
-COPY cli ./cli
 # constraints.txt pins torch to the CPU wheel; the index (or the wheelhouse) keeps
 # pip off the multi-GB CUDA build.
 RUN python3 -m venv /opt/venv \
- && /opt/venv/bin/pip install --find-links /wheelhouse \
+ && /opt/venv/bin/pip install --find-links "/src/${WHEELHOUSE}" \
       ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"} -c constraints.txt .
 
 # The venv alone: no wheelhouse, no sources, no pip cache in the final image.
 FROM ${BASE_IMAGE}
 ARG DEICTIC_UID=10001
 ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 MPLCONFIGDIR=/tmp/matplotlib
-COPY --from=build /opt/venv /opt/venv
 # Named volumes start as copies of these folders, so they belong to the user too.
+# (Before the venv arrives: this layer then copies the base, not the base and the venv.)
 RUN useradd --uid "$DEICTIC_UID" --user-group --no-create-home --home-dir /app deictic \
  && mkdir -p /app /checkpoints /policy-store \
  && chown deictic:deictic /app /checkpoints /policy-store
+COPY --from=build /opt/venv /opt/venv
 USER deictic
 WORKDIR /app
 CMD ["deictic", "--help"]

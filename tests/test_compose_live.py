@@ -274,6 +274,9 @@ def stack(
     (d / "live.yml").write_text(yaml.safe_dump(live))
     port = free_port()
     env = {**os.environ, "DEICTIC_TAG": TAG, "DEICTIC_POLICY_PORT": str(port)}
+    # Removing a container copies nothing but deletes a whole file system under vfs:
+    # six at once take longer than compose's default 60 s API read timeout.
+    env |= {"COMPOSE_HTTP_TIMEOUT": "600", "DOCKER_CLIENT_TIMEOUT": "600"}
     s = Stack(
         cli,
         [ROOT / "docker-compose.yml", ROOT / "compose" / "router-local.yml", d / "live.yml"],

@@ -85,7 +85,7 @@ def test_zenoh_workers_play_the_demonstrations_the_learner_asks_for(tmp_path: Pa
 
     out = tmp_path / "run"
     cmd = [str(Path(sys.executable).parent / "deictic"), "train", "--task", "grid-disk-5"]
-    cmd += ["--workers", "2", "--demos", "20", "--demo-pretrain", "300", "--episodes", "150"]
+    cmd += ["--workers", "2", "--demos", "20", "--demo-pretrain", "300", "--episodes", "300"]
     cmd += ["--eps-start", "0.2", "--eval-every", "0", "--eval-episodes", "50"]
     p = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -96,5 +96,5 @@ def test_zenoh_workers_play_the_demonstrations_the_learner_asks_for(tmp_path: Pa
     with (out / "learner.csv").open(newline="") as f:
         assert list(csv.DictReader(f))[-1]["demos"] == "20"
     with (out / "metrics.csv").open(newline="") as f:
-        assert len(list(csv.DictReader(f))) == 150  # demonstrations are no training episodes
-    assert json.loads(p.stdout.strip().splitlines()[-1])["success_rate"] >= 0.7
+        assert len(list(csv.DictReader(f))) == 300  # demonstrations are no training episodes
+    assert json.loads(p.stdout.strip().splitlines()[-1])["success_rate"] >= 0.8

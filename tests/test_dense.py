@@ -53,7 +53,7 @@ def test_dense_equals_crop_and_batch(n: int, step: int, n_o: int, k: int, crop: 
 @pytest.mark.parametrize(
     "n,step,n_o,k,crop,m,sym",
     [
-        (29, 3, 16, 1, 26, 3, False),  # m divides the step: thinned to step 1
+        (15, 3, 8, 1, 26, 3, False),  # m divides the step: thinned to step 1
         (17, 6, 8, 2, 26, 4, False),  # gcd 2: thinned by 2, dilated by 2
         (9, 5, 4, 1, 26, 2, True),  # coprime: dilated only; with gripper symmetry
         (7, 9, 3, 2, 17, 4, True),
