@@ -79,8 +79,9 @@ def test_dockerfile_is_one_image_with_the_pins_a_user_and_build_arguments() -> N
     assert "-c constraints.txt" in text
     assert "\nUSER deictic\n" in text  # not root
     packages = ["shared", "workers", "server", "robot_client", "cli"]
-    for path in packages:  # every package pyproject.toml installs
-        assert f"COPY {path} ./{path}" in text
+    # One COPY of the build context: .dockerignore lets through every package
+    # pyproject.toml installs, and nothing else but the wheelhouse.
+    assert "COPY . /src" in text
     lines = (ROOT / ".dockerignore").read_text().splitlines()
     ignore = [ln for ln in lines if ln and not ln.startswith("#")]
     assert ignore[0] == "*" and {f"!{p}/" for p in packages} <= set(ignore)
