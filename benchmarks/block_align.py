@@ -40,15 +40,15 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import run_dirs  # noqa: E402
-from run_dirs import deictic_cmd, read_csv, stage_reached, t_interval, write_csv  # noqa: E402
-
-from workers.curves import moving_average  # noqa: E402
+import run_dirs
+from run_dirs import (
+    deictic_cmd,
+    plot_curves,
+    read_csv,
+    stage_reached,
+    t_interval,
+    write_csv,
+)
 
 
 @dataclass(frozen=True)
@@ -214,28 +214,8 @@ def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
 
 def plot(cond: str, runs: Path, arms: list[str], seeds: list[int], out: Path) -> None:
     """Training success (moving average over WINDOW episodes), mean and band over seeds."""
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for arm in arms:
-        curves = []
-        for seed in seeds:
-            p = runs / cond / f"{arm}-seed{seed}" / "metrics.csv"
-            if p.exists():
-                curves.append(moving_average([float(r["success"]) for r in read_csv(p)], WINDOW))
-        if not curves:
-            continue
-        n = min(len(c) for c in curves)
-        y = np.stack([c[:n] for c in curves])
-        x = np.arange(1, n + 1)
-        ax.plot(x, y.mean(0), label=f"{arm} ({len(curves)} seeds)")
-        ax.fill_between(x, y.min(0), y.max(0), alpha=0.25)
-    ax.set_xlabel("training episode")
-    ax.set_ylabel(f"success (moving average, {WINDOW})")
-    ax.set_ylim(0, 1.02)
-    ax.set_title(f"block-align, {cond}: mean over seeds, band = min-max")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / f"curves_{cond}.png", dpi=120)
-    plt.close(fig)
+    group = {arm: seeds for arm in arms}
+    plot_curves(runs / cond, group, f"block-align, {cond}", out / f"curves_{cond}.png", WINDOW)
 
 
 def ship(rows: list[dict[str, object]], runs: Path) -> dict[str, object]:

@@ -31,18 +31,20 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import run_dirs
+from run_dirs import (
+    deictic_cmd,
+    plot_curves,
+    read_csv,
+    stage_reached,
+    t_interval,
+    write_csv,
+)
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import run_dirs  # noqa: E402
-from run_dirs import deictic_cmd, read_csv, stage_reached, t_interval, write_csv  # noqa: E402
-
-from shared.net import free_port, wait_ready  # noqa: E402
-from shared.seeding import SPAN, STREAMS  # noqa: E402
-from workers.curves import moving_average  # noqa: E402
-from workers.evaluate import wilson_interval  # noqa: E402
+from shared.net import free_port, wait_ready
+from shared.seeding import SPAN, STREAMS
+from workers.evaluate import wilson_interval
 
 
 @dataclass(frozen=True)
@@ -190,29 +192,7 @@ def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
 
 def plot(task: str, runs: Path, seeds: dict[str, list[int]], out: Path) -> None:
     """Training success (moving average), mean and min-max band over seeds, per arm."""
-    fig, ax = plt.subplots(figsize=(8, 4))
-    for arm, arm_seeds in seeds.items():
-        curves = []
-        for seed in arm_seeds:
-            p = runs / task / f"{arm}-seed{seed}" / "metrics.csv"
-            if p.exists():
-                curves.append(moving_average([float(r["success"]) for r in read_csv(p)], WINDOW))
-        if not curves:
-            continue
-        n = min(len(c) for c in curves)
-        y = np.stack([c[:n] for c in curves])
-        x = np.arange(1, n + 1)
-        ax.plot(x, y.mean(0), label=f"{arm} ({len(curves)} seeds)")
-        ax.fill_between(x, y.min(0), y.max(0), alpha=0.25)
-    ax.axhline(TASKS[task].figure, color="k", ls=":", lw=1, label="target")
-    ax.set_xlabel("training episode")
-    ax.set_ylabel(f"success (moving average, {WINDOW})")
-    ax.set_ylim(0, 1.02)
-    ax.set_title(f"{task}: mean over seeds, band = min-max")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / f"curves_{task}.png", dpi=120)
-    plt.close(fig)
+    plot_curves(runs / task, seeds, task, out / f"curves_{task}.png", WINDOW, TASKS[task].figure)
 
 
 def ship(task: str, rows: list[dict[str, object]], runs: Path) -> dict[str, object]:

@@ -80,3 +80,47 @@ def stage_reached(d: Path) -> tuple[int, dict[int, int], float]:
     evals = [r for r in read_csv(d / "eval.csv") if int(r["stage"] or 0) == last]
     wall = float(evals[0]["wall_s"]) if evals else float("nan")
     return last, first, wall
+
+
+def plot_curves(
+    group: Path,
+    seeds: dict[str, list[int]],
+    title: str,
+    png: Path,
+    window: int = 100,
+    target: float | None = None,
+) -> None:
+    """Training success of the runs ``group/<arm>-seed<S>`` (moving average over
+    ``window`` episodes): per arm, the mean over seeds with the min-max band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from workers.curves import moving_average
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for arm, arm_seeds in seeds.items():
+        curves = []
+        for seed in arm_seeds:
+            p = group / f"{arm}-seed{seed}" / "metrics.csv"
+            if p.exists():
+                curves.append(moving_average([float(r["success"]) for r in read_csv(p)], window))
+        if not curves:
+            continue
+        n = min(len(c) for c in curves)
+        y = np.stack([c[:n] for c in curves])
+        x = np.arange(1, n + 1)
+        ax.plot(x, y.mean(0), label=f"{arm} ({len(curves)} seeds)")
+        ax.fill_between(x, y.min(0), y.max(0), alpha=0.25)
+    if target is not None:
+        ax.axhline(target, color="k", ls=":", lw=1, label="target")
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(f"success (moving average, {window})")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"{title}: mean over seeds, band = min-max")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
