@@ -65,6 +65,7 @@ from workers.rate_limit import RateLimitConfig, RateLimiter
 from workers.train import TrainConfig, Trainer, TrainResult
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import (
+    MAX_DEMOS,
     ControlMeta,
     DemoRequest,
     TransitionsMsg,
@@ -237,6 +238,8 @@ class Learner:
                     tcfg, task_options={**tcfg.task_options, "stage": state.counters.stage}
                 )
             _keep_old_logs(self.out, state.counters.updates)
+        if tcfg.demos > MAX_DEMOS:
+            raise ValueError(f"at most {MAX_DEMOS} demonstrations per stage, got {tcfg.demos}")
         self.trainer = Trainer(tcfg, act=False)
         self.lock = threading.RLock()
         self.episodes = 0
