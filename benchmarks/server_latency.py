@@ -125,11 +125,33 @@ def concurrent(url: str, body: bytes, workers: int, per_worker: int) -> tuple[li
     return [x for lst in lats for x in lst], wall
 
 
+def unbatched_c8(
+    ckpt: Path, body: bytes, threads: int, per_client: int
+) -> tuple[list[float], float]:
+    """The baseline of dynamic batching, in the same run: c=8 on a server that scores
+    every request alone (``--max-batch 1``)."""
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "DEICTIC_TORCH_THREADS": str(threads), "DEICTIC_LOG_LEVEL": "warning"}
+    deictic = Path(sys.executable).with_name("deictic")
+    cmd = [str(deictic), "serve", "--checkpoint", str(ckpt), "--port", str(port)]
+    proc = subprocess.Popen([*cmd, "--max-batch", "1"], env=env)
+    try:
+        wait_ready(url, proc, 120)
+        concurrent(url, body, 8, 2)  # warm-up
+        return concurrent(url, body, 8, per_client)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--c1-requests", type=int, default=300)
     ap.add_argument("--c8-requests", type=int, default=40, help="per client")
     ap.add_argument("--threads", type=int, default=2, help="server torch threads")
+    ap.add_argument("--max-batch", type=int, default=8, help="the server's dynamic batching")
+    # The baseline (every request alone, --max-batch 1) runs in the same call.
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/server_latency"))
     a = ap.parse_args()
     load_before = os.getloadavg()
@@ -145,6 +167,7 @@ def main() -> None:
     env = {
         **os.environ,
         "DEICTIC_TORCH_THREADS": str(a.threads),
+        "DEICTIC_MAX_BATCH": str(a.max_batch),
         "DEICTIC_MANAGEMENT_TOKEN": TOKEN,
         "DEICTIC_LOG_LEVEL": "warning",
     }
@@ -186,6 +209,7 @@ def main() -> None:
         client.close()
         proc.terminate()
         proc.wait(timeout=30)
+    alone, alone_wall = unbatched_c8(tmp / "a.safetensors", body, a.threads, a.c8_requests)
     load_after = os.getloadavg()
 
     a.out.mkdir(parents=True, exist_ok=True)
@@ -219,6 +243,11 @@ def main() -> None:
                 "c8_p50_ms": pct(c8, 50),
                 "c8_p99_ms": pct(c8, 99),
                 "c8_rps": round(len(c8) / c8_wall, 1),
+                "max_batch": a.max_batch,
+                "c8_unbatched_p50_ms": pct(alone, 50),
+                "c8_unbatched_p99_ms": pct(alone, 99),
+                "c8_unbatched_rps": round(len(alone) / alone_wall, 1),
+                "c8_rps_vs_unbatched": round(len(c8) / c8_wall / (len(alone) / alone_wall), 2),
                 "swap_requests": len(during),
                 "swap_failed": len(fails),
                 "swap_ms": round(swap_ms, 1),

@@ -40,6 +40,11 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     s.add_argument("--token-file", type=Path, help="file holding the management bearer token")
     s.add_argument("--threads", type=int, help="torch CPU threads for inference (default 2)")
     s.add_argument(
+        "--max-batch",
+        type=int,
+        help="most concurrent /v1/act requests scored in one forward pass (default 1: none)",
+    )
+    s.add_argument(
         "--store-dir",
         type=Path,
         help="keep pushed versions here across restarts (DEICTIC_STORE_DIR; default: memory only)",
@@ -77,6 +82,7 @@ def run_serve(a: argparse.Namespace) -> int:
         "port": a.port,
         "token_file": a.token_file,
         "torch_threads": a.threads,
+        "max_batch": a.max_batch,
         "store_dir": a.store_dir,
     }
     for p in (a.checkpoint, a.token_file, *policies.values()):

@@ -33,6 +33,12 @@ class Metrics:
         self.errors = Counter(
             "deictic_errors", "error answers by kind", ["kind"], registry=self.registry
         )
+        self.batch_states = Histogram(
+            "deictic_batch_states",
+            "/v1/act states scored per forward pass (server.batching)",
+            buckets=(1, 2, 4, 8, 16, 32, 64),
+            registry=self.registry,
+        )
 
         # The unlabelled series describe the default policy, as on a single-policy server;
         # the deictic_named_* ones every policy, by name.

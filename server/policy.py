@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from server.batching import Batcher
 from server.state_token import HandState, StateTokenCodec, contract_id
 from shared.abstraction import SUPPORTED_K, action_patch
 from shared.api import MAX_SIDE, ActionChoice, ActResponse, ApiError, PolicyInfo
@@ -81,7 +82,11 @@ class ServedModel:
         device: torch.device,
         concurrency: threading.Semaphore,
         footprint: Footprint | None = None,
+        max_batch: int = 1,
+        on_pass: Callable[[int], None] | None = None,
     ) -> None:
+        """``max_batch``: most concurrent requests scored in one forward pass (1: none
+        batched; server.batching), each pass's size told to ``on_pass``."""
         self.meta = meta
         self.version = digest
         """Content digest of the checkpoint bytes: equal on every replica serving them."""
@@ -99,6 +104,13 @@ class ServedModel:
         self.evaluator: Evaluator = evaluator(model).to(device).eval()
         self.evaluation: Evaluation = evaluation_name(self.evaluator)
         self.evaluation_note = _evaluation_note(self.evaluator)
+        self.batcher = Batcher(self._forward, device, max_batch, on_pass)
+        """Gathers concurrent requests' states into one pass (server.batching)."""
+
+    def _forward(self, states: StateBatch) -> torch.Tensor:
+        """Q of every action of a batch of states: one gated forward pass."""
+        with torch.inference_mode(), self._gate:
+            return self.evaluator.all_q(states)
 
     def info(self, history: list[str]) -> PolicyInfo:
         """``GET /v1/policy`` of this version, with the store's kept ``history``."""
@@ -146,20 +158,22 @@ class ServedModel:
         ``gated`` passes count against the server's inference concurrency; the
         validation probe of a policy not yet serving does not queue behind traffic.
         """
-        held_t = None
+        h = None
         if self.k == 2:
             h = held if held is not None else np.zeros((self.crop_size,) * 2, np.float32)
-            held_t = torch.from_numpy(np.ascontiguousarray(h, np.float32))[None].to(self.device)
+            h = np.ascontiguousarray(h, np.float32)
+        image = np.ascontiguousarray(image, np.float32)
+        if gated and self.batcher.max_batch > 1:
+            return self.batcher(image, hand, h)
         states = StateBatch(
             torch.from_numpy(image)[None].to(self.device),
             torch.tensor([hand], dtype=torch.float32, device=self.device),
-            held_t,
+            None if h is None else torch.from_numpy(h)[None].to(self.device),
         )
+        if gated:  # unbatched: up to inference_concurrency passes at once
+            return self._forward(states)[0].float().cpu()
         with torch.inference_mode():
-            if not gated:
-                return self.evaluator.all_q(states)[0].float().cpu()
-            with self._gate:
-                return self.evaluator.all_q(states)[0].float().cpu()
+            return self.evaluator.all_q(states)[0].float().cpu()
 
     def act(
         self,
@@ -326,6 +340,8 @@ def load_policy(
     device: torch.device,
     concurrency: threading.Semaphore,
     spool: Path | None = None,
+    max_batch: int = 1,
+    on_pass: Callable[[int], None] | None = None,
 ) -> ServedModel:
     """Validate checkpoint bytes and build the policy; PolicyRejected if anything is off."""
     if not raw:
@@ -349,7 +365,9 @@ def load_policy(
         os.unlink(tmp)
     _check_meta(meta, model)
     try:
-        policy = ServedModel(model, meta, digest, serial, device, concurrency)
+        policy = ServedModel(
+            model, meta, digest, serial, device, concurrency, None, max_batch, on_pass
+        )
         probe_ms = _probe(policy)
     except PolicyRejected:
         raise

@@ -115,7 +115,15 @@ class ServerState:
 
     def load(self, raw: bytes, name: str | None = None) -> ServedModel:
         """Validate checkpoint bytes into a policy (not yet serving); PolicyRejected if bad."""
-        return load_policy(raw, self.store_of(name).next_serial(), self.device, self.gate)
+        serial = self.store_of(name).next_serial()
+        return load_policy(
+            raw,
+            serial,
+            self.device,
+            self.gate,
+            max_batch=self.settings.max_batch,
+            on_pass=self.metrics.batch_states.observe,
+        )
 
     def install(
         self, policy: ServedModel | None, raw: bytes | None = None, name: str | None = None
