@@ -98,3 +98,29 @@ def test_zenoh_workers_play_the_demonstrations_the_learner_asks_for(tmp_path: Pa
     with (out / "metrics.csv").open(newline="") as f:
         assert len(list(csv.DictReader(f))) == 300  # demonstrations are no training episodes
     assert json.loads(p.stdout.strip().splitlines()[-1])["success_rate"] >= 0.8
+
+
+def test_a_demonstrated_action_the_masks_drop_adds_no_infinite_loss() -> None:
+    """The height heuristic can mask what the oracle did (a place into an empty patch): that
+    row is left out of the margin loss, which stays finite, and the others still count."""
+    torch.manual_seed(0)
+    side, ps = 40, 0.01
+    image = HeightmapContract((side, side), ps, (-0.195, 0.195))
+    lattice = Lattice.rotated_grid(3, 3, 0.15, 2)  # corners 15 px off the centre
+    spec = ModelSpec("deictic", lattice, image, 17, 1, ConvConfig(valid=True), 0.01)
+    dqn = DQN(DenseDeicticQ(spec.build()), DQNConfig(gamma=0.0), CPU)  # type: ignore[arg-type]
+    img = np.zeros((2, side, side), np.float32)
+    img[:, 18:22, 18:22] = 0.05  # a block under the centre pose only
+    centre = 4  # the middle of the 3 x 3 grid at orientation 0
+    a_e = np.array([0, centre])  # row 0 demonstrates a corner pose: its patch is empty
+    zero = np.zeros(2, np.float32)
+    batch = Transitions(img, zero, None, a_e, zero, img, zero, None, np.ones(2, np.float32))
+    with torch.no_grad():
+        q = dqn.online.all_q(StateBatch(torch.from_numpy(img), torch.zeros(2), None))
+    assert torch.isinf(q[0, 0]) and torch.isfinite(q[1, centre])
+    before = [p.detach().clone() for p in dqn.online.parameters()]
+    res = dqn.update(batch, None, np.ones(2, np.bool_))
+    assert np.isfinite(res.loss)
+    after = list(dqn.online.parameters())
+    assert all(torch.isfinite(p).all() for p in after)
+    assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))

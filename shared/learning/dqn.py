@@ -225,9 +225,15 @@ class DQN:
         held = None if s.held is None else s.held[rows]
         q_all = self.online.all_q(StateBatch(s.image[rows], s.hand[rows], held))
         a_e = actions[rows].long().unsqueeze(1)
+        q_e = q_all.gather(1, a_e).squeeze(1)
+        # A demonstrated action the model's masks drop (the height heuristic on an empty
+        # patch, say) cannot be imitated: its -inf would make the loss infinite.
+        ok = torch.isfinite(q_e)
+        if not bool(ok.any()):
+            return q_all.new_zeros(())
         margin = torch.full_like(q_all, self.cfg.demo.margin).scatter_(1, a_e, 0.0)
         best = (q_all + margin).max(dim=1).values  # masked actions stay at -inf
-        return (best - q_all.gather(1, a_e).squeeze(1)).mean()
+        return (best[ok] - q_e[ok]).mean()
 
     def learn(
         self, replay: ReplayBuffer, rng: np.random.Generator, demos: ReplayBuffer | None = None
