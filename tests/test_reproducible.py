@@ -108,6 +108,9 @@ def test_a_resumed_run_continues_exactly_where_it_stood(
     monkeypatch.setattr(Trainer, "episode", stop_at_20)
     assert train(cfg).interrupted
     monkeypatch.undo()
+    # As a run killed between saves leaves it: rows past the saved progress (episode 20).
+    with (tmp_path / "parts" / "metrics.csv").open("a") as f:
+        f.write("21,0.0,0,0.5,,10,\n22,0.0,0,0.5,,10,\n")
     res = train(replace(cfg, resume=True))
     assert not res.interrupted and res.episodes == 40
     assert (tmp_path / "parts" / "metrics.csv").read_text() == whole

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import sys
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
@@ -197,6 +198,9 @@ class Trainer:
         saved = self._saved_progress()
         if saved is not None:
             self.options = dict(saved["options"])  # the stage (and patch) it had reached
+            # Rows logged after the last save (a run killed between saves) are done again.
+            for name in ("metrics.csv", "eval.csv", "eval_episodes.csv"):
+                _keep_rows_until(self.out / name, int(saved["episodes_done"]))
         layout = task_layout(cfg.task, **self.options)
         if cfg.dense:
             self.conv, crop = dense_network(self.conv, layout.crop_size)
@@ -608,7 +612,8 @@ class Trainer:
                     if switch is not None:
                         bar.write(
                             f"stage {switch.from_stage} -> {switch.to_stage} after episode "
-                            f"{switch.episode} (window success {switch.window_success:.2f})"
+                            f"{switch.episode} (window success {switch.window_success:.2f})",
+                            file=sys.stderr,  # stdout holds the run's JSON line only
                         )
                         self.advance(switch.to_stage)
                 postfix = {"success": f"{np.mean(recent):.2f}", "eps": f"{eps:.2f}"}
@@ -623,7 +628,8 @@ class Trainer:
         except KeyboardInterrupt:
             # Ctrl-C or SIGTERM (the CLI turns it into this): keep what was learned.
             self.interrupted = True
-            bar.write(f"interrupted after {self.episodes_done} episodes: writing outputs")
+            msg = f"interrupted after {self.episodes_done} episodes: writing outputs"
+            bar.write(msg, file=sys.stderr)  # a parent gone with stdout must not stop the save
         bar.close()
         if self.interrupted and last_eval is not None:
             pass  # stop promptly: the last greedy evaluation stands
@@ -714,6 +720,19 @@ class _CsvLog:
 
     def close(self) -> None:
         self._file.close()
+
+
+def _keep_rows_until(path: Path, episodes: int) -> None:
+    """Drop the rows of a run log (``episode`` column) past ``episodes``, in place."""
+    if not path.is_file():
+        return
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        fields = tuple(reader.fieldnames or ())
+        rows = list(reader)
+    kept = [r for r in rows if r.get("episode") and int(r["episode"]) <= episodes]
+    if len(kept) != len(rows) and fields:
+        _write_csv(path, fields, kept)
 
 
 def _write_csv(path: Path, fields: tuple[str, ...], rows: Sequence[Mapping[str, object]]) -> None:
