@@ -221,9 +221,6 @@ def plot(cond: str, runs: Path, arms: list[str], seeds: list[int], out: Path) ->
 def ship(rows: list[dict[str, object]], runs: Path) -> dict[str, object]:
     """Ship the table1 deictic policy chosen on validation as shared/policies/block-align,
     its card holding its test figures; returns the card."""
-    from shared.learning.checkpoint import read_checkpoint, with_card
-    from shared.policies import POLICY_DIR
-
     seeds = sorted({int(str(r["seed"])) for r in rows if r["condition"] == "table1"})
     best = {
         s: json.loads((runs / "table1" / f"deictic-seed{s}" / "best.json").read_text())
@@ -236,28 +233,19 @@ def ship(rows: list[dict[str, object]], runs: Path) -> dict[str, object]:
         for r in rows
         if (r["condition"], r["arm"], r["seed"]) == ("table1", "deictic", seed)
     }
-    meta = read_checkpoint(d / "best.safetensors")[1]
-    settings = json.loads((d / "settings.json").read_text())
     on, off = mine["on-lattice"], mine["off-lattice"]
-    card: dict[str, object] = {
-        "task": "block-align",
-        "stage": meta.task_options.get("stage"),
-        "recipe": settings["recipe"]["name"],
-        "seed": seed,
+    test: dict[str, object] = {
         "train_command": on["train_command"],
-        "code_version": meta.code_version,
         "test_success": on["success"],
         "test_ci95": [on["ci_low"], on["ci_high"]],
         "test_episodes": on["episodes"],
         "test_condition": "split test, stream test, stage 8, objects on the lattice",
         "off_lattice_success": off["success"],
         "off_lattice_ci95": [off["ci_low"], off["ci_high"]],
-        "chosen_on": f"validation: {json.dumps(best[seed])}",
         "train_episodes": on["train_episodes"],
         "env_steps": on["env_steps"],
     }
-    with_card(d / "best.safetensors", POLICY_DIR / "block-align.safetensors", card)
-    return card
+    return run_dirs.ship_policy(d, "block-align", seed, test)
 
 
 def main() -> None:

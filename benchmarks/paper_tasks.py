@@ -90,10 +90,10 @@ def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object
     """Serve the run's shipped policy and run the sim UR5 client on the test split; the
     figures are kept in ``robot_test.json`` and read back while the policy is unchanged."""
     ckpt, out = d / "best.safetensors", d / "robot_test"
-    done = d / "robot_test.json"
+    done, policy = d / "robot_test.json", _sha256(ckpt)
     if done.exists():
         kept = dict(json.loads(done.read_text()))
-        if kept.get("episodes") == episodes and kept.get("policy_sha256") == _sha256(ckpt):
+        if kept.get("episodes") == episodes and kept.get("policy_sha256") == policy:
             return kept
     port = free_port()
     url = f"http://127.0.0.1:{port}"
@@ -131,7 +131,7 @@ def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object
         "episodes": len(eps),
         "robot_command": " ".join(robot),
         "serve_command": " ".join(serve),
-        "policy_sha256": _sha256(ckpt),
+        "policy_sha256": policy,
     }
     done.write_text(json.dumps(res, indent=1) + "\n")
     return res
@@ -140,8 +140,9 @@ def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object
 def run_one(task: str, arm: str, seed: int, a: argparse.Namespace) -> dict[str, object]:
     d = a.runs / task / f"{arm}-seed{seed}"
     cmd = train_command(task, arm, seed, d)
-    summary = dict(json.loads((d / "train.json").read_text())) if a.eval_only else None
-    if summary is None:
+    if a.eval_only:
+        summary = dict(json.loads((d / "train.json").read_text()))
+    else:
         summary = run_dirs.train(cmd, d)
     last, first, wall_last = stage_reached(d)
     res = robot_test(task, d, seed, a.test_episodes)
@@ -198,23 +199,13 @@ def plot(task: str, runs: Path, seeds: dict[str, list[int]], out: Path) -> None:
 def ship(task: str, rows: list[dict[str, object]], runs: Path) -> dict[str, object]:
     """Ship the deictic policy of the seed best on validation as shared/policies/<task>,
     its card holding that run's test figures."""
-    from shared.learning.checkpoint import read_checkpoint, with_card
-    from shared.policies import POLICY_DIR
-
     mine = [r for r in rows if (r["task"], r["arm"]) == (task, "deictic")]
     pick = max(
         mine, key=lambda r: (r["chosen_stage"], r["chosen_validation"], -int(str(r["seed"])))
     )
-    d = runs / task / f"deictic-seed{pick['seed']}"
-    meta = read_checkpoint(d / "best.safetensors")[1]
-    settings = json.loads((d / "settings.json").read_text())
-    card: dict[str, object] = {
-        "task": task,
-        "stage": meta.task_options.get("stage"),
-        "recipe": settings["recipe"]["name"],
-        "seed": pick["seed"],
+    seed = int(str(pick["seed"]))
+    test: dict[str, object] = {
         "train_command": pick["train_command"],
-        "code_version": meta.code_version,
         "test_success": pick["success"],
         "test_ci95": [pick["ci_low"], pick["ci_high"]],
         "test_episodes": pick["episodes"],
@@ -222,12 +213,10 @@ def ship(task: str, rows: list[dict[str, object]], runs: Path) -> dict[str, obje
         "test_condition": f"split {TASKS[task].split}, test stream, deictic serve + "
         "deictic robot --backend sim (UR5 twin, stitched wrist views)",
         "test_command": pick["robot_command"],
-        "chosen_on": f"validation: {json.dumps(json.loads((d / 'best.json').read_text()))}",
         "train_episodes": pick["train_episodes"],
         "env_steps": pick["env_steps"],
     }
-    with_card(d / "best.safetensors", POLICY_DIR / f"{task}.safetensors", card)
-    return card
+    return run_dirs.ship_policy(runs / task / f"deictic-seed{seed}", task, seed, test)
 
 
 def main() -> None:

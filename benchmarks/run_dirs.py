@@ -124,3 +124,26 @@ def plot_curves(
     fig.tight_layout()
     fig.savefig(png, dpi=120)
     plt.close(fig)
+
+
+def ship_policy(d: Path, task: str, seed: int, test: dict[str, object]) -> dict[str, object]:
+    """Ship run ``d``'s ``best.safetensors`` as ``shared/policies/<task>.safetensors`` with a
+    card: what its metadata, ``settings.json`` and ``best.json`` say, then ``test`` (the
+    run's held-out figures); returns the card."""
+    from shared.learning.checkpoint import read_checkpoint, with_card
+    from shared.policies import POLICY_DIR
+
+    meta = read_checkpoint(d / "best.safetensors")[1]
+    settings = json.loads((d / "settings.json").read_text())
+    best = json.loads((d / "best.json").read_text())
+    card: dict[str, object] = {
+        "task": task,
+        "stage": meta.task_options.get("stage"),
+        "recipe": settings["recipe"]["name"],
+        "seed": seed,
+        "code_version": meta.code_version,
+        "chosen_on": f"validation: {json.dumps(best)}",
+        **test,
+    }
+    with_card(d / "best.safetensors", POLICY_DIR / f"{task}.safetensors", card)
+    return card

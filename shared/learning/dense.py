@@ -152,14 +152,15 @@ class DenseDeicticQ(nn.Module):
         self.big = q.crop_size + step * (n - 1)
         rc = world_to_pixel(np.asarray([center]), q.image.origin, q.image.pixel_size)
         self._centers = np.repeat(rc, q.lattice.n_orientations, axis=0)
-        self._grid = self._sampling_grid(self.big)
+        self._grids = {False: self._sampling_grid(self.big)}
+        """grid_sample grids of the patch (False) and the foveated patch (True) windows."""
         self._plan, self._real, self._dil = self._layer_plan(q.net.trunk, step, 1)
         self.fovea = q.fovea
         if self.fovea:
             m = self.fovea
             self.big_f = m * (q.crop_size - 1) + 1 + step * (n - 1)
             self._thin = math.gcd(m, step)
-            self._fgrid = self._sampling_grid(self.big_f)
+            self._grids[True] = self._sampling_grid(self.big_f)
             trunk = q.net.fovea_trunk
             assert trunk is not None
             self._fplan, self._freal, self._fdil = self._layer_plan(
@@ -223,13 +224,10 @@ class DenseDeicticQ(nn.Module):
         One bilinear grid_sample for every orientation, zero outside the image, with
         the same sample points and taps as the crops (shared.geometry), in float64.
         """
-        grid, side = (self._fgrid, self.big_f) if fovea else (self._grid, self.big)
+        side = self.big_f if fovea else self.big
+        grid = self._grids[fovea]
         if grid.device != image.device:
-            grid = grid.to(image.device)
-            if fovea:
-                self._fgrid = grid
-            else:
-                self._grid = grid
+            grid = self._grids[fovea] = grid.to(image.device)
         if fovea:
             image = fovea_source(image, self.fovea)
         b = image.shape[0]
