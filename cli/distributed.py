@@ -185,6 +185,7 @@ def _summary(res: TrainResult) -> str:
             "wall_s": round(res.wall_s, 2),
             "episodes_done": res.episodes,
             "interrupted": res.interrupted,
+            "solved": res.solved,
         }
     )
 

@@ -48,6 +48,7 @@ def cmd_train(a: argparse.Namespace) -> int:
         "wall_s": round(res.wall_s, 2),
         "episodes_done": res.episodes,
         "interrupted": res.interrupted,
+        "solved": res.solved,
     }
     print(json.dumps(summary))
     return 130 if res.interrupted else 0

@@ -158,6 +158,8 @@ SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ),
     ("--demos", "demos", non_negative_int, "oracle demonstration episodes per stage (DQfD)"),
     ("--demo-pretrain", "demo_pretrain", non_negative_int, "updates on demos before acting"),
+    ("--stop-after", "stop_after", non_negative_int, "stop after n final-stage evals pass"),
+    ("--stop-success", "stop_success", unit_float, "validation success they must reach"),
 )
 """(flag, recipe setting it overrides, argparse type or ON_OFF, help)."""
 

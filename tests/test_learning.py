@@ -71,3 +71,33 @@ def test_an_interrupted_run_keeps_its_log(tmp_path: Path, monkeypatch: pytest.Mo
     with open(tmp_path / "eval.csv") as f:
         assert [int(r["episode"]) for r in csv.DictReader(f)] == [2]
     assert res.checkpoint.is_file() and (tmp_path / "curve.png").is_file()
+
+
+def test_the_early_stop_ends_a_solved_run_and_a_resume_keeps_it_ended(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    cfg = quick_run(
+        tmp_path,
+        "grid-disk-3",
+        algo="deictic",
+        episodes=1000,
+        seed=1,
+        eval_every=25,
+        eval_episodes=20,
+        stop_after=2,
+        stop_success=0.9,
+    )
+    res = train(cfg)
+    with open(tmp_path / "eval.csv") as f:
+        rates = [float(r["greedy_success"]) for r in csv.DictReader(f)]
+    assert res.solved and not res.interrupted and res.episodes < 1000
+    assert res.episodes == 25 * len(rates)  # it stopped right after an evaluation
+    assert min(rates[-2:]) >= 0.9  # the two that stopped it
+    assert not any(a >= 0.9 and b >= 0.9 for a, b in zip(rates[:-2], rates[1:-1], strict=True))
+    again = train(replace(cfg, resume=True))
+    assert again.solved and again.episodes == res.episodes  # nothing more to learn
+
+
+def test_without_the_early_stop_a_run_spends_its_budget(tmp_path: Path) -> None:
+    res = train(quick_run(tmp_path, "grid-disk-3", episodes=60, seed=1, eval_every=20))
+    assert not res.solved and res.episodes == 60

@@ -661,6 +661,8 @@ class Learner:
         evals_done = self.episodes // tcfg.eval_every if tcfg.eval_every else 0
         try:
             while self.episodes < tcfg.episodes and not self._interrupted.is_set():
+                if self.trainer.solved():
+                    break
                 if not self._ingest.is_alive():
                     raise RuntimeError("the ingest thread ended: nothing more can be learned")
                 if self._pretrain_due:

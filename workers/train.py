@@ -122,6 +122,12 @@ class TrainConfig:
     own replay and learned from with DQfD's large-margin loss (0: none)."""
     demo_pretrain: int = 0
     """Updates on the demonstrations alone before acting (DQfD's pre-training)."""
+    stop_after: int = 0
+    """Early stop: end the run once this many consecutive validation evaluations at the
+    final stage (the curriculum's last, or the task's own without one) reached
+    ``stop_success``; 0 runs the whole budget. Chosen on validation episodes only."""
+    stop_success: float = 0.95
+    """Validation success that counts towards ``stop_after``."""
     recipe: Mapping[str, Any] = field(default_factory=dict)
     """The resolved settings with the source of each (workers.recipes); written to
     settings.json. Empty for a config built in code."""
@@ -143,6 +149,8 @@ class TrainResult:
     """Ctrl-C or SIGTERM ended the run before ``episodes`` of the config."""
     best: Path | None = None
     """The policy chosen on validation episodes (``best.safetensors``)."""
+    solved: bool = False
+    """The early stop (``stop_after``) ended the run before its budget."""
 
 
 def train(cfg: TrainConfig) -> TrainResult:
@@ -513,6 +521,19 @@ class Trainer:
         self._evals.write(row)
         return res
 
+    def solved(self) -> bool:
+        """Whether the early stop holds: the last ``stop_after`` evaluations were all at
+        the final stage with validation success of at least ``stop_success``."""
+        n = self.cfg.stop_after
+        if n <= 0 or len(self.eval_rows) < n:
+            return False
+        final = None if self.curriculum is None else self.curriculum.last
+        return all(
+            (final is None or int(r["stage"]) == final)
+            and float(r["greedy_success"]) >= self.cfg.stop_success
+            for r in self.eval_rows[-n:]
+        )
+
     def _keep_if_best(self, episode: int, res: EvalResult) -> None:
         """Keep the best evaluated model as ``best.safetensors``: the policy a run ships.
 
@@ -587,6 +608,13 @@ class Trainer:
         last_eval: EvalResult | None = None
         try:
             for ep in bar:
+                if self.solved():
+                    bar.write(
+                        f"solved: {cfg.stop_after} validation evaluations at the final stage"
+                        f" >= {cfg.stop_success} after {ep} episodes; stopping",
+                        file=sys.stderr,
+                    )
+                    break
                 eps = linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
                 cur = None if self.curriculum is None else self.curriculum.cfg
                 watched = cur is not None and cur.watches(ep)
@@ -672,6 +700,7 @@ class Trainer:
             self.episodes_done,
             self.interrupted,
             out / BEST_FILE if (out / BEST_FILE).is_file() else None,
+            self.solved() and self.episodes_done < cfg.episodes,
         )
 
 
