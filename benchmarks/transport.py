@@ -9,7 +9,9 @@ insert) with the rate limiter opened wide, so the figure is the transport and
 receive path alone. Loss = sent - accepted; duplicates = what dedupe counted.
 
 Baseline, same run: the learner's decode + insert of the same messages called
-in-process without Zenoh. Also the learner's updates/s on that replay.
+in-process without Zenoh. Also the learner's updates/s on that replay. Each
+producer count runs with Zenoh's shared memory off (the project's transport)
+and, with ``--shared-memory-too``, on in every session, for the ratio.
 
     .venv/bin/python benchmarks/transport.py --out runs/bench/transport
 """
@@ -69,11 +71,11 @@ def episode(worker: str, incarnation: int, seq: int, rng: np.random.Generator) -
     return encode_transitions(meta, transitions, rng.random(STEPS, dtype=np.float32))
 
 
-def produce(endpoint: str, worker: str, episodes: int) -> None:
+def produce(endpoint: str, worker: str, episodes: int, shm: bool) -> None:
     """A producer process: publish ``episodes`` pre-encoded episodes as fast as allowed."""
     rng = np.random.default_rng(abs(hash(worker)) % 2**32)
     pool = [episode(worker, 1, 0, rng) for _ in range(8)]
-    session = open_session(TransportConfig(connect=(endpoint,)))
+    session = open_session(TransportConfig(connect=(endpoint,), shared_memory=shm))
     pub = session.declare_publisher(
         Keys(RUN).transitions(worker),
         congestion_control=zenoh.CongestionControl.BLOCK,
@@ -98,7 +100,7 @@ def _restamp(raw: bytes, seq: int) -> bytes:
     return msgpack.packb(env, use_bin_type=True)
 
 
-def make_learner(port: int, out: Path) -> Learner:
+def make_learner(port: int, out: Path, shm: bool = False) -> Learner:
     train = TrainConfig(
         task="block-align",
         task_options={"stage": 1},
@@ -109,7 +111,7 @@ def make_learner(port: int, out: Path) -> Learner:
         dqn=DQNConfig(prioritized=True, buffer_size=4000),
     )
     wide = RateLimitConfig(samples_per_insert=1.0, min_inserts=10, error_buffer=1e12)
-    transport = TransportConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",))
+    transport = TransportConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",), shared_memory=shm)
     return Learner(LearnerConfig(train, transport, run=RUN, rate=wide, tensorboard=False))
 
 
@@ -132,14 +134,15 @@ def baseline(out: Path, n: int) -> tuple[float, float]:
         lrn.close()
 
 
-def over_zenoh(out: Path, producers: int, episodes: int) -> dict[str, float]:
+def over_zenoh(out: Path, producers: int, episodes: int, shm: bool) -> dict[str, float]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    lrn = make_learner(port, out / f"zenoh-{producers}")
+    lrn = make_learner(port, out / f"zenoh-{producers}{'-shm' if shm else ''}", shm)
     procs = []
     try:
         for i in range(producers):
             cmd = [sys.executable, __file__, "--produce", endpoint, f"p{i}", str(episodes)]
+            cmd += ["--shm"] if shm else []
             procs.append(subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True))
         t0 = 0.0
         for i, p in enumerate(procs):
@@ -156,6 +159,7 @@ def over_zenoh(out: Path, producers: int, episodes: int) -> dict[str, float]:
         s = lrn.stats
         return {
             "producers": producers,
+            "shared_memory": shm,
             "sent_transitions": total * STEPS,
             "delivered_transitions": s["accepted"] * STEPS,
             "lost": (total - s["accepted"]) * STEPS,
@@ -176,30 +180,45 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench/transport"))
     ap.add_argument("--episodes", type=int, default=600, help="episodes per producer")
     ap.add_argument("--producers", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument(
+        "--shared-memory-too", action="store_true", help="also each count with shared memory on"
+    )
     ap.add_argument("--produce", nargs=3, metavar=("ENDPOINT", "ID", "N"), help=argparse.SUPPRESS)
+    ap.add_argument("--shm", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.produce:
-        produce(a.produce[0], a.produce[1], int(a.produce[2]))
+        produce(a.produce[0], a.produce[1], int(a.produce[2]), a.shm)
         return
     a.out.mkdir(parents=True, exist_ok=True)
     insert_rate, updates_per_s = baseline(a.out, 200)
     print(f"baseline in-process decode+insert: {insert_rate:.0f} transitions/s", file=sys.stderr)
     rows = []
     for n in a.producers:
-        r = over_zenoh(a.out, n, a.episodes)
-        r["ratio_to_baseline"] = round(r["transitions_per_s"] / insert_rate, 3)
-        rows.append(r)
-        print(json.dumps(r), file=sys.stderr)
+        for shm in (False, True) if a.shared_memory_too else (False,):
+            r = over_zenoh(a.out, n, a.episodes, shm)
+            r["ratio_to_baseline"] = round(r["transitions_per_s"] / insert_rate, 3)
+            rows.append(r)
+            print(json.dumps(r), file=sys.stderr)
     with open(a.out / "transport.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    best = max(rows, key=lambda r: r["transitions_per_s"])
+    plain = [r for r in rows if not r["shared_memory"]]
+    shm_rows = {r["producers"]: r for r in rows if r["shared_memory"]}
+    best = max(plain, key=lambda r: r["transitions_per_s"])
     headline = {
         "baseline_insert_transitions_per_s": round(insert_rate, 1),
         "learner_updates_per_s": round(updates_per_s, 2),
         "heightmap": [SIDE, SIDE],
-        **{f"transitions_per_s_{r['producers']}p": r["transitions_per_s"] for r in rows},
+        **{f"transitions_per_s_{r['producers']}p": r["transitions_per_s"] for r in plain},
+        **{
+            f"shm_off_over_on_{n}p": round(
+                next(r for r in plain if r["producers"] == n)["transitions_per_s"]
+                / r["transitions_per_s"],
+                3,
+            )
+            for n, r in shm_rows.items()
+        },
         "best_transitions_per_s": best["transitions_per_s"],
         "lost": sum(int(r["lost"]) for r in rows),
         "duplicated": sum(int(r["duplicated"]) for r in rows),

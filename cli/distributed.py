@@ -81,6 +81,12 @@ def add_security(p: argparse.ArgumentParser, router: bool) -> None:
         "--tls-mutual", action="store_true", help="mutual TLS: certificates on both sides"
     )
     g.add_argument("--zenoh-config", type=Path, help="Zenoh JSON5 config read first")
+    p.add_argument(
+        "--shared-memory",
+        action="store_true",
+        help="Zenoh shared memory between processes on this host (off: a router keeps "
+        "memory per client session with it; docs/distributed.md)",
+    )
     if router:
         g.add_argument(
             "--users-file",
@@ -245,10 +251,17 @@ def cmd_learner(a: argparse.Namespace) -> int:
 
     security = security_from(a)
     if a.connect:
-        transport = TransportConfig(mode="client", connect=tuple(a.connect), security=security)
+        transport = TransportConfig(
+            mode="client",
+            connect=tuple(a.connect),
+            security=security,
+            shared_memory=a.shared_memory,
+        )
     else:
         listen = tuple(a.listen or [DEFAULT_LISTEN])
-        transport = TransportConfig(mode="router", listen=listen, security=security)
+        transport = TransportConfig(
+            mode="router", listen=listen, security=security, shared_memory=a.shared_memory
+        )
         warn_if_open(transport)
     lcfg = LearnerConfig(
         train=cfg,
@@ -272,7 +285,12 @@ def cmd_worker(a: argparse.Namespace) -> int:
     from workers.actor import ActorConfig, run_actor
     from workers.transport import Keys, TransportConfig
 
-    transport = TransportConfig(mode="client", connect=tuple(a.connect), security=security_from(a))
+    transport = TransportConfig(
+        mode="client",
+        connect=tuple(a.connect),
+        security=security_from(a),
+        shared_memory=a.shared_memory,
+    )
     Keys(a.run)
     kwargs: dict[str, Any] = {} if a.id is None else {"worker_id": a.id}
     if a.id is not None:

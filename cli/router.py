@@ -49,6 +49,7 @@ def cmd_router(a: argparse.Namespace) -> int:
         listen=tuple(a.listen or [DEFAULT_LISTEN]),
         connect=tuple(a.connect),
         security=security_from(a),
+        shared_memory=a.shared_memory,
     )
     warn_if_open(transport)
     stop = threading.Event()

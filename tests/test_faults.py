@@ -265,3 +265,57 @@ def _last_row(out: Path) -> dict[str, str]:
     lines = (out / "learner.csv").read_text().strip().splitlines()
     header = lines[0].split(",")
     return dict(zip(header, lines[-1].split(","), strict=True))
+
+
+CHURNER = """
+import os, sys, time
+from workers.transport import TransportConfig, open_session
+s = open_session(TransportConfig(connect=(sys.argv[1],)))
+pub = s.declare_publisher("faults/churn/transitions/x")
+blob = os.urandom(400_000)  # a large message: Zenoh fragments it
+for _ in range(5):
+    pub.put(blob)
+    time.sleep(0.1)
+print("sent", flush=True)
+time.sleep(60)
+"""
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+@pytest.mark.timeout(120)
+def test_a_router_keeps_no_memory_for_clients_that_come_and_go(tmp_path: Path) -> None:
+    """With Zenoh's shared memory on, a router kept about 19 MB for every client
+    session that had sent it large messages, killed or closed alike; a router whose
+    workers restart grew without bound (benchmarks/router_memory.py)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = spawn([DEICTIC, "router", "--listen", endpoint], tmp_path / "router.log")
+    got: list[int] = []
+    watch = None
+    try:
+        time.sleep(1.0)
+        watch = open_session(TransportConfig(connect=(endpoint,)))
+        watch.declare_subscriber("faults/*/transitions/*", lambda s: got.append(1))
+        sizes = []
+        for i in range(6):
+            p = subprocess.Popen(
+                [sys.executable, "-c", CHURNER, endpoint], stdout=subprocess.PIPE, text=True
+            )
+            assert p.stdout is not None and p.stdout.readline().strip() == "sent"
+            wait_for("the messages", lambda i=i: len(got) >= 5 * (i + 1))
+            kill9(p)  # type: ignore[arg-type]
+            time.sleep(0.5)
+            sizes.append(rss_mb(router.pid))
+        # After the first client (the router's steady size), five more cost < 8 MB:
+        # with shared memory on they cost about 95.
+        assert sizes[-1] - sizes[0] < 8.0, sizes
+    finally:
+        if watch is not None:
+            watch.close()
+        router.kill()
+        router.wait()

@@ -115,6 +115,12 @@ class TransportConfig:
     """Longest reconnect delay: a lost router is found again within about this long."""
     security: Security = field(default_factory=Security)
     """Authentication, TLS and access control (off: loopback-only runs)."""
+    shared_memory: bool = False
+    """Zenoh's shared-memory transport between processes on one host (applied over a
+    ``zenoh_config`` file). Off by default: with it on, a router keeps about 19 MB
+    for every client session that ever sent it a large message, and never gives it
+    back, so a router whose workers restart grows without bound
+    (benchmarks/router_memory.py, docs/benchmarks.md)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -140,6 +146,7 @@ def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps(cfg.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     if cfg.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
         conf.insert_json5("listen/retry", json.dumps(retry))
