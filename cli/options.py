@@ -125,6 +125,14 @@ def add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
 
 
+def replay_precision(text: str) -> str:
+    from shared.learning.replay import MAP_PRECISIONS
+
+    if text not in MAP_PRECISIONS:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(MAP_PRECISIONS)}")
+    return text
+
+
 ON_OFF = "on/off"
 """A setting flag that is a switch: --x turns it on, --no-x off."""
 
@@ -139,6 +147,7 @@ SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ("--value-target", "dqn.value_target", ON_OFF, "targets r + gamma V'(f(s')) (paper §4)"),
     ("--batch-size", "dqn.batch_size", positive_int, "transitions per update"),
     ("--lr", "dqn.lr", positive_float, "Adam learning rate"),
+    ("--replay-maps", "dqn.replay_maps", replay_precision, "float32, or float16: half the bytes"),
     ("--min-patch-height", "min_patch_height", non_negative_float, "height heuristic (m); 0: off"),
     ("--hand-mask", "hand_mask", ON_OFF, "only picks with an empty hand and places holding"),
     ("--eta", "hierarchy_eta", unit_float, "Q1'/Q2' hierarchy: share of positions Q2' sees"),

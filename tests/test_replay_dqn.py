@@ -43,6 +43,30 @@ def test_k2_buffer_needs_held_patches() -> None:
         ReplayBuffer(2, (9, 9), None).sample(1, np.random.default_rng(0))
 
 
+def test_a_half_precision_replay_keeps_heights_to_a_fraction_of_a_pixel() -> None:
+    from shared.learning.prioritized import PrioritizedReplay
+
+    rng = np.random.default_rng(0)
+    heights = (rng.random((4, 100, 100)) * 0.3).astype(np.float32)  # 0-30 cm
+    one = np.ones(4, np.float32)
+    patches = heights[:, :26, :26].copy()
+    t = Transitions(heights, one, patches, np.arange(4), one, heights[::-1], one, patches, one)
+    for buf in (
+        ReplayBuffer(8, (100, 100), (26, 26), maps="float16"),
+        PrioritizedReplay(8, (100, 100), (26, 26), maps="float16"),
+    ):
+        buf.add(t, np.ones(4))
+        full = ReplayBuffer(8, (100, 100), (26, 26))
+        assert buf.row_nbytes < 0.51 * full.row_nbytes  # the maps are all but every byte
+        back = buf.gather(np.arange(4))
+        for got, want in ((back.image, heights), (back.held, patches)):
+            assert got is not None and got.dtype == np.float32
+            assert np.abs(got - want).max() <= 2.0**-11 * 0.3  # 0.15 mm against 3 mm pixels
+        np.testing.assert_array_equal(back.action, np.arange(4))  # the rest is exact
+    with pytest.raises(ValueError, match="maps"):
+        ReplayBuffer(2, (9, 9), None, maps="int8")
+
+
 def test_linear_epsilon() -> None:
     assert linear_epsilon(1.0, 0.1, 0.0) == 1.0
     assert linear_epsilon(1.0, 0.1, 1.0) == pytest.approx(0.1)

@@ -144,3 +144,23 @@ def test_a_compressed_replay_file_reads_back_exactly_and_rejects_damage(tmp_path
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     with pytest.raises(LearnerStateError, match="progress_replay.npz"):
         load_replay(path)
+
+
+def test_a_resume_refuses_settings_that_change_what_the_run_learns(tmp_path: Path) -> None:
+    """--resume continues the run in --out; a setting it learned with may not change under
+    it (the budget, the evaluations and the early stop may), and the error names it."""
+    from workers.recipes import resolve
+
+    out = tmp_path / "run"
+    given = {"episodes": 6, "eval_every": 3, "eval_episodes": 2}
+    base = replace(resolve("grid-disk-3", "deictic", given), out=out, progress=False)
+    train(base)
+    for changed, name in (({"dqn.lr": 1e-3}, "dqn.lr"), ({"k": 2}, r"k \(the run had 1, now 2\)")):
+        cfg = replace(resolve("grid-disk-3", "deictic", {**given, **changed}), out=out)
+        with pytest.raises(ValueError, match=f"settings differ: {name}"):
+            Trainer(replace(cfg, progress=False, resume=True))
+    more = {**given, "episodes": 9, "eval_episodes": 3, "stop_after": 2}
+    res = train(
+        replace(resolve("grid-disk-3", "deictic", more), out=out, progress=False, resume=True)
+    )
+    assert res.episodes == 9

@@ -59,6 +59,12 @@ EVAL_EPISODE_FIELDS = ("episode", "stage", "seed", "scene_hash", "success", "ste
 EVAL_FIELDS = ("episode", "stage", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
 
 
+RESUME_MAY_CHANGE = frozenset(
+    {"episodes", "eval_every", "eval_episodes", "save_every", "stop_after", "stop_success"}
+)
+"""Settings a resumed run may change (``Trainer._check_resumed_settings``)."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run."""
@@ -205,6 +211,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         saved = self._saved_progress()
         if saved is not None:
+            self._check_resumed_settings()
             self.options = dict(saved["options"])  # the stage (and patch) it had reached
             # Rows logged after the last save (a run killed between saves) are done again.
             for name in ("metrics.csv", "eval.csv", "eval_episodes.csv"):
@@ -283,6 +290,30 @@ class Trainer:
         }
         (self.out / "settings.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
 
+    def _check_resumed_settings(self) -> None:
+        """A resumed run must learn as it did: ValueError naming each setting whose
+        value differs from the one in its ``settings.json`` (budget, evaluation and the
+        early stop may change; a setting the run's code did not have yet is new)."""
+        path = self.out / "settings.json"
+        if not self.cfg.recipe or not path.is_file():
+            return
+        before = json.loads(path.read_text()).get("recipe", {}).get("settings", {})
+        now = json.loads(json.dumps(self.cfg.recipe.get("settings", {}), default=str))
+        changed = []
+        for name, entry in now.items():
+            if name in RESUME_MAY_CHANGE or name not in before:
+                continue
+            old, new = before[name]["value"], entry["value"]
+            if isinstance(old, dict) and isinstance(new, dict):  # a config that gained fields
+                new = {k: v for k, v in new.items() if k in old}
+            if old != new:
+                changed.append(f"{name} (the run had {old!r}, now {new!r})")
+        if changed:
+            raise ValueError(
+                f"cannot resume {self.out}: its settings differ: {'; '.join(changed)}. "
+                "Give the run's values back (flags override the recipe), or start afresh"
+            )
+
     def _open_tasks(self) -> None:
         """The layout of the current stage; the acting task (in one process). The
         evaluation task opens when first needed (:meth:`evaluate`)."""
@@ -317,9 +348,9 @@ class Trainer:
         held = (crop, crop) if self.cfg.k == 2 else None
         if d.prioritized:
             return PrioritizedReplay(
-                d.buffer_size, hm_shape, held, d.per_alpha, d.per_beta, d.per_eps
+                d.buffer_size, hm_shape, held, d.per_alpha, d.per_beta, d.per_eps, d.replay_maps
             )
-        return ReplayBuffer(d.buffer_size, hm_shape, held)
+        return ReplayBuffer(d.buffer_size, hm_shape, held, d.replay_maps)
 
     @property
     def stage(self) -> int | str:
@@ -434,7 +465,8 @@ class Trainer:
             crop = self.spec.crop_size
             held = (crop, crop) if self.cfg.k == 2 else None
             size = max(self.cfg.demos, 1) * self.layout.max_steps
-            self.demo_replay = ReplayBuffer(size, self.spec.heightmap.shape, held)
+            maps = self.cfg.dqn.replay_maps
+            self.demo_replay = ReplayBuffer(size, self.spec.heightmap.shape, held, maps)
         self.demo_replay.add(t)
 
     def pretrain_on_demos(self) -> None:

@@ -55,6 +55,10 @@ class DQNConfig:
     """Transitions per update (paper §2.2)."""
     buffer_size: int = 10_000
     """Replay capacity (paper §2.2)."""
+    replay_maps: str = "float32"
+    """Precision replay stores heightmaps and held patches at: 'float32', or 'float16'
+    for half the bytes (shared.learning.replay.MAP_PRECISIONS; docs/benchmarks.md has
+    what it did to learning)."""
     learning_starts: int = 100
     """Transitions collected before the first update (ours)."""
     target_update_every: int = 100

@@ -68,8 +68,9 @@ class PrioritizedReplay(ReplayBuffer):
         alpha: float = 0.6,
         beta: float = 0.4,
         eps: float = 1e-6,
+        maps: str = "float32",
     ) -> None:
-        super().__init__(capacity, image_shape, held_shape)
+        super().__init__(capacity, image_shape, held_shape, maps)
         self.alpha, self.beta, self.eps = alpha, beta, eps
         self._tree = SumTree(capacity)
         self._max_priority = 1.0

@@ -124,23 +124,43 @@ class Sample(NamedTuple):
     """Importance-sampling weights (prioritized replay); None for uniform sampling."""
 
 
+MAP_PRECISIONS = {"float32": np.float32, "float16": np.float16}
+"""How a replay may store its heightmaps and held patches (``ReplayBuffer.maps``)."""
+
+
 class ReplayBuffer:
-    """A fixed-capacity ring of transition columns; the oldest row is overwritten first."""
+    """A fixed-capacity ring of transition columns; the oldest row is overwritten first.
+
+    Heightmaps and held patches are stored at ``maps`` precision: ``float16`` keeps
+    a height to 1 part in 2,048 (0.03 mm at 5 cm, 0.12 mm at 20 cm, far below a 3 mm
+    pixel) in half the bytes; :meth:`gather` hands them out as float32 again.
+    """
 
     def __init__(
-        self, capacity: int, image_shape: tuple[int, int], held_shape: tuple[int, int] | None
+        self,
+        capacity: int,
+        image_shape: tuple[int, int],
+        held_shape: tuple[int, int] | None,
+        maps: str = "float32",
     ) -> None:
         if capacity < 1:
             raise ValueError(f"replay capacity must be >= 1, got {capacity}")
+        if maps not in MAP_PRECISIONS:
+            raise ValueError(f"replay maps must be one of {sorted(MAP_PRECISIONS)}, got {maps!r}")
         self.capacity = capacity
         self.held = held_shape is not None
+        self.maps = maps
         shapes = {"image": image_shape, "next_image": image_shape}
         if held_shape is not None:
             shapes |= {"held": held_shape, "next_held": held_shape}
+
+        def dtype(name: str) -> Any:
+            if name == "action":
+                return np.int64
+            return MAP_PRECISIONS[maps] if name in shapes else np.float32
+
         self._cols: dict[str, NDArray[Any]] = {
-            name: np.zeros(
-                (capacity, *shapes.get(name, ())), np.int64 if name == "action" else np.float32
-            )
+            name: np.zeros((capacity, *shapes.get(name, ())), dtype(name))
             for name in Transitions.columns(self.held)
         }
         self._next = 0
@@ -216,6 +236,9 @@ class ReplayBuffer:
 
     def gather(self, idx: NDArray[np.int64]) -> Transitions:
         """The transitions stored at ``idx``."""
-        cols: dict[str, Any] = {name: col[idx] for name, col in self._cols.items()}
+        cols: dict[str, Any] = {
+            name: col[idx].astype(np.float32) if col.dtype == np.float16 else col[idx]
+            for name, col in self._cols.items()
+        }
         every: dict[str, Any] = {f.name: cols.get(f.name) for f in fields(Transitions)}
         return Transitions(**every)
