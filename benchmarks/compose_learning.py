@@ -29,26 +29,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from compose_harness import OUT, compose_stack, docker_engine, run  # noqa: E402
+from run_dirs import saved_figure  # noqa: E402
 
 FIGURE_S = 15 * 60
 """The compose issue's bar: stage 3 within 15 minutes with 3 workers."""
 
 
 def plot(out: Path, rows: list[dict[str, float]]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.step([r["t_s"] / 60 for r in rows], [r["stage"] for r in rows], where="post")
-    ax.axvline(FIGURE_S / 60, color="grey", ls="--", label="15 min")
-    ax.set_xlabel("minutes since the stack was up")
-    ax.set_ylabel("curriculum stage")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    with saved_figure(out, "minutes since the stack was up", "curriculum stage") as ax:
+        ax.step([r["t_s"] / 60 for r in rows], [r["stage"] for r in rows], where="post")
+        ax.axvline(FIGURE_S / 60, color="grey", ls="--", label="15 min")
 
 
 def main() -> None:

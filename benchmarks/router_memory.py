@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from run_dirs import deictic_cmd
+from run_dirs import deictic_cmd, saved_figure
 
 from shared.net import free_port
 
@@ -167,20 +167,9 @@ def summarise(samples: list[tuple[float, float]]) -> dict[str, float]:
 
 
 def plot(out: Path, curves: dict[str, list[tuple[float, float]]]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for arm, s in curves.items():
-        ax.plot([x[0] for x in s], [x[1] for x in s], label=arm)
-    ax.set_xlabel("s")
-    ax.set_ylabel("router RSS (MB)")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    with saved_figure(out, "s", "router RSS (MB)") as ax:
+        for arm, s in curves.items():
+            ax.plot([x[0] for x in s], [x[1] for x in s], label=arm)
 
 
 def main() -> None:

@@ -3,8 +3,7 @@
 A run is one ``deictic train`` in its own directory. :func:`train` runs it unless
 ``train.json`` says it finished (``--resume`` continues an interrupted one), so a
 benchmark can be stopped and started again and only redoes what is missing.
-Imported by ``block_align.py`` and ``paper_tasks.py`` (run as scripts, this
-directory is on ``sys.path``).
+Imported by the benchmarks (run as scripts, this directory is on ``sys.path``).
 """
 
 from __future__ import annotations
@@ -16,8 +15,10 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 """Two-sided 95% Student t quantiles by degrees of freedom (seeds - 1)."""
@@ -80,6 +81,28 @@ def stage_reached(d: Path) -> tuple[int, dict[int, int], float]:
     evals = [r for r in read_csv(d / "eval.csv") if int(r["stage"] or 0) == last]
     wall = float(evals[0]["wall_s"]) if evals else float("nan")
     return last, first, wall
+
+
+@contextmanager
+def saved_figure(
+    png: Path, xlabel: str, ylabel: str, size: tuple[float, float] = (7, 4)
+) -> Iterator[Any]:
+    """Axes to draw on, labelled, saved to ``png`` with a legend when the block ends."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=size)
+    try:
+        yield ax
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(png, dpi=120)
+    finally:
+        plt.close(fig)
 
 
 def plot_curves(
