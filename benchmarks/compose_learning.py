@@ -7,7 +7,7 @@ installed and started when missing, the image from the local wheelhouse, our
 router, the secrets as docs/deploy.md makes them). Nothing of the learner's
 command is changed. The learner's control messages, read inside a worker container
 every ``--every-s``, give its stage, updates, accepted episodes and epsilon; the
-clock starts when the policy server is healthy (the stack is up).
+clock starts with ``compose up`` (the image built before).
 
 Writes ``progress.csv`` (t_s, stage, updates, episodes, epsilon), ``progress.png``
 and the learner's ``learner.csv``, then takes the stack down (``down -v``) and
@@ -57,7 +57,7 @@ def main() -> None:
         docker_engine(Path(tmp)) as (cli, timings),
         compose_stack(cli, timings, Path(tmp), a.workers) as stack,
     ):
-        t0 = time.monotonic()
+        t0 = stack.up_at  # the clock starts with `compose up`, as a user's does
         while (t := time.monotonic() - t0) < a.limit_min * 60:
             c = stack.control()
             if c:

@@ -173,6 +173,8 @@ class Stack:
     env: dict[str, str]
     port: int
     timings: Timings
+    up_at: float = 0.0
+    """time.monotonic() when ``compose up`` began."""
 
     def compose(self, *args: str, timeout: float = 300, check: bool = True) -> str:
         files = [a for f in self.files for a in ("-f", str(f))]
@@ -263,7 +265,9 @@ def compose_stack(
     build_image(timings)
     files = secrets(d)
     live = {
-        "services": services or {},
+        # Compose v1 reads a file whose services are empty as format 1 and refuses to
+        # merge it: an empty override of the learner changes nothing and keeps it v3.
+        "services": services or {"learner": {}},
         "secrets": {name: {"file": str(p)} for name, p in files.items()},
     }
     (d / "live.yml").write_text(yaml.safe_dump(live))
@@ -281,6 +285,7 @@ def compose_stack(
         timings,
     )
     try:
+        s.up_at = time.monotonic()
         s.compose("up", "-d", "--no-build", "--scale", f"worker={workers}", timeout=600)
         wait_for("a healthy policy server", lambda: s.healthy("policy"), 420, 3)
         timings.mark("stack up (policy healthy)")
