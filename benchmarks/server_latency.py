@@ -10,7 +10,8 @@ so client-side encoding is not timed. Baseline in the same run: the same
 weights' dense forward pass in this process (``forward_p50_ms``), so the
 server's overhead is ``c1_p50_ms - forward_p50_ms``. Writes
 ``server_latency.csv`` and ``server_latency.png`` under ``--out``; the last
-line printed is one JSON object.
+line printed is one JSON object. ``--sweep 1 2 4 8 16`` adds p50/p99 and
+requests/s at each of those concurrencies (``sweep.csv``, ``sweep.png``).
 
     python benchmarks/server_latency.py          # about a minute on 2 cores
 """
@@ -153,6 +154,14 @@ def main() -> None:
     ap.add_argument("--max-batch", type=int, default=8, help="the server's dynamic batching")
     # The baseline (every request alone, --max-batch 1) runs in the same call.
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/server_latency"))
+    ap.add_argument(
+        "--sweep",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also these concurrencies, e.g. 1 2 4 8 16",
+    )
+    ap.add_argument("--sweep-requests", type=int, default=15, help="per client in the sweep")
     a = ap.parse_args()
     load_before = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="server-bench-"))
@@ -184,6 +193,7 @@ def main() -> None:
         concurrent(url, body, 1, 10)  # warm-up
         c1, _ = concurrent(url, body, 1, a.c1_requests)
         c8, c8_wall = concurrent(url, body, 8, a.c8_requests)
+        swept = [(c, *concurrent(url, body, c, a.sweep_requests)) for c in a.sweep]
 
         # Hot swap under load: 8 clients post while the second checkpoint is PUT.
         stop = threading.Event()
@@ -232,6 +242,30 @@ def main() -> None:
     def pct(xs: list[float], q: float) -> float:
         return round(float(np.percentile(xs, q)), 1)
 
+    sweep = [
+        {"concurrency": c, "p50_ms": pct(xs, 50), "p99_ms": pct(xs, 99)}
+        | {"rps": round(len(xs) / wall, 1), "requests": len(xs)}
+        for c, xs, wall in swept
+    ]
+    if sweep:
+        with open(a.out / "sweep.csv", "w", newline="") as f:
+            sw = csv.DictWriter(f, fieldnames=list(sweep[0]))
+            sw.writeheader()
+            sw.writerows(sweep)
+        fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
+        cs = [r["concurrency"] for r in sweep]
+        left.plot(cs, [r["p50_ms"] for r in sweep], "o-", label="p50")
+        left.plot(cs, [r["p99_ms"] for r in sweep], "s-", label="p99")
+        left.set_xlabel("concurrent clients")
+        left.set_ylabel("ms per /v1/act")
+        left.legend()
+        right.plot(cs, [r["rps"] for r in sweep], "o-")
+        right.set_xlabel("concurrent clients")
+        right.set_ylabel("requests/s")
+        fig.tight_layout()
+        fig.savefig(a.out / "sweep.png", dpi=120)
+        plt.close(fig)
+
     print(
         json.dumps(
             {
@@ -254,6 +288,7 @@ def main() -> None:
                 "server_threads": a.threads,
                 "loadavg_before": [round(x, 2) for x in load_before],
                 "loadavg_after": [round(x, 2) for x in load_after],
+                "sweep": sweep,
                 "cpus": os.cpu_count(),
                 "machine": platform.machine(),
             }
