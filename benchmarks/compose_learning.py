@@ -20,7 +20,6 @@ prints one JSON object last: the seconds to each stage reached, against the
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import tempfile
@@ -29,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from compose_harness import OUT, compose_stack, docker_engine, run  # noqa: E402
-from run_dirs import saved_figure  # noqa: E402
+from run_dirs import saved_figure, write_csv  # noqa: E402
 
 FIGURE_S = 15 * 60
 """The compose issue's bar: stage 3 within 15 minutes with 3 workers."""
@@ -73,10 +72,7 @@ def main() -> None:
         learner = stack.containers("learner")[0]
         log = run(["docker", "exec", learner, "cat", f"{OUT}/learner.csv"], check=False)
         (a.out / "learner.csv").write_text(log)
-    with (a.out / "progress.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=["t_s", "stage", "updates", "episodes", "epsilon"])
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(a.out / "progress.csv", rows)
     if rows:
         plot(a.out / "progress.png", rows)
     target = reached.get(a.stage)

@@ -30,6 +30,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from run_dirs import saved_figure, write_csv  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 from shared.heightmap import HeightmapContract, centred_origin  # noqa: E402
@@ -136,20 +137,11 @@ def sweep(
             }
         )
         print(json.dumps(rows[-1]), flush=True)
-    with open(a.out / "sweep.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    write_csv(a.out / "sweep.csv", rows)
     xs = [r["actions"] for r in rows]
-    ax.loglog(xs, [r["dense_p50_ms"] for r in rows], "o-", label="dense (p50)")
-    ax.loglog(xs, [r["crop_p50_ms"] for r in rows], "s-", label="crop-and-batch (p50)")
-    ax.set_xlabel("actions scored per decision (batch 1)")
-    ax.set_ylabel("ms")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(a.out / "sweep.png", dpi=120)
-    plt.close(fig)
+    with saved_figure(a.out / "sweep.png", "actions scored per decision (batch 1)", "ms") as ax:
+        ax.loglog(xs, [r["dense_p50_ms"] for r in rows], "o-", label="dense (p50)")
+        ax.loglog(xs, [r["crop_p50_ms"] for r in rows], "s-", label="crop-and-batch (p50)")
     return rows
 
 

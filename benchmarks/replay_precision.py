@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
-import statistics
 import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-from run_dirs import T95, write_csv
+from run_dirs import t_interval, write_csv
 
 from shared.learning.replay import MAP_PRECISIONS, ReplayBuffer
 from workers.recipes import resolve
@@ -61,9 +59,7 @@ def main() -> None:
             rows.append({"seed": s, "maps": maps, "success": got[-1]})
     write_csv(a.out / "runs.csv", rows)
     diff = [h - f for h, f in zip(by["float16"], by["float32"], strict=True)]
-    mean = statistics.fmean(diff)
-    half = T95[min(len(diff) - 1, max(T95))] * statistics.stdev(diff) / math.sqrt(len(diff))
-    low, high = mean - half, mean + half  # a difference: not clipped to [0, 1]
+    mean, low, high = t_interval(diff, rate=False)
     print(
         json.dumps(
             {

@@ -59,8 +59,7 @@ def _session(a: argparse.Namespace) -> Any:
 def role_learner(a: argparse.Namespace) -> None:
     """Publish weights and control; take transitions."""
     s = _session(a)
-    got = [0]
-    s.declare_subscriber(f"{RUN}/*/transitions/*", lambda _s: got.__setitem__(0, got[0] + 1))
+    s.declare_subscriber(f"{RUN}/*/transitions/*", lambda _s: None)  # the router routes them
     weights = s.declare_publisher(f"{RUN}/learner/weights")
     control = s.declare_publisher(f"{RUN}/learner/control")
     blob = os.urandom(a.weights_kb * 1024)

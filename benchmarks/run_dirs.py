@@ -15,7 +15,7 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -53,7 +53,7 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def write_csv(path: Path, rows: Sequence[dict[str, object]]) -> None:
+def write_csv(path: Path, rows: Sequence[Mapping[str, object]]) -> None:
     if not rows:
         return
     with path.open("w", newline="") as f:
@@ -62,13 +62,14 @@ def write_csv(path: Path, rows: Sequence[dict[str, object]]) -> None:
         w.writerows(rows)
 
 
-def t_interval(values: Sequence[float]) -> tuple[float, float, float]:
-    """(mean, low, high): a 95% t-interval across seeds (a point with one seed)."""
+def t_interval(values: Sequence[float], rate: bool = True) -> tuple[float, float, float]:
+    """(mean, low, high): a 95% t-interval across seeds (a point with one seed), kept
+    within [0, 1] for a ``rate`` (a success rate), not for a difference of two."""
     m = statistics.fmean(values)
     if len(values) < 2:
         return m, m, m
     h = T95[min(len(values) - 1, max(T95))] * statistics.stdev(values) / math.sqrt(len(values))
-    return m, max(m - h, 0.0), min(m + h, 1.0)
+    return (m, max(m - h, 0.0), min(m + h, 1.0)) if rate else (m, m - h, m + h)
 
 
 def stage_reached(d: Path) -> tuple[int, dict[int, int], float]:

@@ -28,6 +28,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -48,6 +50,7 @@ from shared.policy_client import PolicyClient, PolicyClientConfig  # noqa: E402
 
 # The tests' checkpoint factory, so the benchmark serves the kind of file the tests do.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from run_dirs import write_csv  # noqa: E402
 from server_harness import PS, make_checkpoint  # noqa: E402
 
 SHAPE = (100, 100)
@@ -126,24 +129,37 @@ def concurrent(url: str, body: bytes, workers: int, per_worker: int) -> tuple[li
     return [x for lst in lats for x in lst], wall
 
 
+@contextmanager
+def served(ckpt: Path, threads: int, max_batch: int) -> Iterator[str]:
+    """``deictic serve`` of ``ckpt`` as its own process, ready to answer; its URL."""
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {
+        **os.environ,
+        "DEICTIC_TORCH_THREADS": str(threads),
+        "DEICTIC_MAX_BATCH": str(max_batch),
+        "DEICTIC_MANAGEMENT_TOKEN": TOKEN,
+        "DEICTIC_LOG_LEVEL": "warning",
+    }
+    deictic = Path(sys.executable).with_name("deictic")
+    cmd = [str(deictic), "serve", "--checkpoint", str(ckpt), "--port", str(port)]
+    proc = subprocess.Popen(cmd, env=env)
+    try:
+        wait_ready(url, proc, 120)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 def unbatched_c8(
     ckpt: Path, body: bytes, threads: int, per_client: int
 ) -> tuple[list[float], float]:
     """The baseline of dynamic batching, in the same run: c=8 on a server that scores
     every request alone (``--max-batch 1``)."""
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "DEICTIC_TORCH_THREADS": str(threads), "DEICTIC_LOG_LEVEL": "warning"}
-    deictic = Path(sys.executable).with_name("deictic")
-    cmd = [str(deictic), "serve", "--checkpoint", str(ckpt), "--port", str(port)]
-    proc = subprocess.Popen([*cmd, "--max-batch", "1"], env=env)
-    try:
-        wait_ready(url, proc, 120)
+    with served(ckpt, threads, 1) as url:
         concurrent(url, body, 8, 2)  # warm-up
         return concurrent(url, body, 8, per_client)
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
 
 
 def main() -> None:
@@ -171,23 +187,10 @@ def main() -> None:
     base = forward_ms(model, hm, a.threads, 100)
     body = act_request(hm, PS, centred_origin(SHAPE, PS), False).model_dump_json().encode()
 
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    env = {
-        **os.environ,
-        "DEICTIC_TORCH_THREADS": str(a.threads),
-        "DEICTIC_MAX_BATCH": str(a.max_batch),
-        "DEICTIC_MANAGEMENT_TOKEN": TOKEN,
-        "DEICTIC_LOG_LEVEL": "warning",
-    }
-    deictic = Path(sys.executable).with_name("deictic")
-    proc = subprocess.Popen(
-        [str(deictic), "serve", "--checkpoint", str(tmp / "a.safetensors"), "--port", str(port)],
-        env=env,
-    )
-    client = PolicyClient(PolicyClientConfig(url, timeout=60.0, token=TOKEN))
-    try:
-        wait_ready(url, proc, 120)
+    with (
+        served(tmp / "a.safetensors", a.threads, a.max_batch) as url,
+        PolicyClient(PolicyClientConfig(url, timeout=60.0, token=TOKEN)) as client,
+    ):
         info = client.policy()
         assert info.evaluation == "dense" and info.n_actions == 26912, info
         concurrent(url, body, 1, 10)  # warm-up
@@ -215,10 +218,6 @@ def main() -> None:
             t.join()
         during = [x for lst in lats for x in lst]
         assert client.policy().version == new.version != info.version
-    finally:
-        client.close()
-        proc.terminate()
-        proc.wait(timeout=30)
     alone, alone_wall = unbatched_c8(tmp / "a.safetensors", body, a.threads, a.c8_requests)
     load_after = os.getloadavg()
 
@@ -248,10 +247,7 @@ def main() -> None:
         for c, xs, wall in swept
     ]
     if sweep:
-        with open(a.out / "sweep.csv", "w", newline="") as f:
-            sw = csv.DictWriter(f, fieldnames=list(sweep[0]))
-            sw.writeheader()
-            sw.writerows(sweep)
+        write_csv(a.out / "sweep.csv", sweep)
         fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
         cs = [r["concurrency"] for r in sweep]
         left.plot(cs, [r["p50_ms"] for r in sweep], "o-", label="p50")

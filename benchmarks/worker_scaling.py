@@ -17,7 +17,6 @@ Writes ``scaling.csv`` and ``scaling.png`` and prints one JSON object last.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
@@ -26,7 +25,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from run_dirs import deictic_cmd, saved_figure, write_csv
+from run_dirs import deictic_cmd, read_csv, saved_figure, write_csv
 
 
 def train_cmd(a: argparse.Namespace, out: Path, workers: int) -> list[str]:
@@ -99,8 +98,7 @@ def main() -> None:
         for n in a.workers:
             out = d / f"workers-{n}"
             run_for(train_cmd(a, out, n), a.seconds, d / f"workers-{n}.log")
-            with (out / "learner.csv").open(newline="") as f:
-                rows.append({"workers": n, **window(list(csv.DictReader(f)), a.warmup)})
+            rows.append({"workers": n, **window(read_csv(out / "learner.csv"), a.warmup)})
     for r in rows:
         r["env_steps_vs_one_process"] = round(
             float(str(r["env_steps_per_s"])) / base["env_steps_per_s"], 2
