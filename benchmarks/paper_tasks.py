@@ -222,7 +222,7 @@ def ship(task: str, rows: list[dict[str, object]], runs: Path) -> dict[str, obje
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
-    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
     ap.add_argument("--dqn-seeds", nargs="*", type=int, default=[0])
     ap.add_argument("--runs", type=Path, default=Path("benchmarks/out/paper_tasks/runs"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/paper_tasks"))
