@@ -51,6 +51,26 @@ def test_fast_stitched_and_raycast_heightmaps_agree(seed: int) -> None:
         assert (np.abs(fast.data - st.heightmap.data)[both] < 0.003).mean() >= 0.99
 
 
+@pytest.mark.parametrize("name", ["stack-rect", "cube-in-mug", "peg-in-hole"])
+def test_the_fast_path_reads_the_same_heights_without_drawing_the_table(name: str) -> None:
+    task = make_task(name)
+    try:
+        for seed in (0, 1):
+            task.reset(seed=seed)
+            for _ in range(2):
+                fast = task.scene.heightmap()
+                drawn = task.scene.heightmap(draw_table=True)
+                assert fast.data.max() > 0.01
+                np.testing.assert_array_equal(fast.data, drawn.data)
+                # the drawn table is back where the cameras see it
+                st = task.scene.stitched_heightmap()
+                assert st.valid.mean() > 0.9
+                if task.step(task.oracle()).terminated:
+                    break
+    finally:
+        task.close()
+
+
 def test_heightmap_frame_convention() -> None:
     with Scene() as scene:
         scene.add_box((0.01, 0.01, 0.02), 0.1, -0.15)

@@ -237,11 +237,12 @@ class FloatingGripper:
             maxVelocity=self.cfg.finger_speed,
         )
 
-    def _wait_fingers(self, max_steps: int = 240) -> None:
+    def _wait_fingers(self, max_steps: int = 240, every: int = 4) -> None:
+        """Step until the opening changes by under 0.2 mm in ``every`` steps."""
         last = self.opening()
         for i in range(max_steps):
             self.step()
-            if i % 8 == 7:
+            if i % every == every - 1:
                 now = self.opening()
                 if abs(now - last) < 2e-4:
                     return

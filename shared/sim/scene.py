@@ -30,6 +30,10 @@ NEAR, FAR = 0.5, 1.5
 """Clip planes of the orthographic camera: it sees z in (-0.5, 0.5] m."""
 PARK_Z = 0.8
 """A gripper parked above this height is outside the camera's view volume."""
+TABLE_AT = (0.0, 0.0, -0.01)
+"""Centre of the table slab (1 cm half thickness): its top is z = 0."""
+HIDDEN_AT = (0.0, 0.0, -50.0)
+"""Where the fast path puts the drawn table while it renders: far outside its view."""
 
 
 MAX_PARTS = 16
@@ -115,8 +119,17 @@ class Scene:
         table_vis = self.client.createVisualShape(
             pybullet.GEOM_BOX, halfExtents=[half, half, 0.01], rgbaColor=[0.8, 0.8, 0.8, 1]
         )
-        self.table = self.client.createMultiBody(0, table_col, table_vis, [0, 0, -0.01])
+        # The table is two bodies: one that collides and is never seen, and one that
+        # is seen (by the cameras, the GUI and the pictures) and never collides, so
+        # the fast path can take the seen one out of its view without touching physics.
+        # A body with no visual shape is drawn from its collision shape, so the
+        # colliding one gets a speck of a visual shape far below the table instead.
+        speck = self.client.createVisualShape(
+            pybullet.GEOM_SPHERE, radius=1e-3, visualFramePosition=HIDDEN_AT
+        )
+        self.table = self.client.createMultiBody(0, table_col, speck, TABLE_AT)
         self.client.changeDynamics(self.table, -1, lateralFriction=0.8)
+        self.table_look = self.client.createMultiBody(0, -1, table_vis, TABLE_AT)
         self._view = self.client.computeViewMatrix([0, 0, CAMERA_HEIGHT], [0, 0, 0], [0, 1, 0])
         h, w = self.ws.shape
         sub = self.ws.pixel_size / self.ws.supersample
@@ -283,18 +296,29 @@ class Scene:
 
     # -- observation ---------------------------------------------------------------
 
-    def heightmap(self) -> Heightmap:
-        """Fast path: an orthographic top-down depth render of the workspace."""
+    def heightmap(self, draw_table: bool = False) -> Heightmap:
+        """Fast path: an orthographic top-down depth render of the workspace.
+
+        The table top is height 0, which is also what a pixel that sees nothing
+        reads (beyond the far plane, clipped to 0), so the render leaves the table
+        out unless ``draw_table``: the heights are the same and the render takes
+        about half the time (shading the table's faces was the rest).
+        """
         h, w = self.ws.shape
         k = self.ws.supersample
-        _, _, _, zbuf, _ = self.client.getCameraImage(
-            w * k,
-            h * k,
-            viewMatrix=self._view,
-            projectionMatrix=self._proj,
-            renderer=pybullet.ER_TINY_RENDERER,
-            flags=pybullet.ER_NO_SEGMENTATION_MASK,
-        )
+        if not draw_table:
+            self.client.resetBasePositionAndOrientation(self.table_look, HIDDEN_AT, IDENTITY)
+        try:
+            _, _, _, zbuf, _ = self.client.getCameraImage(
+                w * k,
+                h * k,
+                viewMatrix=self._view,
+                projectionMatrix=self._proj,
+                renderer=pybullet.ER_TINY_RENDERER,
+                flags=pybullet.ER_NO_SEGMENTATION_MASK,
+            )
+        finally:
+            self.client.resetBasePositionAndOrientation(self.table_look, TABLE_AT, IDENTITY)
         dist = ortho_depth_to_distance(np.asarray(zbuf).reshape(h, k, w, k).min(axis=(1, 3)))
         height = np.clip(CAMERA_HEIGHT - dist, 0.0, None).astype(np.float32)
         height[height < 1e-4] = 0.0

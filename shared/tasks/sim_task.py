@@ -83,6 +83,11 @@ class SimTaskConfig:
     size_range: tuple[float, float] = (0.9, 1.1)
     """Multipliers of object sizes under ``randomize`` (tasks apply them via size_factor)."""
     gripper: GripperConfig = field(default_factory=GripperConfig)
+    floating_drive: tuple[float, float] | None = (0.5, 1.5)
+    """Finger and palm speeds in m/s of the floating gripper (``robot='floating'``),
+    which train faster than the 2F-85's 0.15 m/s fingers, as its free-space jumps do
+    (every task's oracle still solves 100 of 100 episodes: docs/benchmarks.md);
+    None keeps the gripper config's. The UR5 twin always drives at the config's."""
     primitive: PrimitiveConfig = field(
         default_factory=lambda: PrimitiveConfig(approach=0.06, travel_z=0.0)
     )
@@ -177,7 +182,7 @@ class SimTask:
         if not cfg.physics:
             return  # the layout only: no pybullet client
         self.scene = Scene(cfg.workspace)
-        self.gripper = FloatingGripper(self.scene.client, cfg.gripper)
+        self.gripper = FloatingGripper(self.scene.client, self._gripper_config())
         self.arm = UR5Twin(self.scene.client, gripper=self.gripper) if cfg.robot == "ur5" else None
         self.robot: Robot = self.arm if self.arm is not None else self.gripper
         # On the arm every move is driven, so the primitives start from travel height.
@@ -192,6 +197,13 @@ class SimTask:
         self.scene_hash = ""
         self._park()
         self._last = self._observe()
+
+    def _gripper_config(self) -> GripperConfig:
+        cfg = self.cfg
+        if cfg.robot != "floating" or cfg.floating_drive is None:
+            return cfg.gripper
+        finger, palm = cfg.floating_drive
+        return replace(cfg.gripper, finger_speed=finger, palm=replace(cfg.gripper.palm, speed=palm))
 
     # -- what subclasses provide ----------------------------------------------------
 
