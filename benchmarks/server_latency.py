@@ -89,10 +89,27 @@ def forward_ms(model: DeicticQ, hm: np.ndarray, threads: int, n: int) -> list[fl
     return out
 
 
+def server_parts(header: str) -> dict[str, float]:
+    """The parts of a ``Server-Timing`` header, name -> ms."""
+    out = {}
+    for part in header.split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        if dur:
+            out[name] = float(dur)
+    return out
+
+
 def hammer(
-    url: str, body: bytes, stop: threading.Event, n: int | None, lat: list[float], fails: list[str]
+    url: str,
+    body: bytes,
+    stop: threading.Event,
+    n: int | None,
+    lat: list[float],
+    fails: list[str],
+    parts: list[dict[str, float]] | None = None,
 ) -> None:
-    """Post ``body`` until ``stop`` (or ``n`` times), recording ms and failures."""
+    """Post ``body`` until ``stop`` (or ``n`` times), recording ms and failures (and the
+    server's own ``Server-Timing`` parts of each answer into ``parts``)."""
     headers = {"content-type": "application/json"}
     with httpx.Client(base_url=url, timeout=30) as c:
         i = 0
@@ -106,6 +123,8 @@ def hammer(
             except httpx.HTTPError as e:
                 ok, why = False, repr(e)
             lat.append((time.perf_counter() - t0) * 1000)
+            if ok and parts is not None:
+                parts.append(server_parts(r.headers.get("server-timing", "")))
             if not ok:
                 fails.append(why)
 
@@ -194,7 +213,12 @@ def main() -> None:
         info = client.policy()
         assert info.evaluation == "dense" and info.n_actions == 26912, info
         concurrent(url, body, 1, 10)  # warm-up
-        c1, _ = concurrent(url, body, 1, a.c1_requests)
+        c1: list[float] = []
+        c1_parts: list[dict[str, float]] = []
+        c1_fails: list[str] = []
+        hammer(url, body, threading.Event(), a.c1_requests, c1, c1_fails, c1_parts)
+        if c1_fails:
+            raise RuntimeError(f"{len(c1_fails)} failed requests: {c1_fails[0]}")
         c8, c8_wall = concurrent(url, body, 8, a.c8_requests)
         swept = [(c, *concurrent(url, body, c, a.sweep_requests)) for c in a.sweep]
 
@@ -262,11 +286,20 @@ def main() -> None:
         fig.savefig(a.out / "sweep.png", dpi=120)
         plt.close(fig)
 
+    # Where a c=1 request's time goes: the server's own parts (Server-Timing), and the
+    # rest of what the client measured (HTTP, routing, response JSON, the client).
+    names = sorted({k for p in c1_parts for k in p})
+    where = {f"c1_{k}_p50_ms": pct([p.get(k, 0.0) for p in c1_parts], 50) for k in names}
+    outside = [t - sum(p.values()) for t, p in zip(c1, c1_parts, strict=True)]
+    where["c1_outside_handler_p50_ms"] = pct(outside, 50)
+    overhead = [t - p.get("forward", 0.0) for t, p in zip(c1, c1_parts, strict=True)]
+    where["c1_overhead_beyond_forward_p50_ms"] = pct(overhead, 50)
     print(
         json.dumps(
             {
                 "actions": 26912,
                 "forward_p50_ms": pct(base, 50),
+                **where,
                 "c1_p50_ms": pct(c1, 50),
                 "c1_p99_ms": pct(c1, 99),
                 "c1_rps": round(len(c1) / (sum(c1) / 1000), 1),

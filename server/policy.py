@@ -133,18 +133,34 @@ class ServedModel:
             card=self.meta.card,
         )
 
-    def answer(self, inp: ActInput, codec: StateTokenCodec) -> ActResponse:
-        """The /v1/act answer: contract checked, hand read from the token, ranked and posed."""
+    def answer(
+        self, inp: ActInput, codec: StateTokenCodec, timing: dict[str, float] | None = None
+    ) -> ActResponse:
+        """The /v1/act answer: contract checked, hand read from the token, ranked and posed.
+
+        ``timing``, if given, gets the milliseconds of the forward pass (``forward``,
+        waiting for the inference gate or a batch included) and of the rest
+        (``answer``: contract check, token, top-k, footprint z, minting)."""
+        t0 = time.perf_counter()
+        if timing is None:
+            timing = {}
         h, w = inp.image.shape
         off = self.heightmap.mismatch((int(h), int(w)), inp.pixel_size, inp.origin)
         if off is not None:
             raise ActInputError("contract_mismatch", off)
         hand = None if inp.state_token is None else codec.read(inp.state_token, self.contract)
         ranked = self.act(
-            inp.image, inp.holding, hand, inp.top_k, lambda s: codec.mint(self.contract, s)
+            inp.image,
+            inp.holding,
+            hand,
+            inp.top_k,
+            lambda s: codec.mint(self.contract, s),
+            timing,
         )
         best: dict[str, Any] = ranked[0].model_dump()
-        return ActResponse(**best, policy_version=self.version, top_k=ranked)
+        out = ActResponse(**best, policy_version=self.version, top_k=ranked)
+        timing["answer"] = (time.perf_counter() - t0) * 1000.0 - timing.get("forward", 0.0)
+        return out
 
     def q_values(
         self,
@@ -182,10 +198,12 @@ class ServedModel:
         hand: HandState | None,
         top_k: int,
         mint: Callable[[HandState], str],
+        timing: dict[str, float] | None = None,
     ) -> list[ActionChoice]:
         """The ``top_k`` best actions for a checked heightmap, best first (at least one).
 
-        Each carries ``mint`` of the hand state it would leave once executed.
+        Each carries ``mint`` of the hand state it would leave once executed; the
+        forward pass's milliseconds go to ``timing["forward"]`` if given.
         """
         if hand is not None and hand.held is not None and hand.held.shape != (self.crop_size,) * 2:
             raise ActInputError(
@@ -198,7 +216,10 @@ class ServedModel:
             )
         current = hand if holding and hand is not None else HandState(None, 0.0, self.version)
         held = current.held if holding else None
+        t0 = time.perf_counter()
         q = self.q_values(image, 1.0 if holding else 0.0, held)
+        if timing is not None:
+            timing["forward"] = (time.perf_counter() - t0) * 1000.0
         n = min(top_k, int(q.numel()))
         vals, idx = torch.topk(q, n)
         hm = Heightmap(image, self.heightmap.pixel_size, self.heightmap.origin)

@@ -106,6 +106,22 @@ def _place0(h: Heightmap, x: float, y: float, theta: float) -> float:
     return place_height(h, x, y, theta, 0.0)
 
 
+def test_an_answer_says_where_the_server_spent_its_time(client: httpx.Client) -> None:
+    t0 = time.perf_counter()
+    r = client.post("/v1/act", json=body(scene()))
+    total = (time.perf_counter() - t0) * 1000
+    assert r.status_code == 200, r.text
+    parts = {}
+    for part in r.headers["server-timing"].split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        parts[name] = float(dur)
+    assert set(parts) == {"parse", "forward", "answer"}, r.headers["server-timing"]
+    assert all(v >= 0 for v in parts.values()) and parts["forward"] > 0
+    assert sum(parts.values()) <= total
+    bad = client.post("/v1/act", json={**body(scene()), "pixel_size": 0.004})
+    assert bad.status_code == 422 and "server-timing" not in bad.headers
+
+
 def test_multipart_npy_and_png_answer_like_json(client: httpx.Client) -> None:
     hm = (np.rint(scene(2) * 1000) / 1000).astype(np.float32)  # exactly representable in mm
     j = client.post("/v1/act", json=body(hm)).json()

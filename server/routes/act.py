@@ -8,12 +8,13 @@ every refusal has its own kind; the computation is ``ServedModel.answer``.
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import anyio
 import numpy as np
 from anyio import CapacityLimiter
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 from numpy.typing import NDArray
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
@@ -113,8 +114,14 @@ async def parse_multipart_act(
     dependencies=[Actor],
 )
 async def act(
-    request: Request, media: Media, state: State, policy: Serving, decoding: Decoding
+    request: Request,
+    response: Response,
+    media: Media,
+    state: State,
+    policy: Serving,
+    decoding: Decoding,
 ) -> ActResponse:
+    t0 = time.perf_counter()
     expect = policy.heightmap.shape
     if media == "multipart/form-data":
         inp = await parse_multipart_act(request, expect, decoding)
@@ -125,4 +132,19 @@ async def act(
         inp = await anyio.to_thread.run_sync(parse_json_act, body, expect, limiter=decoding)
     else:
         raise ApiError("unsupported_media_type", f"send JSON or multipart, not {media}")
-    return await anyio.to_thread.run_sync(policy.answer, inp, state.codec)
+    parsed = time.perf_counter()
+    timing: dict[str, float] = {}
+    out = await anyio.to_thread.run_sync(policy.answer, inp, state.codec, timing)
+    response.headers["Server-Timing"] = server_timing({"parse": (parsed - t0) * 1000.0, **timing})
+    return out
+
+
+def server_timing(parts: dict[str, float]) -> str:
+    """A ``Server-Timing`` header (W3C): each part of the request's handling, in ms.
+
+    ``parse`` (body read, JSON or multipart, base64 and heightmap decode), ``forward``
+    (the Q of every action, waits for the inference gate or a batch included) and
+    ``answer`` (contract check, state token, top-k, footprint z, minting); what a
+    client measures beyond their sum is HTTP, routing and the response's JSON.
+    """
+    return ", ".join(f"{name};dur={ms:.2f}" for name, ms in parts.items())
