@@ -3,12 +3,16 @@
 Serves a random-weight checkpoint on the block-align stage-8 lattice (29 x 29
 positions x 16 orientations x 2 effectors = 26,912 actions, dense-capable) with
 ``deictic serve`` as its own process on loopback, and measures from an httpx
-client: p50/p99 at concurrency 1, p50/p99 and requests/s at concurrency 8, and
-then, with 8 clients hammering, a PUT /v1/policy of a second checkpoint:
-failed requests and how long the swap took. The request body is encoded once,
-so client-side encoding is not timed. Baseline in the same run: the same
-weights' dense forward pass in this process (``forward_p50_ms``), so the
-server's overhead is ``c1_p50_ms - forward_p50_ms``. Writes
+client: p50/p99 at concurrency 1 on the default settings (no batching), with
+where each request's time went by its ``Server-Timing`` header (parse, forward,
+answer, and what lies outside the handler); p50/p99 and requests/s at
+concurrency 8, batched (``--max-batch``) and unbatched; and then, with 8
+clients hammering, a PUT /v1/policy of a second checkpoint: failed requests
+and how long the swap took. The request body is encoded once, so client-side
+encoding is not timed. Baselines in the same run: the same weights' dense
+forward pass in this process (``forward_p50_ms``), and the server's own
+forward pass (``c1_forward_p50_ms``), so its overhead is
+``c1_overhead_beyond_forward_p50_ms``. Writes
 ``server_latency.csv`` and ``server_latency.png`` under ``--out``; the last
 line printed is one JSON object. ``--sweep 1 2 4 8 16`` adds p50/p99 and
 requests/s at each of those concurrencies (``sweep.csv``, ``sweep.png``).
@@ -171,14 +175,22 @@ def served(ckpt: Path, threads: int, max_batch: int) -> Iterator[str]:
         proc.wait(timeout=30)
 
 
-def unbatched_c8(
-    ckpt: Path, body: bytes, threads: int, per_client: int
-) -> tuple[list[float], float]:
-    """The baseline of dynamic batching, in the same run: c=8 on a server that scores
-    every request alone (``--max-batch 1``)."""
+def unbatched(
+    ckpt: Path, body: bytes, threads: int, c1_requests: int, per_client: int
+) -> tuple[list[float], list[dict[str, float]], list[float], float]:
+    """On a server with the default settings, which scores every request alone
+    (``--max-batch 1``): c=1 latencies with each answer's Server-Timing parts, then c=8
+    (the baseline of dynamic batching, in the same run) latencies and wall seconds."""
     with served(ckpt, threads, 1) as url:
+        concurrent(url, body, 1, 10)  # warm-up
+        c1: list[float] = []
+        parts: list[dict[str, float]] = []
+        fails: list[str] = []
+        hammer(url, body, threading.Event(), c1_requests, c1, fails, parts)
+        if fails:
+            raise RuntimeError(f"{len(fails)} failed requests: {fails[0]}")
         concurrent(url, body, 8, 2)  # warm-up
-        return concurrent(url, body, 8, per_client)
+        return (c1, parts, *concurrent(url, body, 8, per_client))
 
 
 def main() -> None:
@@ -213,12 +225,6 @@ def main() -> None:
         info = client.policy()
         assert info.evaluation == "dense" and info.n_actions == 26912, info
         concurrent(url, body, 1, 10)  # warm-up
-        c1: list[float] = []
-        c1_parts: list[dict[str, float]] = []
-        c1_fails: list[str] = []
-        hammer(url, body, threading.Event(), a.c1_requests, c1, c1_fails, c1_parts)
-        if c1_fails:
-            raise RuntimeError(f"{len(c1_fails)} failed requests: {c1_fails[0]}")
         c8, c8_wall = concurrent(url, body, 8, a.c8_requests)
         swept = [(c, *concurrent(url, body, c, a.sweep_requests)) for c in a.sweep]
 
@@ -242,7 +248,9 @@ def main() -> None:
             t.join()
         during = [x for lst in lats for x in lst]
         assert client.policy().version == new.version != info.version
-    alone, alone_wall = unbatched_c8(tmp / "a.safetensors", body, a.threads, a.c8_requests)
+    c1, c1_parts, alone, alone_wall = unbatched(
+        tmp / "a.safetensors", body, a.threads, a.c1_requests, a.c8_requests
+    )
     load_after = os.getloadavg()
 
     a.out.mkdir(parents=True, exist_ok=True)

@@ -2,6 +2,9 @@
 request names (``?policy=NAME``, on every route that acts on one) and its serving version,
 and the bearer-token checks (constant-time compares).
 
+Every one is ``async def``: none blocks, and FastAPI runs a plain ``def`` dependency in
+a worker thread, a thread hop per dependency per request.
+
 The state is built in the app's lifespan and read from ``app.state``; nothing
 here is global.
 """
@@ -20,7 +23,7 @@ from server.settings import ServerSettings
 from shared.api import POLICY_NAME, ApiError
 
 
-def get_state(request: Request) -> ServerState:
+async def get_state(request: Request) -> ServerState:
     """The state the lifespan built."""
     state: ServerState = request.app.state.server
     return state
@@ -29,7 +32,7 @@ def get_state(request: Request) -> ServerState:
 State = Annotated[ServerState, Depends(get_state)]
 
 
-def decode_limiter(request: Request) -> CapacityLimiter:
+async def decode_limiter(request: Request) -> CapacityLimiter:
     """How many request bodies may be decoded at once (``decode_concurrency``)."""
     limiter: CapacityLimiter = request.app.state.decoding
     return limiter
@@ -39,7 +42,7 @@ Decoding = Annotated[CapacityLimiter, Depends(decode_limiter)]
 """The worker-thread limiter of heightmap decoding, made in the lifespan (it needs a loop)."""
 
 
-def get_settings(state: State) -> ServerSettings:
+async def get_settings(state: State) -> ServerSettings:
     """The frozen settings the app was built with."""
     return state.settings
 
@@ -47,7 +50,7 @@ def get_settings(state: State) -> ServerSettings:
 Settings = Annotated[ServerSettings, Depends(get_settings)]
 
 
-def policy_name(
+async def policy_name(
     policy: Annotated[
         str | None,
         Query(pattern=POLICY_NAME, description="which served policy (default: the default one)"),
@@ -60,7 +63,7 @@ def policy_name(
 PolicyName = Annotated[str | None, Depends(policy_name)]
 
 
-def serving_policy(state: State, name: PolicyName) -> ServedModel:
+async def serving_policy(state: State, name: PolicyName) -> ServedModel:
     """The named policy's serving version, read once for the whole request (a swap never
     changes it halfway); 404 ``unknown_policy`` for a name not served."""
     return state.serving(name)
@@ -85,7 +88,7 @@ def _unauthorized() -> ApiError:
     return ApiError("unauthorized", "a valid bearer token is required")
 
 
-def require_manager(request: Request, state: State) -> None:
+async def require_manager(request: Request, state: State) -> None:
     """Management calls need the management bearer token."""
     if state.management_token is None:
         raise ApiError("management_disabled", "no management token is configured")
@@ -93,7 +96,7 @@ def require_manager(request: Request, state: State) -> None:
         raise _unauthorized()
 
 
-def require_actor(request: Request, state: State) -> None:
+async def require_actor(request: Request, state: State) -> None:
     """/v1/act is open unless ``act_open`` is off; then the act or management token."""
     if state.settings.act_open:
         return
@@ -108,7 +111,7 @@ Actor = Depends(require_actor)
 """Route dependency of /v1/act."""
 
 
-def media_type(request: Request) -> str:
+async def media_type(request: Request) -> str:
     """The request's media type, lower case, without parameters ('' when not given)."""
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
