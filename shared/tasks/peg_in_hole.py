@@ -90,8 +90,13 @@ class PegInHoleConfig(SimTaskConfig):
     """Hole side minus peg side, in metres."""
     fixture_shape: FixtureShape = field(default_factory=FixtureShape)
     """The block the hole goes through."""
-    hole_a: Pose2 = (-0.09, 0.075, 0.0)
-    """(x, y, yaw) of the hole in split ``train``; snapped to the lattice."""
+    hole_a: Pose2 = (-0.09, 0.075, math.pi / 8)
+    """(x, y, yaw) of the hole in split ``train``; snapped to the lattice. Not square
+    to the heightmap's pixel grid: with hole A at yaw 0 every successful place was an
+    unrotated crop (copied pixels, no interpolation), and Q' learned to prefer
+    unrotated crops over the hole's alignment. It scored 1.00 at A and 0.00 at B,
+    and 1.00 / 0.00 / 1.00 at an unseen position with the hole at 0 / 45 / 90 degrees
+    (docs/benchmarks.md)."""
     hole_b: Pose2 = (0.105, -0.06, 3 * math.pi / 8)
     """(x, y, yaw) of the hole in split ``test``; snapped to the lattice."""
     inserted_depth: float = 0.01
