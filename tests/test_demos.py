@@ -13,7 +13,7 @@ from shared.episode import run_episode
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.dqn import DQN, DemoLoss, DQNConfig
+from shared.learning.dqn import DQN, DemoLoss, DQNConfig, large_margin_loss
 from shared.learning.networks import ConvConfig
 from shared.learning.policy import OraclePolicy
 from shared.learning.qmodels import StateBatch
@@ -49,6 +49,35 @@ def test_the_margin_loss_makes_the_demonstrated_action_the_best_through_dense() 
     assert (q.argmax(dim=1).numpy() == a_e).all()
     top2 = q.topk(2, dim=1).values
     assert (top2[:, 0] - top2[:, 1] > 0.5).all()  # close to the 0.8 margin
+
+
+def test_the_margin_loss_has_the_value_and_gradient_of_the_max_over_every_action() -> None:
+    """Through the argmax alone (no graph over every action), the same as autograd
+    through max_a [Q(s, a) + l(a_E, a)] of the dense pass."""
+    torch.manual_seed(1)
+    side, ps = 40, 0.01
+    image = HeightmapContract((side, side), ps, (-0.195, 0.195))
+    spec = ModelSpec(
+        "deictic", Lattice.rotated_grid(3, 3, 0.05, 4), image, 17, 1, ConvConfig(valid=True)
+    )
+    dense = DenseDeicticQ(spec.build())  # type: ignore[arg-type]
+    rng = np.random.default_rng(1)
+    states = StateBatch(
+        torch.from_numpy((rng.random((3, side, side)) * 0.05).astype(np.float32)),
+        torch.tensor([0.0, 1.0, 0.0]),
+        None,
+    )
+    a_e = torch.tensor([5, 40, 60])
+    loss = large_margin_loss(dense, states, a_e, 0.8)
+    grads = torch.autograd.grad(loss, list(dense.net.parameters()))
+    q_all = dense.all_q(states)
+    off = torch.full_like(q_all, 0.8).scatter_(1, a_e.unsqueeze(1), 0.0)
+    ref = ((q_all + off).max(dim=1).values - q_all.gather(1, a_e.unsqueeze(1)).squeeze(1)).mean()
+    ref_grads = torch.autograd.grad(ref, list(dense.net.parameters()))
+    assert ref.item() > 0
+    torch.testing.assert_close(loss, ref, rtol=1e-5, atol=1e-6)
+    for g, r in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(g, r, rtol=1e-4, atol=1e-6)
 
 
 def test_oracle_demonstrations_snap_to_the_lattice_and_fill_their_own_replay() -> None:

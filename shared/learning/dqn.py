@@ -227,17 +227,8 @@ class DQN:
     def _margin_loss(self, s: StateBatch, actions: Tensor, demo: NDArray[np.bool_]) -> Tensor:
         rows = torch.from_numpy(np.flatnonzero(demo)).to(self.device)
         held = None if s.held is None else s.held[rows]
-        q_all = self.online.all_q(StateBatch(s.image[rows], s.hand[rows], held))
-        a_e = actions[rows].long().unsqueeze(1)
-        q_e = q_all.gather(1, a_e).squeeze(1)
-        # A demonstrated action the model's masks drop (the height heuristic on an empty
-        # patch, say) cannot be imitated: its -inf would make the loss infinite.
-        ok = torch.isfinite(q_e)
-        if not bool(ok.any()):
-            return q_all.new_zeros(())
-        margin = torch.full_like(q_all, self.cfg.demo.margin).scatter_(1, a_e, 0.0)
-        best = (q_all + margin).max(dim=1).values  # masked actions stay at -inf
-        return (best[ok] - q_e[ok]).mean()
+        states = StateBatch(s.image[rows], s.hand[rows], held)
+        return large_margin_loss(self.online, states, actions[rows], self.cfg.demo.margin)
 
     def learn(
         self, replay: ReplayBuffer, rng: np.random.Generator, demos: ReplayBuffer | None = None
@@ -270,3 +261,28 @@ class DQN:
             with self.sections("priorities"):
                 replay.update_priorities(sample.slots, res.td_error[: len(sample.batch)])
         return res
+
+
+def large_margin_loss(
+    q: QFunction | DenseDeicticQ, states: StateBatch, actions: Tensor, margin: float
+) -> Tensor:
+    """DQfD's max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), l = ``margin`` off a_E, averaged
+    over the rows whose demonstrated action ``actions`` the model's masks allow.
+
+    The max's gradient is that of its argmax alone, so the argmax is found without a
+    graph (one pass over every action) and only Q at it and at a_E are computed with
+    one: the loss and gradient of differentiating through the max of every action's
+    Q, without backpropagating through all of them (51,200 for stack-rect).
+    """
+    a_e = actions.long()
+    with torch.no_grad():
+        q_all = q.all_q(states)
+        # A demonstrated action the masks drop (the height heuristic on an empty patch,
+        # say) cannot be imitated: its -inf would make the loss infinite.
+        ok = torch.isfinite(q_all.gather(1, a_e.unsqueeze(1)).squeeze(1))
+        off = torch.full_like(q_all, margin).scatter_(1, a_e.unsqueeze(1), 0.0)
+        best = (q_all + off).argmax(dim=1)  # masked actions stay at -inf
+    if not bool(ok.any()):
+        return q_all.new_zeros(())
+    l_best = off.gather(1, best.unsqueeze(1)).squeeze(1)
+    return (q.taken_q(states, best) + l_best - q.taken_q(states, a_e))[ok].mean()
