@@ -38,9 +38,9 @@ from typing import Any
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from run_dirs import deictic_cmd, write_csv  # noqa: E402
+from run_dirs import deictic_cmd, read_csv, write_csv  # noqa: E402
 from server_harness import make_checkpoint  # noqa: E402
-from server_latency import PS, SHAPE, scene, served  # noqa: E402
+from server_latency import PS, SHAPE, TOKEN, scene, served  # noqa: E402
 
 from shared.api import act_request  # noqa: E402
 from shared.heightmap import centred_origin  # noqa: E402
@@ -48,7 +48,6 @@ from shared.learning.dqn import DQNConfig  # noqa: E402
 from shared.learning.replay import ReplayBuffer  # noqa: E402
 from shared.policy_client import PolicyClient, PolicyClientConfig  # noqa: E402
 
-TOKEN = "bench-token"
 MB = 1024 * 1024
 JSON = {"content-type": "application/json"}
 
@@ -83,17 +82,6 @@ def cmdline(pid: int) -> str:
         return ""
 
 
-def server_pid(url: str) -> int:
-    """The pid of the ``deictic serve`` listening on ``url``'s port."""
-    port = url.rsplit(":", 1)[1]
-    for p in Path("/proc").iterdir():
-        if p.name.isdigit():
-            cmd = cmdline(int(p.name))
-            if " serve " in cmd and f"--port {port}" in cmd:
-                return int(p.name)
-    raise RuntimeError(f"no deictic serve on port {port}")
-
-
 def server_memory(tmp: Path, requests: int) -> list[dict[str, Any]]:
     """Idle and peak RSS of a one-version 100-action server and a three-version
     26,912-action one."""
@@ -110,13 +98,12 @@ def server_memory(tmp: Path, requests: int) -> list[dict[str, Any]]:
     )
     for name, start, more in arms:
         with (
-            served(start, 2, 1) as url,
-            PolicyClient(PolicyClientConfig(url, timeout=120.0, token=TOKEN)) as client,
-            httpx.Client(base_url=url, timeout=60.0) as http,
+            served(start, 2, 1) as server,
+            PolicyClient(PolicyClientConfig(server.url, timeout=120.0, token=TOKEN)) as client,
+            httpx.Client(base_url=server.url, timeout=60.0) as http,
         ):
-            pid = server_pid(url)
             time.sleep(1.0)
-            idle = status_kb(pid, "VmRSS")
+            idle = status_kb(server.pid, "VmRSS")
             versions = [client.policy().version]
             for ck in [None, *more]:
                 if ck is not None:
@@ -128,8 +115,8 @@ def server_memory(tmp: Path, requests: int) -> list[dict[str, Any]]:
             rows.append({
                 "what": f"server, {name}",
                 "idle_rss_mb": round(idle / 1024, 1),
-                "peak_rss_mb": round(status_kb(pid, "VmHWM") / 1024, 1),
-                "end_rss_mb": round(status_kb(pid, "VmRSS") / 1024, 1),
+                "peak_rss_mb": round(status_kb(server.pid, "VmHWM") / 1024, 1),
+                "end_rss_mb": round(status_kb(server.pid, "VmRSS") / 1024, 1),
                 "versions": len(set(versions)),
                 "kept": kept,
             })  # fmt: skip
@@ -183,7 +170,6 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=150.0, help="training time sampled")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/memory"))
     a = ap.parse_args()
-    os.environ["DEICTIC_MANAGEMENT_TOKEN"] = TOKEN
     tmp = Path(tempfile.mkdtemp(prefix="memory-bench-"))
     rows = server_memory(tmp, a.requests)
     rows += training_memory(tmp, a.seconds)
@@ -194,13 +180,8 @@ def main() -> None:
     learner = max(
         (r["peak_rss_mb"] for r in rows if r["what"].startswith("training, learner")), default=0
     )
-    written = 0
-    for f in (tmp / "train").glob("learner.csv"):
-        lines = f.read_text().splitlines()
-        if len(lines) > 1:
-            names = lines[0].split(",")
-            last = dict(zip(names, lines[-1].split(","), strict=True))
-            written = int(float(last["env_steps"]))
+    learner_log = read_csv(tmp / "train" / "learner.csv")
+    written = int(float(learner_log[-1]["env_steps"])) if learner_log else 0
     a.out.mkdir(parents=True, exist_ok=True)
     write_csv(a.out / "memory.csv", [{k: v for k, v in r.items() if k != "command"} for r in rows])
     server = {r["what"]: r for r in rows if r["what"].startswith("server")}

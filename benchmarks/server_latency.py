@@ -35,6 +35,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import httpx
 import matplotlib
@@ -152,9 +153,16 @@ def concurrent(url: str, body: bytes, workers: int, per_worker: int) -> tuple[li
     return [x for lst in lats for x in lst], wall
 
 
+class Served(NamedTuple):
+    """A running ``deictic serve``: where it answers, and its process id."""
+
+    url: str
+    pid: int
+
+
 @contextmanager
-def served(ckpt: Path, threads: int, max_batch: int) -> Iterator[str]:
-    """``deictic serve`` of ``ckpt`` as its own process, ready to answer; its URL."""
+def served(ckpt: Path, threads: int, max_batch: int) -> Iterator[Served]:
+    """``deictic serve`` of ``ckpt`` as its own process, ready to answer."""
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     env = {
@@ -169,7 +177,7 @@ def served(ckpt: Path, threads: int, max_batch: int) -> Iterator[str]:
     proc = subprocess.Popen(cmd, env=env)
     try:
         wait_ready(url, proc, 120)
-        yield url
+        yield Served(url, proc.pid)
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -181,7 +189,8 @@ def unbatched(
     """On a server with the default settings, which scores every request alone
     (``--max-batch 1``): c=1 latencies with each answer's Server-Timing parts, then c=8
     (the baseline of dynamic batching, in the same run) latencies and wall seconds."""
-    with served(ckpt, threads, 1) as url:
+    with served(ckpt, threads, 1) as server:
+        url = server.url
         concurrent(url, body, 1, 10)  # warm-up
         c1: list[float] = []
         parts: list[dict[str, float]] = []
@@ -219,9 +228,10 @@ def main() -> None:
     body = act_request(hm, PS, centred_origin(SHAPE, PS), False).model_dump_json().encode()
 
     with (
-        served(tmp / "a.safetensors", a.threads, a.max_batch) as url,
-        PolicyClient(PolicyClientConfig(url, timeout=60.0, token=TOKEN)) as client,
+        served(tmp / "a.safetensors", a.threads, a.max_batch) as server,
+        PolicyClient(PolicyClientConfig(server.url, timeout=60.0, token=TOKEN)) as client,
     ):
+        url = server.url
         info = client.policy()
         assert info.evaluation == "dense" and info.n_actions == 26912, info
         concurrent(url, body, 1, 10)  # warm-up

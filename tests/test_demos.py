@@ -26,18 +26,25 @@ from workers.train import DemoAdder, train
 CPU = torch.device("cpu")
 
 
+SIDE = 40
+"""Side in pixels of the small heightmaps (1 cm pixels) of the margin-loss tests."""
+
+
+def small_dense(orientations: int) -> DenseDeicticQ:
+    """A dense deictic Q on a 3 x 3 rotated lattice over a 40 px heightmap (17 px crops)."""
+    image = HeightmapContract((SIDE, SIDE), 0.01, (-0.195, 0.195))
+    lattice = Lattice.rotated_grid(3, 3, 0.05, orientations)
+    spec = ModelSpec("deictic", lattice, image, 17, 1, ConvConfig(valid=True))
+    return DenseDeicticQ(spec.build())  # type: ignore[arg-type]
+
+
 def test_the_margin_loss_makes_the_demonstrated_action_the_best_through_dense() -> None:
     """Gradients flow through dense evaluation: the demonstrated action wins by the margin."""
     torch.manual_seed(0)
-    side, ps = 40, 0.01
-    image = HeightmapContract((side, side), ps, (-0.195, 0.195))
-    spec = ModelSpec(
-        "deictic", Lattice.rotated_grid(3, 3, 0.05, 2), image, 17, 1, ConvConfig(valid=True)
-    )
-    dense = DenseDeicticQ(spec.build())  # type: ignore[arg-type]
+    dense = small_dense(orientations=2)
     dqn = DQN(dense, DQNConfig(lr=3e-3, gamma=0.0, demo=DemoLoss(weight=1.0)), CPU)
     rng = np.random.default_rng(0)
-    img = (rng.random((4, side, side)) * 0.05).astype(np.float32)
+    img = (rng.random((4, SIDE, SIDE)) * 0.05).astype(np.float32)
     a_e = np.array([3, 11, 20, 30])
     zero = np.zeros(4, np.float32)
     batch = Transitions(img, zero, None, a_e, zero, img, zero, None, np.ones(4, np.float32))
@@ -55,15 +62,10 @@ def test_the_margin_loss_has_the_value_and_gradient_of_the_max_over_every_action
     """Through the argmax alone (no graph over every action), the same as autograd
     through max_a [Q(s, a) + l(a_E, a)] of the dense pass."""
     torch.manual_seed(1)
-    side, ps = 40, 0.01
-    image = HeightmapContract((side, side), ps, (-0.195, 0.195))
-    spec = ModelSpec(
-        "deictic", Lattice.rotated_grid(3, 3, 0.05, 4), image, 17, 1, ConvConfig(valid=True)
-    )
-    dense = DenseDeicticQ(spec.build())  # type: ignore[arg-type]
+    dense = small_dense(orientations=4)
     rng = np.random.default_rng(1)
     states = StateBatch(
-        torch.from_numpy((rng.random((3, side, side)) * 0.05).astype(np.float32)),
+        torch.from_numpy((rng.random((3, SIDE, SIDE)) * 0.05).astype(np.float32)),
         torch.tensor([0.0, 1.0, 0.0]),
         None,
     )

@@ -306,7 +306,8 @@ class Scene:
         """
         h, w = self.ws.shape
         k = self.ws.supersample
-        if not draw_table:
+        hide = not draw_table
+        if hide:
             self.client.resetBasePositionAndOrientation(self.table_look, HIDDEN_AT, IDENTITY)
         try:
             _, _, _, zbuf, _ = self.client.getCameraImage(
@@ -318,7 +319,8 @@ class Scene:
                 flags=pybullet.ER_NO_SEGMENTATION_MASK,
             )
         finally:
-            self.client.resetBasePositionAndOrientation(self.table_look, TABLE_AT, IDENTITY)
+            if hide:
+                self.client.resetBasePositionAndOrientation(self.table_look, TABLE_AT, IDENTITY)
         dist = ortho_depth_to_distance(np.asarray(zbuf).reshape(h, k, w, k).min(axis=(1, 3)))
         height = np.clip(CAMERA_HEIGHT - dist, 0.0, None).astype(np.float32)
         height[height < 1e-4] = 0.0
