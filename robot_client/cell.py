@@ -24,6 +24,7 @@ from robot_client.frames import (
     tool_pose_of,
     top_down_matrix,
 )
+from robot_client.safety import SafetyError
 from shared.robot import ToolPose
 
 
@@ -40,6 +41,11 @@ class Arm(Protocol):
 
     def tcp_pose(self) -> list[float]:
         """The measured TCP pose [x, y, z, rx, ry, rz] in the base frame."""
+        ...
+
+    def can_reach(self, poses: Sequence[Sequence[float]]) -> bool:
+        """Whether straight moves through ``poses`` (base frame) in turn, from where the
+        arm is, lie within its reach and its controller's limits; nothing moves."""
         ...
 
 
@@ -83,6 +89,17 @@ class CellRobot:
         self.safety.check_pose(pose)
         self.safety.check_motion(self.speed, self.acceleration)
         self.arm.move_linear(self.base_pose(pose), self.speed, self.acceleration)
+
+    def can_reach(self, poses: Sequence[ToolPose]) -> bool:
+        """Whether moves through ``poses`` (workspace frame) in turn pass the safety limits
+        and lie within the arm's reach; plans only, nothing moves."""
+        try:
+            for pose in poses:
+                self.safety.check_pose(pose)
+            self.safety.check_motion(self.speed, self.acceleration)
+        except SafetyError:
+            return False
+        return self.arm.can_reach([self.base_pose(p) for p in poses])
 
     def tcp_matrix(self) -> Mat:
         """The measured 4x4 TCP pose in the workspace frame."""

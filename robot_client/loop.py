@@ -25,10 +25,14 @@ A step at the cell (paper §5, the robot experiments):
 5. read the gripper: does it hold something?
 
 The client asks for the server's ``top_k`` ranked actions and executes the
-best one the gripper state allows: a pick needs an empty hand (the pick
-primitive opens the gripper first, which would drop what it holds) and a
-place a full one. When none of them fits, or the pose lies outside the
-workspace square, the step is a no-op, as in the simulated tasks. What ends an
+best one the cell can execute (:meth:`CellEnvironment.can_execute`): the
+gripper state allows it (a pick needs an empty hand, since the pick primitive
+opens the gripper first and would drop what it holds, and a place a full one),
+its pose lies in the workspace square, and every waypoint of its primitive
+passes the safety limits and lies within the arm's reach (the twin plans the
+lines through its joint limits, the UR asks its controller), all checked
+before anything moves. When none of them can be executed the step is a no-op
+(rank -1), as in the simulated tasks. What ends an
 episode and whether it succeeded comes from an :class:`Episodes` judge: the
 simulated task's ground truth, or an operator at a real cell. After an
 episode's last step the cell does not look again: the arm makes no move that
@@ -90,7 +94,7 @@ class LoopConfig:
     seed: int = 0
     """Episode i resets the scene with seed + i."""
     top_k: int = MAX_TOP_K
-    """Ranked actions to ask for; the best one the gripper state allows is executed."""
+    """Ranked actions to ask for; the best one the cell can execute is executed."""
 
 
 @dataclass(frozen=True)
@@ -101,7 +105,7 @@ class StepRecord:
     step: int
     rank: int
     """Rank of the executed action among the server's answers (0 = its best); -1 when
-    none fitted the gripper state."""
+    the cell could execute none of them."""
     action: str
     x: float
     y: float
@@ -191,14 +195,29 @@ def fits(effector: str, holding: bool) -> bool:
     return (effector == "place") == holding
 
 
-def fitting_choice(answer: ActResponse, holding: bool) -> tuple[int, ActionChoice]:
-    """(rank, choice) of the best answer the gripper state allows; (-1, the best) if none."""
+Executable = Callable[[Action, bool], bool]
+"""Whether the cell can execute an action with the hand full (True) or empty."""
+
+
+def action_of(choice: ActionChoice) -> Action:
+    return Action(choice.action, choice.x, choice.y, choice.theta, choice.z)
+
+
+def fitting_choice(
+    answer: ActResponse, holding: bool, can_execute: Executable | None = None
+) -> tuple[int, ActionChoice]:
+    """(rank, choice) of the best answer the cell can execute (by default: that the
+    gripper state allows); (-1, the best) if none."""
     # The server ranks at least one action; an answer without the list is its best alone.
     ranked = answer.top_k or [
         ActionChoice.model_validate(answer.model_dump(exclude={"policy_version", "top_k"}))
     ]
     for rank, choice in enumerate(ranked):
-        if fits(choice.action, holding):
+        if can_execute is None:
+            ok = fits(choice.action, holding)
+        else:
+            ok = can_execute(action_of(choice), holding)
+        if ok:
             return rank, choice
     return -1, ranked[0]
 
@@ -230,9 +249,12 @@ class CellEnvironment:
         self._steps = 0
         self._current: Observation | None = None
         self._observe_s = 0.0
+        self._checked: tuple[Action, bool] | None = None
+        """The (action, hand) that ``can_execute`` passed last, until the arm moves."""
 
     def observe(self) -> Heightmap:
         """Take the depth views and stitch them into the workspace heightmap."""
+        self._checked = None
         cam = self.cal.camera
         intr = cam.intrinsics()
         views = []
@@ -256,18 +278,34 @@ class CellEnvironment:
         self._steps = 0
         return self._look(holding=False)
 
-    def execute(self, action: Action, holding: bool) -> bool:
-        """Run the action's primitive; False (nothing moved) when the effector does not fit
-        the gripper state or the pose lies outside the workspace."""
+    def tool_pose(self, action: Action) -> ToolPose:
+        """The TCP pose of ``action``, its jaw angle the equivalent one (modulo pi)
+        nearest the gripper's now."""
+        if action.z is None:
+            raise ValueError(f"the cell needs the height z of {action} (the server gives it)")
+        theta = equivalent_theta(action.theta, self.robot.tcp_pose().theta)
+        return ToolPose(action.x, action.y, action.z, theta)
+
+    def can_execute(self, action: Action, holding: bool) -> bool:
+        """Whether ``action`` can run from here, checked before anything moves: the
+        effector fits the gripper state, the pose lies in the workspace square, and
+        every waypoint of the primitive passes the safety limits and is within reach."""
         if not fits(action.effector, holding):
             return False
         if abs(action.x) > self._half or abs(action.y) > self._half:
             return False
-        if action.z is None:
-            raise ValueError(f"the cell needs the height z of {action} (the server gives it)")
-        theta = equivalent_theta(action.theta, self.robot.tcp_pose().theta)
-        pose = ToolPose(action.x, action.y, action.z, theta)
-        run_primitive(self.robot, action.effector, pose, self.primitive)
+        waypoints = primitive_waypoints(self.tool_pose(action), self.primitive)
+        ok = self.robot.can_reach(waypoints)
+        self._checked = (action, holding) if ok else None
+        return ok
+
+    def execute(self, action: Action, holding: bool) -> bool:
+        """Run the action's primitive; False (nothing moved) when the cell cannot execute
+        it (:meth:`can_execute`; not asked again for the action it has just passed)."""
+        if self._checked != (action, holding) and not self.can_execute(action, holding):
+            return False
+        self._checked = None
+        run_primitive(self.robot, action.effector, self.tool_pose(action), self.primitive)
         return True
 
     def step(self, action: Action) -> StepResult:
@@ -298,16 +336,23 @@ class CellEnvironment:
 class ServerPolicy:
     """The policy server as a ``shared.episode.Policy``.
 
-    It asks for ``top_k`` ranked actions and chooses the best the gripper state allows
-    (:func:`fitting_choice`). The server tracks the abstract state f_k(s) itself, in the
+    It asks for ``top_k`` ranked actions and chooses the best the cell can execute
+    (:func:`fitting_choice` with ``can_execute``; without it, the best the gripper state
+    allows). The server tracks the abstract state f_k(s) itself, in the
     ``state_token`` of each answer: the token of the chosen answer is sent with the next
     request once that answer has been executed. ``Decision.info`` holds the ``answer``,
     the ``choice``, its ``rank`` and ``act_s`` (seconds of the round trip).
     """
 
-    def __init__(self, server: PolicyServer, top_k: int = MAX_TOP_K) -> None:
+    def __init__(
+        self,
+        server: PolicyServer,
+        top_k: int = MAX_TOP_K,
+        can_execute: Executable | None = None,
+    ) -> None:
         self.server = server
         self.top_k = top_k
+        self.can_execute = can_execute
         self._token: str | None = None
 
     def begin(self, observation: Observation) -> None:
@@ -318,9 +363,9 @@ class ServerPolicy:
         t0 = time.perf_counter()
         answer = self.server.act(observation.heightmap, holding, self._token, self.top_k)
         act_s = time.perf_counter() - t0
-        rank, c = fitting_choice(answer, holding)
+        rank, c = fitting_choice(answer, holding, self.can_execute)
         return Decision(
-            Action(c.action, c.x, c.y, c.theta, c.z),
+            action_of(c),
             index=c.index,
             q=c.q,
             info={"answer": answer, "choice": c, "rank": rank, "act_s": act_s},
@@ -378,7 +423,7 @@ def run_loop(
     on_step: OnStep | None = None,
 ) -> LoopResult:
     """Run ``cfg.episodes`` episodes of the policy ``server`` at the cell ``env``."""
-    policy = ServerPolicy(server, cfg.top_k)
+    policy = ServerPolicy(server, cfg.top_k, env.can_execute)
     # The server keeps f_k(s) in its state token; locally only the gripper state
     # (k = 1) is tracked, which needs no patch.
     tracker = HistoryTracker(k=1, crop_size=1)

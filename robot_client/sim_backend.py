@@ -88,6 +88,13 @@ class SimArm:
     def tcp_pose(self) -> list[float]:
         return matrix_to_pose_vector(self._base_from_ws @ self.twin.tcp_matrix(self.twin.joints()))
 
+    def can_reach(self, poses: Sequence[Sequence[float]]) -> bool:
+        """The twin plans the straight lines through its joint limits (``UR5Twin.reachable``)."""
+        targets = [self._ws_from_base @ pose_vector_to_matrix(p) for p in poses]
+        if any(tilt(m) > MAX_TILT for m in targets):
+            return False
+        return self.twin.reachable([tool_pose_of(m) for m in targets])
+
 
 class SimWristCamera:
     """A depth camera fixed to the twin's flange at ``flange_from_camera``."""

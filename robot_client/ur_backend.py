@@ -39,6 +39,10 @@ class RTDEControl(Protocol):
 
     def getAsyncOperationProgress(self) -> int: ...  # noqa: N802
 
+    def isPoseWithinSafetyLimits(self, pose: list[float]) -> bool: ...  # noqa: N802
+
+    def getInverseKinematicsHasSolution(self, x: list[float]) -> bool: ...  # noqa: N802
+
     def isConnected(self) -> bool: ...  # noqa: N802
 
     def disconnect(self) -> None: ...
@@ -131,6 +135,19 @@ class URArm:
 
     def tcp_pose(self) -> list[float]:
         return [float(v) for v in self.receive.getActualTCPPose()]
+
+    def can_reach(self, poses: Sequence[Sequence[float]]) -> bool:
+        """Ask the controller, pose by pose: within its safety limits (planes, tool
+        orientation, range) and with an inverse-kinematics solution. Raises SafetyError
+        when the arm is stopped or disconnected; moves nothing."""
+        self.check_state()
+        for pose in poses:
+            target = [float(v) for v in pose]
+            if not self.control.isPoseWithinSafetyLimits(target):
+                return False
+            if not self.control.getInverseKinematicsHasSolution(target):
+                return False
+        return True
 
     def move_linear(self, pose: Sequence[float], speed: float, acceleration: float) -> None:
         """moveL to ``pose`` (base frame) and watch it until it ends; see module docstring."""

@@ -30,6 +30,7 @@ from robot_client.sim_backend import SimCell, SimWristCamera, make_sim_cell
 from shared.api import ActionChoice, ActResponse, Effector
 from shared.footprint import pick_height
 from shared.heightmap import Heightmap
+from shared.lattice import Action
 from shared.robot import ToolPose
 from shared.tasks import TaskConfigError
 
@@ -149,17 +150,50 @@ def test_a_cell_episode_through_run_episode(cell: SimCell) -> None:
     server = ScriptedServer(cell)
     out = run_loop(env, server, LoopConfig(episodes=1, seed=3))
     # The best answer that fits an empty hand is the pick (rank 1); it is executed and
-    # its token sent next; the far place is a no-op whose token is never sent.
+    # its token sent next; the far place cannot be executed, so those steps are no-ops
+    # (rank -1) whose token is never sent.
     assert server.sent == [(False, None), (True, "picked"), (True, "picked")]
     assert [(s.rank, s.action, s.executed, s.holding) for s in out.steps] == [
         (1, "pick", True, True),
-        (0, "place", False, True),
-        (0, "place", False, True),
+        (-1, "place", False, True),
+        (-1, "place", False, True),
     ]
     assert [s.step for s in out.steps] == [1, 2, 3]
     assert out.episodes == [EpisodeRecord(0, 3, 3, False, 0.0)]
     # Views at the reset and after steps 1 and 2; none after the last step.
     assert camera.captures == 3 * len(env.cal.view_poses())
+
+
+class UnreachableFirst(ScriptedServer):
+    """Ranks first a pick high over the far corner, inside the safety box but out of the
+    twin's reach, then the oracle's pick."""
+
+    def act(
+        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+    ) -> ActResponse:
+        ans = super().act(hm, holding, state_token, top_k)
+        high = choice("pick", 0.25, 0.25, 0.55, 0.0, "high")
+        return answer(high, *(ans.top_k or [])[1:])
+
+
+def test_an_answer_the_twin_cannot_reach_is_skipped_before_anything_moves(
+    cell: SimCell,
+) -> None:
+    env = CellEnvironment(cell.robot, cell.camera, load_calibration(SIM), cell.episodes, 1)
+    env.reset(3)
+    twin = cell.episodes.task.arm
+    assert twin is not None
+    before = twin.joints()
+    high = Action("pick", 0.25, 0.25, 0.0, 0.55)
+    assert not env.can_execute(high, holding=False)
+    np.testing.assert_allclose(twin.joints(), before, atol=1e-9)
+    assert not env.execute(high, holding=False)
+    np.testing.assert_allclose(twin.joints(), before, atol=1e-9)
+    # Through the loop the next-ranked answer, the oracle's pick, is executed instead.
+    out = run_loop(env, UnreachableFirst(cell), LoopConfig(episodes=1, seed=3))
+    assert [(s.rank, s.action, s.executed, s.holding) for s in out.steps] == [
+        (1, "pick", True, True)
+    ]
 
 
 def test_sim_calibration_must_match_the_twin(tmp_path: Path) -> None:

@@ -57,6 +57,9 @@ class FakeUR:
         estop or connected) to ``value``."""
         self._target: list[float] | None = None
         self._poll = 0
+        self.max_reach = 0.85
+        """Base-frame distance beyond which the controller finds no IK solution."""
+        self.queries: list[tuple[str, list[float]]] = []
 
     # RTDEControlInterface
     def moveL(  # noqa: N802
@@ -81,6 +84,14 @@ class FakeUR:
             self.pose[2] += self.shortfall
             return -1
         return 0
+
+    def isPoseWithinSafetyLimits(self, pose: list[float]) -> bool:  # noqa: N802
+        self.queries.append(("safety", list(pose)))
+        return pose[2] > -0.05  # a safety plane just below the table
+
+    def getInverseKinematicsHasSolution(self, x: list[float]) -> bool:  # noqa: N802
+        self.queries.append(("ik", list(x)))
+        return math.dist(x[:3], (0.0, 0.0, 0.0)) <= self.max_reach
 
     def stopL(self, a: float = 10.0, asynchronous: bool = False) -> None:  # noqa: N802
         self.stops.append(a)
@@ -247,6 +258,27 @@ def test_stopped_or_disconnected_arm_refuses_motion(
     setattr(fake, fault, fault == "protective" or fault == "estop")
     with pytest.raises(SafetyError, match=match):
         robot.move_to(ToolPose(0.0, 0.0, 0.3, 0.0))
+    assert fake.moves == []
+
+
+def test_can_reach_asks_the_controller_and_never_moves(gripper_server: RobotiqStub) -> None:
+    fake = FakeUR()
+    robot = make_robot(fake, connect_gripper(gripper_server))
+    near = [ToolPose(0.1, 0.05, 0.25, 0.3), ToolPose(0.1, 0.05, 0.02, 0.3)]
+    assert robot.can_reach(near)
+    # Both checks, pose by pose, on the base-frame poses moveL would get.
+    assert [q[0] for q in fake.queries] == ["safety", "ik", "safety", "ik"]
+    assert_pose(fake.queries[1][1], (-0.05, -0.4, 0.23), 0.3)
+    fake.max_reach = 0.3  # the arm's reach shrinks: no IK solution for the same poses
+    assert not robot.can_reach(near)
+    # Outside the client's own box it is refused before the controller is asked.
+    fake.queries.clear()
+    assert not robot.can_reach([ToolPose(0.1, 0.05, 0.9, 0.0)])
+    assert fake.queries == []
+    assert fake.moves == []
+    fake.protective = True
+    with pytest.raises(SafetyError, match="protective stopped"):
+        robot.can_reach(near)
     assert fake.moves == []
 
 

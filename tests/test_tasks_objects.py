@@ -17,6 +17,7 @@ from shared.tasks.cube_in_mug import (
     TEST_MUGS,
     TRAIN_MUGS,
     CubeInMug,
+    CubeInMugConfig,
     MugShape,
     mug_parts,
     train_mugs,
@@ -148,9 +149,15 @@ def test_train_and_test_mugs_are_disjoint_shapes() -> None:
         assert m.reach_radius < 0.11
 
 
-@pytest.mark.parametrize("split,mugs", [("train", TRAIN_MUGS), ("test", TEST_MUGS)])
-def test_splits_draw_their_own_mugs(split: str, mugs: tuple[MugShape, ...]) -> None:
-    task = make_mug(split=split)
+@pytest.mark.parametrize(
+    "split,options,mugs",
+    [("train", {"train_scales": None}, TRAIN_MUGS), ("test", {}, TEST_MUGS)],
+    ids=["six-train-mugs", "test"],
+)
+def test_splits_draw_their_own_mugs(
+    split: str, options: dict[str, object], mugs: tuple[MugShape, ...]
+) -> None:
+    task = make_mug(split=split, **options)
     try:
         seen = set()
         for seed in range(12):
@@ -161,6 +168,41 @@ def test_splits_draw_their_own_mugs(split: str, mugs: tuple[MugShape, ...]) -> N
         assert seen <= set(mugs) and len(seen) >= 3
     finally:
         task.close()
+
+
+@pytest.mark.parametrize("split", ["train", "pose-train", "pose-test"])
+def test_training_splits_draw_a_fresh_rescaled_mug_each_episode(split: str) -> None:
+    """Every episode's mug is a rescaling of the base within ``train_scales``, the same
+    for the same seed, new for another, and never one of the test shapes."""
+    task = make_mug(split=split)
+    (xy_lo, xy_hi), (z_lo, z_hi) = task.ccfg.train_scales or ((0.0, 0.0), (0.0, 0.0))
+    try:
+        drawn = []
+        for seed in range(8):
+            task.reset(seed=seed)
+            m = task.mug_shape
+            drawn.append(m)
+            assert m.signature() == BASE_MUG.signature()
+            assert xy_lo <= m.radius / BASE_MUG.radius <= xy_hi
+            assert z_lo <= m.height / BASE_MUG.height <= z_hi
+            assert m not in TRAIN_MUGS
+            assert task.feasible
+        assert len(set(drawn)) == len(drawn)
+        task.reset(seed=3)
+        assert task.mug_shape == drawn[3]
+        test_sigs = {m.signature() for m in TEST_MUGS}
+        assert BASE_MUG.signature() not in test_sigs
+    finally:
+        task.close()
+
+
+def test_the_widest_and_narrowest_drawn_mugs_still_take_the_cube() -> None:
+    (xy_lo, xy_hi), (z_lo, z_hi) = CubeInMugConfig().train_scales or ((1, 1), (1, 1))
+    for xy, z in ((xy_lo, z_lo), (xy_hi, z_hi), (xy_lo, z_hi), (xy_hi, z_lo)):
+        m = BASE_MUG.scaled("corner", xy, z)
+        assert len(mug_parts(m)) <= MAX_PARTS
+        assert m.inner_radius > 0.03 / math.sqrt(2) + 0.003  # the cube drops in
+        assert m.reach_radius < 0.11
 
 
 # -- peg-in-hole ----------------------------------------------------------------------

@@ -174,6 +174,32 @@ def test_yaw_takes_the_long_way_at_the_wrist_limit(robot: UR5Twin) -> None:
         assert abs(_yaw_error(robot.tcp_pose().theta, goal.theta)) < 0.02
 
 
+@pytest.mark.parametrize("limit_sign", [1.0, -1.0], ids=["upper", "lower"])
+@pytest.mark.parametrize("x", [-0.2, 0.2], ids=["left", "right"])
+def test_a_move_with_no_turn_unwinds_a_wrist_at_its_limit(
+    robot: UR5Twin, limit_sign: float, x: float
+) -> None:
+    """A move along the table with the same yaw turns the base, so wrist 3 must wind
+    with it; next to its limit the move goes half a turn the other way instead."""
+    robot.move_to(ToolPose(0.0, 0.0, 0.25, 0.0))
+    q = robot.joints()
+    q[5] = limit_sign * (robot.cfg.joint_limit - 0.05)
+    robot.move_joints(q)
+    theta = robot.tcp_pose().theta
+    goal = ToolPose(x, 0.18, 0.25, theta)
+    assert robot.reachable([goal, goal._replace(z=0.1), goal])
+    robot.move_to(goal)
+    assert np.abs(robot.joints()).max() <= robot.cfg.joint_limit + 1e-3
+    assert abs(_yaw_error(robot.tcp_pose().theta, theta)) < 0.02
+
+
+def test_reachable_plans_without_moving(robot: UR5Twin) -> None:
+    before = robot.joints()
+    assert robot.reachable([ToolPose(0.1, 0.1, 0.2, 0.3), ToolPose(0.1, 0.1, 0.05, 0.3)])
+    assert not robot.reachable([ToolPose(0.1, 0.1, 0.2, 0.3), ToolPose(0.0, 0.7, 0.02, 0.0)])
+    np.testing.assert_allclose(robot.joints(), before, atol=1e-9)
+
+
 @pytest.mark.parametrize(
     "pose",
     [

@@ -21,6 +21,7 @@ stepping through ``FloatingGripper.step`` so the finger coupling keeps working.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -386,33 +387,59 @@ class UR5Twin:
     def close(self) -> None:
         self.gripper.close()
 
-    def plan_line(self, pose: ToolPose) -> LinePlan:
-        """IK waypoints of a straight TCP line from the current joints to ``pose``.
+    def plan_line(self, pose: ToolPose, q0: ArrayLike | None = None) -> LinePlan:
+        """IK waypoints of a straight TCP line from joints ``q0`` (default: the current
+        ones) to ``pose``.
 
         Position and tool rotation are interpolated together. The jaws are
-        symmetric, so the yaw turns the short way modulo pi, or the long way when
-        the short one would wind wrist 3 past its limit. Raises ValueError for a
-        non-finite pose or one the arm cannot reach, before anything moves.
+        symmetric, so the yaw turns the short way modulo pi or, when that would
+        wind a wrist past its limit, half a turn further in either sense (the
+        rotation vectors w and w - 2 pi w/|w| are the same end rotation turned
+        opposite ways, so a short turn of zero has two long ways). Raises
+        ValueError for a non-finite pose or one the arm cannot reach, before
+        anything moves.
         """
         if not all(math.isfinite(v) for v in pose):
             raise ValueError(f"UR5Twin: pose must be finite, got {pose}")
-        q0 = self.joints()
-        r0 = self.tcp_matrix(q0)[:3, :3]
+        start = self.joints() if q0 is None else np.asarray(q0, dtype=np.float64)
+        r0 = self.tcp_matrix(start)[:3, :3]
         th0 = math.atan2(r0[1, 0], r0[0, 0])
         short = (pose.theta - th0 + math.pi / 2) % math.pi - math.pi / 2
-        turns = (short, short - math.copysign(math.pi, short))
-        for turn in turns:
-            plan = self._plan(pose, q0, top_down_rotation(th0 + turn))
+        # The opposite sense first: it is the shorter of the two long ways.
+        away = math.copysign(math.pi, short)
+        for turn in (short, short - away, short + away):
+            plan = self._plan(pose, start, turn)
             if float(np.abs(plan.joints).max()) <= self.cfg.joint_limit:
                 return plan
         raise ValueError(f"UR5Twin: pose {tuple(pose)} is beyond the joint limits")
 
-    def _plan(self, pose: ToolPose, q0: Mat, r1: Mat) -> LinePlan:
+    def reachable(self, poses: Sequence[ToolPose]) -> bool:
+        """Whether straight lines through ``poses`` in turn, from the current joints,
+        stay within reach and the joint limits; plans only, nothing moves."""
+        q: Mat = self.joints()
+        for pose in poses:
+            try:
+                q = self.plan_line(pose, q).joints[-1]
+            except ValueError:
+                return False
+        return True
+
+    def _plan(self, pose: ToolPose, q0: Mat, turn: float) -> LinePlan:
+        """The line to ``pose`` turning the tool by ``turn`` rad about the vertical."""
         cfg = self.cfg
         start = self.tcp_matrix(q0)
         r0, p0 = start[:3, :3], start[:3, 3]
+        th0 = math.atan2(r0[1, 0], r0[0, 0])
         p1 = np.array([pose.x, pose.y, pose.z])
-        w = rot_log(r0.T @ r1)
+        w = rot_log(r0.T @ top_down_rotation(th0 + turn))
+        # The log takes the short way; a turn past pi (or exactly pi, either sense) is
+        # the same end rotation the other way round: w - 2 pi w/|w|.
+        want = turn * r0[2, :]  # the vertical in the start tool frame, times the turn
+        n = float(np.linalg.norm(w))
+        if n > 1e-9:
+            other = w - 2.0 * math.pi * w / n
+            if np.linalg.norm(other - want) < np.linalg.norm(w - want):
+                w = other
         length, angle = float(np.linalg.norm(p1 - p0)), float(np.linalg.norm(w))
         m = max(1, math.ceil(max(length, 0.05 * angle) / cfg.path_resolution))
         s = np.linspace(0.0, 1.0, m + 1)

@@ -26,9 +26,12 @@ handle boxes, the same parts for collision and for the rendered heightmap.
 pybullet keeps at most 16 children of a shape array and silently drops the
 rest, hence the polygon's 12 sides and solid lugs on the two-handled mug.
 The ``base`` mug copies the pybullet_data mug's dimensions. Split ``train``
-(and the pose splits) draws one of :data:`TRAIN_MUGS`, six random rescalings
-of the base (x-y scale 0.85-1.15, height 0.8-1.2, one fixed seed); split
-``test`` draws one of :data:`TEST_MUGS`, eight other shapes (tumbler, espresso
+(and the pose splits) draws a fresh rescaling of the base every episode, x-y
+scale 0.7-1.4 and height 0.6-1.4 (``CubeInMugConfig.train_scales``; radius
+29-57 mm, 60-140 mm tall, so a policy meets mugs of every size a cup comes
+in); with ``train_scales=None`` it draws one of the paper's six fixed
+rescalings, :data:`TRAIN_MUGS` (x-y 0.85-1.15, height 0.8-1.2, one fixed
+seed). Split ``test`` draws one of :data:`TEST_MUGS`, eight other shapes (tumbler, espresso
 cup, two-handled soup mug, conical, thick-walled, octagonal, travel mug, big
 handle) whose scale-free signature (:meth:`MugShape.signature`) differs from
 every training mug's, as the paper's novel test mugs do.
@@ -277,6 +280,13 @@ class CubeInMugConfig(SimTaskConfig):
     """What a step that moves the mug costs."""
     upright: float = 0.35
     """Largest tilt in radians of a mug the cube can be inside."""
+    train_scales: tuple[tuple[float, float], tuple[float, float]] | None = (
+        (0.7, 1.4),
+        (0.6, 1.4),
+    )
+    """Ranges of the x-y and height scalings of the base mug from which every episode
+    of a training split (``train`` and the pose splits) draws a fresh mug; ``None``
+    draws one of the paper's six fixed rescalings, :data:`TRAIN_MUGS`, instead."""
 
 
 class CubeInMug(SimTask):
@@ -292,14 +302,24 @@ class CubeInMug(SimTask):
         cfg = cfg or CubeInMugConfig()
         self.ccfg = self.staged(cfg, cfg.stage)
         self.mugs = TEST_MUGS if self.cfg.split == "test" else TRAIN_MUGS
+        """The split's fixed mugs; unused by a training split with ``train_scales``."""
         self.mug_shape = self.mugs[0]
         self.feasible = True
         self._mug_start = MugPose((0.0, 0.0, 0.0), IDENTITY)
 
     # -- scene --------------------------------------------------------------------
 
+    def draw_mug(self, rng: np.random.Generator) -> MugShape:
+        """This episode's mug: one of the test shapes, one of the six fixed training
+        rescalings, or a fresh rescaling within ``train_scales``."""
+        scales = self.ccfg.train_scales
+        if self.cfg.split == "test" or scales is None:
+            return self.mugs[int(rng.integers(len(self.mugs)))]
+        xy, z = (float(rng.uniform(lo, hi)) for lo, hi in scales)
+        return BASE_MUG.scaled(f"drawn-{xy:.3f}x{z:.3f}", xy, z)
+
     def spawn(self, rng: np.random.Generator) -> None:
-        shape = self.mugs[int(rng.integers(len(self.mugs)))]
+        shape = self.draw_mug(rng)
         lat = self.lattice
         thetas = lat.thetas
         # The mug lies wholly inside the workspace; the cube far enough that the
