@@ -58,6 +58,9 @@ class PaperTask:
     """The held-out condition: unseen mugs, hole pose B, or disjoint seeds."""
     per_attempt: bool = False
     """Scored per stacking attempt (stack-rect), not per episode."""
+    also: tuple[str, ...] = ()
+    """Further robot-test conditions, each a ``deictic robot`` flag reported beside the
+    main one (block-align: ``--off-lattice``, the condition stage 8 trains in)."""
 
 
 TASKS = {
@@ -67,7 +70,9 @@ TASKS = {
     "stack-rect": PaperTask(0.80, "paper Table 2 (UR5, 83 attempts)", per_attempt=True),
     "cube-in-mug": PaperTask(0.94, "paper Table 2 (UR5, novel mugs, 50 trials)"),
     "peg-in-hole": PaperTask(0.90, "ours (paper Figure 1 has no figure): hole pose B"),
-    "block-align": PaperTask(0.95, "ours (paper Table 1 has no success figure): stage 8"),
+    "block-align": PaperTask(
+        0.95, "ours (paper Table 1 has no success figure): stage 8", also=("--off-lattice",)
+    ),
 }
 TEST_SEED = STREAMS.index("test") * SPAN + 700_000_000
 """Episode i of a robot test run resets the sim with TEST_SEED + seed * 10_000 + i: in
@@ -86,11 +91,18 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object]:
-    """Serve the run's shipped policy and run the sim UR5 client on the test split; the
-    figures are kept in ``robot_test.json`` and read back while the policy is unchanged."""
-    ckpt, out = d / "best.safetensors", d / "robot_test"
-    done, policy = d / "robot_test.json", _sha256(ckpt)
+def robot_test(
+    task: str, d: Path, seed: int, episodes: int, condition: str = "--no-off-lattice"
+) -> dict[str, object]:
+    """Serve the run's shipped policy and run the sim UR5 client on the test split, objects
+    on the lattice as in every learning result unless ``condition`` says otherwise; the
+    figures are kept in ``robot_test[_<condition>].json`` and read back while the policy
+    is unchanged."""
+    name = "robot_test"
+    if condition != "--no-off-lattice":
+        name += "_" + condition.strip("-").replace("-", "_")
+    ckpt, out = d / "best.safetensors", d / name
+    done, policy = d / f"{name}.json", _sha256(ckpt)
     if done.exists():
         kept = dict(json.loads(done.read_text()))
         if kept.get("episodes") == episodes and kept.get("policy_sha256") == policy:
@@ -103,7 +115,7 @@ def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object
     robot = [
         *deictic_cmd(), "robot", "--server", url, "--backend", "sim", "--task", task,
         "--split", TASKS[task].split, "--episodes", str(episodes), "--seed", str(first),
-        "--out", str(out),
+        condition, "--out", str(out),
     ]  # fmt: skip
     with open(d / "serve_test.log", "w") as log:
         server = subprocess.Popen(serve, stdout=log, stderr=subprocess.STDOUT)
@@ -138,7 +150,7 @@ def robot_test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object
 
 
 def run_one(task: str, arm: str, seed: int, a: argparse.Namespace) -> dict[str, object]:
-    d = a.runs / task / f"{arm}-seed{seed}"
+    d = runs_of(task, a) / f"{arm}-seed{seed}"
     cmd = train_command(task, arm, seed, d)
     if a.eval_only:
         summary = dict(json.loads((d / "train.json").read_text()))
@@ -146,6 +158,12 @@ def run_one(task: str, arm: str, seed: int, a: argparse.Namespace) -> dict[str, 
         summary = run_dirs.train(cmd, d)
     last, first, wall_last = stage_reached(d)
     res = robot_test(task, d, seed, a.test_episodes)
+    also: dict[str, object] = {}
+    for condition in TASKS[task].also:
+        more = robot_test(task, d, seed, a.test_episodes, condition)
+        key = condition.strip("-").replace("-", "_")
+        also[f"{key}_success"] = more["success"]
+        also[f"{key}_ci"] = [more["ci_low"], more["ci_high"]]
     best = json.loads((d / "best.json").read_text())
     return {
         "task": task,
@@ -163,7 +181,13 @@ def run_one(task: str, arm: str, seed: int, a: argparse.Namespace) -> dict[str, 
         "train_wall_s": summary.get("wall_s"),
         "train_command": summary.get("command", " ".join(cmd)),
         "robot_command": res["robot_command"],
+        **also,
     }
+
+
+def runs_of(task: str, a: argparse.Namespace) -> Path:
+    """The folder of a task's runs: ``--task-runs TASK=DIR`` or ``--runs/<task>``."""
+    return Path(a.task_runs[task]) if task in a.task_runs else a.runs / task
 
 
 def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
@@ -193,7 +217,7 @@ def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
 
 def plot(task: str, runs: Path, seeds: dict[str, list[int]], out: Path) -> None:
     """Training success (moving average), mean and min-max band over seeds, per arm."""
-    plot_curves(runs / task, seeds, task, out / f"curves_{task}.png", WINDOW, TASKS[task].figure)
+    plot_curves(runs, seeds, task, out / f"curves_{task}.png", WINDOW, TASKS[task].figure)
 
 
 def ship(task: str, rows: list[dict[str, object]], runs: Path) -> dict[str, object]:
@@ -216,7 +240,7 @@ def ship(task: str, rows: list[dict[str, object]], runs: Path) -> dict[str, obje
         "train_episodes": pick["train_episodes"],
         "env_steps": pick["env_steps"],
     }
-    return run_dirs.ship_policy(runs / task / f"deictic-seed{seed}", task, seed, test)
+    return run_dirs.ship_policy(runs / f"deictic-seed{seed}", task, seed, test)
 
 
 def main() -> None:
@@ -225,12 +249,20 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1])
     ap.add_argument("--dqn-seeds", nargs="*", type=int, default=[0])
     ap.add_argument("--runs", type=Path, default=Path("benchmarks/out/paper_tasks/runs"))
+    ap.add_argument(
+        "--task-runs",
+        nargs="*",
+        default=[],
+        metavar="TASK=DIR",
+        help="a task whose runs live elsewhere (block-align's Table 1 runs)",
+    )
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/paper_tasks"))
     ap.add_argument("--test-episodes", type=int, default=100)
     ap.add_argument("--jobs", type=int, default=2, help="runs at once (one core each)")
     ap.add_argument("--eval-only", action="store_true", help="test finished runs; train none")
     ap.add_argument("--ship", action="store_true", help="ship each task's deictic policy")
     a = ap.parse_args()
+    a.task_runs = dict(kv.split("=", 1) for kv in a.task_runs)
     a.out.mkdir(parents=True, exist_ok=True)
     arms = {"deictic": a.seeds, "dqn": a.dqn_seeds}
     jobs = [(t, arm, s) for t in a.tasks for arm, seeds in arms.items() for s in seeds]
@@ -240,7 +272,7 @@ def main() -> None:
     summary = summarise(rows)
     write_csv(a.out / "summary.csv", summary)
     for task in a.tasks:
-        plot(task, a.runs, arms, a.out)
+        plot(task, runs_of(task, a), arms, a.out)
     headline: dict[str, object] = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores",
         **{
@@ -249,7 +281,7 @@ def main() -> None:
         },
     }
     if a.ship:
-        headline["shipped"] = {t: ship(t, rows, a.runs) for t in a.tasks}
+        headline["shipped"] = {t: ship(t, rows, runs_of(t, a)) for t in a.tasks}
     print(json.dumps(headline))
 
 

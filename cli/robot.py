@@ -49,6 +49,13 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument(
         "--split", choices=("train", "test", "pose-train", "pose-test"), help="sim task split"
     )
+    r.add_argument(
+        "--off-lattice",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="sim: objects at continuous poses and yaws (or, with --no-off-lattice, on "
+        "lattice poses); default: as the served policy was trained",
+    )
     r.add_argument("--episodes", type=int, default=1)
     r.add_argument("--max-steps", type=int, help="steps per episode (default: the task's, or 10)")
     r.add_argument("--seed", type=int, default=0, help="episode i resets the sim with seed + i")
@@ -87,9 +94,12 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         gripper = (host, int(port))
     if a.backend == "sim" and a.task not in TASKS:
         raise UsageError(f"unknown task {a.task!r}; known tasks: {', '.join(TASKS)}")
-    options = {k: v for k, v in (("stage", a.stage), ("split", a.split)) if v is not None}
+    chosen = (("stage", a.stage), ("split", a.split), ("off_lattice", a.off_lattice))
+    options = {k: v for k, v in chosen if v is not None}
     if options and a.backend != "sim":
-        raise UsageError("--stage and --split choose the simulated scene (--backend sim)")
+        raise UsageError(
+            "--stage, --split and --[no-]off-lattice choose the simulated scene (--backend sim)"
+        )
     if a.gif and a.out is None:
         raise UsageError("--gif needs --out (the folder the GIFs go to)")
     cal = a.calibration

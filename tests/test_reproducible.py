@@ -146,6 +146,40 @@ def test_a_compressed_replay_file_reads_back_exactly_and_rejects_damage(tmp_path
         load_replay(path)
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float16"])
+def test_a_replay_file_stores_a_successor_once_and_reads_it_back_bit_for_bit(
+    tmp_path: Path, dtype: str
+) -> None:
+    """Two episodes' rows: each successor but an episode's last is the next row's state,
+    so the file keeps only those two; a -0.0 against 0.0 successor is kept, not merged."""
+    import numpy as np
+
+    from workers.learner_state import Counters, load_replay, pack_successors, save_replay
+
+    rng = np.random.default_rng(1)
+    maps = rng.random((9, 100, 100)).astype(dtype)  # episode A: 0-4, episode B: 5-8
+    image = np.concatenate([maps[0:4], maps[5:9]])
+    next_image = np.concatenate([maps[1:5], maps[6:9], maps[0:1]])
+    next_image[1, 0, 0] = -0.0
+    image[2, 0, 0] = 0.0  # row 1's successor differs from row 2's state in its sign bit
+    held = rng.random((8, 26, 26)).astype(np.float32)
+    next_held = np.concatenate([held[1:], held[:1]])
+    state = {
+        "image": image, "next_image": next_image, "held": held, "next_held": next_held,
+        "action": np.arange(8), "priority": rng.random(8),
+    }  # fmt: skip
+    packed = pack_successors(state)
+    assert packed["_packed_next_image"].tolist() == [1, 0, 1, 0, 1, 1, 1, 0]
+    assert len(packed["next_image"]) == 3 and len(packed["next_held"]) == 1
+    path = tmp_path / "progress_replay.npz"
+    save_replay(path, state, Counters(1, 2, 8, None, 0.0, 0))
+    arrays, _ = load_replay(path)
+    assert set(arrays) == set(state)
+    for k, v in state.items():
+        assert arrays[k].dtype == v.dtype
+        assert arrays[k].tobytes() == v.tobytes(), k  # bit for bit, signed zeros included
+
+
 def test_a_resume_refuses_settings_that_change_what_the_run_learns(tmp_path: Path) -> None:
     """--resume continues the run in --out; a setting it learned with may not change under
     it (the budget, the evaluations and the early stop may), and the error names it."""

@@ -114,6 +114,10 @@ def test_unreachable_server_stops_in_one_line() -> None:
             "--gripper must be HOST:PORT",
         ),
         (["--backend", "sim", "--task", "block-align", "--episodes", "0"], "--episodes"),
+        (
+            ["--backend", "ur", "--robot-ip", "10.0.0.2", "--task", "x", "--no-off-lattice"],
+            "choose the simulated scene",
+        ),
         (["--backend", "sim", "--task", "block-align", "--gif"], "--gif needs --out"),
         (
             ["--backend", "sim", "--task", "block-align", "--calibration", "missing.toml"],

@@ -45,6 +45,55 @@ class LearnerStateError(ValueError):
     """A learner state file that cannot be read back."""
 
 
+SUCCESSORS = (("next_image", "image"), ("next_held", "held"))
+"""Replay columns whose row i is usually, bit for bit, the other column's row i + 1: an
+episode's next heightmap (and held patch) is its next transition's state."""
+PACKED = "_packed_"
+"""Prefix of the mask column naming which successor rows :func:`pack_successors` left out."""
+
+
+def _bits(a: NDArray[Any]) -> NDArray[Any]:
+    """The array's bytes as unsigned integers: equal exactly when bit for bit equal
+    (-0.0 and 0.0 differ; a NaN equals itself)."""
+    return a.view(np.dtype(f"u{a.dtype.itemsize}"))
+
+
+def pack_successors(arrays: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
+    """The columns with each successor row that equals the next row's state left out, and
+    a mask (``_packed_<column>``) saying which; :func:`unpack_successors` undoes it."""
+    out = dict(arrays)
+    for succ, state in SUCCESSORS:
+        if succ not in arrays or state not in arrays or PACKED + succ in arrays:
+            continue
+        nxt, cur = arrays[succ], arrays[state]
+        n = len(nxt)
+        same = np.zeros(n, dtype=bool)
+        if n > 1 and nxt.shape == cur.shape and nxt.dtype == cur.dtype:
+            rows = _bits(nxt[:-1]).reshape(n - 1, -1) == _bits(cur[1:]).reshape(n - 1, -1)
+            same[:-1] = rows.all(axis=1)
+        out[succ] = np.ascontiguousarray(nxt[~same])
+        out[PACKED + succ] = same
+    return out
+
+
+def unpack_successors(arrays: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
+    """Columns as they were before :func:`pack_successors` (a file without masks passes
+    through unchanged)."""
+    out = dict(arrays)
+    for succ, state in SUCCESSORS:
+        same = out.pop(PACKED + succ, None)
+        if same is None:
+            continue
+        kept, cur = out[succ], out[state]
+        if int((~same).sum()) != len(kept) or len(same) != len(cur):
+            raise ValueError(f"packed replay column {succ!r} does not match its mask")
+        full = np.empty_like(cur)
+        full[~same] = kept
+        full[:-1][same[:-1]] = cur[1:][same[:-1]]
+        out[succ] = full
+    return out
+
+
 @dataclass(frozen=True)
 class Counters:
     """Where the run stood when the state was written."""
@@ -119,7 +168,9 @@ def save_replay(path: Path, state: dict[str, NDArray[Any]], counters: Counters) 
 
     A ``.npz`` path is written deflate-compressed (:data:`COMPRESSED_SUFFIX`): heightmaps
     of a few objects on a bare table shrink about 80-fold, so a 10k-transition buffer
-    of 100 x 100 heightmaps (800 MB in memory) takes about 10 MB on disk. Any other
+    of 100 x 100 heightmaps (800 MB in memory) takes about 10 MB on disk; and each
+    successor heightmap that is the next row's state is stored once
+    (:func:`pack_successors`; in an episode's rows all but the last are). Any other
     path is written as safetensors. Both are lossless and read back by :func:`load_replay`.
     """
     meta = {"version": REPLAY_VERSION, "counters": asdict(counters)}
@@ -128,7 +179,7 @@ def save_replay(path: Path, state: dict[str, NDArray[Any]], counters: Counters) 
         if REPLAY_KEY in arrays:
             raise ValueError(f"replay column name {REPLAY_KEY!r} is reserved")
         columns: dict[str, Any] = {
-            **arrays,
+            **pack_successors(arrays),
             REPLAY_KEY: np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
         }
 
@@ -148,6 +199,7 @@ def load_replay(path: Path) -> tuple[dict[str, NDArray[Any]], Counters]:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
             meta = json.loads(arrays.pop(REPLAY_KEY).tobytes().decode())
+            arrays = unpack_successors(arrays)
         else:
             with safe_open(str(path), framework="np") as f:
                 header = f.metadata() or {}
