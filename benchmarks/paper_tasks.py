@@ -22,7 +22,6 @@ seeds with a 95% t-interval, beside the paper's figure), ``curves_<task>.png``
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -87,10 +86,6 @@ def train_command(task: str, arm: str, seed: int, d: Path) -> list[str]:
     ]  # fmt: skip
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def robot_test(
     task: str, d: Path, seed: int, episodes: int, condition: str = "--no-off-lattice"
 ) -> dict[str, object]:
@@ -102,7 +97,7 @@ def robot_test(
     if condition != "--no-off-lattice":
         name += "_" + condition.strip("-").replace("-", "_")
     ckpt, out = d / "best.safetensors", d / name
-    done, policy = d / f"{name}.json", _sha256(ckpt)
+    done, policy = d / f"{name}.json", run_dirs.sha256(ckpt)
     if done.exists():
         kept = dict(json.loads(done.read_text()))
         if kept.get("episodes") == episodes and kept.get("policy_sha256") == policy:
@@ -159,7 +154,7 @@ def run_one(task: str, arm: str, seed: int, a: argparse.Namespace) -> dict[str, 
     last, first, wall_last = stage_reached(d)
     res = robot_test(task, d, seed, a.test_episodes)
     also: dict[str, object] = {}
-    for condition in TASKS[task].also:
+    for condition in TASKS[task].also if a.also else ():
         more = robot_test(task, d, seed, a.test_episodes, condition)
         key = condition.strip("-").replace("-", "_")
         also[f"{key}_success"] = more["success"]
@@ -261,6 +256,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="runs at once (one core each)")
     ap.add_argument("--eval-only", action="store_true", help="test finished runs; train none")
     ap.add_argument("--ship", action="store_true", help="ship each task's deictic policy")
+    ap.add_argument(
+        "--also",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also test a task's further conditions (block-align: off the lattice)",
+    )
     a = ap.parse_args()
     a.task_runs = dict(kv.split("=", 1) for kv in a.task_runs)
     a.out.mkdir(parents=True, exist_ok=True)

@@ -9,6 +9,7 @@ Imported by the benchmarks (run as scripts, this directory is on ``sys.path``).
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import statistics
@@ -46,6 +47,11 @@ def train(cmd: Sequence[str], d: Path) -> dict[str, object]:
     summary = {**result, "command": " ".join(cmd), "run_wall_s": round(time.perf_counter() - t0)}
     done.write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def sha256(path: Path) -> str:
+    """The file's SHA-256: a kept result is reused only while its policy is unchanged."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

@@ -46,6 +46,12 @@ def test_an_unshipped_task_is_a_clear_error() -> None:
         shipped_policy("no-such-task")
 
 
+def test_every_simulated_task_ships_a_policy() -> None:
+    """A user who serves or evaluates any registered simulated task gets a trained policy."""
+    simulated = sorted(name for name, t in TASKS.items() if t.simulated)
+    assert [t for t in simulated if t not in shipped_tasks()] == []
+
+
 @pytest.mark.parametrize("task", shipped_tasks())
 def test_a_shipped_policy_matches_its_card_and_solves_its_task(task: str) -> None:
     """The card says what the metadata says, and 20 held-out episodes mostly succeed."""
