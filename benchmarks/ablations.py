@@ -85,10 +85,9 @@ def test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object]:
     last = len(task_layout(task).stages or ()) or None
     ckpt, done = d / "best.safetensors", d / "test.json"
     policy = run_dirs.sha256(ckpt)
-    if done.exists():
-        kept = dict(json.loads(done.read_text()))
-        if kept.get("episodes") == episodes and kept.get("policy_sha256") == policy:
-            return kept
+    kept = run_dirs.kept_result(done, episodes, policy)
+    if kept is not None:
+        return kept
     cmd = [
         *deictic_cmd(), "eval", "--checkpoint", str(ckpt), "--task", task,
         "--episodes", str(episodes), "--seed", str(TEST_SEED + seed * 10_000),

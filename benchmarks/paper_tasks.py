@@ -98,10 +98,9 @@ def robot_test(
         name += "_" + condition.strip("-").replace("-", "_")
     ckpt, out = d / "best.safetensors", d / name
     done, policy = d / f"{name}.json", run_dirs.sha256(ckpt)
-    if done.exists():
-        kept = dict(json.loads(done.read_text()))
-        if kept.get("episodes") == episodes and kept.get("policy_sha256") == policy:
-            return kept
+    kept = run_dirs.kept_result(done, episodes, policy)
+    if kept is not None:
+        return kept
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     serve = [*deictic_cmd(), "serve", "--checkpoint", str(ckpt), "--port", str(port)]

@@ -54,6 +54,17 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def kept_result(done: Path, episodes: int, policy: str) -> dict[str, object] | None:
+    """A test's figures kept in ``done``, while they are of ``episodes`` episodes of the
+    policy whose SHA-256 is ``policy``; else None (the test must run again)."""
+    if not done.exists():
+        return None
+    kept = dict(json.loads(done.read_text()))
+    if kept.get("episodes") == episodes and kept.get("policy_sha256") == policy:
+        return kept
+    return None
+
+
 def read_csv(path: Path) -> list[dict[str, str]]:
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
