@@ -16,6 +16,7 @@ stepped by its oracle, no learning. Writes ``train_profile.csv`` and
 
     python benchmarks/train_profile.py                      # block-align stage 8, 200 steps
     python benchmarks/train_profile.py --stage 5 --steps 100
+    python benchmarks/train_profile.py --algo dqn --stage 2 --steps 100   # the flat arm
 """
 
 from __future__ import annotations
@@ -93,6 +94,7 @@ def rows_of(sections: Sections, steps: int, wall: float) -> list[dict[str, objec
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="block-align")
+    ap.add_argument("--algo", choices=("deictic", "dqn"), default="deictic", help="whose recipe")
     ap.add_argument("--stage", type=int, default=8)
     ap.add_argument("--steps", type=int, default=200, help="timed training steps")
     ap.add_argument("--threads", type=int, default=1)
@@ -103,7 +105,7 @@ def main() -> None:
     options: dict[str, object] = {"stage": a.stage}
     cfg = resolve(
         a.task,
-        "deictic",
+        a.algo,
         {"curriculum": False, "eval_every": 0, "eval_episodes": 1, "episodes": 10**6},
         {"out": a.out / "run", "progress": False, "threads": a.threads, "task_options": options},
     )
@@ -144,6 +146,7 @@ def main() -> None:
         json.dumps(
             {
                 "task": a.task,
+                "algo": a.algo,
                 "stage": a.stage,
                 "actions": n_actions,
                 "steps": steps,
