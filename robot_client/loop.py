@@ -200,6 +200,7 @@ Executable = Callable[[Action, bool], bool]
 
 
 def action_of(choice: ActionChoice) -> Action:
+    """The server's ranked answer as the ``Action`` the cell executes."""
     return Action(choice.action, choice.x, choice.y, choice.theta, choice.z)
 
 
