@@ -154,7 +154,13 @@ def test_a_replay_file_stores_a_successor_once_and_reads_it_back_bit_for_bit(
     so the file keeps only those two; a -0.0 against 0.0 successor is kept, not merged."""
     import numpy as np
 
-    from workers.learner_state import Counters, load_replay, pack_successors, save_replay
+    from workers.learner_state import (
+        Counters,
+        load_replay,
+        pack_successors,
+        save_replay,
+        unpack_successors,
+    )
 
     rng = np.random.default_rng(1)
     maps = rng.random((9, 100, 100)).astype(dtype)  # episode A: 0-4, episode B: 5-8
@@ -178,6 +184,10 @@ def test_a_replay_file_stores_a_successor_once_and_reads_it_back_bit_for_bit(
     for k, v in state.items():
         assert arrays[k].dtype == v.dtype
         assert arrays[k].tobytes() == v.tobytes(), k  # bit for bit, signed zeros included
+    bad = dict(packed)
+    bad["_packed_next_image"] = np.ones(8, dtype=bool)  # a mask that leaves out every row
+    with pytest.raises(ValueError, match="does not match its mask"):
+        unpack_successors(bad)
 
 
 def test_a_resume_refuses_settings_that_change_what_the_run_learns(tmp_path: Path) -> None:

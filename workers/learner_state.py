@@ -85,7 +85,8 @@ def unpack_successors(arrays: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]
         if same is None:
             continue
         kept, cur = out[succ], out[state]
-        if int((~same).sum()) != len(kept) or len(same) != len(cur):
+        last_left_out = len(same) > 0 and bool(same[-1])  # the last row has no next row
+        if int((~same).sum()) != len(kept) or len(same) != len(cur) or last_left_out:
             raise ValueError(f"packed replay column {succ!r} does not match its mask")
         full = np.empty_like(cur)
         full[~same] = kept
