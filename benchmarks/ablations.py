@@ -26,7 +26,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -79,10 +78,10 @@ def to_figure(d: Path, last: int, figure: float) -> tuple[int | None, float | No
     return None, None
 
 
-def test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object]:
-    """``deictic eval`` of the run's chosen policy at the task's last stage, test split and
-    stream; kept in ``test.json`` while the policy is unchanged."""
-    last = len(task_layout(task).stages or ()) or None
+def test(task: str, d: Path, seed: int, final: int, episodes: int) -> dict[str, object]:
+    """``deictic eval`` of the run's chosen policy at the task's last stage ``final`` (0:
+    a task without stages), test split and stream; kept in ``test.json`` while the policy
+    is unchanged."""
     ckpt, done = d / "best.safetensors", d / "test.json"
     policy = run_dirs.sha256(ckpt)
     kept = run_dirs.kept_result(done, episodes, policy)
@@ -94,12 +93,9 @@ def test(task: str, d: Path, seed: int, episodes: int) -> dict[str, object]:
         "--stream", "test", "--split", TASKS[task].split, "--no-off-lattice",
         "--threads", "1", "--episodes-csv", str(d / "test_episodes.csv"),
     ]  # fmt: skip
-    if last is not None:
-        cmd += ["--stage", str(last)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
-    res = dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+    if final:
+        cmd += ["--stage", str(final)]
+    res = run_dirs.last_json(cmd)
     res.update(command=" ".join(cmd), policy_sha256=policy)
     done.write_text(json.dumps(res, indent=1) + "\n")
     return res
@@ -111,7 +107,7 @@ def run_one(task: str, variant: str, seed: int, a: argparse.Namespace) -> dict[s
     final = len(task_layout(task).stages or ())
     last, _, _ = stage_reached(d)
     steps, wall = to_figure(d, final, TASKS[task].figure) if last == final else (None, None)
-    res = test(task, d, seed, a.test_episodes)
+    res = test(task, d, seed, final, a.test_episodes)
     return {
         "task": task,
         "variant": variant,

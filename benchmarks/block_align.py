@@ -35,7 +35,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,13 +117,8 @@ def evaluate(d: Path, seed: int, flags: tuple[str, ...], episodes: int) -> dict[
         "--threads", "1",
     ]  # fmt: skip
     name = "_".join(f.lstrip("-") for f in flags)
-    proc = subprocess.run(
-        [*cmd, "--episodes-csv", str(d / f"test_{name}.csv")],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return {**json.loads(proc.stdout.strip().splitlines()[-1]), "command": " ".join(cmd)}
+    res = run_dirs.last_json([*cmd, "--episodes-csv", str(d / f"test_{name}.csv")])
+    return {**res, "command": " ".join(cmd)}
 
 
 def stability(d: Path, final_stage: int) -> tuple[float | None, float | None, int | None]:

@@ -54,6 +54,15 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def last_json(cmd: Sequence[str]) -> dict[str, object]:
+    """Run a ``deictic`` command and return the JSON object its last line prints;
+    RuntimeError with the end of its stderr when it fails."""
+    proc = subprocess.run(list(cmd), capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
 def kept_result(done: Path, episodes: int, policy: str) -> dict[str, object] | None:
     """A test's figures kept in ``done``, while they are of ``episodes`` episodes of the
     policy whose SHA-256 is ``policy``; else None (the test must run again)."""
