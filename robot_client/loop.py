@@ -250,8 +250,10 @@ class CellEnvironment:
         self._steps = 0
         self._current: Observation | None = None
         self._observe_s = 0.0
-        self._checked: tuple[Action, bool] | None = None
-        """The (action, hand) that ``can_execute`` passed last, until the arm moves."""
+        self._checked: tuple[Action, bool, ToolPose] | None = None
+        """The (action, hand, pose) that ``can_execute`` passed last, until the arm moves."""
+        self._grasp_theta: float | None = None
+        """The jaw angle of the grasp that holds what the hand holds (None: nothing)."""
 
     def observe(self) -> Heightmap:
         """Take the depth views and stitch them into the workspace heightmap."""
@@ -276,37 +278,65 @@ class CellEnvironment:
         """Reset the scene, open the gripper (the hand is then empty) and look."""
         self.judge.reset(seed)
         self.robot.open()
+        self._grasp_theta = None
         self._steps = 0
         return self._look(holding=False)
 
-    def tool_pose(self, action: Action) -> ToolPose:
-        """The TCP pose of ``action``, its jaw angle the equivalent one (modulo pi)
-        nearest the gripper's now."""
+    def tool_poses(self, action: Action, holding: bool) -> tuple[ToolPose, ...]:
+        """The TCP poses that execute ``action``, best first.
+
+        The jaws are symmetric, so a jaw angle has two equals modulo pi, but what
+        they hold off-centre is not: training turns the hand the short way from
+        the grasp, so a place's angle is the equal nearest the angle of the grasp
+        (the views in between turn the wrist; the held object turns with it). A
+        pick's is the equal nearest the jaw angle now, then the other.
+        """
         if action.z is None:
             raise ValueError(f"the cell needs the height z of {action} (the server gives it)")
-        theta = equivalent_theta(action.theta, self.robot.tcp_pose().theta)
-        return ToolPose(action.x, action.y, action.z, theta)
+        if holding and self._grasp_theta is not None:
+            return (
+                ToolPose(
+                    action.x, action.y, action.z, equivalent_theta(action.theta, self._grasp_theta)
+                ),
+            )
+        near = equivalent_theta(action.theta, self.robot.tcp_pose().theta)
+        other = near - math.copysign(math.pi, near - self.robot.tcp_pose().theta)
+        return tuple(ToolPose(action.x, action.y, action.z, t) for t in (near, other))
 
     def can_execute(self, action: Action, holding: bool) -> bool:
         """Whether ``action`` can run from here, checked before anything moves: the
         effector fits the gripper state, the pose lies in the workspace square, and
-        every waypoint of the primitive passes the safety limits and is within reach."""
+        every waypoint of the primitive at one of its :meth:`tool_poses` passes the
+        safety limits and is within reach."""
+        return self._executable(action, holding) is not None
+
+    def _executable(self, action: Action, holding: bool) -> ToolPose | None:
+        if self._checked is not None and self._checked[:2] == (action, holding):
+            return self._checked[2]
+        self._checked = None
         if not fits(action.effector, holding):
-            return False
+            return None
         if abs(action.x) > self._half or abs(action.y) > self._half:
-            return False
-        waypoints = primitive_waypoints(self.tool_pose(action), self.primitive)
-        ok = self.robot.can_reach(waypoints)
-        self._checked = (action, holding) if ok else None
-        return ok
+            return None
+        for pose in self.tool_poses(action, holding):
+            if self.robot.can_reach(primitive_waypoints(pose, self.primitive)):
+                self._checked = (action, holding, pose)
+                return pose
+        return None
 
     def execute(self, action: Action, holding: bool) -> bool:
-        """Run the action's primitive; False (nothing moved) when the cell cannot execute
-        it (:meth:`can_execute`; not asked again for the action it has just passed)."""
-        if self._checked != (action, holding) and not self.can_execute(action, holding):
-            return False
+        """Run the action's primitive at the first of its :meth:`tool_poses` the cell
+        can execute; False (nothing moved) when there is none (:meth:`can_execute`;
+        not planned again for the action it has just passed)."""
+        pose = self._executable(action, holding)
         self._checked = None
-        run_primitive(self.robot, action.effector, self.tool_pose(action), self.primitive)
+        if pose is None:
+            return False
+        run_primitive(self.robot, action.effector, pose, self.primitive)
+        if action.effector == "pick":
+            self._grasp_theta = pose.theta if self.robot.holding() else None
+        else:
+            self._grasp_theta = None
         return True
 
     def step(self, action: Action) -> StepResult:

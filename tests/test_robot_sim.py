@@ -7,6 +7,7 @@ check the whole frame chain against the simulator's own ground truth.
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import tomllib
@@ -194,6 +195,46 @@ def test_an_answer_the_twin_cannot_reach_is_skipped_before_anything_moves(
     assert [(s.rank, s.action, s.executed, s.holding) for s in out.steps] == [
         (1, "pick", True, True)
     ]
+
+
+def test_a_place_turns_the_hand_the_short_way_from_the_grasp_not_from_the_views() -> None:
+    """A block held off-centre lands where training puts it: the views between pick and
+    place turn the wrist to yaw 0, and a place at the grasp angle + 0.3 must turn the
+    hand (and the block about it) by +0.3 from the grasp, not by its half-turn equal
+    0.3 - pi, which the equal nearest the views' yaw would be."""
+    cell = make_sim_cell("block-align", load_calibration(SIM), stage=8, rotated_lattice=True)
+    try:
+        task = cell.episodes.task
+        env = env_of(cell)
+        env.reset(5)
+        c = task.scene.client
+        block, other = task.objects
+        grasp = math.pi / 2 - 0.12  # 0.12 rad inside the views' half-turn boundary
+        c.resetBasePositionAndOrientation(
+            block, [0.05, 0.0, 0.0125], c.getQuaternionFromEuler([0.0, 0.0, grasp])
+        )
+        c.resetBasePositionAndOrientation(other, [-0.15, -0.15, 0.0125], [0, 0, 0, 1])
+        task.scene.settle(task.objects)
+        hm = env.observe()
+        # Jaws across the block's width (along its yaw), 2.5 cm along its length.
+        along = np.array([-math.sin(grasp), math.cos(grasp)])
+        px, py = np.array([0.05, 0.0]) + 0.025 * along
+        z = pick_height(hm, float(px), float(py), grasp, task.footprint)
+        assert env.execute(Action("pick", float(px), float(py), grasp, z), holding=False)
+        assert cell.robot.holding()
+        tcp = cell.robot.tcp_pose()
+        held = task.scene.pose(block)[0][:2] - np.array([tcp.x, tcp.y])
+        env.observe()  # four views at yaw 0 turn the wrist
+        place = Action("place", 0.05, 0.1, grasp + 0.3, z + 0.005)
+        (pose,) = env.tool_poses(place, holding=True)
+        assert pose.theta == pytest.approx(grasp + 0.3)
+        assert env.execute(place, holding=True)
+        task.scene.settle(task.objects)
+        landed = task.scene.pose(block)[0][:2] - np.array([place.x, place.y])
+        turned = math.atan2(landed[1], landed[0]) - math.atan2(held[1], held[0])
+        assert abs((turned + math.pi) % (2 * math.pi) - math.pi - 0.3) < 0.15
+    finally:
+        cell.close()
 
 
 def test_sim_calibration_must_match_the_twin(tmp_path: Path) -> None:

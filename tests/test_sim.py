@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pybullet
@@ -16,7 +17,7 @@ from shared.robot import ToolPose
 from shared.sim.gripper import FloatingGripper
 from shared.sim.scene import Scene
 from shared.tasks import make_task
-from shared.tasks.block_align import STAGES, BlockAlign
+from shared.tasks.block_align import STAGES, BlockAlign, BlockAlignConfig
 from shared.tasks.curriculum import load_stages
 from workers.evaluate import rollout
 
@@ -262,6 +263,50 @@ def test_ur5_twin_runs_the_same_tasks(name: str, opts: dict) -> None:
     finally:
         task.close()
     assert res.success_rate == 1.0
+
+
+class PosedBlocks(BlockAlign):
+    """block-align with its two blocks put at given (x, y, yaw) after each spawn."""
+
+    def __init__(self, poses: list[tuple[float, float, float]], **options: Any) -> None:
+        self.poses = poses
+        super().__init__(BlockAlignConfig(**options))
+
+    def spawn(self, rng: np.random.Generator) -> None:
+        super().spawn(rng)
+        c = self.scene.client
+        for body, (x, y, yaw) in zip(self.objects, self.poses, strict=True):
+            c.resetBasePositionAndOrientation(
+                body, [x, y, self.bcfg.block[2] / 2], c.getQuaternionFromEuler([0.0, 0.0, yaw])
+            )
+
+
+@pytest.mark.parametrize("robot", ["floating", "ur5"])
+def test_a_held_block_turns_the_short_way_from_its_grasp(robot: str) -> None:
+    """What training learns a place does, the twin does too: a block held off-centre
+    turns about the TCP by the short way from the grasp angle to the place's, although
+    the twin's wrist turns on its way home in between (from there, the place's equal
+    nearest the wrist's yaw is the one half a turn away, with the block on the far side)."""
+    grasp = math.pi / 2 - 0.12
+    task = PosedBlocks([(0.05, 0.0, grasp), (-0.15, -0.15, 0.0)], stage=8, robot=robot)
+    try:
+        task.reset(seed=5)
+        block = task.objects[0]
+        # Jaws across the block's width (along its yaw), 1.5 cm along its length.
+        px, py = np.array([0.05, 0.0]) + 0.015 * np.array([-math.sin(grasp), math.cos(grasp)])
+        task.step(Action("pick", float(px), float(py), grasp))
+        assert task.held == block
+        tcp = task.gripper.tcp_pose()
+        held = task.scene.pose(block)[0][:2] - np.array([tcp.x, tcp.y])
+        task.step(Action("place", 0.05, 0.1, grasp + 0.3))
+        assert task.held is None
+        landed = task.scene.pose(block)[0][:2] - np.array([0.05, 0.1])
+        # The hand turned from where it is now (the twin's wrist at home) to the place.
+        turned = math.atan2(landed[1], landed[0]) - math.atan2(held[1], held[0])
+        expected = grasp + 0.3 - tcp.theta
+        assert abs((turned - expected + math.pi) % (2 * math.pi) - math.pi) < 0.15
+    finally:
+        task.close()
 
 
 @pytest.mark.parametrize("stage", [1, 3])

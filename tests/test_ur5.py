@@ -37,8 +37,9 @@ def robot(scene: Scene) -> UR5Twin:
 
 
 def _yaw_error(a: float, b: float) -> float:
-    """Jaw angle difference modulo pi, in [-pi/2, pi/2)."""
-    return (a - b + math.pi / 2) % math.pi - math.pi / 2
+    """Yaw difference modulo 2 pi, in [-pi, pi): the twin ends at the yaw asked, not at
+    its half-turn equal (what the hand holds off-centre is not symmetric)."""
+    return (a - b + math.pi) % (2 * math.pi) - math.pi
 
 
 def _tool_axis(robot: UR5Twin) -> np.ndarray:
@@ -154,11 +155,16 @@ def test_move_to_follows_a_straight_line(robot: UR5Twin) -> None:
     assert abs(_yaw_error(robot.tcp_pose().theta, goal.theta)) < 0.02
 
 
-def test_yaw_turns_the_short_way_modulo_pi(robot: UR5Twin) -> None:
+def test_yaw_ends_where_asked_not_at_its_half_turn_equal(robot: UR5Twin) -> None:
+    """0.1 + pi - 0.2 is -0.1 for empty jaws, but not for what they hold off-centre:
+    the wrist turns the short way to the yaw asked (pi - 0.2), not to its equal (-0.2)."""
     robot.move_to(ToolPose(0.0, 0.0, 0.1, 0.1))
     q6 = robot.joints()[5]
-    robot.move_to(ToolPose(0.0, 0.0, 0.1, 0.1 + math.pi - 0.2))  # same as -0.1 for the jaws
-    assert abs(robot.joints()[5] - q6) < 0.25
+    robot.move_to(ToolPose(0.0, 0.0, 0.1, 0.1 + math.pi - 0.2))
+    assert abs(abs(robot.joints()[5] - q6) - (math.pi - 0.2)) < 0.05
+    assert abs(_yaw_error(robot.tcp_pose().theta, 0.1 + math.pi - 0.2)) < 0.02
+    robot.move_to(ToolPose(0.0, 0.0, 0.1, -0.1))
+    assert abs(abs(robot.joints()[5] - q6) - 0.2) < 0.05
     assert abs(_yaw_error(robot.tcp_pose().theta, -0.1)) < 0.02
 
 
@@ -180,7 +186,7 @@ def test_a_move_with_no_turn_unwinds_a_wrist_at_its_limit(
     robot: UR5Twin, limit_sign: float, x: float
 ) -> None:
     """A move along the table with the same yaw turns the base, so wrist 3 must wind
-    with it; next to its limit the move goes half a turn the other way instead."""
+    with it; next to its limit the move goes a full turn the other way instead."""
     robot.move_to(ToolPose(0.0, 0.0, 0.25, 0.0))
     q = robot.joints()
     q[5] = limit_sign * (robot.cfg.joint_limit - 0.05)

@@ -109,6 +109,10 @@ class UR5Config:
 # -- kinematics (pure numpy) -------------------------------------------------------
 
 
+FULL_TURN_MAX = 2.0 * math.pi + 1e-6
+"""The largest tool turn about the vertical a line may make (rad): one full turn."""
+
+
 def _dh(q: float, d: float, a: float, alpha: float) -> Mat:
     cq, sq, ca, sa = math.cos(q), math.sin(q), math.cos(alpha), math.sin(alpha)
     return np.array(
@@ -391,23 +395,24 @@ class UR5Twin:
         """IK waypoints of a straight TCP line from joints ``q0`` (default: the current
         ones) to ``pose``.
 
-        Position and tool rotation are interpolated together. The jaws are
-        symmetric, so the yaw turns the short way modulo pi or, when that would
-        wind a wrist past its limit, half a turn further in either sense (the
-        rotation vectors w and w - 2 pi w/|w| are the same end rotation turned
-        opposite ways, so a short turn of zero has two long ways). Raises
-        ValueError for a non-finite pose or one the arm cannot reach, before
-        anything moves.
+        Position and tool rotation are interpolated together. The TCP ends at the
+        yaw asked, exactly, as a UR's moveL does: the jaws are symmetric, but what
+        they hold off-centre is not, so which of a jaw angle's two equals to ask
+        for is the caller's choice (``robot_client.loop.CellEnvironment``). The yaw
+        turns the short way or, when that would wind a wrist past its limit, a
+        full turn the other way round (the same end rotation). Raises ValueError
+        for a non-finite pose or one the arm cannot reach, before anything moves.
         """
         if not all(math.isfinite(v) for v in pose):
             raise ValueError(f"UR5Twin: pose must be finite, got {pose}")
         start = self.joints() if q0 is None else np.asarray(q0, dtype=np.float64)
         r0 = self.tcp_matrix(start)[:3, :3]
         th0 = math.atan2(r0[1, 0], r0[0, 0])
-        short = (pose.theta - th0 + math.pi / 2) % math.pi - math.pi / 2
-        # The opposite sense first: it is the shorter of the two long ways.
-        away = math.copysign(math.pi, short)
-        for turn in (short, short - away, short + away):
+        short = (pose.theta - th0 + math.pi) % (2.0 * math.pi) - math.pi
+        # The other way round first; a turn of (nearly) zero has one in either sense.
+        full = math.copysign(2.0 * math.pi, short)
+        turns = [t for t in (short, short - full, short + full) if abs(t) <= FULL_TURN_MAX]
+        for turn in turns:
             plan = self._plan(pose, start, turn)
             if float(np.abs(plan.joints).max()) <= self.cfg.joint_limit:
                 return plan
@@ -431,22 +436,20 @@ class UR5Twin:
         r0, p0 = start[:3, :3], start[:3, 3]
         th0 = math.atan2(r0[1, 0], r0[0, 0])
         p1 = np.array([pose.x, pose.y, pose.z])
-        w = rot_log(r0.T @ top_down_rotation(th0 + turn))
-        # The log takes the short way; a turn past pi (or exactly pi, either sense) is
-        # the same end rotation the other way round: w - 2 pi w/|w|.
-        want = turn * r0[2, :]  # the vertical in the start tool frame, times the turn
-        n = float(np.linalg.norm(w))
-        if n > 1e-9:
-            other = w - 2.0 * math.pi * w / n
-            if np.linalg.norm(other - want) < np.linalg.norm(w - want):
-                w = other
-        length, angle = float(np.linalg.norm(p1 - p0)), float(np.linalg.norm(w))
+        # The turn about the vertical (in the start tool frame), then what is left of
+        # the end rotation (a tilt, near zero when the start is top-down): a turn of
+        # any size, either sense, ends at exactly the rotation asked.
+        turn_w = turn * r0[2, :]
+        rest = rot_log(rot_exp(turn_w).T @ r0.T @ top_down_rotation(th0 + turn))
+        length = float(np.linalg.norm(p1 - p0))
+        angle = abs(turn) + float(np.linalg.norm(rest))
         m = max(1, math.ceil(max(length, 0.05 * angle) / cfg.path_resolution))
         s = np.linspace(0.0, 1.0, m + 1)
         path = np.empty((m + 1, N_JOINTS))
         path[0] = q = q0
         for k in range(1, m + 1):
-            tcp = _transform(r0 @ rot_exp(s[k] * w), p0 + s[k] * (p1 - p0))
+            rot = r0 @ rot_exp(s[k] * turn_w) @ rot_exp(s[k] * rest)
+            tcp = _transform(rot, p0 + s[k] * (p1 - p0))
             q, pos_err, rot_err = inverse_kinematics(self._base_inv @ tcp @ self._tool_inv, q)
             if pos_err > cfg.ik_tolerance or rot_err > cfg.ik_rot_tolerance:
                 raise ValueError(

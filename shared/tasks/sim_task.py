@@ -191,6 +191,8 @@ class SimTask:
         """(x, y, yaw) each object was spawned at, this episode."""
         self.held: int | None = None
         self._held_below = 0.0
+        self._grasp_theta: float | None = None
+        """The jaw angle (rad) at which what is held was grasped."""
         self._rng = np.random.default_rng()
         self._noise_rng = np.random.default_rng()
         self._steps = 0
@@ -325,6 +327,7 @@ class SimTask:
             touching = [b for b in self.objects if self.gripper.contacts(b)]
             if touching:
                 self.held = touching[0]
+                self._grasp_theta = self.gripper.tcp_pose().theta
                 self._held_below = z - support_height(hm, a.x, a.y, a.theta, self.footprint)
                 return
         self.gripper.open()
@@ -374,13 +377,18 @@ class SimTask:
         return Action("place", x, y, theta)
 
     def carry_angle(self, theta: float) -> float:
-        """The jaw angle a commanded ``theta`` ends at: its equal mod pi nearest the current one.
+        """The jaw angle a commanded ``theta`` ends at: its equal mod pi nearest the jaw
+        angle of the grasp while something is held, else nearest the current one.
 
         The jaws are symmetric under pi, so turning the short way gives the same
         grasp; what the gripper holds turns by the same amount, which an oracle
-        placing an off-centre object must use.
+        placing an off-centre object must use. The floating gripper keeps its
+        grasp angle until it places; the UR5 twin's wrist turns on its way home
+        in between, so the reference is the grasp, not the wrist now.
         """
-        cur = self.gripper.tcp_pose().theta
+        cur = self._grasp_theta if self.held is not None else None
+        if cur is None:
+            cur = self.gripper.tcp_pose().theta
         return cur + (theta - cur + math.pi / 2) % math.pi - math.pi / 2
 
     def _carry_to(self, pose: ToolPose) -> None:
