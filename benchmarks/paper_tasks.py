@@ -87,18 +87,23 @@ def train_command(task: str, arm: str, seed: int, d: Path) -> list[str]:
 
 
 def robot_test(
-    task: str, d: Path, seed: int, episodes: int, condition: str = "--no-off-lattice"
+    task: str,
+    d: Path,
+    seed: int,
+    episodes: int,
+    condition: str = "--no-off-lattice",
+    retest: bool = False,
 ) -> dict[str, object]:
     """Serve the run's shipped policy and run the sim UR5 client on the test split, objects
     on the lattice as in every learning result unless ``condition`` says otherwise; the
     figures are kept in ``robot_test[_<condition>].json`` and read back while the policy
-    is unchanged."""
+    is unchanged, unless ``retest`` (the client or the simulator changed)."""
     name = "robot_test"
     if condition != "--no-off-lattice":
         name += "_" + condition.strip("-").replace("-", "_")
     ckpt, out = d / "best.safetensors", d / name
     done, policy = d / f"{name}.json", run_dirs.sha256(ckpt)
-    kept = run_dirs.kept_result(done, episodes, policy)
+    kept = None if retest else run_dirs.kept_result(done, episodes, policy)
     if kept is not None:
         return kept
     port = free_port()
@@ -151,10 +156,10 @@ def run_one(task: str, arm: str, seed: int, a: argparse.Namespace) -> dict[str, 
     else:
         summary = run_dirs.train(cmd, d)
     last, first, wall_last = stage_reached(d)
-    res = robot_test(task, d, seed, a.test_episodes)
+    res = robot_test(task, d, seed, a.test_episodes, retest=a.retest)
     also: dict[str, object] = {}
     for condition in TASKS[task].also if a.also else ():
-        more = robot_test(task, d, seed, a.test_episodes, condition)
+        more = robot_test(task, d, seed, a.test_episodes, condition, retest=a.retest)
         key = condition.strip("-").replace("-", "_")
         also[f"{key}_success"] = more["success"]
         also[f"{key}_ci"] = [more["ci_low"], more["ci_high"]]
@@ -255,6 +260,12 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="runs at once (one core each)")
     ap.add_argument("--eval-only", action="store_true", help="test finished runs; train none")
     ap.add_argument("--ship", action="store_true", help="ship each task's deictic policy")
+    ap.add_argument(
+        "--retest",
+        action="store_true",
+        help="run the robot tests again where figures of the same policy are kept "
+        "(the client or the simulator changed)",
+    )
     ap.add_argument(
         "--also",
         action=argparse.BooleanOptionalAction,
