@@ -253,7 +253,7 @@ class CellEnvironment:
         self._checked: tuple[Action, bool, ToolPose] | None = None
         """The (action, hand, pose) that ``can_execute`` passed last, until the arm moves."""
         self._grasp_theta: float | None = None
-        """The jaw angle of the grasp that holds what the hand holds (None: nothing)."""
+        """The jaw angle of the last pick or place of what the hand holds (None: nothing)."""
 
     def observe(self) -> Heightmap:
         """Take the depth views and stitch them into the workspace heightmap."""
@@ -333,10 +333,9 @@ class CellEnvironment:
         if pose is None:
             return False
         run_primitive(self.robot, action.effector, pose, self.primitive)
-        if action.effector == "pick":
-            self._grasp_theta = pose.theta if self.robot.holding() else None
-        else:
-            self._grasp_theta = None
+        # The hand and what it holds turned together to pose.theta; a place that
+        # released nothing leaves the object in the hand at that angle.
+        self._grasp_theta = pose.theta if self.robot.holding() else None
         return True
 
     def step(self, action: Action) -> StepResult:

@@ -192,7 +192,7 @@ class SimTask:
         self.held: int | None = None
         self._held_below = 0.0
         self._grasp_theta: float | None = None
-        """The jaw angle (rad) at which what is held was grasped."""
+        """The jaw angle (rad) of the last pick or place of what is held: the grasp."""
         self._rng = np.random.default_rng()
         self._noise_rng = np.random.default_rng()
         self._steps = 0
@@ -340,7 +340,9 @@ class SimTask:
         place(self.robot, ToolPose(a.x, a.y, z, theta), self.primitive)
         if self.held is not None and not self.gripper.contacts(self.held):
             self.held = None
-        # else the fingers stalled on it and it is still in the hand; _park carries it.
+        # else the fingers stalled on it and it is still in the hand, turned with it to
+        # theta; _park carries it.
+        self._grasp_theta = theta
         self.scene.settle(self.objects, max_steps=240)
 
     def grasp_clear(self, body: int, height: float) -> float | None:
