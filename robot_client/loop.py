@@ -53,6 +53,7 @@ from robot_client.cell import CellRobot
 from shared.abstraction import AbstractState, HistoryTracker
 from shared.api import MAX_TOP_K, ActionChoice, ActResponse
 from shared.episode import Decision, Step, run_episode
+from shared.geometry import equivalent_theta
 from shared.heightmap import Heightmap
 from shared.lattice import Action
 from shared.primitives import PrimitiveConfig, pick, place
@@ -160,11 +161,6 @@ class LoopResult:
 
 OnStep = Callable[[StepRecord, Heightmap, ActResponse], None]
 """A hook seeing each step's row, the heightmap it acted on and the server's answer."""
-
-
-def equivalent_theta(theta: float, current: float) -> float:
-    """The jaw angle equal to ``theta`` modulo pi nearest ``current`` (the jaws are symmetric)."""
-    return current + (theta - current + math.pi / 2) % math.pi - math.pi / 2
 
 
 def primitive_waypoints(pose: ToolPose, cfg: PrimitiveConfig) -> tuple[ToolPose, ...]:
@@ -294,14 +290,12 @@ class CellEnvironment:
         if action.z is None:
             raise ValueError(f"the cell needs the height z of {action} (the server gives it)")
         if holding and self._grasp_theta is not None:
-            return (
-                ToolPose(
-                    action.x, action.y, action.z, equivalent_theta(action.theta, self._grasp_theta)
-                ),
-            )
-        near = equivalent_theta(action.theta, self.robot.tcp_pose().theta)
-        other = near - math.copysign(math.pi, near - self.robot.tcp_pose().theta)
-        return tuple(ToolPose(action.x, action.y, action.z, t) for t in (near, other))
+            thetas: tuple[float, ...] = (equivalent_theta(action.theta, self._grasp_theta),)
+        else:
+            now = self.robot.tcp_pose().theta
+            near = equivalent_theta(action.theta, now)
+            thetas = (near, near - math.copysign(math.pi, near - now))
+        return tuple(ToolPose(action.x, action.y, action.z, t) for t in thetas)
 
     def can_execute(self, action: Action, holding: bool) -> bool:
         """Whether ``action`` can run from here, checked before anything moves: the

@@ -41,6 +41,12 @@ def wrap_angle(angle: float, period: float = 2 * math.pi) -> float:
     return (angle + period / 2) % period - period / 2
 
 
+def equivalent_theta(theta: float, reference: float) -> float:
+    """The jaw angle equal to ``theta`` modulo pi nearest ``reference`` (the jaws are
+    symmetric): a turn from ``reference`` the short way."""
+    return reference + wrap_angle(theta - reference, math.pi)
+
+
 def patch_offsets(size: int) -> NDArray[np.float64]:
     """(size, size, 2) patch-frame offsets (u, v) in pixels of each patch pixel."""
     if size < 1:

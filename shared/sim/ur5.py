@@ -30,6 +30,7 @@ import pybullet
 from numpy.typing import ArrayLike, NDArray
 from pybullet_utils.bullet_client import BulletClient
 
+from shared.geometry import wrap_angle
 from shared.robot import ToolPose
 from shared.se3 import matrix_to_rotvec as rot_log
 from shared.se3 import rotvec_to_matrix as rot_exp
@@ -408,7 +409,7 @@ class UR5Twin:
         start = self.joints() if q0 is None else np.asarray(q0, dtype=np.float64)
         r0 = self.tcp_matrix(start)[:3, :3]
         th0 = math.atan2(r0[1, 0], r0[0, 0])
-        short = (pose.theta - th0 + math.pi) % (2.0 * math.pi) - math.pi
+        short = wrap_angle(pose.theta - th0)
         # The other way round first; a turn of (nearly) zero has one in either sense.
         full = math.copysign(2.0 * math.pi, short)
         turns = [t for t in (short, short - full, short + full) if abs(t) <= FULL_TURN_MAX]

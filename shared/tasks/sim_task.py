@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from shared.footprint import Footprint, pick_height, place_height, support_height
-from shared.geometry import held_tcp_xy
+from shared.geometry import equivalent_theta, held_tcp_xy
 from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice, action_to_index, index_to_action
 from shared.primitives import PrimitiveConfig, pick, place
@@ -388,10 +388,9 @@ class SimTask:
         grasp angle until it places; the UR5 twin's wrist turns on its way home
         in between, so the reference is the grasp, not the wrist now.
         """
-        cur = self._grasp_theta if self.held is not None else None
-        if cur is None:
-            cur = self.gripper.tcp_pose().theta
-        return cur + (theta - cur + math.pi / 2) % math.pi - math.pi / 2
+        if self.held is not None and self._grasp_theta is not None:
+            return equivalent_theta(theta, self._grasp_theta)
+        return equivalent_theta(theta, self.gripper.tcp_pose().theta)
 
     def _carry_to(self, pose: ToolPose) -> None:
         """Jump the gripper, and what it holds, keeping their relative pose (sim shortcut).
