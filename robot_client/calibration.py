@@ -141,6 +141,12 @@ class MotionSection(_Section):
     """TCP speed of every linear move (m/s)."""
     acceleration: float = Field(default=0.5, gt=0.0)
     """TCP acceleration of every linear move (m/s^2)."""
+    carry_speed: float | None = Field(default=None, gt=0.0)
+    """TCP speed of a move while the gripper holds an object (m/s); unset means ``speed``.
+    A slower carry keeps an object grasped off its centre from swinging in the jaws."""
+    carry_acceleration: float | None = Field(default=None, gt=0.0)
+    """TCP acceleration of a move while the gripper holds an object (m/s^2); unset means
+    ``acceleration``."""
     approach: float = Field(default=0.10, gt=0.0)
     """Metres above the grasp or release height at which the straight descent starts."""
     travel_z: float = Field(default=0.25, gt=0.0)
@@ -148,6 +154,12 @@ class MotionSection(_Section):
 
     def primitive(self) -> PrimitiveConfig:
         return PrimitiveConfig(approach=self.approach, travel_z=self.travel_z)
+
+    def carry(self) -> tuple[float, float]:
+        """(speed, acceleration) of a move with an object in the gripper."""
+        speed = self.speed if self.carry_speed is None else self.carry_speed
+        acc = self.acceleration if self.carry_acceleration is None else self.carry_acceleration
+        return speed, acc
 
 
 class Calibration(_Section):
@@ -171,6 +183,16 @@ class Calibration(_Section):
         if self.motion.acceleration > self.safety.max_acceleration:
             raise ValueError(
                 f"motion.acceleration {self.motion.acceleration} exceeds "
+                f"safety.max_acceleration {self.safety.max_acceleration}"
+            )
+        carry_speed, carry_acc = self.motion.carry()
+        if carry_speed > self.safety.max_speed:
+            raise ValueError(
+                f"motion.carry_speed {carry_speed} exceeds safety.max_speed {self.safety.max_speed}"
+            )
+        if carry_acc > self.safety.max_acceleration:
+            raise ValueError(
+                f"motion.carry_acceleration {carry_acc} exceeds "
                 f"safety.max_acceleration {self.safety.max_acceleration}"
             )
         if self.motion.travel_z > self.safety.z_ceiling:

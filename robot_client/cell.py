@@ -76,6 +76,10 @@ class CellRobot:
         self.speed = calibration.motion.speed
         """TCP speed of every move (m/s); checked against the limits at each move."""
         self.acceleration = calibration.motion.acceleration
+        self.carry_speed, self.carry_acceleration = calibration.motion.carry()
+        """TCP speed and acceleration of a move while the gripper holds an object."""
+        self.carrying = False
+        """Whether the last gripper command left an object in the jaws (set by close and open)."""
         self._base_from_ws = calibration.base_from_workspace()
         self._ws_from_base = np.linalg.inv(self._base_from_ws)
         arm.set_tcp(list(calibration.tool.offset))
@@ -84,11 +88,23 @@ class CellRobot:
         """The UR pose vector in the base frame of a top-down workspace pose."""
         return matrix_to_pose_vector(self._base_from_ws @ top_down_matrix(pose))
 
+    def motion(self) -> tuple[float, float]:
+        """(speed, acceleration) of the next move: the carry pair while holding an object."""
+        if self.carrying:
+            return self.carry_speed, self.carry_acceleration
+        return self.speed, self.acceleration
+
+    def check_motion(self) -> None:
+        """Raise SafetyError unless both the free and the carry motion are within the limits."""
+        self.safety.check_motion(self.speed, self.acceleration)
+        self.safety.check_motion(self.carry_speed, self.carry_acceleration)
+
     def move_to(self, pose: ToolPose) -> None:
         """Check, convert and execute a straight TCP move to ``pose`` (workspace frame)."""
         self.safety.check_pose(pose)
-        self.safety.check_motion(self.speed, self.acceleration)
-        self.arm.move_linear(self.base_pose(pose), self.speed, self.acceleration)
+        speed, acceleration = self.motion()
+        self.safety.check_motion(speed, acceleration)
+        self.arm.move_linear(self.base_pose(pose), speed, acceleration)
 
     def can_reach(self, poses: Sequence[ToolPose]) -> bool:
         """Whether moves through ``poses`` (workspace frame) in turn pass the safety limits
@@ -96,7 +112,7 @@ class CellRobot:
         try:
             for pose in poses:
                 self.safety.check_pose(pose)
-            self.safety.check_motion(self.speed, self.acceleration)
+            self.check_motion()
         except SafetyError:
             return False
         return self.arm.can_reach([self.base_pose(p) for p in poses])
@@ -111,9 +127,11 @@ class CellRobot:
 
     def open(self) -> None:
         self.gripper.open()
+        self.carrying = False
 
     def close(self) -> None:
         self.gripper.close()
+        self.carrying = self.gripper.holding()
 
     def holding(self) -> bool:
         return self.gripper.holding()

@@ -177,7 +177,7 @@ def run_primitive(robot: CellRobot, effector: str, pose: ToolPose, cfg: Primitiv
     """
     for p in primitive_waypoints(pose, cfg):
         robot.safety.check_pose(p)
-    robot.safety.check_motion(robot.speed, robot.acceleration)
+    robot.check_motion()
     if effector == "pick":
         pick(robot, pose, cfg)
     elif effector == "place":

@@ -47,6 +47,12 @@ MAX_TILT = 1e-3
 """Radians a commanded TCP may lean from straight down: the twin plans top-down moves only."""
 
 
+RATED_TCP_SPEED = 1.0
+"""m/s: the UR5's largest TCP speed. A move asked for at a fraction of it turns the tool
+and the joints at that fraction of the twin's rotation and joint-speed limits too, as a
+slowed moveL does; at the sim calibration's full speed the limits are the twin's own."""
+
+
 PATH_RESOLUTION = 0.01
 """Metres between the IK waypoints of the twin's straight lines. IK dominates a simulated
 step; between waypoints the joints interpolate, so a straight line bows by well under a
@@ -60,6 +66,8 @@ class SimArm:
         self.twin = twin
         twin.cfg = replace(twin.cfg, path_resolution=path_resolution)
         cfg = twin.cfg
+        self._rated = cfg
+        """The twin's own limits, which a slower move scales down from."""
         self._ws_from_base = yaw_transform(cfg.base_position, cfg.base_yaw)
         self._base_from_ws: Mat = np.linalg.inv(self._ws_from_base).astype(np.float64)
 
@@ -79,7 +87,15 @@ class SimArm:
         m = self._ws_from_base @ pose_vector_to_matrix(pose)
         if tilt(m) > MAX_TILT:
             raise MotionAborted(f"the twin moves top-down only; pose {list(pose)} is tilted")
-        self.twin.cfg = replace(self.twin.cfg, tcp_speed=speed, tcp_accel=acceleration)
+        rated = self._rated
+        scale = min(1.0, speed / RATED_TCP_SPEED)
+        self.twin.cfg = replace(
+            self.twin.cfg,
+            tcp_speed=speed,
+            tcp_accel=acceleration,
+            rot_speed=rated.rot_speed * scale,
+            joint_speed=tuple(w * scale for w in rated.joint_speed),  # type: ignore[arg-type]
+        )
         try:
             self.twin.move_to(tool_pose_of(m))
         except ValueError as err:  # out of reach or past a joint limit, before moving

@@ -86,6 +86,15 @@ def test_workspace_to_base_by_hand() -> None:
             lambda d: d["motion"].update(acceleration=2.0),
             "motion.acceleration 2.0 exceeds safety.max_acceleration",
         ),
+        (
+            lambda d: d["motion"].update(carry_speed=0.6),
+            "motion.carry_speed 0.6 exceeds safety.max_speed",
+        ),
+        (
+            lambda d: d["motion"].update(carry_acceleration=1.3),
+            "motion.carry_acceleration 1.3 exceeds safety.max_acceleration",
+        ),
+        (lambda d: d["motion"].update(carry_speed=0.0), "motion.carry_speed"),
         (lambda d: d["safety"].update(z_floor=0.8), "z_floor 0.8 must be below z_ceiling"),
         (lambda d: d["safety"].update(max_speed=3.0), "safety.max_speed"),
         (lambda d: d.update(viewpoints=[{"x": 0.0, "y": 0.0, "z": 0.001}]), "viewpoint 0"),
@@ -100,6 +109,14 @@ def test_bad_values_are_named(edit: Any, message: str) -> None:
     with pytest.raises(CalibrationError, match=r"^cell\.toml: ") as err:
         parse_calibration(data, "cell.toml")
     assert message in str(err.value)
+
+
+def test_an_unset_carry_motion_is_the_free_motion() -> None:
+    data = example_data()
+    assert parse_calibration(data, "cell.toml").motion.carry() == (0.15, 0.3)
+    for key in ("carry_speed", "carry_acceleration"):
+        data["motion"].pop(key)
+    assert parse_calibration(data, "cell.toml").motion.carry() == (0.25, 0.5)
 
 
 def test_every_bad_field_is_reported_at_once() -> None:

@@ -27,12 +27,13 @@ from robot_client.loop import (
     run_loop,
     run_primitive,
 )
-from robot_client.sim_backend import SimCell, SimWristCamera, make_sim_cell
+from robot_client.sim_backend import RATED_TCP_SPEED, SimCell, SimWristCamera, make_sim_cell
 from shared.api import ActionChoice, ActResponse, Effector
 from shared.footprint import pick_height
 from shared.heightmap import Heightmap
 from shared.lattice import Action
 from shared.robot import ToolPose
+from shared.sim.ur5 import UR5Config
 from shared.tasks import TaskConfigError
 
 SIM = Path(__file__).resolve().parents[1] / "robot_client" / "calibration.sim.toml"
@@ -88,6 +89,15 @@ def test_pick_through_the_client_and_the_held_object_stays_out_of_view(cell: Sim
     run_primitive(cell.robot, "pick", ToolPose(a.x, a.y, z, a.theta), env.primitive)
     assert cell.robot.holding()
     assert cell.episodes.after_step(True) == StepOutcome(0.0, False, False)
+    # The retreat carried the disk at the calibration's carry speed, a third of the free
+    # one, and the twin turned its tool and joints at a third of their limits with it.
+    speed, acceleration = load_calibration(SIM).motion.carry()
+    assert cell.robot.carrying and cell.robot.motion() == (speed, acceleration)
+    twin, rated = task.arm.cfg, UR5Config()  # type: ignore[union-attr]
+    assert (twin.tcp_speed, twin.tcp_accel) == (speed, acceleration) and speed < cell.robot.speed
+    scale = speed / RATED_TCP_SPEED
+    assert twin.rot_speed == pytest.approx(rated.rot_speed * scale)
+    assert twin.joint_speed == pytest.approx([w * scale for w in rated.joint_speed])
     assert task.held is not None
     # The held disk rides 9 cm below the camera, nearer than depth_min: the map shows
     # only the disk left on the table (2.5 cm), not one floating at the viewpoints.

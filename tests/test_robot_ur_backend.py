@@ -168,7 +168,8 @@ def test_pick_commands_exact_poses_speeds_and_gripper(gripper_server: RobotiqStu
     held = pick(robot, ToolPose(0.1, 0.05, 0.02, 0.3), PrimitiveConfig(approach=0.1, travel_z=0.25))
     assert held
     # Workspace (0.1, 0.05, z) is base (-0.05, -0.4, z - 0.02) in the example cell.
-    assert [m[1:] for m in fake.moves] == [(0.25, 0.5, True)] * 3
+    # Down at the free speed; back up with the block in the jaws at the calibration's carry speed.
+    assert [m[1:] for m in fake.moves] == [(0.25, 0.5, True)] * 2 + [(0.15, 0.3, True)]
     assert_pose(fake.moves[0][0], (-0.05, -0.4, 0.23), 0.3)  # above, at travel height
     assert_pose(fake.moves[1][0], (-0.05, -0.4, 0.0), 0.3)  # straight down to z
     assert_pose(fake.moves[2][0], (-0.05, -0.4, 0.23), 0.3)  # straight back up
@@ -188,6 +189,8 @@ def test_place_opens_at_the_pose_and_reports_empty(gripper_server: RobotiqStub) 
     # travel_z 0.12 < z + approach: the descent starts 10 cm above the release height.
     assert_pose(fake.moves[0][0], (-0.1, -0.7, 0.13), 2.0)
     assert_pose(fake.moves[1][0], (-0.1, -0.7, 0.03), 2.0)
+    # Carried to the release at the carry speed, back up empty at the free speed.
+    assert [m[1:] for m in fake.moves] == [(0.15, 0.3, True)] * 2 + [(0.25, 0.5, True)]
     assert robot.tcp_pose() == pytest.approx(ToolPose(-0.2, 0.1, 0.15, 2.0), abs=1e-9)
 
 
