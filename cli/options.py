@@ -167,6 +167,8 @@ SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
     ),
     ("--demos", "demos", non_negative_int, "oracle demonstration episodes per stage (DQfD)"),
     ("--demo-pretrain", "demo_pretrain", non_negative_int, "updates on demos before acting"),
+    ("--demo-margin", "dqn.demo.margin", non_negative_float, "large-margin loss's margin l"),
+    ("--demo-weight", "dqn.demo.weight", non_negative_float, "large-margin loss's weight; 0: off"),
     ("--stop-after", "stop_after", non_negative_int, "stop after n final-stage evals pass"),
     ("--stop-success", "stop_success", unit_float, "validation success they must reach"),
 )

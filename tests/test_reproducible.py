@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -208,3 +209,32 @@ def test_a_resume_refuses_settings_that_change_what_the_run_learns(tmp_path: Pat
         replace(resolve("grid-disk-3", "deictic", more), out=out, progress=False, resume=True)
     )
     assert res.episodes == 9
+
+
+def test_the_margin_loss_settings_are_checked_on_resume_also_in_an_older_record(
+    tmp_path: Path,
+) -> None:
+    """``dqn.demo.margin`` and ``dqn.demo.weight`` are settings of their own (--demo-margin,
+    --demo-weight). A run recorded before they were, with ``dqn.demo`` as one dict, still
+    refuses a resume that changes them, and resumes when they are as it learned."""
+    from workers.recipes import resolve
+
+    out = tmp_path / "run"
+    given = {"episodes": 4, "eval_every": 2, "eval_episodes": 2}
+    cfg = resolve("grid-disk-3", "deictic", {**given, "dqn.demo.margin": 0.1})
+    assert cfg.dqn.demo.margin == 0.1 and cfg.dqn.demo.weight == 1.0
+    train(replace(cfg, out=out, progress=False))
+    doc = json.loads((out / "settings.json").read_text())
+    settings = doc["recipe"]["settings"]
+    leaves = {k: settings.pop(f"dqn.demo.{k}")["value"] for k in ("batch", "margin", "weight")}
+    settings["dqn.demo"] = {"value": leaves, "source": "ours"}
+    (out / "settings.json").write_text(json.dumps(doc))
+    for changed, name in (
+        ({}, r"dqn.demo.margin \(the run had 0.1, now 0.8\)"),
+        ({"dqn.demo.margin": 0.1, "dqn.demo.weight": 0.0}, "dqn.demo.weight"),
+    ):
+        again = resolve("grid-disk-3", "deictic", {**given, **changed})
+        with pytest.raises(ValueError, match=f"settings differ: {name}"):
+            Trainer(replace(again, out=out, progress=False, resume=True))
+    same = resolve("grid-disk-3", "deictic", {**given, "episodes": 6, "dqn.demo.margin": 0.1})
+    assert train(replace(same, out=out, progress=False, resume=True)).episodes == 6

@@ -12,7 +12,8 @@ settings the paper gives and which are ours::
 configs, then T's recipe, then what the command line says. The run writes
 what it resolved, with the source of every value, to ``settings.json``.
 Settings are dotted names of :class:`workers.train.TrainConfig` fields:
-``episodes``, ``dqn.batch_size``, ``curriculum.threshold``, ...; the setting
+``episodes``, ``dqn.batch_size``, ``curriculum.threshold``, ``dqn.demo.margin``
+(a config inside a config gives one setting per field), ...; the setting
 ``curriculum`` (true/false) switches the curriculum on or off.
 """
 
@@ -110,11 +111,37 @@ def load_recipe(task: str, algo: str) -> Recipe:
     return Recipe(path.stem, found, str(raw.get("description", "")), settings)
 
 
+def _leaves(config: Any, prefix: str) -> dict[str, Any]:
+    """The dotted settings of a config instance: a field that is itself a config (such as
+    ``dqn.demo``) gives one setting per field of it (``dqn.demo.margin``)."""
+    out: dict[str, Any] = {}
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if is_dataclass(value) and not isinstance(value, type):
+            out.update(_leaves(value, f"{prefix}{f.name}."))
+        else:
+            out[prefix + f.name] = value
+    return out
+
+
+def _nest(config: Any, values: dict[str, Any]) -> Any:
+    """``config`` with dotted ``values`` (relative to it, ``demo.margin``) replaced."""
+    top = {k: v for k, v in values.items() if "." not in k}
+    inner: dict[str, dict[str, Any]] = {}
+    for k, v in values.items():
+        if "." in k:
+            mid, _, rest = k.partition(".")
+            inner.setdefault(mid, {})[rest] = v
+    for mid, part in inner.items():
+        top[mid] = _nest(getattr(config, mid), part)
+    return replace(config, **top)
+
+
 def _check_name(name: str) -> None:
     head, _, tail = name.partition(".")
     if tail:
         cls = SUBCONFIGS.get(head)
-        if cls is None or tail not in {f.name for f in fields(cls)}:
+        if cls is None or tail not in _leaves(cls(), ""):
             raise RecipeError(f"unknown setting {name!r}")
     elif name != "curriculum" and (
         name not in {f.name for f in fields(TrainConfig)} or name in NOT_SETTINGS
@@ -131,9 +158,8 @@ def defaults() -> dict[str, Setting]:
             continue
         out[f.name] = Setting(getattr(base, f.name), PAPER_DEFAULTS.get(f.name, "ours"))
     for head, cls in SUBCONFIGS.items():
-        for f in fields(cls):
-            name = f"{head}.{f.name}"
-            out[name] = Setting(getattr(cls(), f.name), PAPER_DEFAULTS.get(name, "ours"))
+        for name, value in _leaves(cls(), head + ".").items():
+            out[name] = Setting(value, PAPER_DEFAULTS.get(name, "ours"))
     out["curriculum"] = Setting(False, "ours (off unless a recipe or --curriculum says)")
     return out
 
@@ -161,7 +187,9 @@ def resolve(
         elif name != "curriculum":
             top[name] = s.value
     top.pop("conv", None)  # the network shape is not a recipe setting (yet)
-    curriculum = CurriculumConfig(**sub["curriculum"]) if settings["curriculum"].value else None
+    curriculum = (
+        _nest(CurriculumConfig(), sub["curriculum"]) if settings["curriculum"].value else None
+    )
     record = {
         name: {"value": _plain(s.value), "source": s.source} for name, s in sorted(settings.items())
     }
@@ -169,7 +197,7 @@ def resolve(
         task=task,
         algo=algo,
         **{**top, **(base or {})},
-        dqn=DQNConfig(**sub["dqn"]),
+        dqn=_nest(DQNConfig(), sub["dqn"]),
         curriculum=curriculum,
         recipe={"name": recipe.name, "description": recipe.description, "settings": record},
     )
@@ -191,5 +219,5 @@ def with_settings(cfg: TrainConfig, **over: Any) -> TrainConfig:
         part = {k.split(".", 1)[1]: v for k, v in over.items() if k.startswith(head + ".")}
         if part:
             current = getattr(out, head) or SUBCONFIGS[head]()
-            out = replace(out, **{head: replace(current, **part)})
+            out = replace(out, **{head: _nest(current, part)})
     return out

@@ -59,6 +59,25 @@ EVAL_EPISODE_FIELDS = ("episode", "stage", "seed", "scene_hash", "success", "ste
 EVAL_FIELDS = ("episode", "stage", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
 
 
+def _recorded(settings: dict[str, Any], name: str) -> tuple[bool, Any]:
+    """(found, value) of dotted setting ``name`` in a settings.json record, also where an
+    older run recorded its config as one setting (``dqn.demo`` for ``dqn.demo.margin``)."""
+    if name in settings:
+        return True, settings[name]["value"]
+    head, _, leaf = name.rpartition(".")
+    while head:
+        if head in settings:
+            value = settings[head]["value"]
+            for key in leaf.split("."):
+                if not isinstance(value, dict) or key not in value:
+                    return False, None
+                value = value[key]
+            return True, value
+        head, _, rest = head.rpartition(".")
+        leaf = f"{rest}.{leaf}"
+    return False, None
+
+
 RESUME_MAY_CHANGE = frozenset(
     {"episodes", "eval_every", "eval_episodes", "save_every", "stop_after", "stop_success"}
 )
@@ -301,9 +320,12 @@ class Trainer:
         now = json.loads(json.dumps(self.cfg.recipe.get("settings", {}), default=str))
         changed = []
         for name, entry in now.items():
-            if name in RESUME_MAY_CHANGE or name not in before:
+            if name in RESUME_MAY_CHANGE:
                 continue
-            old, new = before[name]["value"], entry["value"]
+            found, old = _recorded(before, name)
+            if not found:
+                continue
+            new = entry["value"]
             if isinstance(old, dict) and isinstance(new, dict):  # a config that gained fields
                 new = {k: v for k, v in new.items() if k in old}
             if old != new:

@@ -30,7 +30,7 @@ class DemoLoss:
     ``batch`` demonstration transitions join each update's batch while there are any
     (ours: 5); each gets the large-margin loss max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E),
     l = ``margin`` for every action but the demonstrated one (DQfD's 0.8), weighted
-    by ``weight`` (DQfD's lambda_2 = 1).
+    by ``weight`` (DQfD's lambda_2 = 1; 0 keeps the demonstrations in replay, no margin).
     """
 
     batch: int = 5
@@ -210,7 +210,7 @@ class DQN:
             if weight is not None:
                 per_sample = per_sample * torch.from_numpy(weight).to(self.device)
             loss = per_sample.mean()
-            if demo is not None and demo.any():
+            if demo is not None and demo.any() and self.cfg.demo.weight > 0:
                 loss = loss + self.cfg.demo.weight * self._margin_loss(s, actions, demo)
         with timed("backward"):
             self.optimizer.zero_grad(set_to_none=True)
