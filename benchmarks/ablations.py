@@ -42,6 +42,8 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "scratch": ("--demos", "0", "--demo-pretrain", "0", "--eps-start", "0.5"),
     "demos": ("--demos", "6", "--demo-pretrain", "200"),
     "demos-eps02": ("--demos", "6", "--demo-pretrain", "200", "--eps-start", "0.2"),
+    "margin01": ("--demo-margin", "0.1"),
+    "no-margin": ("--demo-weight", "0"),
     "symmetric": ("--symmetric",),
     "fovea": ("--fovea", "3"),
     "no-fovea": ("--fovea", "0"),
@@ -62,10 +64,12 @@ def variant_flags(variant: str) -> list[str]:
     return out
 
 
-def train_command(task: str, variant: str, seed: int, d: Path) -> list[str]:
+def train_command(
+    task: str, variant: str, seed: int, d: Path, budget: list[str] | None = None
+) -> list[str]:
     return [
         *deictic_cmd(), "train", "--task", task, "--seed", str(seed), "--threads", "1",
-        "--out", str(d), "--resume", "--no-progress", *variant_flags(variant),
+        "--out", str(d), "--resume", "--no-progress", *variant_flags(variant), *(budget or []),
     ]  # fmt: skip
 
 
@@ -103,7 +107,9 @@ def test(task: str, d: Path, seed: int, final: int, episodes: int) -> dict[str, 
 
 def run_one(task: str, variant: str, seed: int, a: argparse.Namespace) -> dict[str, object]:
     d = a.runs / task / f"{variant}-seed{seed}"
-    summary = run_dirs.train(train_command(task, variant, seed, d), d)
+    budget = [f for flag, v in (("--episodes", a.episodes), ("--stop-after", a.stop_after))
+              if v is not None for f in (flag, str(v))]  # fmt: skip
+    summary = run_dirs.train(train_command(task, variant, seed, d, budget), d)
     final = len(task_layout(task).stages or ())
     last, _, _ = stage_reached(d)
     steps, wall = to_figure(d, final, TASKS[task].figure) if last == final else (None, None)
@@ -176,6 +182,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/out/ablations"))
     ap.add_argument("--test-episodes", type=int, default=100)
     ap.add_argument("--jobs", type=int, default=1, help="runs at once (one core each)")
+    ap.add_argument("--episodes", type=int, help="every run's budget (default: the recipe's)")
+    ap.add_argument("--stop-after", type=int, help="end a run after n final-stage evaluations pass")
     a = ap.parse_args()
     for v in a.variants:
         variant_flags(v)  # unknown names fail before anything runs
