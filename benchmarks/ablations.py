@@ -44,6 +44,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "demos-eps02": ("--demos", "6", "--demo-pretrain", "200", "--eps-start", "0.2"),
     "margin01": ("--demo-margin", "0.1"),
     "no-margin": ("--demo-weight", "0"),
+    "short-window": ("--stage-window", "30", "--stage-greedy-every", "2"),
     "symmetric": ("--symmetric",),
     "fovea": ("--fovea", "3"),
     "no-fovea": ("--fovea", "0"),
