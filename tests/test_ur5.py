@@ -180,18 +180,21 @@ def test_yaw_takes_the_long_way_at_the_wrist_limit(robot: UR5Twin) -> None:
         assert abs(_yaw_error(robot.tcp_pose().theta, goal.theta)) < 0.02
 
 
+@pytest.mark.parametrize("nudge", [0.0, 1e-3, -1e-3], ids=["same", "nudged+", "nudged-"])
 @pytest.mark.parametrize("limit_sign", [1.0, -1.0], ids=["upper", "lower"])
 @pytest.mark.parametrize("x", [-0.2, 0.2], ids=["left", "right"])
 def test_a_move_with_no_turn_unwinds_a_wrist_at_its_limit(
-    robot: UR5Twin, limit_sign: float, x: float
+    robot: UR5Twin, limit_sign: float, x: float, nudge: float
 ) -> None:
     """A move along the table with the same yaw turns the base, so wrist 3 must wind
-    with it; next to its limit the move goes a full turn the other way instead."""
+    with it; next to its limit the move goes a full turn round instead, whichever
+    way the yaw asked differs from the wrist's by a milliradian (a wrist views
+    settled at, then a view at yaw 0: seen on the twin with q6 at -6.258)."""
     robot.move_to(ToolPose(0.0, 0.0, 0.25, 0.0))
     q = robot.joints()
     q[5] = limit_sign * (robot.cfg.joint_limit - 0.05)
     robot.move_joints(q)
-    theta = robot.tcp_pose().theta
+    theta = robot.tcp_pose().theta + nudge
     goal = ToolPose(x, 0.18, 0.25, theta)
     assert robot.reachable([goal, goal._replace(z=0.1), goal])
     robot.move_to(goal)

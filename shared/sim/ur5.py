@@ -110,10 +110,6 @@ class UR5Config:
 # -- kinematics (pure numpy) -------------------------------------------------------
 
 
-FULL_TURN_MAX = 2.0 * math.pi + 1e-6
-"""The largest tool turn about the vertical a line may make (rad): one full turn."""
-
-
 def _dh(q: float, d: float, a: float, alpha: float) -> Mat:
     cq, sq, ca, sa = math.cos(q), math.sin(q), math.cos(alpha), math.sin(alpha)
     return np.array(
@@ -401,7 +397,8 @@ class UR5Twin:
         they hold off-centre is not, so which of a jaw angle's two equals to ask
         for is the caller's choice (``robot_client.loop.CellEnvironment``). The yaw
         turns the short way or, when that would wind a wrist past its limit, a
-        full turn the other way round (the same end rotation). Raises ValueError
+        full turn further, the other way round first (the same end rotation), then
+        the same way. Raises ValueError
         for a non-finite pose or one the arm cannot reach, before anything moves.
         """
         if not all(math.isfinite(v) for v in pose):
@@ -410,10 +407,11 @@ class UR5Twin:
         r0 = self.tcp_matrix(start)[:3, :3]
         th0 = math.atan2(r0[1, 0], r0[0, 0])
         short = wrap_angle(pose.theta - th0)
-        # The other way round first; a turn of (nearly) zero has one in either sense.
+        # Then a full turn further either way, the smaller turn first. Both are needed
+        # for a turn near zero: which sense unwinds depends on the joint at its limit,
+        # not on the sign of a turn as small as the wrist's settling error.
         full = math.copysign(2.0 * math.pi, short)
-        turns = [t for t in (short, short - full, short + full) if abs(t) <= FULL_TURN_MAX]
-        for turn in turns:
+        for turn in (short, short - full, short + full):
             plan = self._plan(pose, start, turn)
             if float(np.abs(plan.joints).max()) <= self.cfg.joint_limit:
                 return plan
