@@ -176,25 +176,15 @@ class Calibration(_Section):
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
-        if self.motion.speed > self.safety.max_speed:
-            raise ValueError(
-                f"motion.speed {self.motion.speed} exceeds safety.max_speed {self.safety.max_speed}"
-            )
-        if self.motion.acceleration > self.safety.max_acceleration:
-            raise ValueError(
-                f"motion.acceleration {self.motion.acceleration} exceeds "
-                f"safety.max_acceleration {self.safety.max_acceleration}"
-            )
-        carry_speed, carry_acc = self.motion.carry()
-        if carry_speed > self.safety.max_speed:
-            raise ValueError(
-                f"motion.carry_speed {carry_speed} exceeds safety.max_speed {self.safety.max_speed}"
-            )
-        if carry_acc > self.safety.max_acceleration:
-            raise ValueError(
-                f"motion.carry_acceleration {carry_acc} exceeds "
-                f"safety.max_acceleration {self.safety.max_acceleration}"
-            )
+        for name, limit in (
+            ("speed", "max_speed"),
+            ("acceleration", "max_acceleration"),
+            ("carry_speed", "max_speed"),
+            ("carry_acceleration", "max_acceleration"),
+        ):
+            value, most = getattr(self.motion, name), getattr(self.safety, limit)
+            if value is not None and value > most:  # an unset carry value is the free one
+                raise ValueError(f"motion.{name} {value} exceeds safety.{limit} {most}")
         if self.motion.travel_z > self.safety.z_ceiling:
             raise ValueError(
                 f"motion.travel_z {self.motion.travel_z} is above safety.z_ceiling "
