@@ -173,14 +173,15 @@ def write_records(path: Path, result: EvalResult) -> None:
 
 
 def cmd_recipes(a: argparse.Namespace) -> int:
-    """Print the settings ``deictic train --task T --algo A`` resolves, with their sources."""
-    from workers.recipes import RecipeError, resolve
+    """Print the settings ``deictic train --task T --algo A [--recipe V]`` resolves, with
+    their sources, and the task's recipe variants."""
+    from workers.recipes import RecipeError, resolve, variants
 
     try:
-        cfg = resolve(a.task, a.algo, {})
+        cfg = resolve(a.task, a.algo, {}, variant=a.recipe)
     except RecipeError as err:
         raise UsageError(str(err)) from err
-    print(json.dumps(dict(cfg.recipe), indent=1))
+    print(json.dumps({**cfg.recipe, "variants": variants(a.task, a.algo)}, indent=1))
     return 0
 
 

@@ -19,6 +19,7 @@ from cli.options import (
     Parser,
     UsageError,
     add_device,
+    add_recipe_option,
     add_task_options,
     add_train_options,
     existing_file,
@@ -80,6 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc = sub.add_parser("recipes", help="print the settings a task's training recipe resolves")
     rc.add_argument("--task", type=task_name, required=True)
     rc.add_argument("--algo", choices=("deictic", "dqn"), default="deictic")
+    add_recipe_option(rc)
 
     add_serve_parser(sub)
     add_robot_parser(sub)

@@ -189,6 +189,7 @@ def add_train_options(t: argparse.ArgumentParser) -> None:
     t.add_argument("--algo", choices=("deictic", "dqn"), default="deictic")
     t.add_argument("--seed", type=non_negative_int, default=0, help="every random stream's root")
     t.add_argument("--out", type=Path, default=Path("runs/default"))
+    add_recipe_option(t)
     group = t.add_argument_group("settings (default: the task's recipe; see deictic recipes)")
     for flag, setting, kind, text in SETTING_FLAGS:
         if kind == ON_OFF:
@@ -203,6 +204,16 @@ def add_train_options(t: argparse.ArgumentParser) -> None:
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_task_options(t)
     add_device(t)
+
+
+def add_recipe_option(p: argparse.ArgumentParser) -> None:
+    """``--recipe``: a named variant of the task's recipe (``deictic recipes --task T``
+    lists them)."""
+    p.add_argument(
+        "--recipe",
+        metavar="VARIANT",
+        help="a named variant of the task's recipe (workers/recipes/<task>.<algo>.<variant>.toml)",
+    )
 
 
 def train_config(a: argparse.Namespace) -> TrainConfig:
@@ -224,6 +235,6 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
         "task_options": task_options(a),
     }
     try:
-        return resolve(a.task, a.algo, given, base)
+        return resolve(a.task, a.algo, given, base, a.recipe)
     except RecipeError as err:
         raise UsageError(str(err)) from err

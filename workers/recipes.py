@@ -8,6 +8,10 @@ settings the paper gives and which are ours::
     [settings]
     "dqn.prioritized" = { value = true, source = "paper §5.1" }
 
+A task may also have named variants, ``<task>.<algo>.<variant>.toml``, chosen with
+``deictic train --recipe <variant>``. A variant names the recipe it builds on
+(``extends = "block-align.deictic"``) and gives only the settings it changes.
+
 ``deictic train --task T`` resolves its settings as: the defaults of the
 configs, then T's recipe, then what the command line says. The run writes
 what it resolved, with the source of every value, to ``settings.json``.
@@ -86,29 +90,55 @@ class Recipe:
     settings: dict[str, Setting]
 
 
-def recipe_path(task: str, algo: str) -> Path:
-    """The recipe file ``task`` and ``algo`` use (their own, else the algorithm's)."""
+def recipe_path(task: str, algo: str, variant: str | None = None) -> Path:
+    """The recipe file ``task`` and ``algo`` use (their own, else the algorithm's), or
+    the named ``variant`` of theirs."""
+    if variant is not None:
+        return RECIPES / f"{task}.{algo}.{variant}.toml"
     own = RECIPES / f"{task}.{algo}.toml"
     return own if own.is_file() else RECIPES / f"{algo}.toml"
 
 
-def load_recipe(task: str, algo: str) -> Recipe:
-    """The recipe of ``task`` with ``algo``; RecipeError when it is malformed."""
-    path = recipe_path(task, algo)
+def variants(task: str, algo: str) -> list[str]:
+    """The names of the recipe variants ``task`` has with ``algo``."""
+    prefix = f"{task}.{algo}."
+    return sorted(p.stem[len(prefix) :] for p in RECIPES.glob(f"{prefix}*.toml"))
+
+
+def load_recipe(task: str, algo: str, variant: str | None = None) -> Recipe:
+    """The recipe of ``task`` with ``algo`` (or its ``variant``); RecipeError when it is
+    missing or malformed."""
+    path = recipe_path(task, algo, variant)
     if not path.is_file():
+        if variant is not None:
+            known = ", ".join(variants(task, algo)) or "none"
+            raise RecipeError(f"{task} has no recipe {variant!r} with {algo} (variants: {known})")
         raise RecipeError(f"no recipe for {task} with {algo} (looked for {path.name})")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise RecipeError(f"{path}: {e}") from e
-    settings = {}
+    raw = _read(path)
+    settings: dict[str, Setting] = {}
+    description = str(raw.get("description", ""))
+    if variant is not None:
+        base = recipe_path(task, algo)
+        if raw.get("extends") != base.stem:
+            raise RecipeError(f"{path}: a variant must say extends = {base.stem!r}")
+        parent = load_recipe(task, algo)
+        settings.update(parent.settings)
+    elif "extends" in raw:
+        raise RecipeError(f"{path}: only a variant (<task>.<algo>.<variant>.toml) extends")
     for name, entry in raw.get("settings", {}).items():
         if not isinstance(entry, dict) or set(entry) != {"value", "source"}:
             raise RecipeError(f"{path}: setting {name!r} needs exactly a value and a source")
         settings[name] = Setting(entry["value"], f"recipe {path.stem}: {entry['source']}")
         _check_name(name)
     found = path.stem.split(".")[0] if path.stem.count(".") else None
-    return Recipe(path.stem, found, str(raw.get("description", "")), settings)
+    return Recipe(path.stem, found, description, settings)
+
+
+def _read(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise RecipeError(f"{path}: {e}") from e
 
 
 def _leaves(config: Any, prefix: str) -> dict[str, Any]:
@@ -165,14 +195,19 @@ def defaults() -> dict[str, Setting]:
 
 
 def resolve(
-    task: str, algo: str, given: dict[str, Any], base: dict[str, Any] | None = None
+    task: str,
+    algo: str,
+    given: dict[str, Any],
+    base: dict[str, Any] | None = None,
+    variant: str | None = None,
 ) -> TrainConfig:
-    """The run's TrainConfig: defaults, then the recipe, then ``given`` (command line).
+    """The run's TrainConfig: defaults, then the recipe (or its ``variant``), then
+    ``given`` (command line).
 
     ``base`` holds fields that are not settings (out, device, threads, progress,
     task_options). The result records every resolved setting in ``recipe``.
     """
-    recipe = load_recipe(task, algo)
+    recipe = load_recipe(task, algo, variant)
     settings = defaults()
     settings.update(recipe.settings)
     for name, value in given.items():
