@@ -147,7 +147,7 @@ class SimEpisodes:
             task.scene.settle(task.objects, max_steps=240)
         # The task's success test reads which object the fingers hold.
         touching = [b for b in task.objects if task.gripper.contacts(b)]
-        task.held = touching[0] if touching and task.gripper.holding() else None
+        task.hold(touching[0] if touching and task.gripper.holding() else None)
         reward, done = task.reward()
         return StepOutcome(reward, done, done and reward > 0)
 

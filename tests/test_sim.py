@@ -136,6 +136,32 @@ def test_block_align_oracle(stage: int) -> None:
     assert res.mean_steps <= 3.0
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_block_align_oracle_places_where_it_meant_to_wherever_the_hand_took_the_block(
+    seed: int,
+) -> None:
+    """On the arm the held block waits at the view pose, not above where it lay. The
+    place the oracle picks must not depend on that: the view pose once sat over every
+    target and the oracle gave up on them (benchmarks/carry_speed.py, 1 scene in 10)."""
+    task = BlockAlign(BlockAlignConfig(stage=8))
+    try:
+        task.reset(seed=seed)
+        pick_action = task.oracle()
+        task.step(pick_action)
+        assert task.held is not None and task.held_from is not None
+        assert (
+            math.hypot(task.held_from[0] - pick_action.x, task.held_from[1] - pick_action.y) < 0.01
+        )
+        meant = task.oracle()
+        assert meant.effector == "place"
+        c = task.scene.client
+        _, quat = c.getBasePositionAndOrientation(task.held)
+        c.resetBasePositionAndOrientation(task.held, [meant.x, meant.y, 0.35], quat)
+        assert task.oracle() == meant
+    finally:
+        task.close()
+
+
 def test_same_seed_same_scene_and_split_streams() -> None:
     a, b = BlockAlign(), BlockAlign()
     try:

@@ -190,10 +190,15 @@ class BlockAlign(SimTask):
             for dist, (ux, uy) in ((length + GAP, (-s, c)), (w + SIDE_GAP, (c, s))):
                 for sign in (1, -1):
                     cands.append((pb[0] + sign * dist * ux, pb[1] + sign * dist * uy, yb))
-        pm, _ = self.scene.pose(self.objects[mover])
+        if self.held == self.objects[mover] and self.held_from is not None:
+            mx, my = self.held_from  # wherever the arm has taken it to look, it lay there
+        else:
+            p, _ = self.scene.pose(self.objects[mover])
+            mx, my = float(p[0]), float(p[1])
         inside = [t for t in cands if abs(t[0]) <= half and abs(t[1]) <= half]
-        # Targets where the mover lies now are no good; keep the rest in order.
-        return [t for t in inside if math.hypot(t[0] - pm[0], t[1] - pm[1]) > 0.06]
+        # Targets where the mover lies (or lay, before the pick) are no good; keep the
+        # rest in order.
+        return [t for t in inside if math.hypot(t[0] - mx, t[1] - my) > 0.06]
 
     def oracle(self) -> Action:
         if self.held is None:

@@ -190,6 +190,9 @@ class SimTask:
         self.initial_poses: list[tuple[float, float, float]] = []
         """(x, y, yaw) each object was spawned at, this episode."""
         self.held: int | None = None
+        self.held_from: tuple[float, float] | None = None
+        """(x, y) the held object was lifted from: where it lay, wherever the hand has
+        taken it since (:meth:`hold`)."""
         self._held_below = 0.0
         self._grasp_theta: float | None = None
         """The jaw angle (rad) of the last pick or place of what is held: the grasp."""
@@ -326,11 +329,19 @@ class SimTask:
         if pick(self.robot, ToolPose(a.x, a.y, z, a.theta), self.primitive):
             touching = [b for b in self.objects if self.gripper.contacts(b)]
             if touching:
-                self.held = touching[0]
+                self.hold(touching[0])
                 self._grasp_theta = self.gripper.tcp_pose().theta
                 self._held_below = z - support_height(hm, a.x, a.y, a.theta, self.footprint)
                 return
         self.gripper.open()
+
+    def hold(self, body: int | None) -> None:
+        """Record what the fingers hold (None: nothing); a newly held object's (x, y) now
+        is kept in :attr:`held_from`."""
+        if body is not None and body != self.held:
+            p, _ = self.scene.pose(body)
+            self.held_from = (float(p[0]), float(p[1]))
+        self.held = body
 
     def _place(self, hm: Heightmap, a: Action) -> None:
         z = place_height(hm, a.x, a.y, a.theta, self._held_below, self.footprint)
