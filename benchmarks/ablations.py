@@ -48,6 +48,8 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "symmetric": ("--symmetric",),
     "fovea": ("--fovea", "3"),
     "no-fovea": ("--fovea", "0"),
+    "demos-recipe": ("--recipe", "demos"),
+    "workers2": ("--workers", "2"),
 }
 """Flags each variant adds to the task's recipe (the recipe's own value where it has one:
 the paper tasks' recipes already learn from 12 demonstrations per stage)."""
