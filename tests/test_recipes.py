@@ -62,6 +62,8 @@ def test_a_variant_keeps_its_base_settings_and_says_where_each_came_from() -> No
 def test_an_unknown_variant_is_refused_with_the_known_ones() -> None:
     with pytest.raises(RecipeError, match="variants: demos"):
         load_recipe("block-align", "deictic", "nope")
+    with pytest.raises(RecipeError, match="lower-case letters"):
+        load_recipe("block-align", "deictic", "../../block-align.deictic")
     a = build_parser().parse_args(["train", "--task", "stack-3", "--recipe", "demos"])
     with pytest.raises(UsageError, match="no recipe 'demos'.*variants: none"):
         train_config(a)

@@ -23,6 +23,7 @@ Settings are dotted names of :class:`workers.train.TrainConfig` fields:
 
 from __future__ import annotations
 
+import re
 import tomllib
 from dataclasses import dataclass, fields, is_dataclass, replace
 from pathlib import Path
@@ -33,6 +34,7 @@ from workers.curriculum import CurriculumConfig
 from workers.train import TrainConfig
 
 RECIPES = Path(__file__).with_name("recipes")
+VARIANT_NAME = re.compile(r"[a-z0-9][a-z0-9-]*")
 
 PAPER_DEFAULTS = {
     "eps_start": "paper §2.2 (1.0, linear decay)",
@@ -94,6 +96,10 @@ def recipe_path(task: str, algo: str, variant: str | None = None) -> Path:
     """The recipe file ``task`` and ``algo`` use (their own, else the algorithm's), or
     the named ``variant`` of theirs."""
     if variant is not None:
+        if not VARIANT_NAME.fullmatch(variant):
+            raise RecipeError(
+                f"a recipe variant's name is lower-case letters, digits and -: {variant!r}"
+            )
         return RECIPES / f"{task}.{algo}.{variant}.toml"
     own = RECIPES / f"{task}.{algo}.toml"
     return own if own.is_file() else RECIPES / f"{algo}.toml"
