@@ -120,14 +120,15 @@ def load_recipe(task: str, algo: str, variant: str | None = None) -> Recipe:
             known = ", ".join(variants(task, algo)) or "none"
             raise RecipeError(f"{task} has no recipe {variant!r} with {algo} (variants: {known})")
         raise RecipeError(f"no recipe for {task} with {algo} (looked for {path.name})")
-    raw = _read(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise RecipeError(f"{path}: {e}") from e
     settings: dict[str, Setting] = {}
-    description = str(raw.get("description", ""))
     if variant is not None:
-        base = recipe_path(task, algo)
-        if raw.get("extends") != base.stem:
-            raise RecipeError(f"{path}: a variant must say extends = {base.stem!r}")
         parent = load_recipe(task, algo)
+        if raw.get("extends") != parent.name:
+            raise RecipeError(f"{path}: a variant must say extends = {parent.name!r}")
         settings.update(parent.settings)
     elif "extends" in raw:
         raise RecipeError(f"{path}: only a variant (<task>.<algo>.<variant>.toml) extends")
@@ -137,14 +138,7 @@ def load_recipe(task: str, algo: str, variant: str | None = None) -> Recipe:
         settings[name] = Setting(entry["value"], f"recipe {path.stem}: {entry['source']}")
         _check_name(name)
     found = path.stem.split(".")[0] if path.stem.count(".") else None
-    return Recipe(path.stem, found, description, settings)
-
-
-def _read(path: Path) -> dict[str, Any]:
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise RecipeError(f"{path}: {e}") from e
+    return Recipe(path.stem, found, str(raw.get("description", "")), settings)
 
 
 def _leaves(config: Any, prefix: str) -> dict[str, Any]:
