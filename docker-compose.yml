@@ -70,6 +70,8 @@ services:
       - block-align
       - --checkpoint-every
       - "500"
+      # A restarted learner continues from its run state (state.safetensors).
+      - --resume
       - --no-progress
       - --out
       - /checkpoints/block-align

@@ -32,9 +32,10 @@ from pathlib import Path
 import numpy as np
 import run_dirs
 from paper_tasks import TASKS
-from run_dirs import deictic_cmd, read_csv, saved_figure, stage_reached, t_interval, write_csv
+from run_dirs import deictic_cmd, groups, saved_figure, stage_reached, t_interval
 
 from shared.seeding import SPAN, STREAMS
+from shared.tables import read_csv, write_csv
 from shared.tasks import task_layout
 
 VARIANTS: dict[str, tuple[str, ...]] = {
@@ -139,8 +140,7 @@ def run_one(task: str, variant: str, seed: int, a: argparse.Namespace) -> dict[s
 
 def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
     out = []
-    for task, variant in sorted({(str(r["task"]), str(r["variant"])) for r in rows}):
-        mine = [r for r in rows if (r["task"], r["variant"]) == (task, variant)]
+    for (task, variant), mine in groups(rows, "task", "variant"):
         m, lo, hi = t_interval([float(str(r["test_success"])) for r in mine])
         reached = [r for r in mine if r["steps_to_figure"] is not None]
         steps = [float(str(r["steps_to_figure"])) for r in reached]

@@ -40,14 +40,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import run_dirs
-from run_dirs import (
-    deictic_cmd,
-    plot_curves,
-    read_csv,
-    stage_reached,
-    t_interval,
-    write_csv,
-)
+from run_dirs import across_seeds, deictic_cmd, groups, plot_curves, stage_reached
+
+from shared.tables import read_csv, write_csv
 
 
 @dataclass(frozen=True)
@@ -183,22 +178,15 @@ def run_one(cond: str, arm: str, seed: int, a: argparse.Namespace) -> list[dict[
 
 def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
     out = []
-    keys = sorted({(str(r["condition"]), str(r["arm"]), str(r["test"])) for r in rows})
-    for cond, arm, test in keys:
-        mine = [r for r in rows if (r["condition"], r["arm"], r["test"]) == (cond, arm, test)]
+    for (cond, arm, test), mine in groups(rows, "condition", "arm", "test"):
         vals = [float(str(r["success"])) for r in mine]
-        m, lo, hi = t_interval(vals)
         sds = [float(str(r["late_validation_sd"])) for r in mine if r["late_validation_sd"]]
         out.append(
             {
                 "condition": cond,
                 "arm": arm,
                 "test": test,
-                "seeds": len(mine),
-                "mean": round(m, 4),
-                "t95_low": round(lo, 4),
-                "t95_high": round(hi, 4),
-                "min_seed": round(min(vals), 4),
+                **across_seeds(vals),
                 "episodes_per_seed": mine[0]["episodes"],
                 "max_late_validation_sd": round(max(sds), 4) if sds else None,
             }
@@ -213,7 +201,7 @@ def plot(cond: str, runs: Path, arms: list[str], seeds: list[int], out: Path) ->
 
 
 def ship(rows: list[dict[str, object]], runs: Path) -> dict[str, object]:
-    """Ship the table1 deictic policy chosen on validation as shared/policies/block-align,
+    """Ship the table1 deictic policy chosen on validation as shared/shipped_policies/block-align,
     its card holding its test figures; returns the card."""
     seeds = sorted({int(str(r["seed"])) for r in rows if r["condition"] == "table1"})
     best = {
@@ -253,7 +241,9 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2, help="runs at once (one core each)")
     ap.add_argument("--eval-only", action="store_true", help="test finished runs; train none")
     ap.add_argument(
-        "--ship", action="store_true", help="ship table1's deictic policy in shared/policies"
+        "--ship",
+        action="store_true",
+        help="ship table1's deictic policy in shared/shipped_policies",
     )
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)

@@ -26,14 +26,13 @@ import time
 from pathlib import Path
 from typing import Any, cast
 
-from run_dirs import write_csv
-
 from robot_client.calibration import Calibration, load_calibration
 from robot_client.loop import CellEnvironment, LoopConfig, run_loop
 from robot_client.sim_backend import make_sim_cell
 from shared.api import ActionChoice, ActResponse, Effector
-from shared.footprint import pick_height, place_height, support_height
+from shared.footprint import held_below, pick_height, place_height
 from shared.heightmap import Heightmap
+from shared.tables import write_csv
 from shared.tasks.sim_task import SimTask
 
 SIM = Path(__file__).resolve().parents[1] / "robot_client" / "calibration.sim.toml"
@@ -41,7 +40,7 @@ SIM = Path(__file__).resolve().parents[1] / "robot_client" / "calibration.sim.to
 
 class OracleServer:
     """The task's oracle as a policy server: its action, with the heights the server's
-    footprint gives (server/policy.py), and the held object's depth below the TCP."""
+    footprint gives (server/scoring.py), and the held object's depth below the TCP."""
 
     def __init__(self, task: SimTask) -> None:
         self.task = task
@@ -53,7 +52,7 @@ class OracleServer:
         a, fp = self.task.oracle(), self.task.footprint
         if a.effector == "pick":
             z = pick_height(hm, a.x, a.y, a.theta, fp)
-            self.held_below = max(z - support_height(hm, a.x, a.y, a.theta, fp), 0.0)
+            self.held_below = held_below(hm, a.x, a.y, a.theta, z, fp)
         else:
             z = place_height(hm, a.x, a.y, a.theta, self.held_below, fp)
         best = ActionChoice(

@@ -28,7 +28,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from compose_harness import OUT, compose_stack, docker_engine, run  # noqa: E402
-from run_dirs import saved_figure, write_csv  # noqa: E402
+from run_dirs import saved_figure  # noqa: E402
+
+from shared.tables import write_csv  # noqa: E402
 
 FIGURE_S = 15 * 60
 """The compose issue's bar: stage 3 within 15 minutes with 3 workers."""

@@ -16,7 +16,6 @@ paths' latency against the number of actions, 100 to 51,200 (``sweep.csv``,
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import platform
 import time
@@ -30,7 +29,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from run_dirs import saved_figure, write_csv  # noqa: E402
+from run_dirs import saved_figure  # noqa: E402
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 from shared.heightmap import HeightmapContract, centred_origin  # noqa: E402
@@ -39,6 +38,7 @@ from shared.learning.dense import DenseDeicticQ, dense_network  # noqa: E402
 from shared.learning.device import resolve_device  # noqa: E402
 from shared.learning.networks import ConvConfig, DeicticQNet  # noqa: E402
 from shared.learning.qmodels import DeicticQ, StateBatch  # noqa: E402
+from shared.tables import write_csv  # noqa: E402
 
 
 def timings(
@@ -169,11 +169,12 @@ def main() -> None:
     err, dense_flops, crop_flops = m["max_rel_err"], m["dense_flops"], m["crop_flops"]
     swept = sweep(a, device, sync) if a.sweep else None
     roof = matmul_flops(device)
-    with open(a.out / "decision_latency.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["path", "rep", "ms"])
-        w.writerows(["dense", i, round(t, 3)] for i, t in enumerate(d_ms))
-        w.writerows(["crop", i, round(t, 3)] for i, t in enumerate(c_ms))
+    reps = [
+        {"path": path, "rep": i, "ms": round(t, 3)}
+        for path, ms in (("dense", d_ms), ("crop", c_ms))
+        for i, t in enumerate(ms)
+    ]
+    write_csv(a.out / "decision_latency.csv", reps, ("path", "rep", "ms"))
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.boxplot([d_ms, c_ms], tick_labels=["dense", "crop-and-batch"], orientation="horizontal")
     ax.set_xscale("log")

@@ -30,7 +30,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from run_dirs import saved_figure, write_csv
+from run_dirs import saved_figure
+
+from shared.tables import write_csv
 
 OBSERVATIONS = ("fast", "stitched")
 

@@ -29,15 +29,15 @@ from dataclasses import replace
 from pathlib import Path
 
 import torch
-from run_dirs import write_csv
 
 from shared.abstraction import HistoryTracker
 from shared.heightmap import HeightmapContract
+from shared.learning.action_selection import QPolicy
 from shared.learning.checkpoint import load_model
-from shared.learning.policy import QPolicy
 from shared.learning.qmodels import retarget
 from shared.learning.spec import evaluator
 from shared.sim.gripper import GripperConfig
+from shared.tables import write_csv
 from shared.tasks import make_task
 from workers.evaluate import rollout
 

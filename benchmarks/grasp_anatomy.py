@@ -4,7 +4,7 @@ For each checkpoint, plays greedy episodes on the ``test`` stream at one stage
 and sorts each episode's first successful pick by the side its jaws close
 across (the block's short or long side) and by whether it is square to that
 side (within 8 degrees) or turned (a neighbouring lattice orientation, 11.25 or
-22.5 degrees away). The issue-12 finding in docs/benchmarks.md: with k = 1 the
+22.5 degrees away). The issue-12 finding in docs/notebook/benchmarks.md: with k = 1 the
 abstract state after a pick is the gripper bit alone, so V' is the same for
 every grasp, square or turned, and the policy cannot learn to prefer the
 square one once the lattice is fine enough to offer both (stage 6 on).
@@ -17,7 +17,6 @@ Writes ``grasp_anatomy.csv`` under ``--out`` and prints one JSON object last.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import math
 from collections import Counter
@@ -28,11 +27,12 @@ import torch
 from shared.abstraction import HistoryTracker
 from shared.episode import PassiveObserver, Step, run_episode
 from shared.heightmap import HeightmapContract
+from shared.learning.action_selection import QPolicy
 from shared.learning.checkpoint import load_model
-from shared.learning.policy import QPolicy
 from shared.learning.qmodels import retarget
 from shared.learning.spec import evaluator
 from shared.seeding import episode_seed
+from shared.tables import write_csv
 from shared.tasks import make_task
 from shared.tasks.base import Observation
 from shared.tasks.block_align import BlockAlign
@@ -105,10 +105,7 @@ def main() -> None:
             "success": counts["success"] / a.episodes,
             "turned_first_grasps": turned / a.episodes,
         }
-    with (a.out / "grasp_anatomy.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(a.out / "grasp_anatomy.csv", rows)
     print(json.dumps({"stage": a.stage, "episodes": a.episodes, **head}))
 
 

@@ -16,7 +16,6 @@ prints one JSON object of the headline figures as its last line.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import platform
 import time
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.tables import read_csv, write_csv
 from workers.curves import plot_mean_std
 from workers.recipes import resolve
 from workers.train import train
@@ -68,8 +68,7 @@ def run_one(run: Run) -> RunResult:
     settings["eval_episodes"] = run.eval_episodes
     where = {"seed": run.seed, "out": run.out, "device": "cpu", "threads": 1, "progress": False}
     res = train(resolve(f"grid-disk-{run.size}", run.algo, settings, where))  # the task's recipe
-    with open(run.out / "eval.csv") as f:
-        rows = list(csv.DictReader(f))
+    rows = read_csv(run.out / "eval.csv")
     return RunResult(
         run.curve,
         run.seed,
@@ -117,25 +116,31 @@ def main() -> None:
         results = list(pool.map(run_one, runs))
 
     results.sort(key=lambda r: (r.curve, r.seed))
-    with open(a.out / "curves.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["curve", "seed", "episode", "greedy_success"])
-        for r in results:
-            w.writerows([r.curve, r.seed, e, s] for e, s in zip(r.episode, r.success, strict=True))
+    points = [
+        {"curve": r.curve, "seed": r.seed, "episode": e, "greedy_success": s}
+        for r in results
+        for e, s in zip(r.episode, r.success, strict=True)
+    ]
+    write_csv(a.out / "curves.csv", points, ("curve", "seed", "episode", "greedy_success"))
 
     # A run that never reaches the target counts as the whole budget (a lower bound).
     hits: dict[str, list[int]] = {}
     misses: dict[str, int] = {}
-    with open(a.out / "summary.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["curve", "seed", "episodes_to_90", "final_greedy_success", "wall_s"])
-        for r in results:
-            hit = episodes_to(r.episode, r.success, TARGET)
-            w.writerow(
-                [r.curve, r.seed, "" if hit is None else hit, r.success[-1], round(r.wall_s, 1)]
-            )
-            hits.setdefault(r.curve, []).append(a.episodes if hit is None else hit)
-            misses[r.curve] = misses.get(r.curve, 0) + (hit is None)
+    summary = []
+    for r in results:
+        hit = episodes_to(r.episode, r.success, TARGET)
+        summary.append(
+            {
+                "curve": r.curve,
+                "seed": r.seed,
+                "episodes_to_90": "" if hit is None else hit,
+                "final_greedy_success": r.success[-1],
+                "wall_s": round(r.wall_s, 1),
+            }
+        )
+        hits.setdefault(r.curve, []).append(a.episodes if hit is None else hit)
+        misses[r.curve] = misses.get(r.curve, 0) + (hit is None)
+    write_csv(a.out / "summary.csv", summary)
 
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for name in hits:

@@ -38,29 +38,20 @@ from typing import Any
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from run_dirs import deictic_cmd, read_csv, write_csv  # noqa: E402
+from run_dirs import deictic_cmd  # noqa: E402
 from server_harness import make_checkpoint  # noqa: E402
 from server_latency import PS, SHAPE, TOKEN, scene, served  # noqa: E402
 
 from shared.api import act_request  # noqa: E402
+from shared.api_client import ApiClient, ApiClientConfig  # noqa: E402
 from shared.heightmap import centred_origin  # noqa: E402
 from shared.learning.dqn import DQNConfig  # noqa: E402
 from shared.learning.replay import ReplayBuffer  # noqa: E402
-from shared.policy_client import PolicyClient, PolicyClientConfig  # noqa: E402
+from shared.procfs import resident_mb, status_kb  # noqa: E402
+from shared.tables import read_csv, write_csv  # noqa: E402
 
 MB = 1024 * 1024
 JSON = {"content-type": "application/json"}
-
-
-def status_kb(pid: int, field: str) -> int:
-    """A ``/proc/<pid>/status`` field in kB (VmRSS, VmHWM), 0 if the process is gone."""
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    except OSError:
-        pass
-    return 0
 
 
 def tree(pid: int) -> list[int]:
@@ -99,11 +90,11 @@ def server_memory(tmp: Path, requests: int) -> list[dict[str, Any]]:
     for name, start, more in arms:
         with (
             served(start, 2, 1) as server,
-            PolicyClient(PolicyClientConfig(server.url, timeout=120.0, token=TOKEN)) as client,
+            ApiClient(ApiClientConfig(server.url, timeout=120.0, token=TOKEN)) as client,
             httpx.Client(base_url=server.url, timeout=60.0) as http,
         ):
             time.sleep(1.0)
-            idle = status_kb(server.pid, "VmRSS")
+            idle = resident_mb(server.pid)
             versions = [client.policy().version]
             for ck in [None, *more]:
                 if ck is not None:
@@ -114,9 +105,9 @@ def server_memory(tmp: Path, requests: int) -> list[dict[str, Any]]:
             kept = len(client.policy().history)
             rows.append({
                 "what": f"server, {name}",
-                "idle_rss_mb": round(idle / 1024, 1),
-                "peak_rss_mb": round(status_kb(server.pid, "VmHWM") / 1024, 1),
-                "end_rss_mb": round(status_kb(server.pid, "VmRSS") / 1024, 1),
+                "idle_rss_mb": idle,
+                "peak_rss_mb": resident_mb(server.pid, peak=True),
+                "end_rss_mb": resident_mb(server.pid),
                 "versions": len(set(versions)),
                 "kept": kept,
             })  # fmt: skip

@@ -32,17 +32,11 @@ from pathlib import Path
 
 import numpy as np
 import run_dirs
-from run_dirs import (
-    deictic_cmd,
-    plot_curves,
-    read_csv,
-    stage_reached,
-    t_interval,
-    write_csv,
-)
+from run_dirs import across_seeds, deictic_cmd, groups, plot_curves, stage_reached
 
 from shared.net import free_port, wait_ready
 from shared.seeding import SPAN, STREAMS
+from shared.tables import read_csv, write_csv
 from workers.evaluate import wilson_interval
 
 
@@ -191,19 +185,13 @@ def runs_of(task: str, a: argparse.Namespace) -> Path:
 
 def summarise(rows: list[dict[str, object]]) -> list[dict[str, object]]:
     out = []
-    for task, arm in sorted({(str(r["task"]), str(r["arm"])) for r in rows}):
-        mine = [r for r in rows if (r["task"], r["arm"]) == (task, arm)]
+    for (task, arm), mine in groups(rows, "task", "arm"):
         vals = [float(str(r["success"])) for r in mine]
-        m, lo, hi = t_interval(vals)
         out.append(
             {
                 "task": task,
                 "arm": arm,
-                "seeds": len(mine),
-                "mean": round(m, 4),
-                "t95_low": round(lo, 4),
-                "t95_high": round(hi, 4),
-                "min_seed": round(min(vals), 4),
+                **across_seeds(vals),
                 "trials_per_seed": mine[0]["trials"],
                 "paper": TASKS[task].figure,
                 "source": TASKS[task].source,
@@ -220,7 +208,7 @@ def plot(task: str, runs: Path, seeds: dict[str, list[int]], out: Path) -> None:
 
 
 def ship(task: str, rows: list[dict[str, object]], runs: Path) -> dict[str, object]:
-    """Ship the deictic policy of the seed best on validation as shared/policies/<task>,
+    """Ship the deictic policy of the seed best on validation as shared/shipped_policies/<task>,
     its card holding that run's test figures."""
     mine = [r for r in rows if (r["task"], r["arm"]) == (task, "deictic")]
     pick = max(

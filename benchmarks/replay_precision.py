@@ -23,9 +23,10 @@ import tempfile
 from dataclasses import replace
 from pathlib import Path
 
-from run_dirs import t_interval, write_csv
+from run_dirs import t_interval
 
 from shared.learning.replay import MAP_PRECISIONS, ReplayBuffer
+from shared.tables import write_csv
 from workers.recipes import resolve
 from workers.train import train
 

@@ -29,7 +29,6 @@ slope, a high-water mark flattens).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import random
@@ -44,6 +43,8 @@ import numpy as np
 from run_dirs import deictic_cmd, saved_figure
 
 from shared.net import free_port
+from shared.procfs import resident_mb
+from shared.tables import write_csv
 
 RUN = "deictic/rmem"
 ARMS = ("shm-kills", "shm-steady", "shm-arena2", "shm-graceful", "kills")
@@ -87,13 +88,6 @@ def role_worker(a: argparse.Namespace) -> None:
     s.close()  # the graceful arm: the router hears the session end
 
 
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise RuntimeError(f"no VmRSS for {pid}")
-
-
 def spawn_role(
     a: argparse.Namespace, role: str, port: int, shm: bool, index: int = 0
 ) -> subprocess.Popen:
@@ -134,7 +128,10 @@ def run_arm(arm: str, a: argparse.Namespace, rng: random.Random) -> list[tuple[f
         while (now := time.monotonic()) - t0 < a.duration_s:
             if router.poll() is not None:
                 raise RuntimeError(f"the router exited {router.returncode}")
-            samples.append((round(now - t0, 1), round(rss_mb(router.pid), 2)))
+            rss = resident_mb(router.pid, digits=2)
+            if rss is None:
+                raise RuntimeError(f"no VmRSS for {router.pid}")
+            samples.append((round(now - t0, 1), rss))
             if arm != "shm-steady" and now >= next_kill:
                 i = rng.randrange(len(workers))
                 workers[i].send_signal(signal.SIGTERM if arm == "shm-graceful" else signal.SIGKILL)
@@ -196,11 +193,8 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     rng = random.Random(a.seed)
     curves = {arm: run_arm(arm, a, rng) for arm in a.arms}
-    with (a.out / "memory.csv").open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["arm", "t_s", "rss_mb"])
-        for arm, s in curves.items():
-            w.writerows((arm, t, r) for t, r in s)
+    rows = [{"arm": arm, "t_s": t, "rss_mb": r} for arm, s in curves.items() for t, r in s]
+    write_csv(a.out / "memory.csv", rows, ("arm", "t_s", "rss_mb"))
     plot(a.out / "memory.png", curves)
     result = {arm: summarise(s) for arm, s in curves.items()}
     config = {k: v for k, v in vars(a).items() if k not in ("role", "port", "index", "shm")}

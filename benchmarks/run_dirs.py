@@ -1,4 +1,4 @@
-"""What the learning benchmarks share: resumable run directories, intervals, CSVs.
+"""What the learning benchmarks share: resumable run directories, intervals, figures.
 
 A run is one ``deictic train`` in its own directory. :func:`train` runs it unless
 ``train.json`` says it finished (``--resume`` continues an interrupted one), so a
@@ -8,7 +8,6 @@ Imported by the benchmarks (run as scripts, this directory is on ``sys.path``).
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import math
@@ -16,10 +15,12 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+from shared.tables import read_csv
 
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 """Two-sided 95% Student t quantiles by degrees of freedom (seeds - 1)."""
@@ -74,20 +75,6 @@ def kept_result(done: Path, episodes: int, policy: str) -> dict[str, object] | N
     return None
 
 
-def read_csv(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def write_csv(path: Path, rows: Sequence[Mapping[str, object]]) -> None:
-    if not rows:
-        return
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-
-
 def t_interval(values: Sequence[float], rate: bool = True) -> tuple[float, float, float]:
     """(mean, low, high): a 95% t-interval across seeds (a point with one seed), kept
     within [0, 1] for a ``rate`` (a success rate), not for a difference of two."""
@@ -96,6 +83,30 @@ def t_interval(values: Sequence[float], rate: bool = True) -> tuple[float, float
         return m, m, m
     h = T95[min(len(values) - 1, max(T95))] * statistics.stdev(values) / math.sqrt(len(values))
     return (m, max(m - h, 0.0), min(m + h, 1.0)) if rate else (m, m - h, m + h)
+
+
+def across_seeds(values: Sequence[float]) -> dict[str, object]:
+    """One arm's success rates over its seeds, for a summary row: how many seeds, the
+    mean with its 95% t-interval (:func:`t_interval`) and the worst seed, rounded."""
+    m, lo, hi = t_interval(values)
+    return {
+        "seeds": len(values),
+        "mean": round(m, 4),
+        "t95_low": round(lo, 4),
+        "t95_high": round(hi, 4),
+        "min_seed": round(min(values), 4),
+    }
+
+
+def groups(
+    rows: Sequence[dict[str, object]], *columns: str
+) -> list[tuple[tuple[str, ...], list[dict[str, object]]]]:
+    """``rows`` grouped by their values in ``columns`` (as text), the groups sorted."""
+
+    def key(r: dict[str, object]) -> tuple[str, ...]:
+        return tuple(str(r[c]) for c in columns)
+
+    return [(k, [r for r in rows if key(r) == k]) for k in sorted({key(r) for r in rows})]
 
 
 def stage_reached(d: Path) -> tuple[int, dict[int, int], float]:
@@ -177,11 +188,11 @@ def plot_curves(
 
 
 def ship_policy(d: Path, task: str, seed: int, test: dict[str, object]) -> dict[str, object]:
-    """Ship run ``d``'s ``best.safetensors`` as ``shared/policies/<task>.safetensors`` with a
-    card: what its metadata, ``settings.json`` and ``best.json`` say, then ``test`` (the
-    run's held-out figures); returns the card."""
+    """Ship run ``d``'s ``best.safetensors`` as ``shared/shipped_policies/<task>.safetensors``
+    with a card: what its metadata, ``settings.json`` and ``best.json`` say, then ``test``
+    (the run's held-out figures); returns the card."""
     from shared.learning.checkpoint import read_checkpoint, with_card
-    from shared.policies import POLICY_DIR
+    from shared.shipped_policies import POLICY_DIR
 
     meta = read_checkpoint(d / "best.safetensors")[1]
     settings = json.loads((d / "settings.json").read_text())

@@ -23,7 +23,6 @@ requests/s at each of those concurrencies (``sweep.csv``, ``sweep.png``).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
@@ -46,17 +45,18 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from shared.api import act_request  # noqa: E402
+from shared.api_client import ApiClient, ApiClientConfig  # noqa: E402
 from shared.heightmap import centred_origin  # noqa: E402
 from shared.learning.checkpoint import load_model  # noqa: E402
 from shared.learning.dense import DenseDeicticQ  # noqa: E402
 from shared.learning.qmodels import DeicticQ, StateBatch  # noqa: E402
 from shared.net import free_port, wait_ready  # noqa: E402
-from shared.policy_client import PolicyClient, PolicyClientConfig  # noqa: E402
 
 # The tests' checkpoint factory, so the benchmark serves the kind of file the tests do.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from run_dirs import write_csv  # noqa: E402
 from server_harness import PS, make_checkpoint  # noqa: E402
+
+from shared.tables import write_csv  # noqa: E402
 
 SHAPE = (100, 100)
 TOKEN = "bench-token"
@@ -229,7 +229,7 @@ def main() -> None:
 
     with (
         served(tmp / "a.safetensors", a.threads, a.max_batch) as server,
-        PolicyClient(PolicyClientConfig(server.url, timeout=60.0, token=TOKEN)) as client,
+        ApiClient(ApiClientConfig(server.url, timeout=60.0, token=TOKEN)) as client,
     ):
         url = server.url
         info = client.policy()
@@ -264,11 +264,9 @@ def main() -> None:
     load_after = os.getloadavg()
 
     a.out.mkdir(parents=True, exist_ok=True)
-    with open(a.out / "server_latency.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["phase", "i", "ms"])
-        for phase, xs in (("forward", base), ("c1", c1), ("c8", c8), ("swap", during)):
-            w.writerows([phase, i, round(x, 3)] for i, x in enumerate(xs))
+    phases = (("forward", base), ("c1", c1), ("c8", c8), ("swap", during))
+    rows = [{"phase": p, "i": i, "ms": round(x, 3)} for p, xs in phases for i, x in enumerate(xs)]
+    write_csv(a.out / "server_latency.csv", rows, ("phase", "i", "ms"))
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.boxplot(
         [base, c1, c8, during],

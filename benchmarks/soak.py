@@ -3,7 +3,7 @@
 The stack of ``docker-compose.yml``, on loopback: a ``deictic router``, a
 ``deictic learner`` (checkpointing, pushing each checkpoint to the policy
 server), N ``deictic worker`` processes kept alive by the launcher's own
-:class:`workers.launch.Supervisor`, and a ``deictic serve`` policy server. All
+:class:`workers.launch.WorkerSupervisor`, and a ``deictic serve`` policy server. All
 are separate processes, so each can be killed alone. Meanwhile:
 
 - workers get SIGKILL at random moments (exponential gaps); the supervisor
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import json
 import os
 import random
@@ -45,14 +44,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.net import free_port
-from shared.policy_client import PolicyClient, PolicyClientConfig, PolicyServerError
+from shared.api_client import ApiClient, ApiClientConfig, PolicyServerError
+from shared.net import free_port, wait_for
+from shared.procfs import resident_mb
+from shared.tables import read_csv, write_csv
 from shared.tasks import make_task
 from workers.audit import Fault, audit, read_learner, read_ledgers
-from workers.launch import RestartPolicy, Supervisor, WorkerSpec, worker_command, worker_seed
+from workers.launch import RestartPolicy, WorkerSpec, WorkerSupervisor, worker_command, worker_seed
 
 TICK = os.sysconf("SC_CLK_TCK")
-PAGE = os.sysconf("SC_PAGE_SIZE")
 STARTED = re.compile(r"worker (\S+) started \(pid (\d+)\)")
 RUN = "soak"
 
@@ -142,15 +142,6 @@ class Report:
     ok_memory_within_10pct: bool = False
 
 
-def rss_mb(pid: int) -> float | None:
-    """Resident memory of a live process, None when it is gone or a zombie."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    return None if fields[0] == "Z" else int(fields[21]) * PAGE / 2**20
-
-
 def deictic() -> list[str]:
     return [sys.executable, "-m", "cli.main"]
 
@@ -193,7 +184,7 @@ class Stack:
                 "--connect", self.endpoint, "--run", RUN, "--out", str(self.learner_dir),
                 "--episodes", "100000000", "--eval-every", "0",
                 "--checkpoint-every", str(c.checkpoint_every), "--no-tensorboard",
-                "--no-progress", "--publish-to", self.url,
+                "--resume", "--no-progress", "--publish-to", self.url,
                 "--publish-token-file", str(self.token_file),
                 *(("--no-curriculum", "--stage", str(c.stage)) if c.stage else ()),
             ],
@@ -221,23 +212,14 @@ class Stack:
         with (self.dir / "supervisor.log").open("a") as f:
             f.write(line + "\n")
 
-    def supervisor(self) -> Supervisor:
+    def supervisor(self) -> WorkerSupervisor:
         specs = []
         for i in range(self.cfg.workers):
             wid = f"w{i}"
             cmd = worker_command(self.endpoint, RUN, wid, worker_seed(self.cfg.seed, i))
             cmd += ["--ledger", str(self.dir / f"{wid}.ledger.csv")]
             specs.append(WorkerSpec(wid, cmd, self.dir / f"{wid}.log"))
-        return Supervisor(specs, RestartPolicy(), say=self.say)
-
-
-def wait_for(what: str, cond: Any, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.2)
-    raise RuntimeError(f"timed out waiting for {what}")
+        return WorkerSupervisor(specs, RestartPolicy(), say=self.say)
 
 
 def clients(
@@ -250,7 +232,7 @@ def clients(
 
     def client(k: int) -> None:
         rng = random.Random(k)
-        with PolicyClient(PolicyClientConfig(stack.url, timeout=30.0)) as c:
+        with ApiClient(ApiClientConfig(stack.url, timeout=30.0)) as c:
             while not stop.is_set():
                 with lock:
                     req.sent += 1
@@ -277,7 +259,7 @@ def soak(cfg: SoakConfig) -> Report:
     stop = threading.Event()
     memory: list[tuple[float, str, int, float]] = []
     rng = random.Random(cfg.seed)
-    sup: Supervisor | None = None
+    sup: WorkerSupervisor | None = None
     try:
         stack.router()
         time.sleep(1.0)
@@ -285,14 +267,14 @@ def soak(cfg: SoakConfig) -> Report:
         sup = stack.supervisor()
         sup.start()
         ckpt = stack.learner_dir / "checkpoint.safetensors"
-        wait_for("the learner's first checkpoint", ckpt.is_file, 300)
+        wait_for("the learner's first checkpoint", ckpt.is_file, 300, every=0.2)
         stack.server()
-        with PolicyClient(PolicyClientConfig(stack.url, timeout=5.0)) as probe:
-            wait_for("the policy server", lambda: _alive(probe), 120)
+        with ApiClient(ApiClientConfig(stack.url, timeout=5.0)) as probe:
+            wait_for("the policy server", lambda: _alive(probe), 120, every=0.2)
         threads = clients(stack, cfg, stop, req)
         for t in threads:
             t.start()
-        manager = PolicyClient(PolicyClientConfig(stack.url, timeout=30.0, token=stack.token))
+        manager = ApiClient(ApiClientConfig(stack.url, timeout=30.0, token=stack.token))
         t0 = time.monotonic()
         next_kill = t0 + rng.expovariate(1 / cfg.worker_kill_mean_s)
         next_rollback = t0 + cfg.rollback_every_s
@@ -303,13 +285,13 @@ def soak(cfg: SoakConfig) -> Report:
             time.sleep(1.0)
             wall = time.time()
             for name, p in list(stack.procs.items()):
-                mb = rss_mb(p.pid)
+                mb = resident_mb(p.pid, digits=None)
                 if mb is not None:
                     memory.append((wall, name, p.pid, mb))
             with stack.lock:
                 workers = dict(stack.worker_pids)
             for wid, pid in workers.items():
-                mb = rss_mb(pid)
+                mb = resident_mb(pid, digits=None)
                 if mb is not None:
                     memory.append((wall, wid, pid, mb))
             frac = (now - t0) / cfg.duration_s
@@ -365,8 +347,8 @@ def soak(cfg: SoakConfig) -> Report:
             ]
             return audit(published, read_learner(stack.learner_dir / "episodes.csv"), faults)
 
-        with contextlib.suppress(RuntimeError):  # what is still missing is reported below
-            wait_for("the learner's books to balance", lambda: books().lost == 0, 60)
+        with contextlib.suppress(TimeoutError):  # what is still missing is reported below
+            wait_for("the learner's books to balance", lambda: books().lost == 0, 60, every=0.2)
         books_now = books()
         names = ("published", "received", "accepted_twice", "recovered", "lost_in_flight", "lost")
         for name in names:
@@ -400,7 +382,7 @@ def soak(cfg: SoakConfig) -> Report:
             except subprocess.TimeoutExpired:
                 stack.procs[name].kill()
         time.sleep(1.0)
-        rep.orphans = sorted(pid for pid in stack.seen_pids if rss_mb(pid) is not None)
+        rep.orphans = sorted(pid for pid in stack.seen_pids if resident_mb(pid) is not None)
         rep.worker_tracebacks = sum(
             (stack.dir / f"w{i}.log").read_text(errors="replace").count("Traceback")
             for i in range(cfg.workers)
@@ -429,7 +411,7 @@ def soak(cfg: SoakConfig) -> Report:
     return rep
 
 
-def _alive(c: PolicyClient) -> bool:
+def _alive(c: ApiClient) -> bool:
     try:
         c.policy()
         return True
@@ -453,11 +435,6 @@ def _first_publish_after(stack: Stack, wid: str, killed: float, before: int) -> 
     return min(after) - killed if after else None
 
 
-def _learner_rows(stack: Stack) -> list[dict[str, str]]:
-    with (stack.learner_dir / "episodes.csv").open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def _replay_lost(stack: Stack, faults: list[Fault]) -> int:
     """Accepted by the killed learner after the checkpoint its successor restored."""
     log = (stack.dir / "learner.log").read_text(errors="replace")
@@ -465,15 +442,14 @@ def _replay_lost(stack: Stack, faults: list[Fault]) -> int:
     kills = [f.time for f in faults if f.what == "kill -9 learner"]
     if not kills:
         return 0
-    rows = [r for r in _learner_rows(stack) if r["outcome"] == "accepted"]
+    rows = [r for r in read_csv(stack.learner_dir / "episodes.csv") if r["outcome"] == "accepted"]
     before = [r for r in rows if float(r["time"]) <= kills[0]]
     restored_at = saved[-1] if saved else 0
     return sum(int(r["episode"]) > restored_at for r in before)
 
 
 def _ingest_errors(stack: Stack) -> int:
-    with (stack.learner_dir / "learner.csv").open(newline="") as f:
-        rows = list(csv.DictReader(f))
+    rows = read_csv(stack.learner_dir / "learner.csv")
     # The counters restart with each learner process: add each run's last value.
     total, prev = 0, 0
     for r in rows:
@@ -484,7 +460,7 @@ def _ingest_errors(stack: Stack) -> int:
     return total + prev
 
 
-def _version(c: PolicyClient) -> str:
+def _version(c: ApiClient) -> str:
     """The version (content digest) the server serves now."""
     try:
         return c.policy().version
@@ -509,8 +485,7 @@ def _growth(memory: list[tuple[float, str, int, float]]) -> dict[str, float]:
 def _learner_growth(stack: Stack) -> float:
     """The last learner's resident memory net of its replay rows (learner.csv), at the
     end against a third into its life: the replay fills by design, anything else leaks."""
-    with (stack.learner_dir / "learner.csv").open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r.get("rss_mb")]
+    rows = [r for r in read_csv(stack.learner_dir / "learner.csv") if r.get("rss_mb")]
     starts = [
         i for i in range(1, len(rows)) if float(rows[i]["wall_s"]) < float(rows[i - 1]["wall_s"])
     ]
@@ -521,30 +496,27 @@ def _learner_growth(stack: Stack) -> float:
 
 
 def _write_memory(path: Path, memory: list[tuple[float, str, int, float]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(("time", "process", "pid", "rss_mb"))
-        w.writerows((round(t, 1), n, p, round(m, 1)) for t, n, p, m in memory)
+    rows = [
+        {"time": round(t, 1), "process": n, "pid": p, "rss_mb": round(m, 1)}
+        for t, n, p, m in memory
+    ]
+    write_csv(path, rows, ("time", "process", "pid", "rss_mb"))
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default=SoakConfig.task)
     ap.add_argument("--workers", type=int, default=SoakConfig.workers)
-    ap.add_argument("--duration", type=float, default=SoakConfig.duration_s)
-    ap.add_argument("--worker-kill-mean", type=float, default=SoakConfig.worker_kill_mean_s)
+    ap.add_argument("--duration", dest="duration_s", type=float, default=SoakConfig.duration_s)
+    ap.add_argument(
+        "--worker-kill-mean",
+        dest="worker_kill_mean_s",
+        type=float,
+        default=SoakConfig.worker_kill_mean_s,
+    )
     ap.add_argument("--stage", type=int, default=SoakConfig.stage)
     ap.add_argument("--out", type=Path, default=SoakConfig.out)
-    a = ap.parse_args()
-    cfg = SoakConfig(
-        task=a.task,
-        workers=a.workers,
-        duration_s=a.duration,
-        worker_kill_mean_s=a.worker_kill_mean,
-        stage=a.stage,
-        out=a.out,
-    )
+    cfg = SoakConfig(**vars(ap.parse_args()))  # each flag's dest is a SoakConfig field
     cfg.out.mkdir(parents=True, exist_ok=True)
     rep = soak(cfg)
     doc = {"config": {**asdict(cfg), "out": str(cfg.out)}, **asdict(rep)}

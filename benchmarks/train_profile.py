@@ -22,7 +22,6 @@ stepped by its oracle, no learning. Writes ``train_profile.csv`` and
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
@@ -35,9 +34,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from shared.profiling import Sections  # noqa: E402
+from shared.tables import write_csv  # noqa: E402
 from shared.tasks import make_task  # noqa: E402
 from workers.recipes import resolve  # noqa: E402
-from workers.train import Trainer  # noqa: E402
+from workers.train import open_task, play_episode, start  # noqa: E402
 
 NESTED = {
     "select": ("value",),
@@ -110,29 +110,27 @@ def main() -> None:
         {"out": a.out / "run", "progress": False, "threads": a.threads, "task_options": options},
     )
     baseline = bare_env_steps_per_s(a.task, {**options, "rotated_lattice": cfg.dense}, a.steps)
-    trainer = Trainer(cfg)
+    core, log = start(cfg)
+    task = open_task(core)
     try:
-        while not trainer.ready_to_learn():  # fill replay past learning_starts, untimed
-            trainer.episode(1.0)
-            trainer.episodes_done += 1
+        while not core.ready_to_learn():  # fill replay past learning_starts, untimed
+            core.add_episode(play_episode(core, task, 1.0).summary.success, watched=False)
         sections = Sections()
-        trainer.profile(sections)
-        start_steps, start_updates = trainer.env_steps, trainer.dqn.updates
+        core.profile(sections)
+        task.sections = sections
+        start_steps, start_updates = core.env_steps, core.updates
         t0 = time.perf_counter()
-        while trainer.env_steps - start_steps < a.steps:
-            trainer.episode(a.eps)
-            trainer.episodes_done += 1
+        while core.env_steps - start_steps < a.steps:
+            core.add_episode(play_episode(core, task, a.eps).summary.success, watched=False)
         wall = time.perf_counter() - t0
-        steps = trainer.env_steps - start_steps
-        updates = trainer.dqn.updates - start_updates
-        n_actions = trainer.spec.lattice.size
+        steps = core.env_steps - start_steps
+        updates = core.updates - start_updates
+        n_actions = core.spec.lattice.size
     finally:
-        trainer.close()
+        task.close()
+        log.close()
     rows = rows_of(sections, steps, wall)
-    with open(a.out / "train_profile.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(a.out / "train_profile.csv", rows)
     fig, ax = plt.subplots(figsize=(7, 4))
     names = [str(r["section"]) for r in rows]
     ax.barh(names, [float(r["ms_per_step"]) for r in rows])  # type: ignore[arg-type]

@@ -19,7 +19,6 @@ and, with ``--shared-memory-too``, on in every session, for the ratio.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import subprocess
 import sys
@@ -32,9 +31,10 @@ import zenoh
 from shared.learning.dqn import DQNConfig
 from shared.learning.replay import Transitions
 from shared.net import free_port
+from shared.tables import write_csv
+from workers.config import TrainConfig
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig
-from workers.train import TrainConfig
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import TransitionsMeta, encode_transitions
 
@@ -128,7 +128,7 @@ def baseline(out: Path, n: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         updates = 30
         for _ in range(updates):
-            lrn._update()
+            lrn.update()
         return insert_rate, updates / (time.perf_counter() - t0)
     finally:
         lrn.close()
@@ -199,10 +199,7 @@ def main() -> None:
             r["ratio_to_baseline"] = round(r["transitions_per_s"] / insert_rate, 3)
             rows.append(r)
             print(json.dumps(r), file=sys.stderr)
-    with open(a.out / "transport.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(a.out / "transport.csv", rows)
     plain = [r for r in rows if not r["shared_memory"]]
     shm_rows = {r["producers"]: r for r in rows if r["shared_memory"]}
     best = max(plain, key=lambda r: r["transitions_per_s"])

@@ -25,7 +25,9 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from run_dirs import deictic_cmd, read_csv, saved_figure, write_csv
+from run_dirs import deictic_cmd, saved_figure
+
+from shared.tables import read_csv, write_csv
 
 
 def train_cmd(a: argparse.Namespace, out: Path, workers: int) -> list[str]:

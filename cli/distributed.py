@@ -16,10 +16,17 @@ from functools import wraps
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cli.options import UsageError, non_negative_int, positive_float, positive_int, train_config
+from cli.options import (
+    UsageError,
+    add_config_flags,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    train_config,
+)
 
 if TYPE_CHECKING:
-    from workers.train import TrainConfig, TrainResult
+    from workers.config import TrainConfig
 
 DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
@@ -39,12 +46,7 @@ def usage_errors(cmd: Callable[..., int]) -> Callable[..., int]:
 
 def _add_cadence(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", default="default", help="run name: the <run> of deictic/<run>/...")
-    p.add_argument(
-        "--publish-every", type=positive_int, default=20, help="K: updates between weight publishes"
-    )
-    p.add_argument(
-        "--checkpoint-every", type=positive_int, default=500, help="M: updates between checkpoints"
-    )
+    add_learner_cadence(p)
     p.add_argument(
         "--spi",
         type=positive_float,
@@ -61,12 +63,14 @@ def add_train_distributed_args(p: argparse.ArgumentParser) -> None:
         help="actor processes around an embedded learner and Zenoh router (0: one process)",
     )
     p.add_argument("--port", type=non_negative_int, default=0, help="router port (0: a free one)")
-    p.add_argument(
-        "--publish-every", type=positive_int, default=20, help="K: updates between weight publishes"
-    )
-    p.add_argument(
-        "--checkpoint-every", type=positive_int, default=500, help="M: updates between checkpoints"
-    )
+    add_learner_cadence(p)
+
+
+def add_learner_cadence(p: argparse.ArgumentParser) -> None:
+    """The learner's flagged settings (K, M), derived from ``LearnerConfig``'s fields."""
+    from workers.config import LearnerConfig
+
+    add_config_flags(p, LearnerConfig)
 
 
 def add_security(p: argparse.ArgumentParser, router: bool) -> None:
@@ -142,7 +146,6 @@ def add_learner_args(p: argparse.ArgumentParser) -> None:
         "--connect", action="append", help="be a client of a router (zenohd) here (repeatable)"
     )
     _add_cadence(p)
-    p.add_argument("--no-resume", action="store_true", help="ignore a learner state in --out")
     p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard scalars")
     p.add_argument("--publish-to", help="policy server URL to push each checkpoint to")
     p.add_argument("--publish-token-file", type=Path, help="file holding that server's token")
@@ -180,22 +183,6 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
     add_security(p, router=False)
 
 
-def _summary(res: TrainResult) -> str:
-    return json.dumps(
-        {
-            "out": str(res.out),
-            "checkpoint": str(res.checkpoint),
-            **res.final_eval.to_dict(),
-            "env_steps": res.env_steps,
-            "updates": res.updates,
-            "wall_s": round(res.wall_s, 2),
-            "episodes_done": res.episodes,
-            "interrupted": res.interrupted,
-            "solved": res.solved,
-        }
-    )
-
-
 def _rate(a: argparse.Namespace, cfg: TrainConfig) -> Any:
     from workers.rate_limit import RateLimitConfig
 
@@ -208,8 +195,8 @@ def _rate(a: argparse.Namespace, cfg: TrainConfig) -> Any:
 @usage_errors
 def cmd_train_workers(a: argparse.Namespace, cfg: TrainConfig) -> int:
     """``deictic train --workers N``: learner, loopback router and N worker processes."""
+    from workers.config import LearnerConfig
     from workers.launch import LaunchConfig, launch
-    from workers.learner import LearnerConfig
     from workers.transport import TransportConfig
 
     lcfg = LearnerConfig(
@@ -221,7 +208,7 @@ def cmd_train_workers(a: argparse.Namespace, cfg: TrainConfig) -> int:
         tensorboard=True,
     )
     res = launch(LaunchConfig(lcfg, a.workers, a.port))
-    print(_summary(res))
+    print(json.dumps(res.summary()))
     return 130 if res.interrupted else 0  # as the one-process run
 
 
@@ -237,7 +224,7 @@ def _publisher(
         if not token_file.is_file():
             raise ValueError(f"no such token file: {token_file}")
         token = token_file.read_text().strip()
-    from shared.policy_client import publish_checkpoint
+    from shared.api_client import publish_checkpoint
 
     return url, publish_checkpoint, token
 
@@ -246,7 +233,8 @@ def _publisher(
 def cmd_learner(a: argparse.Namespace) -> int:
     """``deictic learner``: the learner as a service for workers on other hosts."""
     cfg = train_config(a)
-    from workers.learner import LearnerConfig, run_learner
+    from workers.config import LearnerConfig
+    from workers.learner import run_learner
     from workers.transport import TransportConfig
 
     security = security_from(a)
@@ -270,12 +258,11 @@ def cmd_learner(a: argparse.Namespace) -> int:
         publish_every=a.publish_every,
         checkpoint_every=a.checkpoint_every,
         rate=_rate(a, cfg),
-        resume=not a.no_resume,
         tensorboard=not a.no_tensorboard,
         publish=_publisher(a.publish_to, a.publish_token_file),
     )
     res = run_learner(lcfg)
-    print(_summary(res))
+    print(json.dumps(res.summary()))
     return 130 if res.interrupted else 0
 
 

@@ -38,25 +38,14 @@ def cmd_train(a: argparse.Namespace) -> int:
         raise UsageError(str(err)) from err
     finally:
         signal.signal(signal.SIGTERM, previous)
-    summary = {
-        "out": str(res.out),
-        "checkpoint": str(res.checkpoint),
-        "best": None if res.best is None else str(res.best),
-        **res.final_eval.to_dict(),
-        "env_steps": res.env_steps,
-        "updates": res.updates,
-        "wall_s": round(res.wall_s, 2),
-        "episodes_done": res.episodes,
-        "interrupted": res.interrupted,
-        "solved": res.solved,
-    }
+    summary = res.summary()
     print(json.dumps(summary))
     return 130 if res.interrupted else 0
 
 
 def cmd_render(a: argparse.Namespace) -> int:
     from shared.abstraction import HistoryTracker
-    from shared.learning.policy import OraclePolicy
+    from shared.learning.action_selection import OraclePolicy
     from shared.tasks import make_task
     from workers.render import render_episode
 
@@ -84,9 +73,9 @@ def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[Policy, int]:
     """The greedy policy of ``--checkpoint``, fitted to ``task``; and its k."""
     import torch
 
+    from shared.learning.action_selection import QPolicy
     from shared.learning.checkpoint import CheckpointError, load_model
     from shared.learning.device import resolve_device
-    from shared.learning.policy import QPolicy
     from shared.learning.qmodels import ContractError, retarget
     from shared.learning.spec import evaluator
 
@@ -110,7 +99,7 @@ def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[Policy, int]:
 
 def cmd_eval(a: argparse.Namespace) -> int:
     from shared.abstraction import HistoryTracker
-    from shared.learning.policy import OraclePolicy
+    from shared.learning.action_selection import OraclePolicy
     from shared.tasks import make_task
     from workers.evaluate import rollout
 

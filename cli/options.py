@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 from shared.tasks import TASKS
 
 if TYPE_CHECKING:
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
 EXIT_USAGE = 2
 
@@ -49,16 +49,6 @@ def number(
 positive_int = number(int, "a positive integer", 1)
 positive_float = number(float, "a number > 0", math.nextafter(0.0, 1.0))
 non_negative_int = number(int, "an integer >= 0", 0)
-unit_float = number(float, "a number in [0, 1]", 0.0, 1.0)
-non_negative_float = number(float, "a number >= 0", 0.0)
-
-
-def fovea_spacing(text: str) -> int:
-    """An argparse type: 0 (no foveated patch) or a sample spacing >= 2."""
-    v = int(non_negative_int(text))
-    if v == 1:
-        raise argparse.ArgumentTypeError("expected 0 (off) or a spacing >= 2, got 1")
-    return v
 
 
 def task_name(text: str) -> str:
@@ -111,8 +101,9 @@ def task_options(a: argparse.Namespace) -> dict[str, object]:
 
 
 def shipped_checkpoint(task: str) -> Path:
-    """The policy shipped for ``task`` (shared/policies); UsageError naming those there are."""
-    from shared.policies import shipped_policy
+    """The policy shipped for ``task`` (shared/shipped_policies); UsageError naming those
+    there are."""
+    from shared.shipped_policies import shipped_policy
 
     try:
         return shipped_policy(task)
@@ -125,58 +116,41 @@ def add_device(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
 
 
-def replay_precision(text: str) -> str:
-    from shared.learning.replay import MAP_PRECISIONS
+def setting_flags() -> list[Any]:
+    """The recipe settings that have a flag (workers.config.TrainConfig's fields)."""
+    from workers.recipes import setting_specs
 
-    if text not in MAP_PRECISIONS:
-        raise argparse.ArgumentTypeError(f"expected one of {', '.join(MAP_PRECISIONS)}")
-    return text
+    return [s for s in setting_specs().values() if s.meta.flag or s.meta.switch]
 
 
-ON_OFF = "on/off"
-"""A setting flag that is a switch: --x turns it on, --no-x off."""
+def add_config_flags(p: argparse.ArgumentParser, cls: type) -> None:
+    """A flag for each flagged setting of config ``cls`` that is not a recipe setting (the
+    learner's cadence), with the field's default and docstring."""
+    from shared.settings import own_flags
 
-SETTING_FLAGS: tuple[tuple[str, str, Any, str], ...] = (
-    ("--episodes", "episodes", positive_int, "training episodes"),
-    ("--k", "k", int, "abstract-state history (Eq. 3): 1 or 2"),
-    ("--eval-every", "eval_every", non_negative_int, "episodes between greedy evals"),
-    ("--eval-episodes", "eval_episodes", positive_int, "validation episodes per eval"),
-    ("--eps-start", "eps_start", unit_float, "initial exploration rate"),
-    ("--prioritized", "dqn.prioritized", ON_OFF, "prioritized replay (0.6, 0.4, 1e-6)"),
-    ("--double", "dqn.double", ON_OFF, "double DQN targets"),
-    ("--value-target", "dqn.value_target", ON_OFF, "targets r + gamma V'(f(s')) (paper §4)"),
-    ("--batch-size", "dqn.batch_size", positive_int, "transitions per update"),
-    ("--lr", "dqn.lr", positive_float, "Adam learning rate"),
-    ("--replay-maps", "dqn.replay_maps", replay_precision, "float32, or float16: half the bytes"),
-    ("--min-patch-height", "min_patch_height", non_negative_float, "height heuristic (m); 0: off"),
-    ("--hand-mask", "hand_mask", ON_OFF, "only picks with an empty hand and places holding"),
-    ("--eta", "hierarchy_eta", unit_float, "Q1'/Q2' hierarchy: share of positions Q2' sees"),
-    ("--dense", "dense", ON_OFF, "exact dense evaluation (rotated lattice, valid convs)"),
-    ("--symmetric", "symmetric", ON_OFF, "Q' invariant to a half turn of the patch (gripper)"),
-    ("--fovea", "fovea", fovea_spacing, "M: also a foveated patch, samples M px apart (0: off)"),
-    ("--curriculum", "curriculum", ON_OFF, "advance through the task's stages as each is solved"),
-    ("--stage-threshold", "curriculum.threshold", unit_float, "watched success that ends a stage"),
-    ("--stage-window", "curriculum.window", positive_int, "watched episodes in that window"),
-    ("--last-stage", "curriculum.last_stage", positive_int, "stop the curriculum at this stage"),
-    ("--stage-greedy-every", "curriculum.greedy_every", non_negative_int, "watch every n-th"),
-    (
-        "--off-lattice-from",
-        "curriculum.off_lattice_from",
-        non_negative_int,
-        "objects off the lattice from this stage on (0: never)",
-    ),
-    ("--demos", "demos", non_negative_int, "oracle demonstration episodes per stage (DQfD)"),
-    ("--demo-pretrain", "demo_pretrain", non_negative_int, "updates on demos before acting"),
-    ("--demo-margin", "dqn.demo.margin", non_negative_float, "large-margin loss's margin l"),
-    ("--demo-weight", "dqn.demo.weight", non_negative_float, "large-margin loss's weight; 0: off"),
-    ("--stop-after", "stop_after", non_negative_int, "stop after n final-stage evals pass"),
-    ("--stop-success", "stop_success", unit_float, "validation success they must reach"),
-)
-"""(flag, recipe setting it overrides, argparse type or ON_OFF, help)."""
+    for spec in own_flags(cls):
+        kind = _argument_type(spec)
+        p.add_argument(str(spec.meta.flag), type=kind, default=spec.default, help=spec.help)
+
+
+def _flag(spec: Any) -> str:
+    return str(spec.meta.switch or spec.meta.flag)
 
 
 def _dest(flag: str) -> str:
     return flag.lstrip("-").replace("-", "_")
+
+
+def _argument_type(spec: Any) -> Callable[[str], Any]:
+    """An argparse type from a setting's own parser (its ValueError is the message)."""
+
+    def parse(text: str) -> Any:
+        try:
+            return spec.parse(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    return parse
 
 
 def add_train_options(t: argparse.ArgumentParser) -> None:
@@ -191,15 +165,16 @@ def add_train_options(t: argparse.ArgumentParser) -> None:
     t.add_argument("--out", type=Path, default=Path("runs/default"))
     add_recipe_option(t)
     group = t.add_argument_group("settings (default: the task's recipe; see deictic recipes)")
-    for flag, setting, kind, text in SETTING_FLAGS:
-        if kind == ON_OFF:
-            group.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
+    for spec in setting_flags():
+        text = f"{spec.help} [{spec.name}]"
+        if spec.kind is bool or spec.meta.switch:
+            group.add_argument(_flag(spec), action=argparse.BooleanOptionalAction, help=text)
         else:
-            group.add_argument(flag, type=kind, help=f"{text} [{setting}]")
+            group.add_argument(_flag(spec), type=_argument_type(spec), help=text)
     t.add_argument(
         "--resume",
         action="store_true",
-        help="continue the run in --out from its last saved progress (one process)",
+        help="continue the run in --out from its saved state (state.safetensors)",
     )
     t.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_task_options(t)
@@ -221,9 +196,9 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
     from workers.recipes import RecipeError, resolve
 
     given = {
-        setting: getattr(a, _dest(flag))
-        for flag, setting, _, _ in SETTING_FLAGS
-        if getattr(a, _dest(flag), None) is not None
+        spec.name: getattr(a, _dest(_flag(spec)))
+        for spec in setting_flags()
+        if getattr(a, _dest(_flag(spec)), None) is not None
     }
     base = {
         "seed": a.seed,

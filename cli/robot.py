@@ -141,7 +141,7 @@ def run_robot(a: argparse.Namespace) -> int:
     from robot_client.robotiq import GripperError
     from robot_client.safety import MotionAborted, SafetyError
     from robot_client.ur_backend import URConnectionError
-    from shared.policy_client import PolicyServerError
+    from shared.api_client import PolicyServerError
 
     try:
         result = run_cell(cfg, cal)

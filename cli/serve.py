@@ -22,7 +22,8 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--task",
-        help="serve the policy shipped for this task (shared/policies) when no --checkpoint",
+        help="serve the policy shipped for this task (shared/shipped_policies) when no"
+        " --checkpoint",
     )
     s.add_argument(
         "--policy",
@@ -60,7 +61,7 @@ def run_serve(a: argparse.Namespace) -> int:
     from cli.options import UsageError, shipped_checkpoint
     from server.app import create_app
     from server.observability import configure_json_logging
-    from server.policy import PolicyRejected
+    from server.scoring import PolicyRejected
     from server.serving import build_state
     from server.settings import ServerSettings
 

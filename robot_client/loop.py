@@ -6,7 +6,7 @@ training, the actors and evaluation use, with three robot-side roles:
 - :class:`CellEnvironment`, the cell as an ``Environment``: ``reset`` resets
   the scene (the :class:`Episodes` judge), opens the gripper and looks;
   ``step`` executes one pick or place and looks again;
-- :class:`ServerPolicy`, the policy server as a ``Policy``: it asks
+- :class:`RemotePolicy`, the policy server as a ``Policy``: it asks
   ``POST /v1/act`` and carries the ``state_token`` of each executed answer;
 - :class:`StepLog`, an ``Observer`` that writes the step and episode rows and
   calls the ``on_step`` hook (the step pictures).
@@ -53,10 +53,9 @@ from robot_client.cell import CellRobot
 from shared.abstraction import AbstractState, HistoryTracker
 from shared.api import MAX_TOP_K, ActionChoice, ActResponse
 from shared.episode import Decision, Step, run_episode
-from shared.geometry import equivalent_theta
 from shared.heightmap import Heightmap
 from shared.lattice import Action
-from shared.primitives import PrimitiveConfig, pick, place
+from shared.primitives import PrimitiveConfig, carry_angle, pick, place, waypoints
 from shared.robot import ToolPose
 from shared.stitching import View, stitch
 from shared.tasks.base import Observation, StepResult
@@ -80,7 +79,7 @@ class Episodes(Protocol):
 
 
 class PolicyServer(Protocol):
-    """The policy server, as the loop sees it (``PolicyClient``)."""
+    """The policy server, as the loop sees it (``ApiClient``)."""
 
     def act(
         self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
@@ -163,19 +162,13 @@ OnStep = Callable[[StepRecord, Heightmap, ActResponse], None]
 """A hook seeing each step's row, the heightmap it acted on and the server's answer."""
 
 
-def primitive_waypoints(pose: ToolPose, cfg: PrimitiveConfig) -> tuple[ToolPose, ...]:
-    """The TCP poses a pick or place at ``pose`` visits: above, at, above (shared.primitives)."""
-    above = pose._replace(z=max(cfg.travel_z, pose.z + cfg.approach))
-    return (above, pose, above)
-
-
 def run_primitive(robot: CellRobot, effector: str, pose: ToolPose, cfg: PrimitiveConfig) -> None:
     """Check every waypoint against the safety limits, then pick or place at ``pose``.
 
     Checking the whole path first means a grasp below the z floor is refused
     before the arm moves to the approach pose, not half way through.
     """
-    for p in primitive_waypoints(pose, cfg):
+    for p in waypoints(pose, cfg):
         robot.safety.check_pose(p)
     robot.check_motion()
     if effector == "pick":
@@ -289,12 +282,10 @@ class CellEnvironment:
         """
         if action.z is None:
             raise ValueError(f"the cell needs the height z of {action} (the server gives it)")
-        if holding and self._grasp_theta is not None:
-            thetas: tuple[float, ...] = (equivalent_theta(action.theta, self._grasp_theta),)
-        else:
-            now = self.robot.tcp_pose().theta
-            near = equivalent_theta(action.theta, now)
-            thetas = (near, near - math.copysign(math.pi, near - now))
+        now = self.robot.tcp_pose().theta
+        grasp = self._grasp_theta if holding else None
+        near = carry_angle(action.theta, now, grasp)  # the rule the simulator trains with
+        thetas = (near,) if grasp is not None else (near, near - math.copysign(math.pi, near - now))
         return tuple(ToolPose(action.x, action.y, action.z, t) for t in thetas)
 
     def can_execute(self, action: Action, holding: bool) -> bool:
@@ -313,7 +304,7 @@ class CellEnvironment:
         if abs(action.x) > self._half or abs(action.y) > self._half:
             return None
         for pose in self.tool_poses(action, holding):
-            if self.robot.can_reach(primitive_waypoints(pose, self.primitive)):
+            if self.robot.can_reach(waypoints(pose, self.primitive)):
                 self._checked = (action, holding, pose)
                 return pose
         return None
@@ -357,7 +348,7 @@ class CellEnvironment:
         return StepResult(nxt, outcome.reward, outcome.done, truncated, info)
 
 
-class ServerPolicy:
+class RemotePolicy:
     """The policy server as a ``shared.episode.Policy``.
 
     It asks for ``top_k`` ranked actions and chooses the best the cell can execute
@@ -447,7 +438,7 @@ def run_loop(
     on_step: OnStep | None = None,
 ) -> LoopResult:
     """Run ``cfg.episodes`` episodes of the policy ``server`` at the cell ``env``."""
-    policy = ServerPolicy(server, cfg.top_k, env.can_execute)
+    policy = RemotePolicy(server, cfg.top_k, env.can_execute)
     # The server keeps f_k(s) in its state token; locally only the gripper state
     # (k = 1) is tracked, which needs no patch.
     tracker = HistoryTracker(k=1, crop_size=1)

@@ -8,11 +8,12 @@ episodes and judges each one (:class:`OperatorEpisodes`).
 
 from __future__ import annotations
 
-import csv
 import sys
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
+
+from shared.tables import write_csv
 
 if TYPE_CHECKING:
     from PIL import Image
@@ -66,20 +67,10 @@ class OperatorEpisodes:
         return StepOutcome(1.0 if solved else 0.0, solved, solved)
 
 
-def _write_csv(path: Path, rows: list[Any]) -> None:
-    if not rows:
-        return
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=[fl.name for fl in fields(rows[0])])
-        w.writeheader()
-        for r in rows:
-            w.writerow(asdict(r))
-
-
 def write_outputs(out: Path, result: LoopResult) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    _write_csv(out / "steps.csv", result.steps)
-    _write_csv(out / "episodes.csv", result.episodes)
+    write_csv(out / "steps.csv", result.steps)
+    write_csv(out / "episodes.csv", result.episodes)
 
 
 class StepPictures:
@@ -145,9 +136,9 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
     of the backends when a run must stop.
     """
     from robot_client.loop import CellEnvironment, LoopConfig, run_loop
-    from shared.policy_client import PolicyClient, PolicyClientConfig
+    from shared.api_client import ApiClient, ApiClientConfig
 
-    policy = PolicyClient(PolicyClientConfig(cfg.server))
+    policy = ApiClient(ApiClientConfig(cfg.server))
     on_step = StepPictures(cfg.out, cfg.gif) if cfg.out is not None else None
     try:
         if cfg.backend == "sim":

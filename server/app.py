@@ -21,7 +21,7 @@ from server.errors import install_error_handlers
 from server.middleware import BodyLimit, RequestMetrics
 from server.observability import Metrics
 from server.openapi import install_openapi
-from server.routes import act, health, policy
+from server.routes import act, health, versions
 from server.serving import ServerState, build_state
 from server.settings import ServerSettings
 from server.supervision import monitor
@@ -49,18 +49,18 @@ def create_app(settings: ServerSettings, state: ServerState | None = None) -> Fa
         loop = asyncio.get_running_loop()
         # The default policy's directory is the store directory's top: probing it probes the store.
         root = s.store_of().files
-        watch = monitor(loop, s.supervisor, s.metrics, root, settings.monitor_interval_s)
-        s.supervisor.spawn("monitor", watch)
+        watch = monitor(loop, s.health, s.metrics, root, settings.monitor_interval_s)
+        s.health.spawn("monitor", watch)
         try:
             yield
         finally:
-            await anyio.to_thread.run_sync(s.supervisor.shutdown)
+            await anyio.to_thread.run_sync(s.health.shutdown)
             s.close()
 
     app = FastAPI(
         title="deictic policy server", version="1", description=DESCRIPTION, lifespan=lifespan
     )
-    routers = (health.router, act.router, policy.router)
+    routers = (health.router, act.router, versions.router)
     install_error_handlers(app, metrics, routers)
     app.add_middleware(
         BodyLimit,

@@ -17,7 +17,7 @@ from typing import Annotated
 from anyio import CapacityLimiter
 from fastapi import Depends, Query, Request
 
-from server.policy import ServedModel
+from server.scoring import ServedModel
 from server.serving import ServerState
 from server.settings import ServerSettings
 from shared.api import POLICY_NAME, ApiError

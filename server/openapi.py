@@ -16,7 +16,7 @@ from fastapi.openapi.utils import get_openapi
 from numpy.typing import NDArray
 from pydantic import BaseModel
 
-from server.policy import ActInput
+from server.scoring import ActInput
 from shared.api import ActRequest, ActUpload, act_request
 from shared.heightmap import world_to_pixel
 

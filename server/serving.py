@@ -4,7 +4,7 @@ Start-up, ``PUT /v1/policy`` and ``POST /v1/policy/rollback`` all change the
 serving policy through :meth:`ServerState.install`, under one lock: the store
 moves (on disk first, with a store directory), the gauges follow and one log
 line says what serves now. An upload is validate-then-swap: the checkpoint is
-loaded, checked and probed (``server.policy.load_policy``) and its heightmap
+loaded, checked and probed (``server.scoring.load_policy``) and its heightmap
 contract compared with the serving one before anything changes, so a refused
 file, or one the store cannot write, leaves all as it was.
 
@@ -32,11 +32,11 @@ from typing import Literal
 import torch
 
 from server.observability import Metrics
-from server.policy import PolicyRejected, ServedModel, load_policy
+from server.scoring import PolicyRejected, Runtime, ServedModel, load_policy
 from server.settings import ServerSettings
 from server.state_token import StateTokenCodec
 from server.store import NoPreviousVersion, PolicyStore, StoreError, VersionDir
-from server.supervision import Supervisor
+from server.supervision import HealthMonitor
 from shared.api import POLICY_NAME, ApiError, PolicyInfo, PolicyList
 from shared.learning.device import resolve_device
 
@@ -83,7 +83,7 @@ class ServerState:
     act_token: str | None
     swap_lock: threading.RLock = field(default_factory=threading.RLock)
     """Held from validation to swap, so uploads and rollbacks (of any policy) run one at a time."""
-    supervisor: Supervisor = field(default_factory=Supervisor)
+    health: HealthMonitor = field(default_factory=HealthMonitor)
     """Faults of the server's parts and its threads, for /readyz."""
 
     def store_of(self, name: str | None = None) -> PolicyStore:
@@ -116,14 +116,10 @@ class ServerState:
     def load(self, raw: bytes, name: str | None = None) -> ServedModel:
         """Validate checkpoint bytes into a policy (not yet serving); PolicyRejected if bad."""
         serial = self.store_of(name).next_serial()
-        return load_policy(
-            raw,
-            serial,
-            self.device,
-            self.gate,
-            max_batch=self.settings.max_batch,
-            on_pass=self.metrics.batch_states.observe,
+        runtime = Runtime(
+            self.device, self.gate, self.settings.max_batch, self.metrics.batch_states.observe
         )
+        return load_policy(raw, serial, runtime)
 
     def install(
         self, policy: ServedModel | None, raw: bytes | None = None, name: str | None = None
@@ -147,10 +143,10 @@ class ServerState:
                     store.swap(policy, raw)
                     change = "swapped"
             except StoreError as e:
-                self.supervisor.fault("store", str(e.detail))
+                self.health.fault("store", str(e.detail))
                 raise
             if store.files is not None:
-                self.supervisor.clear("store")
+                self.health.clear("store")
             return self._serving(name, policy, change)
 
     def _serving(self, name: str, policy: ServedModel, change: Change) -> PolicyInfo:

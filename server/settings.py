@@ -63,7 +63,7 @@ class ServerSettings(BaseSettings):
     """Most concurrent /v1/act requests of one policy scored in one forward pass
     (server.batching). 1, no batching, by default: on two CPU cores a dense pass is
     compute-bound, and a batch of 8 scored 0.78x the requests per second of single
-    passes (docs/benchmarks.md); batching pays where a pass's fixed cost dominates
+    passes (docs/notebook/benchmarks.md); batching pays where a pass's fixed cost dominates
     (a GPU)."""
     decode_concurrency: int = Field(2, ge=1)
     """Request bodies decoded at once in worker threads; more wait (hostile uploads

@@ -26,8 +26,9 @@ from collections import deque
 from pathlib import Path
 from typing import IO
 
-from server.policy import ServedModel
+from server.scoring import ServedModel
 from shared.api import ApiError
+from shared.atomic import atomic_write
 
 log = logging.getLogger("deictic.server")
 
@@ -44,23 +45,10 @@ class StoreError(ApiError):
     """The store directory cannot be written: kind ``store_unavailable`` (nothing changed)."""
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """``path`` holds ``data`` or what it held before, whenever the process dies."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+def _durable_write(path: Path, data: bytes) -> None:
+    """``path`` holds ``data`` or what it held before, whenever the process or the
+    machine dies (``shared.atomic``, fsynced)."""
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data), 0o644, fsync=True)
 
 
 class VersionDir:
@@ -89,20 +77,20 @@ class VersionDir:
         sha = hashlib.sha256(raw).hexdigest()
         path = self.path(sha)
         if not (path.is_file() and path.stat().st_size == len(raw)):
-            write_atomic(path, raw)
+            _durable_write(path, raw)
         return sha
 
     def commit(self, shas: list[str]) -> None:
         """Make ``shas`` (oldest first) the kept list; drop files no longer listed."""
         doc = {"format": 1, "versions": shas}
-        write_atomic(self.root / MANIFEST, json.dumps(doc, indent=1).encode())
+        _durable_write(self.root / MANIFEST, json.dumps(doc, indent=1).encode())
         for p in self.root.glob(f"*{SUFFIX}"):
             if p.stem not in shas:
                 p.unlink(missing_ok=True)
 
     def probe(self) -> None:
         """Write, fsync and remove a small file: OSError if the directory cannot be written."""
-        write_atomic(self.root / ".probe", b"ok")
+        _durable_write(self.root / ".probe", b"ok")
         (self.root / ".probe").unlink()
 
     def listed(self) -> list[str]:

@@ -1,11 +1,11 @@
-"""Supervision: the faults of the server's parts, which /readyz reports, and its threads.
+"""The server's health: the faults of its parts, which /readyz reports, and its threads.
 
-A thread the server starts runs through :meth:`Supervisor.spawn`: if it raises,
+A thread the server starts runs through :meth:`HealthMonitor.spawn`: if it raises,
 or returns before shutdown, the failure is logged with its traceback and
 recorded as a fault, so /readyz answers 503 with the reason instead of the
 thread vanishing. Parts that are not threads (the store directory) report
-:meth:`Supervisor.fault` and :meth:`Supervisor.clear` themselves. Request
-work needs no supervisor: its worker threads hand exceptions back to the
+:meth:`HealthMonitor.fault` and :meth:`HealthMonitor.clear` themselves. Request
+work needs no monitoring: its worker threads hand exceptions back to the
 route, which answers and logs them.
 
 :func:`monitor` is the one background thread: every ``interval_s`` it checks
@@ -30,8 +30,8 @@ STALL_S = 0.1
 """Event-loop lag that gets a log line (/livez then answers that much later)."""
 
 
-class Supervisor:
-    """Faults by part name, and the threads started through it."""
+class HealthMonitor:
+    """The server's health: faults by part name, and the threads started through it."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -87,7 +87,7 @@ class Supervisor:
 
 def monitor(
     loop: asyncio.AbstractEventLoop,
-    supervisor: Supervisor,
+    health: HealthMonitor,
     metrics: Metrics,
     files: VersionDir | None,
     interval_s: float = 1.0,
@@ -109,8 +109,8 @@ def monitor(
                 try:
                     files.probe()
                 except OSError as e:
-                    supervisor.fault("store", f"the store directory cannot be written: {e}")
+                    health.fault("store", f"the store directory cannot be written: {e}")
                 else:
-                    supervisor.clear("store")
+                    health.clear("store")
 
     return run

@@ -45,25 +45,14 @@ def lattice_taps(
     origin: tuple[float, float],
     crop_size: int,
     spacing: float = 1.0,
+    poses: NDArray[np.integer] | None = None,
 ) -> BilinearTaps:
-    """Taps of every (orientation, position) crop, in lattice pose order (samples
-    ``spacing`` px apart: 1 for the patch, more for a foveated patch's context)."""
-    centers = world_to_pixel(lattice.positions.reshape(-1, 2), origin, pixel_size)
-    thetas = np.repeat(lattice.thetas, lattice.n_positions)
-    return crop_taps(centers, thetas, crop_size, shape, spacing)
-
-
-def pose_taps(
-    lattice: Lattice,
-    poses: NDArray[np.integer],
-    shape: tuple[int, int],
-    pixel_size: float,
-    origin: tuple[float, float],
-    crop_size: int,
-    spacing: float = 1.0,
-) -> BilinearTaps:
-    """Taps of the crops of the given lattice poses (flat indices, any shape): the rows
-    of :func:`lattice_taps` at ``poses``, without building the others."""
+    """Taps of every (orientation, position) crop, in lattice pose order, or of the
+    given ``poses`` only (flat pose indices, any shape: the same rows, without building
+    the others). Samples lie ``spacing`` px apart: 1 for the patch, more for a foveated
+    patch's context."""
+    if poses is None:
+        poses = np.arange(lattice.n_poses)
     flat = np.asarray(poses, dtype=np.int64).ravel()
     centers = world_to_pixel(lattice.positions.reshape(-1, 2)[flat], origin, pixel_size)
     thetas = lattice.thetas[flat // lattice.n_positions]

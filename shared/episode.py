@@ -127,6 +127,16 @@ class PassiveObserver:
         return None
 
 
+class StepRecorder(PassiveObserver):
+    """Keeps every step of an episode (a demonstration's, an actor's)."""
+
+    def __init__(self) -> None:
+        self.steps: list[Step] = []
+
+    def step(self, step: Step) -> None:
+        self.steps.append(step)
+
+
 def run_episode(
     env: Environment,
     policy: Policy,

@@ -82,13 +82,29 @@ def support_height(
     return float(rectangle_heights(hm, x, y, theta, fp.jaws.span, fp.jaws.pad_width).min())
 
 
+def held_below(
+    hm: Heightmap, x: float, y: float, theta: float, z: float, fp: Footprint = Footprint()
+) -> float:
+    """How far an object grasped at (x, y, theta) with the TCP at ``z`` (its
+    :func:`pick_height`) reaches below the TCP: ``z`` minus the :func:`support_height`
+    there, never below 0.
+
+    The difference is negative where the pads close less than ``grasp_depth`` above
+    what the object stands on (a thin object, or a pick on a wide flat top); the
+    object cannot reach above the TCP, so 0 is the least it reaches. The server's
+    state token, the simulator and the benchmarks all keep this value for the
+    place that follows (:func:`place_height`).
+    """
+    return max(z - support_height(hm, x, y, theta, fp), 0.0)
+
+
 def place_height(
     hm: Heightmap, x: float, y: float, theta: float, held_below: float, fp: Footprint = Footprint()
 ) -> float:
     """TCP height at which to open so the held object just clears what is below.
 
-    ``held_below`` is how far the held object reaches below the TCP (grasp
-    height minus support height at pick time).
+    ``held_below`` is how far the held object reaches below the TCP
+    (:func:`held_below` at pick time).
     """
     under = float(rectangle_heights(hm, x, y, theta, fp.jaws.span, fp.jaws.pad_width).max())
     return max(under + held_below + fp.clearance, fp.min_z)

@@ -5,7 +5,10 @@ from __future__ import annotations
 import socket
 import subprocess
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -13,6 +16,19 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket() as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def wait_for(what: str, cond: Callable[[], T], timeout: float = 30.0, every: float = 0.05) -> T:
+    """Call ``cond`` every ``every`` seconds until it returns something true, and return
+    that; TimeoutError naming ``what`` once ``timeout`` seconds have passed."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(every)
 
 
 def wait_ready(url: str, proc: subprocess.Popen[Any], timeout: float = 60.0) -> None:

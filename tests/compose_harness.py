@@ -26,6 +26,7 @@ from typing import Any
 
 import yaml
 
+from shared import net
 from shared.net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,14 +73,8 @@ def ok(cmd: list[str], timeout: float = 30) -> bool:
 
 
 def wait_for(what: str, cond: Callable[[], Any], timeout: float, every: float = 2.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(every)
+    """``shared.net.wait_for``, polling a compose stack every 2 s by default."""
+    return net.wait_for(what, cond, timeout, every)
 
 
 @dataclass

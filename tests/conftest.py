@@ -1,14 +1,26 @@
 """Test-wide settings: one torch thread, as the 2-core CI machine prefers for tiny nets."""
 
+import os
+
 import torch
 
 torch.set_num_threads(1)
 
 
+def live(var: str) -> bool:
+    """Whether a live test may change the machine outside the repository (install system
+    packages, start daemons, add network namespaces): ``var=1`` asks for it, ``var=0``
+    turns it off, and with ``var`` unset it runs only in CI (``CI=true``)."""
+    asked = os.environ.get(var, "").strip().lower()
+    if asked:
+        return asked not in ("0", "false", "no", "off")
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
 def quick_run(out, task, **settings):  # type: ignore[no-untyped-def]
     """A test's training config: CPU, no progress bar, one closing evaluation of 50
     episodes unless ``settings`` say otherwise."""
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
     base = {"device": "cpu", "progress": False, "eval_every": 0, "eval_episodes": 50}
     return TrainConfig(task=task, out=out, **{**base, **settings})

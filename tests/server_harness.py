@@ -1,10 +1,15 @@
-"""Helpers for the policy-server tests: tiny random checkpoints and a real uvicorn thread.
+"""Helpers for the policy-server tests: tiny random checkpoints, a real uvicorn thread
+and ``deictic serve`` as its own process.
 
 ``benchmarks/server_latency.py`` serves checkpoints from :func:`make_checkpoint` too.
 """
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -22,8 +27,9 @@ from shared.lattice import Lattice
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
 from shared.learning.networks import ConvConfig, covering_size
 from shared.learning.spec import ModelSpec
-from shared.net import free_port
+from shared.net import free_port, wait_ready
 
+DEICTIC = str(Path(sys.executable).with_name("deictic"))
 TOKEN = "test-management-token"
 STATE_KEY = "test-state-key-0123456789abcdef"
 PS = 0.005
@@ -82,6 +88,33 @@ def settings(checkpoint: Path | None, port: int = 0, **overrides: object) -> Ser
         **overrides,
     }
     return ServerSettings(checkpoint=checkpoint, port=port, **options)  # type: ignore[arg-type]
+
+
+@contextmanager
+def serve_process(
+    checkpoint: Path,
+    *args: str,
+    env: dict[str, str] | None = None,
+    stop: signal.Signals = signal.SIGTERM,
+) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """``deictic serve --checkpoint C --threads 1`` and ``args`` as its own process on a
+    free loopback port (``env`` added to this one's), output discarded; its base URL
+    and process once ready. ``stop`` is sent at the end."""
+    port = free_port()
+    cmd = [DEICTIC, "serve", "--checkpoint", str(checkpoint), "--port", str(port)]
+    proc = subprocess.Popen(
+        [*cmd, "--threads", "1", *args],
+        env={**os.environ, **(env or {})},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        wait_ready(url, proc, 60)
+        yield url, proc
+    finally:
+        proc.send_signal(stop)
+        proc.wait(timeout=20)
 
 
 @contextmanager

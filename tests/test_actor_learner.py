@@ -19,9 +19,9 @@ import zenoh
 from shared.learning.dqn import DQNConfig
 from shared.learning.replay import Transitions
 from shared.net import free_port
+from workers.config import TrainConfig
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig, RateLimiter
-from workers.train import TrainConfig
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import TransitionsMeta, encode_transitions
 
@@ -65,6 +65,7 @@ def small_train(out: Path, **over: object) -> TrainConfig:
         eval_every=0,
         eval_episodes=5,
         dqn=DQNConfig(prioritized=True, learning_starts=10),
+        resume=True,
     )
     return replace(base, **over)  # type: ignore[arg-type]
 
@@ -75,21 +76,28 @@ def learner(out: Path, port: int) -> Learner:
     return Learner(cfg)
 
 
-def episode_msg(seq: int, image_side: int = 9, steps: int = 2) -> bytes:
+def message(seq: int, t: Transitions, epsilon: float = 1.0, episode_return: float = 0.0) -> bytes:
+    """Worker w9's episode ``seq`` of transitions ``t`` (success when it returned 1)."""
+    steps = len(t)
     meta = TransitionsMeta(
         worker_id="w9",
         incarnation=1,
         seq=seq,
         weights_version=0,
-        epsilon=1.0,
-        episode_return=0.0,
-        success=False,
+        epsilon=epsilon,
+        episode_return=episode_return,
+        success=episode_return >= 1.0,
         steps=steps,
     )
+    return encode_transitions(meta, t, np.ones(steps, np.float32))
+
+
+def episode_msg(seq: int, image_side: int = 9, steps: int = 2) -> bytes:
     z = np.zeros((steps, image_side, image_side), np.float32)
     zero = np.zeros(steps, np.float32)
-    t = Transitions(z, zero, None, np.zeros(steps, np.int64), zero, z, zero, None, zero)
-    return encode_transitions(meta, t, np.ones(steps, np.float32))
+    return message(
+        seq, Transitions(z, zero, None, np.zeros(steps, np.int64), zero, z, zero, None, zero)
+    )
 
 
 def worker_publisher(port: int) -> tuple[zenoh.Session, zenoh.Publisher]:
@@ -108,7 +116,7 @@ def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
-        side = lrn.trainer.spec.heightmap.shape[0]
+        side = lrn.core.spec.heightmap.shape[0]
         client, pub = worker_publisher(port)
         time.sleep(0.5)
         good = [episode_msg(i, side) for i in range(3)]
@@ -129,7 +137,7 @@ def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
         s = lrn.stats
         assert (s["received"], s["accepted"], s["duplicates"], s["unknown_version"]) == (8, 3, 1, 1)
         assert s["malformed"] == 3
-        assert lrn.episodes == 3 and len(lrn.trainer.replay) == 6
+        assert lrn.episodes == 3 and len(lrn.core.replay) == 6
         client.close()
     finally:
         lrn.close()
@@ -139,39 +147,39 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
-        side = lrn.trainer.spec.heightmap.shape[0]
+        side = lrn.core.spec.heightmap.shape[0]
         for i in range(20):
             assert lrn.handle(episode_msg(i, side, steps=5))
         for _ in range(30):
-            lrn._update()
+            lrn.update()
         lrn.checkpoint()
-        online = {k: v.clone() for k, v in lrn.trainer.dqn.online.state_dict().items()}
-        adam = lrn.trainer.dqn.optimizer.state_dict()["state"]
-        counters = (lrn.trainer.dqn.updates, lrn.episodes, lrn.trainer.env_steps)
+        online = {k: v.clone() for k, v in lrn.core.dqn.online.state_dict().items()}
+        adam = lrn.core.dqn.optimizer.state_dict()["state"]
+        counters = (lrn.core.dqn.updates, lrn.episodes, lrn.core.env_steps)
         version = lrn.weights_version
-        replay = lrn.trainer.replay.state_dict()
+        replay = lrn.core.replay.state_dict()
         assert lrn.handle(episode_msg(20, side, steps=5))  # after the checkpoint: lost below
     finally:
         lrn.close()
     again = learner(tmp_path, free_port())
     try:
         assert again.resumed
-        assert (again.trainer.dqn.updates, again.episodes, again.trainer.env_steps) == counters
+        assert (again.core.dqn.updates, again.episodes, again.core.env_steps) == counters
         assert again.weights_version == version
-        for k, v in again.trainer.dqn.online.state_dict().items():
+        for k, v in again.core.dqn.online.state_dict().items():
             torch.testing.assert_close(v, online[k])
-        got = again.trainer.dqn.optimizer.state_dict()["state"]
+        got = again.core.dqn.optimizer.state_dict()["state"]
         assert got.keys() == adam.keys()
         for pid in adam:
             torch.testing.assert_close(got[pid]["exp_avg_sq"], adam[pid]["exp_avg_sq"])
             torch.testing.assert_close(got[pid]["step"], adam[pid]["step"])
         # Replay came back with the checkpoint: every row and its PER priority.
-        assert again.replay_restored == len(again.trainer.replay) == 100
-        restored = again.trainer.replay.state_dict()
+        assert again.replay_restored == len(again.core.replay) == 100
+        restored = again.core.replay.state_dict()
         assert restored.keys() == replay.keys()
         for k, v in replay.items():
             np.testing.assert_array_equal(restored[k], v)
-        again.trainer.replay.sample(10, np.random.default_rng(0))
+        again.core.replay.sample(10, np.random.default_rng(0))
         # A worker resends what it has no ack for: the restored replay's episodes are
         # duplicates, the one taken after the checkpoint (lost with it) is taken again.
         assert not again.handle(episode_msg(19, side, steps=5))
@@ -179,7 +187,58 @@ def test_checkpoint_resumes_weights_optimizer_and_counters(tmp_path: Path) -> No
         assert again.handle(episode_msg(20, side, steps=5))
     finally:
         again.close()
-    assert (tmp_path / "metrics.before-30.csv").is_file()  # the old episode log is kept
+    # The episode log goes on from the checkpoint: episode 21 again, once.
+    episodes = [r.split(",")[0] for r in (tmp_path / "metrics.csv").read_text().splitlines()]
+    assert episodes == ["episode", *map(str, range(1, 22))]
+
+
+def varied_msg(seq: int, side: int, steps: int = 3) -> bytes:
+    """An episode of worker w9 whose heightmaps, actions and rewards depend on ``seq``."""
+    rng = np.random.default_rng(seq)
+    img = rng.random((steps, side, side), dtype=np.float32) * 0.05
+    nxt = rng.random((steps, side, side), dtype=np.float32) * 0.05
+    act = rng.integers(0, 9, steps)
+    r = (rng.random(steps) < 0.3).astype(np.float32)
+    zero = np.zeros(steps, np.float32)
+    t = Transitions(img, zero, None, act, r, nxt, zero, None, zero)
+    return message(seq, t, epsilon=0.5, episode_return=float(seq % 3 == 0))
+
+
+def test_a_killed_and_resumed_learner_writes_the_metrics_of_an_unbroken_one(
+    tmp_path: Path,
+) -> None:
+    """The one resume format, through the learner: 40 episodes with two updates after
+    each, unbroken, against the same killed after a checkpoint at 20 (two more episodes
+    taken after it and lost) and resumed with the workers' resends."""
+
+    def feed(lrn: Learner, seqs: range) -> None:
+        side = lrn.core.spec.heightmap.shape[0]
+        for i in seqs:
+            assert lrn.handle(varied_msg(i, side))
+            for _ in range(2):
+                lrn.update()
+
+    whole = learner(tmp_path / "whole", free_port())
+    try:
+        feed(whole, range(40))
+    finally:
+        whole.close()
+    parts = learner(tmp_path / "parts", free_port())
+    try:
+        feed(parts, range(20))
+        parts.checkpoint(wait=True)
+        feed(parts, range(20, 22))  # lost with the kill
+    finally:
+        parts.close()
+    again = learner(tmp_path / "parts", free_port())
+    try:
+        assert again.resumed and again.episodes == 20
+        feed(again, range(20, 40))  # the resends
+    finally:
+        again.close()
+    metrics = (tmp_path / "whole" / "metrics.csv").read_text()
+    assert len(metrics.splitlines()) == 41
+    assert (tmp_path / "parts" / "metrics.csv").read_text() == metrics
 
 
 def test_replay_state_round_trips_a_wrapped_ring_into_any_capacity() -> None:
@@ -209,7 +268,7 @@ def test_an_exception_while_ingesting_is_logged_counted_and_survived(tmp_path: P
     port = free_port()
     lrn = learner(tmp_path, port)
     try:
-        side = lrn.trainer.spec.heightmap.shape[0]
+        side = lrn.core.spec.heightmap.shape[0]
         real = lrn._insert
         calls = []
 
@@ -235,6 +294,7 @@ def test_an_exception_while_ingesting_is_logged_counted_and_survived(tmp_path: P
 
 
 @pytest.mark.timeout(240)
+@pytest.mark.slow
 def test_embedded_train_with_two_workers_learns_grid_disk(tmp_path: Path) -> None:
     out = tmp_path / "run"
     p = subprocess.run(
@@ -263,7 +323,7 @@ def test_embedded_train_with_two_workers_learns_grid_disk(tmp_path: Path) -> Non
     assert summary["success_rate"] >= 0.9, summary
     for shown in ("stage=", "success=", "upd/s=", "env/s="):
         assert shown in p.stderr
-    for name in ("checkpoint.safetensors", "learner_state.safetensors", "learner.csv", "eval.csv"):
+    for name in ("checkpoint.safetensors", "state.safetensors", "learner.csv", "eval.csv"):
         assert (out / name).is_file()
     assert list((out / "tb").glob("events.out.tfevents.*"))
     for i in range(2):
@@ -279,6 +339,7 @@ def test_embedded_train_with_two_workers_learns_grid_disk(tmp_path: Path) -> Non
     assert p.returncode == 0 and json.loads(p.stdout)["success_rate"] >= 0.9
 
 
+@pytest.mark.slow
 def test_embedded_curriculum_advances_on_the_workers_greedy_episodes(tmp_path: Path) -> None:
     """Block-align stage 1 -> 2 through Zenoh: workers play every 4th episode greedily and
     only those fill the curriculum's window."""

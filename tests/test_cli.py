@@ -24,22 +24,12 @@ def test_tasks_lists_grid_disk() -> None:
     assert "block-align" in names
 
 
+@pytest.mark.slow
 def test_train_then_eval_round_trip(tmp_path: Path) -> None:
     out = tmp_path / "run"
     p = run(
-        "train",
-        "--task",
-        "grid-disk-3",
-        "--algo",
-        "deictic",
-        "--episodes",
-        "150",
-        "--seed",
-        "0",
-        "--out",
-        str(out),
-        "--eval-every",
-        "50",
+        *("train", "--task", "grid-disk-3", "--algo", "deictic", "--episodes", "150"),
+        *("--seed", "0", "--out", str(out), "--eval-every", "50"),
     )
     assert p.returncode == 0, p.stderr
     summary = json.loads(p.stdout.strip().splitlines()[-1])
@@ -180,6 +170,7 @@ def _bad(tmp_path: Path, flat: Path) -> list[list[str]]:
     ]
 
 
+@pytest.mark.slow
 def test_bad_usage_exits_2_with_one_line(tmp_path: Path, flat_checkpoint: Path) -> None:
     for args in _bad(tmp_path, flat_checkpoint):
         p = run(*args)
@@ -189,6 +180,7 @@ def test_bad_usage_exits_2_with_one_line(tmp_path: Path, flat_checkpoint: Path) 
         assert "Traceback" not in p.stderr and "error" in lines[0]
 
 
+@pytest.mark.slow
 def test_render_writes_a_gif(tmp_path: Path) -> None:
     from PIL import Image
 
@@ -204,6 +196,7 @@ def test_render_writes_a_gif(tmp_path: Path) -> None:
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_sim_oracle_eval_with_split_and_stage() -> None:
     p = run(
         "eval",
@@ -228,30 +221,13 @@ def test_sim_oracle_eval_with_split_and_stage() -> None:
     assert p.returncode == 2 and "takes no" in p.stderr
 
 
+@pytest.mark.slow
 def test_train_with_every_scaling_tool_and_reload(tmp_path: Path) -> None:
     out = tmp_path / "tools"
     p = run(
-        "train",
-        "--task",
-        "grid-disk-4",
-        "--episodes",
-        "8",
-        "--out",
-        str(out),
-        "--no-progress",
-        "--eval-episodes",
-        "3",
-        "--eps-start",
-        "0.5",
-        "--prioritized",
-        "--double",
-        "--value-target",
-        "--eta",
-        "0.3",
-        "--min-patch-height",
-        "0.01",
-        "--k",
-        "2",
+        *("train", "--task", "grid-disk-4", "--episodes", "8", "--out", str(out), "--no-progress"),
+        *("--eval-episodes", "3", "--eps-start", "0.5", "--prioritized", "--double"),
+        *("--value-target", "--eta", "0.3", "--min-patch-height", "0.01", "--k", "2"),
     )
     assert p.returncode == 0, p.stderr
     p = run("eval", "--checkpoint", str(out / "checkpoint.safetensors"), "--episodes", "3")
@@ -259,6 +235,7 @@ def test_train_with_every_scaling_tool_and_reload(tmp_path: Path) -> None:
     assert json.loads(p.stdout)["episodes"] == 3
 
 
+@pytest.mark.slow
 def test_sigterm_stops_training_and_keeps_the_checkpoint(tmp_path: Path) -> None:
     import signal
     import time

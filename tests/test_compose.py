@@ -118,6 +118,7 @@ def test_the_local_router_override_keeps_the_official_routers_config_and_secrets
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
+@pytest.mark.slow
 def test_deictic_router_routes_with_the_compose_router_config(tmp_path: Path) -> None:
     """The compose secrets and zenohd config, with paths moved here: the learner's
     weights reach a worker, a worker's episode the learner; SIGTERM stops it cleanly."""

@@ -1,6 +1,7 @@
 """The compose stack for real: router, learner, three workers and the policy server.
 
-Runs in every ``make test`` (CI's command) unless ``DEICTIC_LIVE_COMPOSE=0``; it
+Runs only in CI (``CI=true``) or when asked (``DEICTIC_LIVE_COMPOSE=1 make test``),
+since it changes the machine; ``DEICTIC_LIVE_COMPOSE=0`` turns it off even in CI. It
 takes minutes, and root for what it installs and starts. It installs
 Debian's ``docker.io`` and ``docker-compose`` when they are missing, starts a
 ``dockerd`` when none answers (and stops only that one), builds the image from the
@@ -36,12 +37,17 @@ from compose_harness import (
     run,
     wait_for,
 )
+from conftest import live
 
 from shared.api import act_request
 
-LIVE = os.environ.get("DEICTIC_LIVE_COMPOSE", "1") != "0"
 pytestmark = [
-    pytest.mark.skipif(not LIVE, reason="live compose test: DEICTIC_LIVE_COMPOSE=0 turns it off"),
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not live("DEICTIC_LIVE_COMPOSE"),
+        reason="live compose test: run with DEICTIC_LIVE_COMPOSE=1 make test "
+        "(installs docker.io and docker-compose with apt-get, starts dockerd); CI=true runs it",
+    ),
     pytest.mark.timeout(900),
 ]
 WORKERS = 3

@@ -10,8 +10,9 @@ import torch
 from conftest import quick_run
 
 from shared.learning.qmodels import DeicticQ, FlatQ
+from workers.config import TrainConfig
 from workers.curriculum import Curriculum, CurriculumConfig
-from workers.train import TrainConfig, Trainer, train
+from workers.train import open_task, play_episode, start, train
 
 
 def test_advances_only_when_the_window_is_solved() -> None:
@@ -39,28 +40,32 @@ def test_stage_switch_moves_the_policy_to_the_next_lattice(tmp_path: Path, algo:
         curriculum=CurriculumConfig(),
         eval_episodes=1,
     )
-    run = Trainer(cfg)
+    core, log = start(cfg)
+    task = open_task(core)
     try:
-        assert run.curriculum is not None and run.curriculum.stage == 1
-        assert run.task is not None and run.task.lattice.size == 100
-        run.episode(1.0)
-        assert len(run.replay) > 0
-        before = {k: v.clone() for k, v in run.dqn.online.state_dict().items()}
-        run.advance(2)
-        assert run.task.lattice.size == 400 and run.dqn.online.lattice.size == 400
-        assert len(run.replay) == 0
-        after = run.dqn.online.state_dict()
+        assert core.curriculum is not None and core.curriculum.stage == 1
+        assert task.lattice.size == 100
+        play_episode(core, task, 1.0)
+        assert len(core.replay) > 0
+        before = {k: v.clone() for k, v in core.dqn.online.state_dict().items()}
+        core.advance(2)
+        task.close()
+        task = open_task(core)
+        assert task.lattice.size == 400 and core.dqn.online.lattice.size == 400
+        assert len(core.replay) == 0
+        after = core.dqn.online.state_dict()
         if algo == "deictic":
-            assert isinstance(run.dqn.online, DeicticQ)
+            assert isinstance(core.dqn.online, DeicticQ)
             assert all(torch.equal(before[k], after[k]) for k in before)
         else:
-            assert isinstance(run.dqn.online, FlatQ)
+            assert isinstance(core.dqn.online, FlatQ)
             kept = [k for k in before if not k.startswith("net.advantage.")]
             assert kept and all(torch.equal(before[k], after[k]) for k in kept)
             assert after["net.advantage.weight"].shape[0] == 400
-        run.episode(1.0)  # acts and learns on the new lattice
+        play_episode(core, task, 1.0)  # acts and learns on the new lattice
     finally:
-        run.close()
+        task.close()
+        log.close()
 
 
 def test_curriculum_needs_a_staged_task(tmp_path: Path) -> None:
@@ -70,8 +75,10 @@ def test_curriculum_needs_a_staged_task(tmp_path: Path) -> None:
 
 def test_watched_episodes_are_greedy_and_only_they_fill_the_window(tmp_path: Path) -> None:
     cfg = CurriculumConfig(threshold=0.5, window=2, greedy_every=3)
-    assert [cfg.watches(e) for e in range(6)] == [False, False, True, False, False, True]
-    assert all(CurriculumConfig(greedy_every=0).watches(e) for e in range(4))
+    assert [cfg.watch.watched(e) for e in range(6)] == [False, False, True, False, False, True]
+    assert all(CurriculumConfig(greedy_every=0).watch.watched(e) for e in range(4))
+    assert cfg.watch.epsilon(2, 0.7) == 0.0 and cfg.watch.epsilon(3, 0.7) == 0.7
+    assert cfg.watch.counts(0.0) and not cfg.watch.counts(0.7)  # how the learner knows one
     res = train(
         quick_run(
             tmp_path, "block-align", episodes=6, eps_start=0.9, eval_episodes=1, curriculum=cfg
@@ -88,13 +95,11 @@ def test_last_stage_shortens_the_curriculum(tmp_path: Path) -> None:
             tmp_path, "block-align", episodes=1, curriculum=CurriculumConfig(last_stage=last)
         )
 
-    run = Trainer(cfg(2))
-    try:
-        assert run.curriculum is not None and run.curriculum.last == 2
-    finally:
-        run.close()
+    core, log = start(cfg(2))
+    log.close()
+    assert core.curriculum is not None and core.curriculum.last == 2
     with pytest.raises(ValueError, match="last stage 9"):
-        Trainer(cfg(9))
+        start(cfg(9))
 
 
 @pytest.mark.parametrize(
@@ -104,16 +109,14 @@ def test_every_task_curriculum_starts_coarse_and_advances(
     tmp_path: Path, task: str, first: int, second: int
 ) -> None:
     """The trainer finds each task's stage table (``task.stages``) and moves along it."""
-    run = Trainer(
+    core, log = start(
         quick_run(tmp_path, task, episodes=1, curriculum=CurriculumConfig(), eval_episodes=1)
     )
-    try:
-        assert run.curriculum is not None and run.curriculum.stage == 1
-        assert run.task is not None and run.task.lattice.size == first
-        run.advance(2)
-        assert run.task.lattice.size == second and run.dqn.online.lattice.size == second
-    finally:
-        run.close()
+    log.close()
+    assert core.curriculum is not None and core.curriculum.stage == 1
+    assert core.layout.lattice.size == first
+    core.advance(2)
+    assert core.layout.lattice.size == second and core.dqn.online.lattice.size == second
 
 
 def test_off_lattice_from_a_stage_on_reaches_training_validation_and_checkpoint(
@@ -127,22 +130,26 @@ def test_off_lattice_from_a_stage_on_reaches_training_validation_and_checkpoint(
         curriculum=CurriculumConfig(off_lattice_from=2),
         eval_episodes=1,
     )
-    run = Trainer(cfg)
+    core, log = start(cfg)
+    task = open_task(core)
     try:
-        assert run.task is not None and not run.task.cfg.off_lattice  # type: ignore[attr-defined]
-        run.advance(2)
-        assert run.task.cfg.off_lattice  # type: ignore[attr-defined]
-        assert run.checkpoint_meta().task_options["off_lattice"] is True
-        run.evaluate(1)
-        assert run.eval_task is not None and run.eval_task.cfg.off_lattice  # type: ignore[attr-defined]
+        assert not task.cfg.off_lattice  # type: ignore[attr-defined]
+        core.advance(2)
+        task.close()
+        task = open_task(core)
+        assert task.cfg.off_lattice  # type: ignore[attr-defined]
+        assert core.checkpoint_meta().task_options["off_lattice"] is True
+        log.evaluate(core, 1)
+        validation = log._eval_task
+        assert validation is not None and validation.cfg.off_lattice  # type: ignore[attr-defined]
         # Off the lattice, some object pose is no lattice pose (on it, all are).
-        task = run.task
         task.reset(seed=3)
         lat = task.lattice
         pts = lat.positions.reshape(-1, 2)
         gaps = [min(((pts - (x, y)) ** 2).sum(1)) ** 0.5 for x, y, _ in task.initial_poses]
         assert max(gaps) > 1e-4
     finally:
-        run.close()
+        task.close()
+        log.close()
     with pytest.raises(ValueError):
         Curriculum(1, 3, CurriculumConfig(off_lattice_from=-1))

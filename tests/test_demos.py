@@ -6,22 +6,23 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from shared.abstraction import HistoryTracker
-from shared.episode import run_episode
+from shared.episode import StepRecorder, run_episode
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
+from shared.learning.action_selection import OraclePolicy
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.dqn import DQN, DemoLoss, DQNConfig, large_margin_loss
 from shared.learning.networks import ConvConfig
-from shared.learning.policy import OraclePolicy
 from shared.learning.qmodels import StateBatch
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import ModelSpec
 from shared.tasks import make_task
 from workers.recipes import resolve
-from workers.train import DemoAdder, train
+from workers.train import train
 
 CPU = torch.device("cpu")
 
@@ -87,7 +88,7 @@ def test_oracle_demonstrations_snap_to_the_lattice_and_fill_their_own_replay() -
     try:
         replay = ReplayBuffer(50, (100, 100), None)
         policy = OraclePolicy(task, task.lattice)
-        adder = DemoAdder()
+        adder = StepRecorder()
         res = run_episode(task, policy, HistoryTracker(1, task.crop_size), (adder,), seed=1)
         replay.add(Transitions.of_steps(adder.steps))
     finally:
@@ -97,6 +98,7 @@ def test_oracle_demonstrations_snap_to_the_lattice_and_fill_their_own_replay() -
     assert ((b.action >= 0) & (b.action < task.lattice.size)).all()
 
 
+@pytest.mark.slow
 def test_a_few_demonstrations_make_grid_disk_learn_in_forty_episodes(tmp_path: Path) -> None:
     over = {"episodes": 40, "eval_every": 0, "eval_episodes": 50, "eps_start": 0.2}
     cfg = resolve("grid-disk-5", "deictic", {**over, "demos": 20, "demo_pretrain": 300})
@@ -105,6 +107,7 @@ def test_a_few_demonstrations_make_grid_disk_learn_in_forty_episodes(tmp_path: P
     assert res.env_steps <= 400
 
 
+@pytest.mark.slow
 def test_zenoh_workers_play_the_demonstrations_the_learner_asks_for(tmp_path: Path) -> None:
     """With --workers the learner asks one worker for the stage's demonstrations: they
     arrive once each, go to the demonstrations' replay (not the training episodes), and

@@ -38,7 +38,13 @@ def _states(k: int, crop: int, seed: int) -> StateBatch:
 
 @pytest.mark.parametrize(
     "n,step,n_o,k,crop",
-    [(29, 3, 16, 1, 26), (5, 21, 2, 1, 26), (17, 6, 8, 2, 26), (9, 12, 4, 1, 26), (7, 9, 3, 2, 17)],
+    [
+        pytest.param(29, 3, 16, 1, 26, marks=pytest.mark.slow),
+        (5, 21, 2, 1, 26),
+        pytest.param(17, 6, 8, 2, 26, marks=pytest.mark.slow),
+        (9, 12, 4, 1, 26),
+        (7, 9, 3, 2, 17),
+    ],
 )
 def test_dense_equals_crop_and_batch(n: int, step: int, n_o: int, k: int, crop: int) -> None:
     q, dense = _models(n, step, n_o, k, crop, seed=n)
@@ -53,8 +59,10 @@ def test_dense_equals_crop_and_batch(n: int, step: int, n_o: int, k: int, crop: 
 @pytest.mark.parametrize(
     "n,step,n_o,k,crop,m,sym",
     [
-        (15, 3, 8, 1, 26, 3, False),  # m divides the step: thinned to step 1
-        (17, 6, 8, 2, 26, 4, False),  # gcd 2: thinned by 2, dilated by 2
+        # m divides the step: thinned to step 1
+        pytest.param(15, 3, 8, 1, 26, 3, False, marks=pytest.mark.slow),
+        # gcd 2: thinned by 2, dilated by 2
+        pytest.param(17, 6, 8, 2, 26, 4, False, marks=pytest.mark.slow),
         (9, 5, 4, 1, 26, 2, True),  # coprime: dilated only; with gripper symmetry
         (7, 9, 3, 2, 17, 4, True),
     ],
@@ -107,6 +115,7 @@ def test_dense_height_heuristic_matches_crops() -> None:
         torch.testing.assert_close(dense.all_q(states), q.all_q(states), rtol=1e-9, atol=0)
 
 
+@pytest.mark.slow
 def test_float32_agrees_too() -> None:
     torch.manual_seed(0)
     lat = Lattice.rotated_grid(29, 29, 3 * PS, 16)
@@ -138,8 +147,9 @@ def test_trainer_runs_dense_through_a_stage_switch(tmp_path: Path) -> None:
     from shared.abstraction import AbstractState
     from shared.learning.checkpoint import load_model
     from shared.learning.qmodels import state_batch
+    from workers.config import TrainConfig
     from workers.curriculum import CurriculumConfig
-    from workers.train import TrainConfig, Trainer
+    from workers.train import open_task, play_episode, start, train
 
     cfg = TrainConfig(
         task="block-align",
@@ -153,24 +163,27 @@ def test_trainer_runs_dense_through_a_stage_switch(tmp_path: Path) -> None:
         eps_start=0.0,
         eps_end=0.0,
     )
-    run = Trainer(cfg)
+    core, log = start(cfg)
+    task = open_task(core)
     try:
-        assert isinstance(run.dqn.online, DenseDeicticQ)
-        run.episode(0.0)  # greedy: every action chosen by the dense max
-        run.advance(2)
-        online = run.dqn.online
+        assert isinstance(core.dqn.online, DenseDeicticQ)
+        play_episode(core, task, 0.0)  # greedy: every action chosen by the dense max
+        core.advance(2)
+        task.close()
+        task = open_task(core)
+        online = core.dqn.online
         assert isinstance(online, DenseDeicticQ) and online.lattice.size == 400
-        assert run.task is not None
-        obs = run.task.reset(seed=3)
+        obs = task.reset(seed=3)
         batch = state_batch([obs], [AbstractState(0.0, None)], torch.device("cpu"))
         with torch.no_grad():
             torch.testing.assert_close(
                 online.all_q(batch), online.q.all_q(batch), rtol=1e-4, atol=1e-6
             )
-        res = run.train()
-        assert res.checkpoint.is_file()
     finally:
-        run.close()
+        task.close()
+        log.close()
+    res = train(cfg)
+    assert res.checkpoint.is_file()
     model, meta = load_model(res.checkpoint)
     assert isinstance(model, DeicticQ) and meta.spec.network.valid
     assert meta.task_options["rotated_lattice"] is True

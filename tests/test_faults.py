@@ -14,17 +14,17 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 import zenoh
 
-from shared.net import free_port
-from workers.actor import UNACKED_MAX
+from shared.net import free_port, wait_for
+from shared.procfs import resident_mb
 from workers.audit import AuditReport, Fault, audit, read_learner, read_ledgers
-from workers.learner_state import load_state
+from workers.episode_writer import UNACKED_MAX
+from workers.run_state import STATE_FILE, load_run_state
 from workers.transport import Keys, TransportConfig, open_session
 from workers.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
 
@@ -67,15 +67,6 @@ class Watch:
             return [m for m in self.episodes[n:] if m.worker_id == worker]
 
 
-def wait_for(what: str, cond: Callable[[], object], timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def spawn(args: list[str], log: Path) -> subprocess.Popen[bytes]:
     with open(log, "ab") as f:
         return subprocess.Popen(args, stdout=f, stderr=subprocess.STDOUT)
@@ -87,6 +78,7 @@ def kill9(p: subprocess.Popen[bytes]) -> None:
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.slow
 def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "run"
@@ -94,7 +86,8 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
     learner_cmd = [
         DEICTIC, "learner", "--connect", endpoint, "--run", RUN, "--task", "grid-disk-3",
         "--episodes", "1000000", "--eval-every", "0", "--publish-every", "10",
-        "--checkpoint-every", "50", "--no-progress", "--no-tensorboard", "--out", str(out),
+        "--checkpoint-every", "50", "--resume", "--no-progress", "--no-tensorboard",
+        "--out", str(out),
     ]  # fmt: skip
 
     def worker_cmd(wid: str) -> list[str]:
@@ -154,13 +147,14 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         assert fresh.weights_version >= version  # current weights, not none
 
         # 2. kill -9 the learner: workers act on; the restart resumes its checkpoint.
-        wait_for("a checkpoint", lambda: (out / "learner_state.safetensors").is_file())
+        wait_for("a checkpoint", lambda: (out / STATE_FILE).is_file())
         faults.append(Fault(time.time(), None, "kill -9 learner"))
         kill9(learner)
-        saved = load_state(out / "learner_state.safetensors").counters
-        assert any(
-            k.startswith("optim/q/") for k in load_state(out / "learner_state.safetensors").tensors
-        )
+        state = load_run_state(out, with_replay=False)
+        core = state.section("core")
+        saved_updates, saved_episodes = core["updates"], core["episodes"]
+        saved_version = state.section("learner")["weights_version"]
+        assert any(k.startswith("optim/q/") for k in state.tensors)
         with watch.lock:
             published = sum(m.steps for m in watch.episodes)
         # Without a learner the workers stop acting (an episode in hand waits for the next
@@ -178,12 +172,12 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
             lambda: (
                 watch.control is not None
                 and watch.control.learner_id != dead  # not the dead one's last word
-                and watch.control.weights_version > saved.weights_version
+                and watch.control.weights_version > saved_version
             ),
             60,
         )
-        assert watch.control is not None and watch.control.updates >= saved.updates
-        assert watch.control.episodes >= saved.episodes
+        assert watch.control is not None and watch.control.updates >= saved_updates
+        assert watch.control.episodes >= saved_episodes
         # Replay came back with the checkpoint: only what arrived after it is lost.
         restored = re.findall(r"restored (\d+) transitions", (tmp_path / "learner.log").read_text())
         assert restored, "the resumed learner did not restore replay"
@@ -194,7 +188,7 @@ def test_worker_learner_and_router_faults(tmp_path: Path) -> None:
         n = len(watch.episodes)
         wait_for(
             "wb on new weights",
-            lambda: any(m.weights_version > saved.weights_version for m in watch.since(n, "wb")),
+            lambda: any(m.weights_version > saved_version for m in watch.since(n, "wb")),
         )
 
         # 3. restart the router: every session reconnects by itself.
@@ -281,14 +275,8 @@ time.sleep(60)
 """
 
 
-def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError(f"no VmRSS for {pid}")
-
-
 @pytest.mark.timeout(120)
+@pytest.mark.slow
 def test_a_router_keeps_no_memory_for_clients_that_come_and_go(tmp_path: Path) -> None:
     """With Zenoh's shared memory on, a router kept about 19 MB for every client
     session that had sent it large messages, killed or closed alike; a router whose
@@ -310,7 +298,9 @@ def test_a_router_keeps_no_memory_for_clients_that_come_and_go(tmp_path: Path) -
             wait_for("the messages", lambda i=i: len(got) >= 5 * (i + 1))
             kill9(p)  # type: ignore[arg-type]
             time.sleep(0.5)
-            sizes.append(rss_mb(router.pid))
+            rss = resident_mb(router.pid, digits=None)
+            assert rss is not None, f"no VmRSS for {router.pid}"
+            sizes.append(rss)
         # After the first client (the router's steady size), five more cost < 8 MB:
         # with shared memory on they cost about 95.
         assert sizes[-1] - sizes[0] < 8.0, sizes

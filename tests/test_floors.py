@@ -25,12 +25,27 @@ def _module_of(path: Path) -> str:
     return ".".join(parts)
 
 
+def _started_modules(node: ast.AST) -> list[str]:
+    """The modules a command line in ``node`` starts with ``-m`` (``[sys.executable, "-m",
+    "workers.actor", ...]``): a subprocess entry point depends on that module as an
+    import does."""
+    if not isinstance(node, (ast.List, ast.Tuple)):
+        return []
+    items = [e.value if isinstance(e, ast.Constant) else None for e in node.elts]
+    return [str(b) for a, b in zip(items, items[1:], strict=False) if a == "-m" and b]
+
+
 def _imports() -> dict[str, set[str]]:
-    """Module -> project modules it imports (``from a.b import c`` counts as a.b and a.b.c)."""
+    """Module -> project modules it imports (``from a.b import c`` counts as a.b and a.b.c),
+    or starts as a subprocess (``-m``)."""
     modules = {_module_of(p): p for pkg in FLOOR for p in (ROOT / pkg).rglob("*.py")}
     graph: dict[str, set[str]] = defaultdict(set)
     for mod, path in modules.items():
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            started = _started_modules(node)
+            if started:
+                graph[mod].update(m for m in started if m in modules)
+                continue
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
@@ -106,3 +121,44 @@ def test_the_floor_checks_see_lazy_imports() -> None:
     """The graph is read from every import statement, not only the module-level ones."""
     graph = _imports()
     assert "workers.train" in graph["cli.learning"]  # imported inside a handler
+
+
+def test_the_floor_checks_see_subprocess_entry_points() -> None:
+    """A command line that starts a project module with ``-m`` counts as an import: the
+    embedded launcher starts its workers through the workers' own entry point."""
+    graph = _imports()
+    assert "workers.actor" in graph["workers.launch"]
+    tree = ast.parse('cmd = [sys.executable, "-m", "cli.main", "worker"]')
+    assert [m for n in ast.walk(tree) for m in _started_modules(n)] == ["cli.main"]
+
+
+PLOTTING = ("matplotlib", "tensorboard", "torch.utils.tensorboard", "PIL")
+"""Libraries a worker process has no use for (and pays start-up time and memory for)."""
+
+
+def test_a_worker_process_imports_no_plotting_library() -> None:
+    """A fresh interpreter that imports the worker's entry point and acts as a worker does
+    (a simulated task, its oracle, a Q-policy episode, a message encoded) loads none."""
+    import subprocess
+    import sys
+
+    script = """
+import sys
+import workers.actor
+from shared.abstraction import HistoryTracker
+from shared.episode import StepRecorder, run_episode
+from shared.learning.action_selection import OraclePolicy
+from shared.learning.replay import Transitions
+from shared.tasks import make_task
+task = make_task("block-align", stage=2)
+rec = StepRecorder()
+run_episode(task, OraclePolicy(task), HistoryTracker(1, task.crop_size), (rec,), seed=0)
+Transitions.of_steps(rec.steps)
+print(",".join(sorted(m for m in sys.modules if m.split(".")[0] in TOPS)))
+""".replace("TOPS", repr(tuple(p.split(".")[0] for p in PLOTTING)))
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    loaded = [m for m in out.stdout.strip().split(",") if m]
+    assert not [m for m in loaded if m.startswith(PLOTTING)], loaded

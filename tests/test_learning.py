@@ -11,6 +11,7 @@ from conftest import quick_run
 from workers.train import train
 
 
+@pytest.mark.slow
 def test_deictic_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
     res = train(
         quick_run(tmp_path, "grid-disk-3", algo="deictic", episodes=250, seed=1, eval_every=50)
@@ -19,11 +20,13 @@ def test_deictic_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
     assert res.final_eval.mean_steps <= 2.5  # pick, then place
 
 
+@pytest.mark.slow
 def test_deictic_k2_learns_grid_disk_3(tmp_path: Path) -> None:
     res = train(quick_run(tmp_path, "grid-disk-3", algo="deictic", k=2, episodes=250, seed=2))
     assert res.final_eval.success_rate >= 0.9
 
 
+@pytest.mark.slow
 def test_flat_dqn_learns_grid_disk_3(tmp_path: Path) -> None:
     res = train(
         quick_run(tmp_path, "grid-disk-3", algo="dqn", episodes=1200, seed=0, eval_every=200)
@@ -51,18 +54,18 @@ def test_outputs(tmp_path: Path, algo: str) -> None:
 
 
 def test_an_interrupted_run_keeps_its_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from workers.train import Trainer
+    import workers.train
 
-    real = Trainer.episode
+    real = workers.train.play_episode
     calls = {"n": 0}
 
-    def flaky(self: Trainer, eps: float):  # type: ignore[no-untyped-def]
+    def flaky(core, task, eps):  # type: ignore[no-untyped-def]
         calls["n"] += 1
         if calls["n"] == 4:
             raise KeyboardInterrupt
-        return real(self, eps)
+        return real(core, task, eps)
 
-    monkeypatch.setattr(Trainer, "episode", flaky)
+    monkeypatch.setattr(workers.train, "play_episode", flaky)
     res = train(quick_run(tmp_path, "grid-disk-3", episodes=10, eval_every=2, eval_episodes=2))
     # Ctrl-C during episode 4: the three finished episodes are kept, and so is the model.
     assert res.interrupted and res.episodes == 3
@@ -73,6 +76,7 @@ def test_an_interrupted_run_keeps_its_log(tmp_path: Path, monkeypatch: pytest.Mo
     assert res.checkpoint.is_file() and (tmp_path / "curve.png").is_file()
 
 
+@pytest.mark.slow
 def test_the_early_stop_ends_a_solved_run_and_a_resume_keeps_it_ended(tmp_path: Path) -> None:
     from dataclasses import replace
 

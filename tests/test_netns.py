@@ -4,6 +4,10 @@ The learner host (10.77.0.1) is joined to each worker host by its own veth pair.
 Cutting worker A's link (``ip link set down``) must not stop worker B from
 delivering; bringing it back up, worker A's Zenoh session reconnects by itself
 and delivers again. Needs root and iproute2; namespaces are removed afterwards.
+
+It changes the host's network configuration while it runs (namespaces under
+/run/netns, veth pairs made in the host's namespace), and a killed run leaves them
+behind, so it runs only in CI (``CI=true``) or when asked (``DEICTIC_LIVE_NETNS=1``).
 """
 
 from __future__ import annotations
@@ -18,15 +22,24 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from conftest import live
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")
 PORT = 7447
 RUN = "netns"
 
-pytestmark = pytest.mark.skipif(
-    os.geteuid() != 0 or shutil.which("ip") is None,
-    reason="network namespaces need root and iproute2 (ip)",
-)
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not live("DEICTIC_LIVE_NETNS"),
+        reason="live network-namespace test: run with DEICTIC_LIVE_NETNS=1 make test "
+        "(as root; adds network namespaces and veth pairs, removed afterwards); CI=true runs it",
+    ),
+    pytest.mark.skipif(
+        os.geteuid() != 0 or shutil.which("ip") is None,
+        reason="network namespaces need root and iproute2 (ip)",
+    ),
+]
 
 
 def ip(*args: str) -> None:

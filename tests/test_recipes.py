@@ -10,8 +10,8 @@ import pytest
 
 from cli.main import build_parser
 from cli.options import UsageError, train_config
+from workers.config import TrainConfig
 from workers.recipes import RECIPES, RecipeError, load_recipe, resolve, variants
-from workers.train import TrainConfig
 
 
 def _parts(stem: str) -> tuple[str, str, str | None]:

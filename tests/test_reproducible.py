@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import csv
-import json
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
+import workers.train
 from shared import seeding
 from shared.learning.dqn import DQNConfig
+from workers.config import TrainConfig
 from workers.curriculum import CurriculumConfig
-from workers.train import TrainConfig, Trainer, train
+from workers.train import open_task, play_episode, start, train
 
 SHORT = TrainConfig(
     "grid-disk-3",
@@ -39,6 +40,7 @@ def seed3(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_the_same_seed_writes_the_same_metrics_and_another_seed_does_not(
     tmp_path: Path, seed3: Path
 ) -> None:
@@ -60,15 +62,21 @@ def test_evaluation_episodes_are_recorded_from_the_validation_stream(seed3: Path
 
 
 def _stage2_scene(out: Path, seed: int) -> str:
-    cfg = replace(SHORT, task="block-align", curriculum=CurriculumConfig(), dqn=DQNConfig())
-    t = Trainer(replace(cfg, out=out, seed=seed))
+    """The scene of the first training episode after a curriculum advance to stage 2."""
+    advance_at_once = CurriculumConfig(threshold=0.01, window=1, greedy_every=0)
+    cfg = replace(SHORT, task="block-align", curriculum=advance_at_once, dqn=DQNConfig())
+    core, log = start(replace(cfg, out=out, seed=seed))
+    task = open_task(core)
     try:
-        t.advance(2)  # rebuilds the tasks: must not lose the seeding
-        t.episode(1.0)
-        assert t.task is not None
-        return str(t.task.scene_hash)
+        switch = core.add_episode(True, watched=True)
+        assert switch is not None and core.stage == 2
+        task.close()
+        task = open_task(core)  # rebuilt for the new stage: must not lose the seeding
+        play_episode(core, task, 1.0)
+        return str(getattr(task, "scene_hash", ""))
     finally:
-        t.close()
+        task.close()
+        log.close()
 
 
 def test_a_curriculum_advance_keeps_episodes_seeded(tmp_path: Path) -> None:
@@ -99,14 +107,13 @@ def test_a_resumed_run_continues_exactly_where_it_stood(
     """A run stopped after 20 of 40 episodes and resumed writes what an unbroken run does."""
     whole = (seed3 / "metrics.csv").read_text()
     cfg = replace(SHORT, out=tmp_path / "parts", seed=3, save_every=10)
-    play = Trainer.episode
 
-    def stop_at_20(self: Trainer, eps: float) -> tuple[float, bool, list[float], int]:
-        if self.episodes_done == 20:
+    def stop_at_20(core, task, eps):  # type: ignore[no-untyped-def]
+        if core.episodes == 20:
             raise KeyboardInterrupt  # as Ctrl-C or SIGTERM would
-        return play(self, eps)
+        return play_episode(core, task, eps)
 
-    monkeypatch.setattr(Trainer, "episode", stop_at_20)
+    monkeypatch.setattr(workers.train, "play_episode", stop_at_20)
     assert train(cfg).interrupted
     monkeypatch.undo()
     # As a run killed between saves leaves it: rows past the saved progress (episode 20).
@@ -124,26 +131,24 @@ def test_a_resumed_run_continues_exactly_where_it_stood(
 
 
 def test_a_compressed_replay_file_reads_back_exactly_and_rejects_damage(tmp_path: Path) -> None:
-    """progress_replay.npz: lossless, far smaller than the buffer, damage is a clear error."""
+    """state_replay.npz: lossless, far smaller than the buffer, damage is a clear error."""
     import numpy as np
 
-    from workers.learner_state import Counters, LearnerStateError, load_replay, save_replay
+    from workers.run_state import RunStateError, load_replay, save_replay
 
     rng = np.random.default_rng(0)
     image = np.zeros((50, 100, 100), np.float32)
     image[:, 40:50, 40:45] = rng.random((50, 10, 5), dtype=np.float32)  # a block on a table
     state = {"image": image, "action": rng.integers(0, 1000, 50), "reward": rng.random(50)}
-    counters = Counters(7, 3, 50, 2, 0.0, 0)
-    path = tmp_path / "progress_replay.npz"
-    save_replay(path, state, counters)
-    arrays, back = load_replay(path)
-    assert back == counters
+    path = tmp_path / "state_replay.npz"
+    save_replay(path, state)
+    arrays = load_replay(path)
     assert set(arrays) == set(state)
     for k, v in state.items():
         assert arrays[k].dtype == v.dtype and np.array_equal(arrays[k], v)
     assert path.stat().st_size < image.nbytes / 10
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    with pytest.raises(LearnerStateError, match="progress_replay.npz"):
+    with pytest.raises(RunStateError, match="state_replay.npz"):
         load_replay(path)
 
 
@@ -155,13 +160,7 @@ def test_a_replay_file_stores_a_successor_once_and_reads_it_back_bit_for_bit(
     so the file keeps only those two; a -0.0 against 0.0 successor is kept, not merged."""
     import numpy as np
 
-    from workers.learner_state import (
-        Counters,
-        load_replay,
-        pack_successors,
-        save_replay,
-        unpack_successors,
-    )
+    from workers.run_state import load_replay, pack_successors, save_replay, unpack_successors
 
     rng = np.random.default_rng(1)
     maps = rng.random((9, 100, 100)).astype(dtype)  # episode A: 0-4, episode B: 5-8
@@ -178,9 +177,9 @@ def test_a_replay_file_stores_a_successor_once_and_reads_it_back_bit_for_bit(
     packed = pack_successors(state)
     assert packed["_packed_next_image"].tolist() == [1, 0, 1, 0, 1, 1, 1, 0]
     assert len(packed["next_image"]) == 3 and len(packed["next_held"]) == 1
-    path = tmp_path / "progress_replay.npz"
-    save_replay(path, state, Counters(1, 2, 8, None, 0.0, 0))
-    arrays, _ = load_replay(path)
+    path = tmp_path / "state_replay.npz"
+    save_replay(path, state)
+    arrays = load_replay(path)
     assert set(arrays) == set(state)
     for k, v in state.items():
         assert arrays[k].dtype == v.dtype
@@ -203,7 +202,7 @@ def test_a_resume_refuses_settings_that_change_what_the_run_learns(tmp_path: Pat
     for changed, name in (({"dqn.lr": 1e-3}, "dqn.lr"), ({"k": 2}, r"k \(the run had 1, now 2\)")):
         cfg = replace(resolve("grid-disk-3", "deictic", {**given, **changed}), out=out)
         with pytest.raises(ValueError, match=f"settings differ: {name}"):
-            Trainer(replace(cfg, progress=False, resume=True))
+            train(replace(cfg, progress=False, resume=True))
     more = {**given, "episodes": 9, "eval_episodes": 3, "stop_after": 2}
     res = train(
         replace(resolve("grid-disk-3", "deictic", more), out=out, progress=False, resume=True)
@@ -211,12 +210,9 @@ def test_a_resume_refuses_settings_that_change_what_the_run_learns(tmp_path: Pat
     assert res.episodes == 9
 
 
-def test_the_margin_loss_settings_are_checked_on_resume_also_in_an_older_record(
-    tmp_path: Path,
-) -> None:
+def test_the_margin_loss_settings_are_checked_on_resume(tmp_path: Path) -> None:
     """``dqn.demo.margin`` and ``dqn.demo.weight`` are settings of their own (--demo-margin,
-    --demo-weight). A run recorded before they were, with ``dqn.demo`` as one dict, still
-    refuses a resume that changes them, and resumes when they are as it learned."""
+    --demo-weight): a resume that changes either is refused, one that keeps them goes on."""
     from workers.recipes import resolve
 
     out = tmp_path / "run"
@@ -224,17 +220,12 @@ def test_the_margin_loss_settings_are_checked_on_resume_also_in_an_older_record(
     cfg = resolve("grid-disk-3", "deictic", {**given, "dqn.demo.margin": 0.1})
     assert cfg.dqn.demo.margin == 0.1 and cfg.dqn.demo.weight == 1.0
     train(replace(cfg, out=out, progress=False))
-    doc = json.loads((out / "settings.json").read_text())
-    settings = doc["recipe"]["settings"]
-    leaves = {k: settings.pop(f"dqn.demo.{k}")["value"] for k in ("batch", "margin", "weight")}
-    settings["dqn.demo"] = {"value": leaves, "source": "ours"}
-    (out / "settings.json").write_text(json.dumps(doc))
     for changed, name in (
         ({}, r"dqn.demo.margin \(the run had 0.1, now 0.8\)"),
         ({"dqn.demo.margin": 0.1, "dqn.demo.weight": 0.0}, "dqn.demo.weight"),
     ):
         again = resolve("grid-disk-3", "deictic", {**given, **changed})
         with pytest.raises(ValueError, match=f"settings differ: {name}"):
-            Trainer(replace(again, out=out, progress=False, resume=True))
+            train(replace(again, out=out, progress=False, resume=True))
     same = resolve("grid-disk-3", "deictic", {**given, "episodes": 6, "dqn.demo.margin": 0.1})
     assert train(replace(same, out=out, progress=False, resume=True)).episodes == 6

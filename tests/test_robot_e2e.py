@@ -11,17 +11,16 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
+from server_harness import DEICTIC, serve_process
 
-from shared.net import free_port, wait_ready
+from shared.net import free_port
 
-DEICTIC = str(Path(sys.executable).with_name("deictic"))
 CHECKPOINT = Path(__file__).parent / "data" / "block_align_stage1.safetensors"
 EPISODES = 20
 MIN_SUCCESS = 0.8
@@ -30,20 +29,8 @@ MIN_SUCCESS = 0.8
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[str]:
-    port = free_port()
-    proc = subprocess.Popen(
-        [DEICTIC, "serve", "--checkpoint", str(CHECKPOINT), "--port", str(port), "--threads", "1"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        wait_ready(url, proc, 60)
+    with serve_process(CHECKPOINT) as (url, _):
         yield url
-    finally:
-        proc.terminate()
-        proc.communicate(timeout=20)
 
 
 def robot(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
@@ -52,6 +39,7 @@ def robot(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.slow
 def test_sim_client_solves_block_align_through_the_server(server: str, tmp_path: Path) -> None:
     t0 = time.monotonic()
     p = robot(

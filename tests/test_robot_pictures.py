@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -68,24 +69,21 @@ def test_the_chosen_pose_has_its_marker_colour_where_world_to_pixel_puts_it(
 
 
 def record(episode: int, step: int, choice: ActionChoice, executed: bool = True) -> StepRecord:
+    """The log row of ``choice`` executed (or not) as the best answer, timed at 0."""
+    pose = choice.model_dump(include={"action", "x", "y", "z", "theta", "q"})
+    untimed: dict[str, Any] = dict.fromkeys(("observe_s", "act_s", "execute_s"), 0.0)
+    holding = choice.action == "pick"
     return StepRecord(
         episode=episode,
         step=step,
         rank=0,
-        action=choice.action,
-        x=choice.x,
-        y=choice.y,
-        z=choice.z,
-        theta=choice.theta,
-        q=choice.q,
+        **pose,
         policy_version="v",
         executed=executed,
-        holding=choice.action == "pick",
+        holding=holding,
         reward=0.0,
         done=False,
-        observe_s=0.0,
-        act_s=0.0,
-        execute_s=0.0,
+        **untimed,
     )
 
 

@@ -272,7 +272,7 @@ UR_PATH = [
     "cli.robot",
     "robot_client.frames",
     "robot_client.loop",
-    "shared.policy_client",
+    "shared.api_client",
     "robot_client.robotiq",
     "robot_client.safety",
     "robot_client.sim_backend",

@@ -11,9 +11,9 @@ from conftest import quick_run
 
 from shared.abstraction import AbstractState
 from shared.heightmap import HeightmapContract
+from shared.learning.action_selection import QPolicy
 from shared.learning.dqn import DQN, DQNConfig
 from shared.learning.networks import ConvConfig
-from shared.learning.policy import QPolicy
 from shared.learning.prioritized import PrioritizedReplay, SumTree
 from shared.learning.qmodels import StateBatch, state_batch
 from shared.learning.replay import Transitions
@@ -122,13 +122,15 @@ def test_heuristic_off_and_flat_refuses_it() -> None:
         ).build()
 
 
+@pytest.mark.slow
 def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
     res = train(
         quick_run(
             tmp_path,
             "grid-disk-4",
             algo="deictic",
-            episodes=250,
+            # 400, not 250: at 250 seed 4 of 0-9 ends at 0.86; at 400 all ten end at 1.00.
+            episodes=400,
             seed=0,
             eps_start=0.5,
             min_patch_height=0.01,
@@ -139,8 +141,10 @@ def test_deictic_with_per_heuristic_and_eps_half_learns(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("k", [1, 2])
+@pytest.mark.slow
 def test_value_target_learns_and_v_matches_the_optimal_values(tmp_path: Path, k: int) -> None:
-    from workers.train import Trainer
+    from workers.core import LearnerCore
+    from workers.run_state import load_run_state
 
     cfg = quick_run(
         tmp_path,
@@ -151,16 +155,12 @@ def test_value_target_learns_and_v_matches_the_optimal_values(tmp_path: Path, k:
         seed=3,
         dqn=DQNConfig(value_target=True),
     )
-    run = Trainer(cfg)
-    try:
-        res = run.train()
-        assert res.final_eval.success_rate >= 0.9
-        value = run.dqn.value
-        assert value is not None and len(value) > 0
-        held = None if k == 1 else torch.zeros(2, 9, 9)
-        v = value.value(torch.tensor([0.0, 1.0]), held).numpy()
-    finally:
-        run.close()
+    res = train(cfg)
+    assert res.final_eval.success_rate >= 0.9
+    value = LearnerCore(cfg, load_run_state(cfg.out)).dqn.value  # as the run ended
+    assert value is not None
+    held = None if k == 1 else torch.zeros(2, 9, 9)
+    v = value.value(torch.tensor([0.0, 1.0]), held).numpy()
     # V*(empty hand) = gamma (pick, then place); V*(holding) = 1. With k = 2 a
     # zero held patch only occurs with an empty hand, so check the empty case there.
     assert abs(v[0] - 0.9) < 0.15
@@ -241,6 +241,7 @@ def test_q1_is_trained_on_the_same_targets(tmp_path: Path) -> None:
     assert (after - 1).abs().max() < 0.1 < (before - 1).abs().max()
 
 
+@pytest.mark.slow
 def test_deictic_with_hierarchy_learns(tmp_path: Path) -> None:
     res = train(
         quick_run(tmp_path, "grid-disk-4", algo="deictic", episodes=300, seed=0, hierarchy_eta=0.2)

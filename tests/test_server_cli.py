@@ -9,11 +9,13 @@ import sys
 from pathlib import Path
 
 import httpx
+import pytest
 from server_harness import make_checkpoint
 
 from shared.net import free_port, wait_ready
 
 DEICTIC = Path(sys.executable).with_name("deictic")
+pytestmark = pytest.mark.slow  # real server processes, ~10 s each
 
 
 def test_serve_process_answers_and_logs_json(tmp_path: Path) -> None:

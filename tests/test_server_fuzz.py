@@ -23,8 +23,8 @@ import torch
 from mutator import mutate, npy_declaring, png_declaring, png_fix_crc
 from server_harness import make_checkpoint
 
-from server.policy import PolicyRejected, load_policy
 from server.routes.act import decode_upload, parse_json_act
+from server.scoring import PolicyRejected, Runtime, load_policy
 from shared.api import ApiError, act_request, encode_npy, encode_png_mm
 
 N = 10_000
@@ -201,6 +201,7 @@ def test_headers_are_refused_before_anything_is_decoded(raw: bytes, kind: str) -
     assert e.value.kind == kind
 
 
+@pytest.mark.slow
 def test_checkpoint_mutants_load_or_are_refused_by_kind(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -218,7 +219,7 @@ def test_checkpoint_mutants_load_or_are_refused_by_kind(
     with caplog.at_level(logging.WARNING, logger="deictic.server"):
         for m in mutants:
             try:
-                load_policy(m, 1, torch.device("cpu"), gate)
+                load_policy(m, 1, Runtime(torch.device("cpu"), gate))
                 outcomes["loaded"] += 1
             except PolicyRejected as e:
                 outcomes[e.kind] += 1

@@ -7,8 +7,6 @@ import gc
 import json
 import socket
 import struct
-import subprocess
-import sys
 import threading
 import time
 import zlib
@@ -19,14 +17,12 @@ import httpx
 import numpy as np
 import pytest
 from mutator import mutate, npy_declaring, png_chunk, png_declaring, png_fix_crc
-from server_harness import TOKEN, make_checkpoint, serve
+from server_harness import TOKEN, make_checkpoint, serve, serve_process
 
 from shared.api import act_request, encode_npy, encode_png_mm
 from shared.heightmap import centred_origin
-from shared.net import free_port, wait_ready
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-DEICTIC = Path(sys.executable).with_name("deictic")
 SIDE = 32
 ORIGIN = centred_origin((SIDE, SIDE), 0.005)
 FORM = {
@@ -153,20 +149,11 @@ def test_mutated_uploads_over_http_get_200_or_their_4xx(url: str) -> None:
 @pytest.fixture()
 def process_url(ckpt: Path) -> Iterator[str]:
     """``deictic serve`` as its own process: /livez is timed apart from this test's heap."""
-    port = free_port()
-    proc = subprocess.Popen(
-        [str(DEICTIC), "serve", "--checkpoint", str(ckpt), "--port", str(port), "--threads", "1"],
-        stderr=subprocess.DEVNULL,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        wait_ready(url, proc, 60)
+    with serve_process(ckpt) as (url, _):
         yield url
-    finally:
-        proc.terminate()
-        proc.wait(timeout=20)
 
 
+@pytest.mark.slow
 def test_livez_answers_within_100ms_while_hostile_uploads_are_in_flight(
     process_url: str,
 ) -> None:

@@ -19,13 +19,13 @@ from server_harness import STATE_KEY, TOKEN, make_checkpoint, serve
 from server.state_token import StateTokenCodec
 from shared.abstraction import action_patch
 from shared.api import act_request, encode_npy, encode_png_mm
+from shared.api_client import PolicyServerError as PublishError
+from shared.api_client import publish_checkpoint
 from shared.footprint import pick_height, place_height, support_height
 from shared.heightmap import Heightmap, centred_origin
 from shared.lattice import index_to_action
 from shared.learning.checkpoint import load_model
 from shared.learning.qmodels import StateBatch
-from shared.policy_client import PolicyServerError as PublishError
-from shared.policy_client import publish_checkpoint
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 ORIGIN = centred_origin((100, 100), 0.005)

@@ -14,8 +14,8 @@ from server_harness import TOKEN, make_checkpoint, serve, settings
 
 from cli.main import main
 from shared.api import PolicyInfo, act_request, encode_npy
+from shared.api_client import ApiClient, ApiClientConfig, publish_checkpoint
 from shared.heightmap import Heightmap, centred_origin
-from shared.policy_client import PolicyClient, PolicyClientConfig, publish_checkpoint
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 PS = 0.005
@@ -70,7 +70,7 @@ def test_each_policy_answers_its_own_requests(client: httpx.Client) -> None:
     # Each request is held to its own policy's contract.
     r = client.post("/v1/act", json=body(100), params={"policy": "stack"})
     assert (r.status_code, r.json()["error"]) == (422, "contract_mismatch")
-    with PolicyClient(PolicyClientConfig(str(client.base_url), policy="stack")) as pc:
+    with ApiClient(ApiClientConfig(str(client.base_url), policy="stack")) as pc:
         hm = Heightmap(np.zeros((80, 80), np.float32), PS, centred_origin((80, 80), PS))
         assert pc.act(hm, False, None).policy_version == stack["version"]
         assert pc.policy().version == stack["version"]

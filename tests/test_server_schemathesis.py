@@ -8,9 +8,11 @@ import sys
 from pathlib import Path
 
 import httpx
+import pytest
 from server_harness import TOKEN, make_checkpoint, serve
 
 ST = Path(sys.executable).with_name("schemathesis")
+pytestmark = pytest.mark.slow  # real server processes, ~10 s each
 
 
 def test_schemathesis_finds_no_server_error(tmp_path: Path) -> None:

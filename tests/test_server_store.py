@@ -5,28 +5,24 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
+from subprocess import Popen
 from typing import Any
 
 import httpx
 import pytest
-from server_harness import TOKEN, make_checkpoint, serve, serve_app, settings
+from server_harness import TOKEN, make_checkpoint, serve, serve_app, serve_process, settings
 
 from server.app import create_app
 from server.serving import build_state
-from shared.net import free_port, wait_ready
-from shared.policy_client import publish_checkpoint
+from shared.api_client import publish_checkpoint
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
-DEICTIC = Path(sys.executable).with_name("deictic")
 
 
 @pytest.fixture(scope="module")
@@ -38,46 +34,32 @@ def ckpts(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     }
 
 
-@contextmanager
-def serve_process(ckpt: Path, store: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+def store_server(ckpt: Path, store: Path) -> AbstractContextManager[tuple[str, Popen[bytes]]]:
     """``deictic serve --store-dir`` as its own process; killed with SIGKILL at the end."""
-    port = free_port()
-    proc = subprocess.Popen(
-        [
-            *(str(DEICTIC), "serve", "--checkpoint", str(ckpt), "--port", str(port)),
-            *("--threads", "1", "--store-dir", str(store)),
-        ],
-        env={**os.environ, "DEICTIC_MANAGEMENT_TOKEN": TOKEN},
-        stderr=subprocess.DEVNULL,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        wait_ready(url, proc, 60)
-        yield url, proc
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=20)
+    env = {"DEICTIC_MANAGEMENT_TOKEN": TOKEN}
+    return serve_process(ckpt, "--store-dir", str(store), env=env, stop=signal.SIGKILL)
 
 
 def _policy(url: str) -> dict[str, Any]:
     return httpx.get(f"{url}/v1/policy", timeout=30).json()
 
 
+@pytest.mark.slow
 def test_sigkilled_server_restarts_on_the_last_pushed_version(
     ckpts: dict[str, Path], tmp_path: Path
 ) -> None:
     store = tmp_path / "store"
-    with serve_process(ckpts["a"], store) as (url, _):
+    with store_server(ckpts["a"], store) as (url, _):
         a = _policy(url)["version"]
         b = publish_checkpoint(url, ckpts["b"], TOKEN)["version"]
         c = publish_checkpoint(url, ckpts["c"], TOKEN)["version"]
     # Killed with SIGKILL right after the last push answered: no shutdown ran.
-    with serve_process(ckpts["a"], store) as (url, _):
+    with store_server(ckpts["a"], store) as (url, _):
         info = _policy(url)
         assert (info["version"], info["history"]) == (c, [a, b, c])
         r = httpx.post(f"{url}/v1/policy/rollback", headers=AUTH, timeout=30)
         assert r.status_code == 200 and r.json()["version"] == b
-    with serve_process(ckpts["d"], store) as (url, _):  # the start checkpoint only seeds
+    with store_server(ckpts["d"], store) as (url, _):  # the start checkpoint only seeds
         assert _policy(url)["history"] == [a, b]
         assert httpx.get(f"{url}/readyz").json() == {"ready": True, "version": b}
 
@@ -165,7 +147,7 @@ def test_a_thread_that_dies_makes_readyz_say_so(ckpts: dict[str, Path]) -> None:
 
     with serve_app(lambda port: create_app(settings(ckpts["a"], port), state)) as url:
         assert httpx.get(f"{url}/readyz").status_code == 200
-        state.supervisor.spawn("worker", boom)
+        state.health.spawn("worker", boom)
         assert _eventually(lambda: httpx.get(f"{url}/readyz").status_code == 503)
         r = httpx.get(f"{url}/readyz")
         assert r.json() == {

@@ -15,12 +15,12 @@ from server_harness import make_checkpoint
 
 from shared.abstraction import HistoryTracker
 from shared.heightmap import HeightmapContract
+from shared.learning.action_selection import QPolicy
 from shared.learning.checkpoint import load_model, read_checkpoint, with_card
-from shared.learning.policy import QPolicy
 from shared.learning.qmodels import retarget
 from shared.learning.spec import evaluator
 from shared.net import free_port, wait_ready
-from shared.policies import shipped_policy, shipped_tasks
+from shared.shipped_policies import shipped_policy, shipped_tasks
 from shared.tasks import TASKS, make_task
 from workers.evaluate import rollout
 
@@ -52,7 +52,11 @@ def test_every_simulated_task_ships_a_policy() -> None:
     assert [t for t in simulated if t not in shipped_tasks()] == []
 
 
-@pytest.mark.parametrize("task", shipped_tasks())
+@pytest.mark.parametrize(
+    "task",
+    # stack-rect's 20 episodes take ~17 s; the others a few seconds each.
+    [pytest.param(t, marks=pytest.mark.slow) if t == "stack-rect" else t for t in shipped_tasks()],
+)
 def test_a_shipped_policy_matches_its_card_and_solves_its_task(task: str) -> None:
     """The card says what the metadata says, and 20 held-out episodes mostly succeed."""
     assert task in TASKS and TASKS[task].simulated
@@ -76,6 +80,7 @@ def test_a_shipped_policy_matches_its_card_and_solves_its_task(task: str) -> Non
 
 
 @pytest.mark.skipif(not shipped_tasks(), reason="no policy ships yet")
+@pytest.mark.slow
 def test_serve_and_eval_take_the_shipped_policy_of_a_task(tmp_path: Path) -> None:
     task = shipped_tasks()[0]
     out = subprocess.run(

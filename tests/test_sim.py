@@ -11,7 +11,7 @@ import pytest
 
 from shared.abstraction import HistoryTracker
 from shared.lattice import Action, index_to_action
-from shared.learning.policy import OraclePolicy
+from shared.learning.action_selection import OraclePolicy
 from shared.primitives import PrimitiveConfig, pick, place
 from shared.robot import ToolPose
 from shared.sim.gripper import FloatingGripper
@@ -204,6 +204,7 @@ def test_bad_actions() -> None:
         task.close()
 
 
+@pytest.mark.slow
 def test_many_environments_do_not_leak_clients() -> None:
     before = _connected()
     for i in range(200):
@@ -279,7 +280,10 @@ def test_depth_noise_and_randomisation() -> None:
         task.close()
 
 
-@pytest.mark.parametrize("name,opts", [("block-align", {"stage": 5}), ("stack-3", {})])
+@pytest.mark.parametrize(
+    "name,opts",
+    [("block-align", {"stage": 5}), pytest.param("stack-3", {}, marks=pytest.mark.slow)],
+)
 def test_ur5_twin_runs_the_same_tasks(name: str, opts: dict) -> None:
     """Evaluation as on the robot: the UR5 twin drives every path of the same primitives."""
     task = make_task(name, robot="ur5", **opts)

@@ -11,12 +11,11 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
-from shared.net import free_port
+from shared.net import free_port, wait_for
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")
 STARTED = re.compile(r"worker (w\d) started \(pid (\d+)\)")
@@ -46,15 +45,6 @@ class Lines:
             return "\n".join(s for _, s in self.lines)
 
 
-def wait_for(what: str, cond: Callable[[], object], timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def alive(pid: int) -> bool:
     """Whether ``pid`` is a live process (a zombie counts as gone)."""
     try:
@@ -79,6 +69,7 @@ def last_row(out: Path) -> dict[str, str]:
 
 
 @pytest.mark.timeout(150)
+@pytest.mark.slow
 def test_embedded_run_restarts_a_killed_worker_and_stops_cleanly_on_sigterm(
     tmp_path: Path,
 ) -> None:
@@ -89,10 +80,11 @@ def test_embedded_run_restarts_a_killed_worker_and_stops_cleanly_on_sigterm(
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     err = Lines(p.stderr)
     try:
-        wait_for("both workers started", lambda: len(err.matches(STARTED)) >= 2)
+        wait_for("both workers started", lambda: len(err.matches(STARTED)) >= 2, 60)
         wait_for(
             "episodes from the workers",
             lambda: int(last_row(out).get("episodes", 0)) > 10,
+            60,
         )
         first = {m[1]: int(m[2]) for _, m in err.matches(STARTED)}
         os.kill(first["w0"], signal.SIGKILL)
@@ -115,8 +107,8 @@ def test_embedded_run_restarts_a_killed_worker_and_stops_cleanly_on_sigterm(
         summary = stdout.decode().strip().splitlines()[-1]
         assert '"interrupted": true' in summary
         assert (out / "checkpoint.safetensors").is_file()
-        assert (out / "learner_state.safetensors").is_file()
-        assert (out / "replay.safetensors").is_file()
+        assert (out / "state.safetensors").is_file()
+        assert (out / "state_replay.npz").is_file()
         assert not [pid for pid in pids if alive(pid)], "a worker outlived its launcher"
     finally:
         if p.poll() is None:
@@ -141,6 +133,7 @@ def cpu_share(pid: int, seconds: float = 3.0) -> float:
 
 
 @pytest.mark.timeout(90)
+@pytest.mark.slow
 def test_a_worker_without_a_learner_idles(tmp_path: Path) -> None:
     """No learner behind the router, then no router either: under 5 % of a core."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -150,7 +143,8 @@ def test_a_worker_without_a_learner_idles(tmp_path: Path) -> None:
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     err = Lines(p.stderr)
     try:
-        wait_for("the worker waiting", lambda: err.matches(re.compile("waiting for the learner")))
+        waiting = re.compile("waiting for the learner")
+        wait_for("the worker waiting", lambda: err.matches(waiting), 60)
         time.sleep(0.5)  # let start-up settle
         no_learner = cpu_share(p.pid)
         router.kill()

@@ -10,7 +10,7 @@ import pytest
 
 from shared.abstraction import HistoryTracker
 from shared.lattice import Action, action_to_index
-from shared.learning.policy import OraclePolicy
+from shared.learning.action_selection import OraclePolicy
 from shared.sim.scene import MAX_PARTS
 from shared.tasks.cube_in_mug import (
     BASE_MUG,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from shared.abstraction import HistoryTracker
-from shared.learning.policy import OraclePolicy
+from shared.learning.action_selection import OraclePolicy
 from shared.sim.scene import WorkspaceConfig
 from shared.tasks import cubes_in_row, stack_cubes, stack_rect
 from shared.tasks.cubes_in_row import CubesInRow, CubeTask, CubeTaskConfig, in_row

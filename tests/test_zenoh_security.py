@@ -32,37 +32,10 @@ def openssl(*args: str) -> None:
 def make_pki(d: Path) -> dict[str, Path]:
     """A CA and one server certificate for localhost / 127.0.0.1, all PEM."""
     ca_key, ca, key, csr, cert = (d / n for n in ("ca.key", "ca.pem", "k.pem", "r.csr", "c.pem"))
-    openssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:P-256",
-        "-nodes",
-        "-keyout",
-        str(ca_key),
-        "-out",
-        str(ca),
-        "-days",
-        "2",
-        "-subj",
-        "/CN=deictic-test-ca",
-    )
-    openssl(
-        "req",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:P-256",
-        "-nodes",
-        "-keyout",
-        str(key),
-        "-out",
-        str(csr),
-        "-subj",
-        "/CN=localhost",
-    )
+    new_ec_key = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes")
+    openssl("req", "-x509", *new_ec_key, "-keyout", str(ca_key), "-out", str(ca), "-days", "2",
+            "-subj", "/CN=deictic-test-ca")  # fmt: skip
+    openssl("req", *new_ec_key, "-keyout", str(key), "-out", str(csr), "-subj", "/CN=localhost")
     ext = d / "ext.cnf"
     ext.write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
     openssl("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key),
@@ -118,6 +91,7 @@ class Inbox:
         return False
 
 
+@pytest.mark.slow
 def test_wrong_credentials_or_no_tls_cannot_connect(
     router: tuple[str, dict[str, Path], zenoh.Session], tmp_path: Path
 ) -> None:
@@ -133,6 +107,7 @@ def test_wrong_credentials_or_no_tls_cannot_connect(
         zenoh.open(plain)
 
 
+@pytest.mark.slow
 def test_only_the_learner_publishes_weights_and_control(
     router: tuple[str, dict[str, Path], zenoh.Session], tmp_path: Path
 ) -> None:
@@ -210,6 +185,7 @@ def test_the_compose_router_config_is_the_access_control_of_the_code() -> None:
 
 
 @pytest.mark.timeout(120)
+@pytest.mark.slow
 def test_secured_learner_and_workers_from_the_cli(tmp_path: Path) -> None:
     """``deictic learner --listen tls/... --users-file`` trains on a worker that logs in;
     a worker with a wrong password never gets in."""

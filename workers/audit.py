@@ -1,8 +1,8 @@
 """Episode audit: the workers' ledgers against the learner's ``episodes.csv``.
 
 Each worker started with ``--ledger`` writes one row per episode it published
-(``workers.actor.LEDGER_FIELDS``); the learner writes one row per episode it
-decoded and what became of it (``workers.learner.EPISODE_FIELDS``), appended
+(``workers.episode_writer.LEDGER_FIELDS``); the learner writes one row per episode it
+decoded and what became of it (``workers.learner_status.EPISODE_FIELDS``), appended
 across restarts. :func:`audit` matches the two by (worker id, incarnation, seq):
 an episode is *lost* when it was published and never reached any learner, a
 *duplicate* when one learner process accepted it more than once. An episode a

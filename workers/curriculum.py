@@ -19,20 +19,22 @@ from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from shared.settings import setting
+
 
 @dataclass(frozen=True)
 class CurriculumConfig:
     """When a stage counts as solved."""
 
-    threshold: float = 0.8
+    threshold: float = setting(0.8, flag="--stage-threshold", low=0.0, high=1.0)
     """Training success rate over the window that ends a stage."""
-    window: int = 100
+    window: int = setting(100, flag="--stage-window", low=1)
     """Watched episodes in the moving window (also the fewest a stage gets)."""
-    last_stage: int | None = None
+    last_stage: int | None = setting(None, flag="--last-stage", low=1)
     """Stop advancing at this stage (a short curriculum); None: the task's last."""
-    greedy_every: int = 4
+    greedy_every: int = setting(4, flag="--stage-greedy-every", low=0)
     """Play every n-th training episode greedily and watch only those; 0 watches all."""
-    off_lattice_from: int = 0
+    off_lattice_from: int = setting(0, flag="--off-lattice-from", low=0)
     """From this stage on, objects spawn off the lattice (continuous poses and yaws, as
     on a real table; the lattice stays), in training and validation; 0: never. The
     coarse stages need objects on their lattice: a step of several centimetres is far
@@ -42,9 +44,35 @@ class CurriculumConfig:
         """Whether ``stage``'s objects spawn off the lattice."""
         return 0 < self.off_lattice_from <= stage
 
-    def watches(self, episode: int) -> bool:
-        """Whether 0-based training ``episode`` counts toward the window (and is greedy)."""
-        return self.greedy_every <= 0 or episode % self.greedy_every == self.greedy_every - 1
+    @property
+    def watch(self) -> WatchRule:
+        return WatchRule(self.greedy_every)
+
+
+@dataclass(frozen=True)
+class WatchRule:
+    """Which training episodes the curriculum watches: the one place this rule lives.
+
+    With ``greedy_every`` = n > 0 every n-th episode an actor plays (its own count,
+    0-based) is played greedily, at epsilon 0, and only those count toward a stage;
+    with 0 every episode counts, as played. The learner, which gets episodes from
+    many actors, knows a watched one by the epsilon it was played at.
+    """
+
+    greedy_every: int = 0
+
+    def watched(self, episode: int) -> bool:
+        """Whether an actor's 0-based ``episode`` is one the curriculum watches."""
+        n = self.greedy_every
+        return n <= 0 or episode % n == n - 1
+
+    def epsilon(self, episode: int, epsilon: float) -> float:
+        """The exploration rate to play ``episode`` at: 0 for a watched greedy one."""
+        return 0.0 if self.greedy_every > 0 and self.watched(episode) else epsilon
+
+    def counts(self, played_epsilon: float) -> bool:
+        """Whether an episode played at ``played_epsilon`` counts toward the stage."""
+        return self.greedy_every <= 0 or played_epsilon == 0.0
 
 
 @dataclass(frozen=True)

@@ -2,17 +2,17 @@
 
 ``deictic train --task T --workers N`` lands here. The learner's Zenoh session
 is a router listening on a free loopback port (multicast scouting off), and
-each worker is a real ``deictic worker`` process connected to it, exactly as
+each worker is a real worker process (``python -m workers.actor``) connected to it, as
 on many hosts, only closer together. Worker logs go to ``out/worker-<i>.log``.
 
-The launcher is the workers' supervisor (:class:`Supervisor`). A worker that
+The launcher is the workers' supervisor (:class:`WorkerSupervisor`). A worker that
 dies (any exit but 0, which a worker gives only when the learner said stop) is
 restarted after a back-off that doubles with each quick death, logged, and
 counted in the learner's status (``worker_restarts`` in ``learner.csv`` and the
 progress bar). Workers run in their own process group, so a Ctrl-C in the
 terminal reaches only the launcher, which then stops them itself; and no
 worker outlives it: each is started with ``PR_SET_PDEATHSIG`` (Linux) and also
-exits by itself once its parent is gone (``deictic worker --parent-pid``).
+exits by itself once its parent is gone (``ActorConfig.parent_pid``).
 SIGTERM and Ctrl-C end the run as the single-process one ends: the learner
 stops, writes its checkpoint and logs, the workers are stopped, exit 130.
 """
@@ -35,8 +35,10 @@ from tqdm import tqdm
 
 from shared import seeding
 from shared.net import free_port
-from workers.learner import Learner, LearnerConfig, stop_on_signals
-from workers.train import TrainResult
+from workers.actor import ActorConfig
+from workers.config import LearnerConfig, TrainResult
+from workers.learner import Learner
+from workers.signals import stop_on_signals
 from workers.transport import TransportConfig
 
 STOP_GRACE_S = 15.0
@@ -82,23 +84,16 @@ def worker_seed(run_seed: int, index: int) -> int:
 
 
 def worker_command(endpoint: str, run: str, worker_id: str, seed: int) -> list[str]:
-    """The ``deictic worker`` command line of one embedded worker."""
-    return [
-        sys.executable,
-        "-m",
-        "cli.main",
-        "worker",
-        "--connect",
-        endpoint,
-        "--run",
-        run,
-        "--id",
-        worker_id,
-        "--seed",
-        str(seed),
-        "--parent-pid",
-        str(os.getpid()),
-    ]
+    """The command line of one embedded worker: the workers' own entry point
+    (``python -m workers.actor``) with its ActorConfig as JSON."""
+    cfg = ActorConfig(
+        transport=TransportConfig(mode="client", connect=(endpoint,)),
+        run=run,
+        worker_id=worker_id,
+        seed=seed,
+        parent_pid=os.getpid(),
+    )
+    return [sys.executable, "-m", "workers.actor", cfg.to_json()]
 
 
 def _die_with_parent() -> None:
@@ -132,7 +127,7 @@ class _Slot:
     """When a dead worker is to be started again (0: it is running)."""
 
 
-class Supervisor:
+class WorkerSupervisor:
     """Keeps worker processes alive: one thread starts them, restarts the dead, stops them.
 
     The same thread forks every worker, so ``PR_SET_PDEATHSIG`` (which follows the
@@ -263,7 +258,7 @@ def launch(cfg: LaunchConfig) -> TrainResult:
         for i in range(cfg.workers)
     ]
     learner = Learner(lcfg)
-    supervisor = Supervisor(workers, cfg.restart)
+    supervisor = WorkerSupervisor(workers, cfg.restart)
     grace = 0.0  # on failure the workers are stopped at once
     with stop_on_signals(learner):  # also while the workers are stopped
         try:

@@ -15,7 +15,7 @@ A task may also have named variants, ``<task>.<algo>.<variant>.toml``, chosen wi
 ``deictic train --task T`` resolves its settings as: the defaults of the
 configs, then T's recipe, then what the command line says. The run writes
 what it resolved, with the source of every value, to ``settings.json``.
-Settings are dotted names of :class:`workers.train.TrainConfig` fields:
+Settings are dotted names of :class:`workers.config.TrainConfig` fields:
 ``episodes``, ``dqn.batch_size``, ``curriculum.threshold``, ``dqn.demo.margin``
 (a config inside a config gives one setting per field), ...; the setting
 ``curriculum`` (true/false) switches the curriculum on or off.
@@ -23,49 +23,23 @@ Settings are dotted names of :class:`workers.train.TrainConfig` fields:
 
 from __future__ import annotations
 
+import json
 import re
 import tomllib
 from dataclasses import dataclass, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from shared.learning.dqn import DQNConfig
-from workers.curriculum import CurriculumConfig
-from workers.train import TrainConfig
+from shared.settings import SettingSpec, settings_of, sub_config
+from workers.config import TrainConfig
 
 RECIPES = Path(__file__).with_name("recipes")
 VARIANT_NAME = re.compile(r"[a-z0-9][a-z0-9-]*")
 
-PAPER_DEFAULTS = {
-    "eps_start": "paper §2.2 (1.0, linear decay)",
-    "eps_end": "paper §2.2 (0.1)",
-    "dqn.lr": "paper §2.2 (Adam, 3e-4)",
-    "dqn.batch_size": "paper §2.2 (10)",
-    "dqn.buffer_size": "paper §2.2 (10k)",
-    "dqn.per_alpha": "paper §5.1 (0.6)",
-    "dqn.per_beta": "paper §5.1 (0.4)",
-    "dqn.per_eps": "paper §5.1 (1e-6)",
-    "conv": "paper §2.2 (conv+relu+pool 16, 32, stride 3; fc 48)",
-}
-"""Config defaults the paper gives; every other default is ours."""
 
-SUBCONFIGS = {"dqn": DQNConfig, "curriculum": CurriculumConfig}
-NOT_SETTINGS = (
-    "task",
-    "algo",
-    "seed",
-    "out",
-    "device",
-    "threads",
-    "progress",
-    "resume",
-    "save_every",
-    "task_options",
-    "recipe",
-    "dqn",
-    "curriculum",
-)
-"""TrainConfig fields that say what and where to run, not how to learn."""
+def setting_specs() -> dict[str, SettingSpec]:
+    """Every recipe setting of a training run, by dotted name (from TrainConfig's fields)."""
+    return {s.name: s for s in settings_of(TrainConfig)}
 
 
 class RecipeError(ValueError):
@@ -141,19 +115,6 @@ def load_recipe(task: str, algo: str, variant: str | None = None) -> Recipe:
     return Recipe(path.stem, found, str(raw.get("description", "")), settings)
 
 
-def _leaves(config: Any, prefix: str) -> dict[str, Any]:
-    """The dotted settings of a config instance: a field that is itself a config (such as
-    ``dqn.demo``) gives one setting per field of it (``dqn.demo.margin``)."""
-    out: dict[str, Any] = {}
-    for f in fields(config):
-        value = getattr(config, f.name)
-        if is_dataclass(value) and not isinstance(value, type):
-            out.update(_leaves(value, f"{prefix}{f.name}."))
-        else:
-            out[prefix + f.name] = value
-    return out
-
-
 def _nest(config: Any, values: dict[str, Any]) -> Any:
     """``config`` with dotted ``values`` (relative to it, ``demo.margin``) replaced."""
     top = {k: v for k, v in values.items() if "." not in k}
@@ -168,30 +129,29 @@ def _nest(config: Any, values: dict[str, Any]) -> Any:
 
 
 def _check_name(name: str) -> None:
-    head, _, tail = name.partition(".")
-    if tail:
-        cls = SUBCONFIGS.get(head)
-        if cls is None or tail not in _leaves(cls(), ""):
-            raise RecipeError(f"unknown setting {name!r}")
-    elif name != "curriculum" and (
-        name not in {f.name for f in fields(TrainConfig)} or name in NOT_SETTINGS
-    ):
+    if name not in setting_specs():
         raise RecipeError(f"unknown setting {name!r}")
 
 
 def defaults() -> dict[str, Setting]:
     """Every setting's config default, labelled with its source."""
-    out: dict[str, Setting] = {}
-    base = TrainConfig(task="-")
-    for f in fields(TrainConfig):
-        if f.name in NOT_SETTINGS:
+    return {name: Setting(s.default, s.meta.source) for name, s in setting_specs().items()}
+
+
+def changed_settings(before: dict[str, Any], now: dict[str, Any]) -> list[str]:
+    """Each setting of record ``now`` whose value differs from record ``before``
+    (``settings.json``'s ``recipe.settings``), as text; the settings a resumed run may
+    change, and those ``before`` did not have yet, do not count."""
+    specs = setting_specs()
+    changed = []
+    for name, entry in json.loads(json.dumps(now, default=str)).items():
+        spec = specs.get(name)
+        if (spec is not None and spec.meta.resume) or name not in before:
             continue
-        out[f.name] = Setting(getattr(base, f.name), PAPER_DEFAULTS.get(f.name, "ours"))
-    for head, cls in SUBCONFIGS.items():
-        for name, value in _leaves(cls(), head + ".").items():
-            out[name] = Setting(value, PAPER_DEFAULTS.get(name, "ours"))
-    out["curriculum"] = Setting(False, "ours (off unless a recipe or --curriculum says)")
-    return out
+        old, new = before[name]["value"], entry["value"]
+        if old != new:
+            changed.append(f"{name} (the run had {old!r}, now {new!r})")
+    return changed
 
 
 def resolve(
@@ -214,17 +174,19 @@ def resolve(
         _check_name(name)
         settings[name] = Setting(value, "command line")
     top: dict[str, Any] = {}
-    sub: dict[str, dict[str, Any]] = {head: {} for head in SUBCONFIGS}
+    sub: dict[str, dict[str, Any]] = {}
+    switched: dict[str, bool] = {}
     for name, s in settings.items():
         head, _, tail = name.partition(".")
         if tail:
-            sub[head][tail] = s.value
-        elif name != "curriculum":
+            sub.setdefault(head, {})[tail] = s.value
+        elif setting_specs()[name].meta.switch is not None:
+            switched[name] = bool(s.value)
+        else:
             top[name] = s.value
-    top.pop("conv", None)  # the network shape is not a recipe setting (yet)
-    curriculum = (
-        _nest(CurriculumConfig(), sub["curriculum"]) if settings["curriculum"].value else None
-    )
+    for head, values in sub.items():
+        config = sub_config(TrainConfig, head)()
+        top[head] = _nest(config, values) if switched.get(head, True) else None
     record = {
         name: {"value": _plain(s.value), "source": s.source} for name, s in sorted(settings.items())
     }
@@ -232,8 +194,6 @@ def resolve(
         task=task,
         algo=algo,
         **{**top, **(base or {})},
-        dqn=_nest(DQNConfig(), sub["dqn"]),
-        curriculum=curriculum,
         recipe={"name": recipe.name, "description": recipe.description, "settings": record},
     )
 
@@ -244,15 +204,3 @@ def _plain(value: Any) -> Any:
     if isinstance(value, tuple):
         return list(value)
     return value
-
-
-def with_settings(cfg: TrainConfig, **over: Any) -> TrainConfig:
-    """``cfg`` with dotted settings replaced (benchmarks: one arm's changes)."""
-    top = {k: v for k, v in over.items() if "." not in k}
-    out = replace(cfg, **top)
-    for head in SUBCONFIGS:
-        part = {k.split(".", 1)[1]: v for k, v in over.items() if k.startswith(head + ".")}
-        if part:
-            current = getattr(out, head) or SUBCONFIGS[head]()
-            out = replace(out, **{head: _nest(current, part)})
-    return out

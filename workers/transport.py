@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -120,7 +121,21 @@ class TransportConfig:
     ``zenoh_config`` file). Off by default: with it on, a router keeps about 19 MB
     for every client session that ever sent it a large message, and never gives it
     back, so a router whose workers restart grows without bound
-    (benchmarks/router_memory.py, docs/benchmarks.md)."""
+    (benchmarks/router_memory.py, docs/notebook/benchmarks.md)."""
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TransportConfig:
+        """The config ``dataclasses.asdict`` gave (through JSON: lists, path strings)."""
+        sec = dict(d.get("security") or {})
+        for name in ("password_file", "users_file", "tls_ca", "tls_cert", "tls_key"):
+            sec[name] = None if sec.get(name) is None else Path(sec[name])
+        sec["zenoh_config"] = None if sec.get("zenoh_config") is None else Path(sec["zenoh_config"])
+        if "learners" in sec:
+            sec["learners"] = tuple(sec["learners"])
+        fields = {k: v for k, v in d.items() if k != "security"}
+        for name in ("listen", "connect"):
+            fields[name] = tuple(fields.get(name, ()))
+        return cls(**fields, security=Security(**sec))
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -363,3 +363,18 @@ def _decode_control(raw: bytes) -> ControlMeta:
     msg = _decode(raw, "control")
     assert isinstance(msg.meta, ControlMeta)
     return msg.meta
+
+
+def fits_model(msg: TransitionsMsg, spec: ModelSpec) -> bool:
+    """Whether a decoded episode's arrays fit model ``spec``: heightmap and held-patch
+    shapes, action indices on its lattice, every number finite."""
+    t = msg.transitions
+    if t.image.shape[1:] != spec.heightmap.shape or (t.held is not None) != (spec.k == 2):
+        return False
+    if t.held is not None and t.held.shape[1:] != (spec.crop_size, spec.crop_size):
+        return False
+    n = spec.lattice.size
+    finite = (t.reward, t.image, t.next_image, t.hand, t.next_hand, msg.priority)
+    return bool(
+        np.all((t.action >= 0) & (t.action < n)) and all(np.isfinite(a).all() for a in finite)
+    )

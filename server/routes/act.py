@@ -9,12 +9,12 @@ every refusal has its own kind; the computation is ``ServedModel.answer``.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Annotated, Any, NamedTuple
 
 import anyio
 import numpy as np
 from anyio import CapacityLimiter
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Depends, Request, Response
 from numpy.typing import NDArray
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
@@ -22,7 +22,7 @@ from starlette.datastructures import UploadFile
 from server.deps import Actor, Decoding, Media, Serving, State
 from server.errors import error_docs, validation_detail
 from server.openapi import ACT_BODY
-from server.policy import ActInput
+from server.scoring import ActInput
 from shared.api import (
     ActRequest,
     ActResponse,
@@ -95,32 +95,20 @@ async def parse_multipart_act(
     return ActInput(image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k)
 
 
-@router.post(
-    "/v1/act",
-    summary="best pick/place pose for a heightmap",
-    responses=error_docs(
-        400,
-        401,
-        404,
-        413,
-        422,
-        503,
-        special={
-            409: "state_token from another contract",
-            415: "neither JSON nor multipart",
-        },
-    ),
-    openapi_extra=ACT_BODY,
-    dependencies=[Actor],
-)
-async def act(
-    request: Request,
-    response: Response,
-    media: Media,
-    state: State,
-    policy: Serving,
-    decoding: Decoding,
-) -> ActResponse:
+class ParsedAct(NamedTuple):
+    """A request's body, parsed, and how long that took."""
+
+    inp: ActInput
+    parse_ms: float
+
+
+async def act_input(
+    request: Request, media: Media, policy: Serving, decoding: Decoding
+) -> ParsedAct:
+    """The body of a /v1/act request on the serving policy's grid, JSON or multipart.
+
+    A dependency: it runs once the policy is known (its grid bounds the decode).
+    """
     t0 = time.perf_counter()
     expect = policy.heightmap.shape
     if media == "multipart/form-data":
@@ -132,10 +120,31 @@ async def act(
         inp = await anyio.to_thread.run_sync(parse_json_act, body, expect, limiter=decoding)
     else:
         raise ApiError("unsupported_media_type", f"send JSON or multipart, not {media}")
-    parsed = time.perf_counter()
+    return ParsedAct(inp, (time.perf_counter() - t0) * 1000.0)
+
+
+Parsed = Annotated[ParsedAct, Depends(act_input)]
+
+
+@router.post(
+    "/v1/act",
+    summary="best pick/place pose for a heightmap",
+    responses=error_docs(
+        400,
+        401,
+        404,
+        413,
+        422,
+        503,
+        special={409: "state_token from another contract", 415: "neither JSON nor multipart"},
+    ),
+    openapi_extra=ACT_BODY,
+    dependencies=[Actor],
+)
+async def act(response: Response, state: State, policy: Serving, body: Parsed) -> ActResponse:
     timing: dict[str, float] = {}
-    out = await anyio.to_thread.run_sync(policy.answer, inp, state.codec, timing)
-    response.headers["Server-Timing"] = server_timing({"parse": (parsed - t0) * 1000.0, **timing})
+    out = await anyio.to_thread.run_sync(policy.answer, body.inp, state.codec, timing)
+    response.headers["Server-Timing"] = server_timing({"parse": body.parse_ms, **timing})
     return out
 
 

@@ -27,7 +27,7 @@ async def livez() -> dict[str, str]:
     responses=error_docs(special={503: "no policy loaded, or a part failed (named in detail)"}),
 )
 async def readyz(state: State) -> dict[str, Any]:
-    faults = state.supervisor.faults()
+    faults = state.health.faults()
     if faults:
         raise ApiError("not_ready", "; ".join(f"{part}: {why}" for part, why in faults.items()))
     return {"ready": True, "version": state.serving().version}

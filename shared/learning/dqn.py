@@ -7,6 +7,7 @@ runs over every lattice action of s', each seen through its own crop.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -18,9 +19,13 @@ from torch import Tensor, nn
 
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, StateBatch
-from shared.learning.replay import ReplayBuffer, Transitions
+from shared.learning.replay import MAP_PRECISIONS, ReplayBuffer, Transitions
 from shared.learning.value import ValueLearner, ValueNet
 from shared.profiling import OFF, Sections
+from shared.settings import setting
+
+POSITIVE = math.nextafter(0.0, 1.0)
+"""The smallest positive float: a bound for settings that must be > 0."""
 
 
 @dataclass(frozen=True)
@@ -34,8 +39,12 @@ class DemoLoss:
     """
 
     batch: int = 5
-    margin: float = 0.8
-    weight: float = 1.0
+    """Demonstration transitions in each update's batch (ours)."""
+    margin: float = setting(0.8, flag="--demo-margin", low=0.0)
+    """The large-margin loss's margin l (DQfD's 0.8)."""
+    weight: float = setting(1.0, flag="--demo-weight", low=0.0)
+    """The large-margin loss's weight (DQfD's lambda_2 = 1); 0 keeps demonstrations in
+    replay without it."""
 
 
 @dataclass(frozen=True)
@@ -49,33 +58,33 @@ class DQNConfig:
 
     gamma: float = 0.9
     """Discount factor (ours: the paper gives none)."""
-    lr: float = 3e-4
+    lr: float = setting(3e-4, flag="--lr", low=POSITIVE, source="paper §2.2 (Adam, 3e-4)")
     """Adam learning rate (paper §2.2)."""
-    batch_size: int = 10
+    batch_size: int = setting(10, flag="--batch-size", low=1, source="paper §2.2 (10)")
     """Transitions per update (paper §2.2)."""
-    buffer_size: int = 10_000
+    buffer_size: int = setting(10_000, source="paper §2.2 (10k)")
     """Replay capacity (paper §2.2)."""
-    replay_maps: str = "float32"
+    replay_maps: str = setting("float32", flag="--replay-maps", choices=tuple(MAP_PRECISIONS))
     """Precision replay stores heightmaps and held patches at: 'float32', or 'float16'
-    for half the bytes (shared.learning.replay.MAP_PRECISIONS; docs/benchmarks.md has
+    for half the bytes (shared.learning.replay.MAP_PRECISIONS; docs/notebook/benchmarks.md has
     what it did to learning)."""
     learning_starts: int = 100
     """Transitions collected before the first update (ours)."""
     target_update_every: int = 100
     """Updates between hard copies into the target network (ours)."""
-    double: bool = False
+    double: bool = setting(False, flag="--double")
     """Double DQN: the online network picks the target action."""
     grad_clip: float = 10.0
     """Max gradient norm (ours)."""
-    prioritized: bool = False
+    prioritized: bool = setting(False, flag="--prioritized")
     """Prioritized replay (the paper's deictic runs in §5.1 use it)."""
-    per_alpha: float = 0.6
+    per_alpha: float = setting(0.6, source="paper §5.1 (0.6)")
     """Priority exponent."""
-    per_beta: float = 0.4
+    per_beta: float = setting(0.4, source="paper §5.1 (0.4)")
     """Importance-sampling exponent."""
-    per_eps: float = 1e-6
+    per_eps: float = setting(1e-6, source="paper §5.1 (1e-6)")
     """Added to |TD error| so no transition's priority is zero."""
-    value_target: bool = False
+    value_target: bool = setting(False, flag="--value-target")
     """Targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima (§4)."""
     value_buffer: int = 200
     """Most recent action-selection maxima V' trains on (older ones are stale)."""
@@ -159,6 +168,17 @@ class DQN:
         if len(self.value) >= self.cfg.batch_size:
             with self.sections("value"):
                 self.value.update(rng)
+
+    def observe_selections(
+        self, t: Transitions, q_max: NDArray[np.float32], rng: np.random.Generator
+    ) -> None:
+        """:meth:`observe_selection` for each row of ``t``, whose selections (made
+        elsewhere: the actors) had the maxima ``q_max``."""
+        if self.value is None:
+            return
+        for i in range(len(t)):
+            held = None if t.held is None else t.held[i]
+            self.observe_selection(float(t.hand[i]), held, float(q_max[i]), rng)
 
     def _max_next(self, s2: StateBatch) -> Tensor:
         """max_a Q_target(f(s'), g_s'(a)) over every lattice action (§3.3), or double DQN's."""

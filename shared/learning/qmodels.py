@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from shared.abstraction import AbstractState, lattice_taps, pose_taps
+from shared.abstraction import AbstractState, lattice_taps
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.networks import ConvConfig, DeicticQNet, FlatDuelingQNet, fovea_source
@@ -223,15 +223,15 @@ class DeicticQ(nn.Module):
         poses; with ``spacing`` > 1 the foveated patches (of :func:`fovea_source`).
 
         A few given poses (a training batch's taken actions) get taps of their own
-        (:func:`shared.abstraction.pose_taps`), so training never builds the whole
+        (:func:`shared.abstraction.lattice_taps` of those poses), so training never builds the whole
         lattice's (about 370 MB at stage 8); the same numbers either way.
         """
         if spacing > 1:
             image = fovea_source(image, spacing)
         if poses is not None and spacing not in self._taps and poses.numel() <= POSE_TAPS_MAX:
             im, at = self.image, poses.cpu().numpy()
-            taps = pose_taps(
-                self.lattice, at, im.shape, im.pixel_size, im.origin, self.crop_size, spacing
+            taps = lattice_taps(
+                self.lattice, im.shape, im.pixel_size, im.origin, self.crop_size, spacing, at
             )
             param = next(self.net.parameters())
             index = torch.from_numpy(taps.pixel).to(param.device)

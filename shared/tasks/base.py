@@ -8,6 +8,7 @@ from typing import Any, Protocol
 
 from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice
+from shared.profiling import Sections
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,6 +42,8 @@ class Task(Protocol):
     crop_size: int
     """Side in pixels of the deictic patch the task is designed for."""
     max_steps: int
+    sections: Sections
+    """Where a step's time goes (``observe``), when a profiler turned it on."""
 
     def reset(self, seed: int | None = None) -> Observation: ...
 

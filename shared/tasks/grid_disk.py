@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 
 from shared.heightmap import Heightmap, centred_origin
 from shared.lattice import Action, Lattice
+from shared.profiling import OFF, Sections
 from shared.tasks.base import Observation, StepResult, check_finite_action
 
 Cell = tuple[int, int]
@@ -123,6 +124,7 @@ class GridDisk:
         self._rng = np.random.default_rng()
         self._state = GridState((), False)
         self._steps = 0
+        self.sections: Sections = OFF
 
     @property
     def state(self) -> GridState:

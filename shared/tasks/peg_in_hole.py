@@ -96,7 +96,7 @@ class PegInHoleConfig(SimTaskConfig):
     unrotated crop (copied pixels, no interpolation), and Q' learned to prefer
     unrotated crops over the hole's alignment. It scored 1.00 at A and 0.00 at B,
     and 1.00 / 0.00 / 1.00 at an unseen position with the hole at 0 / 45 / 90 degrees
-    (docs/benchmarks.md)."""
+    (docs/notebook/benchmarks.md)."""
     hole_b: Pose2 = (0.105, -0.06, 3 * math.pi / 8)
     """(x, y, yaw) of the hole in split ``test``; snapped to the lattice."""
     inserted_depth: float = 0.01

@@ -16,11 +16,11 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from shared.footprint import Footprint, pick_height, place_height, support_height
-from shared.geometry import equivalent_theta, held_tcp_xy
+from shared.footprint import Footprint, held_below, pick_height, place_height
+from shared.geometry import held_tcp_xy
 from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice, action_to_index, index_to_action
-from shared.primitives import PrimitiveConfig, pick, place
+from shared.primitives import PrimitiveConfig, approach_pose, carry_angle, pick, place
 from shared.profiling import OFF, Sections
 from shared.robot import Robot, ToolPose
 from shared.sim.depth_noise import DepthNoise
@@ -86,7 +86,7 @@ class SimTaskConfig:
     floating_drive: tuple[float, float] | None = (0.5, 1.5)
     """Finger and palm speeds in m/s of the floating gripper (``robot='floating'``),
     which train faster than the 2F-85's 0.15 m/s fingers, as its free-space jumps do
-    (every task's oracle still solves 100 of 100 episodes: docs/benchmarks.md);
+    (every task's oracle still solves 100 of 100 episodes: docs/notebook/benchmarks.md);
     None keeps the gripper config's. The UR5 twin always drives at the config's."""
     primitive: PrimitiveConfig = field(
         default_factory=lambda: PrimitiveConfig(approach=0.06, travel_z=0.0)
@@ -325,13 +325,13 @@ class SimTask:
     def _pick(self, hm: Heightmap, a: Action) -> None:
         z = pick_height(hm, a.x, a.y, a.theta, self.footprint)
         if self.arm is None:
-            self.gripper.teleport(ToolPose(a.x, a.y, z + self.primitive.approach, a.theta))
+            self.gripper.teleport(approach_pose(ToolPose(a.x, a.y, z, a.theta), self.primitive))
         if pick(self.robot, ToolPose(a.x, a.y, z, a.theta), self.primitive):
             touching = [b for b in self.objects if self.gripper.contacts(b)]
             if touching:
                 self.hold(touching[0])
                 self._grasp_theta = self.gripper.tcp_pose().theta
-                self._held_below = z - support_height(hm, a.x, a.y, a.theta, self.footprint)
+                self._held_below = held_below(hm, a.x, a.y, a.theta, z, self.footprint)
                 return
         self.gripper.open()
 
@@ -347,7 +347,7 @@ class SimTask:
         z = place_height(hm, a.x, a.y, a.theta, self._held_below, self.footprint)
         theta = self.carry_angle(a.theta)
         if self.arm is None:
-            self._carry_to(ToolPose(a.x, a.y, z + self.primitive.approach, theta))
+            self._carry_to(approach_pose(ToolPose(a.x, a.y, z, theta), self.primitive))
         place(self.robot, ToolPose(a.x, a.y, z, theta), self.primitive)
         if self.held is not None and not self.gripper.contacts(self.held):
             self.held = None
@@ -390,18 +390,10 @@ class SimTask:
         return Action("place", x, y, theta)
 
     def carry_angle(self, theta: float) -> float:
-        """The jaw angle a commanded ``theta`` ends at: its equal mod pi nearest the jaw
-        angle of the grasp while something is held, else nearest the current one.
-
-        The jaws are symmetric under pi, so turning the short way gives the same
-        grasp; what the gripper holds turns by the same amount, which an oracle
-        placing an off-centre object must use. The floating gripper keeps its
-        grasp angle until it places; the UR5 twin's wrist turns on its way home
-        in between, so the reference is the grasp, not the wrist now.
-        """
-        if self.held is not None and self._grasp_theta is not None:
-            return equivalent_theta(theta, self._grasp_theta)
-        return equivalent_theta(theta, self.gripper.tcp_pose().theta)
+        """The jaw angle a commanded ``theta`` ends at (``shared.primitives.carry_angle``:
+        nearest the grasp while something is held, else nearest the jaws now)."""
+        grasp = self._grasp_theta if self.held is not None else None
+        return carry_angle(theta, self.gripper.tcp_pose().theta, grasp)
 
     def _carry_to(self, pose: ToolPose) -> None:
         """Jump the gripper, and what it holds, keeping their relative pose (sim shortcut).

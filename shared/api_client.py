@@ -1,0 +1,162 @@
+"""The one HTTP client of the policy server (shared.api models, httpx).
+
+Two services talk to the server through it: the robot client asks ``POST
+/v1/act`` once per step (the stitched heightmap, whether the gripper holds
+something, and the ``state_token`` of the previous answer, ``None`` at the
+start of an episode), and the learner pushes each checkpoint with ``PUT
+/v1/policy``. The server validates an uploaded file and swaps it in
+atomically; a refused file leaves the serving policy as it was. A client
+talks to one of the server's named policies (``ApiClientConfig.policy``,
+sent as ``?policy=NAME``), or to its default one. Every call is
+one request with the configured timeout and no retry; a failure raises
+:class:`PolicyServerError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import httpx
+from pydantic import BaseModel, ValidationError
+
+from shared.api import ActResponse, ApiError, PolicyInfo, PolicyList, heightmap_request
+from shared.heightmap import Heightmap
+
+POLICY_PATH = "/v1/policy"
+M = TypeVar("M", bound=BaseModel)
+
+
+class PolicyServerError(ApiError):
+    """The policy server could not be reached (``status`` None) or refused the call."""
+
+    def __init__(self, call: str, status: int | None, kind: str, detail: Any) -> None:
+        super().__init__(kind, detail)
+        self.call = call
+        """What was asked, e.g. ``PUT http://127.0.0.1:8000/v1/policy``."""
+        self.status = status
+        """HTTP status, or None when no answer came."""
+
+    def __str__(self) -> str:
+        if self.status is None:
+            return f"policy server unreachable ({self.call}): {self.detail}"
+        return f"policy server answered {self.status} {self.kind} to {self.call}: {self.detail}"
+
+
+@dataclass(frozen=True)
+class ApiClientConfig:
+    """Where the policy server is, how long to wait for it and how to authenticate."""
+
+    url: str
+    """Base URL, e.g. http://127.0.0.1:8000 (a trailing /v1/policy is dropped)."""
+    timeout: float = 30.0
+    """Seconds per request."""
+    token: str | None = None
+    """Bearer token sent with every call (management calls need one); None: no header."""
+    policy: str | None = None
+    """Which of the server's policies to act with, read or publish to; None: its default."""
+
+
+class ApiClient:
+    """A connection to one policy server."""
+
+    def __init__(self, cfg: ApiClientConfig) -> None:
+        self.cfg = cfg
+        base = cfg.url.rstrip("/").removesuffix(POLICY_PATH)
+        headers = {"Authorization": f"Bearer {cfg.token}"} if cfg.token is not None else None
+        self._http = httpx.Client(base_url=base, timeout=cfg.timeout, headers=headers)
+        self._which = {"policy": cfg.policy} if cfg.policy is not None else {}
+
+    def act(
+        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+    ) -> ActResponse:
+        """The policy's ``top_k`` best actions for this heightmap and gripper state."""
+        body = heightmap_request(hm, holding, state_token, top_k).model_dump(mode="json")
+        return self._call(ActResponse, "POST", "/v1/act", json=body, params=self._which)
+
+    def policy(self) -> PolicyInfo:
+        """``GET /v1/policy``: what the policy serves (task, options, heightmap contract)."""
+        return self._call(PolicyInfo, "GET", POLICY_PATH, params=self._which)
+
+    def policies(self) -> PolicyList:
+        """``GET /v1/policies``: every policy the server serves, by name."""
+        return self._call(PolicyList, "GET", "/v1/policies")
+
+    def publish(self, path: str | Path, allow_contract_change: bool = False) -> PolicyInfo:
+        """Upload checkpoint ``path`` (``PUT /v1/policy``); the new version's info.
+
+        Needs the server's management token in ``cfg.token``.
+        """
+        return self._call(
+            PolicyInfo,
+            "PUT",
+            POLICY_PATH,
+            content=Path(path).read_bytes(),
+            params={
+                **self._which,
+                **({"allow_contract_change": "true"} if allow_contract_change else {}),
+            },
+            headers={"Content-Type": "application/octet-stream"},
+        )
+
+    def ready(self) -> bool:
+        """``GET /readyz``: whether the default policy serves and no part of the server
+        has failed (False too when the server cannot be reached)."""
+        try:
+            return self._http.get("/readyz").status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def rollback(self) -> PolicyInfo:
+        """``POST /v1/policy/rollback``: serve the version before the current one again.
+
+        Needs the server's management token in ``cfg.token``.
+        """
+        return self._call(PolicyInfo, "POST", f"{POLICY_PATH}/rollback", params=self._which)
+
+    def _call(self, model: type[M], method: str, path: str, **request: Any) -> M:
+        """One request; its 200 answer as ``model``, or PolicyServerError."""
+        call = f"{method} {self._http.base_url.join(path)}"
+        try:
+            r = self._http.request(method, path, **request)
+        except httpx.HTTPError as err:
+            raise PolicyServerError(call, None, "unreachable", str(err)) from None
+        if r.status_code != 200:
+            try:
+                body = r.json()
+                kind, detail = str(body["error"]), body.get("detail")
+            except (ValueError, TypeError, KeyError):
+                kind, detail = "bad_response", r.text[:500]
+            raise PolicyServerError(call, r.status_code, kind, detail)
+        try:
+            return model.model_validate_json(r.content)
+        except ValidationError as err:
+            raise PolicyServerError(call, r.status_code, "bad_response", str(err)) from None
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> ApiClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def publish_checkpoint(
+    url: str,
+    path: str | Path,
+    token: str,
+    timeout: float = 60.0,
+    allow_contract_change: bool = False,
+    policy: str | None = None,
+) -> dict[str, Any]:
+    """Upload checkpoint ``path`` to the server at ``url``; the new ``GET /v1/policy`` JSON.
+
+    ``token`` is the server's management bearer token; the learner calls this
+    as ``fn(url, path, token)`` after each checkpoint. ``policy``: which named
+    policy it replaces (a new name adds one); None: the default.
+    """
+    with ApiClient(ApiClientConfig(url, timeout, token, policy)) as client:
+        return client.publish(path, allow_contract_change).model_dump(mode="json")

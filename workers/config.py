@@ -1,0 +1,189 @@
+"""What one training run is: its settings (``TrainConfig``) and how it ended.
+
+Every field is documented where it is declared, and its metadata says the rest
+(:mod:`shared.settings`): the ``deictic train`` flag, the source of its
+default, whether a resumed run may change it. The recipes, the flags,
+``settings.json`` and the resume check are all derived from these fields.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from shared.learning.dqn import DQNConfig
+from shared.learning.networks import ConvConfig
+from shared.settings import run_field, setting
+from workers.curriculum import CurriculumConfig
+from workers.evaluate import EvalResult
+from workers.rate_limit import RateLimitConfig
+from workers.transport import TransportConfig
+
+PublishFn = Callable[[str, Path, str], Any]
+"""Pushes a checkpoint file to a policy server: (url, path, token)."""
+
+
+def _fovea(text: str) -> int:
+    """0 (no foveated patch) or a sample spacing >= 2."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise ValueError(f"expected 0 (off) or a spacing >= 2, got {text!r}") from None
+    if v < 0 or v == 1:
+        raise ValueError(f"expected 0 (off) or a spacing >= 2, got {v}")
+    return v
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: what to learn, how, and where to write it."""
+
+    task: str = run_field()
+    """Registered task name."""
+    algo: str = run_field("deictic")
+    """'deictic' (Q' over deictic patches) or 'dqn' (flat dueling baseline)."""
+    episodes: int = setting(1000, flag="--episodes", low=1, resume=True)
+    """Training episodes; epsilon decays linearly over all of them."""
+    seed: int = run_field(0)
+    """Every random stream of the run derives from it (shared.seeding): training and
+    validation episodes, exploration, replay sampling, network init, the workers."""
+    out: Path = run_field(Path("runs/default"))
+    """Output directory."""
+    k: int = setting(1, flag="--k", low=1, high=2)
+    """Abstract-state history (Eq. 3): 1, or 2 with the held-object patch."""
+    eps_start: float = setting(
+        1.0, flag="--eps-start", low=0.0, high=1.0, source="paper §2.2 (1.0, linear decay)"
+    )
+    """Initial exploration rate."""
+    eps_end: float = setting(0.1, source="paper §2.2 (0.1)")
+    """Final exploration rate."""
+    eval_every: int = setting(50, flag="--eval-every", low=0, resume=True)
+    """Episodes between greedy evaluations; 0 evaluates only at the end."""
+    eval_episodes: int = setting(50, flag="--eval-episodes", low=1, resume=True)
+    """Validation episodes per greedy evaluation: the same validation-stream scenes each time."""
+    device: str = run_field("auto")
+    """'auto', 'cpu' or 'cuda'."""
+    threads: int = run_field(1)
+    """torch intra-op threads on the CPU."""
+    progress: bool = run_field(True)
+    """Show a progress bar."""
+    min_patch_height: float = setting(0.0, flag="--min-patch-height", low=0.0)
+    """Height heuristic (§4): skip poses whose patch is lower than this (m) everywhere; 0: off."""
+    hierarchy_eta: float = setting(0.0, flag="--eta", low=0.0, high=1.0)
+    """Q1'/Q2' hierarchy (§4): share of positions Q2' examines; 0 is off."""
+    hand_mask: bool = setting(False, flag="--hand-mask")
+    """Only picks with an empty hand and places holding (qmodels.hand_keep)."""
+    dense: bool = setting(False, flag="--dense")
+    """Exact dense evaluation of every action (rotated lattice, valid convolutions).
+
+    Deictic on a simulated task: the task gets a rotated lattice, and Q' valid
+    convolutions on the smallest patch at least the task's crop that they see whole
+    (shared.learning.dense.dense_network)."""
+    symmetric: bool = setting(False, flag="--symmetric")
+    """Gripper symmetry: Q' exactly invariant to a half turn of its patch, the same grasp.
+
+    Sets ``conv.symmetric`` (shared.learning.networks)."""
+    fovea: int = setting(0, flag="--fovea", parse=_fovea)
+    """M >= 2: also a foveated patch, samples M px apart (M times the context); 0: off.
+
+    Sets ``conv.fovea`` (shared.learning.networks)."""
+    curriculum: CurriculumConfig | None = setting(None, switch="--curriculum")
+    """Advance through the task's stages as each is solved (from ``stage``, default 1)."""
+    task_options: Mapping[str, Any] = run_field(default_factory=dict)
+    """Task config overrides, e.g. split and stage of a simulated task."""
+    dqn: DQNConfig = setting(default_factory=DQNConfig)
+    """The DQN update's hyperparameters."""
+    conv: ConvConfig = run_field(default_factory=ConvConfig)
+    """The network's shape (paper §2.2: conv+relu+pool 16, 32, stride 3; fc 48); not a
+    recipe setting yet."""
+    resume: bool = run_field(False)
+    """Continue the run in ``out`` from its saved state (``state/``), exactly where it
+    stood; without it a run starts afresh."""
+    save_every: int = run_field(100)
+    """Training episodes between saves of the resumable state (and at the end)."""
+    demos: int = setting(0, flag="--demos", low=0)
+    """Oracle demonstration episodes per stage (DQfD), kept in their own replay.
+
+    Played at the start of each stage and learned from with DQfD's large-margin
+    loss (0: none)."""
+    demo_pretrain: int = setting(0, flag="--demo-pretrain", low=0)
+    """Updates on the demonstrations alone before acting (DQfD's pre-training)."""
+    stop_after: int = setting(0, flag="--stop-after", low=0, resume=True)
+    """Early stop: end once this many validation evaluations in a row at the final stage
+    reach ``stop_success``; 0 runs the whole budget.
+
+    The final stage is the curriculum's last, or the task's own without one. Chosen
+    on validation episodes only."""
+    stop_success: float = setting(0.95, flag="--stop-success", low=0.0, high=1.0, resume=True)
+    """Validation success that counts towards ``stop_after``."""
+    recipe: Mapping[str, Any] = run_field(default_factory=dict)
+    """The resolved settings with the source of each (workers.recipes); written to
+    settings.json. Empty for a config built in code."""
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """The distributed learner."""
+
+    train: TrainConfig
+    """Task, algorithm, episodes, epsilon schedule, DQN and curriculum, as for one process
+    (``train.resume``: continue from the run state in ``train.out``)."""
+    transport: TransportConfig
+    """The learner's Zenoh session (a router that listens, or a client of a router)."""
+    run: str = "default"
+    """Run name: the ``<run>`` of the key expressions."""
+    publish_every: int = setting(20, flag="--publish-every", low=1)
+    """K: updates between weight publications."""
+    checkpoint_every: int = setting(500, flag="--checkpoint-every", low=1)
+    """M: updates between checkpoints (policy and run state)."""
+    replay_checkpoint_mb: float = 512.0
+    """Most megabytes of replay each checkpoint writes (its newest rows); 0: none."""
+    rate: RateLimitConfig | None = None
+    """Samples-per-insert limiter; None: one update per transition, like one process."""
+    queue_size: int = 64
+    """Messages the receive queue holds before Zenoh's callback blocks."""
+    control_every_s: float = 0.5
+    """Seconds between control broadcasts."""
+    status_every_s: float = 1.0
+    """Seconds between metric rows and status updates."""
+    tensorboard: bool = True
+    """Also write TensorBoard scalars under ``out/tb``."""
+    publish: tuple[str, PublishFn, str] | None = None
+    """(url, publish_checkpoint function, token): push each checkpoint to a policy server."""
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """Where a run wrote its outputs, and how it ended."""
+
+    out: Path
+    checkpoint: Path
+    final_eval: EvalResult
+    env_steps: int
+    updates: int
+    wall_s: float
+    episodes: int = 0
+    """Training episodes completed."""
+    interrupted: bool = False
+    """Ctrl-C or SIGTERM ended the run before ``episodes`` of the config."""
+    best: Path | None = None
+    """The policy chosen on validation episodes (``best.safetensors``)."""
+    solved: bool = False
+    """The early stop (``stop_after``) ended the run before its budget."""
+
+    def summary(self) -> dict[str, Any]:
+        """The run's one JSON line (what ``deictic train`` prints)."""
+        return {
+            "out": str(self.out),
+            "checkpoint": str(self.checkpoint),
+            "best": None if self.best is None else str(self.best),
+            **self.final_eval.to_dict(),
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "wall_s": round(self.wall_s, 2),
+            "episodes_done": self.episodes,
+            "interrupted": self.interrupted,
+            "solved": self.solved,
+        }
