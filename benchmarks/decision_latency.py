@@ -34,9 +34,10 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 from shared.heightmap import HeightmapContract, centred_origin  # noqa: E402
 from shared.lattice import Lattice  # noqa: E402
+from shared.learning.configs import ConvConfig  # noqa: E402
 from shared.learning.dense import DenseDeicticQ, dense_network  # noqa: E402
 from shared.learning.device import resolve_device  # noqa: E402
-from shared.learning.networks import ConvConfig, DeicticQNet  # noqa: E402
+from shared.learning.networks import DeicticQNet  # noqa: E402
 from shared.learning.qmodels import DeicticQ, StateBatch  # noqa: E402
 from shared.tables import write_csv  # noqa: E402
 

@@ -45,7 +45,7 @@ from server_latency import PS, SHAPE, TOKEN, scene, served  # noqa: E402
 from shared.api import act_request  # noqa: E402
 from shared.api_client import ApiClient, ApiClientConfig  # noqa: E402
 from shared.heightmap import centred_origin  # noqa: E402
-from shared.learning.dqn import DQNConfig  # noqa: E402
+from shared.learning.configs import DQNConfig  # noqa: E402
 from shared.learning.replay import ReplayBuffer  # noqa: E402
 from shared.procfs import resident_mb, status_kb  # noqa: E402
 from shared.tables import read_csv, write_csv  # noqa: E402

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from shared.learning.dqn import DQNConfig
+from shared.learning.configs import DQNConfig
 from shared.learning.replay import Transitions
 from shared.net import free_port
 from shared.tables import write_csv

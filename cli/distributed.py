@@ -21,7 +21,6 @@ from cli.options import (
     add_config_flags,
     non_negative_int,
     positive_float,
-    positive_int,
     train_config,
 )
 
@@ -160,26 +159,10 @@ def add_worker_args(p: argparse.ArgumentParser) -> None:
         required=True,
         help="learner or router endpoint, e.g. tcp/HOST:7447 (repeatable)",
     )
-    p.add_argument("--run", default="default", help="run name: the <run> of deictic/<run>/...")
     p.add_argument("--id", help="worker id (default <hostname>-<pid>)")
-    p.add_argument("--seed", type=non_negative_int, default=0)
-    p.add_argument(
-        "--episodes", type=non_negative_int, default=0, help="stop after this many (0: until told)"
-    )
-    p.add_argument("--device", default="cpu", help="auto, cpu or cuda")
-    p.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads")
-    p.add_argument(
-        "--parent-pid",
-        type=non_negative_int,
-        default=0,
-        help="exit once this process is no longer the parent (set by an embedded launcher)",
-    )
-    p.add_argument(
-        "--ledger",
-        type=Path,
-        default=None,
-        help="append a CSV row per published episode here (worker, incarnation, seq, time)",
-    )
+    from workers.config import ActorConfig
+
+    add_config_flags(p, ActorConfig)  # --run, --seed, --device, --threads, --episodes, ...
     add_security(p, router=False)
 
 
@@ -269,7 +252,8 @@ def cmd_learner(a: argparse.Namespace) -> int:
 @usage_errors
 def cmd_worker(a: argparse.Namespace) -> int:
     """``deictic worker``: act for a learner until it says stop."""
-    from workers.actor import ActorConfig, run_actor
+    from workers.actor import run_actor
+    from workers.config import ActorConfig
     from workers.transport import Keys, TransportConfig
 
     transport = TransportConfig(
@@ -282,9 +266,13 @@ def cmd_worker(a: argparse.Namespace) -> int:
     kwargs: dict[str, Any] = {} if a.id is None else {"worker_id": a.id}
     if a.id is not None:
         Keys(a.run).transitions(a.id)
-    names = ("run", "seed", "device", "threads", "parent_pid", "ledger")
-    same = {name: getattr(a, name) for name in names}
-    cfg = ActorConfig(transport, max_episodes=a.episodes, **same, **kwargs)
+    from shared.settings import own_flags
+
+    flagged = {
+        s.name: getattr(a, str(s.meta.flag).lstrip("-").replace("-", "_"))
+        for s in own_flags(ActorConfig)
+    }
+    cfg = ActorConfig(transport, **flagged, **kwargs)
     episodes = run_actor(cfg)
     print(json.dumps({"worker": cfg.worker_id, "episodes": episodes}))
     return 0

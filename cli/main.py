@@ -25,12 +25,12 @@ from cli.options import (
     existing_file,
     non_negative_int,
     positive_int,
+    stream_name,
     task_name,
 )
 from cli.robot import add_robot_parser, run_robot
 from cli.router import add_router_parser, cmd_router
 from cli.serve import add_serve_parser, run_serve
-from shared.seeding import STREAMS
 from shared.tasks import TaskConfigError
 
 
@@ -59,9 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=non_negative_int, default=0, help="root of the episode seeds")
     e.add_argument(
         "--stream",
-        choices=STREAMS,
+        type=stream_name,
         default="test",
-        help="episode seed stream (docs/evaluation.md); test: held-out scenes",
+        help="episode seed stream: train, validation or test (docs/evaluation.md); test: "
+        "held-out scenes; final is sealed",
     )
     e.add_argument("--episodes-csv", type=Path, help="write each episode's seed, scene, result")
     add_task_options(e)

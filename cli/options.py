@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -64,34 +64,101 @@ def existing_file(text: str) -> Path:
     return p
 
 
+SEALED = (
+    "split 'final' is sealed: only benchmarks/release.py reads it, through deictic robot "
+    "(docs/evaluation.md)"
+)
+"""What every command but the release benchmark's ``deictic robot`` says to ``final``."""
+
+
+def split_name(text: str, sealed: bool = True) -> str:
+    """An argparse type: a simulated task's split; ``final`` is refused while ``sealed``."""
+    from shared.tasks.base import SPLITS
+
+    if text == "final" and sealed:
+        raise argparse.ArgumentTypeError(SEALED)
+    if text not in SPLITS:
+        raise argparse.ArgumentTypeError(f"unknown split {text!r}; choose from {', '.join(SPLITS)}")
+    return text
+
+
+def stream_name(text: str) -> str:
+    """An argparse type: an episode seed stream; ``final`` is sealed like its split."""
+    from shared.seeding import STREAMS
+
+    if text == "final":
+        raise argparse.ArgumentTypeError(SEALED.replace("split", "stream", 1))
+    if text not in STREAMS:
+        raise argparse.ArgumentTypeError(
+            f"unknown stream {text!r}; choose from {', '.join(STREAMS)}"
+        )
+    return text
+
+
+def release_options(split: str | None, environ: Mapping[str, str]) -> dict[str, object]:
+    """The task options that unseal ``--split final`` for ``deictic robot``: the release key
+    from ``DEICTIC_RELEASE_KEY`` (set by benchmarks/release.py), checked against this
+    tree's code hash; UsageError without it. Empty for every other split."""
+    from shared.code_hash import RELEASE_KEY_ENV, SealedSplit, check_release_key
+
+    if split != "final":
+        return {}
+    key = environ.get(RELEASE_KEY_ENV)
+    try:
+        check_release_key(key)
+    except SealedSplit as e:
+        raise UsageError(str(e)) from None
+    return {"release_key": key}
+
+
+SIM_CHOICES = (
+    (
+        "--robot",
+        ("floating", "ur5"),
+        "simulated tasks: floating gripper (default) or the UR5 twin, as on the robot",
+    ),
+    (
+        "--observation",
+        ("fast", "stitched"),
+        "simulated tasks: orthographic heightmap (default) or four stitched depth views",
+    ),
+    (
+        "--sensor",
+        ("none", "legacy", "d415", "d435"),
+        "depth sensor model of --observation stitched (docs/sensor.md; default none)",
+    ),
+)
+"""The simulated tasks' options that are one of a few names: (flag, choices, help)."""
+
+
 def add_task_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--split",
-        choices=("train", "test", "pose-train", "pose-test"),
-        help="generalisation split (simulated tasks; default train)",
+        type=split_name,
+        help="generalisation split: train, test, pose-train or pose-test (simulated tasks; "
+        "default train; final is sealed)",
     )
     p.add_argument("--stage", type=positive_int, help="curriculum stage (default: the task's last)")
-    p.add_argument(
-        "--robot",
-        choices=("floating", "ur5"),
-        help="simulated tasks: floating gripper (default) or the UR5 twin, as on the robot",
-    )
     p.add_argument(
         "--off-lattice",
         action=argparse.BooleanOptionalAction,
         default=None,
         help="objects at continuous poses and yaws, as on a real table (docs/evaluation.md)",
     )
+    for flag, choices, text in SIM_CHOICES:
+        p.add_argument(flag, choices=choices, help=text)
 
 
 def task_options(a: argparse.Namespace) -> dict[str, object]:
-    """Options for make_task from --split/--stage/--robot/--off-lattice; refused for tasks
-    that lack them."""
+    """Options for make_task from --split/--stage/--robot/--off-lattice/--observation/
+    --sensor; refused for tasks that lack them."""
     pairs = (
         ("split", a.split),
         ("stage", a.stage),
         ("robot", a.robot),
         ("off_lattice", getattr(a, "off_lattice", None)),
+        ("observation", getattr(a, "observation", None)),
+        ("sensor", getattr(a, "sensor", None)),
     )
     opts = {k: v for k, v in pairs if v is not None}
     if opts and a.task is not None and not TASKS[a.task].simulated:

@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cli.options import UsageError
+from cli.options import UsageError, release_options, split_name
 from shared.tasks import TASKS
 
 if TYPE_CHECKING:
@@ -47,7 +48,9 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
     r.add_argument("--task", required=True, help="task to run (sim: its scene and success test)")
     r.add_argument("--stage", type=int, help="curriculum stage of the sim task (block-align 1-8)")
     r.add_argument(
-        "--split", choices=("train", "test", "pose-train", "pose-test"), help="sim task split"
+        "--split",
+        type=lambda text: split_name(text, sealed=False),
+        help="sim task split; final is sealed: only benchmarks/release.py unseals it",
     )
     r.add_argument(
         "--off-lattice",
@@ -55,6 +58,12 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         default=None,
         help="sim: objects at continuous poses and yaws (or, with --no-off-lattice, on "
         "lattice poses); default: as the served policy was trained",
+    )
+    r.add_argument(
+        "--sensor",
+        choices=("none", "legacy", "d415", "d435"),
+        help="sim: the wrist camera's depth sensor model and per-episode calibration error "
+        "(docs/sensor.md; default none: true depth)",
     )
     r.add_argument("--episodes", type=int, default=1)
     r.add_argument("--max-steps", type=int, help="steps per episode (default: the task's, or 10)")
@@ -96,9 +105,13 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         raise UsageError(f"unknown task {a.task!r}; known tasks: {', '.join(TASKS)}")
     chosen = (("stage", a.stage), ("split", a.split), ("off_lattice", a.off_lattice))
     options = {k: v for k, v in chosen if v is not None}
+    if a.sensor not in (None, "none"):  # the sensor reads the twin's stitched views
+        options.update(sensor=a.sensor, observation="stitched")
+    options.update(release_options(a.split, os.environ))
     if options and a.backend != "sim":
         raise UsageError(
-            "--stage, --split and --[no-]off-lattice choose the simulated scene (--backend sim)"
+            "--stage, --split, --[no-]off-lattice and --sensor choose the simulated scene "
+            "(--backend sim)"
         )
     if a.gif and a.out is None:
         raise UsageError("--gif needs --out (the folder the GIFs go to)")

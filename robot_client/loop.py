@@ -16,7 +16,10 @@ A step at the cell (paper §5, the robot experiments):
 1. move the wrist camera to each viewpoint (four by default), take a depth
    image, and place it in the workspace frame from the arm's measured TCP and
    the hand-eye calibration;
-2. stitch the views with ``shared.stitching.stitch``, the simulator's function;
+2. stitch the views with ``shared.stitching.stitch``, the simulator's function,
+   and clean the map with its validity mask (``shared.cleaning.clean_heightmap``,
+   the server's and the simulator's step: outliers and flying pixels out, holes
+   filled);
 3. ``POST /v1/act`` with the heightmap, the gripper state and the previous
    answer's ``state_token``;
 4. execute the answer with ``shared.primitives``: approach above, straight
@@ -52,6 +55,7 @@ from robot_client.camera import DepthCamera, clip_depth
 from robot_client.cell import CellRobot
 from shared.abstraction import AbstractState, HistoryTracker
 from shared.api import MAX_TOP_K, ActionChoice, ActResponse
+from shared.cleaning import clean_heightmap
 from shared.episode import Decision, Step, run_episode
 from shared.heightmap import Heightmap
 from shared.lattice import Action
@@ -228,11 +232,11 @@ class CellEnvironment:
         calibration: Calibration,
         judge: Episodes,
         max_steps: int,
+        clean: bool = True,
     ) -> None:
-        self.robot = robot
-        self.camera = camera
-        self.cal = calibration
-        self.judge = judge
+        self.robot, self.camera, self.cal, self.judge = robot, camera, calibration, judge
+        self.clean = clean
+        """Clean each stitched map with its mask (False: send it as stitched)."""
         self.max_steps = max_steps
         self.primitive = calibration.motion.primitive()
         self._half = calibration.workspace.size / 2.0
@@ -245,7 +249,7 @@ class CellEnvironment:
         """The jaw angle of the last pick or place of what the hand holds (None: nothing)."""
 
     def observe(self) -> Heightmap:
-        """Take the depth views and stitch them into the workspace heightmap."""
+        """Take the depth views, stitch them into the workspace heightmap and clean it."""
         self._checked = None
         cam = self.cal.camera
         intr = cam.intrinsics()
@@ -255,7 +259,11 @@ class CellEnvironment:
             pose = self.cal.camera_pose(self.robot.tcp_matrix())
             depth = clip_depth(self.camera.capture(), cam.depth_min, cam.depth_max)
             views.append(View(depth, intr, pose))
-        return stitch(views, self.cal.grid()).heightmap
+        got = stitch(views, self.cal.grid())
+        if not self.clean:
+            return got.heightmap
+        hm = got.heightmap
+        return Heightmap(clean_heightmap(hm.data, got.valid).data, hm.pixel_size, hm.origin)
 
     def _look(self, holding: bool) -> Observation:
         t0 = time.perf_counter()

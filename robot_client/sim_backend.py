@@ -113,12 +113,25 @@ class SimArm:
 
 
 class SimWristCamera:
-    """A depth camera fixed to the twin's flange at ``flange_from_camera``."""
+    """A depth camera fixed to the twin's flange at ``flange_from_camera``.
 
-    def __init__(self, twin: UR5Twin, intrinsics: Intrinsics, flange_from_camera: Mat) -> None:
+    With ``task`` given, its sensor model (``SimTaskConfig.sensor``) reads each view,
+    and the episode's calibration error moves the true camera off the calibrated one
+    (``shared.sim.sensor.true_camera``): the loop still places the views where the
+    calibration says, as a miscalibrated cell would.
+    """
+
+    def __init__(
+        self,
+        twin: UR5Twin,
+        intrinsics: Intrinsics,
+        flange_from_camera: Mat,
+        task: SimTask | None = None,
+    ) -> None:
         self.twin = twin
         self.intrinsics = intrinsics
         self.flange_from_camera = flange_from_camera
+        self.task = task
 
     def pose(self) -> Pose3:
         """world_from_camera where the camera truly is now."""
@@ -129,7 +142,15 @@ class SimWristCamera:
     def capture(self) -> NDArray[np.float32]:
         from shared.sim.camera import render_depth
 
-        return render_depth(self.twin.c, self.intrinsics, self.pose())
+        task = self.task
+        if task is None or task.sensor is None:
+            return render_depth(self.twin.c, self.intrinsics, self.pose())
+        from shared.sim.sensor import read_depth, true_camera
+        from shared.stitching import View
+
+        pose, intr = true_camera(self.pose(), self.intrinsics, task.sensor_episode)
+        depth = render_depth(self.twin.c, intr, pose)
+        return read_depth(View(depth, intr, pose), task.sensor, task.sensor_episode, task.noise_rng)
 
 
 class SimEpisodes:
@@ -190,6 +211,7 @@ def make_sim_cell(task: str, calibration: Calibration, **task_options: Any) -> S
             sim.arm,
             calibration.camera.intrinsics(),
             pose_vector_to_matrix(calibration.hand_eye.pose),
+            sim,
         )
         # The twin's 2F-85-sized gripper is a ``Gripper`` as it is.
         robot = CellRobot(arm, sim.gripper, calibration)

@@ -9,7 +9,10 @@ table, row 0 the far edge (+y), columns along +x, ``origin`` the workspace
 
 A heightmap travels in JSON as base64 of its little-endian float32 bytes, row
 major, with its shape; in a multipart upload as a ``.npy`` file or a 16-bit
-PNG in millimetres.
+PNG in millimetres. A validity mask may travel with it (``valid``: base64 of
+one uint8 per cell in JSON; a ``.npy`` bool/uint8 array or an 8-bit PNG in a
+multipart upload; nonzero is observed). With a mask the server cleans the map
+(``shared.cleaning``) before scoring it; without one a 0 cell reads as table.
 """
 
 from __future__ import annotations
@@ -80,6 +83,15 @@ class HeightmapPayload(_Strict):
     )
 
 
+class MaskPayload(_Strict):
+    """A validity mask as JSON: base64 of one uint8 per cell (nonzero: observed), row major."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+    data: str = Field(description="base64 (standard alphabet, padded) of H*W uint8 values")
+    shape: tuple[int, int] = Field(description="(H, W): the heightmap's")
+
+
 class ActRequest(_Strict):
     """``POST /v1/act`` (JSON): the scene, the gripper state and the history token."""
 
@@ -101,6 +113,12 @@ class ActRequest(_Strict):
         "(needed while holding with a k = 2 policy; gives place heights their clearance)",
     )
     top_k: int = Field(1, ge=1, le=MAX_TOP_K, description="how many ranked actions to return")
+    valid: MaskPayload | None = Field(
+        None,
+        description="which cells were observed (nonzero) and which are unknown (0); when "
+        "given, the server cleans the heightmap first (outliers and flying pixels out, "
+        "holes filled: shared.cleaning). Without it a 0 cell reads as table",
+    )
 
 
 class ActUploadFields(_Strict):
@@ -122,6 +140,12 @@ class ActUpload(ActUploadFields):
     """The whole multipart form, for the OpenAPI schema."""
 
     heightmap: bytes = Field(description=".npy (float32 metres) or 16-bit PNG (millimetres)")
+    valid: bytes | None = Field(
+        None,
+        description="optional validity mask: .npy (bool or uint8) or 8-bit greyscale PNG, "
+        "nonzero observed; when given the server cleans the heightmap first (shared.cleaning), "
+        "without it a 0 cell reads as table",
+    )
 
 
 class ActionChoice(_Strict):
@@ -401,6 +425,72 @@ def decode_png_mm(raw: bytes, expect: tuple[int, int] | None = None) -> NDArray[
     return _check_array(arr.astype(np.float32) / np.float32(PNG_SCALE))
 
 
+def encode_mask(valid: NDArray[np.bool_]) -> MaskPayload:
+    """The JSON payload of a (H, W) validity mask."""
+    arr = np.ascontiguousarray(np.asarray(valid, dtype=bool).astype(np.uint8))
+    if arr.ndim != 2:
+        raise ValueError(f"mask must be 2-D, got shape {arr.shape}")
+    h, w = arr.shape
+    return MaskPayload(data=base64.b64encode(arr.tobytes()).decode("ascii"), shape=(h, w))
+
+
+def decode_mask(payload: MaskPayload, expect: tuple[int, int]) -> NDArray[np.bool_]:
+    """The (H, W) bool mask of a JSON payload on the heightmap's ``expect`` shape."""
+    h, w = _check_sides(payload.shape, expect)
+    try:
+        raw = base64.b64decode(payload.data, validate=True)
+    except (binascii.Error, ValueError) as e:
+        raise HeightmapDecodeError("bad_base64", f"mask data is not base64: {e}") from None
+    if len(raw) != h * w:
+        raise HeightmapDecodeError(
+            "bad_shape", f"mask shape {h}x{w} needs {h * w} bytes, the data has {len(raw)}"
+        )
+    return np.frombuffer(raw, dtype=np.uint8).reshape(h, w) != 0
+
+
+def decode_mask_upload(raw: bytes, expect: tuple[int, int]) -> NDArray[np.bool_]:
+    """A multipart mask part: ``.npy`` (bool or uint8) or an 8-bit greyscale PNG."""
+    if raw.startswith(b"\x93NUMPY"):
+        head = npy_header(raw)
+        if head.dtype.hasobject or head.dtype.kind not in "bu" or head.dtype.itemsize != 1:
+            raise HeightmapDecodeError(
+                "bad_dtype", f".npy mask must be bool or uint8, got {head.dtype}"
+            )
+        h, w = _check_sides(head.shape, expect)
+        if len(raw) - head.offset != h * w:
+            raise HeightmapDecodeError("bad_npy", ".npy mask data does not match its header")
+        arr = np.frombuffer(raw, dtype=np.uint8, count=h * w, offset=head.offset)
+        return arr.reshape((h, w), order="F" if head.fortran else "C") != 0
+    if raw.startswith(PNG_SIGNATURE):
+        from PIL import Image, UnidentifiedImageError
+
+        h, w, depth, colour = png_header(raw)
+        if (depth, colour) not in ((8, 0), (1, 0)):
+            raise HeightmapDecodeError(
+                "bad_dtype", f"PNG mask must be 8- or 1-bit greyscale, got {depth}-bit {colour}"
+            )
+        _check_sides((h, w), expect)
+        try:
+            with Image.open(io.BytesIO(raw), formats=["PNG"]) as im:
+                im.load()
+                arr = np.array(im)
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError, zlib.error) as e:
+            raise HeightmapDecodeError("bad_png", f"unreadable PNG mask: {e}") from None
+        if arr.shape != (h, w):
+            raise HeightmapDecodeError("bad_png", "unreadable PNG mask: IHDR and image disagree")
+        return arr != 0
+    raise ApiError("unknown_format", "mask file is neither .npy nor PNG")
+
+
+def encode_mask_png(valid: NDArray[np.bool_]) -> bytes:
+    """An 8-bit greyscale PNG of a validity mask (255 observed, 0 unknown)."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(valid, dtype=bool).astype(np.uint8) * 255).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 def act_request(
     data: NDArray[np.floating],
     pixel_size: float,
@@ -408,6 +498,7 @@ def act_request(
     holding: bool,
     state_token: str | None = None,
     top_k: int = 1,
+    valid: NDArray[np.bool_] | None = None,
 ) -> ActRequest:
     """An :class:`ActRequest` for a numpy heightmap (metres, docs/contracts.md grid)."""
     if not (math.isfinite(pixel_size) and pixel_size > 0):
@@ -419,11 +510,16 @@ def act_request(
         holding=bool(holding),
         state_token=state_token,
         top_k=top_k,
+        valid=None if valid is None else encode_mask(valid),
     )
 
 
 def heightmap_request(
-    hm: Heightmap, holding: bool, state_token: str | None = None, top_k: int = 1
+    hm: Heightmap,
+    holding: bool,
+    state_token: str | None = None,
+    top_k: int = 1,
+    valid: NDArray[np.bool_] | None = None,
 ) -> ActRequest:
-    """An :class:`ActRequest` for a :class:`shared.heightmap.Heightmap`."""
-    return act_request(hm.data, hm.pixel_size, hm.origin, holding, state_token, top_k)
+    """An :class:`ActRequest` for a :class:`shared.heightmap.Heightmap` (and its mask)."""
+    return act_request(hm.data, hm.pixel_size, hm.origin, holding, state_token, top_k, valid)

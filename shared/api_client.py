@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import httpx
+import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel, ValidationError
 
 from shared.api import ActResponse, ApiError, PolicyInfo, PolicyList, heightmap_request
@@ -69,10 +71,18 @@ class ApiClient:
         self._which = {"policy": cfg.policy} if cfg.policy is not None else {}
 
     def act(
-        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+        self,
+        hm: Heightmap,
+        holding: bool,
+        state_token: str | None,
+        top_k: int = 1,
+        valid: NDArray[np.bool_] | None = None,
     ) -> ActResponse:
-        """The policy's ``top_k`` best actions for this heightmap and gripper state."""
-        body = heightmap_request(hm, holding, state_token, top_k).model_dump(mode="json")
+        """The policy's ``top_k`` best actions for this heightmap and gripper state;
+        ``valid`` (observed cells) travels with it when given."""
+        request = heightmap_request(hm, holding, state_token, top_k, valid)
+        # Without a mask the body is as it always was, for servers that predate masks.
+        body = request.model_dump(mode="json", exclude={"valid"} if valid is None else None)
         return self._call(ActResponse, "POST", "/v1/act", json=body, params=self._which)
 
     def policy(self) -> PolicyInfo:

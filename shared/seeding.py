@@ -5,11 +5,13 @@ start states, exploration, replay samples and initial weights, on one process
 or many. Streams are told apart by name, through numpy's ``SeedSequence``, so
 adding a stream never shifts another.
 
-Episode start states come from three seed streams that never overlap
+Episode start states come from four seed streams that never overlap
 (docs/evaluation.md): ``train`` (training episodes), ``validation`` (the
-periodic evaluations a run uses to choose the policy it ships) and ``test``
-(held-out figures). Each lives in its own range of reset seeds, so no test
-scene is ever a training or validation scene, whatever the run seeds.
+periodic evaluations a run uses to choose the policy it ships), ``test``
+(held-out figures during development) and ``final`` (the release figures,
+read only by ``benchmarks/release.py`` on the sealed ``final`` split). Each
+lives in its own range of reset seeds, so no test or final scene is ever a
+training or validation scene, whatever the run seeds.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import zlib
 
 import numpy as np
 
-STREAMS = ("train", "validation", "test")
+STREAMS = ("train", "validation", "test", "final")
 """The episode seed streams, in the order of their ranges."""
 SPAN = 1_000_000_000
 """Reset seeds of stream i lie in [i * SPAN, (i + 1) * SPAN)."""
@@ -64,3 +66,9 @@ def stream_of(reset_seed: int) -> str:
     if not 0 <= i < len(STREAMS):
         raise ValueError(f"{reset_seed} is in no seed stream")
     return STREAMS[i]
+
+
+def in_stream(reset_seed: int, stream: str) -> bool:
+    """Whether ``reset_seed`` lies in ``stream``'s range of reset seeds."""
+    i = STREAMS.index(stream)
+    return i * SPAN <= reset_seed < (i + 1) * SPAN

@@ -27,6 +27,7 @@ import typing
 from collections.abc import Callable
 from dataclasses import MISSING, Field, dataclass, field, fields, is_dataclass
 from functools import cache
+from pathlib import Path
 from typing import Any
 
 SETTING = "deictic.setting"
@@ -147,11 +148,14 @@ class SettingSpec:
         m = self.meta
         if m.parse is not None:
             return m.parse(text)
+        kind = _base(self.kind)
+        if kind is str or kind is Path:
+            return kind(text)
         if m.choices is not None:
             if text not in m.choices:
                 raise ValueError(f"expected one of {', '.join(m.choices)}, got {text!r}")
             return text
-        cast: Callable[[str], Any] = int if _base(self.kind) is int else float
+        cast: Callable[[str], Any] = int if kind is int else float
         what = _expected(cast, m.low, m.high)
         try:
             value = cast(text)

@@ -25,7 +25,8 @@ from server.settings import ServerSettings
 from shared.heightmap import HeightmapContract, centred_origin
 from shared.lattice import Lattice
 from shared.learning.checkpoint import CheckpointMeta, save_checkpoint
-from shared.learning.networks import ConvConfig, covering_size
+from shared.learning.configs import ConvConfig
+from shared.learning.networks import covering_size
 from shared.learning.spec import ModelSpec
 from shared.net import free_port, wait_ready
 

@@ -16,7 +16,7 @@ import pytest
 import torch
 import zenoh
 
-from shared.learning.dqn import DQNConfig
+from shared.learning.configs import DQNConfig
 from shared.learning.replay import Transitions
 from shared.net import free_port
 from workers.config import TrainConfig

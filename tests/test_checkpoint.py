@@ -19,7 +19,7 @@ from shared.learning.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from shared.learning.networks import ConvConfig
+from shared.learning.configs import ConvConfig
 from shared.learning.qmodels import state_batch
 from shared.learning.spec import ModelSpec
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig

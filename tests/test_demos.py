@@ -14,9 +14,9 @@ from shared.episode import StepRecorder, run_episode
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
 from shared.learning.action_selection import OraclePolicy
+from shared.learning.configs import ConvConfig, DemoLoss, DQNConfig
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.dqn import DQN, DemoLoss, DQNConfig, large_margin_loss
-from shared.learning.networks import ConvConfig
+from shared.learning.dqn import DQN, large_margin_loss
 from shared.learning.qmodels import StateBatch
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import ModelSpec

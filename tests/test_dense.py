@@ -10,8 +10,9 @@ import torch
 
 from shared.heightmap import HeightmapContract, centred_origin, world_to_pixel
 from shared.lattice import Lattice
+from shared.learning.configs import ConvConfig
 from shared.learning.dense import DenseDeicticQ, grid_of
-from shared.learning.networks import ConvConfig, DeicticQNet
+from shared.learning.networks import DeicticQNet
 from shared.learning.qmodels import DeicticQ, StateBatch
 
 PS = 0.005

@@ -162,3 +162,20 @@ print(",".join(sorted(m for m in sys.modules if m.split(".")[0] in TOPS)))
     assert out.returncode == 0, out.stderr[-2000:]
     loaded = [m for m in out.stdout.strip().split(",") if m]
     assert not [m for m in loaded if m.startswith(PLOTTING)], loaded
+
+
+def test_the_command_line_parser_imports_neither_torch_nor_zenoh() -> None:
+    """Every ``deictic`` command builds its whole parser, flags derived from the configs:
+    the configs are torch- and Zenoh-free, so ``deictic robot`` and ``--help`` start fast."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, cli.main; cli.main.build_parser(); "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'zenoh', 'pybullet'}))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=60, cwd=ROOT
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]"

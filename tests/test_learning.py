@@ -102,6 +102,7 @@ def test_the_early_stop_ends_a_solved_run_and_a_resume_keeps_it_ended(tmp_path: 
     assert again.solved and again.episodes == res.episodes  # nothing more to learn
 
 
+@pytest.mark.slow
 def test_without_the_early_stop_a_run_spends_its_budget(tmp_path: Path) -> None:
     res = train(quick_run(tmp_path, "grid-disk-3", episodes=60, seed=1, eval_every=20))
     assert not res.solved and res.episodes == 60

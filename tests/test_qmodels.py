@@ -9,7 +9,8 @@ import torch
 from shared.abstraction import AbstractState, action_patches
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig, FlatDuelingQNet
+from shared.learning.configs import ConvConfig
+from shared.learning.networks import FlatDuelingQNet
 from shared.learning.qmodels import (
     ContractError,
     DeicticQ,

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from shared.heightmap import HeightmapContract
-from shared.learning.dqn import DQN, DQNConfig, linear_epsilon
-from shared.learning.networks import ConvConfig
+from shared.learning.configs import ConvConfig, DQNConfig
+from shared.learning.dqn import DQN, linear_epsilon
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import ModelSpec
 from shared.tasks.grid_disk import GridDisk, GridDiskConfig

@@ -10,7 +10,7 @@ import pytest
 
 import workers.train
 from shared import seeding
-from shared.learning.dqn import DQNConfig
+from shared.learning.configs import DQNConfig
 from workers.config import TrainConfig
 from workers.curriculum import CurriculumConfig
 from workers.train import open_task, play_episode, start, train
@@ -90,8 +90,10 @@ def test_seed_streams_never_overlap(run_seed: int) -> None:
     streams = {s: set(seeding.episode_seeds(run_seed, s, 500)) for s in seeding.STREAMS}
     for s, seeds in streams.items():
         assert {seeding.stream_of(x) for x in seeds} == {s}
-    train, val, test = streams.values()
-    assert not (train & val) and not (train & test) and not (val & test)
+    names = list(streams)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            assert not streams[a] & streams[b], (a, b)
 
 
 def test_named_generators_are_independent_and_repeatable() -> None:

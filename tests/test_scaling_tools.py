@@ -12,8 +12,8 @@ from conftest import quick_run
 from shared.abstraction import AbstractState
 from shared.heightmap import HeightmapContract
 from shared.learning.action_selection import QPolicy
-from shared.learning.dqn import DQN, DQNConfig
-from shared.learning.networks import ConvConfig
+from shared.learning.configs import ConvConfig, DQNConfig
+from shared.learning.dqn import DQN
 from shared.learning.prioritized import PrioritizedReplay, SumTree
 from shared.learning.qmodels import StateBatch, state_batch
 from shared.learning.replay import Transitions

@@ -16,7 +16,13 @@ from server_harness import make_checkpoint
 from shared.abstraction import HistoryTracker
 from shared.heightmap import HeightmapContract
 from shared.learning.action_selection import QPolicy
-from shared.learning.checkpoint import load_model, read_checkpoint, with_card
+from shared.learning.checkpoint import (
+    file_sha256,
+    load_model,
+    read_checkpoint,
+    weights_sha256,
+    with_card,
+)
 from shared.learning.qmodels import retarget
 from shared.learning.spec import evaluator
 from shared.net import free_port, wait_ready
@@ -25,10 +31,17 @@ from shared.tasks import TASKS, make_task
 from workers.evaluate import rollout
 
 DEICTIC = Path(sys.executable).with_name("deictic")
+ROOT = Path(__file__).resolve().parents[1]
 CARD_KEYS = {
     "task", "stage", "recipe", "seed", "train_command", "code_version",
     "test_success", "test_ci95", "test_episodes", "test_condition",
+    "weights_sha256", "checkpoint_sha256", "code_hash", "release",
 }  # fmt: skip
+RELEASE_KEYS = {
+    "manifest", "key", "code_hash", "checkpoint_sha256", "protocol", "success", "ci95",
+    "episodes", "on_lattice_success",
+}  # fmt: skip
+"""What a card that claims a release figure names (benchmarks/release.py ``ship``)."""
 
 
 def test_a_card_travels_in_the_checkpoint_and_a_plain_one_has_none(tmp_path: Path) -> None:
@@ -37,7 +50,11 @@ def test_a_card_travels_in_the_checkpoint_and_a_plain_one_has_none(tmp_path: Pat
     card = {"task": "block-align", "test_success": 0.5}
     meta = with_card(plain, tmp_path / "shipped.safetensors", card)
     back = read_checkpoint(tmp_path / "shipped.safetensors")
-    assert meta.card == card == back[1].card
+    got = meta.card
+    assert got is not None and got == back[1].card and card.items() <= got.items()
+    # The card names the weights (checkable here) and the file the run chose.
+    assert got["weights_sha256"] == weights_sha256(read_checkpoint(plain)[0])
+    assert got["checkpoint_sha256"] == file_sha256(plain)
     assert all(torch.equal(v, read_checkpoint(plain)[0][k]) for k, v in back[0].items())
 
 
@@ -109,3 +126,69 @@ def test_serve_and_eval_take_the_shipped_policy_of_a_task(tmp_path: Path) -> Non
         [str(DEICTIC), "serve", "--task", "no-such-task"], capture_output=True, text=True
     )
     assert bad.returncode == 2 and "no policy ships" in bad.stderr
+
+
+def card_problems(path: Path, root: Path = ROOT) -> list[str]:
+    """Where a shipped checkpoint's card disagrees with its weights or, when it claims a
+    release figure, with the release manifest it names (paths relative to ``root``)."""
+    from shared.stats import stack_rect_measures
+    from shared.tables import read_csv
+
+    tensors, meta = read_checkpoint(path)
+    card = meta.card or {}
+    problems = [f"card lacks {k}" for k in sorted(CARD_KEYS - set(card))]
+    if card.get("weights_sha256") != weights_sha256(tensors):
+        problems.append("weights_sha256 is not the checkpoint's")
+    rel = card.get("release")
+    if rel is None:  # made before the first release: no release figure, no code hash claimed
+        return problems + ([] if card.get("code_hash") is None else ["code_hash without release"])
+    problems += [f"release lacks {k}" for k in sorted(RELEASE_KEYS - set(rel))]
+    manifest_path = Path(rel["manifest"])
+    manifest_path = manifest_path if manifest_path.is_absolute() else root / manifest_path
+    if not manifest_path.is_file():
+        return [*problems, f"no release manifest at {manifest_path}"]
+    manifest = json.loads(manifest_path.read_text())
+    result = manifest["results"].get(rel["key"])
+    run = manifest["runs"].get(rel["key"].rsplit("/", 1)[0])
+    if result is None or run is None:
+        return [*problems, f"the manifest has no result {rel['key']}"]
+    checks = {
+        "code hash": {
+            card["code_hash"],
+            rel["code_hash"],
+            manifest["code_hash"],
+            result["code_hash"],
+        },
+        "checkpoint": {
+            card["checkpoint_sha256"],
+            rel["checkpoint_sha256"],
+            run["checkpoint_sha256"],
+            result["checkpoint_sha256"],
+        },
+        "protocol": {rel["protocol"], result["protocol"]},
+        "episodes": {rel["episodes"], result["episodes"]},
+        "seed": {card["seed"], run["seed"]},
+        "task": {card["task"], run["task"], meta.task},
+    }
+    problems += [
+        f"{what} differs: {sorted(map(str, v))}" for what, v in checks.items() if len(v) > 1
+    ]
+    eps = Path(result["episodes_csv"])
+    if eps.is_file():  # the figure, re-counted from the result's own episodes
+        rows = read_csv(eps)
+        if meta.task == "stack-rect":  # stacks per stacking attempt
+            steps = read_csv(Path(result["steps_csv"]))
+            episodes = [int(r["episode"]) for r in rows]
+            rate = stack_rect_measures(0, episodes, steps, possible=1).per_place.rate
+        else:
+            rate = sum(r["success"] == "True" for r in rows) / len(rows)
+        if abs(rel["success"] - rate) > 1e-4:
+            problems.append(f"release success {rel['success']} is not the episodes' {rate:.4f}")
+    return problems
+
+
+@pytest.mark.parametrize("task", shipped_tasks())
+def test_a_card_names_its_weights_and_binds_to_the_release_manifest(task: str) -> None:
+    """The card's hash is its checkpoint's; a card that claims a release figure agrees with
+    the release manifest on the code hash, the checkpoint, the protocol and the figure."""
+    assert card_problems(shipped_policy(task)) == []

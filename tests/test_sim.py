@@ -269,7 +269,7 @@ def test_depth_noise_and_randomisation() -> None:
     np.testing.assert_array_equal(noisy, again)
 
     task = make_task(
-        "block-align", stage=3, observation="stitched", depth_noise=DepthNoise(), randomize=True
+        "block-align", stage=3, observation="stitched", sensor="legacy", randomize=True
     )
     try:
         obs = task.reset(seed=5)

@@ -13,8 +13,9 @@ from test_dense import IMAGE, PS, _states
 
 from shared.geometry import crop
 from shared.lattice import Lattice
+from shared.learning.configs import ConvConfig
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.networks import ConvConfig, DeicticQNet, half_turn
+from shared.learning.networks import DeicticQNet, half_turn
 from shared.learning.qmodels import DeicticQ, StateBatch
 from shared.learning.spec import ModelSpec
 

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig
+from shared.learning.configs import ConvConfig
 from shared.learning.replay import Transitions
 from shared.learning.spec import ModelSpec
 from workers.wire import (

@@ -18,12 +18,7 @@ from __future__ import annotations
 
 import json
 import os
-import re
-import socket
 import sys
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -35,54 +30,11 @@ from shared.learning.action_selection import OraclePolicy, QPolicy
 from shared.learning.device import resolve_device
 from shared.learning.replay import Transitions
 from shared.tasks import Task, make_task
+from workers.config import ActorConfig
 from workers.curriculum import WatchRule
 from workers.episode_writer import EpisodeWriter, PlayedEpisode
-from workers.learner_link import FollowConfig, LearnerLink, ModelCopy
-from workers.transport import Keys, TransportConfig, open_session
-
-
-@dataclass(frozen=True)
-class ActorConfig:
-    """One actor worker process."""
-
-    transport: TransportConfig
-    """How to reach the learner (or the router in front of it)."""
-    run: str = "default"
-    """Run name: the ``<run>`` of the key expressions."""
-    worker_id: str = field(default_factory=lambda: default_worker_id())
-    """Names this worker's transitions key (unique per host and process by default)."""
-    seed: int = 0
-    """Seeds the task and exploration (worker i should get its own)."""
-    device: str = "cpu"
-    """'auto', 'cpu' or 'cuda'."""
-    threads: int = 1
-    """torch CPU threads."""
-    max_episodes: int = 0
-    """Stop after this many episodes (0: until the learner says stop)."""
-    follow: FollowConfig = field(default_factory=FollowConfig)
-    """Weight queries, flow-control credit and back-off without a learner."""
-    parent_pid: int = 0
-    """Exit once this process is no longer our parent (an embedded launcher); 0: never."""
-    ledger: Path | None = None
-    """Append one CSV row per published episode here (workers.episode_writer)."""
-
-    def to_json(self) -> str:
-        """This config as JSON (what ``python -m workers.actor`` reads)."""
-        return json.dumps(asdict(self), default=str)
-
-    @classmethod
-    def from_json(cls, text: str) -> ActorConfig:
-        d: dict[str, Any] = json.loads(text)
-        d["transport"] = TransportConfig.from_dict(d["transport"])
-        d["follow"] = FollowConfig(**d["follow"])
-        d["ledger"] = None if d.get("ledger") is None else Path(d["ledger"])
-        return cls(**d)
-
-
-def default_worker_id() -> str:
-    """``<hostname>-<pid>``: unique across containers, where every pid may be 1."""
-    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname()) or "host"
-    return f"{host}-{os.getpid()}"
+from workers.learner_link import LearnerLink, ModelCopy
+from workers.transport import Keys, open_session
 
 
 class _Priorities(PassiveObserver):
@@ -139,8 +91,7 @@ class Actor:
         self.task: Task | None = None
         self._task_key: tuple[str, str] | None = None
         self.session = open_session(cfg.transport)
-        self.link = LearnerLink(self.session, keys, cfg.follow, device)
-        self.link.worker_id = cfg.worker_id
+        self.link = LearnerLink(self.session, keys, cfg.follow, device, cfg.worker_id)
         self.writer = EpisodeWriter(
             self.session,
             keys.transitions(cfg.worker_id),

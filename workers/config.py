@@ -8,13 +8,16 @@ default, whether a resumed run may change it. The recipes, the flags,
 
 from __future__ import annotations
 
+import json
+import os
+import re
+import socket
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from shared.learning.dqn import DQNConfig
-from shared.learning.networks import ConvConfig
+from shared.learning.configs import ConvConfig, DQNConfig
 from shared.settings import run_field, setting
 from workers.curriculum import CurriculumConfig
 from workers.evaluate import EvalResult
@@ -187,3 +190,64 @@ class TrainResult:
             "interrupted": self.interrupted,
             "solved": self.solved,
         }
+
+
+@dataclass(frozen=True)
+class FollowConfig:
+    """How a worker follows its learner: weight queries, credit and back-off."""
+
+    query_every_s: float = 1.0
+    """How often to ask for weights while the control message says ours are stale."""
+    window: int = 4
+    """Flow control: episodes in flight beyond the learner's last acknowledgement."""
+    credit_timeout_s: float = 5.0
+    """Publish anyway after waiting this long for credit from a learner we still hear."""
+    control_stale_s: float = 2.0
+    """Without control for this long the learner counts as gone: wait for it, idle."""
+    idle_max_s: float = 1.0
+    """Longest back-off sleep while waiting for a learner (a message wakes it at once)."""
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """One actor worker process."""
+
+    transport: TransportConfig
+    """How to reach the learner (or the router in front of it)."""
+    run: str = setting("default", flag="--run")
+    """Run name: the <run> in the key expressions deictic/<run>/*."""
+    worker_id: str = field(default_factory=lambda: default_worker_id())
+    """Names this worker's transitions key (unique per host and process by default)."""
+    seed: int = setting(0, flag="--seed", low=0)
+    """Seeds the task and exploration (worker i should get its own)."""
+    device: str = setting("cpu", flag="--device")
+    """'auto', 'cpu' or 'cuda'."""
+    threads: int = setting(1, flag="--threads", low=1)
+    """torch CPU threads."""
+    max_episodes: int = setting(0, flag="--episodes", low=0)
+    """Stop after this many episodes (0: until the learner says stop)."""
+    follow: FollowConfig = field(default_factory=FollowConfig)
+    """Weight queries, flow-control credit and back-off without a learner."""
+    parent_pid: int = setting(0, flag="--parent-pid", low=0)
+    """Exit once this process is no longer our parent (an embedded launcher); 0: never."""
+    ledger: Path | None = setting(None, flag="--ledger")
+    """Append one CSV row per published episode here: worker, incarnation, seq, time
+    (workers.episode_writer)."""
+
+    def to_json(self) -> str:
+        """This config as JSON (what ``python -m workers.actor`` reads)."""
+        return json.dumps(asdict(self), default=str)
+
+    @classmethod
+    def from_json(cls, text: str) -> ActorConfig:
+        d: dict[str, Any] = json.loads(text)
+        d["transport"] = TransportConfig.from_dict(d["transport"])
+        d["follow"] = FollowConfig(**d["follow"])
+        d["ledger"] = None if d.get("ledger") is None else Path(d["ledger"])
+        return cls(**d)
+
+
+def default_worker_id() -> str:
+    """``<hostname>-<pid>``: unique across containers, where every pid may be 1."""
+    host = re.sub(r"[^A-Za-z0-9_.-]", "-", socket.gethostname()) or "host"
+    return f"{host}-{os.getpid()}"

@@ -8,23 +8,18 @@ and scene hash, and success comes with a Wilson 95% interval.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 
 from shared.abstraction import HistoryTracker
 from shared.episode import Observer, PassiveObserver, Policy, run_episode
 from shared.seeding import episode_seed
+from shared.stats import wilson
 from shared.tasks.base import Observation, Task
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a success rate (95% for z = 1.96)."""
-    if n <= 0:
-        return (0.0, 1.0)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    """Wilson score interval of a success rate (95% for z = 1.96): ``shared.stats.wilson``."""
+    return wilson(successes, n, z)
 
 
 @dataclass(frozen=True)

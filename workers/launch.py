@@ -35,8 +35,7 @@ from tqdm import tqdm
 
 from shared import seeding
 from shared.net import free_port
-from workers.actor import ActorConfig
-from workers.config import LearnerConfig, TrainResult
+from workers.config import ActorConfig, LearnerConfig, TrainResult
 from workers.learner import Learner
 from workers.signals import stop_on_signals
 from workers.transport import TransportConfig

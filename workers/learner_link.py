@@ -21,24 +21,9 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 
 from shared.learning.spec import Evaluator, evaluator, trainable
+from workers.config import FollowConfig
 from workers.transport import Keys
 from workers.wire import ControlMeta, WeightsMeta, WireError, decode_control, decode_weights
-
-
-@dataclass(frozen=True)
-class FollowConfig:
-    """How a worker follows its learner: weight queries, credit and back-off."""
-
-    query_every_s: float = 1.0
-    """How often to ask for weights while the control message says ours are stale."""
-    window: int = 4
-    """Flow control: episodes in flight beyond the learner's last acknowledgement."""
-    credit_timeout_s: float = 5.0
-    """Publish anyway after waiting this long for credit from a learner we still hear."""
-    control_stale_s: float = 2.0
-    """Without control for this long the learner counts as gone: wait for it, idle."""
-    idle_max_s: float = 1.0
-    """Longest back-off sleep while waiting for a learner (a message wakes it at once)."""
 
 
 class ModelCopy:
@@ -74,16 +59,21 @@ class LearnerLink:
     """The newest control and model from the learner, taken in by :meth:`update`."""
 
     def __init__(
-        self, session: zenoh.Session, keys: Keys, follow: FollowConfig, device: torch.device
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        follow: FollowConfig,
+        device: torch.device,
+        worker_id: str,
     ) -> None:
         self.session, self.keys, self.follow, self.device = session, keys, follow, device
+        self.worker_id = worker_id
+        """Named in the messages this link prints."""
         self.control: ControlMeta | None = None
         self.model: ModelCopy | None = None
         self.malformed = 0
         """Control or weights messages that did not decode or load (dropped)."""
         self.weights_swaps = 0
-        self.worker_id = ""
-        """Named in the messages this link prints."""
         self._inbox = _Inbox()
         self._control_at = 0.0
         self._last_query = 0.0

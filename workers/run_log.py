@@ -24,6 +24,7 @@ from typing import Any
 
 from shared import __version__
 from shared.abstraction import HistoryTracker
+from shared.code_hash import code_hash
 from shared.learning.checkpoint import save_checkpoint
 from shared.tables import CsvLog, read_csv, write_csv
 from shared.tasks import Task, make_task
@@ -89,6 +90,7 @@ class RunLog:
             "task_options": dict(options),
             "recipe": dict(cfg.recipe),
             "code_version": __version__,
+            "code_hash": code_hash(),
         }
         (self.out / "settings.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
 

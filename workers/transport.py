@@ -31,9 +31,10 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-import zenoh
+if TYPE_CHECKING:
+    import zenoh
 
 Mode = Literal["router", "peer", "client"]
 MODES: tuple[Mode, ...] = ("router", "peer", "client")
@@ -150,6 +151,8 @@ class TransportConfig:
 
 
 def zenoh_config(cfg: TransportConfig) -> zenoh.Config:
+    import zenoh  # here: a config (and the command line's flags) needs no Zenoh
+
     """The Zenoh configuration of ``cfg``: scouting off, endpoints retried for ever."""
     retry = {
         "period_init_ms": cfg.retry_init_ms,
@@ -256,6 +259,8 @@ def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str
 
 
 def open_session(cfg: TransportConfig) -> zenoh.Session:
+    import zenoh
+
     """Open a Zenoh session for ``cfg``."""
     return zenoh.open(zenoh_config(cfg))
 

@@ -2,6 +2,12 @@
 
 ``?policy=NAME`` picks the policy (default: the default one), for both encodings.
 
+A validity mask may come with the heightmap (JSON ``valid``; multipart file part
+``valid``). With one, the heightmap is cleaned (``shared.cleaning.clean_heightmap``:
+outliers and flying pixels out, holes filled) before it is scored, as the
+simulator's stitched path cleans; without one, 0 reads as table and the map is
+scored as sent (docs/contracts.md, "Real-cell inputs").
+
 The body is parsed here, by hand, so that both encodings share one route and
 every refusal has its own kind; the computation is ``ServedModel.answer``.
 """
@@ -29,9 +35,12 @@ from shared.api import (
     ActUploadFields,
     ApiError,
     decode_heightmap,
+    decode_mask,
+    decode_mask_upload,
     decode_npy,
     decode_png_mm,
 )
+from shared.cleaning import clean_heightmap
 
 router = APIRouter()
 
@@ -46,6 +55,8 @@ def parse_json_act(body: bytes, expect: tuple[int, int]) -> ActInput:
     except ValidationError as e:
         raise ApiError("validation", validation_detail(e)) from None
     image = decode_heightmap(req.heightmap, expect)
+    if req.valid is not None:
+        image = clean_heightmap(image, decode_mask(req.valid, expect)).data
     return ActInput(image, req.pixel_size, req.origin, req.holding, req.state_token, req.top_k)
 
 
@@ -62,27 +73,36 @@ def decode_upload(raw: bytes, expect: tuple[int, int]) -> NDArray[np.float32]:
     raise ApiError("unknown_format", "heightmap file is neither .npy nor PNG")
 
 
+def cleaned(
+    image: NDArray[np.float32], mask: bytes, expect: tuple[int, int]
+) -> NDArray[np.float32]:
+    """``image`` cleaned with the multipart ``valid`` part (.npy or PNG mask)."""
+    return clean_heightmap(image, decode_mask_upload(mask, expect)).data
+
+
 async def parse_multipart_act(
     request: Request, expect: tuple[int, int], limiter: CapacityLimiter
 ) -> ActInput:
-    """An :class:`shared.api.ActUpload` form: one ``heightmap`` file (.npy or PNG), fields.
+    """An :class:`shared.api.ActUpload` form: one ``heightmap`` file (.npy or PNG), an
+    optional ``valid`` mask file (.npy or PNG), fields.
 
     The file is decoded in a worker thread, at most ``limiter``'s count at once.
     """
-    form = await request.form(max_files=1, max_fields=8)
+    form = await request.form(max_files=2, max_fields=8)
     fields: dict[str, Any] = {}
-    upload: UploadFile | None = None
+    files: dict[str, UploadFile] = {}
     for key, value in form.multi_items():
-        if key in fields or (key == "heightmap" and upload is not None):
+        if key in fields or key in files:
             raise ApiError("validation", f"form field {key!r} given twice")
-        if key == "heightmap":
+        if key in ("heightmap", "valid"):
             if not isinstance(value, UploadFile):
-                raise ApiError("validation", "heightmap must be a file part")
-            upload = value
+                raise ApiError("validation", f"{key} must be a file part")
+            files[key] = value
         elif isinstance(value, UploadFile):
             raise ApiError("validation", f"form field {key!r} must not be a file")
         else:
             fields[key] = value
+    upload = files.get("heightmap")
     if upload is None:
         raise ApiError("validation", "the heightmap file part is missing")
     try:
@@ -91,6 +111,9 @@ async def parse_multipart_act(
         raise ApiError("validation", validation_detail(e)) from None
     raw = await upload.read()
     image = await anyio.to_thread.run_sync(decode_upload, raw, expect, limiter=limiter)
+    if "valid" in files:
+        mask = await files["valid"].read()
+        image = await anyio.to_thread.run_sync(cleaned, image, mask, expect, limiter=limiter)
     origin = (meta.origin_x, meta.origin_y)
     return ActInput(image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k)
 
@@ -151,7 +174,8 @@ async def act(response: Response, state: State, policy: Serving, body: Parsed) -
 def server_timing(parts: dict[str, float]) -> str:
     """A ``Server-Timing`` header (W3C): each part of the request's handling, in ms.
 
-    ``parse`` (body read, JSON or multipart, base64 and heightmap decode), ``forward``
+    ``parse`` (body read, JSON or multipart, base64 and heightmap decode, the cleaning
+    step when a mask came with it), ``forward``
     (the Q of every action, waits for the inference gate or a batch included) and
     ``answer`` (contract check, state token, top-k, footprint z, minting); what a
     client measures beyond their sum is HTTP, routing and the response's JSON.

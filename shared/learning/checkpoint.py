@@ -9,6 +9,7 @@ from a stranger cannot execute code.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -103,10 +104,31 @@ def _write(path: Path, tensors: dict[str, torch.Tensor], meta: CheckpointMeta) -
     atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=header), 0o644)
 
 
+def weights_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of a checkpoint's weights alone: each tensor's name, dtype, shape and bytes,
+    in name order. A card cannot hold the hash of the file it is written into, so a card
+    names this (checkable from the shipped file) beside the run's checkpoint file hash."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().cpu().contiguous()
+        h.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes (a run's ``best.safetensors``, as a release manifest has it)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def with_card(src: str | Path, dst: str | Path, card: dict[str, Any]) -> CheckpointMeta:
-    """Copy checkpoint ``src`` to ``dst`` with ``card`` in its metadata (a shipped policy)."""
+    """Copy checkpoint ``src`` to ``dst`` with ``card`` in its metadata (a shipped policy).
+    The card gains ``weights_sha256`` (:func:`weights_sha256`) and, unless it names one,
+    ``checkpoint_sha256``: the hash of ``src``, the file the run chose."""
     tensors, meta = read_checkpoint(src)
-    meta = replace(meta, card=dict(card))
+    card = {**card, "weights_sha256": weights_sha256(tensors)}
+    card.setdefault("checkpoint_sha256", file_sha256(src))
+    meta = replace(meta, card=card)
     _write(Path(dst), tensors, meta)
     return meta
 

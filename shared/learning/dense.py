@@ -67,7 +67,8 @@ from torch import Tensor, nn
 from shared.geometry import sample_points
 from shared.heightmap import HeightmapContract, world_to_pixel
 from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig, covering_size, fovea_source, half_turn
+from shared.learning.configs import ConvConfig
+from shared.learning.networks import covering_size, fovea_source, half_turn
 from shared.learning.qmodels import (
     DeicticQ,
     StateBatch,

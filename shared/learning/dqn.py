@@ -7,9 +7,7 @@ runs over every lattice action of s', each seen through its own crop.
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -17,79 +15,12 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
+from shared.learning.configs import DQNConfig
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, StateBatch
-from shared.learning.replay import MAP_PRECISIONS, ReplayBuffer, Transitions
+from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.value import ValueLearner, ValueNet
 from shared.profiling import OFF, Sections
-from shared.settings import setting
-
-POSITIVE = math.nextafter(0.0, 1.0)
-"""The smallest positive float: a bound for settings that must be > 0."""
-
-
-@dataclass(frozen=True)
-class DemoLoss:
-    """Learning from demonstrations, as DQfD (Hester et al. 2018) does it.
-
-    ``batch`` demonstration transitions join each update's batch while there are any
-    (ours: 5); each gets the large-margin loss max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E),
-    l = ``margin`` for every action but the demonstrated one (DQfD's 0.8), weighted
-    by ``weight`` (DQfD's lambda_2 = 1; 0 keeps the demonstrations in replay, no margin).
-    """
-
-    batch: int = 5
-    """Demonstration transitions in each update's batch (ours)."""
-    margin: float = setting(0.8, flag="--demo-margin", low=0.0)
-    """The large-margin loss's margin l (DQfD's 0.8)."""
-    weight: float = setting(1.0, flag="--demo-weight", low=0.0)
-    """The large-margin loss's weight (DQfD's lambda_2 = 1); 0 keeps demonstrations in
-    replay without it."""
-
-
-@dataclass(frozen=True)
-class DQNConfig:
-    """Hyperparameters of the DQN update.
-
-    The paper gives the learning rate, batch size and buffer size (§2.2) and the
-    prioritized-replay constants (§5.1); the other defaults are ours. Huber loss
-    is ours too. Recipes (workers/recipes/) record the source of every value.
-    """
-
-    gamma: float = 0.9
-    """Discount factor (ours: the paper gives none)."""
-    lr: float = setting(3e-4, flag="--lr", low=POSITIVE, source="paper §2.2 (Adam, 3e-4)")
-    """Adam learning rate (paper §2.2)."""
-    batch_size: int = setting(10, flag="--batch-size", low=1, source="paper §2.2 (10)")
-    """Transitions per update (paper §2.2)."""
-    buffer_size: int = setting(10_000, source="paper §2.2 (10k)")
-    """Replay capacity (paper §2.2)."""
-    replay_maps: str = setting("float32", flag="--replay-maps", choices=tuple(MAP_PRECISIONS))
-    """Precision replay stores heightmaps and held patches at: 'float32', or 'float16'
-    for half the bytes (shared.learning.replay.MAP_PRECISIONS; docs/notebook/benchmarks.md has
-    what it did to learning)."""
-    learning_starts: int = 100
-    """Transitions collected before the first update (ours)."""
-    target_update_every: int = 100
-    """Updates between hard copies into the target network (ours)."""
-    double: bool = setting(False, flag="--double")
-    """Double DQN: the online network picks the target action."""
-    grad_clip: float = 10.0
-    """Max gradient norm (ours)."""
-    prioritized: bool = setting(False, flag="--prioritized")
-    """Prioritized replay (the paper's deictic runs in §5.1 use it)."""
-    per_alpha: float = setting(0.6, source="paper §5.1 (0.6)")
-    """Priority exponent."""
-    per_beta: float = setting(0.4, source="paper §5.1 (0.4)")
-    """Importance-sampling exponent."""
-    per_eps: float = setting(1e-6, source="paper §5.1 (1e-6)")
-    """Added to |TD error| so no transition's priority is zero."""
-    value_target: bool = setting(False, flag="--value-target")
-    """Targets r + gamma V'(f(s')) from a V' net trained on action-selection maxima (§4)."""
-    value_buffer: int = 200
-    """Most recent action-selection maxima V' trains on (older ones are stale)."""
-    demo: DemoLoss = field(default_factory=lambda: DemoLoss())
-    """How demonstrations enter the update (when there are any)."""
 
 
 class UpdateResult(NamedTuple):

@@ -44,51 +44,11 @@ gripper symmetry; dense evaluation stays exact.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-
-@dataclass(frozen=True)
-class ConvConfig:
-    """Shape of the convolutional Q-networks."""
-
-    channels: tuple[int, ...] = (16, 32)
-    """Output channels of each conv+relu+pool layer."""
-    kernel: int = 3
-    """Convolution kernel side (same padding)."""
-    pool: int = 3
-    """Max-pool window and stride after each convolution."""
-    hidden: int = 48
-    """Units of the fully connected layer."""
-    height_scale: float = 20.0
-    """Multiplies heights in metres before the first layer (1 / 5 cm)."""
-    valid: bool = False
-    """Unpadded convolutions and floor pooling: what exact dense evaluation of every
-    action needs (shared.learning.dense), on a patch side they tile exactly
-    (:func:`covering_size`). Same padding suits tiny patches (grid-disk)."""
-    symmetric: bool = False
-    """Q' of a deictic patch averaged with that of its half turn (the same grasp of a
-    parallel-jaw gripper): exactly invariant to it (see the module docstring)."""
-    fovea: int = 0
-    """m >= 2: Q' also sees a foveated patch, the same side with samples m px apart (see
-    the module docstring); 0: the patch alone."""
-
-    def __post_init__(self) -> None:
-        if self.fovea == 1 or self.fovea < 0:
-            raise ValueError(f"fovea is 0 (off) or a spacing >= 2, got {self.fovea}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["channels"] = list(self.channels)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ConvConfig:
-        return cls(**{**d, "channels": tuple(d["channels"])})
+from shared.learning.configs import ConvConfig
 
 
 def fovea_source(image: Tensor, m: int) -> Tensor:

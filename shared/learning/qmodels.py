@@ -20,7 +20,8 @@ from torch import Tensor, nn
 from shared.abstraction import AbstractState, lattice_taps
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
-from shared.learning.networks import ConvConfig, DeicticQNet, FlatDuelingQNet, fovea_source
+from shared.learning.configs import ConvConfig
+from shared.learning.networks import DeicticQNet, FlatDuelingQNet, fovea_source
 from shared.tasks.base import Observation
 
 ALGOS = ("deictic", "dqn")

@@ -23,8 +23,9 @@ from pydantic.dataclasses import dataclass as checked_dataclass
 
 from shared.heightmap import HeightmapContract
 from shared.lattice import Lattice
+from shared.learning.configs import ConvConfig
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.networks import ConvConfig, DeicticQNet
+from shared.learning.networks import DeicticQNet
 from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, HierarchicalQ, QFunction
 
 Evaluator = QFunction | DenseDeicticQ

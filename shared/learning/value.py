@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from shared.learning.networks import ConvConfig, conv_trunk, trunk_features
+from shared.learning.configs import ConvConfig
+from shared.learning.networks import conv_trunk, trunk_features
 
 
 class ValueNet(nn.Module):

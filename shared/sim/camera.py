@@ -1,4 +1,8 @@
-"""Render metric depth images with pybullet from shared.camera intrinsics and poses.
+"""Render metric depth images of a pybullet scene from shared.camera intrinsics and poses.
+
+Two renderers give the same pixels: ``raster`` casts each pixel's ray at the
+scene's own shapes (``shared.sim.raster``, the default) and ``tiny`` is
+pybullet's TinyRenderer (:func:`render_depth`), kept for comparison.
 
 pybullet takes OpenGL matrices: the OpenGL camera looks down -z with y up,
 while shared.camera uses OpenCV axes (z forward, y down), so the view matrix
@@ -17,12 +21,16 @@ from pybullet_utils.bullet_client import BulletClient
 
 from shared.camera import Intrinsics, Pose3
 from shared.sim.depth_noise import DepthNoise, apply_depth_noise
+from shared.sim.raster import ShapeReader, pinhole_depth
 from shared.stitching import View
 
 DEFAULT_NEAR = 0.01
 """Metres: near clip plane; nearer surfaces are not drawn."""
 DEFAULT_FAR = 10.0
 """Metres: far clip plane; farther surfaces read as no hit (depth 0)."""
+
+RENDERERS = ("raster", "tiny")
+"""Depth renderers: rays cast at the scene's shapes, or pybullet's TinyRenderer."""
 
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 """OpenGL camera frame from OpenCV camera frame: flip y and z."""
@@ -120,11 +128,23 @@ def capture(
     rig: CameraRig,
     noise: DepthNoise | None = None,
     rng: np.random.Generator | None = None,
+    renderer: str = "raster",
+    reader: ShapeReader | None = None,
 ) -> list[View]:
-    """Render every view of the rig, through the sensor noise model if one is given."""
+    """Render every view of the rig, through the sensor noise model if one is given.
+
+    ``renderer`` is one of :data:`RENDERERS`; ``reader`` (the scene's, which
+    keeps its shapes' local geometry) serves the raster renderer.
+    """
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+    shapes = (reader or ShapeReader(client)).shapes() if renderer == "raster" else []
     views = []
     for pose in rig.poses:
-        depth = render_depth(client, rig.intrinsics, pose)
+        if renderer == "raster":
+            depth = pinhole_depth(shapes, rig.intrinsics, pose, DEFAULT_NEAR, DEFAULT_FAR)
+        else:
+            depth = render_depth(client, rig.intrinsics, pose)
         if noise is not None:
             depth = apply_depth_noise(depth, rig.intrinsics, noise, rng or np.random.default_rng())
         views.append(View(depth, rig.intrinsics, pose))

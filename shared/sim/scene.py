@@ -4,7 +4,9 @@ Each :class:`Scene` owns its own ``BulletClient`` in DIRECT mode (no global
 client), so many scenes can live in one process. The fast heightmap renders
 the workspace once with an orthographic camera looking straight down; the
 stitched path (several perspective depth views) lives in
-``shared.sim.camera`` and ``shared.stitching``.
+``shared.sim.camera`` and ``shared.stitching``. Both render, by default, by
+casting rays at the scene's own shapes (``shared.sim.raster``); pybullet's
+TinyRenderer stays available (``WorkspaceConfig.renderer``) for comparison.
 """
 
 from __future__ import annotations
@@ -20,14 +22,15 @@ from numpy.typing import NDArray
 from pybullet_utils.bullet_client import BulletClient
 
 from shared.heightmap import Heightmap, centred_origin
-from shared.sim.camera import CameraRig, capture, quadrant_rig
+from shared.sim.camera import RENDERERS, CameraRig, capture, quadrant_rig
 from shared.sim.depth_noise import DepthNoise
-from shared.stitching import HeightmapGrid, StitchResult, stitch
+from shared.sim.raster import OrthoGrid, ShapeReader, ortho_distance
+from shared.stitching import HeightmapGrid, StitchResult, View, stitch
 
 CAMERA_HEIGHT = 1.0
 """Metres above the table of the orthographic camera."""
 NEAR, FAR = 0.5, 1.5
-"""Clip planes of the orthographic camera: it sees z in (-0.5, 0.5] m."""
+"""Clip planes of the orthographic camera's projection matrix."""
 PARK_Z = 0.8
 """A gripper parked above this height is outside the camera's view volume."""
 TABLE_AT = (0.0, 0.0, -0.01)
@@ -64,6 +67,13 @@ class WorkspaceConfig:
     supersample: int = 2
     """The fast path renders k x k samples per pixel and keeps their max, so a
     pixel partly covered by an object reads its height, as stitched maps do."""
+    renderer: str = "raster"
+    """'raster' (rays cast at the scene's shapes, shared.sim.raster) or 'tiny'
+    (pybullet's TinyRenderer, as before; agreement: tests/test_render.py)."""
+
+    def __post_init__(self) -> None:
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -103,6 +113,13 @@ def ortho_depth_to_distance(zbuf: NDArray[np.floating]) -> NDArray[np.float64]:
     return (FAR + NEAR) / (2.0 + (FAR - NEAR) * (1.0 - 2.0 * z))
 
 
+VIEW_NEAR = float(ortho_depth_to_distance(np.zeros(1))[0])
+VIEW_FAR = float(ortho_depth_to_distance(np.ones(1))[0])
+"""The distances TinyRenderer's z-buffer keeps under that projection, 2/3 to 2 m
+(its depth is not the planes' linear map): the fast path sees heights up to 1/3 m,
+and the raster renderer draws the same volume."""
+
+
 class Scene:
     """One simulated table with its own physics client."""
 
@@ -138,6 +155,16 @@ class Scene:
         self._proj = _ortho_projection(
             w * self.ws.pixel_size / 2, h * self.ws.pixel_size / 2, sub / 2, sub / 2
         )
+        self._grid = OrthoGrid(
+            x0=-w * self.ws.pixel_size / 2 + sub / 2,
+            y0=h * self.ws.pixel_size / 2 - sub / 2,
+            step=sub,
+            shape=(h * self.ws.supersample, w * self.ws.supersample),
+            top=CAMERA_HEIGHT,
+            near=VIEW_NEAR,
+            far=VIEW_FAR,
+        )
+        self._reader = ShapeReader(self.client)
         self._closed = False
         self._shapes: dict[tuple[object, ...], tuple[int, int]] = {}
 
@@ -296,16 +323,28 @@ class Scene:
 
     # -- observation ---------------------------------------------------------------
 
-    def heightmap(self, draw_table: bool = False) -> Heightmap:
+    def heightmap(self, draw_table: bool = False, renderer: str | None = None) -> Heightmap:
         """Fast path: an orthographic top-down depth render of the workspace.
 
         The table top is height 0, which is also what a pixel that sees nothing
         reads (beyond the far plane, clipped to 0), so the render leaves the table
         out unless ``draw_table``: the heights are the same and the render takes
         about half the time (shading the table's faces was the rest).
+        ``renderer`` overrides the workspace config's for this call.
         """
         h, w = self.ws.shape
         k = self.ws.supersample
+        if (renderer or self.ws.renderer) == "raster":
+            skip = () if draw_table else (self.table_look,)
+            samples = ortho_distance(self._reader.shapes(skip), self._grid)
+            dist = samples[0::k, 0::k]
+            for i in range(k):
+                for j in range(k):
+                    dist = np.minimum(dist, samples[i::k, j::k])
+            height = np.where(np.isfinite(dist), CAMERA_HEIGHT - dist, 0.0)
+            height = np.clip(height, 0.0, None).astype(np.float32)
+            height[height < 1e-4] = 0.0
+            return Heightmap(height, self.ws.pixel_size, self.ws.origin)
         hide = not draw_table
         if hide:
             self.client.resetBasePositionAndOrientation(self.table_look, HIDDEN_AT, IDENTITY)
@@ -331,11 +370,17 @@ class Scene:
         rig: CameraRig | None = None,
         noise: DepthNoise | None = None,
         rng: np.random.Generator | None = None,
+        sense: Callable[[list[View]], list[View]] = list,  # the sensor model (shared.sim.sensor)
+        renderer: str | None = None,
     ) -> StitchResult:
-        """The robot's path: depth views (noisy if asked) stitched into a heightmap."""
+        """The robot's path: depth views (noisy if asked) stitched into a heightmap.
+
+        ``renderer`` overrides the workspace config's for this call.
+        """
         rig = rig or quadrant_rig(self.ws.size)
         grid = HeightmapGrid(self.ws.shape, self.ws.pixel_size, self.ws.origin)
-        return stitch(capture(self.client, rig, noise, rng), grid)
+        views = capture(self.client, rig, noise, rng, renderer or self.ws.renderer, self._reader)
+        return stitch(sense(views), grid)
 
     def raycast_heightmap(self) -> Heightmap:
         """Reference path: one vertical ray per pixel centre (slow, exact)."""

@@ -10,6 +10,12 @@ from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice
 from shared.profiling import Sections
 
+SPLITS = ("train", "test", "pose-train", "pose-test", "final")
+"""Generalisation splits every simulated task offers (docs/contracts.md). ``final`` is
+sealed: a task config asks for it only with the release key
+(``shared.tasks.sim_task.SimTaskConfig.release_key``). Here, away from pybullet, so that
+the command line can name them without importing the simulator."""
+
 
 @dataclass(frozen=True, eq=False)
 class Observation:

@@ -19,6 +19,13 @@ grid-disk, and the task must be solvable on its own lattice.
 A scene is infeasible when no aligned pose for either object lies inside the
 workspace (two blocks diagonal in a corner, as the paper notes); reset records
 it in ``self.feasible``.
+
+The sealed split ``final`` (the release figures only, docs/evaluation.md) draws
+new blocks every episode, both of one size, from :func:`final_block`: aspect
+ratios (long over short side) in 1.3-1.7 or 2.4-3.0, never the training block's
+2.0, with short sides of 20-40 mm (well inside the 85 mm stroke) and long sides
+of at most 80 mm (inside the 12 cm patch and its jaws' reach); heights 20-35 mm.
+Its disk stages (1-2) differ from train only by their seed stream.
 """
 
 from __future__ import annotations
@@ -44,6 +51,8 @@ PARALLEL = math.radians(15)
 SPAWN_MARGIN = 0.04
 """Objects spawn at least this far inside the workspace edge."""
 STEP_SLACK = 0.01
+FINAL_RATIOS = ((1.3, 1.7), (2.4, 3.0))
+"""Long-over-short ranges of the final split's blocks: none is the training block's 2.0."""
 """On a coarse stage the nearest lattice neighbour is a whole step away; "beside"
 then reaches one lattice step plus this, so every stage is solvable on its lattice."""
 
@@ -62,6 +71,14 @@ class BlockAlignConfig(SimTaskConfig):
     apart, outside the 12 cm patch of a place beside an object, which could then never
     tell a good place from an empty one. Coarse stages therefore cover a central region
     of (side - 1) x max_step; stage 5 on is limited by the workspace instead."""
+
+
+def final_block(rng: np.random.Generator) -> tuple[float, float, float]:
+    """A block (short side, long side, height) of the sealed final split (module docstring)."""
+    lo, hi = FINAL_RATIOS[int(rng.integers(len(FINAL_RATIOS)))]
+    ratio = float(rng.uniform(lo, hi))
+    short = float(rng.uniform(0.02, min(0.04, 0.08 / ratio)))
+    return (short, short * ratio, float(rng.uniform(0.02, 0.035)))
 
 
 class BlockAlign(SimTask):
@@ -88,6 +105,8 @@ class BlockAlign(SimTask):
         super().__init__(cfg)
         self.feasible = True
         self._rel_yaw = 0.0
+        self.block = cfg.block
+        """This episode's block size: the config's, or on split ``final`` a drawn one."""
 
     @property
     def disks(self) -> bool:
@@ -101,6 +120,8 @@ class BlockAlign(SimTask):
         # (on a rotated lattice the grid of a 45-degree orientation is not grid 0);
         # off the lattice (``off_lattice``) near one.
         lat = self.lattice
+        if self.cfg.split == "final" and not self.disks:
+            self.block = final_block(rng)
         half = self.cfg.workspace.size / 2 - SPAWN_MARGIN
         min_dist = 0.09
         for _ in range(10_000):
@@ -131,7 +152,7 @@ class BlockAlign(SimTask):
         c = self.bcfg
         if self.disks:
             return self.scene.add_cylinder(c.disk_radius * scale, c.disk_height * scale, x, y)
-        w, length, h = (v * scale / 2 for v in c.block)
+        w, length, h = (v * scale / 2 for v in self.block)
         return self.scene.add_box((w, length, h), x, y, yaw)
 
     # -- success ------------------------------------------------------------------
@@ -153,7 +174,7 @@ class BlockAlign(SimTask):
             return False
         c, s = math.cos(b[2]), math.sin(b[2])
         u, v = abs(c * d[0] + s * d[1]), abs(-s * d[0] + c * d[1])
-        w, length, _ = self.bcfg.block
+        w, length, _ = self.block
         side = w - SLACK_IN <= u <= self._far(w) and v < LATERAL
         end = length - SLACK_IN <= v <= self._far(length) and u < LATERAL
         return side or end
@@ -184,7 +205,7 @@ class BlockAlign(SimTask):
                 for t in dirs
             ]
         else:
-            w, length, _ = self.bcfg.block
+            w, length, _ = self.block
             c, s = math.cos(yb), math.sin(yb)
             cands = []
             for dist, (ux, uy) in ((length + GAP, (-s, c)), (w + SIDE_GAP, (c, s))):

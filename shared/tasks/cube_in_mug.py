@@ -34,7 +34,12 @@ rescalings, :data:`TRAIN_MUGS` (x-y 0.85-1.15, height 0.8-1.2, one fixed
 seed). Split ``test`` draws one of :data:`TEST_MUGS`, eight other shapes (tumbler, espresso
 cup, two-handled soup mug, conical, thick-walled, octagonal, travel mug, big
 handle) whose scale-free signature (:meth:`MugShape.signature`) differs from
-every training mug's, as the paper's novel test mugs do.
+every training mug's, as the paper's novel test mugs do. The sealed split
+``final`` (the release figures only, docs/evaluation.md) draws a fresh mug every
+episode from its own procedure, :func:`final_mug`, which shares no parameter
+with train or test: walls of 6, 7, 9 or 10 sides (every training and test mug
+has 12 or 8, so no final mug is a rescaling of any of them), and its own ranges
+of size, wall, floor, flare, handles and their span.
 
 The oracle picks the cube (jaws across whichever pair of faces keeps the
 fingers clear of the mug) and places it over the mug's axis. The base's
@@ -241,6 +246,35 @@ TEST_MUGS = (
 )
 """Novel shapes for the test split: none is a rescaling of the base mug."""
 
+FINAL_SIDES = (6, 7, 9, 10)
+"""Wall polygons of the final split's mugs: none of the training (12) or test (12, 8)."""
+
+
+def final_mug(rng: np.random.Generator) -> MugShape:
+    """A mug of the sealed final split, drawn from ``rng`` (module docstring).
+
+    Every draw fits the 3 cm cube through its opening (inner apothem >= 27 mm), stays
+    within pybullet's 16 children (two handles are solid lugs), and has a scale-free
+    signature unlike every training and test mug's (its side count)."""
+    sides = int(rng.choice(FINAL_SIDES))
+    radius = float(rng.uniform(0.033, 0.052))
+    wall = float(rng.uniform(0.004, min(0.009, radius - 0.027)))
+    handles = int(rng.integers(3))
+    return MugShape(
+        f"final-{sides}",
+        radius=radius,
+        height=float(rng.uniform(0.065, 0.125)),
+        wall=wall,
+        floor=float(rng.uniform(0.006, 0.012)),
+        flare=float(rng.choice([0.0, float(rng.uniform(0.004, 0.012))])),
+        sides=sides,
+        handles=handles,
+        loop=handles == 1 and bool(rng.integers(2)),
+        reach=float(rng.uniform(0.02, 0.045)),
+        handle_span=(float(rng.uniform(0.15, 0.4)), float(rng.uniform(0.6, 0.9))),
+        handle_thickness=float(rng.uniform(0.008, 0.014)),
+    )
+
 
 class MugPose(NamedTuple):
     """The mug's centre and orientation, to tell whether a step moved it."""
@@ -311,7 +345,10 @@ class CubeInMug(SimTask):
 
     def draw_mug(self, rng: np.random.Generator) -> MugShape:
         """This episode's mug: one of the test shapes, one of the six fixed training
-        rescalings, or a fresh rescaling within ``train_scales``."""
+        rescalings, a fresh rescaling within ``train_scales``, or (split ``final``) a
+        fresh :func:`final_mug`."""
+        if self.cfg.split == "final":
+            return final_mug(rng)
         scales = self.ccfg.train_scales
         if self.cfg.split == "test" or scales is None:
             return self.mugs[int(rng.integers(len(self.mugs)))]

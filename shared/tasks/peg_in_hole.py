@@ -6,7 +6,11 @@ clearance a side) and 40 mm deep, through to the table. The fixture sits at
 hole pose A (split ``train``) or hole pose B (split ``test``, another position
 and orientation), the paper's Hole A / Hole B; the pose splits draw the hole
 pose at random from their own region, as the base's ``accepts_pose`` defines
-it, and every split draws the peg's pose at random. All poses are snapped to
+it, and every split draws the peg's pose at random. The sealed split ``final``
+(the release figures only, docs/evaluation.md) draws the hole at a fresh pose of
+the whole SE(2) lattice every episode (any position, any orientation), never
+within :data:`FINAL_AWAY` of pose A or B, so it shares no hole pose with train or
+test; off the lattice it is anywhere in SE(2). All poses are snapped to
 the task's action lattice, each to a position of its own orientation's grid
 (a rotated lattice's grids turn with the orientation), so a lattice policy can
 insert exactly. The lattice is the curriculum stage's
@@ -51,6 +55,8 @@ from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
 STAGES: tuple[Stage, ...] = load_stages("peg_in_hole")
 
 Pose2 = tuple[float, float, float]
+FINAL_AWAY = 0.03
+"""Metres a final-split hole stays from hole poses A and B, whatever its yaw."""
 
 
 @dataclass(frozen=True)
@@ -151,6 +157,10 @@ class PegInHole(SimTask):
         for _ in range(10_000):
             if self.cfg.split in ("train", "test"):
                 hole = self.hole_a if self.cfg.split == "train" else self.hole_b
+            elif self.cfg.split == "final":
+                hole = self._lattice_pose(int(rng.integers(n)), float(rng.choice(thetas)))
+                if min(math.dist(hole[:2], h[:2]) for h in (self.hole_a, self.hole_b)) < FINAL_AWAY:
+                    continue
             else:
                 i = int(rng.integers(n))
                 hole = self._lattice_pose(i, float(rng.choice(thetas)))

@@ -4,7 +4,9 @@ A task subclass says what to spawn (:meth:`SimTask.spawn`), when it is solved
 (:meth:`SimTask.reward`) and how to solve it from ground truth
 (:meth:`SimTask.oracle`); this base runs the pick/place primitives with the
 floating gripper, heights taken from the heightmap under the footprint as on
-the robot.
+the robot. An action that carries its height (``Action.z``: the policy server's,
+through the twin) is executed at that height, as the arm does; one without it
+gets the height from the heightmap the policy saw (docs/contracts.md).
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from shared.cleaning import clean_heightmap
+from shared.code_hash import check_release_key
 from shared.footprint import Footprint, held_below, pick_height, place_height
 from shared.geometry import held_tcp_xy
 from shared.heightmap import Heightmap
@@ -23,15 +27,21 @@ from shared.lattice import Action, Lattice, action_to_index, index_to_action
 from shared.primitives import PrimitiveConfig, approach_pose, carry_angle, pick, place
 from shared.profiling import OFF, Sections
 from shared.robot import Robot, ToolPose
-from shared.sim.depth_noise import DepthNoise
+from shared.seeding import in_stream
 from shared.sim.gripper import FloatingGripper, GripperConfig
 from shared.sim.scene import PARK_Z, Scene, WorkspaceConfig
+from shared.sim.sensor import (
+    SENSORS,
+    Sensor,
+    SensorEpisode,
+    draw_episode,
+    sense,
+    sensor_preset,
+)
 from shared.sim.ur5 import UR5Twin
-from shared.tasks.base import Observation, StepResult, check_finite_action
+from shared.tasks.base import SPLITS, Observation, StepResult, check_finite_action
 from shared.tasks.curriculum import Stage
 
-SPLITS = ("train", "test", "pose-train", "pose-test")
-"""Generalisation splits every task offers (docs/contracts.md)."""
 OBSERVATIONS = ("fast", "stitched")
 ROBOTS = ("floating", "ur5")
 
@@ -42,6 +52,9 @@ class SimTaskConfig:
 
     split: str = "train"
     """One of SPLITS."""
+    release_key: str = ""
+    """Unseals split ``final``: this tree's code hash (``shared.code_hash``), which only
+    benchmarks/release.py hands over (docs/evaluation.md); ignored by the other splits."""
     max_steps: int = 10
     """Episode step limit."""
     workspace: WorkspaceConfig = field(default_factory=WorkspaceConfig)
@@ -63,8 +76,14 @@ class SimTaskConfig:
     (evaluation as on the robot: the UR5 twin moves every path through IK)."""
     observation: str = "fast"
     """'fast' (orthographic render) or 'stitched' (four perspective depth views)."""
-    depth_noise: DepthNoise | None = None
-    """Structured-light sensor noise on the stitched path's depth images."""
+    sensor: str = "none"
+    """Depth sensor model of the stitched path's views, a ``shared.sim.sensor`` preset:
+    'none' (true depth), 'legacy' (the structured-light ``DepthNoise``), 'd415' or
+    'd435' (holes, flying pixels, range noise, quantisation, per-episode calibration
+    error: docs/sensor.md)."""
+    clean: bool | None = None
+    """Run ``shared.cleaning.clean_heightmap`` on the stitched heightmap with its mask;
+    None: with the 'd415' and 'd435' sensors only ('none' and 'legacy' stay as they were)."""
     off_lattice: bool = False
     """Off-lattice test condition: objects spawn at continuous poses, as on a real table,
     each drawn lattice pose moved by up to half a lattice step in x and y and half an
@@ -96,10 +115,21 @@ class SimTaskConfig:
     def __post_init__(self) -> None:
         if self.split not in SPLITS:
             raise ValueError(f"unknown split {self.split!r}; choose from {', '.join(SPLITS)}")
+        if self.split == "final":
+            check_release_key(self.release_key)
         if self.robot not in ROBOTS:
             raise ValueError(f"robot must be one of {ROBOTS}, got {self.robot!r}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if self.sensor not in SENSORS:
+            raise ValueError(f"unknown sensor {self.sensor!r}; choose from {', '.join(SENSORS)}")
+        if self.sensor != "none" and self.observation != "stitched":
+            raise ValueError(f"sensor {self.sensor!r} needs observation='stitched'")
+
+    @property
+    def cleans(self) -> bool:
+        """Whether the stitched path runs the cleaning step (``clean``)."""
+        return self.clean if self.clean is not None else self.sensor not in ("none", "legacy")
 
 
 C = TypeVar("C", bound=SimTaskConfig)
@@ -198,6 +228,9 @@ class SimTask:
         """The jaw angle (rad) of the last pick or place of what is held: the grasp."""
         self._rng = np.random.default_rng()
         self._noise_rng = np.random.default_rng()
+        self._sensor = sensor_preset(cfg.sensor)
+        self._sensor_episode = SensorEpisode.exact()
+        """This episode's calibration error and dark surfaces (drawn at reset)."""
         self._steps = 0
         self.scene_hash = ""
         self._park()
@@ -264,8 +297,15 @@ class SimTask:
     # -- episode ------------------------------------------------------------------
 
     def seed_for(self, seed: int) -> np.random.Generator:
-        """The split's own random stream: the test split never shares seeds with train."""
-        salt = SPLITS.index(self.cfg.split) if self.cfg.split == "test" else 0
+        """The split's own random stream: the test and final splits never share seeds with
+        train. The final split resets only from the final seed stream, and no other split
+        from it (shared.seeding)."""
+        final = self.cfg.split == "final"
+        if final != in_stream(seed, "final"):
+            raise ValueError(
+                f"reset seed {seed}: the final seed stream is the final split's and only its"
+            )
+        salt = SPLITS.index(self.cfg.split) if self.cfg.split in ("test", "final") else 0
         return np.random.default_rng(np.random.SeedSequence([seed, salt]))
 
     def accepts_pose(self, x: float, y: float, theta: float) -> bool:
@@ -279,9 +319,16 @@ class SimTask:
     def reset(self, seed: int | None = None) -> Observation:
         if not self.cfg.physics:
             raise RuntimeError(f"{self.name} was built as a layout only (physics=False)")
+        if seed is None and self.cfg.split == "final":
+            raise ValueError("the final split resets only with a seed of the final stream")
         if seed is not None:
             self._rng = self.seed_for(seed)
             self._noise_rng = np.random.default_rng(np.random.SeedSequence([seed, 7919]))
+            # A stream of its own, so the legacy preset's draws stay as they were.
+            calib_rng = np.random.default_rng(np.random.SeedSequence([seed, 7919, 1]))
+            self._sensor_episode = draw_episode(self._sensor, calib_rng)
+        else:
+            self._sensor_episode = draw_episode(self._sensor, self._noise_rng)
         self._clear()
         self.spawn(self._rng)
         if self.cfg.randomize:
@@ -316,6 +363,21 @@ class SimTask:
             obs = self._observe()
         return StepResult(obs, r, done, truncated, info)
 
+    @property
+    def sensor(self) -> Sensor | None:
+        """The stitched path's depth sensor (``cfg.sensor``'s preset; None: true depth)."""
+        return self._sensor
+
+    @property
+    def sensor_episode(self) -> SensorEpisode:
+        """This episode's calibration error and dark surfaces."""
+        return self._sensor_episode
+
+    @property
+    def noise_rng(self) -> np.random.Generator:
+        """The episode's stream of sensor noise (seeded at reset)."""
+        return self._noise_rng
+
     def close(self) -> None:
         if self.cfg.physics:
             self.scene.close()
@@ -323,7 +385,8 @@ class SimTask:
     # -- mechanics ------------------------------------------------------------------
 
     def _pick(self, hm: Heightmap, a: Action) -> None:
-        z = pick_height(hm, a.x, a.y, a.theta, self.footprint)
+        # The action's own z is executed when it has one, as on the arm.
+        z = pick_height(hm, a.x, a.y, a.theta, self.footprint) if a.z is None else a.z
         if self.arm is None:
             self.gripper.teleport(approach_pose(ToolPose(a.x, a.y, z, a.theta), self.primitive))
         if pick(self.robot, ToolPose(a.x, a.y, z, a.theta), self.primitive):
@@ -344,7 +407,10 @@ class SimTask:
         self.held = body
 
     def _place(self, hm: Heightmap, a: Action) -> None:
-        z = place_height(hm, a.x, a.y, a.theta, self._held_below, self.footprint)
+        if a.z is None:
+            z = place_height(hm, a.x, a.y, a.theta, self._held_below, self.footprint)
+        else:
+            z = a.z
         theta = self.carry_angle(a.theta)
         if self.arm is None:
             self._carry_to(approach_pose(ToolPose(a.x, a.y, z, theta), self.primitive))
@@ -457,9 +523,14 @@ class SimTask:
 
     def _observe(self) -> Observation:
         if self.cfg.observation == "stitched":
-            hm = self.scene.stitched_heightmap(
-                noise=self.cfg.depth_noise, rng=self._noise_rng
-            ).heightmap
+            episode, rng = self._sensor_episode, self._noise_rng
+            got = self.scene.stitched_heightmap(
+                sense=lambda views: sense(views, self._sensor, episode, rng)
+            )
+            hm = got.heightmap
+            if self.cfg.cleans:
+                cleaned = clean_heightmap(hm.data, got.valid)
+                hm = Heightmap(cleaned.data, hm.pixel_size, hm.origin)
         else:
             hm = self.scene.heightmap()
         self._last = Observation(hm, 1.0 if self.held is not None else 0.0)
