@@ -55,7 +55,6 @@ from robot_client.camera import DepthCamera, clip_depth
 from robot_client.cell import CellRobot
 from shared.abstraction import AbstractState, HistoryTracker
 from shared.api import MAX_TOP_K, ActionChoice, ActResponse
-from shared.cleaning import clean_heightmap
 from shared.episode import Decision, Step, run_episode
 from shared.heightmap import Heightmap
 from shared.lattice import Action
@@ -260,10 +259,7 @@ class CellEnvironment:
             depth = clip_depth(self.camera.capture(), cam.depth_min, cam.depth_max)
             views.append(View(depth, intr, pose))
         got = stitch(views, self.cal.grid())
-        if not self.clean:
-            return got.heightmap
-        hm = got.heightmap
-        return Heightmap(clean_heightmap(hm.data, got.valid).data, hm.pixel_size, hm.origin)
+        return got.cleaned() if self.clean else got.heightmap
 
     def _look(self, holding: bool) -> Observation:
         t0 = time.perf_counter()

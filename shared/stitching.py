@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from shared.camera import Intrinsics, Pose3
+from shared.cleaning import clean_heightmap
 from shared.heightmap import Heightmap, centred_origin
 
 
@@ -65,6 +66,12 @@ class StitchResult:
     """float32 heights in metres above the table; unknown cells are 0."""
     valid: NDArray[np.bool_]
     """(H, W) True where at least one point landed (or, with fill_holes, was filled)."""
+
+    def cleaned(self) -> Heightmap:
+        """The heightmap cleaned with its mask (``shared.cleaning.clean_heightmap``): what
+        the simulator's stitched path and the robot client send a policy."""
+        hm = self.heightmap
+        return Heightmap(clean_heightmap(hm.data, self.valid).data, hm.pixel_size, hm.origin)
 
 
 def stitch(

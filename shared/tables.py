@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import csv
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, fields, is_dataclass
+from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -69,8 +69,3 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return []
     with path.open(newline="") as f:
         return list(csv.DictReader(f))
-
-
-def dataclass_fields(cls: Any) -> tuple[str, ...]:
-    """The column names a dataclass's rows have."""
-    return tuple(f.name for f in fields(cls))

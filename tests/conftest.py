@@ -17,6 +17,17 @@ def live(var: str) -> bool:
     return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
 
 
+def live_only(var: str, what: str, changes: str):  # type: ignore[no-untyped-def]
+    """The skip mark of a live test (:func:`live`): its reason names the command that
+    runs it and what that changes on the machine."""
+    import pytest
+
+    return pytest.mark.skipif(
+        not live(var),
+        reason=f"live {what} test: run with {var}=1 make test ({changes}); CI=true runs it",
+    )
+
+
 def quick_run(out, task, **settings):  # type: ignore[no-untyped-def]
     """A test's training config: CPU, no progress bar, one closing evaluation of 50
     episodes unless ``settings`` say otherwise."""

@@ -37,16 +37,16 @@ from compose_harness import (
     run,
     wait_for,
 )
-from conftest import live
+from conftest import live_only
 
 from shared.api import act_request
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(
-        not live("DEICTIC_LIVE_COMPOSE"),
-        reason="live compose test: run with DEICTIC_LIVE_COMPOSE=1 make test "
-        "(installs docker.io and docker-compose with apt-get, starts dockerd); CI=true runs it",
+    live_only(
+        "DEICTIC_LIVE_COMPOSE",
+        "compose",
+        "installs docker.io and docker-compose with apt-get, starts dockerd",
     ),
     pytest.mark.timeout(900),
 ]

@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from conftest import live
+from conftest import live_only
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")
 PORT = 7447
@@ -30,10 +30,10 @@ RUN = "netns"
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(
-        not live("DEICTIC_LIVE_NETNS"),
-        reason="live network-namespace test: run with DEICTIC_LIVE_NETNS=1 make test "
-        "(as root; adds network namespaces and veth pairs, removed afterwards); CI=true runs it",
+    live_only(
+        "DEICTIC_LIVE_NETNS",
+        "network-namespace",
+        "as root; adds network namespaces and veth pairs, removed afterwards",
     ),
     pytest.mark.skipif(
         os.geteuid() != 0 or shutil.which("ip") is None,

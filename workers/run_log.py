@@ -15,6 +15,7 @@ run killed and resumed writes what an unbroken one writes.
 
 from __future__ import annotations
 
+import csv
 import json
 import time
 from collections.abc import Mapping
@@ -26,7 +27,7 @@ from shared import __version__
 from shared.abstraction import HistoryTracker
 from shared.code_hash import code_hash
 from shared.learning.checkpoint import save_checkpoint
-from shared.tables import CsvLog, read_csv, write_csv
+from shared.tables import CsvLog, write_csv
 from shared.tasks import Task, make_task
 from workers.config import TrainConfig, TrainResult
 from workers.core import LearnerCore
@@ -62,10 +63,9 @@ class RunLog:
         if resumed is not None:
             episodes = int(resumed["episodes"])
             # Rows logged after the last save (a run killed between saves) are done again.
-            for name in LOGS:
-                _keep_rows_until(self.out / name, episodes)
-            self.ep_rows = read_csv(self.out / "metrics.csv")
-            self.eval_rows = read_csv(self.out / "eval.csv")
+            kept = {name: _keep_rows_until(self.out / name, episodes) for name in LOGS}
+            self.ep_rows = kept["metrics.csv"]
+            self.eval_rows = kept["eval.csv"]
             self.t0 -= float(resumed.get("wall_s", 0.0))  # wall_s counts every part
             key = resumed.get("best_key")
             self.best_key = None if key is None else (int(key[0]), float(key[1]))
@@ -245,13 +245,16 @@ def resume_state(cfg: TrainConfig) -> RunState | None:
     return load_run_state(out)
 
 
-def _keep_rows_until(path: Path, episodes: int) -> None:
-    """Drop the rows of a run log (``episode`` column) past ``episodes``, in place."""
+def _keep_rows_until(path: Path, episodes: int) -> list[dict[str, Any]]:
+    """Drop the rows of a run log (``episode`` column) past ``episodes``, in place; the
+    rows kept."""
     if not path.is_file():
-        return
-    rows = read_csv(path)
+        return []
     with path.open(newline="") as f:
-        header = f.readline().strip().split(",")
+        reader = csv.DictReader(f)
+        fields = list(reader.fieldnames or ())
+        rows: list[dict[str, Any]] = list(reader)
     kept = [r for r in rows if r.get("episode") and int(r["episode"]) <= episodes]
-    if len(kept) != len(rows) and header:
-        write_csv(path, kept, header)
+    if len(kept) != len(rows) and fields:
+        write_csv(path, kept, fields)
+    return kept

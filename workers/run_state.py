@@ -242,12 +242,6 @@ def load_run_state(out: Path, with_replay: bool = True) -> RunState:
     return RunState(tensors, doc, replay)
 
 
-def remove_run_state(out: Path) -> None:
-    """Delete ``out``'s run state (a finished run keeps none)."""
-    for name in (STATE_FILE, REPLAY_FILE):
-        (out / name).unlink(missing_ok=True)
-
-
 def save_replay(path: Path, state: dict[str, NDArray[Any]]) -> None:
     """Write a replay buffer's ``state_dict()`` atomically, deflate-compressed and with
     successor rows packed (:func:`pack_successors`); lossless (:func:`load_replay`)."""

@@ -9,6 +9,7 @@ with episodes from its workers instead.
 from __future__ import annotations
 
 import sys
+from collections import deque
 from typing import NamedTuple
 
 import numpy as np
@@ -110,7 +111,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     try:
         play_demos(core, task)  # not in the saved state: played again, the same, on resume
         last_eval: EvalResult | None = None
-        recent: list[float] = []
+        recent: deque[float] = deque(maxlen=100)
         interrupted = False
         bar = tqdm(
             total=cfg.episodes,
@@ -133,7 +134,7 @@ def train(cfg: TrainConfig) -> TrainResult:
                 eps = core.watch.epsilon(ep, core.epsilon())
                 played, losses = play_episode(core, task, eps)
                 solved = played.success
-                recent = [*recent[-99:], float(solved)]
+                recent.append(float(solved))
                 log.log_episode(
                     {
                         "episode": ep + 1,

@@ -73,10 +73,13 @@ def decode_upload(raw: bytes, expect: tuple[int, int]) -> NDArray[np.float32]:
     raise ApiError("unknown_format", "heightmap file is neither .npy nor PNG")
 
 
-def cleaned(
-    image: NDArray[np.float32], mask: bytes, expect: tuple[int, int]
+def decode_upload_parts(
+    raw: bytes, mask: bytes | None, expect: tuple[int, int]
 ) -> NDArray[np.float32]:
-    """``image`` cleaned with the multipart ``valid`` part (.npy or PNG mask)."""
+    """The heightmap file part, cleaned with the ``valid`` part (.npy or PNG mask) if any."""
+    image = decode_upload(raw, expect)
+    if mask is None:
+        return image
     return clean_heightmap(image, decode_mask_upload(mask, expect)).data
 
 
@@ -110,10 +113,10 @@ async def parse_multipart_act(
     except ValidationError as e:
         raise ApiError("validation", validation_detail(e)) from None
     raw = await upload.read()
-    image = await anyio.to_thread.run_sync(decode_upload, raw, expect, limiter=limiter)
-    if "valid" in files:
-        mask = await files["valid"].read()
-        image = await anyio.to_thread.run_sync(cleaned, image, mask, expect, limiter=limiter)
+    mask = await files["valid"].read() if "valid" in files else None
+    image = await anyio.to_thread.run_sync(
+        decode_upload_parts, raw, mask, expect, limiter=limiter
+    )
     origin = (meta.origin_x, meta.origin_y)
     return ActInput(image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k)
 

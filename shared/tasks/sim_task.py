@@ -18,7 +18,6 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from shared.cleaning import clean_heightmap
 from shared.code_hash import check_release_key
 from shared.footprint import Footprint, held_below, pick_height, place_height
 from shared.geometry import held_tcp_xy
@@ -527,10 +526,7 @@ class SimTask:
             got = self.scene.stitched_heightmap(
                 sense=lambda views: sense(views, self._sensor, episode, rng)
             )
-            hm = got.heightmap
-            if self.cfg.cleans:
-                cleaned = clean_heightmap(hm.data, got.valid)
-                hm = Heightmap(cleaned.data, hm.pixel_size, hm.origin)
+            hm = got.cleaned() if self.cfg.cleans else got.heightmap
         else:
             hm = self.scene.heightmap()
         self._last = Observation(hm, 1.0 if self.held is not None else 0.0)
