@@ -69,8 +69,12 @@ SEED_STRIDE = 1_000_000
 FINAL_SEED + S * SEED_STRIDE + i."""
 MIN_EPISODES = 200
 """Episodes per seed and condition below which a run is a smoke run, not a release."""
-CONDITIONS = {"off_lattice": "--off-lattice", "on_lattice": "--no-off-lattice"}
-"""The release figure (objects at continuous poses), then the lattice for comparison."""
+CONDITIONS: dict[str, tuple[str, ...]] = {
+    "off_lattice": ("--off-lattice",),
+    "on_lattice": ("--no-off-lattice",),
+}
+"""The release figure (objects at continuous poses), then the lattice for comparison:
+each condition's ``deictic robot`` flags (benchmarks/robustness.py adds its axes)."""
 PUBLISHED = Path("docs/results/release")
 """Where ``--ship`` publishes the manifest and report, relative to the repository root."""
 PROTOCOL = (
@@ -254,7 +258,7 @@ def robot_commands(
     task: str,
     seed: int,
     run: Mapping[str, Any],
-    condition: str,
+    flags: Sequence[str],
     episodes: int,
     port: int,
     out: Path,
@@ -265,16 +269,21 @@ def robot_commands(
     robot = [
         *deictic_cmd(), "robot", "--server", url, "--backend", "sim", "--task", task,
         "--split", "final", "--episodes", str(episodes),
-        "--seed", str(FINAL_SEED + seed * SEED_STRIDE), CONDITIONS[condition], "--out", str(out),
+        "--seed", str(FINAL_SEED + seed * SEED_STRIDE), *flags, "--out", str(out),
     ]  # fmt: skip
     return serve, robot
 
 
 def evaluate(
-    run: Mapping[str, Any], condition: str, episodes: int, manifest: Manifest
+    run: Mapping[str, Any],
+    condition: str,
+    episodes: int,
+    manifest: Manifest,
+    conditions: Mapping[str, Sequence[str]] = CONDITIONS,
 ) -> dict[str, Any]:
-    """One seed's checkpoint through server and twin on the final split; its manifest entry,
-    reused while the code hash, the checkpoint and the episode count are the same."""
+    """One seed's checkpoint through server and twin on the final split under
+    ``conditions[condition]``'s flags; its manifest entry, reused while the code hash,
+    the checkpoint and the episode count are the same."""
     task, seed = str(run["task"]), int(run["seed"])
     key = f"{run_key(task, seed)}/{condition}"
     kept = manifest.doc["results"].get(key)
@@ -286,7 +295,8 @@ def evaluate(
     manifest.check_tree()
     out = Path(str(run["dir"])) / f"final_{condition}"
     port = free_port()
-    serve, robot = robot_commands(task, seed, run, condition, episodes, port, out)
+    flags = conditions[condition]
+    serve, robot = robot_commands(task, seed, run, flags, episodes, port, out)
     env = {**os.environ, RELEASE_KEY_ENV: manifest.code}
     t0 = time.perf_counter()
     with open(Path(str(run["dir"])) / f"serve_final_{condition}.log", "w") as log:
@@ -311,6 +321,7 @@ def evaluate(
         "robot_env": f"{RELEASE_KEY_ENV}=<code hash>",
         "episodes_csv": str(out / "episodes.csv"),
         "steps_csv": str(out / "steps.csv"),
+        "flags": list(flags),
         "protocol": PROTOCOL.format(condition=condition.replace("_", " "), episodes=episodes),
         "wall_s": round(time.perf_counter() - t0, 1),
     }
@@ -384,18 +395,25 @@ def markdown(rows: Sequence[Mapping[str, object]], doc: Mapping[str, Any]) -> st
         "deictic serve. ci95: two-level bootstrap over seeds and episodes, never narrower "
         "than the pooled Wilson interval; worst: the worst seed; seeds: seed:rate[Wilson 95%].",
         "",
-        "| " + " | ".join(cols) + " |",
-        "| " + " | ".join("---" for _ in cols) + " |",
     ]
+    plain = ("task", "condition", "measure", "mean", "seeds", "trials", "figure")
+    return "\n".join(lines + md_table(cols, rows, plain)) + "\n"
+
+
+def md_table(
+    cols: Sequence[str], rows: Sequence[Mapping[str, object]], plain: Sequence[str]
+) -> list[str]:
+    """A markdown table of ``rows``: the ``plain`` columns as they are, ``ci95`` as
+    [low, high] and ``worst`` with its seed."""
+    lines = ["| " + " | ".join(cols) + " |", "| " + " | ".join("---" for _ in cols) + " |"]
     for r in rows:
         cells = {
-            **{k: str(r[k]) for k in ("task", "condition", "measure", "mean", "seeds", "trials")},
+            **{k: str(r[k]) for k in plain},
             "ci95": f"[{r['ci95_low']}, {r['ci95_high']}]",
             "worst": f"{r['worst']} (seed {r['worst_seed']})",
-            "figure": str(r["figure"]),
         }
         lines.append("| " + " | ".join(cells[c] for c in cols) + " |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def plot(rows: Sequence[Mapping[str, object]], path: Path) -> None:

@@ -75,6 +75,7 @@ def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[Policy, int]:
 
     from shared.learning.action_selection import QPolicy
     from shared.learning.checkpoint import CheckpointError, load_model
+    from shared.learning.configs import RefineConfig
     from shared.learning.device import resolve_device
     from shared.learning.qmodels import ContractError, retarget
     from shared.learning.spec import evaluator
@@ -94,7 +95,8 @@ def checkpoint_policy(a: argparse.Namespace, task: Task) -> tuple[Policy, int]:
         model = retarget(model, task.lattice, HeightmapContract.of(hm))
     except ContractError as err:
         raise UsageError(f"{a.checkpoint} ({meta.algo}, {meta.task}): {err}") from err
-    return QPolicy(evaluator(model), device), meta.k
+    refine = RefineConfig.parse(getattr(a, "refine", "off"))
+    return QPolicy(evaluator(model), device, refine=refine), meta.k
 
 
 def cmd_eval(a: argparse.Namespace) -> int:

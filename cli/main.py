@@ -20,6 +20,7 @@ from cli.options import (
     UsageError,
     add_device,
     add_recipe_option,
+    add_refine,
     add_task_options,
     add_train_options,
     existing_file,
@@ -66,6 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     e.add_argument("--episodes-csv", type=Path, help="write each episode's seed, scene, result")
     add_task_options(e)
+    add_refine(e)
     add_device(e)
 
     r = sub.add_parser("render", help="write an episode GIF: scene beside the agent's heightmap")

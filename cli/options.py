@@ -12,7 +12,9 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
+from shared.sim.sensor import SENSORS
 from shared.tasks import TASKS
+from shared.tasks.families import OBJECT_SETS, SIZE_JITTER_LIMIT
 
 if TYPE_CHECKING:
     from workers.config import TrainConfig
@@ -49,6 +51,9 @@ def number(
 positive_int = number(int, "a positive integer", 1)
 positive_float = number(float, "a number > 0", math.nextafter(0.0, 1.0))
 non_negative_int = number(int, "an integer >= 0", 0)
+size_jitter = number(
+    float, f"a fraction in [0, {SIZE_JITTER_LIMIT})", 0.0, math.nextafter(SIZE_JITTER_LIMIT, 0.0)
+)
 
 
 def task_name(text: str) -> str:
@@ -124,8 +129,15 @@ SIM_CHOICES = (
     ),
     (
         "--sensor",
-        ("none", "legacy", "d415", "d435"),
-        "depth sensor model of --observation stitched (docs/sensor.md; default none)",
+        tuple(SENSORS),
+        "depth sensor model of --observation stitched (docs/sensor.md; calibration: "
+        "docs/robustness.md; default none)",
+    ),
+    (
+        "--objects",
+        OBJECT_SETS,
+        "simulated tasks: the split's own objects (default nominal) or, unseen, objects "
+        "from held-out generated families (docs/robustness.md)",
     ),
 )
 """The simulated tasks' options that are one of a few names: (flag, choices, help)."""
@@ -145,20 +157,37 @@ def add_task_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="objects at continuous poses and yaws, as on a real table (docs/evaluation.md)",
     )
+    p.add_argument(
+        "--distractors",
+        type=non_negative_int,
+        metavar="N",
+        help="simulated tasks: N distractor objects on the table that the gripper can grasp, "
+        "push and knock over (docs/robustness.md; default 0)",
+    )
+    p.add_argument(
+        "--size-jitter",
+        type=size_jitter,
+        metavar="S",
+        help="simulated tasks: every object's size times a factor drawn per episode from "
+        "[1 - S, 1 + S], e.g. 0.15 for ±15 %% (docs/robustness.md; default 0)",
+    )
     for flag, choices, text in SIM_CHOICES:
         p.add_argument(flag, choices=choices, help=text)
 
 
 def task_options(a: argparse.Namespace) -> dict[str, object]:
-    """Options for make_task from --split/--stage/--robot/--off-lattice/--observation/
-    --sensor; refused for tasks that lack them."""
+    """Options for make_task from --split/--stage/--robot/--off-lattice/--distractors/
+    --size-jitter/--observation/--sensor/--objects; refused for tasks that lack them."""
     pairs = (
         ("split", a.split),
         ("stage", a.stage),
         ("robot", a.robot),
         ("off_lattice", getattr(a, "off_lattice", None)),
+        ("distractors", getattr(a, "distractors", None)),
+        ("size_jitter", getattr(a, "size_jitter", None)),
         ("observation", getattr(a, "observation", None)),
         ("sensor", getattr(a, "sensor", None)),
+        ("objects", getattr(a, "objects", None)),
     )
     opts = {k: v for k, v in pairs if v is not None}
     if opts and a.task is not None and not TASKS[a.task].simulated:
@@ -267,6 +296,11 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
         for spec in setting_flags()
         if getattr(a, _dest(_flag(spec)), None) is not None
     }
+    options = task_options(a)
+    if options.get("objects") == "unseen":  # held out, as the final split is
+        raise UsageError(
+            "--objects unseen is held out for evaluation: no run trains on it (docs/robustness.md)"
+        )
     base = {
         "seed": a.seed,
         "out": a.out,
@@ -274,9 +308,34 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
         "threads": a.threads,
         "progress": not a.no_progress,
         "resume": getattr(a, "resume", False),
-        "task_options": task_options(a),
+        "task_options": options,
     }
     try:
         return resolve(a.task, a.algo, given, base, a.recipe)
     except RecipeError as err:
         raise UsageError(str(err)) from err
+
+
+def add_refine(p: argparse.ArgumentParser, default: str | None = "off") -> None:
+    """``--refine``: the best answer searched between lattice poses
+    (``shared.learning.configs.RefineConfig``); ``default`` None leaves it to the
+    settings (``deictic serve``: DEICTIC_REFINE, else off)."""
+
+    def spec(text: str) -> str:
+        from shared.learning.configs import RefineConfig
+
+        try:
+            RefineConfig.parse(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+        return text
+
+    p.add_argument(
+        "--refine",
+        type=spec,
+        default=default,
+        metavar="CxOxT",
+        help="search the greedy answer between lattice poses: the C best lattice actions, "
+        "O x O offsets within half a lattice step, T turns within half an orientation step "
+        f"(e.g. 3x5x5; docs/server.md); default {default or 'off'}",
+    )

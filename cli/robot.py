@@ -14,8 +14,10 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cli.options import UsageError, release_options, split_name
+from cli.options import UsageError, non_negative_int, release_options, size_jitter, split_name
+from shared.sim.sensor import SENSORS
 from shared.tasks import TASKS
+from shared.tasks.families import OBJECT_SETS
 
 if TYPE_CHECKING:
     from robot_client.run import RobotRunConfig
@@ -60,10 +62,30 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         "lattice poses); default: as the served policy was trained",
     )
     r.add_argument(
+        "--distractors",
+        type=non_negative_int,
+        metavar="N",
+        help="sim: N distractor objects on the table that the arm can grasp, push and knock "
+        "over (docs/robustness.md); default: as the served policy was trained",
+    )
+    r.add_argument(
+        "--objects",
+        choices=OBJECT_SETS,
+        help="sim: the split's own objects, or unseen: objects from held-out generated "
+        "families (docs/robustness.md); default: as the served policy was trained",
+    )
+    r.add_argument(
+        "--size-jitter",
+        type=size_jitter,
+        metavar="S",
+        help="sim: every object's size times a factor drawn per episode from [1 - S, 1 + S], "
+        "e.g. 0.15 for ±15 %% (docs/robustness.md); default: as the served policy was trained",
+    )
+    r.add_argument(
         "--sensor",
-        choices=("none", "legacy", "d415", "d435"),
+        choices=tuple(SENSORS),
         help="sim: the wrist camera's depth sensor model and per-episode calibration error "
-        "(docs/sensor.md; default none: true depth)",
+        "(docs/sensor.md, docs/robustness.md; default none: true depth)",
     )
     r.add_argument("--episodes", type=int, default=1)
     r.add_argument("--max-steps", type=int, help="steps per episode (default: the task's, or 10)")
@@ -103,15 +125,22 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         gripper = (host, int(port))
     if a.backend == "sim" and a.task not in TASKS:
         raise UsageError(f"unknown task {a.task!r}; known tasks: {', '.join(TASKS)}")
-    chosen = (("stage", a.stage), ("split", a.split), ("off_lattice", a.off_lattice))
+    chosen = (
+        ("stage", a.stage),
+        ("split", a.split),
+        ("off_lattice", a.off_lattice),
+        ("distractors", a.distractors),
+        ("objects", a.objects),
+        ("size_jitter", a.size_jitter),
+    )
     options = {k: v for k, v in chosen if v is not None}
     if a.sensor not in (None, "none"):  # the sensor reads the twin's stitched views
         options.update(sensor=a.sensor, observation="stitched")
     options.update(release_options(a.split, os.environ))
     if options and a.backend != "sim":
         raise UsageError(
-            "--stage, --split, --[no-]off-lattice and --sensor choose the simulated scene "
-            "(--backend sim)"
+            "--stage, --split, --[no-]off-lattice, --distractors, --objects, --size-jitter "
+            "and --sensor choose the simulated scene (--backend sim)"
         )
     if a.gif and a.out is None:
         raise UsageError("--gif needs --out (the folder the GIFs go to)")

@@ -11,6 +11,8 @@ import gc
 from pathlib import Path
 from typing import Any
 
+from cli.options import add_refine
+
 
 def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``serve`` to the ``deictic`` subparsers."""
@@ -43,8 +45,9 @@ def add_serve_parser(sub: Any) -> argparse.ArgumentParser:
     s.add_argument(
         "--max-batch",
         type=int,
-        help="most concurrent /v1/act requests scored in one forward pass (default 1: none)",
+        help="most concurrent /v1/act requests scored in one forward pass (default 2; 1: none)",
     )
+    add_refine(s, default=None)
     s.add_argument(
         "--store-dir",
         type=Path,
@@ -84,6 +87,7 @@ def run_serve(a: argparse.Namespace) -> int:
         "token_file": a.token_file,
         "torch_threads": a.threads,
         "max_batch": a.max_batch,
+        "refine": a.refine,
         "store_dir": a.store_dir,
     }
     for p in (a.checkpoint, a.token_file, *policies.values()):

@@ -71,6 +71,9 @@ class StepOutcome(NamedTuple):
     done: bool
     """The episode is over (solved, or failed for good)."""
     success: bool
+    held: str = ""
+    """What the fingers hold after the step, where the judge knows: ``object`` (one of
+    the task's), ``distractor``, or ``""`` (nothing, or a judge that cannot tell)."""
 
 
 class Episodes(Protocol):
@@ -127,6 +130,8 @@ class StepRecord:
     act_s: float
     """Seconds of the /v1/act round trip."""
     execute_s: float
+    held: str = ""
+    """The judge's word on what the fingers hold after the step (:class:`StepOutcome`)."""
 
 
 @dataclass(frozen=True)
@@ -343,6 +348,7 @@ class CellEnvironment:
             "executed": executed,
             "observe_s": self._observe_s,
             "execute_s": execute_s,
+            "held": outcome.held,
         }
         if outcome.done or truncated:
             # The episode is over: keep the last views rather than move the arm for new ones.
@@ -425,6 +431,7 @@ class StepLog:
             observe_s=r.info["observe_s"],
             act_s=d.info["act_s"],
             execute_s=r.info["execute_s"],
+            held=r.info.get("held", ""),
         )
         self.out.steps.append(record)
         if self.on_step is not None:

@@ -112,6 +112,13 @@ class SimArm:
         return self.twin.reachable([tool_pose_of(m) for m in targets])
 
 
+WRIST_RENDERER = "tiny"
+"""The twin's wrist views render with TinyRenderer: the arm's own links cut the
+camera's near plane, which sends the raster renderer to its whole-view slab test
+(measured on stack-3 and cube-in-mug at 320 x 240: 95-136 ms a view against 13 ms,
+the two agreeing on every pixel within 1 mm)."""
+
+
 class SimWristCamera:
     """A depth camera fixed to the twin's flange at ``flange_from_camera``.
 
@@ -140,16 +147,18 @@ class SimWristCamera:
         return Pose3(u @ vt, m[:3, 3])
 
     def capture(self) -> NDArray[np.float32]:
-        from shared.sim.camera import render_depth
+        from shared.sim.camera import render_view
 
         task = self.task
+        renderer = WRIST_RENDERER
+        reader = None if task is None else task.scene.shape_reader
         if task is None or task.sensor is None:
-            return render_depth(self.twin.c, self.intrinsics, self.pose())
+            return render_view(self.twin.c, self.intrinsics, self.pose(), renderer, reader)
         from shared.sim.sensor import read_depth, true_camera
         from shared.stitching import View
 
         pose, intr = true_camera(self.pose(), self.intrinsics, task.sensor_episode)
-        depth = render_depth(self.twin.c, intr, pose)
+        depth = render_view(self.twin.c, intr, pose, renderer, reader)
         return read_depth(View(depth, intr, pose), task.sensor, task.sensor_episode, task.noise_rng)
 
 
@@ -165,12 +174,16 @@ class SimEpisodes:
     def after_step(self, executed: bool) -> StepOutcome:
         task = self.task
         if executed:
-            task.scene.settle(task.objects, max_steps=240)
-        # The task's success test reads which object the fingers hold.
-        touching = [b for b in task.objects if task.gripper.contacts(b)]
+            task.scene.settle(task.bodies, max_steps=240)
+        # The task's success test reads which body the fingers hold: a distractor too,
+        # which the arm then carries as it would on a real table.
+        touching = [b for b in task.bodies if task.gripper.contacts(b)]
         task.hold(touching[0] if touching and task.gripper.holding() else None)
         reward, done = task.reward()
-        return StepOutcome(reward, done, done and reward > 0)
+        held = (
+            "" if task.held is None else "distractor" if task.held in task.distractors else "object"
+        )
+        return StepOutcome(reward, done, done and reward > 0, held)
 
     def close(self) -> None:
         self.task.close()

@@ -6,6 +6,9 @@
 (``server.errors``), the middleware (``server.middleware``), one router per
 resource (``server.routes``) and the live OpenAPI schema (``server.openapi``).
 Routes get what they need through the dependencies of ``server.deps``.
+``app_from_env`` is the same app for ``uvicorn --factory`` (settings from
+``DEICTIC_*`` variables), so a server can be run on any uvicorn loop and
+HTTP parser (the benchmark compares them).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 import anyio
 from fastapi import FastAPI
@@ -74,3 +78,9 @@ def create_app(settings: ServerSettings, state: ServerState | None = None) -> Fa
         app.include_router(router)
     install_openapi(app)
     return app
+
+
+def app_from_env() -> FastAPI:
+    """``create_app`` of the settings in the ``DEICTIC_*`` variables (``uvicorn --factory``)."""
+    settings: dict[str, Any] = {}  # every setting from the environment
+    return create_app(ServerSettings(**settings))

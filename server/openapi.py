@@ -32,6 +32,16 @@ ACT_BODY = {
         "content": {
             "application/json": {"schema": {"$ref": "#/components/schemas/ActRequest"}},
             "multipart/form-data": {"schema": {"$ref": "#/components/schemas/ActUpload"}},
+            "application/octet-stream": {
+                "schema": {
+                    "type": "string",
+                    "format": "binary",
+                    "description": "H*W little-endian float32 metres (or uint16 mm), row major; "
+                    "the fields in headers: Deictic-Shape (H,W), Deictic-Dtype, "
+                    "Deictic-Pixel-Size, Deictic-Origin-X, Deictic-Origin-Y, Deictic-Holding, "
+                    "Deictic-Top-K, Deictic-State-Token (docs/server.md)",
+                }
+            },
         },
     }
 }

@@ -32,15 +32,17 @@ from shared.abstraction import SUPPORTED_K, action_patch
 from shared.api import MAX_SIDE, ActionChoice, ActResponse, ApiError, PolicyInfo
 from shared.footprint import Footprint, held_below, pick_height, place_height
 from shared.heightmap import Heightmap
-from shared.lattice import Lattice, index_to_action
+from shared.lattice import Action, Lattice, index_to_action
 from shared.learning.checkpoint import (
     CheckpointError,
     CheckpointMeta,
     load_model,
     read_checkpoint,
 )
+from shared.learning.configs import RefineConfig
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, QFunction, StateBatch
+from shared.learning.refine import Refined, deictic_of, refine
 from shared.learning.spec import Evaluator, evaluation_name, evaluator
 
 log = logging.getLogger("deictic.server")
@@ -82,6 +84,9 @@ class Runtime:
     server.batching)."""
     on_pass: Callable[[int], None] | None = None
     """Told the size of each forward pass (metrics)."""
+    refine: RefineConfig | None = None
+    """The best answer searched between lattice poses (shared.learning.refine); None
+    answers the lattice's best."""
 
 
 class ServedModel:
@@ -109,6 +114,9 @@ class ServedModel:
         self.evaluation_note = _evaluation_note(self.evaluator)
         self.batcher = Batcher(self._forward, self.device, runtime.max_batch, runtime.on_pass)
         """Gathers concurrent requests' states into one pass (server.batching)."""
+        self.refine = runtime.refine if deictic_of(self.evaluator) is not None else None
+        """The local search /v1/act runs about the lattice's best (None: none, or a model
+        without a deictic Q', the flat baseline)."""
 
     def _forward(self, states: StateBatch) -> torch.Tensor:
         """Q of every action of a batch of states: one gated forward pass."""
@@ -134,6 +142,7 @@ class ServedModel:
             loaded_at=self.loaded_at,
             history=history,
             card=self.meta.card,
+            refine=self.refine.spec() if self.refine is not None else "off",
         )
 
     def answer(
@@ -231,30 +240,75 @@ class ServedModel:
             if not math.isfinite(v) and out:
                 break  # masked by the height heuristic
             a = index_to_action(self.lattice, int(i))
-            if a.effector == "pick":
-                z = pick_height(hm, a.x, a.y, a.theta, self.footprint)
-                if holding:
-                    after = current  # Eq. 3: a pick with a full hand changes nothing held
-                else:
-                    below = held_below(hm, a.x, a.y, a.theta, z, self.footprint)
-                    patch = action_patch(hm, a, self.crop_size) if self.k == 2 else None
-                    after = HandState(patch, below, self.version)
-            else:
-                z = place_height(hm, a.x, a.y, a.theta, current.held_below, self.footprint)
-                after = current  # if the place fails the hand still holds the same object
-            out.append(
-                ActionChoice(
-                    action="pick" if a.effector == "pick" else "place",
-                    x=a.x,
-                    y=a.y,
-                    z=float(z),
-                    theta=a.theta,
-                    q=float(v),
-                    index=int(i),
-                    state_token=mint(after),
-                )
-            )
+            out.append(self._choice(hm, a, float(v), int(i), holding, current, mint))
+        if self.refine is not None and math.isfinite(out[0].q):
+            t0 = time.perf_counter()
+            found = self._refined(image, 1.0 if holding else 0.0, held, q)
+            if timing is not None:
+                timing["refine"] = (time.perf_counter() - t0) * 1000.0
+            if found is not None:
+                a, v, i = found.action, found.value, found.index
+                out[0] = self._choice(hm, a, v, i, holding, current, mint, refined=True)
         return out
+
+    def _refined(
+        self,
+        image: NDArray[np.float32],
+        hand: float,
+        held: NDArray[np.float32] | None,
+        q: torch.Tensor,
+    ) -> Refined | None:
+        """The local search about the best lattice actions (shared.learning.refine), one
+        gated forward pass over its poses."""
+        assert self.refine is not None
+        patch = None
+        if self.k == 2:
+            h = held if held is not None else np.zeros((self.crop_size,) * 2, np.float32)
+            patch = torch.from_numpy(np.ascontiguousarray(h, np.float32))[None].to(self.device)
+        states = StateBatch(
+            torch.from_numpy(np.ascontiguousarray(image, np.float32))[None].to(self.device),
+            torch.tensor([hand], dtype=torch.float32, device=self.device),
+            patch,
+        )
+        with torch.inference_mode(), self._gate:
+            return refine(self.evaluator, states, q.to(self.device), self.refine)
+
+    def _choice(
+        self,
+        hm: Heightmap,
+        a: Action,
+        value: float,
+        index: int,
+        holding: bool,
+        current: HandState,
+        mint: Callable[[HandState], str],
+        refined: bool = False,
+    ) -> ActionChoice:
+        """``a`` posed: its footprint z, and the token of the hand state it would leave.
+        A refined pose's theta is answered in [0, pi) (the contract) while its held patch
+        is cut at the theta that was scored."""
+        if a.effector == "pick":
+            z = pick_height(hm, a.x, a.y, a.theta, self.footprint)
+            if holding:
+                after = current  # Eq. 3: a pick with a full hand changes nothing held
+            else:
+                below = held_below(hm, a.x, a.y, a.theta, z, self.footprint)
+                patch = action_patch(hm, a, self.crop_size) if self.k == 2 else None
+                after = HandState(patch, below, self.version)
+        else:
+            z = place_height(hm, a.x, a.y, a.theta, current.held_below, self.footprint)
+            after = current  # if the place fails the hand still holds the same object
+        return ActionChoice(
+            action="pick" if a.effector == "pick" else "place",
+            x=a.x,
+            y=a.y,
+            z=float(z),
+            theta=a.theta % math.pi,
+            q=value,
+            index=index,
+            state_token=mint(after),
+            refined=refined,
+        )
 
 
 def _evaluation_note(model: Evaluator) -> str:

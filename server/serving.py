@@ -117,7 +117,11 @@ class ServerState:
         """Validate checkpoint bytes into a policy (not yet serving); PolicyRejected if bad."""
         serial = self.store_of(name).next_serial()
         runtime = Runtime(
-            self.device, self.gate, self.settings.max_batch, self.metrics.batch_states.observe
+            self.device,
+            self.gate,
+            self.settings.max_batch,
+            self.metrics.batch_states.observe,
+            self.settings.refine_config(),
         )
         return load_policy(raw, serial, runtime)
 

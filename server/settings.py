@@ -5,10 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, SecretStr, StringConstraints, model_validator
+from pydantic import Field, SecretStr, StringConstraints, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from shared.api import POLICY_NAME
+from shared.learning.configs import RefineConfig
 
 PolicyName = Annotated[str, StringConstraints(pattern=POLICY_NAME)]
 
@@ -59,19 +60,33 @@ class ServerSettings(BaseSettings):
     """torch CPU threads for inference."""
     inference_concurrency: int = Field(1, ge=1)
     """Forward passes run at once (more only helps with spare cores or a GPU)."""
-    max_batch: int = Field(1, ge=1)
+    max_batch: int = Field(2, ge=1)
     """Most concurrent /v1/act requests of one policy scored in one forward pass
-    (server.batching). 1, no batching, by default: on two CPU cores a dense pass is
-    compute-bound, and a batch of 8 scored 0.78x the requests per second of single
-    passes (docs/notebook/benchmarks.md); batching pays where a pass's fixed cost dominates
-    (a GPU)."""
+    (server.batching). 2 by default: on two CPU cores a dense pass of 2 states costs
+    0.78x a lone state's per state, of 4 1.5x and of 8 2.1x (benchmarks/server_latency.py,
+    docs/server.md), so pairs pay and larger batches lose; larger batches pay where a
+    pass's fixed cost dominates (a GPU). 1: no batching."""
     decode_concurrency: int = Field(2, ge=1)
     """Request bodies decoded at once in worker threads; more wait (hostile uploads
     cannot take every thread)."""
+    refine: str = "off"
+    """/v1/act's best answer searched between lattice poses: ``off`` or
+    CANDIDATESxOFFSETSxTURNS such as ``3x5x5`` (shared.learning.refine; docs/server.md).
+    Off by default: the lattice's best, as trained."""
     device: str = "cpu"
     """torch device: cpu, cuda, cuda:N or auto."""
     log_level: str = "info"
     """Log level of the JSON logs."""
+
+    @field_validator("refine")
+    @classmethod
+    def _refine_spelled(cls, value: str) -> str:
+        RefineConfig.parse(value)  # ValueError says the form
+        return value
+
+    def refine_config(self) -> RefineConfig | None:
+        """The parsed ``refine``."""
+        return RefineConfig.parse(self.refine)
 
     @model_validator(mode="after")
     def _default_named_once(self) -> ServerSettings:

@@ -159,6 +159,11 @@ class ActionChoice(_Strict):
     q: float = Field(description="the policy's Q-value of this action")
     index: int = Field(description="lattice index of the action")
     state_token: str = Field(description="send this back with the next request if you execute it")
+    refined: bool = Field(
+        default=False,
+        description="the pose lies between lattice poses: the server's local search of Q' "
+        "about lattice action index found it (docs/server.md, refinement)",
+    )
 
 
 class ActResponse(ActionChoice):
@@ -196,6 +201,11 @@ class PolicyInfo(_Strict):
         default=None,
         description="model card of a shipped policy (task, stage, recipe, seed, training "
         "command, code version, held-out success with its interval); null for others",
+    )
+    refine: str = Field(
+        default="off",
+        description="the local search /v1/act runs between lattice poses: 'off' or "
+        "CANDIDATESxOFFSETSxTURNS (docs/server.md, refinement)",
     )
 
 
@@ -489,6 +499,63 @@ def encode_mask_png(valid: NDArray[np.bool_]) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(np.asarray(valid, dtype=bool).astype(np.uint8) * 255).save(buf, format="PNG")
     return buf.getvalue()
+
+
+RAW_MEDIA = "application/octet-stream"
+"""Media type of a raw /v1/act body: the heightmap's values, row major, nothing else."""
+RAW_PREFIX = "deictic-"
+"""Prefix of the headers that carry a raw body's other fields (``Deictic-Pixel-Size``...)."""
+RawDtype = Literal["float32", "uint16"]
+"""Element type of a raw body: little-endian float32 metres, or uint16 millimetres (the PNG's
+scale, 1 mm steps up to 65.535 m)."""
+RAW_ITEM_BYTES: dict[str, int] = {"float32": 4, "uint16": 2}
+"""Bytes per value of each raw element type."""
+RAW_TOKEN_BYTES = 8192
+"""Longest state token ``ApiClient.act`` puts in a header; a longer one goes as JSON (an HTTP
+server's header limit is often 8 to 16 kB)."""
+
+
+def raw_act_request(
+    data: NDArray[np.floating],
+    pixel_size: float,
+    origin: tuple[float, float],
+    holding: bool,
+    state_token: str | None = None,
+    top_k: int = 1,
+    dtype: RawDtype = "float32",
+) -> tuple[bytes, dict[str, str]]:
+    """The raw ``POST /v1/act`` body of a (H, W) heightmap in metres, and its headers.
+
+    The body is H*W little-endian values, row major; the headers give the
+    media type, ``Deictic-Shape: H,W``, ``Deictic-Dtype`` and the fields of
+    :class:`shared.api.ActUploadFields` (``Deictic-Pixel-Size``, ``Deictic-Origin-X``,
+    ``Deictic-Origin-Y``, ``Deictic-Holding``, ``Deictic-Top-K``, ``Deictic-State-Token``).
+    Floats are written as ``repr``, which reads back exactly.
+    """
+    if not (math.isfinite(pixel_size) and pixel_size > 0):
+        raise ValueError(f"pixel_size must be positive and finite, got {pixel_size}")
+    arr = np.asarray(data)
+    if arr.ndim != 2:
+        raise ValueError(f"heightmap must be 2-D, got shape {arr.shape}")
+    if dtype == "float32":
+        raw = np.ascontiguousarray(arr, dtype="<f4").tobytes()
+    else:
+        mm = np.clip(np.rint(np.asarray(arr, dtype=np.float64) * PNG_SCALE), 0, 65535)
+        raw = np.ascontiguousarray(mm, dtype="<u2").tobytes()
+    h, w = arr.shape
+    headers = {
+        "Content-Type": RAW_MEDIA,
+        "Deictic-Shape": f"{h},{w}",
+        "Deictic-Dtype": dtype,
+        "Deictic-Pixel-Size": repr(float(pixel_size)),
+        "Deictic-Origin-X": repr(float(origin[0])),
+        "Deictic-Origin-Y": repr(float(origin[1])),
+        "Deictic-Holding": "true" if holding else "false",
+        "Deictic-Top-K": str(int(top_k)),
+    }
+    if state_token is not None:
+        headers["Deictic-State-Token"] = state_token
+    return raw, headers
 
 
 def act_request(

@@ -10,6 +10,12 @@ talks to one of the server's named policies (``ApiClientConfig.policy``,
 sent as ``?policy=NAME``), or to its default one. Every call is
 one request with the configured timeout and no retry; a failure raises
 :class:`PolicyServerError`.
+
+``act`` sends the heightmap as a raw body (``application/octet-stream``: the
+H*W little-endian float32 values, the other fields in ``Deictic-*`` headers,
+:func:`raw_act_request`), which the server reads without base64 or JSON; with
+a validity mask, a long state token or a server that predates raw bodies (415)
+it sends the JSON :class:`shared.api.ActRequest` instead.
 """
 
 from __future__ import annotations
@@ -23,7 +29,15 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ValidationError
 
-from shared.api import ActResponse, ApiError, PolicyInfo, PolicyList, heightmap_request
+from shared.api import (
+    RAW_TOKEN_BYTES,
+    ActResponse,
+    ApiError,
+    PolicyInfo,
+    PolicyList,
+    heightmap_request,
+    raw_act_request,
+)
 from shared.heightmap import Heightmap
 
 POLICY_PATH = "/v1/policy"
@@ -58,6 +72,9 @@ class ApiClientConfig:
     """Bearer token sent with every call (management calls need one); None: no header."""
     policy: str | None = None
     """Which of the server's policies to act with, read or publish to; None: its default."""
+    raw_body: bool = True
+    """``act`` sends the heightmap as a raw float32 body (:func:`raw_act_request`) where it
+    can; False: always the JSON :class:`shared.api.ActRequest`."""
 
 
 class ApiClient:
@@ -69,6 +86,8 @@ class ApiClient:
         headers = {"Authorization": f"Bearer {cfg.token}"} if cfg.token is not None else None
         self._http = httpx.Client(base_url=base, timeout=cfg.timeout, headers=headers)
         self._which = {"policy": cfg.policy} if cfg.policy is not None else {}
+        self._raw = cfg.raw_body
+        """Whether ``act`` still sends raw bodies (off after a 415 from an older server)."""
 
     def act(
         self,
@@ -79,7 +98,29 @@ class ApiClient:
         valid: NDArray[np.bool_] | None = None,
     ) -> ActResponse:
         """The policy's ``top_k`` best actions for this heightmap and gripper state;
-        ``valid`` (observed cells) travels with it when given."""
+        ``valid`` (observed cells) travels with it when given.
+
+        A raw body where it can (no mask, a token that fits a header), else JSON; a
+        server that answers a raw body with 415 gets JSON from then on.
+        """
+        token_fits = state_token is None or len(state_token) <= RAW_TOKEN_BYTES
+        if self._raw and valid is None and token_fits:
+            content, headers = raw_act_request(
+                hm.data, hm.pixel_size, hm.origin, holding, state_token, top_k
+            )
+            try:
+                return self._call(
+                    ActResponse,
+                    "POST",
+                    "/v1/act",
+                    content=content,
+                    headers=headers,
+                    params=self._which,
+                )
+            except PolicyServerError as e:
+                if e.status != 415:
+                    raise
+                self._raw = False  # a server that predates raw bodies
         request = heightmap_request(hm, holding, state_token, top_k, valid)
         # Without a mask the body is as it always was, for servers that predate masks.
         body = request.model_dump(mode="json", exclude={"valid"} if valid is None else None)

@@ -164,3 +164,21 @@ def held_tcp_xy(
     u, v = c * dx + s * dy, -s * dx + c * dy
     c, s = np.cos(theta), np.sin(theta)
     return float(target_xy[0] - (c * u - s * v)), float(target_xy[1] - (s * u + c * v))
+
+
+class Rect:
+    """A rectangle in the table plane: centre, yaw and half sides along its own x and y."""
+
+    def __init__(self, x: float, y: float, yaw: float, half_u: float, half_v: float) -> None:
+        c, s = math.cos(yaw), math.sin(yaw)
+        self.axes = np.array([[c, s], [-s, c]])
+        local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * (half_u, half_v)
+        self.corners: NDArray[np.float64] = np.array([x, y]) + local @ self.axes
+
+    def overlaps(self, other: Rect) -> bool:
+        """Separating-axis test: no gap along any of the four edge normals."""
+        for axis in (*self.axes, *other.axes):
+            a, b = self.corners @ axis, other.corners @ axis
+            if a.max() <= b.min() or b.max() <= a.min():
+                return False
+        return True

@@ -35,3 +35,19 @@ def quick_run(out, task, **settings):  # type: ignore[no-untyped-def]
 
     base = {"device": "cpu", "progress": False, "eval_every": 0, "eval_episodes": 50}
     return TrainConfig(task=task, out=out, **{**base, **settings})
+
+
+def frozen_sources(tmp_path):  # type: ignore[no-untyped-def]
+    """A copy of the hashed sources and the benchmarks under ``tmp_path/src``, and the
+    environment that runs it (PYTHONPATH before the editable install): a release refuses
+    a tree that changes under it, and this one may be edited meanwhile."""
+    import os
+    import shutil
+    from pathlib import Path
+
+    from shared.code_hash import HASHED_DIRS, ROOT
+
+    src = Path(tmp_path) / "src"
+    for pkg in (*HASHED_DIRS, "benchmarks"):
+        shutil.copytree(ROOT / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__", "out"))
+    return src, {**os.environ, "PYTHONPATH": str(src)}

@@ -3,17 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import frozen_sources
 from server_harness import make_checkpoint
 
-from shared.code_hash import HASHED_DIRS, ROOT, code_hash, hashed_files
+from shared.code_hash import ROOT, code_hash, hashed_files
 from shared.learning.checkpoint import file_sha256, read_checkpoint
 from shared.tables import write_csv
 
@@ -194,12 +193,7 @@ def test_the_report_is_made_from_the_manifest(tmp_path: Path) -> None:
 def test_a_smoke_release_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
     """Train block-align stage 1 for a few episodes, serve it, run the twin on the final
     split off and on the lattice; a second call reuses every part."""
-    # A frozen copy of the sources: a release refuses a tree that changes under it, and
-    # this one may be edited meanwhile. PYTHONPATH puts the copy before the editable install.
-    src = tmp_path / "src"
-    for pkg in (*HASHED_DIRS, "benchmarks"):
-        shutil.copytree(ROOT / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__", "out"))
-    env = {**os.environ, "PYTHONPATH": str(src)}
+    src, env = frozen_sources(tmp_path)
     out = tmp_path / "release"
     script = src / "benchmarks" / "release.py"
     cmd = [sys.executable, str(script), "--smoke", "--out", str(out), "--draws", "200"]

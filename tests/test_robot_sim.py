@@ -88,7 +88,7 @@ def test_pick_through_the_client_and_the_held_object_stays_out_of_view(cell: Sim
     z = pick_height(hm, a.x, a.y, a.theta, task.footprint)
     run_primitive(cell.robot, "pick", ToolPose(a.x, a.y, z, a.theta), env.primitive)
     assert cell.robot.holding()
-    assert cell.episodes.after_step(True) == StepOutcome(0.0, False, False)
+    assert cell.episodes.after_step(True) == StepOutcome(0.0, False, False, held="object")
     # The retreat carried the disk at the calibration's carry speed, a third of the free
     # one, and the twin turned its tool and joints at a third of their limits with it.
     speed, acceleration = load_calibration(SIM).motion.carry()

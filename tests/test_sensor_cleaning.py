@@ -61,7 +61,7 @@ def quiet(sensor: StereoSensor, **changes: float) -> StereoSensor:
 
 
 def test_presets_are_named_and_min_z_follows_the_disparity_range() -> None:
-    assert set(SENSORS) == {"none", "legacy", "d415", "d435"}
+    assert set(SENSORS) == {"none", "legacy", "d415", "d435", "calibration", "d435-miscalibrated"}
     assert SENSORS["none"] is None
     d435 = stereo("d435")
     # Min-Z = f B / 126: about 0.29 m (D415) and 0.18 m (D435) at 848 x 480.
@@ -130,6 +130,25 @@ def test_calibration_error_is_drawn_per_episode_and_reproducible() -> None:
     np.testing.assert_allclose(pose.matrix(), DOWN.matrix(), atol=1e-9)
     assert intr.fx == pytest.approx(INTR.fx)
     assert draw_episode(None, np.random.default_rng(0)).focal_scale == 1.0
+
+
+def test_the_calibration_preset_is_true_depth_off_by_exactly_3_mm_and_1_degree() -> None:
+    sensor = sensor_preset("calibration")
+    views = [View(box_depth(), INTR, DOWN)]
+    axes = []
+    for seed in range(5):
+        ep = draw_episode(sensor, np.random.default_rng(seed))
+        error = ep.camera_from_believed
+        assert np.linalg.norm(error.translation) == pytest.approx(0.003)
+        angle = math.degrees(math.acos((np.trace(error.rotation) - 1) / 2))
+        assert angle == pytest.approx(1.0)
+        axes.append(error.translation)
+        got = sense(views, sensor, ep, np.random.default_rng(seed))[0]
+        np.testing.assert_array_equal(got.depth, views[0].depth)  # no artefact but the pose
+        assert got.pose.matrix() == pytest.approx(DOWN.matrix() @ error.matrix())
+    assert len({tuple(np.round(a, 6)) for a in axes}) == 5  # a fresh direction per episode
+    both = draw_episode(sensor_preset("d435-miscalibrated"), np.random.default_rng(0))
+    assert np.linalg.norm(both.camera_from_believed.translation) == pytest.approx(0.003)
 
 
 def test_sense_is_reproducible_from_the_seed_and_none_passes_through() -> None:

@@ -18,9 +18,9 @@ from server_harness import STATE_KEY, TOKEN, make_checkpoint, serve
 
 from server.state_token import StateTokenCodec
 from shared.abstraction import action_patch
-from shared.api import act_request, encode_npy, encode_png_mm
+from shared.api import act_request, encode_npy, encode_png_mm, raw_act_request
+from shared.api_client import ApiClient, ApiClientConfig, publish_checkpoint
 from shared.api_client import PolicyServerError as PublishError
-from shared.api_client import publish_checkpoint
 from shared.footprint import pick_height, place_height, support_height
 from shared.heightmap import Heightmap, centred_origin
 from shared.lattice import index_to_action
@@ -132,6 +132,113 @@ def test_multipart_npy_and_png_answer_like_json(client: httpx.Client) -> None:
         assert r.status_code == 200, r.text
         assert r.json()["index"] == j["index"]
         assert r.json()["q"] == pytest.approx(j["q"], abs=1e-5)
+
+
+def test_raw_float32_and_uint16_bodies_answer_like_json(client: httpx.Client) -> None:
+    hm = (np.rint(scene(3) * 1000) / 1000).astype(np.float32)  # exactly representable in mm
+    j = client.post("/v1/act", json=body(hm, top_k=3)).json()
+    for dtype in ("float32", "uint16"):
+        content, headers = raw_act_request(hm, 0.005, ORIGIN, False, None, 3, dtype)  # type: ignore[arg-type]
+        r = client.post("/v1/act", content=content, headers=headers)
+        assert r.status_code == 200, r.text
+        assert {"parse", "forward", "answer"} == {
+            p.split(";")[0].strip() for p in r.headers["server-timing"].split(",")
+        }
+        out = r.json()
+        assert [c["index"] for c in out["top_k"]] == [c["index"] for c in j["top_k"]]
+        assert out["q"] == pytest.approx(j["q"], abs=1e-5)
+        assert out["z"] == pytest.approx(j["z"], abs=1e-6)
+
+
+def test_the_client_sends_raw_bodies_and_json_when_it_must(url: str) -> None:
+    """``ApiClient.act``: raw body by default, JSON with a mask; the same answers."""
+    hm = Heightmap(scene(4), 0.005, ORIGIN)
+    with (
+        ApiClient(ApiClientConfig(url)) as raw,
+        ApiClient(ApiClientConfig(url, raw_body=False)) as js,
+    ):
+        a, b = raw.act(hm, False, None, top_k=2), js.act(hm, False, None, top_k=2)
+        assert a.index == b.index and a.q == pytest.approx(b.q, abs=1e-6)
+        assert raw._raw  # the server took the raw body
+        masked = raw.act(hm, False, None, valid=np.ones((100, 100), bool))
+        assert masked.index == a.index
+        # k = 1: the token of a pick travels back in a header.
+        again = raw.act(hm, True, a.state_token)
+        assert again.policy_version == a.policy_version
+
+
+def _raw_bad_cases() -> list[tuple[str, bytes, dict[str, str], int, str]]:
+    hm = scene(0)
+    good, headers = raw_act_request(hm, 0.005, ORIGIN, False)
+    nan = hm.copy()
+    nan[5, 6] = np.nan
+    return [
+        ("raw short body", good[:-4], headers, 422, "bad_shape"),
+        ("raw long body", good + b"\0\0\0\0", headers, 422, "bad_shape"),
+        ("raw empty body", b"", headers, 400, "empty_body"),
+        (
+            "raw NaN pixel",
+            raw_act_request(nan, 0.005, ORIGIN, False)[0],
+            headers,
+            422,
+            "non_finite",
+        ),
+        (
+            "raw no shape",
+            good,
+            {k: v for k, v in headers.items() if k != "Deictic-Shape"},
+            422,
+            "bad_shape",
+        ),
+        ("raw bad shape", good, {**headers, "Deictic-Shape": "100,abc"}, 422, "bad_shape"),
+        ("raw 3-D shape", good, {**headers, "Deictic-Shape": "10,10,100"}, 422, "bad_shape"),
+        ("raw huge shape", good, {**headers, "Deictic-Shape": "5000,2"}, 422, "bad_shape"),
+        (
+            "raw size vs contract",
+            good,
+            {**headers, "Deictic-Shape": "50,200"},
+            422,
+            "contract_mismatch",
+        ),
+        ("raw dtype", good, {**headers, "Deictic-Dtype": "float64"}, 422, "bad_dtype"),
+        (
+            "raw pixel size",
+            good,
+            {**headers, "Deictic-Pixel-Size": "0.004"},
+            422,
+            "contract_mismatch",
+        ),
+        ("raw NaN field", good, {**headers, "Deictic-Pixel-Size": "nan"}, 422, "validation"),
+        (
+            "raw missing field",
+            good,
+            {k: v for k, v in headers.items() if k != "Deictic-Holding"},
+            422,
+            "validation",
+        ),
+        ("raw unknown header", good, {**headers, "Deictic-Colour": "red"}, 422, "validation"),
+        ("raw top_k", good, {**headers, "Deictic-Top-K": "1000"}, 422, "validation"),
+        (
+            "raw forged token",
+            good,
+            {**headers, "Deictic-Holding": "true", "Deictic-State-Token": "v1.a.b"},
+            400,
+            "bad_state_token",
+        ),
+    ]
+
+
+RAW_BAD = _raw_bad_cases()
+
+
+@pytest.mark.parametrize(
+    ("name", "raw", "headers", "status", "kind"), RAW_BAD, ids=[c[0] for c in RAW_BAD]
+)
+def test_bad_raw_bodies_get_a_clear_4xx(client, name, raw, headers, status, kind) -> None:  # type: ignore[no-untyped-def]
+    r = client.post("/v1/act", content=raw, headers=headers)
+    assert r.status_code == status, r.text
+    assert r.json()["error"] == kind
+    assert r.json()["detail"]
 
 
 def _bad_cases() -> list[tuple[str, dict | None, bytes | None, dict, int, str]]:
@@ -361,7 +468,11 @@ def test_openapi_example_is_live_and_works(client: httpx.Client) -> None:
     op = spec["paths"]["/v1/act"]["post"]
     ex = op["requestBody"]["content"]["application/json"]["example"]
     assert ex["heightmap"]["shape"] == [100, 100]
-    assert set(op["requestBody"]["content"]) == {"application/json", "multipart/form-data"}
+    assert set(op["requestBody"]["content"]) == {
+        "application/json",
+        "multipart/form-data",
+        "application/octet-stream",
+    }
     r = client.post("/v1/act", json=ex)
     assert r.status_code == 200, r.text
     assert (

@@ -21,6 +21,7 @@ from shared.learning.configs import ConvConfig, DQNConfig
 from shared.settings import run_field, setting
 from workers.curriculum import CurriculumConfig
 from workers.evaluate import EvalResult
+from workers.randomization import Randomization
 from workers.rate_limit import RateLimitConfig
 from workers.transport import TransportConfig
 
@@ -94,6 +95,9 @@ class TrainConfig:
     Sets ``conv.fovea`` (shared.learning.networks)."""
     curriculum: CurriculumConfig | None = setting(None, switch="--curriculum")
     """Advance through the task's stages as each is solved (from ``stage``, default 1)."""
+    randomize: Randomization = setting(default_factory=Randomization)
+    """Domain randomisation of the training scenes (workers.randomization); the
+    checkpoint declares the task without it."""
     task_options: Mapping[str, Any] = run_field(default_factory=dict)
     """Task config overrides, e.g. split and stage of a simulated task."""
     dqn: DQNConfig = setting(default_factory=DQNConfig)

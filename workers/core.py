@@ -126,6 +126,12 @@ class LearnerCore:
 
     # ----- the stage -----
     @property
+    def scene_options(self) -> dict[str, Any]:
+        """The task options training scenes open with: the stage's (:attr:`options`,
+        which the checkpoint declares) and the run's domain randomisation on top."""
+        return {**self.options, **self.cfg.randomize.task_options()}
+
+    @property
     def stage(self) -> int | None:
         """The curriculum stage (or the task's fixed stage option); None for neither."""
         if self.curriculum is not None:

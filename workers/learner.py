@@ -295,7 +295,7 @@ class Learner:
         meta = ControlMeta(
             learner_id=self.learner_id,
             task=t.task,
-            task_options=dict(core.options),
+            task_options=core.scene_options,
             stage=core.stage,
             epsilon=core.epsilon(),
             gamma=t.dqn.gamma,

@@ -110,7 +110,7 @@ class RunLog:
     def evaluate(self, core: LearnerCore, episode: int) -> EvalResult:
         """Greedy success of ``core``'s model on the validation scenes; logged, and kept
         as ``best.safetensors`` when it is the best so far."""
-        task = self._evaluation_task(core.options)
+        task = self._evaluation_task(core.scene_options)
         res = rollout(
             core.greedy_policy(),
             task,

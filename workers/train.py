@@ -82,7 +82,7 @@ def play_episode(core: LearnerCore, task: Task, epsilon: float) -> TrainingEpiso
 
 def open_task(core: LearnerCore) -> Task:
     """The acting task of the core's current stage."""
-    task = make_task(core.cfg.task, **core.options)
+    task = make_task(core.cfg.task, **core.scene_options)
     task.sections = core.sections
     return task
 

@@ -1,6 +1,12 @@
-"""``POST /v1/act``: a heightmap (JSON or multipart) in, the best pick/place poses out.
+"""``POST /v1/act``: a heightmap (JSON, multipart or raw) in, the best pick/place poses out.
 
-``?policy=NAME`` picks the policy (default: the default one), for both encodings.
+``?policy=NAME`` picks the policy (default: the default one), for every encoding.
+
+The raw body (``application/octet-stream``, ``shared.api_client.raw_act_request``)
+is the hot path: the heightmap's H*W little-endian float32 metres (or uint16
+millimetres) as they are, the other fields in ``Deictic-*`` headers. Its headers
+and length are checked on the event loop (nothing is allocated before); the
+values are viewed, checked finite and scored in one worker-thread hop.
 
 A validity mask may come with the heightmap (JSON ``valid``; multipart file part
 ``valid``). With one, the heightmap is cleaned (``shared.cleaning.clean_heightmap``:
@@ -8,13 +14,15 @@ outliers and flying pixels out, holes filled) before it is scored, as the
 simulator's stitched path cleans; without one, 0 reads as table and the map is
 scored as sent (docs/contracts.md, "Real-cell inputs").
 
-The body is parsed here, by hand, so that both encodings share one route and
-every refusal has its own kind; the computation is ``ServedModel.answer``.
+The body is parsed here, by hand, so that the encodings share one route and
+every refusal has its own kind; the computation is ``ServedModel.answer``. The
+answer is written with pydantic's own serializer (``model_dump_json``), once.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Mapping
 from typing import Annotated, Any, NamedTuple
 
 import anyio
@@ -28,12 +36,19 @@ from starlette.datastructures import UploadFile
 from server.deps import Actor, Decoding, Media, Serving, State
 from server.errors import error_docs, validation_detail
 from server.openapi import ACT_BODY
-from server.scoring import ActInput
+from server.scoring import ActInput, ServedModel
+from server.state_token import StateTokenCodec
 from shared.api import (
+    MAX_SIDE,
+    PNG_SCALE,
+    RAW_ITEM_BYTES,
+    RAW_MEDIA,
+    RAW_PREFIX,
     ActRequest,
     ActResponse,
     ActUploadFields,
     ApiError,
+    HeightmapDecodeError,
     decode_heightmap,
     decode_mask,
     decode_mask_upload,
@@ -114,30 +129,110 @@ async def parse_multipart_act(
         raise ApiError("validation", validation_detail(e)) from None
     raw = await upload.read()
     mask = await files["valid"].read() if "valid" in files else None
-    image = await anyio.to_thread.run_sync(
-        decode_upload_parts, raw, mask, expect, limiter=limiter
-    )
+    image = await anyio.to_thread.run_sync(decode_upload_parts, raw, mask, expect, limiter=limiter)
     origin = (meta.origin_x, meta.origin_y)
     return ActInput(image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k)
 
 
-class ParsedAct(NamedTuple):
-    """A request's body, parsed, and how long that took."""
+class RawAct(NamedTuple):
+    """A raw body whose headers and length have been checked, its values not yet read."""
 
-    inp: ActInput
+    body: bytes
+    shape: tuple[int, int]
+    dtype: str
+    """``float32`` (metres) or ``uint16`` (millimetres)."""
+    fields: ActUploadFields
+
+    def decode(self) -> ActInput:
+        """The heightmap (finite float32 metres) and fields; ApiError ``non_finite``."""
+        h, w = self.shape
+        if self.dtype == "uint16":
+            mm = np.frombuffer(self.body, dtype="<u2").reshape(h, w)
+            image = mm.astype(np.float32) / np.float32(PNG_SCALE)
+        else:
+            image = np.frombuffer(self.body, dtype="<f4").reshape(h, w).astype(np.float32)
+            if not np.isfinite(image).all():
+                bad = int((~np.isfinite(image)).sum())
+                raise HeightmapDecodeError(
+                    "non_finite", f"heightmap holds {bad} NaN or infinite values"
+                )
+        f = self.fields
+        return ActInput(
+            image, f.pixel_size, (f.origin_x, f.origin_y), f.holding, f.state_token, f.top_k
+        )
+
+
+def _raw_shape(text: str | None) -> tuple[int, int]:
+    """(H, W) of a ``Deictic-Shape: H,W`` header; ApiError ``bad_shape`` if absent or off."""
+    if text is None:
+        raise ApiError("bad_shape", "a raw body needs a Deictic-Shape: H,W header")
+    parts = text.replace("x", ",").split(",")
+    try:
+        dims = tuple(int(p) for p in parts)
+    except ValueError:
+        raise ApiError("bad_shape", f"Deictic-Shape {text[:40]!r} is not H,W") from None
+    if len(dims) != 2 or not all(1 <= d <= MAX_SIDE for d in dims):
+        raise ApiError("bad_shape", f"heightmap must be 2-D with sides 1..{MAX_SIDE}, got {dims}")
+    return dims[0], dims[1]
+
+
+def parse_raw_act(body: bytes, headers: Mapping[str, str], expect: tuple[int, int]) -> RawAct:
+    """A raw body's ``Deictic-*`` headers and length, checked against ``expect`` (the
+    contract's shape) before any value is read; ApiError of its kind if off.
+
+    Cheap (headers and ``len``), so it runs on the event loop.
+    """
+    fields: dict[str, str] = {}
+    for key, value in headers.items():
+        if key.startswith(RAW_PREFIX):
+            fields[key.removeprefix(RAW_PREFIX).replace("-", "_")] = value
+    shape = _raw_shape(fields.pop("shape", None))
+    dtype = fields.pop("dtype", "float32")
+    item = RAW_ITEM_BYTES.get(dtype)
+    if item is None:
+        raise ApiError("bad_dtype", f"Deictic-Dtype must be float32 or uint16, not {dtype[:40]!r}")
+    try:
+        meta = ActUploadFields.model_validate(fields)
+    except ValidationError as e:
+        raise ApiError("validation", validation_detail(e)) from None
+    if not body:
+        raise ApiError("empty_body", "the request body is empty")
+    h, w = shape
+    if len(body) != h * w * item:
+        raise ApiError(
+            "bad_shape",
+            f"shape {h}x{w} needs {h * w * item} bytes of {dtype}, the body has {len(body)}",
+        )
+    if shape != tuple(expect):
+        raise ApiError(
+            "contract_mismatch",
+            f"heightmap shape {h}x{w} differs from the policy's {expect[0]}x{expect[1]}; "
+            "heightmaps are never resampled",
+        )
+    return RawAct(body, shape, dtype, meta)
+
+
+class ParsedAct(NamedTuple):
+    """A request's body, parsed (or, raw, checked and read in the answer's hop), and how
+    long that took."""
+
+    inp: ActInput | Callable[[], ActInput]
     parse_ms: float
 
 
 async def act_input(
     request: Request, media: Media, policy: Serving, decoding: Decoding
 ) -> ParsedAct:
-    """The body of a /v1/act request on the serving policy's grid, JSON or multipart.
+    """The body of a /v1/act request on the serving policy's grid: JSON, multipart or raw.
 
     A dependency: it runs once the policy is known (its grid bounds the decode).
     """
     t0 = time.perf_counter()
     expect = policy.heightmap.shape
-    if media == "multipart/form-data":
+    inp: ActInput | Callable[[], ActInput]
+    if media == RAW_MEDIA:
+        inp = parse_raw_act(await request.body(), request.headers, expect).decode
+    elif media == "multipart/form-data":
         inp = await parse_multipart_act(request, expect, decoding)
     elif media in ("application/json", ""):
         body = await request.body()
@@ -145,7 +240,9 @@ async def act_input(
             raise ApiError("empty_body", "the request body is empty")
         inp = await anyio.to_thread.run_sync(parse_json_act, body, expect, limiter=decoding)
     else:
-        raise ApiError("unsupported_media_type", f"send JSON or multipart, not {media}")
+        raise ApiError(
+            "unsupported_media_type", f"send JSON, multipart or {RAW_MEDIA}, not {media}"
+        )
     return ParsedAct(inp, (time.perf_counter() - t0) * 1000.0)
 
 
@@ -162,16 +259,31 @@ Parsed = Annotated[ParsedAct, Depends(act_input)]
         413,
         422,
         503,
-        special={409: "state_token from another contract", 415: "neither JSON nor multipart"},
+        special={
+            409: "state_token from another contract",
+            415: "neither JSON, multipart nor octet-stream",
+        },
     ),
     openapi_extra=ACT_BODY,
     dependencies=[Actor],
+    response_model=ActResponse,
 )
-async def act(response: Response, state: State, policy: Serving, body: Parsed) -> ActResponse:
+async def act(state: State, policy: Serving, body: Parsed) -> Response:
     timing: dict[str, float] = {}
-    out = await anyio.to_thread.run_sync(policy.answer, body.inp, state.codec, timing)
-    response.headers["Server-Timing"] = server_timing({"parse": body.parse_ms, **timing})
-    return out
+    out = await anyio.to_thread.run_sync(decide, policy, body, state.codec, timing)
+    headers = {"Server-Timing": server_timing(timing)}
+    return Response(out.model_dump_json(), media_type="application/json", headers=headers)
+
+
+def decide(
+    policy: ServedModel, body: ParsedAct, codec: StateTokenCodec, timing: dict[str, float]
+) -> ActResponse:
+    """The answer to a parsed body (a raw one read first, its time counted in ``parse``), in
+    the one worker-thread hop of the request's scoring."""
+    t0 = time.perf_counter()
+    inp = body.inp() if callable(body.inp) else body.inp
+    timing["parse"] = body.parse_ms + (time.perf_counter() - t0) * 1000.0
+    return policy.answer(inp, codec, timing)
 
 
 def server_timing(parts: dict[str, float]) -> str:

@@ -17,7 +17,9 @@ import torch
 from shared.abstraction import AbstractState
 from shared.episode import Decision, Step
 from shared.lattice import Lattice, action_to_index, index_to_action
+from shared.learning.configs import RefineConfig
 from shared.learning.qmodels import StateBatch, state_batch
+from shared.learning.refine import refine
 from shared.learning.spec import Evaluator
 from shared.tasks.base import Observation, Task
 
@@ -42,6 +44,7 @@ class QPolicy:
         rng: np.random.Generator | None = None,
         always_q: bool = False,
         on_q: QHook | None = None,
+        refine: RefineConfig | None = None,
     ) -> None:
         if epsilon > 0 and rng is None:
             raise ValueError("exploration (epsilon > 0) needs an rng")
@@ -51,6 +54,9 @@ class QPolicy:
         self.rng = rng
         self.always_q = always_q or on_q is not None
         self.on_q = on_q
+        self.refine = refine
+        """Greedy choices searched about the best lattice actions (shared.learning.refine):
+        what is executed off the lattice; None answers the lattice action."""
 
     def begin(self, observation: Observation) -> None:
         return None
@@ -86,6 +92,12 @@ class QPolicy:
         value = None if q is None else float(q[index])
         info = {} if q is None else {"q_max": float(q.max())}
         action = index_to_action(self.model.lattice, index)
+        if self.refine is not None and not explore:
+            assert q is not None
+            found = refine(self.model, states, q, self.refine)
+            if found is not None:
+                info["lattice_q"] = float(q[index])
+                action, index, value = found.action, found.index, found.value
         return Decision(action, index, value, explore, info)
 
 

@@ -2,7 +2,8 @@
 
 ``DQNConfig`` (with ``DemoLoss``) is the DQN update's hyperparameters and
 ``ConvConfig`` the networks' shape; ``shared.learning.dqn`` and
-``shared.learning.networks`` use them. They live apart from those modules so
+``shared.learning.networks`` use them, and ``RefineConfig`` the local search
+between lattice poses of ``shared.learning.refine``. They live apart from those modules so
 that ``deictic --help`` and the robot client never import torch.
 """
 
@@ -122,3 +123,47 @@ class DQNConfig:
     """How demonstrations enter the update (when there are any)."""
 
 
+@dataclass(frozen=True)
+class RefineConfig:
+    """The local search of :func:`refine`."""
+
+    candidates: int = 3
+    """Best lattice actions searched around (distinct lattice actions, best first)."""
+    offsets: int = 5
+    """Positions per axis about each candidate (odd), evenly spanning half a lattice
+    step either side."""
+    turns: int = 5
+    """Orientations about each candidate (odd), evenly spanning half an orientation step
+    either side."""
+
+    def __post_init__(self) -> None:
+        for name in ("offsets", "turns"):
+            n = getattr(self, name)
+            if n < 1 or n % 2 == 0:
+                raise ValueError(
+                    f"refine {name} must be odd and >= 1 (the pose itself at the centre), got {n}"
+                )
+        if self.candidates < 1:
+            raise ValueError(f"refine candidates must be >= 1, got {self.candidates}")
+
+    @property
+    def poses_per_candidate(self) -> int:
+        return self.offsets * self.offsets * self.turns
+
+    @classmethod
+    def parse(cls, text: str) -> RefineConfig | None:
+        """``"off"`` (None) or ``"CxOxT"``: candidates, offsets and turns (e.g. ``3x5x5``),
+        the spelling of the ``--refine`` flags; ValueError naming the form otherwise."""
+        if text == "off":
+            return None
+        parts = text.split("x")
+        if len(parts) != 3 or not all(p.isdigit() for p in parts):
+            raise ValueError(
+                f"refine wants 'off' or CANDIDATESxOFFSETSxTURNS such as 3x5x5, not {text!r}"
+            )
+        c, o, t = (int(p) for p in parts)
+        return cls(candidates=c, offsets=o, turns=t)
+
+    def spec(self) -> str:
+        """The ``CxOxT`` spelling :meth:`parse` reads."""
+        return f"{self.candidates}x{self.offsets}x{self.turns}"

@@ -21,7 +21,7 @@ from pybullet_utils.bullet_client import BulletClient
 
 from shared.camera import Intrinsics, Pose3
 from shared.sim.depth_noise import DepthNoise, apply_depth_noise
-from shared.sim.raster import ShapeReader, pinhole_depth
+from shared.sim.raster import Shape, ShapeReader, pinhole_depth
 from shared.stitching import View
 
 DEFAULT_NEAR = 0.01
@@ -138,17 +138,38 @@ def capture(
     """
     if renderer not in RENDERERS:
         raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
-    shapes = (reader or ShapeReader(client)).shapes() if renderer == "raster" else []
+    shapes = (reader or ShapeReader(client)).shapes() if renderer == "raster" else None
     views = []
     for pose in rig.poses:
-        if renderer == "raster":
-            depth = pinhole_depth(shapes, rig.intrinsics, pose, DEFAULT_NEAR, DEFAULT_FAR)
-        else:
-            depth = render_depth(client, rig.intrinsics, pose)
+        depth = _depth(client, shapes, rig.intrinsics, pose)
         if noise is not None:
             depth = apply_depth_noise(depth, rig.intrinsics, noise, rng or np.random.default_rng())
         views.append(View(depth, rig.intrinsics, pose))
     return views
+
+
+def render_view(
+    client: BulletClient,
+    intrinsics: Intrinsics,
+    pose: Pose3,
+    renderer: str = "raster",
+    reader: ShapeReader | None = None,
+) -> NDArray[np.float32]:
+    """(H, W) float32 metric z-depth of one camera at world_from_camera ``pose``, with
+    ``renderer`` (one of :data:`RENDERERS`; ``reader`` as in :func:`capture`)."""
+    if renderer not in RENDERERS:
+        raise ValueError(f"renderer must be one of {RENDERERS}, got {renderer!r}")
+    shapes = (reader or ShapeReader(client)).shapes() if renderer == "raster" else None
+    return _depth(client, shapes, intrinsics, pose)
+
+
+def _depth(
+    client: BulletClient, shapes: list[Shape] | None, intrinsics: Intrinsics, pose: Pose3
+) -> NDArray[np.float32]:
+    """One view cast at ``shapes`` (the raster renderer), or by TinyRenderer when None."""
+    if shapes is not None:
+        return pinhole_depth(shapes, intrinsics, pose, DEFAULT_NEAR, DEFAULT_FAR)
+    return render_depth(client, intrinsics, pose)
 
 
 def render_rgb(

@@ -164,7 +164,8 @@ class Scene:
             near=VIEW_NEAR,
             far=VIEW_FAR,
         )
-        self._reader = ShapeReader(self.client)
+        self.shape_reader = ShapeReader(self.client)
+        """The raster renderer's reader of this scene's shapes (keeps their geometry)."""
         self._closed = False
         self._shapes: dict[tuple[object, ...], tuple[int, int]] = {}
 
@@ -336,7 +337,7 @@ class Scene:
         k = self.ws.supersample
         if (renderer or self.ws.renderer) == "raster":
             skip = () if draw_table else (self.table_look,)
-            samples = ortho_distance(self._reader.shapes(skip), self._grid)
+            samples = ortho_distance(self.shape_reader.shapes(skip), self._grid)
             dist = samples[0::k, 0::k]
             for i in range(k):
                 for j in range(k):
@@ -379,7 +380,9 @@ class Scene:
         """
         rig = rig or quadrant_rig(self.ws.size)
         grid = HeightmapGrid(self.ws.shape, self.ws.pixel_size, self.ws.origin)
-        views = capture(self.client, rig, noise, rng, renderer or self.ws.renderer, self._reader)
+        views = capture(
+            self.client, rig, noise, rng, renderer or self.ws.renderer, self.shape_reader
+        )
         return stitch(sense(views), grid)
 
     def raycast_heightmap(self) -> Heightmap:

@@ -74,6 +74,9 @@ class StereoSensor:
     """Per-episode RMS relative error of the focal length the stitcher is told."""
     dark_cell: float = 0.04
     """Side (metres) of the world squares that are dark or not, about an object's size."""
+    extrinsic_exact: bool = False
+    """True: ``extrinsic_mm`` and ``extrinsic_deg`` are the error's exact size (along and
+    about directions drawn uniformly on the sphere), not per-axis RMS."""
     surface_above: float = 0.004
     """World heights above this (metres) are object surfaces, below it the table."""
 
@@ -95,7 +98,20 @@ class LegacySensor:
     noise: DepthNoise
 
 
-Sensor = StereoSensor | LegacySensor
+@dataclass(frozen=True)
+class Miscalibration:
+    """True depth, placed with a hand-eye error of a fixed size: issue 27's calibration
+    axis on its own, with no other artefact. Each episode the error is a translation of
+    exactly ``translation_mm`` along a direction drawn uniformly on the sphere and a
+    rotation of exactly ``rotation_deg`` about another such axis."""
+
+    translation_mm: float
+    rotation_deg: float
+    intrinsic_scale: float = 0.0
+    """Relative focal-length error the stitcher is told, exactly this (0: none)."""
+
+
+Sensor = StereoSensor | LegacySensor | Miscalibration
 
 
 def _focal(hfov_deg: float, width: int) -> float:
@@ -115,14 +131,21 @@ D435 = replace(
 )  # fmt: skip
 """D435: as the D415 but a 50 mm baseline and an 87 deg depth HFOV (Min-Z about 0.18 m),
 with more flying pixels and a looser factory calibration."""
+CALIBRATION = Miscalibration(translation_mm=3.0, rotation_deg=1.0)
+"""Issue 27's calibration axis: 3 mm and 1 degree of hand-eye error, true depth."""
+D435_MISCALIBRATED = replace(D435, extrinsic_mm=3.0, extrinsic_deg=1.0, extrinsic_exact=True)
+"""The D435's artefacts and issue 27's calibration axis at once (the combined axes)."""
 SENSORS: dict[str, Sensor | None] = {
     "none": None,
     "legacy": LegacySensor(DepthNoise()),
     "d415": D415,
     "d435": D435,
+    "calibration": CALIBRATION,
+    "d435-miscalibrated": D435_MISCALIBRATED,
 }
 """The named presets: ``none`` (true depth), ``legacy`` (today's ``DepthNoise``),
-``d415`` and ``d435`` (docs/sensor.md)."""
+``d415`` and ``d435`` (docs/sensor.md), ``calibration`` (true depth with a 3 mm,
+1 degree hand-eye error: docs/robustness.md) and ``d435-miscalibrated`` (both)."""
 
 
 def sensor_preset(name: str) -> Sensor | None:
@@ -158,16 +181,34 @@ DARK_EXTENT = 1.0
 
 def draw_episode(sensor: Sensor | None, rng: np.random.Generator) -> SensorEpisode:
     """One episode's calibration error and dark surfaces, from ``rng``."""
+    if isinstance(sensor, Miscalibration):
+        t, w = (_unit(rng) for _ in range(2))
+        error = Pose3(
+            rotvec_to_matrix(w * math.radians(sensor.rotation_deg)),
+            t * sensor.translation_mm / 1000.0,
+        )
+        return replace(SensorEpisode.exact(), camera_from_believed=error,
+                       focal_scale=1.0 + sensor.intrinsic_scale)  # fmt: skip
     if not isinstance(sensor, StereoSensor):
         return SensorEpisode.exact()
-    t = rng.normal(0.0, sensor.extrinsic_mm / 1000.0, 3)
-    w = rng.normal(0.0, math.radians(sensor.extrinsic_deg), 3)
+    if sensor.extrinsic_exact:
+        t = _unit(rng) * sensor.extrinsic_mm / 1000.0
+        w = _unit(rng) * math.radians(sensor.extrinsic_deg)
+    else:
+        t = rng.normal(0.0, sensor.extrinsic_mm / 1000.0, 3)
+        w = rng.normal(0.0, math.radians(sensor.extrinsic_deg), 3)
     scale = 1.0 + float(rng.normal(0.0, sensor.intrinsic_scale))
     g = max(1, math.ceil(DARK_EXTENT / sensor.dark_cell))
     dark = rng.random((g, g)) < sensor.dark_fraction
     return SensorEpisode(
         Pose3(rotvec_to_matrix(w), t), scale, dark, sensor.dark_cell, -g * sensor.dark_cell / 2
     )
+
+
+def _unit(rng: np.random.Generator) -> NDArray[np.float64]:
+    """A direction drawn uniformly on the unit sphere."""
+    v = rng.normal(size=3)
+    return np.asarray(v / np.linalg.norm(v), dtype=np.float64)
 
 
 def shadow(depth: NDArray[np.floating], fx: float, offset: float) -> NDArray[np.bool_]:
@@ -274,6 +315,8 @@ def read_depth(
         return np.asarray(view.depth, dtype=np.float32)
     if isinstance(sensor, LegacySensor):
         return apply_depth_noise(view.depth, view.intrinsics, sensor.noise, rng)
+    if isinstance(sensor, Miscalibration):  # true depth; only the pose is off
+        return np.asarray(view.depth, dtype=np.float32)
     return stereo_depth(view, sensor, episode, rng)
 
 

@@ -138,14 +138,22 @@ def forward_kinematics(q: ArrayLike) -> Mat:
 
 def jacobian(q: ArrayLike) -> Mat:
     """6x6 geometric Jacobian of the flange (linear rows first) in the base frame."""
-    frames = dh_frames(q)
-    p_end = frames[-1][:3, 3]
-    jac = np.zeros((6, N_JOINTS))
-    for i in range(N_JOINTS):
-        z, p = frames[i][:3, 2], frames[i][:3, 3]
-        jac[:3, i] = np.cross(z, p_end - p)
-        jac[3:, i] = z
-    return jac
+    return _jacobian_of(dh_frames(q))
+
+
+def _jacobian_of(frames: list[Mat]) -> Mat:
+    """The Jacobian of :func:`jacobian` from the DH frames already computed."""
+    joints = np.stack(frames[:N_JOINTS])  # (6, 4, 4): joint i turns about frame i's z
+    z, p = joints[:, :3, 2], joints[:, :3, 3]
+    r = frames[-1][:3, 3] - p
+    linear = np.stack(
+        [
+            z[:, 1] * r[:, 2] - z[:, 2] * r[:, 1],
+            z[:, 2] * r[:, 0] - z[:, 0] * r[:, 2],
+            z[:, 0] * r[:, 1] - z[:, 1] * r[:, 0],
+        ]
+    )
+    return np.concatenate([linear, z.T])
 
 
 def inverse_kinematics(
@@ -167,7 +175,7 @@ def inverse_kinematics(
         err = np.concatenate([t[:3, 3] - cur[:3, 3], rot_log(t[:3, :3] @ cur[:3, :3].T)])
         if np.linalg.norm(err[:3]) < 1e-7 and np.linalg.norm(err[3:]) < 1e-7:
             break
-        jac = jacobian(q)
+        jac = _jacobian_of(frames)
         dq = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), err)
         # Cap the step so a far seed cannot fling the solution onto another branch.
         q += dq * min(1.0, 0.5 / max(float(np.abs(dq).max()), 1e-12))

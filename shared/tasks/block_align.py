@@ -4,7 +4,8 @@ Two objects (disks in curriculum stages 1-2, blocks after) lie at poses drawn
 from the stage's own lattice (Table 1, ``curricula/block_align.json``; under
 ``off_lattice`` within half a step and half an orientation step of one), and
 the action lattice is that stage's. The episode succeeds (+1, ends) when,
-after a step, nothing is held and the two objects are aligned:
+after a step, nothing is held and the two objects stand on the table (neither
+resting on the other or on a distractor), aligned:
 
 - disks: touching or nearly (centre distance within 2r - 5 mm .. far);
 - blocks: parallel within 15 degrees and either side by side (offset along the
@@ -35,9 +36,17 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from shared.geometry import wrap_angle
+from shared.geometry import Rect, wrap_angle
 from shared.lattice import Action
 from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.families import (
+    jitter_box,
+    object_stream,
+    size_factor,
+    unseen_align_block,
+    unseen_disk,
+    widest_grasp,
+)
 from shared.tasks.sim_task import SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("block_align")
@@ -50,6 +59,8 @@ SLACK_IN, SLACK_OUT, LATERAL = 0.005, 0.02, 0.015
 PARALLEL = math.radians(15)
 SPAWN_MARGIN = 0.04
 """Objects spawn at least this far inside the workspace edge."""
+DISTRACTOR_CLEARANCE = 0.005
+"""Metres the oracle keeps a placed object and its open jaws from any distractor."""
 STEP_SLACK = 0.01
 FINAL_RATIOS = ((1.3, 1.7), (2.4, 3.0))
 """Long-over-short ranges of the final split's blocks: none is the training block's 2.0."""
@@ -106,7 +117,10 @@ class BlockAlign(SimTask):
         self.feasible = True
         self._rel_yaw = 0.0
         self.block = cfg.block
-        """This episode's block size: the config's, or on split ``final`` a drawn one."""
+        """This episode's block size: the config's, or on split ``final`` a drawn one, or
+        under ``objects="unseen"`` the unseen family's; times the size jitter."""
+        self.disk = (cfg.disk_radius, cfg.disk_height)
+        """This episode's disk (radius, height) on the disk stages, as :attr:`block`."""
 
     @property
     def disks(self) -> bool:
@@ -120,8 +134,7 @@ class BlockAlign(SimTask):
         # (on a rotated lattice the grid of a 45-degree orientation is not grid 0);
         # off the lattice (``off_lattice``) near one.
         lat = self.lattice
-        if self.cfg.split == "final" and not self.disks:
-            self.block = final_block(rng)
+        self.draw_objects(rng)
         half = self.cfg.workspace.size / 2 - SPAWN_MARGIN
         min_dist = 0.09
         for _ in range(10_000):
@@ -148,10 +161,36 @@ class BlockAlign(SimTask):
             self.initial_poses.append((x, y, yaw))
         self.feasible = bool(self._targets(0, 1) or self._targets(1, 0))
 
-    def _add(self, x: float, y: float, yaw: float, scale: float) -> int:
+    def draw_objects(self, rng: np.random.Generator) -> None:
+        """Set this episode's :attr:`block` and :attr:`disk` (shared.tasks.families):
+        ``objects="unseen"`` draws them from the unseen family whatever the split,
+        overriding the final split's :func:`final_block`; ``size_jitter`` scales both of
+        the episode's objects by one factor (the alignment rule measures them as equal),
+        the grasped side within the jaws' reach. Nominal draws only what it drew before."""
         c = self.bcfg
+        own = object_stream(rng, c.objects, c.size_jitter)
+        if c.objects == "unseen":
+            if self.disks:
+                self.disk = unseen_disk(own)
+            else:
+                self.block = unseen_align_block(own)
+        elif self.cfg.split == "final" and not self.disks:
+            self.block = final_block(rng)
+        else:
+            self.block, self.disk = c.block, (c.disk_radius, c.disk_height)
+        if c.size_jitter > 0:
+            widest = widest_grasp(c.gripper.jaws.stroke)
+            if self.disks:
+                r, h = self.disk
+                f = min(size_factor(own, c.size_jitter), widest / (2 * r))
+                self.disk = (r * f, h * f)
+            else:
+                self.block = jitter_box(own, self.block, c.size_jitter, widest, self.block[0])
+
+    def _add(self, x: float, y: float, yaw: float, scale: float) -> int:
         if self.disks:
-            return self.scene.add_cylinder(c.disk_radius * scale, c.disk_height * scale, x, y)
+            r, h = self.disk
+            return self.scene.add_cylinder(r * scale, h * scale, x, y)
         w, length, h = (v * scale / 2 for v in self.block)
         return self.scene.add_box((w, length, h), x, y, yaw)
 
@@ -161,6 +200,8 @@ class BlockAlign(SimTask):
         """Whether object ``a`` sits in line with object ``b`` (module docstring)."""
         if self.scene.tilt(a) > 0.2 or self.scene.tilt(b) > 0.2:
             return False
+        if not (self.stands_on_table(a) and self.stands_on_table(b)):
+            return False  # in line from above, but resting on something (a distractor)
         (pa, ya), (pb, yb) = self.scene.pose(a), self.scene.pose(b)
         return self.in_line((float(pa[0]), float(pa[1]), ya), (float(pb[0]), float(pb[1]), yb))
 
@@ -168,7 +209,7 @@ class BlockAlign(SimTask):
         """The alignment rule on planar poses (x, y, yaw) of ``a`` relative to ``b``."""
         d = np.array([a[0] - b[0], a[1] - b[1]])
         if self.disks:
-            r2 = 2 * self.bcfg.disk_radius
+            r2 = 2 * self.disk[0]
             return r2 - SLACK_IN <= float(np.hypot(*d)) <= self._far(r2)
         if abs(wrap_angle(a[2] - b[2], math.pi)) > PARALLEL:  # blocks: symmetric under pi
             return False
@@ -198,7 +239,7 @@ class BlockAlign(SimTask):
         half = self.cfg.workspace.size / 2 - 0.03
         if self.disks:
             # Beside the other disk, jaws closing across the line between them.
-            r2 = 2 * self.bcfg.disk_radius + GAP
+            r2 = 2 * self.disk[0] + GAP
             dirs = [k * math.pi / 2 for k in range(4)]
             cands = [
                 (pb[0] + r2 * math.cos(t), pb[1] + r2 * math.sin(t), (t + math.pi / 2) % math.pi)
@@ -217,11 +258,45 @@ class BlockAlign(SimTask):
             p, _ = self.scene.pose(self.objects[mover])
             mx, my = float(p[0]), float(p[1])
         inside = [t for t in cands if abs(t[0]) <= half and abs(t[1]) <= half]
-        # Targets where the mover lies (or lay, before the pick) are no good; keep the
-        # rest in order.
-        return [t for t in inside if math.hypot(t[0] - mx, t[1] - my) > 0.06]
+        # Targets where the mover lies (or lay, before the pick) are no good, nor those
+        # on a distractor; keep the rest in order.
+        return [
+            t
+            for t in inside
+            if math.hypot(t[0] - mx, t[1] - my) > 0.06 and self._clear_of_distractors(t)
+        ]
+
+    def _clear_of_distractors(self, target: tuple[float, float, float]) -> bool:
+        """Whether the mover placed at ``target`` (x, y, yaw; a disk's yaw is the jaws'),
+        and the open jaws around it, keep :data:`DISTRACTOR_CLEARANCE` from every
+        distractor's footprint (its axis-aligned bounding box)."""
+        x, y, yaw = target
+        m = DISTRACTOR_CLEARANCE
+        r, _ = self.disk
+        w, length, _ = self.block
+        body = (
+            Rect(x, y, 0.0, r + m, r + m)
+            if self.disks
+            else Rect(x, y, yaw, w / 2 + m, length / 2 + m)
+        )
+        jaws = self.cfg.gripper.jaws
+        zone = Rect(x, y, yaw, jaws.span / 2 + m, jaws.pad_width / 2 + m)
+        for d in self.distractors:
+            lo, hi = self.scene.client.getAABB(d)
+            box = Rect(
+                (lo[0] + hi[0]) / 2,
+                (lo[1] + hi[1]) / 2,
+                0.0,
+                (hi[0] - lo[0]) / 2,
+                (hi[1] - lo[1]) / 2,
+            )
+            if box.overlaps(body) or box.overlaps(zone):
+                return False
+        return True
 
     def oracle(self) -> Action:
+        if self.held in self.distractors:
+            return self.put_down()
         if self.held is None:
             for mover, anchor in ((0, 1), (1, 0)):
                 targets = self._targets(mover, anchor)

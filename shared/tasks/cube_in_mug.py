@@ -67,9 +67,12 @@ from shared.lattice import Action
 from shared.sim.scene import IDENTITY, Part, Quaternion
 from shared.tasks.base import Observation, StepResult
 from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.families import UNSEEN_CUBE, draw, object_stream, size_factor, unseen_container
 from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("cube_in_mug")
+JITTER_PLAY = 0.004
+"""Metres a jittered cube keeps clear of the opening's inner apothem, on its diagonal."""
 
 
 @dataclass(frozen=True)
@@ -338,10 +341,35 @@ class CubeInMug(SimTask):
         self.mugs = TEST_MUGS if self.cfg.split == "test" else TRAIN_MUGS
         """The split's fixed mugs; unused by a training split with ``train_scales``."""
         self.mug_shape = self.mugs[0]
+        self.cube_size = cfg.cube_size
+        """This episode's cube side: the config's, or the unseen family's, times the jitter."""
         self.feasible = True
         self._mug_start = MugPose((0.0, 0.0, 0.0), IDENTITY)
 
     # -- scene --------------------------------------------------------------------
+
+    def draw_objects(self, rng: np.random.Generator) -> tuple[MugShape, float]:
+        """This episode's mug (:meth:`draw_mug`) and cube side; under ``objects="unseen"``
+        a container and a cube of the unseen families instead, whatever the split (the
+        poses stay the split's); each then times its own ``size_jitter``
+        factor, the mug grown (or else the cube shrunk) so that the cube passes through the
+        opening (shared.tasks.families)."""
+        c = self.ccfg
+        own = object_stream(rng, c.objects, c.size_jitter)
+        # The split's mug is drawn even when set aside, so the poses drawn after pair.
+        shape, cube = self.draw_mug(rng), c.cube_size
+        if c.objects == "unseen":
+            shape, cube = unseen_container(own, MugShape), draw(own, UNSEEN_CUBE)
+        if c.size_jitter > 0:
+            f = size_factor(own, c.size_jitter)
+            cube *= size_factor(own, c.size_jitter)
+            # The opening scales with the mug: one too small for the cube grows to take it
+            # (within 1 + size_jitter), and only then is the cube made smaller.
+            takes = (cube / math.sqrt(2) + JITTER_PLAY) / shape.inner_radius
+            f = min(max(f, takes), 1 + c.size_jitter)
+            shape = shape.scaled(shape.name, f, f)
+            cube = min(cube, (shape.inner_radius - JITTER_PLAY) * math.sqrt(2))
+        return shape, cube
 
     def draw_mug(self, rng: np.random.Generator) -> MugShape:
         """This episode's mug: one of the test shapes, one of the six fixed training
@@ -356,13 +384,13 @@ class CubeInMug(SimTask):
         return BASE_MUG.scaled(f"drawn-{xy:.3f}x{z:.3f}", xy, z)
 
     def spawn(self, rng: np.random.Generator) -> None:
-        shape = self.draw_mug(rng)
+        shape, self.cube_size = self.draw_objects(rng)
         lat = self.lattice
         thetas = lat.thetas
         # The mug lies wholly inside the workspace; the cube far enough that the
         # jaws' span (52.5 mm half-length) around it never reaches the mug.
         inside = self.cfg.workspace.size / 2 - shape.reach_radius - 0.005
-        apart = shape.reach_radius + 0.06 + self.ccfg.cube_size / math.sqrt(2)
+        apart = shape.reach_radius + 0.06 + self.cube_size / math.sqrt(2)
         for _ in range(10_000):
             i, j = rng.choice(lat.n_positions, size=2, replace=False)
             yaw_c = float(rng.choice(thetas))
@@ -383,7 +411,7 @@ class CubeInMug(SimTask):
         else:
             raise RuntimeError("could not sample a cube-in-mug scene for this split")
         self.mug_shape = shape
-        h = self.ccfg.cube_size / 2
+        h = self.cube_size / 2
         cube = self.scene.add_box((h, h, h), float(xc), float(yc), yaw_c)
         mug = self.scene.add_compound(
             mug_parts(shape),
@@ -413,8 +441,8 @@ class CubeInMug(SimTask):
 
     def _feasible(self) -> bool:
         upright = self.scene.tilt(self.mug) < 0.1
-        fits = self.mug_shape.inner_radius > self.ccfg.cube_size / math.sqrt(2) + 0.003
-        return upright and fits and self.grasp_clear(self.cube, self.ccfg.cube_size) is not None
+        fits = self.mug_shape.inner_radius > self.cube_size / math.sqrt(2) + 0.003
+        return upright and fits and self.grasp_clear(self.cube, self.cube_size) is not None
 
     # -- success ------------------------------------------------------------------
 
@@ -441,8 +469,10 @@ class CubeInMug(SimTask):
     # -- oracle ---------------------------------------------------------------------
 
     def oracle(self) -> Action:
+        if self.held in self.distractors:
+            return self.put_down()
         if self.held is None:
-            return self.pick_clear(self.cube, self.ccfg.cube_size)
+            return self.pick_clear(self.cube, self.cube_size)
         theta = self.gripper.tcp_pose().theta % math.pi
         if self.held == self.mug:  # put it back where it stood
             target = self.initial_poses[1][:2]

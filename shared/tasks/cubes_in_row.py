@@ -27,6 +27,12 @@ choosing the plan with the fewest moves. A scene with no such plan is
 infeasible; reset records it in ``self.feasible`` (none occur at the default
 sizes: some anchor always has room on one side).
 
+Under ``objects="unseen"`` or ``size_jitter`` (shared.tasks.families,
+docs/robustness.md) the cubes are cuboids of differing sizes: s above is then
+each neighbouring pair's mean side along the row, and the oracle's slots are
+their mean side + 8 mm apart, clear of each other's and any distractor's
+footprint.
+
 :class:`CubeTask` is the scene the cube tasks share; ``stack-3`` and
 ``stack-4`` (``shared.tasks.stack_cubes``) are the same task with another
 reward, as in the paper.
@@ -43,6 +49,7 @@ from numpy.typing import NDArray
 
 from shared.lattice import Action
 from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.families import Box, jitter_box, object_stream, unseen_cuboid, widest_grasp
 from shared.tasks.sim_task import SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("cubes")
@@ -89,9 +96,28 @@ class CubeTask(SimTask):
             raise ValueError(f"n_cubes must be at least 2, got {cfg.n_cubes}")
         self.ccfg = self.staged(cfg, cfg.stage)
         self.feasible = True
+        self.sizes: dict[int, Box] = {}
+        """Body id -> (side along x, side along y, height) of each cube this episode: the
+        config's cube, or a cuboid of the unseen family, times the size jitter."""
+
+    def draw_sizes(self, rng: np.random.Generator) -> list[Box]:
+        """This episode's cube sizes (``objects`` and ``size_jitter``: shared.tasks.families);
+        the nominal cubes without a draw."""
+        c = self.ccfg
+        widest = widest_grasp(c.gripper.jaws.stroke)
+        own = object_stream(rng, c.objects, c.size_jitter)
+        sizes: list[Box] = []
+        for _ in range(c.n_cubes):
+            box = unseen_cuboid(own) if c.objects == "unseen" else (c.cube,) * 3
+            sizes.append(jitter_box(own, box, c.size_jitter, widest, box[0]))
+        return sizes
 
     def spawn(self, rng: np.random.Generator) -> None:
         c = self.ccfg
+        sizes = self.draw_sizes(rng)
+        extents = np.array([s[:2] for s in sizes])
+        # Larger objects than the cube need more room for the open jaws beside them.
+        separation = c.min_separation + max(0.0, (float(extents.max()) - c.cube) / 2)
         # Off the lattice a pose's split is known only after it is moved.
         free = np.array(
             [
@@ -106,16 +132,18 @@ class CubeTask(SimTask):
             xy = np.array([p[:2] for p in poses])
             d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
             if (
-                d[np.triu_indices(c.n_cubes, 1)].min() >= c.min_separation
+                d[np.triu_indices(c.n_cubes, 1)].min() >= separation
                 and all(self.accepts_pose(*p) and self.in_lattice_region(p[0], p[1]) for p in poses)
-                and not self.solved_at(xy)
+                and not self.solved_at(xy, extents)
             ):
                 break
         else:
             raise RuntimeError(f"could not sample a {self.name} scene for this split")
-        half = c.cube / 2
-        for x, y, yaw in poses:
-            self.objects.append(self.scene.add_box((half, half, half), x, y, yaw))
+        self.sizes = {}
+        for (x, y, yaw), size in zip(poses, sizes, strict=True):
+            body = self.scene.add_box((size[0] / 2, size[1] / 2, size[2] / 2), x, y, yaw)
+            self.objects.append(body)
+            self.sizes[body] = size
             self.initial_poses.append((x, y, yaw))
         self.feasible = self.check_feasible()
 
@@ -123,9 +151,30 @@ class CubeTask(SimTask):
         """Whether the oracle has a plan for the freshly spawned scene."""
         return True
 
-    def solved_at(self, centres: NDArray[np.float64]) -> bool:
-        """Whether cubes standing level at (n, 2) ``centres`` would already be solved."""
+    def solved_at(
+        self, centres: NDArray[np.float64], extents: NDArray[np.float64] | None = None
+    ) -> bool:
+        """Whether cubes standing level at (n, 2) ``centres``, (n, 2) ``extents`` along x and
+        y (default: those of the task's cubes, in order), would already be solved."""
         return False
+
+    def extents(self, bodies: list[int] | None = None) -> NDArray[np.float64]:
+        """(n, 2) sides along x and y of ``bodies`` (default: the task's cubes, in order)."""
+        chosen = self.objects if bodies is None else bodies
+        return np.array([self.outline(b)[1] for b in chosen]).reshape(len(chosen), 2)
+
+    def outline(self, body: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """A body's (x, y) centre and (x, y) sides seen from above: a cube's own, any other
+        body's (a distractor's) axis-aligned bounding box."""
+        if body in self.sizes:
+            return self.xy(body), np.array(self.sizes[body][:2])
+        lo, hi = (np.array(v[:2], dtype=np.float64) for v in self.scene.client.getAABB(body))
+        return (lo + hi) / 2, hi - lo
+
+    @property
+    def largest(self) -> float:
+        """The largest side along x or y of this episode's cubes."""
+        return max(max(s[:2]) for s in self.sizes.values())
 
     # -- ground truth ---------------------------------------------------------------
 
@@ -135,17 +184,32 @@ class CubeTask(SimTask):
     def on_table(self, body: int) -> bool:
         """Standing level on the table (not stacked, not tipped)."""
         z = self.scene.pose(body)[0][2]
-        return abs(z - self.ccfg.cube / 2) < 0.005 and self.scene.tilt(body) < LEVEL_TILT
+        return abs(z - self.sizes[body][2] / 2) < 0.005 and self.scene.tilt(body) < LEVEL_TILT
 
-    def place_clear(self, target: NDArray[np.float64], others: list[NDArray[np.float64]]) -> bool:
-        """No cube centred at ``others`` overlaps one at ``target`` or lies under the open jaws."""
-        s = self.ccfg.cube
+    def place_clear(
+        self,
+        target: NDArray[np.float64],
+        others: list[NDArray[np.float64]],
+        size: NDArray[np.float64] | None = None,
+        sizes: NDArray[np.float64] | None = None,
+    ) -> bool:
+        """No cube centred at ``others`` overlaps one at ``target`` or lies under the open jaws.
+
+        ``size`` is the (x, y) sides of the cube placed at ``target`` and ``sizes`` the
+        (n, 2) sides of ``others``; without them every cube is taken as large as the
+        largest (at the nominal sizes both are the cube side).
+        """
+        n = len(others)
+        big = np.full(2, self.largest)
+        a = big if size is None else np.asarray(size)
+        sides = np.broadcast_to(big, (n, 2)) if sizes is None else np.asarray(sizes)
         jaws = self.cfg.gripper.jaws
-        jaw = jaws.span / 2 + s / 2  # along x, the jaw axis
-        across = jaws.pad_width / 2 + s / 2
-        for p in others:
+        for p, b in zip(others, sides, strict=True):
             dx, dy = np.abs(p - target)
-            if (dx < s + 0.005 and dy < s + 0.005) or (dx < jaw and dy < across):
+            touch = (a + b) / 2 + 0.005
+            # Along x, the jaw axis: the open fingers reach span / 2 from the target.
+            under_jaws = dx < jaws.span / 2 + b[0] / 2 and dy < jaws.pad_width / 2 + b[1] / 2
+            if (dx < touch[0] and dy < touch[1]) or under_jaws:
                 return False
         return True
 
@@ -154,14 +218,26 @@ class CubeTask(SimTask):
         return Action("pick", float(x), float(y), 0.0)
 
 
-def in_row(centres: NDArray[np.float64], side: float, far: float | None = None) -> bool:
-    """Whether (n, 2) cube centres form one row along x or y, neighbours ``far`` apart at
-    most (default: side + 20 mm; module docstring)."""
-    far = side + SLACK_OUT if far is None else far
+def in_row(
+    centres: NDArray[np.float64],
+    side: float | NDArray[np.float64],
+    reach: float = 0.0,
+) -> bool:
+    """Whether (n, 2) cube centres form one row along x or y (module docstring).
+
+    ``side`` is the cube side, or the (n, 2) sides along x and y of each cube; two
+    neighbours of sides a and b along the row are (a + b) / 2 - 5 mm .. far apart, far
+    (a + b) / 2 + 20 mm or ``reach`` when that is larger.
+    """
+    sides = np.broadcast_to(np.asarray(side, dtype=np.float64), centres.shape)
     for axis in (0, 1):
-        steps = np.diff(np.sort(centres[:, axis]))
+        order = np.argsort(centres[:, axis])
+        steps = np.diff(centres[order, axis])
+        along = sides[order, axis]
+        pair = (along[1:] + along[:-1]) / 2
+        far = np.maximum(pair + SLACK_OUT, reach)
         spread = np.ptp(centres[:, 1 - axis])
-        if spread < LATERAL and np.all(steps >= side - SLACK_IN) and np.all(steps <= far):
+        if spread < LATERAL and np.all(steps >= pair - SLACK_IN) and np.all(steps <= far):
             return True
     return False
 
@@ -175,13 +251,11 @@ class CubesInRow(CubeTask):
 
     name = "cubes-in-row"
 
-    @property
-    def row_far(self) -> float:
-        """The farthest a row's neighbours may be apart: s + 20 mm, or a step + 10 mm."""
-        return max(self.ccfg.cube + SLACK_OUT, self.lattice_step + STEP_SLACK)
-
-    def solved_at(self, centres: NDArray[np.float64]) -> bool:
-        return in_row(centres, self.ccfg.cube, self.row_far)
+    def solved_at(
+        self, centres: NDArray[np.float64], extents: NDArray[np.float64] | None = None
+    ) -> bool:
+        sides = self.extents() if extents is None else extents
+        return in_row(centres, sides, self.lattice_step + STEP_SLACK)
 
     def reward(self) -> tuple[float, bool]:
         solved = (
@@ -194,14 +268,17 @@ class CubesInRow(CubeTask):
     # -- oracle ---------------------------------------------------------------------
 
     def _order(self, moves: list[Move]) -> list[Move] | None:
-        """The moves in an order where each slot is free when its turn comes, or None."""
-        where = {b: self.xy(b) for b in self.objects if b != self.held}
+        """The moves in an order where each slot is free when its turn comes, or None;
+        distractors stay where they are and block the slots they cover."""
+        where = {b: self.outline(b)[0] for b in self.bodies if b != self.held}
         done: list[Move] = []
         todo = list(moves)
         while todo:
             for m in todo:
                 body, slot = m
-                if self.place_clear(slot, [p for b, p in where.items() if b != body]):
+                rest = [b for b in where if b != body]
+                others = [where[b] for b in rest]
+                if self.place_clear(slot, others, self.extents([body])[0], self.extents(rest)):
                     done.append(m)
                     todo.remove(m)
                     where[body] = slot
@@ -213,7 +290,6 @@ class CubesInRow(CubeTask):
     def plans(self) -> list[list[Move]]:
         """Every ordered plan that completes a row along y, fewest moves first."""
         c = self.ccfg
-        pitch = max(c.cube + GAP, self.lattice_step)
         reach = c.workspace.size / 2 - c.lattice_margin
         found: list[tuple[tuple[int, float], list[Move]]] = []
         for anchor in self.objects:
@@ -221,35 +297,48 @@ class CubesInRow(CubeTask):
                 continue
             base = self.xy(anchor)
             others = [b for b in self.objects if b != anchor]
-            for j in range(c.n_cubes):
-                slots = [base + (k - j) * pitch * np.array([0.0, 1.0]) for k in range(c.n_cubes)]
-                del slots[j]
+            for j, perm in itertools.product(range(c.n_cubes), itertools.permutations(others)):
+                slots = self.row_slots(base, [*perm[:j], anchor, *perm[j:]], j)
                 if any(abs(s[1]) > reach + 1e-9 for s in slots):
                     continue
-                for perm in itertools.permutations(others):
-                    moves = [
-                        (b, s)
-                        for b, s in zip(perm, slots, strict=True)
-                        if b == self.held
-                        or not self.on_table(b)
-                        or np.abs(self.xy(b) - s).max() > AT_SLOT
-                    ]
-                    order = self._order(moves)
-                    if not order:
-                        continue
-                    if self.held is not None and order[0][0] != self.held:
-                        continue
-                    travel = sum(
-                        float(np.linalg.norm(self.xy(b) - s)) for b, s in order if b != self.held
-                    )
-                    found.append(((len(order), travel), order))
+                moves = [
+                    (b, s)
+                    for b, s in zip(perm, slots, strict=True)
+                    if b == self.held
+                    or not self.on_table(b)
+                    or np.abs(self.xy(b) - s).max() > AT_SLOT
+                ]
+                order = self._order(moves)
+                if not order:
+                    continue
+                if self.held is not None and order[0][0] != self.held:
+                    continue
+                travel = sum(
+                    float(np.linalg.norm(self.xy(b) - s)) for b, s in order if b != self.held
+                )
+                found.append(((len(order), travel), order))
         found.sort(key=lambda f: f[0])
         return [plan for _, plan in found]
+
+    def row_slots(
+        self, base: NDArray[np.float64], row: list[int], j: int
+    ) -> list[NDArray[np.float64]]:
+        """Centres along y of the cubes ``row`` (in order) but the ``j``-th, which stays at
+        ``base``: neighbours their mean side + GAP apart, or a lattice step when larger."""
+        sides = [self.sizes[b][1] for b in row]
+        offsets = [0.0]
+        for a, b in itertools.pairwise(sides):
+            offsets.append(offsets[-1] + max((a + b) / 2 + GAP, self.lattice_step))
+        slots = [base + (o - offsets[j]) * np.array([0.0, 1.0]) for o in offsets]
+        del slots[j]
+        return slots
 
     def check_feasible(self) -> bool:
         return bool(self.plans())
 
     def oracle(self) -> Action:
+        if self.held in self.distractors:
+            return self.put_down()
         plans = self.plans()
         if plans:
             body, slot = plans[0][0]
@@ -259,13 +348,16 @@ class CubesInRow(CubeTask):
         return self.make_room()
 
     def make_room(self) -> Action:
-        """No plan: carry the outermost cube to the free lattice position nearest the centre."""
+        """No plan: carry the outermost cube to the free lattice position nearest the centre
+        (clear of the other cubes and of any distractor)."""
         if self.held is None:
             body = max(self.objects, key=lambda b: float(np.abs(self.xy(b)).max()))
             return self.pick_action(body)
-        others = [self.xy(b) for b in self.objects if b != self.held]
+        rest = [b for b in self.bodies if b != self.held]
+        others, sides = [self.outline(b)[0] for b in rest], self.extents(rest)
+        size = self.extents([self.held])[0]
         for p in sorted(self.lattice.positions[0], key=lambda p: float(np.abs(p).max())):
-            if self.place_clear(p, others):
+            if self.place_clear(p, others, size, sides):
                 return Action("place", float(p[0]), float(p[1]), 0.0)
         return Action("place", 0.0, 0.0, 0.0)
 

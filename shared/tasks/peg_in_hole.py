@@ -36,12 +36,18 @@ out and none were seen. Oracle success on seeds 0-99: 100/100 on each of
 ``train``, ``test``, ``pose-train`` and ``pose-test`` (2 steps each), none
 infeasible. The tolerance is real: released 3 mm off centre, the peg catches
 the fixture's edge and falls over.
+
+Under ``objects="unseen"`` (shared.tasks.families, docs/robustness.md) the peg is
+rectangular or round, with another height and clearance, and its fixture's hole
+has the peg's own section (a ring of :data:`RING_SIDES` boxes for a round one);
+"over the hole" is then inside that rectangle, or within the hole's radius.
+``size_jitter`` scales the peg (the hole keeps the clearance) and the fixture.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -50,6 +56,7 @@ from shared.lattice import Action
 from shared.sim.scene import Part
 from shared.tasks.base import Observation
 from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.families import PegSection, object_stream, size_factor, unseen_peg, widest_grasp
 from shared.tasks.sim_task import ObjectRole, SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("peg_in_hole")
@@ -57,6 +64,10 @@ STAGES: tuple[Stage, ...] = load_stages("peg_in_hole")
 Pose2 = tuple[float, float, float]
 FINAL_AWAY = 0.03
 """Metres a final-split hole stays from hole poses A and B, whatever its yaw."""
+RING_SIDES = 12
+"""Wall boxes around a round hole: its polygon's sides."""
+MIN_WALL = 0.01
+"""Thinnest fixture wall beside the hole, in metres, however the sizes are jittered."""
 
 
 @dataclass(frozen=True)
@@ -73,16 +84,29 @@ class FixtureShape:
         """Radius of the circle about the hole's axis that holds the whole fixture."""
         return self.side / math.sqrt(2)
 
-    def parts(self, hole: float) -> list[Part]:
-        """Four walls framing a hole of half-side ``hole``, in a frame at the fixture's centre."""
+    def parts(self, section: PegSection) -> list[Part]:
+        """The walls around the hole that takes ``section``'s peg, in a frame at the
+        fixture's centre: four boxes framing a rectangle, or for a round peg a ring of
+        :data:`RING_SIDES` boxes whose inner faces bound a polygon about the circle."""
         outer = self.side / 2
-        wall = (outer - hole) / 2
+        hx, hy = section.hole_half
         hz = self.height / 2
+        if section.kind == "round":
+            half_side = outer * math.tan(math.pi / RING_SIDES) + 0.001
+            ring = []
+            for k in range(RING_SIDES):
+                phi = 2 * math.pi * k / RING_SIDES
+                r = (hx + outer) / 2
+                q = (0.0, 0.0, math.sin(phi / 2), math.cos(phi / 2))
+                centre = (r * math.cos(phi), r * math.sin(phi), 0.0)
+                ring.append(Part(((outer - hx) / 2, half_side, hz), centre, q))
+            return ring
+        wx, wy = (outer - hx) / 2, (outer - hy) / 2
         return [
-            Part((outer, wall, hz), (0.0, hole + wall, 0.0)),
-            Part((outer, wall, hz), (0.0, -hole - wall, 0.0)),
-            Part((wall, hole, hz), (hole + wall, 0.0, 0.0)),
-            Part((wall, hole, hz), (-hole - wall, 0.0, 0.0)),
+            Part((outer, wy, hz), (0.0, hy + wy, 0.0)),
+            Part((outer, wy, hz), (0.0, -hy - wy, 0.0)),
+            Part((wx, hy, hz), (hx + wx, 0.0, 0.0)),
+            Part((wx, hy, hz), (-hx - wx, 0.0, 0.0)),
         ]
 
 
@@ -113,6 +137,11 @@ class PegInHoleConfig(SimTaskConfig):
         """Half the side of the square hole."""
         return (self.peg_side + self.clearance) / 2
 
+    @property
+    def section(self) -> PegSection:
+        """The nominal peg's cross-section: square, with the config's clearance."""
+        return PegSection("square", self.peg_side, self.peg_side, self.peg_height, self.clearance)
+
 
 class PegInHole(SimTask):
     """Insert the peg into the hole at pose A (train) or pose B (test)."""
@@ -128,6 +157,11 @@ class PegInHole(SimTask):
         self.hole_a = self._snap(self.pcfg.hole_a)
         self.hole_b = self._snap(self.pcfg.hole_b)
         self.hole: Pose2 = self.hole_a
+        self.section = self.pcfg.section
+        """This episode's peg and hole: the config's square, or the unseen family's
+        section, times the size jitter."""
+        self.fixture_shape = self.pcfg.fixture_shape
+        """This episode's fixture: the config's, times its own size jitter."""
         self.feasible = True
 
     def _snap(self, pose: Pose2) -> Pose2:
@@ -146,14 +180,34 @@ class PegInHole(SimTask):
 
     # -- scene --------------------------------------------------------------------
 
-    def spawn(self, rng: np.random.Generator) -> None:
+    def draw_objects(self, rng: np.random.Generator) -> tuple[PegSection, FixtureShape]:
+        """This episode's peg section and fixture (``objects`` and ``size_jitter``:
+        shared.tasks.families): under ``objects="unseen"`` a peg of the unseen family,
+        whatever the split (the hole poses stay the split's); under jitter the peg (its
+        hole keeps the clearance) and the fixture each times their own factor, the peg
+        within the jaws' reach and the hole inside the fixture."""
         c = self.pcfg
+        own = object_stream(rng, c.objects, c.size_jitter)
+        section = unseen_peg(own) if c.objects == "unseen" else c.section
+        fixture = c.fixture_shape
+        if c.size_jitter > 0:
+            widest = widest_grasp(c.gripper.jaws.stroke)
+            f = min(size_factor(own, c.size_jitter), widest / max(section.x, section.y))
+            section = section.scaled(f)
+            g = size_factor(own, c.size_jitter)
+            g = max(g, 2 * (max(section.hole_half) + MIN_WALL) / fixture.side)
+            fixture = replace(fixture, side=fixture.side * g, height=fixture.height * g)
+        return section, fixture
+
+    def spawn(self, rng: np.random.Generator) -> None:
+        self.section, self.fixture_shape = self.draw_objects(rng)
+        peg_size = self.section
         n = self.lattice.n_positions
         thetas = self.lattice.thetas
-        reach = c.fixture_shape.reach_radius
+        reach = self.fixture_shape.reach_radius
         inside = self.cfg.workspace.size / 2 - reach - 0.005
         # Far enough that the jaws' span (52.5 mm half-length) never reaches the fixture.
-        apart = reach + 0.06 + c.peg_side / math.sqrt(2)
+        apart = reach + 0.06 + max(peg_size.x, peg_size.y) / math.sqrt(2)
         for _ in range(10_000):
             if self.cfg.split in ("train", "test"):
                 hole = self.hole_a if self.cfg.split == "train" else self.hole_b
@@ -181,13 +235,16 @@ class PegInHole(SimTask):
         else:
             raise RuntimeError("could not sample a peg-in-hole scene for this split")
         self.hole = hole
-        half = c.peg_side / 2
-        peg_id = self.scene.add_box((half, half, c.peg_height / 2), peg[0], peg[1], peg[2])
+        if peg_size.kind == "round":
+            peg_id = self.scene.add_cylinder(peg_size.x / 2, peg_size.height, peg[0], peg[1])
+        else:
+            half = (peg_size.x / 2, peg_size.y / 2, peg_size.height / 2)
+            peg_id = self.scene.add_box(half, peg[0], peg[1], peg[2])
         fixture = self.scene.add_compound(
-            c.fixture_shape.parts(c.hole_half),
+            self.fixture_shape.parts(peg_size),
             hole[0],
             hole[1],
-            c.fixture_shape.height / 2,
+            self.fixture_shape.height / 2,
             hole[2],
             mass=0.0,
             color=(0.5, 0.35, 0.2, 1.0),
@@ -197,12 +254,12 @@ class PegInHole(SimTask):
 
     def reset(self, seed: int | None = None) -> Observation:
         obs = super().reset(seed)
-        reach = self.pcfg.fixture_shape.reach_radius
+        reach = self.fixture_shape.reach_radius
         inside = max(abs(self.hole[0]), abs(self.hole[1])) + reach
         self.feasible = (
             inside <= self.cfg.workspace.size / 2
             and self.scene.tilt(self.peg) < 0.1
-            and self.grasp_clear(self.peg, self.pcfg.peg_height) is not None
+            and self.grasp_clear(self.peg, self.section.height) is not None
         )
         return obs
 
@@ -213,9 +270,11 @@ class PegInHole(SimTask):
         if self.scene.tilt(self.peg) > 0.1:
             return False
         u, v, _ = self.scene.position_in(self.peg, self.fixture)
-        hole = self.pcfg.hole_half
-        bottom = self.scene.pose(self.peg)[0][2] - self.pcfg.peg_height / 2
-        return abs(u) < hole and abs(v) < hole and bottom < self.pcfg.inserted_depth
+        hx, hy = self.section.hole_half
+        bottom = self.scene.pose(self.peg)[0][2] - self.section.height / 2
+        if self.section.kind == "round":
+            return math.hypot(u, v) < hx and bottom < self.pcfg.inserted_depth
+        return abs(u) < hx and abs(v) < hy and bottom < self.pcfg.inserted_depth
 
     def reward(self) -> tuple[float, bool]:
         if self.held is None and self.inserted():
@@ -226,14 +285,16 @@ class PegInHole(SimTask):
 
     def oracle(self) -> Action:
         if self.held is None:
-            return self.pick_clear(self.peg, self.pcfg.peg_height)
+            return self.pick_clear(self.peg, self.section.height)
         tcp = self.gripper.tcp_pose()
         if self.held != self.peg:
             return Action("place", tcp.x, tcp.y, tcp.theta % math.pi)
-        # The jaws turn the short way (carry_angle); the square peg may land any quarter turn.
+        # The jaws turn the short way (carry_angle); the square peg may land any quarter
+        # turn, a rectangular one either half turn, a round one at any angle.
         hx, hy, hyaw = self.hole
         _, yaw = self.scene.pose(self.peg)
-        theta = (hyaw - (yaw - tcp.theta)) % (math.pi / 2)
+        period = {"square": math.pi / 2, "rect": math.pi}.get(self.section.kind)
+        theta = tcp.theta % math.pi if period is None else (hyaw - (yaw - tcp.theta)) % period
         return self.place_held_at((hx, hy), theta)
 
 

@@ -27,6 +27,7 @@ from shared.primitives import PrimitiveConfig, approach_pose, carry_angle, pick,
 from shared.profiling import OFF, Sections
 from shared.robot import Robot, ToolPose
 from shared.seeding import in_stream
+from shared.sim.distractors import place_distractors
 from shared.sim.gripper import FloatingGripper, GripperConfig
 from shared.sim.scene import PARK_Z, Scene, WorkspaceConfig
 from shared.sim.sensor import (
@@ -40,8 +41,11 @@ from shared.sim.sensor import (
 from shared.sim.ur5 import UR5Twin
 from shared.tasks.base import SPLITS, Observation, StepResult, check_finite_action
 from shared.tasks.curriculum import Stage
+from shared.tasks.families import OBJECT_SETS, SIZE_JITTER_LIMIT
 
 OBSERVATIONS = ("fast", "stitched")
+ON_TABLE = 0.005
+"""Metres above the table within which a body's lowest point counts as standing on it."""
 ROBOTS = ("floating", "ur5")
 
 
@@ -79,14 +83,27 @@ class SimTaskConfig:
     """Depth sensor model of the stitched path's views, a ``shared.sim.sensor`` preset:
     'none' (true depth), 'legacy' (the structured-light ``DepthNoise``), 'd415' or
     'd435' (holes, flying pixels, range noise, quantisation, per-episode calibration
-    error: docs/sensor.md)."""
+    error: docs/sensor.md), 'calibration' (true depth, 3 mm and 1 degree of hand-eye
+    error) or 'd435-miscalibrated' (both)."""
     clean: bool | None = None
     """Run ``shared.cleaning.clean_heightmap`` on the stitched heightmap with its mask;
-    None: with the 'd415' and 'd435' sensors only ('none' and 'legacy' stay as they were)."""
+    None: with every sensor preset but 'none' and 'legacy' (which stay as they were)."""
     off_lattice: bool = False
     """Off-lattice test condition: objects spawn at continuous poses, as on a real table,
     each drawn lattice pose moved by up to half a lattice step in x and y and half an
     orientation step in yaw (uniformly); the lattice and the success test are unchanged."""
+    distractors: int = 0
+    """Distractor objects on the table besides the task's own: real bodies from a family
+    of shapes and sizes that the gripper can grasp, carry, push and knock over
+    (robustness axis, docs/robustness.md)."""
+    objects: str = "nominal"
+    """'nominal' (the split's own objects) or 'unseen': each episode's objects drawn from
+    generated families with held-out parameters that no split trains on (robustness axis,
+    docs/robustness.md)."""
+    size_jitter: float = 0.0
+    """Every object's size multiplied per episode by a factor drawn uniformly from
+    [1 - size_jitter, 1 + size_jitter], within the gripper's reach (robustness axis;
+    0.15 is the ±15 % axis)."""
     stage: int = 0
     """Curriculum stage (1-based) of a task with a stage table (``shared/tasks/curricula``);
     0, the default, is the last stage: the full task."""
@@ -122,6 +139,16 @@ class SimTaskConfig:
             raise ValueError(f"observation must be one of {OBSERVATIONS}, got {self.observation!r}")
         if self.sensor not in SENSORS:
             raise ValueError(f"unknown sensor {self.sensor!r}; choose from {', '.join(SENSORS)}")
+        if self.distractors < 0:
+            raise ValueError(f"distractors must be >= 0, got {self.distractors}")
+        if self.objects not in OBJECT_SETS:
+            raise ValueError(
+                f"unknown objects {self.objects!r}; choose from {', '.join(OBJECT_SETS)}"
+            )
+        if not 0.0 <= self.size_jitter < SIZE_JITTER_LIMIT:
+            raise ValueError(
+                f"size_jitter must be in [0, {SIZE_JITTER_LIMIT}), got {self.size_jitter}"
+            )
         if self.sensor != "none" and self.observation != "stitched":
             raise ValueError(f"sensor {self.sensor!r} needs observation='stitched'")
 
@@ -208,6 +235,9 @@ class SimTask:
         """Distance between neighbouring lattice positions."""
         self.footprint = Footprint(jaws=cfg.gripper.jaws)
         self.objects: list[int] = []
+        self.distractors: list[int] = []
+        """This episode's distractor bodies (``cfg.distractors`` of them, or fewer where the
+        table had no free spot: ``shared.sim.distractors``)."""
         if not cfg.physics:
             return  # the layout only: no pybullet client
         self.scene = Scene(cfg.workspace)
@@ -330,9 +360,10 @@ class SimTask:
             self._sensor_episode = draw_episode(self._sensor, self._noise_rng)
         self._clear()
         self.spawn(self._rng)
+        self.spawn_distractors(self._rng)
         if self.cfg.randomize:
             self._randomize(self._rng)
-        self.scene.settle(self.objects)
+        self.scene.settle(self.bodies)
         self._steps = 0
         self.scene_hash = self._hash_scene()
         return self._observe()
@@ -389,7 +420,8 @@ class SimTask:
         if self.arm is None:
             self.gripper.teleport(approach_pose(ToolPose(a.x, a.y, z, a.theta), self.primitive))
         if pick(self.robot, ToolPose(a.x, a.y, z, a.theta), self.primitive):
-            touching = [b for b in self.objects if self.gripper.contacts(b)]
+            # Task objects first: fingers that close on one and brush a distractor hold it.
+            touching = [b for b in self.bodies if self.gripper.contacts(b)]
             if touching:
                 self.hold(touching[0])
                 self._grasp_theta = self.gripper.tcp_pose().theta
@@ -405,6 +437,35 @@ class SimTask:
             self.held_from = (float(p[0]), float(p[1]))
         self.held = body
 
+    @property
+    def bodies(self) -> list[int]:
+        """Every body on the table the gripper can move: the task's objects, then the
+        distractors."""
+        return self.objects + self.distractors
+
+    def spawn_distractors(self, rng: np.random.Generator) -> None:
+        """Put ``cfg.distractors`` distractors at free spots clear of the task's objects
+        (``shared.sim.distractors``), drawn from ``rng`` after the task's own draws; fewer
+        when the table has no room (``len(self.distractors)`` says how many). None
+        draws nothing, so scenes without distractors are as they were."""
+        if self.cfg.distractors:
+            self.distractors = place_distractors(
+                self.scene, rng, self.cfg.distractors, occupied=self.objects
+            )
+
+    def stands_on_table(self, body: int) -> bool:
+        """Whether a body's lowest point (its AABB's floor) is within :data:`ON_TABLE` of the
+        table: false for one resting on another body, a distractor included (every
+        distractor is at least 15 mm tall)."""
+        return float(self.scene.client.getAABB(body)[0][2]) < ON_TABLE
+
+    def put_down(self) -> Action:
+        """A place that puts what is held back where it was lifted from: what an oracle
+        does with a distractor it picked by mistake."""
+        if self.held_from is None:
+            raise RuntimeError("put_down: nothing is held")
+        return self.place_held_at(self.held_from, self.gripper.tcp_pose().theta % math.pi)
+
     def _place(self, hm: Heightmap, a: Action) -> None:
         if a.z is None:
             z = place_height(hm, a.x, a.y, a.theta, self._held_below, self.footprint)
@@ -419,7 +480,7 @@ class SimTask:
         # else the fingers stalled on it and it is still in the hand, turned with it to
         # theta; _park carries it.
         self._grasp_theta = theta
-        self.scene.settle(self.objects, max_steps=240)
+        self.scene.settle(self.bodies, max_steps=240)
 
     def grasp_clear(self, body: int, height: float) -> float | None:
         """A jaw angle across two faces of an upright box ``height`` tall that keeps the
@@ -502,7 +563,7 @@ class SimTask:
 
     def _randomize(self, rng: np.random.Generator) -> None:
         c = self.scene.client
-        for b in self.objects:
+        for b in self.bodies:
             mass = c.getDynamicsInfo(b, -1)[0]
             c.changeDynamics(
                 b,
@@ -512,9 +573,10 @@ class SimTask:
             )
 
     def _clear(self) -> None:
-        for b in self.objects:
+        for b in self.bodies:
             self.scene.remove(b)
         self.objects = []
+        self.distractors = []
         self.initial_poses = []
         self.held = None
         self.gripper.open()
@@ -534,7 +596,7 @@ class SimTask:
 
     def _hash_scene(self) -> str:
         h = hashlib.sha256(f"{self.name}/{self.cfg.split}".encode())
-        for b in self.objects:
+        for b in self.bodies:
             pos, yaw = self.scene.pose(b)
             h.update(np.round([*pos, yaw], 4).tobytes())
         return h.hexdigest()[:16]

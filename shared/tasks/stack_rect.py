@@ -34,12 +34,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
-from shared.geometry import wrap_angle
+from shared.geometry import Rect, wrap_angle
 from shared.lattice import Action
 from shared.tasks.base import StepResult
 from shared.tasks.curriculum import Stage, load_stages
+from shared.tasks.families import Box, jitter_box, object_stream, unseen_rect_block, widest_grasp
 from shared.tasks.sim_task import SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("stack_rect")
@@ -82,24 +82,6 @@ class StackRectConfig(SimTaskConfig):
             raise ValueError("each block needs 0 < short side <= long side, short side < stroke")
 
 
-class Rect:
-    """A rectangle in the table plane: centre, yaw and half sides along its own x and y."""
-
-    def __init__(self, x: float, y: float, yaw: float, half_u: float, half_v: float) -> None:
-        c, s = math.cos(yaw), math.sin(yaw)
-        self.axes = np.array([[c, s], [-s, c]])
-        local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * (half_u, half_v)
-        self.corners: NDArray[np.float64] = np.array([x, y]) + local @ self.axes
-
-    def overlaps(self, other: Rect) -> bool:
-        """Separating-axis test: no gap along any of the four edge normals."""
-        for axis in (*self.axes, *other.axes):
-            a, b = self.corners @ axis, other.corners @ axis
-            if a.max() <= b.min() or b.max() <= a.min():
-                return False
-        return True
-
-
 class StackRect(SimTask):
     """Rectangular blocks to be stacked in pairs, the top one taken away each time."""
 
@@ -131,22 +113,34 @@ class StackRect(SimTask):
 
     # -- scene ----------------------------------------------------------------------
 
+    def draw_blocks(self, rng: np.random.Generator) -> list[Box]:
+        """This episode's blocks (``objects`` and ``size_jitter``: shared.tasks.families):
+        the config's, or as many of the unseen family, each times its own jitter."""
+        c = self.rcfg
+        widest = widest_grasp(c.gripper.jaws.stroke)
+        own = object_stream(rng, c.objects, c.size_jitter)
+        blocks = [unseen_rect_block(own) if c.objects == "unseen" else b for b in c.blocks]
+        return [jitter_box(own, b, c.size_jitter, widest, b[0]) for b in blocks]
+
     def spawn(self, rng: np.random.Generator) -> None:
-        poses = self._sample(rng)
+        blocks = self.draw_blocks(rng)
+        poses = self._sample(rng, blocks)
         self.sizes = {}
-        for size, (x, y, yaw) in zip(self.rcfg.blocks, poses, strict=True):
+        for size, (x, y, yaw) in zip(blocks, poses, strict=True):
             w, length, h = size
             body = self.scene.add_box((w / 2, length / 2, h / 2), x, y, yaw)
             self.objects.append(body)
             self.sizes[body] = size
             self.initial_poses.append((x, y, yaw))
 
-    def _sample(self, rng: np.random.Generator) -> list[tuple[float, float, float]]:
-        """Lattice poses for the blocks, largest first, each clear of those before it."""
+    def _sample(
+        self, rng: np.random.Generator, blocks: list[Box]
+    ) -> list[tuple[float, float, float]]:
+        """Lattice poses for ``blocks``, largest first, each clear of those before it."""
         c = self.rcfg
         lat = self.lattice
         half = c.workspace.size / 2 - c.edge
-        order = sorted(range(len(c.blocks)), key=lambda i: -c.blocks[i][0] * c.blocks[i][1])
+        order = sorted(range(len(blocks)), key=lambda i: -blocks[i][0] * blocks[i][1])
         for _ in range(200):
             placed: dict[int, tuple[float, float, float]] = {}
             shapes: list[tuple[Rect, Rect]] = []  # (footprint grown by spacing/2, jaw zone)
@@ -157,7 +151,7 @@ class StackRect(SimTask):
                     x, y, yaw = self.spawn_pose(rng, x, y, float(lat.thetas[o]))
                     if not self.accepts_pose(x, y, yaw):
                         continue
-                    body = self.footprint_of(c.blocks[i], x, y, yaw, c.spacing / 2)
+                    body = self.footprint_of(blocks[i], x, y, yaw, c.spacing / 2)
                     if np.abs(body.corners).max() > half - c.spacing / 2:
                         continue
                     zone = self.jaw_zone(x, y, yaw)
@@ -170,8 +164,8 @@ class StackRect(SimTask):
                     break
                 else:
                     break
-            if len(placed) == len(c.blocks):
-                return [placed[i] for i in range(len(c.blocks))]
+            if len(placed) == len(blocks):
+                return [placed[i] for i in range(len(blocks))]
         raise RuntimeError("could not sample a stack-rect scene for this split")
 
     # -- reward ---------------------------------------------------------------------
@@ -219,6 +213,8 @@ class StackRect(SimTask):
         return w * length
 
     def oracle(self) -> Action:
+        if self.held in self.distractors:
+            return self.put_down()
         table = [b for b in self.objects if b != self.held and self.on_table(b)]
         if not table:
             return Action("place" if self.held is not None else "pick", 0.0, 0.0, 0.0)
