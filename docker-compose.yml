@@ -15,6 +15,14 @@
 # image registry answers: scripts/base-image.sh && scripts/wheelhouse.sh, then
 #   DEICTIC_BASE_IMAGE=deictic-base:bookworm DEICTIC_TORCH_INDEX_URL= DEICTIC_PIP_NO_INDEX=1 \
 #     docker compose -f docker-compose.yml -f compose/router-local.yml up --build
+# The same file deploys as a swarm stack across hosts (docs/deploy.md, "Across
+# hosts"): the deploy sections, which compose ignores, place the router, learner and
+# policy server on labelled nodes, and the secrets become swarm secrets. `build` and
+# `restart` are compose's; swarm skips them. depends_on is a plain list because swarm's file format
+# has no conditions (and swarm no order): the learner and workers keep trying to
+# connect until the router answers (workers/transport.py).
+#   docker stack deploy --resolve-image never -c docker-compose.yml deictic
+#   docker service scale deictic_worker=8
 x-build: &build
   context: .
   args:
@@ -35,6 +43,8 @@ services:
       - --no-multicast-scouting
       - --rest-http-port
       - 127.0.0.1:8000
+    # Bind-mounted from the folder you deploy from, in swarm too: the router's node
+    # needs this file at the same path (docs/deploy.md, "Across hosts").
     volumes:
       - ./compose/zenoh-router.json5:/etc/zenoh/router.json5:ro
     secrets:
@@ -42,11 +52,26 @@ services:
       - zenoh_ca
       - zenoh_router_cert
       - zenoh_router_key
+    # zenohd's REST API, else (our router, compose/router-local.yml: no wget in that
+    # image) the TLS port. One test for both: swarm appends an override's test to this
+    # one instead of replacing it.
     healthcheck:
-      test: ["CMD-SHELL", "wget -qO- http://localhost:8000/@/local/router >/dev/null || exit 1"]
+      test:
+        - CMD-SHELL
+        - >-
+          wget -qO- http://localhost:8000/@/local/router >/dev/null 2>&1
+          || python -c "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"
       interval: 5s
       timeout: 3s
       retries: 10
+    deploy:
+      # Service DNS names the task itself, not a virtual IP in front of it: no IPVS
+      # between the Zenoh sessions and their router (nor the learner and the server).
+      endpoint_mode: dnsrr
+      placement:
+        constraints: ["node.labels.deictic.router == true"]
+      restart_policy:
+        condition: any
 
   learner:
     build: *build
@@ -86,8 +111,7 @@ services:
       - zenoh_learner_password
       - zenoh_ca
     depends_on:
-      router:
-        condition: service_healthy
+      - router
     # Alive: the learner's main loop writes a learner.csv row every second, also while
     # it waits for episodes (an evaluation pauses it for a while).
     healthcheck:
@@ -103,6 +127,12 @@ services:
     # On SIGTERM the learner writes its checkpoint, state and replay before it exits.
     stop_grace_period: 60s
     restart: on-failure
+    deploy:
+      placement:
+        constraints: ["node.labels.deictic.learner == true"]
+      # A run that is done exits 0 and stays down.
+      restart_policy:
+        condition: on-failure
 
   worker:
     # Scaled with --scale worker=N: no name, no ports; ids default to <hostname>-<pid>.
@@ -125,11 +155,18 @@ services:
       - zenoh_worker_password
       - zenoh_ca
     depends_on:
-      router:
-        condition: service_healthy
+      - router
     # A learner that stops (restarted, or its run done) tells its workers to stop, and
     # they exit 0: they come back and wait for the next learner.
     restart: unless-stopped
+    deploy:
+      # docker service scale deictic_worker=N; two use a 2-core host best (docs/deploy.md).
+      replicas: 2
+      # Every node unless labelled deictic.worker=false.
+      placement:
+        constraints: ["node.labels.deictic.worker != false"]
+      restart_policy:
+        condition: any
 
   policy:
     build: *build
@@ -148,8 +185,12 @@ services:
       # Pushed versions persist here: a restarted server serves the newest with its history.
       - --store-dir
       - /policy-store
+    # On its node's own port (mode host), in swarm too: the routing mesh would publish it
+    # on every node, and needs the engine's iptables rules.
     ports:
-      - "${DEICTIC_POLICY_PORT:-8000}:8000"
+      - target: 8000
+        published: ${DEICTIC_POLICY_PORT:-8000}
+        mode: host
     volumes:
       - checkpoints:/checkpoints:ro
       - policy-store:/policy-store
@@ -170,6 +211,14 @@ services:
       start_period: 60s
     # Restarts until the learner's first checkpoint exists.
     restart: on-failure
+    deploy:
+      # It starts from the learner's checkpoint on the checkpoints volume, a local
+      # volume of one node: label the learner's node for it too (docs/deploy.md).
+      endpoint_mode: dnsrr
+      placement:
+        constraints: ["node.labels.deictic.policy == true"]
+      restart_policy:
+        condition: on-failure
 
 volumes:
   checkpoints:

@@ -20,13 +20,10 @@ services:
       - tls/0.0.0.0:7447
       - --zenoh-config
       - /etc/zenoh/router.json5
-    # Healthy once the TLS port accepts connections (the session listens).
+    # Healthy once the TLS port accepts connections (the session listens): the base
+    # file's test falls back to that where zenohd's REST API is absent. No test here,
+    # since swarm would append it to the base file's.
     healthcheck:
-      test:
-        - CMD
-        - python
-        - -c
-        - "import socket; socket.create_connection(('127.0.0.1', 7447), 2).close()"
       interval: 2s
       timeout: 3s
       retries: 15

@@ -60,7 +60,9 @@ def test_compose_has_router_learner_workers_server_and_volume() -> None:
     # Scalable with --scale worker=N: no fixed name or host port.
     assert "container_name" not in worker and "ports" not in worker
     for name in ("learner", "worker"):
-        assert services[name]["depends_on"]["router"]["condition"] == "service_healthy"
+        # A list (swarm's loader refuses the map form); they retry the router until it answers.
+        assert services[name]["depends_on"] == ["router"]
+        assert services[name]["deploy"]["restart_policy"]["condition"] in ("any", "on-failure")
         assert "tls/router:7447" in services[name]["command"]  # TLS, with a password
         assert "--password-file" in services[name]["command"]
     assert "checkpoints" in c["volumes"]

@@ -19,27 +19,25 @@ from __future__ import annotations
 
 import os
 import signal
-import threading
 from collections.abc import Iterator
 from typing import Any
 
 import httpx
-import numpy as np
 import pytest
 from compose_harness import (
     OUT,
     EngineUnavailable,
+    Poller,
     Stack,
     Timings,
     compose_file,
     compose_stack,
     docker_engine,
     run,
+    short_learner,
     wait_for,
 )
 from conftest import live_only
-
-from shared.api import act_request
 
 pytestmark = [
     pytest.mark.slow,
@@ -63,17 +61,6 @@ def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[list[str]
         pytest.skip(str(why))
 
 
-def short_learner(base: dict[str, Any]) -> list[str]:
-    """compose's learner command, on block-align's first stage with frequent checkpoints."""
-    cmd = list(base["services"]["learner"]["command"])
-    cmd[cmd.index("--checkpoint-every") + 1] = "30"
-    assert cmd[cmd.index("--out") + 1] == OUT
-    extra = ["--no-curriculum", "--stage", "1", "--episodes", "100000"]
-    # No evaluations; the one a stopped learner runs before its last checkpoint is short.
-    extra += ["--eval-every", "0", "--eval-episodes", "1"]
-    return [*cmd, *extra, "--publish-every", "10", "--no-tensorboard"]
-
-
 @pytest.fixture(scope="module")
 def stack(
     engine: tuple[list[str], Timings], tmp_path_factory: pytest.TempPathFactory
@@ -82,40 +69,6 @@ def stack(
     learner = {"learner": {"command": short_learner(compose_file())}}
     with compose_stack(cli, timings, tmp_path_factory.mktemp("compose"), WORKERS, learner) as s:
         yield s
-
-
-class Poller:
-    """POST /v1/act every 0.2 s in a thread; counts failures and the versions seen."""
-
-    def __init__(self, stack: Stack) -> None:
-        info = httpx.get(stack.url("/v1/policy"), timeout=10).json()
-        hm = info["heightmap"]
-        body = act_request(
-            np.zeros(hm["shape"], np.float32), hm["pixel_size"], tuple(hm["origin"]), False
-        ).model_dump(mode="json")
-        self.versions: list[str] = []
-        self.failures: list[str] = []
-        self._stop = threading.Event()
-
-        def loop() -> None:
-            with httpx.Client(timeout=10) as client:
-                while not self._stop.is_set():
-                    try:
-                        r = client.post(stack.url("/v1/act"), json=body)
-                        if r.status_code == 200:
-                            self.versions.append(r.json()["policy_version"])
-                        else:
-                            self.failures.append(f"{r.status_code} {r.text[:200]}")
-                    except httpx.HTTPError as err:
-                        self.failures.append(repr(err))
-                    self._stop.wait(0.2)
-
-        self._thread = threading.Thread(target=loop, daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(30)
 
 
 @pytest.fixture(scope="module")
