@@ -78,8 +78,9 @@ each condition's ``deictic robot`` flags (benchmarks/robustness.py adds its axes
 PUBLISHED = Path("docs/results/release")
 """Where ``--ship`` publishes the manifest and report, relative to the repository root."""
 PROTOCOL = (
-    "benchmarks/release.py: deictic serve + deictic robot --backend sim (UR5 twin, stitched "
-    "wrist views), split final, final seed stream, {condition}, {episodes} episodes per seed"
+    "benchmarks/release.py: deictic serve (refine {refine}) + deictic robot --backend sim (UR5 "
+    "twin, stitched wrist views), split final, final seed stream, {condition}, {episodes} "
+    "episodes per seed"
 )
 SMOKE_TRAIN = ("--episodes", "4", "--eval-every", "2", "--eval-episodes", "2", "--last-stage", "1")
 """Train flags of ``--smoke``: a few episodes of the first stage, to exercise every part."""
@@ -99,6 +100,9 @@ class ReleaseTask:
     """The mean over seeds at or above this."""
     per_attempt: bool = False
     """stack-rect: scored per stacking attempt; its mean target is per pick attempt."""
+    refine: str = "off"
+    """``deictic serve --refine`` of the task's release (shared.learning.refine), chosen on
+    validation scenes (benchmarks/refine.py, benchmarks/robust_recipes.py)."""
 
 
 TASKS = {
@@ -107,7 +111,9 @@ TASKS = {
     "stack-4": ReleaseTask(0.84, 0.95),
     "stack-rect": ReleaseTask(0.80, 0.90, per_attempt=True),
     "cube-in-mug": ReleaseTask(0.94, 0.97),
-    "peg-in-hole": ReleaseTask(0.90, 0.97),
+    # Validation, 30 episodes off the lattice, a recipe-trained seed: 0.07 unrefined,
+    # 0.30 at 3x5x5, 0.43 at 3x9x5, 0.47 at 5x9x5 (docs/notebook/benchmarks.md).
+    "peg-in-hole": ReleaseTask(0.90, 0.97, refine="5x9x5"),
     "block-align": ReleaseTask(0.95, 0.97),
 }
 
@@ -265,7 +271,7 @@ def robot_commands(
 ) -> tuple[list[str], list[str]]:
     url = f"http://127.0.0.1:{port}"
     serve = [*deictic_cmd(), "serve", "--checkpoint", str(run["checkpoint"]), "--port", str(port)]
-    serve += ["--threads", "1"]
+    serve += ["--threads", "1", "--refine", TASKS[task].refine]
     robot = [
         *deictic_cmd(), "robot", "--server", url, "--backend", "sim", "--task", task,
         "--split", "final", "--episodes", str(episodes),
@@ -322,7 +328,9 @@ def evaluate(
         "episodes_csv": str(out / "episodes.csv"),
         "steps_csv": str(out / "steps.csv"),
         "flags": list(flags),
-        "protocol": PROTOCOL.format(condition=condition.replace("_", " "), episodes=episodes),
+        "protocol": PROTOCOL.format(
+            condition=condition.replace("_", " "), episodes=episodes, refine=TASKS[task].refine
+        ),
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     manifest.update("results", key, entry)
@@ -496,6 +504,7 @@ def ship(task: str, doc: Mapping[str, Any]) -> str:
         "code_version": meta.code_version,
         "code_hash": doc["code_hash"],
         "checkpoint_sha256": pick["checkpoint_sha256"],
+        "serve_refine": TASKS[task].refine,
         "chosen_on": json.dumps(pick["chosen_on"]),
         "test_success": round(figure.rate, 4),
         "test_ci95": [round(v, 4) for v in figure.interval()],
