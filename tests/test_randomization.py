@@ -26,13 +26,17 @@ def test_the_axes_become_task_options_and_the_defaults_none() -> None:
 
 
 def test_a_recipe_setting_or_flag_turns_an_axis_on_with_its_source() -> None:
-    cfg = resolve("stack-3", "deictic", {"randomize.distractors": 2})
+    # peg-in-hole's recipe randomises nothing; stack-4's turns both axes on, with sources.
+    cfg = resolve("peg-in-hole", "deictic", {"randomize.distractors": 2})
     assert cfg.randomize == Randomization(distractors=2)
     record = cfg.recipe["settings"]
     assert record["randomize.distractors"] == {"value": 2, "source": "command line"}
     assert record["randomize.size_jitter"]["value"] == 0.0
+    shipped = resolve("stack-4", "deictic", {})
+    assert shipped.randomize == Randomization(distractors=2, size_jitter=0.1)
+    assert "robust_recipes" in shipped.recipe["settings"]["randomize.distractors"]["source"]
     parser = build_parser()
-    a = parser.parse_args(["train", "--task", "stack-3", "--dr-size-jitter", "0.1"])
+    a = parser.parse_args(["train", "--task", "peg-in-hole", "--dr-size-jitter", "0.1"])
     assert train_config(a).randomize == Randomization(size_jitter=0.1)
     for bad in (["--dr-distractors", "-1"], ["--dr-size-jitter", "0.15"]):
         with pytest.raises(SystemExit):
