@@ -46,7 +46,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -528,58 +528,105 @@ def ship(task: str, doc: Mapping[str, Any]) -> str:
     return str(dst)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+@dataclass(frozen=True)
+class Part:
+    """What one part of a release (or of its robustness axes) runs, from the command line."""
+
+    tasks: list[str]
+    seeds: list[int]
+    episodes: int
+    out: Path
+    smoke: bool
+
+
+def add_part_args(ap: argparse.ArgumentParser, per: str, minimum: int) -> None:
+    """The options every part takes: tasks, seeds, episodes ``per`` seed and condition
+    (default ``minimum``), the release folder, the smoke budget, jobs and draws."""
     ap.add_argument(
         "--tasks", nargs="+", choices=list(TASKS), help="default: all (smoke: block-align)"
     )
     ap.add_argument("--seeds", nargs="+", type=int, help="default: 0 1 2 (smoke: 0)")
-    ap.add_argument("--episodes", type=int, help=f"per seed and condition (default {MIN_EPISODES})")
-    ap.add_argument("--out", type=Path, help="default benchmarks/out/release[-smoke]")
+    ap.add_argument("--episodes", type=int, help=f"per seed and {per} (default {minimum})")
+    ap.add_argument(
+        "--out", type=Path, help="the release folder (default benchmarks/out/release[-smoke])"
+    )
     ap.add_argument("--smoke", action="store_true", help="a tiny budget: every part, no figure")
     ap.add_argument("--jobs", type=int, default=1, help="runs at once (one core each)")
     ap.add_argument("--draws", type=int, default=10_000, help="bootstrap resamples")
+
+
+def part_of(a: argparse.Namespace, minimum: int, name: str) -> Part | None:
+    """The part ``a`` asks for, with its defaults; None (said on stderr) when its episodes
+    are under ``minimum`` without ``--smoke``."""
+    episodes = a.episodes or (2 if a.smoke else minimum)
+    if episodes < minimum and not a.smoke:
+        print(f"{name}: --episodes {episodes} < {minimum} needs --smoke", file=sys.stderr)
+        return None
+    return Part(
+        tasks=a.tasks or (["block-align"] if a.smoke else list(TASKS)),
+        seeds=a.seeds or ([0] if a.smoke else [0, 1, 2]),
+        episodes=episodes,
+        out=a.out or Path("benchmarks/out") / ("release-smoke" if a.smoke else "release"),
+        smoke=a.smoke,
+    )
+
+
+def run_part(
+    part: Part, jobs: int, one: Callable[[Manifest, Mapping[str, Any]], None], name: str
+) -> Manifest | None:
+    """Train (or reuse) every task and seed of ``part`` and run ``one(manifest, run)`` on
+    each, ``jobs`` at once, into the release folder's manifest; None (said on stderr)
+    when the folder holds other code's or another budget's release."""
+    part.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    try:
+        manifest = Manifest.open(part.out, code_hash(), git_commit())
+        if manifest.doc.get("smoke", part.smoke) != part.smoke:
+            held = "smoke" if not part.smoke else "full"
+            raise MixedCodeError(f"{part.out} holds a {held} release")
+        manifest.doc["smoke"] = part.smoke
+        manifest.save()
+
+        def job(task_seed: tuple[str, int]) -> None:
+            one(manifest, train(*task_seed, part.out, manifest, part.smoke))
+
+        with ThreadPoolExecutor(jobs) as pool:
+            list(pool.map(job, [(t, s) for t in part.tasks for s in part.seeds]))
+    except MixedCodeError as e:
+        print(f"{name}: {e}", file=sys.stderr)
+        return None
+    manifest.finish_part(time.perf_counter() - t0)
+    return manifest
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_part_args(ap, "condition", MIN_EPISODES)
     ap.add_argument(
         "--ship", action="store_true", help="ship each task's chosen seed with its card"
     )
     a = ap.parse_args(argv)
-    tasks = a.tasks or (["block-align"] if a.smoke else list(TASKS))
-    seeds = a.seeds or ([0] if a.smoke else [0, 1, 2])
-    episodes = a.episodes or (2 if a.smoke else MIN_EPISODES)
-    out = a.out or Path("benchmarks/out") / ("release-smoke" if a.smoke else "release")
-    if episodes < MIN_EPISODES and not a.smoke:
-        print(f"release: --episodes {episodes} < {MIN_EPISODES} needs --smoke", file=sys.stderr)
+    part = part_of(a, MIN_EPISODES, "release")
+    if part is None:
         return 2
     if a.ship and a.smoke:
         print("release: a smoke run ships nothing", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    try:
-        manifest = Manifest.open(out, code_hash(), git_commit())
-        if manifest.doc.get("smoke", a.smoke) != a.smoke:
-            raise MixedCodeError(f"{out} holds a {'smoke' if not a.smoke else 'full'} release")
-        manifest.doc["smoke"] = a.smoke
-        manifest.save()
 
-        def one(job: tuple[str, int]) -> None:
-            run = train(job[0], job[1], out, manifest, a.smoke)
-            for condition in CONDITIONS:
-                evaluate(run, condition, episodes, manifest)
+    def one(manifest: Manifest, run: Mapping[str, Any]) -> None:
+        for condition in CONDITIONS:
+            evaluate(run, condition, part.episodes, manifest)
 
-        with ThreadPoolExecutor(a.jobs) as pool:
-            list(pool.map(one, [(t, s) for t in tasks for s in seeds]))
-    except MixedCodeError as e:
-        print(f"release: {e}", file=sys.stderr)
+    manifest = run_part(part, a.jobs, one, "release")
+    if manifest is None:
         return 2
-    manifest.finish_part(time.perf_counter() - t0)
-    headline = report(out, manifest.doc, a.draws)
+    headline = report(part.out, manifest.doc, a.draws)
     if a.ship:
         published = ROOT / PUBLISHED
         published.mkdir(parents=True, exist_ok=True)
         for name in ("manifest.json", "results.csv", "results.md", "release.png"):
-            shutil.copy(out / name, published / name)
-        headline["shipped"] = {t: ship(t, manifest.doc) for t in tasks}
+            shutil.copy(part.out / name, published / name)
+        headline["shipped"] = {t: ship(t, manifest.doc) for t in part.tasks}
     print(json.dumps(headline))
     return 0
 

@@ -27,18 +27,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import release
-from release import TASKS, Manifest, MixedCodeError, evaluate, git_commit, train
+from release import TASKS, Manifest, evaluate
 
-from shared.code_hash import code_hash
 from shared.stats import over_seeds
 from shared.tables import read_csv, write_csv
 
@@ -258,51 +254,25 @@ def report(out: Path, doc: Mapping[str, Any], draws: int) -> dict[str, object]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--tasks", nargs="+", choices=list(TASKS), help="default: all (smoke: block-align)"
-    )
-    ap.add_argument("--seeds", nargs="+", type=int, help="default: 0 1 2 (smoke: 0)")
+    release.add_part_args(ap, "axis", MIN_EPISODES)
     ap.add_argument("--axes", nargs="+", choices=list(AXES), default=list(AXES))
-    ap.add_argument("--episodes", type=int, help=f"per seed and axis (default {MIN_EPISODES})")
-    ap.add_argument(
-        "--out", type=Path, help="the release folder (default benchmarks/out/release[-smoke])"
-    )
-    ap.add_argument("--smoke", action="store_true", help="a tiny budget: every part, no figure")
-    ap.add_argument("--jobs", type=int, default=1, help="runs at once (one core each)")
-    ap.add_argument("--draws", type=int, default=10_000, help="bootstrap resamples")
     a = ap.parse_args(argv)
-    tasks = a.tasks or (["block-align"] if a.smoke else list(TASKS))
-    seeds = a.seeds or ([0] if a.smoke else [0, 1, 2])
-    episodes = a.episodes or (2 if a.smoke else MIN_EPISODES)
-    out = a.out or Path("benchmarks/out") / ("release-smoke" if a.smoke else "release")
-    if episodes < MIN_EPISODES and not a.smoke:
-        print(f"robustness: --episodes {episodes} < {MIN_EPISODES} needs --smoke", file=sys.stderr)
+    part = release.part_of(a, MIN_EPISODES, "robustness")
+    if part is None:
         return 2
-    nominal_episodes = 2 if a.smoke else release.MIN_EPISODES
+    nominal_episodes = 2 if part.smoke else release.MIN_EPISODES
     axes = conditions()
     chosen = {f"axis:{x}": axes[f"axis:{x}"] for x in a.axes}
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    try:
-        manifest = Manifest.open(out, code_hash(), git_commit())
-        if manifest.doc.get("smoke", a.smoke) != a.smoke:
-            raise MixedCodeError(f"{out} holds a {'smoke' if not a.smoke else 'full'} release")
-        manifest.doc["smoke"] = a.smoke
-        manifest.save()
 
-        def one(job: tuple[str, int]) -> None:
-            run = train(job[0], job[1], out, manifest, a.smoke)
-            evaluate(run, NOMINAL, nominal_episodes, manifest)  # the nominal: reused if there
-            for condition in chosen:
-                evaluate(run, condition, episodes, manifest, chosen)
+    def one(manifest: Manifest, run: Mapping[str, Any]) -> None:
+        evaluate(run, NOMINAL, nominal_episodes, manifest)  # the nominal: reused if there
+        for condition in chosen:
+            evaluate(run, condition, part.episodes, manifest, chosen)
 
-        with ThreadPoolExecutor(a.jobs) as pool:
-            list(pool.map(one, [(t, s) for t in tasks for s in seeds]))
-    except MixedCodeError as e:
-        print(f"robustness: {e}", file=sys.stderr)
+    manifest = release.run_part(part, a.jobs, one, "robustness")
+    if manifest is None:
         return 2
-    manifest.finish_part(time.perf_counter() - t0)
-    print(json.dumps(report(out, manifest.doc, a.draws)))
+    print(json.dumps(report(part.out, manifest.doc, a.draws)))
     return 0
 
 

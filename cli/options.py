@@ -133,14 +133,33 @@ SIM_CHOICES = (
         "depth sensor model of --observation stitched (docs/sensor.md; calibration: "
         "docs/robustness.md; default none)",
     ),
-    (
-        "--objects",
-        OBJECT_SETS,
-        "simulated tasks: the split's own objects (default nominal) or, unseen, objects "
-        "from held-out generated families (docs/robustness.md)",
-    ),
 )
 """The simulated tasks' options that are one of a few names: (flag, choices, help)."""
+
+
+def add_axis_options(p: argparse.ArgumentParser, who: str, default: str) -> None:
+    """Issue 27's scene axes, ``--distractors``, ``--size-jitter`` and ``--objects``
+    (docs/robustness.md), their help naming ``who`` takes them and ``default``."""
+    p.add_argument(
+        "--distractors",
+        type=non_negative_int,
+        metavar="N",
+        help=f"{who}: N distractor objects on the table that the gripper can grasp, push and "
+        f"knock over (docs/robustness.md); default {default}",
+    )
+    p.add_argument(
+        "--size-jitter",
+        type=size_jitter,
+        metavar="S",
+        help=f"{who}: every object's size times a factor drawn per episode from [1 - S, 1 + S], "
+        f"e.g. 0.15 for ±15 %% (docs/robustness.md); default {default}",
+    )
+    p.add_argument(
+        "--objects",
+        choices=OBJECT_SETS,
+        help=f"{who}: the split's own objects (nominal) or, unseen, objects from held-out "
+        f"generated families (docs/robustness.md); default {default}",
+    )
 
 
 def add_task_options(p: argparse.ArgumentParser) -> None:
@@ -157,20 +176,7 @@ def add_task_options(p: argparse.ArgumentParser) -> None:
         default=None,
         help="objects at continuous poses and yaws, as on a real table (docs/evaluation.md)",
     )
-    p.add_argument(
-        "--distractors",
-        type=non_negative_int,
-        metavar="N",
-        help="simulated tasks: N distractor objects on the table that the gripper can grasp, "
-        "push and knock over (docs/robustness.md; default 0)",
-    )
-    p.add_argument(
-        "--size-jitter",
-        type=size_jitter,
-        metavar="S",
-        help="simulated tasks: every object's size times a factor drawn per episode from "
-        "[1 - S, 1 + S], e.g. 0.15 for ±15 %% (docs/robustness.md; default 0)",
-    )
+    add_axis_options(p, "simulated tasks", "none (0, nominal)")
     for flag, choices, text in SIM_CHOICES:
         p.add_argument(flag, choices=choices, help=text)
 

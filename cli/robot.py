@@ -14,10 +14,9 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from cli.options import UsageError, non_negative_int, release_options, size_jitter, split_name
+from cli.options import UsageError, add_axis_options, release_options, split_name
 from shared.sim.sensor import SENSORS
 from shared.tasks import TASKS
-from shared.tasks.families import OBJECT_SETS
 
 if TYPE_CHECKING:
     from robot_client.run import RobotRunConfig
@@ -61,26 +60,7 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         help="sim: objects at continuous poses and yaws (or, with --no-off-lattice, on "
         "lattice poses); default: as the served policy was trained",
     )
-    r.add_argument(
-        "--distractors",
-        type=non_negative_int,
-        metavar="N",
-        help="sim: N distractor objects on the table that the arm can grasp, push and knock "
-        "over (docs/robustness.md); default: as the served policy was trained",
-    )
-    r.add_argument(
-        "--objects",
-        choices=OBJECT_SETS,
-        help="sim: the split's own objects, or unseen: objects from held-out generated "
-        "families (docs/robustness.md); default: as the served policy was trained",
-    )
-    r.add_argument(
-        "--size-jitter",
-        type=size_jitter,
-        metavar="S",
-        help="sim: every object's size times a factor drawn per episode from [1 - S, 1 + S], "
-        "e.g. 0.15 for ±15 %% (docs/robustness.md); default: as the served policy was trained",
-    )
+    add_axis_options(r, "sim", "as the served policy was trained")
     r.add_argument(
         "--sensor",
         choices=tuple(SENSORS),

@@ -174,6 +174,27 @@ class ServedModel:
         timing["answer"] = (time.perf_counter() - t0) * 1000.0 - timing.get("forward", 0.0)
         return out
 
+    def _arrays(
+        self, image: NDArray[np.float32], held: NDArray[np.float32] | None
+    ) -> tuple[NDArray[np.float32], NDArray[np.float32] | None]:
+        """The image and the held patch a pass reads, contiguous float32; a k = 2 policy
+        with nothing held reads an empty patch, a k = 1 one none."""
+        h = None
+        if self.k == 2:
+            h = held if held is not None else np.zeros((self.crop_size,) * 2, np.float32)
+            h = np.ascontiguousarray(h, np.float32)
+        return np.ascontiguousarray(image, np.float32), h
+
+    def _state(
+        self, image: NDArray[np.float32], hand: float, held: NDArray[np.float32] | None
+    ) -> StateBatch:
+        """One state as a batch of one on the policy's device."""
+        return StateBatch(
+            torch.from_numpy(image)[None].to(self.device),
+            torch.tensor([hand], dtype=torch.float32, device=self.device),
+            None if held is None else torch.from_numpy(held)[None].to(self.device),
+        )
+
     def q_values(
         self,
         image: NDArray[np.float32],
@@ -186,18 +207,10 @@ class ServedModel:
         ``gated`` passes count against the server's inference concurrency; the
         validation probe of a policy not yet serving does not queue behind traffic.
         """
-        h = None
-        if self.k == 2:
-            h = held if held is not None else np.zeros((self.crop_size,) * 2, np.float32)
-            h = np.ascontiguousarray(h, np.float32)
-        image = np.ascontiguousarray(image, np.float32)
+        image, h = self._arrays(image, held)
         if gated and self.batcher.max_batch > 1:
             return self.batcher(image, hand, h)
-        states = StateBatch(
-            torch.from_numpy(image)[None].to(self.device),
-            torch.tensor([hand], dtype=torch.float32, device=self.device),
-            None if h is None else torch.from_numpy(h)[None].to(self.device),
-        )
+        states = self._state(image, hand, h)
         if gated:  # unbatched: up to inference_concurrency passes at once
             return self._forward(states)[0].float().cpu()
         with torch.inference_mode():
@@ -261,15 +274,8 @@ class ServedModel:
         """The local search about the best lattice actions (shared.learning.refine), one
         gated forward pass over its poses."""
         assert self.refine is not None
-        patch = None
-        if self.k == 2:
-            h = held if held is not None else np.zeros((self.crop_size,) * 2, np.float32)
-            patch = torch.from_numpy(np.ascontiguousarray(h, np.float32))[None].to(self.device)
-        states = StateBatch(
-            torch.from_numpy(np.ascontiguousarray(image, np.float32))[None].to(self.device),
-            torch.tensor([hand], dtype=torch.float32, device=self.device),
-            patch,
-        )
+        image, h = self._arrays(image, held)
+        states = self._state(image, hand, h)
         with torch.inference_mode(), self._gate:
             return refine(self.evaluator, states, q.to(self.device), self.refine)
 

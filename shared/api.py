@@ -370,13 +370,24 @@ def decode_npy(raw: bytes, expect: tuple[int, int] | None = None) -> NDArray[np.
     return _check_array(arr.reshape((h, w), order="F" if head.fortran else "C"))
 
 
+def to_mm(data: NDArray[np.floating]) -> NDArray[np.uint16]:
+    """A heightmap in metres as whole millimetres, clipped to 0..65.535 m (the 16-bit PNG
+    and raw ``uint16`` bodies)."""
+    mm = np.clip(np.rint(np.asarray(data, dtype=np.float64) * PNG_SCALE), 0, 65535)
+    return mm.astype(np.uint16)
+
+
+def from_mm(mm: NDArray[np.integer]) -> NDArray[np.float32]:
+    """Millimetres back to float32 metres (:func:`to_mm`'s inverse, to the millimetre)."""
+    return np.asarray(mm).astype(np.float32) / np.float32(PNG_SCALE)
+
+
 def encode_png_mm(data: NDArray[np.floating]) -> bytes:
     """A 16-bit greyscale PNG of a heightmap in millimetres (clipped to 0..65.535 m)."""
     from PIL import Image
 
-    mm = np.clip(np.rint(np.asarray(data, dtype=np.float64) * PNG_SCALE), 0, 65535)
     buf = io.BytesIO()
-    Image.fromarray(mm.astype(np.uint16)).save(buf, format="PNG")
+    Image.fromarray(to_mm(data)).save(buf, format="PNG")
     return buf.getvalue()
 
 
@@ -432,7 +443,7 @@ def decode_png_mm(raw: bytes, expect: tuple[int, int] | None = None) -> NDArray[
         zlib.error,
     ) as e:
         raise HeightmapDecodeError("bad_png", f"unreadable PNG: {e}") from None
-    return _check_array(arr.astype(np.float32) / np.float32(PNG_SCALE))
+    return _check_array(from_mm(arr))
 
 
 def encode_mask(valid: NDArray[np.bool_]) -> MaskPayload:
@@ -540,8 +551,7 @@ def raw_act_request(
     if dtype == "float32":
         raw = np.ascontiguousarray(arr, dtype="<f4").tobytes()
     else:
-        mm = np.clip(np.rint(np.asarray(arr, dtype=np.float64) * PNG_SCALE), 0, 65535)
-        raw = np.ascontiguousarray(mm, dtype="<u2").tobytes()
+        raw = np.ascontiguousarray(to_mm(arr), dtype="<u2").tobytes()
     h, w = arr.shape
     headers = {
         "Content-Type": RAW_MEDIA,

@@ -84,6 +84,15 @@ class Lattice:
         """Total number of actions."""
         return len(self.effectors) * self.n_poses
 
+    @property
+    def step(self) -> float:
+        """Distance between neighbouring positions of one orientation's grid (0 with one
+        position): the nearest other position to the first."""
+        pos = self.positions[0]
+        d = np.linalg.norm(pos[1:] - pos[0], axis=1)
+        d = d[d > 1e-12]
+        return float(d.min()) if d.size else 0.0
+
     @classmethod
     def grid(
         cls,

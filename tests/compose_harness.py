@@ -338,6 +338,22 @@ def compose_stack(
         print("timings (s):", json.dumps(timings.marks))
 
 
+def workers_heard(stack: Services) -> tuple[set[str], dict[str, Any], int, str]:
+    """Wait until the learner has acked every running worker and updated: the workers'
+    hostnames, the learner's control then, the episodes it accepted and its learner.csv."""
+    hosts = {stack.inspect(c)["Config"]["Hostname"] for c in stack.containers("worker")}
+
+    def heard() -> dict[str, Any] | None:
+        c = stack.control()
+        ids = {w.rsplit("-", 1)[0] for w in c.get("acks", {})}
+        return c if hosts <= ids and c.get("updates", 0) > 0 else None
+
+    c = wait_for("episodes from all three workers", heard, 300, 3)
+    csv = run(["docker", "exec", stack.containers("learner")[0], "cat", f"{OUT}/learner.csv"])
+    rows = [ln.split(",") for ln in csv.strip().splitlines()]
+    return hosts, c, int(rows[-1][rows[0].index("accepted")]), csv
+
+
 class Poller:
     """POST /v1/act every 0.2 s in a thread; counts failures and the versions seen."""
 

@@ -20,12 +20,10 @@ from __future__ import annotations
 import os
 import signal
 from collections.abc import Iterator
-from typing import Any
 
 import httpx
 import pytest
 from compose_harness import (
-    OUT,
     EngineUnavailable,
     Poller,
     Stack,
@@ -36,6 +34,7 @@ from compose_harness import (
     run,
     short_learner,
     wait_for,
+    workers_heard,
 )
 from conftest import live_only
 
@@ -79,18 +78,8 @@ def poller(stack: Stack) -> Iterator[Poller]:
 
 
 def test_the_learner_accepts_episodes_from_three_workers(stack: Stack, poller: Poller) -> None:
-    hosts = {stack.inspect(c)["Config"]["Hostname"] for c in stack.containers("worker")}
+    hosts, c, accepted, csv = workers_heard(stack)
     assert len(hosts) == WORKERS
-
-    def heard() -> dict[str, Any] | None:
-        c = stack.control()
-        ids = {w.rsplit("-", 1)[0] for w in c.get("acks", {})}
-        return c if hosts <= ids and c.get("updates", 0) > 0 else None
-
-    c = wait_for("episodes from all three workers", heard, 300, 3)
-    csv = run(["docker", "exec", stack.containers("learner")[0], "cat", f"{OUT}/learner.csv"])
-    rows = [ln.split(",") for ln in csv.strip().splitlines()]
-    accepted = int(rows[-1][rows[0].index("accepted")])
     assert accepted > 0, csv[-500:]
     stack.timings.mark(f"3 workers heard (updates {c['updates']}, accepted {accepted})")
 

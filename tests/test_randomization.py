@@ -19,10 +19,9 @@ from workers.train import open_task, play_episode, start
 
 
 def test_the_axes_become_task_options_and_the_defaults_none() -> None:
-    assert Randomization().task_options() == {} and Randomization().axes == []
+    assert Randomization().task_options() == {}
     dr = Randomization(distractors=2, size_jitter=0.15)
     assert dr.task_options() == {"distractors": 2, "size_jitter": 0.15}
-    assert dr.axes == ["distractors", "size_jitter"]
 
 
 def test_a_recipe_setting_or_flag_turns_an_axis_on_with_its_source() -> None:

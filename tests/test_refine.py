@@ -22,7 +22,7 @@ from shared.lattice import Action, index_to_action
 from shared.learning.checkpoint import load_model
 from shared.learning.configs import RefineConfig
 from shared.learning.qmodels import StateBatch
-from shared.learning.refine import candidate_poses, lattice_spacing, refine, score_poses
+from shared.learning.refine import candidate_poses, refine, score_poses
 from shared.learning.spec import evaluator
 
 ORIGIN = centred_origin((100, 100), 0.005)
@@ -69,7 +69,7 @@ def test_the_poses_span_half_a_step_about_each_candidate(ckpt: Path) -> None:
     cfg = RefineConfig(candidates=2, offsets=3, turns=3)
     eff, xy, th = candidate_poses(lat, [7, 60], cfg)
     assert len(eff) == len(th) == 2 * 27
-    step, turn = lattice_spacing(lat), math.pi / lat.n_orientations
+    step, turn = lat.step, math.pi / lat.n_orientations
     for block, idx in enumerate((7, 60)):
         a = index_to_action(lat, idx)
         rows = slice(block * 27, (block + 1) * 27)
@@ -98,7 +98,7 @@ def test_the_refined_answer_is_at_least_the_lattice_best_and_near_a_top_action(
         assert found.index in q.topk(3).indices.tolist()
         a = index_to_action(model.lattice, found.index)
         assert found.action.effector == a.effector
-        assert abs(found.action.x - a.x) <= lattice_spacing(model.lattice) / 2 + 1e-9
+        assert abs(found.action.x - a.x) <= model.lattice.step / 2 + 1e-9
         assert abs(found.action.theta - a.theta) <= math.pi / model.lattice.n_orientations / 2
         # Its value is Q' of the patch at that pose.
         again = score_poses(

@@ -26,18 +26,17 @@ from typing import Any
 
 import pytest
 from compose_harness import (
-    OUT,
     ROLES,
     EngineUnavailable,
     Poller,
     SwarmStack,
     compose_file,
     docker_engine,
-    run,
     short_learner,
     swarm_mode,
     swarm_stack,
     wait_for,
+    workers_heard,
 )
 from conftest import live_only
 
@@ -112,18 +111,8 @@ def test_services_are_placed_by_their_constraints_with_swarm_secrets(
 
 def test_the_learner_accepts_episodes_from_three_workers(stack: SwarmStack, poller: Poller) -> None:
     wait_for("three running worker tasks", lambda: len(stack.containers("worker")) == WORKERS, 300)
-    hosts = {stack.inspect(c)["Config"]["Hostname"] for c in stack.containers("worker")}
+    hosts, c, accepted, csv = workers_heard(stack)
     assert len(hosts) == WORKERS
-
-    def heard() -> dict[str, Any] | None:
-        c = stack.control()
-        ids = {w.rsplit("-", 1)[0] for w in c.get("acks", {})}
-        return c if hosts <= ids and c.get("updates", 0) > 0 else None
-
-    c = wait_for("episodes from all three workers", heard, 300, 3)
-    csv = run(["docker", "exec", stack.containers("learner")[0], "cat", f"{OUT}/learner.csv"])
-    rows = [ln.split(",") for ln in csv.strip().splitlines()]
-    accepted = int(rows[-1][rows[0].index("accepted")])
     assert accepted > 0, csv[-500:]
     stack.timings.mark(f"3 workers heard (updates {c['updates']}, accepted {accepted})")
 

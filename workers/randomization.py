@@ -44,8 +44,3 @@ class Randomization:
         if self.size_jitter:
             out["size_jitter"] = self.size_jitter
         return out
-
-    @property
-    def axes(self) -> list[str]:
-        """Names of the axes turned on, for tables."""
-        return sorted(self.task_options())

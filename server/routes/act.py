@@ -40,7 +40,6 @@ from server.scoring import ActInput, ServedModel
 from server.state_token import StateTokenCodec
 from shared.api import (
     MAX_SIDE,
-    PNG_SCALE,
     RAW_ITEM_BYTES,
     RAW_MEDIA,
     RAW_PREFIX,
@@ -54,6 +53,7 @@ from shared.api import (
     decode_mask_upload,
     decode_npy,
     decode_png_mm,
+    from_mm,
 )
 from shared.cleaning import clean_heightmap
 
@@ -147,8 +147,7 @@ class RawAct(NamedTuple):
         """The heightmap (finite float32 metres) and fields; ApiError ``non_finite``."""
         h, w = self.shape
         if self.dtype == "uint16":
-            mm = np.frombuffer(self.body, dtype="<u2").reshape(h, w)
-            image = mm.astype(np.float32) / np.float32(PNG_SCALE)
+            image = from_mm(np.frombuffer(self.body, dtype="<u2").reshape(h, w))
         else:
             image = np.frombuffer(self.body, dtype="<f4").reshape(h, w).astype(np.float32)
             if not np.isfinite(image).all():

@@ -58,15 +58,6 @@ def deictic_of(model: object) -> DeicticQ | None:
     return None
 
 
-def lattice_spacing(lattice: Lattice) -> float:
-    """Distance between neighbouring positions of one orientation's grid (0: one position)."""
-    pos = lattice.positions[0]
-    if len(pos) < 2:
-        return 0.0
-    d = np.linalg.norm(pos[1:] - pos[0], axis=1)
-    return float(d[d > 1e-12].min()) if (d > 1e-12).any() else 0.0
-
-
 def _span(n: int, half: float) -> np.ndarray:
     return np.linspace(-half, half, n) if n > 1 else np.zeros(1)
 
@@ -77,7 +68,7 @@ def candidate_poses(
     """(effector index (N,), xy (N, 2), theta (N,)) of the poses searched about each
     lattice action in ``indices``, candidate-major; each candidate's own pose is its
     block's centre."""
-    half_step = lattice_spacing(lattice) / 2
+    half_step = lattice.step / 2
     half_turn = math.pi / lattice.n_orientations / 2
     d = _span(cfg.offsets, half_step)
     dx, dy, dt = np.meshgrid(d, d, _span(cfg.turns, half_turn), indexing="ij")

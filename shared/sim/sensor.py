@@ -182,18 +182,14 @@ DARK_EXTENT = 1.0
 def draw_episode(sensor: Sensor | None, rng: np.random.Generator) -> SensorEpisode:
     """One episode's calibration error and dark surfaces, from ``rng``."""
     if isinstance(sensor, Miscalibration):
-        t, w = (_unit(rng) for _ in range(2))
-        error = Pose3(
-            rotvec_to_matrix(w * math.radians(sensor.rotation_deg)),
-            t * sensor.translation_mm / 1000.0,
-        )
+        t, w = _exact_error(rng, sensor.translation_mm, sensor.rotation_deg)
+        error = Pose3(rotvec_to_matrix(w), t)
         return replace(SensorEpisode.exact(), camera_from_believed=error,
                        focal_scale=1.0 + sensor.intrinsic_scale)  # fmt: skip
     if not isinstance(sensor, StereoSensor):
         return SensorEpisode.exact()
     if sensor.extrinsic_exact:
-        t = _unit(rng) * sensor.extrinsic_mm / 1000.0
-        w = _unit(rng) * math.radians(sensor.extrinsic_deg)
+        t, w = _exact_error(rng, sensor.extrinsic_mm, sensor.extrinsic_deg)
     else:
         t = rng.normal(0.0, sensor.extrinsic_mm / 1000.0, 3)
         w = rng.normal(0.0, math.radians(sensor.extrinsic_deg), 3)
@@ -209,6 +205,15 @@ def _unit(rng: np.random.Generator) -> NDArray[np.float64]:
     """A direction drawn uniformly on the unit sphere."""
     v = rng.normal(size=3)
     return np.asarray(v / np.linalg.norm(v), dtype=np.float64)
+
+
+def _exact_error(
+    rng: np.random.Generator, mm: float, deg: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A hand-eye error of exactly ``mm`` and ``deg``: (translation in metres, rotation
+    vector in radians), each along a direction drawn uniformly on the sphere."""
+    t = _unit(rng) * mm / 1000.0
+    return t, _unit(rng) * math.radians(deg)
 
 
 def shadow(depth: NDArray[np.floating], fx: float, offset: float) -> NDArray[np.bool_]:

@@ -230,8 +230,7 @@ class SimTask:
             self.lattice = Lattice.rotated_grid(n, n, step, n_orientations=cfg.orientations)
         else:
             self.lattice = Lattice.grid(n, n, step, n_orientations=cfg.orientations)
-        pos = self.lattice.positions[0]
-        self.lattice_step = float(np.linalg.norm(pos[1] - pos[0])) if len(pos) > 1 else 0.0
+        self.lattice_step = self.lattice.step
         """Distance between neighbouring lattice positions."""
         self.footprint = Footprint(jaws=cfg.gripper.jaws)
         self.objects: list[int] = []
