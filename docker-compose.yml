@@ -20,7 +20,7 @@
 # policy server on labelled nodes, and the secrets become swarm secrets. `build` and
 # `restart` are compose's; swarm skips them. depends_on is a plain list because swarm's file format
 # has no conditions (and swarm no order): the learner and workers keep trying to
-# connect until the router answers (workers/transport.py).
+# connect until the router answers (shared/transport.py).
 #   docker stack deploy --resolve-image never -c docker-compose.yml deictic
 #   docker service scale deictic_worker=8
 x-build: &build

@@ -29,7 +29,7 @@ from typing import Any, cast
 from robot_client.calibration import Calibration, load_calibration
 from robot_client.loop import CellEnvironment, LoopConfig, run_loop
 from robot_client.sim_backend import make_sim_cell
-from shared.api import ActionChoice, ActResponse, Effector
+from shared.api import ActionChoice, ActResponse, Effector, OutcomeReport
 from shared.footprint import held_below, pick_height, place_height
 from shared.heightmap import Heightmap
 from shared.tables import write_csv
@@ -46,8 +46,17 @@ class OracleServer:
         self.task = task
         self.held_below = 0.0
 
+    def report_outcome(self, outcome: OutcomeReport) -> None:
+        return None  # no canary here
+
     def act(
-        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+        self,
+        hm: Heightmap,
+        holding: bool,
+        state_token: str | None,
+        top_k: int = 1,
+        *,
+        outcome: OutcomeReport | None = None,
     ) -> ActResponse:
         a, fp = self.task.oracle(), self.task.footprint
         if a.effector == "pick":
@@ -67,7 +76,7 @@ class OracleServer:
         )
         return ActResponse(
             **best.model_dump(exclude={"state_token"}),
-            policy_version="oracle",
+            policy_version="0000000000000000",  # a digest-shaped name: the oracle
             state_token="o",
             top_k=[best],
         )

@@ -51,7 +51,7 @@ ARMS = ("shm-kills", "shm-steady", "shm-arena2", "shm-graceful", "kills")
 
 
 def _session(a: argparse.Namespace) -> Any:
-    from workers.transport import TransportConfig, open_session
+    from shared.transport import TransportConfig, open_session
 
     connect = (f"tcp/127.0.0.1:{a.port}",)
     return open_session(TransportConfig(mode="client", connect=connect, shared_memory=a.shm))

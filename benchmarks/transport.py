@@ -32,11 +32,11 @@ from shared.learning.configs import DQNConfig
 from shared.learning.replay import Transitions
 from shared.net import free_port
 from shared.tables import write_csv
+from shared.transport import Keys, TransportConfig, open_session
+from shared.wire import TransitionsMeta, encode_transitions
 from workers.config import TrainConfig
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig
-from workers.transport import Keys, TransportConfig, open_session
-from workers.wire import TransitionsMeta, encode_transitions
 
 RUN = "bench"
 STEPS = 10

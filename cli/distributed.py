@@ -101,17 +101,25 @@ def add_security(p: argparse.ArgumentParser, router: bool) -> None:
             action="append",
             help="as the router: a user who may publish weights/control (default: learner)",
         )
+        g.add_argument(
+            "--cell-user",
+            action="append",
+            help="as the router: a robot cell's user, who may publish cell episodes and "
+            "nothing else (default: cell; docs/flywheel.md)",
+        )
 
 
 def security_from(a: argparse.Namespace) -> Any:
-    from workers.transport import Security
+    from shared.transport import Security
 
     learners = getattr(a, "learner_user", None)
+    cells = getattr(a, "cell_user", None)
     return Security(
         user=a.user,
         password_file=a.password_file,
         users_file=getattr(a, "users_file", None),
         learners=tuple(learners) if learners else ("learner",),
+        cells=tuple(cells) if cells else ("cell",),
         tls_ca=a.tls_ca,
         tls_cert=a.tls_cert,
         tls_key=a.tls_key,
@@ -148,6 +156,9 @@ def add_learner_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-tensorboard", action="store_true", help="skip TensorBoard scalars")
     p.add_argument("--publish-to", help="policy server URL to push each checkpoint to")
     p.add_argument("--publish-token-file", type=Path, help="file holding that server's token")
+    from workers.config import FlywheelConfig
+
+    add_config_flags(p, FlywheelConfig)  # --cell-fraction, --push-every-cells, --gate-*
     add_security(p, router=True)
 
 
@@ -178,9 +189,9 @@ def _rate(a: argparse.Namespace, cfg: TrainConfig) -> Any:
 @usage_errors
 def cmd_train_workers(a: argparse.Namespace, cfg: TrainConfig) -> int:
     """``deictic train --workers N``: learner, loopback router and N worker processes."""
+    from shared.transport import TransportConfig
     from workers.config import LearnerConfig
     from workers.launch import LaunchConfig, launch
-    from workers.transport import TransportConfig
 
     lcfg = LearnerConfig(
         train=cfg,
@@ -216,9 +227,9 @@ def _publisher(
 def cmd_learner(a: argparse.Namespace) -> int:
     """``deictic learner``: the learner as a service for workers on other hosts."""
     cfg = train_config(a)
+    from shared.transport import TransportConfig
     from workers.config import LearnerConfig
     from workers.learner import run_learner
-    from workers.transport import TransportConfig
 
     security = security_from(a)
     if a.connect:
@@ -234,6 +245,12 @@ def cmd_learner(a: argparse.Namespace) -> int:
             mode="router", listen=listen, security=security, shared_memory=a.shared_memory
         )
         warn_if_open(transport)
+    from shared.settings import own_flags
+    from workers.config import FlywheelConfig
+
+    flywheel = FlywheelConfig(**{s.name: getattr(a, s.name) for s in own_flags(FlywheelConfig)})
+    if flywheel.gate_episodes and a.publish_to is None:
+        raise ValueError("--gate-episodes gates the pushes of --publish-to: give both")
     lcfg = LearnerConfig(
         train=cfg,
         transport=transport,
@@ -243,6 +260,7 @@ def cmd_learner(a: argparse.Namespace) -> int:
         rate=_rate(a, cfg),
         tensorboard=not a.no_tensorboard,
         publish=_publisher(a.publish_to, a.publish_token_file),
+        flywheel=flywheel,
     )
     res = run_learner(lcfg)
     print(json.dumps(res.summary()))
@@ -252,9 +270,9 @@ def cmd_learner(a: argparse.Namespace) -> int:
 @usage_errors
 def cmd_worker(a: argparse.Namespace) -> int:
     """``deictic worker``: act for a learner until it says stop."""
+    from shared.transport import Keys, TransportConfig
     from workers.actor import run_actor
     from workers.config import ActorConfig
-    from workers.transport import Keys, TransportConfig
 
     transport = TransportConfig(
         mode="client",

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cli.options import UsageError, add_axis_options, release_options, split_name
+from shared.sim.gaps import GAPS
 from shared.sim.sensor import SENSORS
 from shared.tasks import TASKS
 
@@ -67,6 +68,13 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         help="sim: the wrist camera's depth sensor model and per-episode calibration error "
         "(docs/sensor.md, docs/robustness.md; default none: true depth)",
     )
+    r.add_argument(
+        "--gap",
+        choices=tuple(GAPS),
+        default="none",
+        help="sim: a named way the twin differs from the training simulator, the same "
+        "every episode (shared/sim/gaps.py; default none)",
+    )
     r.add_argument("--episodes", type=int, default=1)
     r.add_argument("--max-steps", type=int, help="steps per episode (default: the task's, or 10)")
     r.add_argument("--seed", type=int, default=0, help="episode i resets the sim with seed + i")
@@ -81,6 +89,36 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
         help="write steps.csv, episodes.csv and each step's picture (heightmap and pose) here",
     )
     r.add_argument("--gif", action="store_true", help="also write one GIF per episode under --out")
+    pub = r.add_argument_group("the cell as an actor (docs/flywheel.md)")
+    pub.add_argument(
+        "--publish",
+        metavar="ENDPOINT",
+        action="append",
+        help="publish every episode to the learner behind this Zenoh endpoint, e.g. "
+        "tls/router:7447 (repeatable); spooled to disk until acknowledged",
+    )
+    pub.add_argument("--run", default="default", help="the learner's run name (its keys)")
+    pub.add_argument("--cell-id", default="cell", help="this cell's stream at the learner")
+    pub.add_argument(
+        "--spool",
+        type=Path,
+        help="the cell's spool directory, kept across runs (default: ~/.deictic/spool/<cell-id>)",
+    )
+    pub.add_argument(
+        "--label",
+        choices=("sim", "ask"),
+        help="where rewards come from: the twin's own check (sim, the default on "
+        "--backend sim) or an operator's keypress after each step (ask, the default on ur)",
+    )
+    pub.add_argument(
+        "--drain-timeout",
+        type=float,
+        default=30.0,
+        help="seconds to wait at the end for the learner to acknowledge what is spooled",
+    )
+    from cli.distributed import add_security
+
+    add_security(r, router=False)
     return r
 
 
@@ -131,6 +169,7 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         cal = SIM_CALIBRATION
     if not cal.is_file():
         raise UsageError(f"no such file: {cal}")
+    publish = _publish_config(a)
     return RobotRunConfig(
         a.server,
         a.backend,
@@ -145,6 +184,43 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         cal,
         a.out,
         gif=a.gif,
+        gap=a.gap,
+        publish=publish,
+    )
+
+
+def _publish_config(a: argparse.Namespace) -> Any:
+    """``--publish``'s settings, checked (None without it)."""
+    if not a.publish:
+        for flag in ("spool", "label"):
+            if getattr(a, flag) is not None:
+                raise UsageError(f"--{flag} is a setting of --publish")
+        return None
+    from cli.distributed import security_from
+    from robot_client.publish import PublishConfig
+    from shared.transport import Keys
+
+    label = a.label or ("sim" if a.backend == "sim" else "ask")
+    if label == "sim" and a.backend != "sim":
+        raise UsageError("--label sim is the twin's own check: --backend sim only")
+    if label == "ask" and a.backend == "sim":
+        raise UsageError("the twin judges its own episodes: --label sim with --backend sim")
+    try:
+        Keys(a.run).cell(a.cell_id)
+        security = security_from(a)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if a.drain_timeout < 0:
+        raise UsageError(f"--drain-timeout must be >= 0, got {a.drain_timeout}")
+    spool = a.spool or Path.home() / ".deictic" / "spool" / a.cell_id
+    return PublishConfig(
+        connect=tuple(a.publish),
+        spool=spool,
+        run=a.run,
+        cell_id=a.cell_id,
+        label="sim" if label == "sim" else "operator",
+        security=security,
+        drain_timeout_s=a.drain_timeout,
     )
 
 
@@ -183,5 +259,7 @@ def run_robot(a: argparse.Namespace) -> int:
         return EXIT_STOPPED
     if cfg.out is not None:
         write_outputs(cfg.out, result)
-    print(json.dumps({"task": cfg.task, "backend": cfg.backend, **result.summary()}))
+    print(
+        json.dumps({"task": cfg.task, "backend": cfg.backend, "gap": cfg.gap, **result.summary()})
+    )
     return 0

@@ -2,11 +2,11 @@
 
 For hosts and tests that cannot pull the official ``eclipse/zenoh`` image
 (``compose/router-local.yml`` swaps it in, docs/deploy.md). It is a Zenoh session
-in router mode (:class:`workers.transport.TransportConfig`): scouting off,
+in router mode (:class:`shared.transport.TransportConfig`): scouting off,
 endpoints retried for ever, and the same security flags as ``deictic learner``:
 ``--zenoh-config`` reads zenohd's JSON5 (compose/zenoh-router.json5: TLS,
 usrpwd, access control) and the flags go on top; ``--users-file`` alone builds
-the access control of :func:`workers.transport.access_control`. It routes until
+the access control of :func:`shared.transport.access_control`. It routes until
 SIGTERM or SIGINT.
 """
 
@@ -42,7 +42,7 @@ def add_router_parser(sub: Any) -> argparse.ArgumentParser:
 @usage_errors
 def cmd_router(a: argparse.Namespace) -> int:
     """Open the router session and keep it until told to stop."""
-    from workers.transport import TransportConfig, open_session
+    from shared.transport import TransportConfig, open_session
 
     transport = TransportConfig(
         mode="router",

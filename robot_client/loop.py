@@ -45,17 +45,18 @@ no decision needs.
 from __future__ import annotations
 
 import math
+import secrets
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 from robot_client.calibration import Calibration
 from robot_client.camera import DepthCamera, clip_depth
 from robot_client.cell import CellRobot
 from shared.abstraction import AbstractState, HistoryTracker
-from shared.api import MAX_TOP_K, ActionChoice, ActResponse
-from shared.episode import Decision, Step, run_episode
+from shared.api import MAX_TOP_K, ActionChoice, ActResponse, LabelSource, OutcomeReport
+from shared.episode import Decision, Observer, Step, run_episode
 from shared.heightmap import Heightmap
 from shared.lattice import Action
 from shared.primitives import PrimitiveConfig, carry_angle, pick, place, waypoints
@@ -88,8 +89,16 @@ class PolicyServer(Protocol):
     """The policy server, as the loop sees it (``ApiClient``)."""
 
     def act(
-        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+        self,
+        hm: Heightmap,
+        holding: bool,
+        state_token: str | None,
+        top_k: int = 1,
+        *,
+        outcome: OutcomeReport | None = None,
     ) -> ActResponse: ...
+
+    def report_outcome(self, outcome: OutcomeReport) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -101,6 +110,11 @@ class LoopConfig:
     """Episode i resets the scene with seed + i."""
     top_k: int = MAX_TOP_K
     """Ranked actions to ask for; the best one the cell can execute is executed."""
+    run_id: str = ""
+    """Names this run's episodes in the outcomes reported to the server's canary
+    (episode i is ``<run_id>-<i>``); '': a fresh random id."""
+    label_source: LabelSource = "judge"
+    """Who judges the episodes the outcomes report: the cell's check or an operator."""
 
 
 @dataclass(frozen=True)
@@ -150,6 +164,8 @@ class LoopResult:
     episodes: list[EpisodeRecord] = field(default_factory=list)
     steps: list[StepRecord] = field(default_factory=list)
     wall_s: float = 0.0
+    publish: dict[str, object] | None = None
+    """With ``--publish``: episodes submitted and those not yet acknowledged at the end."""
 
     @property
     def success_rate(self) -> float:
@@ -163,6 +179,7 @@ class LoopResult:
             "mean_steps": sum(e.steps for e in self.episodes) / max(1, n),
             "policy_versions": sorted({s.policy_version for s in self.steps}),
             "wall_s": round(self.wall_s, 2),
+            **({} if self.publish is None else {"publish": self.publish}),
         }
 
 
@@ -374,19 +391,35 @@ class RemotePolicy:
         server: PolicyServer,
         top_k: int = MAX_TOP_K,
         can_execute: Executable | None = None,
+        label_source: LabelSource = "judge",
     ) -> None:
         self.server = server
         self.top_k = top_k
         self.can_execute = can_execute
+        self.label_source: LabelSource = label_source
+        self.episode_id = ""
+        """The id the current episode's outcome is reported under (set by the loop)."""
+        self.outcome: OutcomeReport | None = None
+        """How the last episode ended, not yet delivered to the server: it goes with the
+        next request (the canary's live record), or by :meth:`flush_outcome`."""
         self._token: str | None = None
 
     def begin(self, observation: Observation) -> None:
         self._token = None
 
+    def flush_outcome(self) -> None:
+        """Deliver a pending outcome on its own (the run's last episode)."""
+        if self.outcome is not None:
+            self.server.report_outcome(self.outcome)
+            self.outcome = None
+
     def select(self, observation: Observation, state: AbstractState) -> Decision:
         holding = observation.hand > 0.5
         t0 = time.perf_counter()
-        answer = self.server.act(observation.heightmap, holding, self._token, self.top_k)
+        answer = self.server.act(
+            observation.heightmap, holding, self._token, self.top_k, outcome=self.outcome
+        )
+        self.outcome = None
         act_s = time.perf_counter() - t0
         rank, c = fitting_choice(answer, holding, self.can_execute)
         return Decision(
@@ -399,6 +432,13 @@ class RemotePolicy:
     def after(self, step: Step) -> None:
         if step.result.info["executed"]:
             self._token = step.decision.info["choice"].state_token
+        if step.done and self.episode_id:
+            self.outcome = OutcomeReport(
+                episode=self.episode_id,
+                policy_version=step.decision.info["answer"].policy_version,
+                success=bool(step.result.info["success"]),
+                label_source=self.label_source,
+            )
 
 
 @dataclass
@@ -447,16 +487,24 @@ def run_loop(
     server: PolicyServer,
     cfg: LoopConfig,
     on_step: OnStep | None = None,
+    observers: Sequence[Observer] = (),
+    tracker: HistoryTracker | None = None,
 ) -> LoopResult:
-    """Run ``cfg.episodes`` episodes of the policy ``server`` at the cell ``env``."""
-    policy = RemotePolicy(server, cfg.top_k, env.can_execute)
-    # The server keeps f_k(s) in its state token; locally only the gripper state
-    # (k = 1) is tracked, which needs no patch.
-    tracker = HistoryTracker(k=1, crop_size=1)
+    """Run ``cfg.episodes`` episodes of the policy ``server`` at the cell ``env``;
+    ``observers`` see every step too (the cell publisher), with the abstract state of
+    ``tracker`` (default: the gripper state only)."""
+    policy = RemotePolicy(server, cfg.top_k, env.can_execute, cfg.label_source)
+    run_id = cfg.run_id or secrets.token_hex(6)
+    # The server keeps f_k(s) in its state token; locally the gripper state (k = 1)
+    # is enough, unless an observer publishes the held patch of a k = 2 model.
+    tracker = tracker or HistoryTracker(k=1, crop_size=1)
     out = LoopResult()
     t0 = time.perf_counter()
     for i in range(cfg.episodes):
         seed = cfg.seed + i
-        run_episode(env, policy, tracker, [StepLog(out, i, seed, on_step)], seed=seed)
+        watch = [StepLog(out, i, seed, on_step), *observers]
+        policy.episode_id = f"{run_id}-{i}"
+        run_episode(env, policy, tracker, watch, seed=seed)
+    policy.flush_outcome()
     out.wall_s = time.perf_counter() - t0
     return out

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
 
     from robot_client.calibration import Calibration
     from robot_client.loop import LoopResult, StepRecord
+    from robot_client.publish import CellPublisher, PublishConfig
     from shared.api import ActResponse
     from shared.heightmap import Heightmap
 
@@ -44,6 +45,11 @@ class RobotRunConfig:
     out: Path | None
     gif: bool = False
     """Write one GIF per episode under ``out`` (with the step pictures)."""
+    gap: str = "none"
+    """The twin's ``shared.sim.gaps`` condition (``--backend sim`` only; ``none``: the
+    twin as the policy trained)."""
+    publish: PublishConfig | None = None
+    """Publish every episode to a learner (``--publish``: the cell as an actor)."""
 
 
 class OperatorEpisodes:
@@ -71,6 +77,28 @@ def write_outputs(out: Path, result: LoopResult) -> None:
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "steps.csv", result.steps)
     write_csv(out / "episodes.csv", result.episodes)
+
+
+def write_cell(out: Path, cfg: RobotRunConfig, task_options: dict[str, object]) -> None:
+    """``cell.json``: the simulated cell a run played: its task, the task options it
+    resolved (the served policy's, then the command line's), and its gap with every
+    setting the gap changes (``shared.sim.gaps``)."""
+    import json
+    from dataclasses import asdict
+
+    from shared.sim.gaps import gap_named
+
+    record = {
+        "task": cfg.task,
+        "backend": cfg.backend,
+        "task_options": task_options,
+        "gap": cfg.gap,
+        "gap_settings": asdict(gap_named(cfg.gap)),
+        "seed": cfg.seed,
+        "episodes": cfg.episodes,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "cell.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
 
 
 class StepPictures:
@@ -138,8 +166,15 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
     from robot_client.loop import CellEnvironment, LoopConfig, run_loop
     from shared.api_client import ApiClient, ApiClientConfig
 
+    if cfg.backend != "sim" and cfg.gap != "none":
+        from shared.tasks import TaskConfigError
+
+        raise TaskConfigError(f"--gap {cfg.gap} is a condition of the twin (--backend sim)")
     policy = ApiClient(ApiClientConfig(cfg.server))
     on_step = StepPictures(cfg.out, cfg.gif) if cfg.out is not None else None
+    publisher = _cell_publisher(cfg, policy)
+    observers = () if publisher is None else (publisher,)
+    tracker = None if publisher is None else publisher.tracker()
     try:
         if cfg.backend == "sim":
             from robot_client.sim_backend import make_sim_cell
@@ -149,11 +184,15 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
             # objects spawn); the command line overrides single options.
             options = dict(served.task_options) if served.task == cfg.task else {}
             options.update(cfg.task_options)
-            cell = make_sim_cell(cfg.task, cal, **options)
+            cell = make_sim_cell(cfg.task, cal, cfg.gap, **options)
+            if cfg.out is not None:
+                write_cell(cfg.out, cfg, options)
             try:
                 max_steps = cfg.max_steps or cell.episodes.task.max_steps
                 env = CellEnvironment(cell.robot, cell.camera, cal, cell.episodes, max_steps)
-                result = run_loop(env, policy, LoopConfig(cfg.episodes, cfg.seed), on_step)
+                result = run_loop(
+                    env, policy, LoopConfig(cfg.episodes, cfg.seed), on_step, observers, tracker
+                )
             finally:
                 cell.close()
         else:
@@ -173,11 +212,26 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
             judge = OperatorEpisodes(sys.stdin, sys.stderr)
             try:
                 env = CellEnvironment(robot, camera, cal, judge, cfg.max_steps or 10)
-                result = run_loop(env, policy, LoopConfig(cfg.episodes, cfg.seed), on_step)
+                loop = LoopConfig(cfg.episodes, cfg.seed, label_source="operator")
+                result = run_loop(env, policy, loop, on_step, observers, tracker)
             finally:
                 realsense.stop()
     finally:
         policy.close()
         if on_step is not None:
             on_step.close()
+        if publisher is not None:
+            published = publisher.close()
+    if publisher is not None:
+        result.publish = published
     return result
+
+
+def _cell_publisher(cfg: RobotRunConfig, policy: Any) -> CellPublisher | None:
+    """The run's publisher (``--publish``), for the served model's k and patch."""
+    if cfg.publish is None:
+        return None
+    from robot_client.publish import CellPublisher
+
+    served = policy.policy()
+    return CellPublisher(cfg.publish, served.k, served.crop_size)

@@ -38,6 +38,8 @@ from robot_client.safety import MotionAborted
 from shared.camera import Intrinsics, Pose3
 
 if TYPE_CHECKING:
+    from shared.sim.gaps import Gap
+    from shared.sim.sensor import SensorEpisode
     from shared.sim.ur5 import UR5Twin
     from shared.tasks.sim_task import SimTask
 
@@ -125,7 +127,9 @@ class SimWristCamera:
     With ``task`` given, its sensor model (``SimTaskConfig.sensor``) reads each view,
     and the episode's calibration error moves the true camera off the calibrated one
     (``shared.sim.sensor.true_camera``): the loop still places the views where the
-    calibration says, as a miscalibrated cell would.
+    calibration says, as a miscalibrated cell would. ``mount_error`` (a ``--gap``'s,
+    ``shared.sim.gaps``) moves the camera's mount itself off ``flange_from_camera``, the
+    same way in every episode: a persistent hand-eye calibration error.
     """
 
     def __init__(
@@ -134,17 +138,25 @@ class SimWristCamera:
         intrinsics: Intrinsics,
         flange_from_camera: Mat,
         task: SimTask | None = None,
+        mount_error: SensorEpisode | None = None,
     ) -> None:
         self.twin = twin
         self.intrinsics = intrinsics
         self.flange_from_camera = flange_from_camera
+        """The mount the calibration gives; the camera is there unless ``mount_error``."""
         self.task = task
+        self.mount_error = mount_error
 
     def pose(self) -> Pose3:
         """world_from_camera where the camera truly is now."""
         m = self.twin.flange_matrix(self.twin.joints()) @ self.flange_from_camera
         u, _, vt = np.linalg.svd(m[:3, :3])
-        return Pose3(u @ vt, m[:3, 3])
+        pose = Pose3(u @ vt, m[:3, 3])
+        if self.mount_error is None:
+            return pose
+        from shared.sim.sensor import true_camera
+
+        return true_camera(pose, self.intrinsics, self.mount_error)[0]
 
     def capture(self) -> NDArray[np.float32]:
         from shared.sim.camera import render_view
@@ -163,13 +175,19 @@ class SimWristCamera:
 
 
 class SimEpisodes:
-    """Scene resets and success judgement from the simulated task's ground truth."""
+    """Scene resets and success judgement from the simulated task's ground truth; a
+    ``gap`` (``shared.sim.gaps``) gives every movable body its mass and friction at
+    each reset."""
 
-    def __init__(self, task: SimTask) -> None:
+    def __init__(self, task: SimTask, gap: Gap | None = None) -> None:
         self.task = task
+        self.gap = gap
 
     def reset(self, seed: int | None) -> None:
-        self.task.reset(seed=seed)
+        task = self.task
+        task.reset(seed=seed)
+        if self.gap is not None:
+            self.gap.apply_dynamics(task.scene.client, task.bodies)
 
     def after_step(self, executed: bool) -> StepOutcome:
         task = self.task
@@ -196,19 +214,33 @@ class SimCell:
     robot: CellRobot
     camera: SimWristCamera
     episodes: SimEpisodes
+    gap: str = "none"
+    """The ``shared.sim.gaps`` condition the twin plays."""
 
     def close(self) -> None:
         self.episodes.close()
 
 
-def make_sim_cell(task: str, calibration: Calibration, **task_options: Any) -> SimCell:
-    """The UR5 twin in ``task``'s scene, checked against ``calibration``."""
+def make_sim_cell(
+    task: str, calibration: Calibration, gap: str = "none", **task_options: Any
+) -> SimCell:
+    """The UR5 twin in ``task``'s scene, checked against ``calibration``, playing ``gap``
+    (``shared.sim.gaps``: its pads when the twin is built, its hand-eye error on the
+    camera's mount, its dynamics at each reset; TaskConfigError for an unknown one)."""
+    from shared.sim.gaps import gap_named
     from shared.tasks import TASKS, TaskConfigError, make_task
-    from shared.tasks.sim_task import SimTask
+    from shared.tasks.sim_task import SimTask, SimTaskConfig
 
     spec = TASKS.get(task)
     if spec is not None and not spec.simulated:
         raise TaskConfigError(f"{task} is not a simulated task; the sim backend needs one")
+    try:
+        played = gap_named(gap)
+    except ValueError as err:
+        raise TaskConfigError(str(err)) from None
+    if played.changes_gripper:
+        base = task_options.get("gripper", SimTaskConfig().gripper)
+        task_options = {**task_options, "gripper": played.gripper(base)}
     sim = make_task(task, robot="ur5", **task_options)
     assert isinstance(sim, SimTask) and sim.arm is not None
     try:
@@ -225,13 +257,14 @@ def make_sim_cell(task: str, calibration: Calibration, **task_options: Any) -> S
             calibration.camera.intrinsics(),
             pose_vector_to_matrix(calibration.hand_eye.pose),
             sim,
+            played.camera_error() if played.changes_camera else None,
         )
         # The twin's 2F-85-sized gripper is a ``Gripper`` as it is.
         robot = CellRobot(arm, sim.gripper, calibration)
     except Exception:
         sim.close()
         raise
-    return SimCell(robot, camera, SimEpisodes(sim))
+    return SimCell(robot, camera, SimEpisodes(sim, played), gap)
 
 
 def _check_matches(cal: Calibration, sim: SimTask) -> None:

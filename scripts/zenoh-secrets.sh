@@ -1,7 +1,7 @@
 #!/usr/bin/env sh
 # Secrets of the compose router (docs/distributed.md, "Security"): a private CA, the
 # router's TLS certificate for the host name workers connect to, and one password each
-# for the learner and the workers, with zenohd's users file. Writes deploy/zenoh/
+# for the learner, the workers and a robot cell (docs/flywheel.md), with zenohd's users file. Writes deploy/zenoh/
 # (git-ignored); run once before `docker compose up`:
 #   scripts/zenoh-secrets.sh [ROUTER_HOST]      # default: router (the compose service)
 set -eu
@@ -19,6 +19,7 @@ openssl x509 -req -in "$dir/router.csr" -CA "$dir/ca.pem" -CAkey "$dir/ca.key" \
 rm -f "$dir/router.csr" "$dir/router.ext"
 openssl rand -hex 24 > "$dir/learner.password"
 openssl rand -hex 24 > "$dir/worker.password"
-printf 'learner:%s\nworker:%s\n' "$(cat "$dir/learner.password")" \
-  "$(cat "$dir/worker.password")" > "$dir/users.txt"
-echo "wrote $dir: ca.pem, router.pem/.key (CN=$host), learner/worker passwords, users.txt"
+openssl rand -hex 24 > "$dir/cell.password"
+printf 'learner:%s\nworker:%s\ncell:%s\n' "$(cat "$dir/learner.password")" \
+  "$(cat "$dir/worker.password")" "$(cat "$dir/cell.password")" > "$dir/users.txt"
+echo "wrote $dir: ca.pem, router.pem/.key (CN=$host), learner/worker/cell passwords, users.txt"

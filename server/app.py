@@ -25,7 +25,7 @@ from server.errors import install_error_handlers
 from server.middleware import BodyLimit, RequestMetrics
 from server.observability import Metrics
 from server.openapi import install_openapi
-from server.routes import act, health, versions
+from server.routes import act, health, outcome, versions
 from server.serving import ServerState, build_state
 from server.settings import ServerSettings
 from server.supervision import monitor
@@ -64,7 +64,7 @@ def create_app(settings: ServerSettings, state: ServerState | None = None) -> Fa
     app = FastAPI(
         title="deictic policy server", version="1", description=DESCRIPTION, lifespan=lifespan
     )
-    routers = (health.router, act.router, versions.router)
+    routers = (health.router, act.router, outcome.router, versions.router)
     install_error_handlers(app, metrics, routers)
     app.add_middleware(
         BodyLimit,

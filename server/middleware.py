@@ -38,7 +38,8 @@ class _HttpMiddleware:
 
 
 class RequestMetrics(_HttpMiddleware):
-    """Counts every answer by route template and times it; logs /v1/act and every 4xx/5xx."""
+    """Counts every answer by route template and times it (until its last byte is sent);
+    logs /v1/act and every 4xx/5xx."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         super().__init__(app)
@@ -47,18 +48,23 @@ class RequestMetrics(_HttpMiddleware):
     async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         t0 = time.perf_counter()
         status = 500
+        sent: float | None = None
 
         async def tracked(msg: Message) -> None:
-            nonlocal status
+            nonlocal status, sent
             if msg["type"] == "http.response.start":
                 status = int(msg["status"])
             await send(msg)
+            if msg["type"] == "http.response.body" and not msg.get("more_body", False):
+                sent = time.perf_counter()
 
         try:
             await self.app(scope, receive, tracked)
         finally:
             route = getattr(scope.get("route"), "path", "unmatched")
-            dt = time.perf_counter() - t0
+            # Until the answer went: work left to a background task (the canary's) is not
+            # the request's.
+            dt = (sent if sent is not None else time.perf_counter()) - t0
             self.metrics.requests.labels(
                 route=route, method=scope["method"], status=str(status)
             ).inc()

@@ -74,6 +74,19 @@ class Metrics:
             "policy",
             "outcome",
         )
+        self.outcomes = metric(
+            Counter,
+            "deictic_outcomes",
+            "episode outcome reports by policy and result (counted, duplicate, unknown_version)",
+            "policy",
+            "result",
+        )
+        self.canary_rollbacks = metric(
+            Counter,
+            "deictic_canary_rollbacks",
+            "rollbacks the canary made, by policy (server.canary)",
+            "policy",
+        )
 
         self.loop_lag = Gauge(
             "deictic_event_loop_lag_seconds",

@@ -39,7 +39,8 @@ ACT_BODY = {
                     "description": "H*W little-endian float32 metres (or uint16 mm), row major; "
                     "the fields in headers: Deictic-Shape (H,W), Deictic-Dtype, "
                     "Deictic-Pixel-Size, Deictic-Origin-X, Deictic-Origin-Y, Deictic-Holding, "
-                    "Deictic-Top-K, Deictic-State-Token (docs/server.md)",
+                    "Deictic-Top-K, Deictic-State-Token, Deictic-Outcome (the JSON of an "
+                    "OutcomeReport; docs/server.md)",
                 }
             },
         },

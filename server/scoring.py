@@ -29,7 +29,16 @@ from numpy.typing import NDArray
 from server.batching import Batcher
 from server.state_token import HandState, StateTokenCodec, contract_id
 from shared.abstraction import SUPPORTED_K, action_patch
-from shared.api import MAX_SIDE, ActionChoice, ActResponse, ApiError, PolicyInfo
+from shared.api import (
+    MAX_SIDE,
+    ActionChoice,
+    ActResponse,
+    ApiError,
+    CanaryRollback,
+    LiveRecord,
+    OutcomeReport,
+    PolicyInfo,
+)
 from shared.footprint import Footprint, held_below, pick_height, place_height
 from shared.heightmap import Heightmap
 from shared.lattice import Action, Lattice, index_to_action
@@ -70,6 +79,8 @@ class ActInput:
     holding: bool
     state_token: str | None
     top_k: int
+    outcome: OutcomeReport | None = None
+    """How the cell's previous episode ended, if the request reports it (the canary's)."""
 
 
 @dataclass(frozen=True)
@@ -123,8 +134,14 @@ class ServedModel:
         with torch.inference_mode(), self._gate:
             return self.evaluator.all_q(states)
 
-    def info(self, history: list[str]) -> PolicyInfo:
-        """``GET /v1/policy`` of this version, with the store's kept ``history``."""
+    def info(
+        self,
+        history: list[str],
+        live: list[LiveRecord] | None = None,
+        canary_rollback: CanaryRollback | None = None,
+    ) -> PolicyInfo:
+        """``GET /v1/policy`` of this version, with the store's kept ``history``, the
+        versions' ``live`` records and the canary's last rollback."""
         declared = {name: getattr(self.meta, name) for name in _DECLARED}
         lat = self.lattice
         return PolicyInfo(
@@ -143,6 +160,8 @@ class ServedModel:
             history=history,
             card=self.meta.card,
             refine=self.refine.spec() if self.refine is not None else "off",
+            live=live or [],
+            canary_rollback=canary_rollback,
         )
 
     def answer(

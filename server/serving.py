@@ -12,6 +12,12 @@ With a store directory, start-up serves what the store kept (each file
 checked against its digest and validated again; one that fails is skipped
 with a log line) and the start checkpoint only seeds an empty store.
 
+The canary (``server.canary``) rolls a new version back by itself when the
+cell's outcome reports show it worse than the one it replaced: a request counts
+its report (:meth:`ServerState.report`) and, after its answer has gone,
+:meth:`ServerState.settle` makes the rollback that is due through the same
+install path, so no request in flight fails.
+
 Several named policies may serve at once, each with its own store (versions,
 swap, rollback); a request that names none gets the default one. The default
 policy keeps the store directory's top level (the layout of a single-policy
@@ -31,13 +37,14 @@ from typing import Literal
 
 import torch
 
+from server.canary import OutcomeBook, Result
 from server.observability import Metrics
 from server.scoring import PolicyRejected, Runtime, ServedModel, load_policy
 from server.settings import ServerSettings
 from server.state_token import StateTokenCodec
 from server.store import NoPreviousVersion, PolicyStore, StoreError, VersionDir
 from server.supervision import HealthMonitor
-from shared.api import POLICY_NAME, ApiError, PolicyInfo, PolicyList
+from shared.api import POLICY_NAME, ApiError, OutcomeReport, PolicyInfo, PolicyList
 from shared.learning.device import resolve_device
 
 log = logging.getLogger("deictic.server")
@@ -110,7 +117,7 @@ class ServerState:
         for name, store in sorted(self.stores.items()):
             policy = store.current()
             if policy is not None:
-                infos[name] = policy.info(store.history())
+                infos[name] = store.info(policy)
         return PolicyList(default=self.default, policies=infos)
 
     def load(self, raw: bytes, name: str | None = None) -> ServedModel:
@@ -126,11 +133,16 @@ class ServerState:
         return load_policy(raw, serial, runtime)
 
     def install(
-        self, policy: ServedModel | None, raw: bytes | None = None, name: str | None = None
+        self,
+        policy: ServedModel | None,
+        raw: bytes | None = None,
+        name: str | None = None,
+        reason: str | None = None,
     ) -> PolicyInfo:
         """Make ``policy`` (checkpoint bytes ``raw``) serve as ``name``, or (None) its previous one.
 
-        The one way a serving policy changes; returns what serves now.
+        The one way a serving policy changes; returns what serves now. ``reason``: why the
+        canary rolls back (None: an upload, or a management call's rollback).
         NoPreviousVersion when a rollback finds nothing older kept; StoreError
         (nothing changed) when the store directory cannot be written.
         """
@@ -140,7 +152,7 @@ class ServerState:
             store = self.store_of(name)
             try:
                 if policy is None:
-                    policy, change = store.rollback(), "rolled_back"
+                    policy, change = store.rollback(reason), "rolled_back"
                 elif raw is None:
                     raise ValueError("a new policy is installed with its checkpoint bytes")
                 else:
@@ -151,10 +163,13 @@ class ServerState:
                 raise
             if store.files is not None:
                 self.health.clear("store")
-            return self._serving(name, policy, change)
+            return self._serving(name, policy, change, reason)
 
-    def _serving(self, name: str, policy: ServedModel, change: Change) -> PolicyInfo:
-        history = self.store_of(name).history()
+    def _serving(
+        self, name: str, policy: ServedModel, change: Change, reason: str | None = None
+    ) -> PolicyInfo:
+        store = self.store_of(name)
+        history = store.history()
         self.metrics.changed(name, name == self.default, change)
         self.metrics.serving(
             name, name == self.default, policy.version, policy.serial, policy.evaluation
@@ -168,9 +183,68 @@ class ServerState:
                 "evaluation": policy.evaluation,
                 "change": change,
                 "history": history,
+                **({"reason": reason} if reason is not None else {}),
             },
         )
-        return policy.info(history)
+        return store.info(policy)
+
+    def report(self, outcome: OutcomeReport, name: str | None = None) -> Result:
+        """Count an episode's outcome toward policy ``name``'s live records (once per
+        episode id); cheap, so it runs on the event loop. :meth:`settle` follows it."""
+        name = self.default if name is None else name
+        result = self.store_of(name).outcomes.report(outcome)
+        self.metrics.outcomes.labels(policy=name, result=result).inc()
+        return result
+
+    def settle(self, name: str | None = None) -> None:
+        """After outcome reports: the canary's rollback of policy ``name`` if one is due,
+        then its records written to the store directory.
+
+        Runs in a worker thread once the answer that carried the report has gone, and
+        never raises: a rollback that fails is logged and tried again after the next report.
+        """
+        name = self.default if name is None else name
+        store = self.stores.get(name)
+        if store is None:
+            return
+        if store.outcomes.due() is not None:
+            with self.swap_lock:
+                self._canary_rollback(name, store)
+        store.save_outcomes()
+
+    def _canary_rollback(self, name: str, store: PolicyStore) -> None:
+        """Roll back the candidate the canary found worse, if it still serves with its
+        baseline the version before it; the caller holds the swap lock."""
+        due = store.outcomes.due()
+        policy = store.current()
+        if due is None or policy is None or policy.version != due.candidate:
+            return
+        history = store.history()
+        if len(history) < 2 or history[-2] != due.baseline:
+            store.outcomes.end(f"its baseline {due.baseline} is no longer the previous version")
+            log.warning(
+                "canary: no rollback, the baseline is no longer kept before the candidate",
+                extra={"policy": name, "version": due.candidate, "baseline": due.baseline},
+            )
+            return
+        try:
+            info = self.install(None, name=name, reason=due.reason)
+        except (NoPreviousVersion, StoreError) as e:
+            log.error(
+                "canary: rollback failed; tried again after the next outcome report",
+                extra={"policy": name, "version": due.candidate, "error": str(e)},
+            )
+            return
+        self.metrics.canary_rollbacks.labels(policy=name).inc()
+        log.warning(
+            "canary rolled back",
+            extra={
+                "policy": name,
+                "from_version": due.candidate,
+                "to_version": info.version,
+                "reason": due.reason,
+            },
+        )
 
     def add(self, name: str) -> PolicyStore:
         """A new, empty policy ``name`` (its directory made with a store directory).
@@ -186,7 +260,8 @@ class ServerState:
                 files = VersionDir(path, self.settings.keep_versions)
             except OSError as e:
                 raise ValueError(f"cannot use store directory {path}: {e}") from e
-        store = PolicyStore(self.settings.keep_versions, files)
+        book = OutcomeBook(self.settings.canary_rule())
+        store = PolicyStore(self.settings.keep_versions, files, book)
         self.stores = {**self.stores, name: store}
         return store
 
@@ -268,6 +343,7 @@ class ServerState:
         with self.swap_lock:
             store.restore(kept)
             self._serving(name, kept[-1][0], "restored")
+        self.settle(name)  # a rollback the canary had found due before the restart
         return True
 
     def rollback(self, name: str | None = None) -> PolicyInfo:

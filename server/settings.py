@@ -8,6 +8,7 @@ from typing import Annotated
 from pydantic import Field, SecretStr, StringConstraints, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from server.canary import CanaryRule
 from shared.api import POLICY_NAME
 from shared.learning.configs import RefineConfig
 
@@ -73,6 +74,20 @@ class ServerSettings(BaseSettings):
     """/v1/act's best answer searched between lattice poses: ``off`` or
     CANDIDATESxOFFSETSxTURNS such as ``3x5x5`` (shared.learning.refine; docs/server.md).
     Off by default: the lattice's best, as trained."""
+    canary: bool = True
+    """Roll a new version back by itself when the cell's outcome reports show it worse than
+    the version it replaced (server.canary; docs/server.md). Off: outcomes are still
+    counted and shown, nothing is rolled back."""
+    canary_window: int = Field(50, ge=2)
+    """The canary's window: a new version is judged over its first this many reported
+    outcomes, against the last this many of the version it replaced; having passed them,
+    it is never rolled back by the canary."""
+    canary_min_episodes: int = Field(10, ge=1)
+    """Outcomes the new version, and the one it replaced, need before the canary tests."""
+    canary_alpha: float = Field(0.005, gt=0, lt=1)
+    """Significance of the canary's one-sided Fisher exact test, at each look. 0.005: a
+    version as good as the one before is rolled back within the window with at most 1.3 %
+    chance (server.canary.rollback_chance, defaults above)."""
     device: str = "cpu"
     """torch device: cpu, cuda, cuda:N or auto."""
     log_level: str = "info"
@@ -87,6 +102,21 @@ class ServerSettings(BaseSettings):
     def refine_config(self) -> RefineConfig | None:
         """The parsed ``refine``."""
         return RefineConfig.parse(self.refine)
+
+    def canary_rule(self) -> CanaryRule:
+        """The canary settings as the rule they make."""
+        return CanaryRule(
+            self.canary, self.canary_window, self.canary_min_episodes, self.canary_alpha
+        )
+
+    @model_validator(mode="after")
+    def _canary_window_holds_its_minimum(self) -> ServerSettings:
+        if self.canary_min_episodes > self.canary_window:
+            raise ValueError(
+                f"canary_min_episodes ({self.canary_min_episodes}) exceeds canary_window "
+                f"({self.canary_window})"
+            )
+        return self
 
     @model_validator(mode="after")
     def _default_named_once(self) -> ServerSettings:

@@ -10,6 +10,11 @@ sha256 of its bytes, and ``versions.json`` lists the kept ones, oldest first,
 the last serving. Every file is written to a temporary name, fsynced and
 renamed, and the directory fsynced, so a crash (SIGKILL, power) leaves the old
 or the new state, never half of one. A change is on disk before it serves.
+
+The store also holds the policy's live records (``server.canary.OutcomeBook``): it
+tells the book what serves at each change, and keeps the book in ``outcomes.json``
+beside the versions, written after each change and each counted outcome (the records
+are statistics, not what serves: a crash loses at most the last outcome's write).
 """
 
 from __future__ import annotations
@@ -26,13 +31,16 @@ from collections import deque
 from pathlib import Path
 from typing import IO
 
+from server.canary import OutcomeBook
 from server.scoring import ServedModel
-from shared.api import ApiError
+from shared.api import ApiError, PolicyInfo
 from shared.atomic import atomic_write
 
 log = logging.getLogger("deictic.server")
 
 MANIFEST = "versions.json"
+OUTCOMES = "outcomes.json"
+"""The live records of the policy's versions (``server.canary.OutcomeBook.dump``)."""
 SUFFIX = ".safetensors"
 _NAME = re.compile(r"[0-9a-f]{64}")
 
@@ -131,6 +139,20 @@ class VersionDir:
             return None
         return raw
 
+    def read_outcomes(self) -> bytes | None:
+        """The kept live records, if any were written (and can be read)."""
+        try:
+            return (self.root / OUTCOMES).read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as e:
+            log.error("store: outcome records unreadable", extra={"error": str(e)})
+            return None
+
+    def write_outcomes(self, raw: bytes) -> None:
+        """Keep the live records; OSError if it cannot."""
+        _durable_write(self.root / OUTCOMES, raw)
+
     def quarantine(self, sha: str) -> None:
         """Set a kept file aside as ``<sha>.corrupt``."""
         with contextlib.suppress(OSError):
@@ -145,10 +167,15 @@ class PolicyStore:
     caller (``ServerState``'s swap lock); reads may come from any thread.
     """
 
-    def __init__(self, keep: int, files: VersionDir | None = None) -> None:
+    def __init__(self, keep: int, files: VersionDir | None, outcomes: OutcomeBook) -> None:
         if keep < 1:
             raise ValueError("keep at least one version")
         self.files = files
+        self.outcomes = outcomes
+        """The versions' live records and the canary (kept in ``files`` too)."""
+        self._saved = -1
+        """The generation of ``outcomes`` last written to ``files``."""
+        self._save_lock = threading.Lock()
         self._lock = threading.Lock()
         self._versions: deque[ServedModel] = deque(maxlen=keep)
         self._shas: deque[str] = deque(maxlen=keep)
@@ -186,25 +213,59 @@ class PolicyStore:
             old = self._versions[-1] if self._versions else None
             self._versions.append(policy)
             self._shas.append(sha)
-            return old
+            old_kept = len(self._versions) > 1
+        self.outcomes.swapped(policy.version, old.version if old else None, old_kept)
+        self.save_outcomes()
+        return old
 
-    def rollback(self) -> ServedModel:
-        """Drop the serving version and serve the one before it."""
+    def rollback(self, reason: str | None = None) -> ServedModel:
+        """Drop the serving version and serve the one before it; ``reason``: the canary's
+        (None: a management call's)."""
         if len(self._shas) < 2:
             raise NoPreviousVersion("no previous version is kept")
         self._write(list(self._shas)[:-1])
         with self._lock:
-            self._versions.pop()
+            dropped = self._versions.pop()
             self._shas.pop()
-            return self._versions[-1]
+            serving = self._versions[-1]
+        self.outcomes.rolled_back(dropped.version, serving.version, reason)
+        self.save_outcomes()
+        return serving
 
     def restore(self, kept: list[tuple[ServedModel, str]]) -> None:
-        """Start from versions read back from ``files`` (oldest first) and list only those."""
+        """Start from versions read back from ``files`` (oldest first) and list only those,
+        with the live records kept beside them."""
         self._write([sha for _, sha in kept])
+        raw = self.files.read_outcomes() if self.files is not None else None
+        if raw is not None:
+            self.outcomes.load(raw)
         with self._lock:
             for policy, sha in kept:
                 self._versions.append(policy)
                 self._shas.append(sha)
+        self.outcomes.restored([policy.version for policy, _ in kept])
+        self.save_outcomes()
+
+    def save_outcomes(self) -> None:
+        """Write the live records to ``files`` if they changed since the last write; a
+        failure is logged (the records stay in memory, the next change writes again)."""
+        if self.files is None:
+            return
+        with self._save_lock:
+            generation, raw = self.outcomes.dump()
+            if generation == self._saved:
+                return
+            try:
+                self.files.write_outcomes(raw)
+            except OSError as e:
+                log.warning("store: outcome records not written", extra={"error": str(e)})
+                return
+            self._saved = generation
+
+    def info(self, policy: ServedModel) -> PolicyInfo:
+        """``GET /v1/policy`` of ``policy`` (the serving one): its metadata, the kept
+        history and the live records."""
+        return policy.info(self.history(), self.outcomes.live(), self.outcomes.last_rollback())
 
     def history(self) -> list[str]:
         """Kept versions, oldest first."""

@@ -13,6 +13,11 @@ PNG in millimetres. A validity mask may travel with it (``valid``: base64 of
 one uint8 per cell in JSON; a ``.npy`` bool/uint8 array or an 8-bit PNG in a
 multipart upload; nonzero is observed). With a mask the server cleans the map
 (``shared.cleaning``) before scoring it; without one a 0 cell reads as table.
+
+A request may also report how the cell's previous episode ended (an
+:class:`OutcomeReport`: the JSON field ``outcome``, a raw body's header
+``Deictic-Outcome``), which the server counts toward that version's live
+record (:class:`LiveRecord`, in ``GET /v1/policy``) and its canary.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, Json
 
 from shared.heightmap import Heightmap, HeightmapContract
 
@@ -39,8 +44,16 @@ POLICY_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 """A policy's name (``?policy=NAME``): also its store subdirectory, so no path separators."""
 PNG_SCALE = 1000.0
 """16-bit PNG heightmaps hold millimetres: metres = value / PNG_SCALE."""
+VERSION_DIGEST = r"^[0-9a-f]{16}$"
+"""A policy version as the server names it (``policy_version``: a sha256 prefix)."""
+EPISODE_ID = r"^[A-Za-z0-9][A-Za-z0-9._:/-]{0,127}$"
+"""An episode's id in an outcome report: unique over the cell's runs (e.g.
+``cell-1/20270105T101500/17``), and safe in a header."""
 
 Effector = Literal["pick", "place"]
+LabelSource = Literal["judge", "operator"]
+"""Who labelled an episode's success: the cell's automatic check (``judge``: task ground
+truth in the twin, the cell's own check on the arm) or a person (``operator``)."""
 
 
 class ApiError(ValueError):
@@ -92,6 +105,32 @@ class MaskPayload(_Strict):
     shape: tuple[int, int] = Field(description="(H, W): the heightmap's")
 
 
+class OutcomeReport(_Strict):
+    """How one of the cell's episodes ended: sent with the next ``POST /v1/act`` (JSON field
+    ``outcome``, raw header ``Deictic-Outcome``) or to ``POST /v1/outcome``.
+
+    The server counts it toward the version's live record (``GET /v1/policy``), once per
+    episode id: the same report sent again is a no-op.
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+    episode: str = Field(
+        pattern=EPISODE_ID,
+        description="the episode's id, unique over the cell's runs: 1 to 128 characters of "
+        "A-Z a-z 0-9 . _ : / -, starting with a letter or digit",
+    )
+    policy_version: str = Field(
+        pattern=VERSION_DIGEST,
+        description="the policy_version of the answers the episode executed (of its last "
+        "one, if a swap came mid-episode)",
+    )
+    success: bool = Field(description="whether the episode reached its goal")
+    label_source: LabelSource = Field(
+        description="who judged it: judge (the cell's automatic check) or operator (a person)"
+    )
+
+
 class ActRequest(_Strict):
     """``POST /v1/act`` (JSON): the scene, the gripper state and the history token."""
 
@@ -119,6 +158,11 @@ class ActRequest(_Strict):
         "given, the server cleans the heightmap first (outliers and flying pixels out, "
         "holes filled: shared.cleaning). Without it a 0 cell reads as table",
     )
+    outcome: OutcomeReport | None = Field(
+        None,
+        description="how the cell's previous episode ended, if not reported yet (counted "
+        "once per episode id toward that version's live record)",
+    )
 
 
 class ActUploadFields(_Strict):
@@ -134,6 +178,11 @@ class ActUploadFields(_Strict):
     holding: bool = Field(description="gripper state: true when the gripper holds an object")
     state_token: str | None = Field(None, max_length=65536)
     top_k: int = Field(1, ge=1, le=MAX_TOP_K)
+    outcome: Json[OutcomeReport] | None = Field(
+        None,
+        description="the JSON of an OutcomeReport: how the cell's previous episode ended "
+        "(a form field; header Deictic-Outcome of a raw body)",
+    )
 
 
 class ActUpload(ActUploadFields):
@@ -173,6 +222,69 @@ class ActResponse(ActionChoice):
     top_k: list[ActionChoice] = Field(description="the best actions, best first (top_k of them)")
 
 
+CanaryState = Literal["watching", "rollback_due", "passed", "unjudged", "rolled_back", "replaced"]
+"""Where a new version's canary stands (docs/server.md, canary): compared with the version
+before it (``watching``), found worse and about to be rolled back (``rollback_due``), through
+its window without being found worse (``passed``; ``unjudged`` when the version before had
+too few outcomes to compare with), rolled back by the canary (``rolled_back``), or ended
+before a decision by an upload or a management rollback (``replaced``)."""
+
+
+class CanaryVerdict(_Strict):
+    """The canary's comparison of a new version with the one it replaced."""
+
+    state: CanaryState
+    baseline: str = Field(description="the version it is compared with (the one it replaced)")
+    episodes: int = Field(description="its outcomes counted since it began to serve")
+    successes: int
+    baseline_episodes: int = Field(
+        description="the baseline's outcomes the last test compared with (its last window)"
+    )
+    baseline_successes: int
+    p_value: float | None = Field(
+        description="one-sided Fisher exact p of 'worse than the baseline' at the last test "
+        "(null before the first)"
+    )
+    reason: str | None = Field(description="why it was rolled back or ended, if it was")
+    decided_at: float | None = Field(description="unix time of the decision, if made")
+
+
+class LiveRecord(_Strict):
+    """A version's success on the cell, from the outcomes reported for it."""
+
+    version: str
+    episodes: int = Field(description="episodes reported for this version (each id once)")
+    successes: int
+    rate: float | None = Field(description="successes / episodes (null without episodes)")
+    interval: tuple[float, float] = Field(description="Wilson 95% interval of the rate")
+    recent_episodes: int = Field(description="episodes in its last window (canary_window)")
+    recent_successes: int
+    labels: dict[str, int] = Field(description="episodes by label source (judge, operator)")
+    canary: CanaryVerdict | None = Field(
+        description="the canary's comparison with the version it replaced; null for a "
+        "version that was not compared (the first, a restored one, canary off)"
+    )
+
+
+class CanaryRollback(_Strict):
+    """A rollback the canary made, and why."""
+
+    from_version: str = Field(description="the version found worse, no longer serving")
+    to_version: str = Field(description="the version that serves again")
+    reason: str
+    at: float = Field(description="unix time of the rollback")
+
+
+class OutcomeReceipt(_Strict):
+    """``POST /v1/outcome``: what became of the report, and the version's record after it."""
+
+    result: Literal["counted", "duplicate", "unknown_version"] = Field(
+        description="counted; duplicate (that episode id was counted before: nothing "
+        "changed); unknown_version (this server keeps no record of that version: ignored)"
+    )
+    record: LiveRecord | None = Field(description="the version's live record (null if unknown)")
+
+
 class PolicyInfo(_Strict):
     """``GET /v1/policy``: what is serving now."""
 
@@ -206,6 +318,14 @@ class PolicyInfo(_Strict):
         default="off",
         description="the local search /v1/act runs between lattice poses: 'off' or "
         "CANDIDATESxOFFSETSxTURNS (docs/server.md, refinement)",
+    )
+    live: list[LiveRecord] = Field(
+        default_factory=list,
+        description="each version's live record from the cell's outcome reports: the "
+        "serving one (last) and those served before it, no longer served included",
+    )
+    canary_rollback: CanaryRollback | None = Field(
+        default=None, description="the last rollback the canary made, and why (null: none)"
     )
 
 
@@ -524,6 +644,11 @@ RAW_ITEM_BYTES: dict[str, int] = {"float32": 4, "uint16": 2}
 RAW_TOKEN_BYTES = 8192
 """Longest state token ``ApiClient.act`` puts in a header; a longer one goes as JSON (an HTTP
 server's header limit is often 8 to 16 kB)."""
+OUTCOME_HEADER = "Deictic-Outcome"
+"""Header of a raw /v1/act body that carries an :class:`OutcomeReport` as JSON."""
+OUTCOME_RESULT_HEADER = "Deictic-Outcome-Result"
+"""Header of a /v1/act answer that says what became of the request's outcome report
+(an :class:`OutcomeReceipt` result)."""
 
 
 def raw_act_request(
@@ -534,13 +659,15 @@ def raw_act_request(
     state_token: str | None = None,
     top_k: int = 1,
     dtype: RawDtype = "float32",
+    outcome: OutcomeReport | None = None,
 ) -> tuple[bytes, dict[str, str]]:
     """The raw ``POST /v1/act`` body of a (H, W) heightmap in metres, and its headers.
 
     The body is H*W little-endian values, row major; the headers give the
     media type, ``Deictic-Shape: H,W``, ``Deictic-Dtype`` and the fields of
     :class:`shared.api.ActUploadFields` (``Deictic-Pixel-Size``, ``Deictic-Origin-X``,
-    ``Deictic-Origin-Y``, ``Deictic-Holding``, ``Deictic-Top-K``, ``Deictic-State-Token``).
+    ``Deictic-Origin-Y``, ``Deictic-Holding``, ``Deictic-Top-K``, ``Deictic-State-Token``),
+    and ``Deictic-Outcome``, the JSON of ``outcome``, when given.
     Floats are written as ``repr``, which reads back exactly.
     """
     if not (math.isfinite(pixel_size) and pixel_size > 0):
@@ -565,6 +692,8 @@ def raw_act_request(
     }
     if state_token is not None:
         headers["Deictic-State-Token"] = state_token
+    if outcome is not None:
+        headers[OUTCOME_HEADER] = outcome.model_dump_json()
     return raw, headers
 
 
@@ -576,6 +705,7 @@ def act_request(
     state_token: str | None = None,
     top_k: int = 1,
     valid: NDArray[np.bool_] | None = None,
+    outcome: OutcomeReport | None = None,
 ) -> ActRequest:
     """An :class:`ActRequest` for a numpy heightmap (metres, docs/contracts.md grid)."""
     if not (math.isfinite(pixel_size) and pixel_size > 0):
@@ -588,6 +718,7 @@ def act_request(
         state_token=state_token,
         top_k=top_k,
         valid=None if valid is None else encode_mask(valid),
+        outcome=outcome,
     )
 
 
@@ -597,6 +728,10 @@ def heightmap_request(
     state_token: str | None = None,
     top_k: int = 1,
     valid: NDArray[np.bool_] | None = None,
+    outcome: OutcomeReport | None = None,
 ) -> ActRequest:
-    """An :class:`ActRequest` for a :class:`shared.heightmap.Heightmap` (and its mask)."""
-    return act_request(hm.data, hm.pixel_size, hm.origin, holding, state_token, top_k, valid)
+    """An :class:`ActRequest` for a :class:`shared.heightmap.Heightmap` (and its mask, and
+    the previous episode's outcome)."""
+    return act_request(
+        hm.data, hm.pixel_size, hm.origin, holding, state_token, top_k, valid, outcome
+    )

@@ -15,7 +15,11 @@ one request with the configured timeout and no retry; a failure raises
 H*W little-endian float32 values, the other fields in ``Deictic-*`` headers,
 :func:`raw_act_request`), which the server reads without base64 or JSON; with
 a validity mask, a long state token or a server that predates raw bodies (415)
-it sends the JSON :class:`shared.api.ActRequest` instead.
+it sends the JSON :class:`shared.api.ActRequest` instead. Either way it can carry how the
+cell's previous episode ended (an :class:`shared.api.OutcomeReport`: JSON field
+``outcome``, raw header ``Deictic-Outcome``), which the server counts toward that
+version's live record and its canary; ``report_outcome`` sends one on its own
+(``POST /v1/outcome``), for the last episode of a run.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ from shared.api import (
     RAW_TOKEN_BYTES,
     ActResponse,
     ApiError,
+    OutcomeReceipt,
+    OutcomeReport,
     PolicyInfo,
     PolicyList,
     heightmap_request,
@@ -69,7 +75,8 @@ class ApiClientConfig:
     timeout: float = 30.0
     """Seconds per request."""
     token: str | None = None
-    """Bearer token sent with every call (management calls need one); None: no header."""
+    """Bearer token sent with every call (management calls need one); None or empty: no
+    header (an empty one is no valid header value)."""
     policy: str | None = None
     """Which of the server's policies to act with, read or publish to; None: its default."""
     raw_body: bool = True
@@ -83,7 +90,7 @@ class ApiClient:
     def __init__(self, cfg: ApiClientConfig) -> None:
         self.cfg = cfg
         base = cfg.url.rstrip("/").removesuffix(POLICY_PATH)
-        headers = {"Authorization": f"Bearer {cfg.token}"} if cfg.token is not None else None
+        headers = {"Authorization": f"Bearer {cfg.token}"} if cfg.token else None
         self._http = httpx.Client(base_url=base, timeout=cfg.timeout, headers=headers)
         self._which = {"policy": cfg.policy} if cfg.policy is not None else {}
         self._raw = cfg.raw_body
@@ -96,9 +103,12 @@ class ApiClient:
         state_token: str | None,
         top_k: int = 1,
         valid: NDArray[np.bool_] | None = None,
+        outcome: OutcomeReport | None = None,
     ) -> ActResponse:
         """The policy's ``top_k`` best actions for this heightmap and gripper state;
-        ``valid`` (observed cells) travels with it when given.
+        ``valid`` (observed cells) travels with it when given, and so does ``outcome``,
+        how the previous episode ended (counted once per episode id, so a retry may
+        send it again).
 
         A raw body where it can (no mask, a token that fits a header), else JSON; a
         server that answers a raw body with 415 gets JSON from then on.
@@ -106,7 +116,7 @@ class ApiClient:
         token_fits = state_token is None or len(state_token) <= RAW_TOKEN_BYTES
         if self._raw and valid is None and token_fits:
             content, headers = raw_act_request(
-                hm.data, hm.pixel_size, hm.origin, holding, state_token, top_k
+                hm.data, hm.pixel_size, hm.origin, holding, state_token, top_k, outcome=outcome
             )
             try:
                 return self._call(
@@ -121,10 +131,23 @@ class ApiClient:
                 if e.status != 415:
                     raise
                 self._raw = False  # a server that predates raw bodies
-        request = heightmap_request(hm, holding, state_token, top_k, valid)
-        # Without a mask the body is as it always was, for servers that predate masks.
-        body = request.model_dump(mode="json", exclude={"valid"} if valid is None else None)
+        request = heightmap_request(hm, holding, state_token, top_k, valid, outcome)
+        # Without a mask or an outcome the body is as it always was, for servers that
+        # predate them.
+        unset = {k for k, v in (("valid", valid), ("outcome", outcome)) if v is None}
+        body = request.model_dump(mode="json", exclude=unset)
         return self._call(ActResponse, "POST", "/v1/act", json=body, params=self._which)
+
+    def report_outcome(self, outcome: OutcomeReport) -> OutcomeReceipt:
+        """``POST /v1/outcome``: how an episode ended, on its own (for the last episode of
+        a run, which no next ``act`` carries); counted once per episode id."""
+        return self._call(
+            OutcomeReceipt,
+            "POST",
+            "/v1/outcome",
+            json=outcome.model_dump(mode="json"),
+            params=self._which,
+        )
 
     def policy(self) -> PolicyInfo:
         """``GET /v1/policy``: what the policy serves (task, options, heightmap contract)."""

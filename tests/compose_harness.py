@@ -48,8 +48,8 @@ OUT = "/checkpoints/block-align"
 PROBE = """
 import sys, threading
 from pathlib import Path
-from workers.transport import Security, TransportConfig, open_session
-from workers.wire import decode_control
+from shared.transport import Security, TransportConfig, open_session
+from shared.wire import decode_control
 sec = Security(user="worker", password_file=Path("/run/secrets/zenoh_worker_password"),
                tls_ca=Path("/run/secrets/zenoh_ca"))
 s = open_session(TransportConfig(connect=("tls/router:7447",), security=sec))

@@ -19,11 +19,11 @@ import zenoh
 from shared.learning.configs import DQNConfig
 from shared.learning.replay import Transitions
 from shared.net import free_port
+from shared.transport import Keys, TransportConfig, open_session
+from shared.wire import TransitionsMeta, encode_transitions
 from workers.config import TrainConfig
 from workers.learner import Learner, LearnerConfig
 from workers.rate_limit import RateLimitConfig, RateLimiter
-from workers.transport import Keys, TransportConfig, open_session
-from workers.wire import TransitionsMeta, encode_transitions
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")
 
@@ -287,7 +287,7 @@ def test_an_exception_while_ingesting_is_logged_counted_and_survived(tmp_path: P
         while lrn.stats["accepted"] < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         assert lrn.stats["ingest_errors"] == 1 and lrn.stats["accepted"] == 2
-        assert lrn._ingest.is_alive()
+        assert all(t.is_alive() for t in lrn._ingests)
         client.close()
     finally:
         lrn.close()

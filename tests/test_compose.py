@@ -24,7 +24,7 @@ from shared.net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DEICTIC = str(Path(sys.executable).parent / "deictic")
-OVERRIDES = ("compose/router-local.yml",)
+OVERRIDES = ("compose/router-local.yml", "compose/flywheel.yml")
 
 
 def compose(name: str = "docker-compose.yml") -> dict[str, Any]:

@@ -20,19 +20,19 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from shared.episode_writer import UNACKED_MAX
 from shared.net import free_port, wait_for
 from shared.procfs import resident_mb
+from shared.transport import Keys, TransportConfig, open_session
+from shared.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
 from workers.audit import AuditReport, Fault, audit, read_learner, read_ledgers
-from workers.episode_writer import UNACKED_MAX
 from workers.run_state import STATE_FILE, load_run_state
-from workers.transport import Keys, TransportConfig, open_session
-from workers.wire import ControlMeta, TransitionsMeta, decode_control, decode_transitions
 
 DEICTIC = str(Path(sys.executable).parent / "deictic")
 RUN = "faults"
 ROUTER = """
 import sys, time
-from workers.transport import TransportConfig, open_session
+from shared.transport import TransportConfig, open_session
 s = open_session(TransportConfig(mode="router", listen=(sys.argv[1],)))
 print("router up", flush=True)
 while True:
@@ -263,7 +263,7 @@ def _last_row(out: Path) -> dict[str, str]:
 
 CHURNER = """
 import os, sys, time
-from workers.transport import TransportConfig, open_session
+from shared.transport import TransportConfig, open_session
 s = open_session(TransportConfig(connect=(sys.argv[1],)))
 pub = s.declare_publisher("faults/churn/transitions/x")
 blob = os.urandom(400_000)  # a large message: Zenoh fragments it

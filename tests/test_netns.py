@@ -137,8 +137,8 @@ def _links(hosts: dict[str, str], worker: str) -> Iterator[str]:
 
 WATCH = """
 import sys
-from workers.transport import Keys, TransportConfig, open_session
-from workers.wire import decode_transitions
+from shared.transport import Keys, TransportConfig, open_session
+from shared.wire import decode_transitions
 out = open(sys.argv[2], "a", buffering=1)
 s = open_session(TransportConfig(connect=(sys.argv[1],)))
 def seen(sample):

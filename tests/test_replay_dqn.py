@@ -113,3 +113,30 @@ def test_updates_fit_a_fixed_batch_and_sync_the_target(algo: str, double: bool) 
     states = dqn._states(batch, nxt=False)
     q = dqn.online.taken_q(states, torch.from_numpy(batch.action)).detach().numpy()
     np.testing.assert_allclose(q, batch.reward, atol=0.05)
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_targets_skip_the_pass_over_every_action_only_at_terminal_rows(double: bool) -> None:
+    """The max over next actions is computed for the rows that bootstrap alone; those
+    rows get exactly what the whole batch's pass gives them, terminal rows 0."""
+    torch.manual_seed(1)
+    env = GridDisk(GridDiskConfig(size=3))
+    hms = [env.reset(seed=s).heightmap.data for s in range(5)]
+    contract = HeightmapContract.of(env.reset(seed=0).heightmap)
+    model = ModelSpec("deictic", env.lattice, contract, 9, 1, ConvConfig()).build()
+    dqn = DQN(model, DQNConfig(double=double), torch.device("cpu"))
+    img = np.stack(hms).astype(np.float32)
+    hand = np.array([0, 1, 0, 1, 1], np.float32)
+    s2 = dqn._states(
+        Transitions(img, hand, None, np.zeros(5, np.int64), np.zeros(5, np.float32), img,
+                    hand, None, np.zeros(5, np.float32)),
+        nxt=True,
+    )  # fmt: skip
+    not_done = torch.tensor([1.0, 0.0, 1.0, 0.0, 1.0])
+    with torch.no_grad():
+        whole = dqn._max_next(s2)
+        live = dqn._max_next_live(s2, not_done)
+        none = dqn._max_next_live(s2, torch.zeros(5))
+        every = dqn._max_next_live(s2, torch.ones(5))
+    torch.testing.assert_close(live, whole * not_done, rtol=1e-6, atol=1e-6)
+    assert torch.equal(none, torch.zeros(5)) and torch.equal(every, whole)

@@ -28,7 +28,7 @@ from robot_client.loop import (
     run_primitive,
 )
 from robot_client.sim_backend import RATED_TCP_SPEED, SimCell, SimWristCamera, make_sim_cell
-from shared.api import ActionChoice, ActResponse, Effector
+from shared.api import ActionChoice, ActResponse, Effector, OutcomeReport
 from shared.footprint import pick_height
 from shared.heightmap import Heightmap
 from shared.lattice import Action
@@ -122,7 +122,7 @@ def answer(*choices: ActionChoice) -> ActResponse:
     best = choices[0]
     return ActResponse(
         **best.model_dump(exclude={"state_token"}),
-        policy_version="v",
+        policy_version="0123456789abcdef",
         state_token=best.state_token,
         top_k=list(choices),
     )
@@ -142,11 +142,24 @@ class ScriptedServer:
     def __init__(self, cell: SimCell) -> None:
         self.task = cell.episodes.task
         self.sent: list[tuple[bool, str | None]] = []
+        self.outcomes: list[tuple[str, OutcomeReport]] = []
+        """How each outcome reached us: with an act ('act') or on its own ('report')."""
+
+    def report_outcome(self, outcome: OutcomeReport) -> None:
+        self.outcomes.append(("report", outcome))
 
     def act(
-        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+        self,
+        hm: Heightmap,
+        holding: bool,
+        state_token: str | None,
+        top_k: int = 1,
+        *,
+        outcome: OutcomeReport | None = None,
     ) -> ActResponse:
         self.sent.append((holding, state_token))
+        if outcome is not None:
+            self.outcomes.append(("act", outcome))
         far = choice("place", 0.5, 0.5, 0.1, 0.0, "far")
         if holding:
             return answer(far)
@@ -159,7 +172,7 @@ def test_a_cell_episode_through_run_episode(cell: SimCell) -> None:
     camera = CountingCamera(cell.camera)
     env = CellEnvironment(cell.robot, camera, load_calibration(SIM), cell.episodes, max_steps=3)
     server = ScriptedServer(cell)
-    out = run_loop(env, server, LoopConfig(episodes=1, seed=3))
+    out = run_loop(env, server, LoopConfig(episodes=1, seed=3, run_id="r1"))
     # The best answer that fits an empty hand is the pick (rank 1); it is executed and
     # its token sent next; the far place cannot be executed, so those steps are no-ops
     # (rank -1) whose token is never sent.
@@ -173,6 +186,24 @@ def test_a_cell_episode_through_run_episode(cell: SimCell) -> None:
     assert out.episodes == [EpisodeRecord(0, 3, 3, False, 0.0)]
     # Views at the reset and after steps 1 and 2; none after the last step.
     assert camera.captures == 3 * len(env.cal.view_poses())
+    # The run's last outcome has no next request to ride on: it is reported on its own.
+    report = OutcomeReport(
+        episode="r1-0", policy_version="0123456789abcdef", success=False, label_source="judge"
+    )
+    assert server.outcomes == [("report", report)]
+
+
+def test_each_outcome_rides_on_the_next_episodes_first_request(cell: SimCell) -> None:
+    env = CellEnvironment(
+        cell.robot, cell.camera, load_calibration(SIM), cell.episodes, max_steps=1
+    )
+    server = ScriptedServer(cell)
+    run_loop(env, server, LoopConfig(episodes=3, seed=3, run_id="r2"))
+    assert [(how, o.episode) for how, o in server.outcomes] == [
+        ("act", "r2-0"),
+        ("act", "r2-1"),
+        ("report", "r2-2"),
+    ]
 
 
 class UnreachableFirst(ScriptedServer):
@@ -180,9 +211,15 @@ class UnreachableFirst(ScriptedServer):
     twin's reach, then the oracle's pick."""
 
     def act(
-        self, hm: Heightmap, holding: bool, state_token: str | None, top_k: int = 1
+        self,
+        hm: Heightmap,
+        holding: bool,
+        state_token: str | None,
+        top_k: int = 1,
+        *,
+        outcome: OutcomeReport | None = None,
     ) -> ActResponse:
-        ans = super().act(hm, holding, state_token, top_k)
+        ans = super().act(hm, holding, state_token, top_k, outcome=outcome)
         high = choice("pick", 0.25, 0.25, 0.55, 0.0, "high")
         return answer(high, *(ans.top_k or [])[1:])
 

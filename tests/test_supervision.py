@@ -118,7 +118,7 @@ def test_embedded_run_restarts_a_killed_worker_and_stops_cleanly_on_sigterm(
 
 ROUTER = """
 import sys, time
-from workers.transport import TransportConfig, open_session
+from shared.transport import TransportConfig, open_session
 s = open_session(TransportConfig(mode="router", listen=(sys.argv[1],)))
 print("router up", flush=True)
 while True:

@@ -19,7 +19,7 @@ from shared.lattice import Lattice
 from shared.learning.configs import ConvConfig
 from shared.learning.replay import Transitions
 from shared.learning.spec import ModelSpec
-from workers.wire import (
+from shared.wire import (
     MAX_DEMOS,
     MAX_MESSAGE_BYTES,
     WIRE_VERSION,
@@ -27,15 +27,13 @@ from workers.wire import (
     DemoRequest,
     TransitionsMeta,
     UnknownVersion,
-    WeightsMeta,
     WireError,
     decode_control,
     decode_transitions,
-    decode_weights,
     encode_control,
     encode_transitions,
-    encode_weights,
 )
+from workers.wire import WeightsMeta, decode_weights, encode_weights
 
 
 def episode(steps: int = 3, side: int = 5, k2: bool = False) -> tuple[Transitions, np.ndarray]:

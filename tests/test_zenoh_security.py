@@ -19,7 +19,7 @@ import pytest
 import zenoh
 
 from shared.net import free_port
-from workers.transport import Keys, Security, TransportConfig, open_session, zenoh_config
+from shared.transport import Keys, Security, TransportConfig, open_session, zenoh_config
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
 KEYS = Keys("sec")
@@ -52,7 +52,7 @@ def secret(path: Path, text: str) -> Path:
 @pytest.fixture
 def router(tmp_path: Path) -> Iterator[tuple[str, dict[str, Path], zenoh.Session]]:
     pki = make_pki(tmp_path)
-    users = secret(tmp_path / "users.txt", "learner:l-secret\nw1:w-secret")
+    users = secret(tmp_path / "users.txt", "learner:l-secret\nw1:w-secret\ncell:c-secret")
     endpoint = f"tls/localhost:{free_port()}"
     sec = Security(users_file=users, tls_ca=pki["ca"], tls_cert=pki["cert"], tls_key=pki["key"])
     session = open_session(TransportConfig(mode="router", listen=(endpoint,), security=sec))
@@ -142,6 +142,45 @@ def test_only_the_learner_publishes_weights_and_control(
         learner.close()
 
 
+@pytest.mark.slow
+def test_a_cell_publishes_its_episodes_and_nothing_else(
+    router: tuple[str, dict[str, Path], zenoh.Session], tmp_path: Path
+) -> None:
+    endpoint, pki, _ = router
+    learner = client(endpoint, pki["ca"], "learner", "l-secret", tmp_path)
+    cell = client(endpoint, pki["ca"], "cell", "c-secret", tmp_path)
+    worker = client(endpoint, pki["ca"], "w1", "w-secret", tmp_path)
+    try:
+        keys = (KEYS.all_cells, KEYS.all_transitions, KEYS.weights, KEYS.control)
+        at_learner = {k: Inbox(learner, k) for k in keys}
+        at_cell = Inbox(cell, KEYS.control)
+        at_worker = {k: Inbox(worker, k) for k in (KEYS.weights, KEYS.control)}
+        time.sleep(0.5)
+        # Its episodes reach the learner, and the learner's control (its acks) reaches it.
+        cell.put(KEYS.cell("cell"), b"a cell episode")
+        assert at_learner[KEYS.all_cells].has(b"a cell episode")
+        learner.put(KEYS.control, b"acks")
+        assert at_cell.has(b"acks")
+        # Nothing else: no sim transitions, no weights, no control.
+        cell.put(KEYS.transitions("cell"), b"forged transitions")
+        cell.put(KEYS.weights, b"forged weights")
+        cell.put(KEYS.control, b"forged control")
+        assert not at_learner[KEYS.all_transitions].has(b"forged transitions", 1.0)
+        assert not at_worker[KEYS.weights].has(b"forged weights", 0.5)
+        assert not at_worker[KEYS.control].has(b"forged control", 0.5)
+        # Nor may it read the weights, or a worker publish as a cell.
+        spy = Inbox(cell, KEYS.weights)
+        time.sleep(0.3)
+        learner.put(KEYS.weights, b"not for a cell")
+        assert not spy.has(b"not for a cell", 1.0)
+        worker.put(KEYS.cell("cell"), b"a worker as a cell")
+        assert not at_learner[KEYS.all_cells].has(b"a worker as a cell", 1.0)
+    finally:
+        worker.close()
+        cell.close()
+        learner.close()
+
+
 def test_security_settings_are_checked_and_land_in_the_zenoh_config(tmp_path: Path) -> None:
     pki = make_pki(tmp_path)
     pw = secret(tmp_path / "pw", "s3")
@@ -170,12 +209,12 @@ def test_security_settings_are_checked_and_land_in_the_zenoh_config(tmp_path: Pa
 
 def test_the_compose_router_config_is_the_access_control_of_the_code() -> None:
     """compose/zenoh-router.json5 (for zenohd) cannot drift from access_control()."""
-    from workers.transport import access_control
+    from shared.transport import access_control
 
     root = Path(__file__).resolve().parents[1]
     conf = zenoh.Config.from_file(str(root / "compose" / "zenoh-router.json5"))
     acl = json.loads(conf.get_json("access_control"))
-    want = access_control(["learner"], ["worker"])
+    want = access_control(["learner"], ["worker"], ["cell"])
     for subject in acl["subjects"]:  # zenoh fills the unused matchers in with nulls
         for k in [k for k, v in subject.items() if v is None]:
             del subject[k]

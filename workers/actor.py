@@ -6,7 +6,7 @@ else is a client it holds:
 - its :class:`~workers.learner_link.LearnerLink` brings control (task, options,
   stage, epsilon, gamma) and versioned weights, taken in between steps, so an
   episode never stalls on them;
-- its :class:`~workers.episode_writer.EpisodeWriter` publishes each finished
+- its :class:`~shared.episode_writer.EpisodeWriter` publishes each finished
   episode, with credit, resends and the ledger.
 
 Each episode carries each step's initial priority |r + gamma max_a' Q(s', a') -
@@ -26,15 +26,15 @@ import torch
 from shared import seeding
 from shared.abstraction import HistoryTracker
 from shared.episode import PassiveObserver, Step, StepRecorder, StopEpisode, run_episode
+from shared.episode_writer import EpisodeWriter, PlayedEpisode
 from shared.learning.action_selection import OraclePolicy, QPolicy
 from shared.learning.device import resolve_device
 from shared.learning.replay import Transitions
 from shared.tasks import Task, make_task
+from shared.transport import Keys, open_session
 from workers.config import ActorConfig
 from workers.curriculum import WatchRule
-from workers.episode_writer import EpisodeWriter, PlayedEpisode
 from workers.learner_link import LearnerLink, ModelCopy
-from workers.transport import Keys, open_session
 
 
 class _Priorities(PassiveObserver):

@@ -1,7 +1,7 @@
 """Episode audit: the workers' ledgers against the learner's ``episodes.csv``.
 
 Each worker started with ``--ledger`` writes one row per episode it published
-(``workers.episode_writer.LEDGER_FIELDS``); the learner writes one row per episode it
+(``shared.episode_writer.LEDGER_FIELDS``); the learner writes one row per episode it
 decoded and what became of it (``workers.learner_status.EPISODE_FIELDS``), appended
 across restarts. :func:`audit` matches the two by (worker id, incarnation, seq):
 an episode is *lost* when it was published and never reached any learner, a

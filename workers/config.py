@@ -17,13 +17,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared.control_link import FollowConfig
 from shared.learning.configs import ConvConfig, DQNConfig
 from shared.settings import run_field, setting
+from shared.transport import TransportConfig
 from workers.curriculum import CurriculumConfig
 from workers.evaluate import EvalResult
 from workers.randomization import Randomization
 from workers.rate_limit import RateLimitConfig
-from workers.transport import TransportConfig
 
 PublishFn = Callable[[str, Path, str], Any]
 """Pushes a checkpoint file to a policy server: (url, path, token)."""
@@ -125,9 +126,30 @@ class TrainConfig:
     on validation episodes only."""
     stop_success: float = setting(0.95, flag="--stop-success", low=0.0, high=1.0, resume=True)
     """Validation success that counts towards ``stop_after``."""
+    init_from: str = setting("", flag="--init-from")
+    """Start from this policy instead of fresh weights: a checkpoint file, or a task name
+    for its shipped policy ('': none). The run takes the checkpoint's model, task options
+    (its stage) and counters, and trains without a curriculum (docs/flywheel.md)."""
     recipe: Mapping[str, Any] = run_field(default_factory=dict)
     """The resolved settings with the source of each (workers.recipes); written to
     settings.json. Empty for a config built in code."""
+
+
+@dataclass(frozen=True)
+class FlywheelConfig:
+    """A learner that fine-tunes on a robot cell's episodes (docs/flywheel.md)."""
+
+    cell_fraction: float = setting(0.5, flag="--cell-fraction", low=0.0, high=1.0)
+    """Share of each batch drawn from the cell replay once it holds transitions (all of
+    it while the sim replay is empty: a learner without sim workers)."""
+    push_every_cells: int = setting(0, flag="--push-every-cells", low=0)
+    """Offer a new version to the policy server after every N accepted cell episodes;
+    0: at every checkpoint instead."""
+    gate_episodes: int = setting(0, flag="--gate-episodes", low=0)
+    """Sim validation episodes a version plays before a push (workers.gate); 0: no gate."""
+    gate_margin: float = setting(0.05, flag="--gate-margin", low=0.0, high=1.0)
+    """A version is pushed only when its gate success is at most this far below that of
+    the policy the run started from."""
 
 
 @dataclass(frozen=True)
@@ -159,6 +181,8 @@ class LearnerConfig:
     """Also write TensorBoard scalars under ``out/tb``."""
     publish: tuple[str, PublishFn, str] | None = None
     """(url, publish_checkpoint function, token): push each checkpoint to a policy server."""
+    flywheel: FlywheelConfig = field(default_factory=FlywheelConfig)
+    """Cell episodes: their share of the batch, when to push, the gate."""
 
 
 @dataclass(frozen=True)
@@ -197,22 +221,6 @@ class TrainResult:
 
 
 @dataclass(frozen=True)
-class FollowConfig:
-    """How a worker follows its learner: weight queries, credit and back-off."""
-
-    query_every_s: float = 1.0
-    """How often to ask for weights while the control message says ours are stale."""
-    window: int = 4
-    """Flow control: episodes in flight beyond the learner's last acknowledgement."""
-    credit_timeout_s: float = 5.0
-    """Publish anyway after waiting this long for credit from a learner we still hear."""
-    control_stale_s: float = 2.0
-    """Without control for this long the learner counts as gone: wait for it, idle."""
-    idle_max_s: float = 1.0
-    """Longest back-off sleep while waiting for a learner (a message wakes it at once)."""
-
-
-@dataclass(frozen=True)
 class ActorConfig:
     """One actor worker process."""
 
@@ -236,7 +244,7 @@ class ActorConfig:
     """Exit once this process is no longer our parent (an embedded launcher); 0: never."""
     ledger: Path | None = setting(None, flag="--ledger")
     """Append one CSV row per published episode here: worker, incarnation, seq, time
-    (workers.episode_writer)."""
+    (shared.episode_writer)."""
 
     def to_json(self) -> str:
         """This config as JSON (what ``python -m workers.actor`` reads)."""

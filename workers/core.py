@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,7 @@ from numpy.typing import NDArray
 
 from shared import seeding
 from shared.learning.action_selection import QPolicy
-from shared.learning.checkpoint import CheckpointMeta
+from shared.learning.checkpoint import CheckpointError, CheckpointMeta, read_checkpoint
 from shared.learning.dense import dense_network
 from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, linear_epsilon
@@ -36,6 +37,7 @@ from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import ModelSpec, evaluator, trainable
 from shared.learning.value import ValueNet
 from shared.profiling import OFF, Sections
+from shared.shipped_policies import shipped_policy, shipped_tasks
 from shared.tasks import TaskLayout, task_layout
 from workers.config import TrainConfig
 from workers.curriculum import Curriculum, StageSwitch, WatchRule
@@ -105,15 +107,29 @@ class LearnerCore:
             cfg.hand_mask,
         )
         """What the model is: the checkpoint and the weights messages carry it."""
-        value = ValueNet(cfg.k, self.layout.crop_size, cfg.conv) if cfg.dqn.value_target else None
-        self.dqn = DQN(evaluator(self.spec.build()), cfg.dqn, self.device, value)
+        self.parent: CheckpointMeta | None = None
+        """The policy the run started from (``init_from``), or None."""
+        model: QFunction = self.spec.build()
+        updates = 0
+        if cfg.init_from:
+            model, updates = self._init_from(init_checkpoint(cfg.init_from, cfg.task), saved)
+        # A checkpoint carries no V', and one fresh on a cell's few hundred maxima took
+        # the fine-tuned policies apart (docs/flywheel.md): max Q' targets instead.
+        dqn_cfg = cfg.dqn if self.parent is None else replace(cfg.dqn, value_target=False)
+        value = ValueNet(cfg.k, self.layout.crop_size, cfg.conv) if dqn_cfg.value_target else None
+        self.dqn = DQN(evaluator(model), dqn_cfg, self.device, value, updates)
         self.replay: ReplayBuffer = self._new_replay()
         self.demo_replay: ReplayBuffer | None = None
         """Oracle demonstrations of the current stage (never overwritten), or None."""
         self.demos_taken: set[int] = set()
         """Indices of this stage's demonstrations in ``demo_replay``."""
-        self.episodes = 0
-        """Training episodes added (demonstrations are not training episodes)."""
+        self.episodes = 0 if self.parent is None else self.parent.episodes
+        """Training episodes added (demonstrations are not training episodes); a run
+        started from a policy counts on from its checkpoint's."""
+        self.cell_replay: ReplayBuffer | None = None
+        """A robot cell's transitions (``add_cell_transitions``), or None before the first."""
+        self.cell_episodes = 0
+        self.cell_steps = 0
         self.env_steps = 0
         """Environment steps of those episodes."""
         self.demo_steps = 0
@@ -123,6 +139,27 @@ class LearnerCore:
         """Transitions read back from a saved state's replay."""
         if saved is not None:
             self.restore(saved)
+
+    def _init_from(self, path: Path, saved: RunState | None) -> tuple[QFunction, int]:
+        """Take the model, task options and counters of checkpoint ``path``; its Q-function
+        (with its weights unless a saved state will restore newer ones) and updates."""
+        tensors, meta = read_checkpoint(path)
+        if meta.task != self.cfg.task:
+            raise ValueError(f"--init-from {path} is a {meta.task} policy, not {self.cfg.task}")
+        if meta.k != self.cfg.k:
+            raise ValueError(f"--init-from {path} has k = {meta.k}; the run says --k {self.cfg.k}")
+        self.parent = meta
+        self.curriculum = None  # the checkpoint's stage is where the run stays
+        self.options = dict(meta.task_options)
+        self.layout = task_layout(self.cfg.task, **self.options)
+        self.spec = meta.spec
+        model = meta.spec.build()
+        if saved is None:
+            try:
+                model.load_state_dict(tensors, strict=True)
+            except (KeyError, RuntimeError) as e:
+                raise CheckpointError(f"{path} does not match its metadata: {e}") from e
+        return model, meta.step
 
     # ----- the stage -----
     @property
@@ -178,9 +215,19 @@ class LearnerCore:
     def epsilon(self, episode: int | None = None) -> float:
         """The exploration rate of training ``episode`` (default: the next one): linear
         from ``eps_start`` to ``eps_end`` over the run's episodes."""
-        ep = self.episodes if episode is None else episode
+        ep = (self.episodes if episode is None else episode) - self.first_episode
         cfg = self.cfg
         return linear_epsilon(cfg.eps_start, cfg.eps_end, ep / max(cfg.episodes - 1, 1))
+
+    @property
+    def first_episode(self) -> int:
+        """The episode count the run started from: its parent's (``init_from``), else 0."""
+        return 0 if self.parent is None else self.parent.episodes
+
+    @property
+    def budget(self) -> int:
+        """The episode count at which the run ends: ``cfg.episodes`` more than it began at."""
+        return self.first_episode + self.cfg.episodes
 
     def acting_policy(self, epsilon: float) -> QPolicy:
         """The online model, epsilon-greedy on this core's exploration stream (V' sees
@@ -200,6 +247,22 @@ class LearnerCore:
         self.replay.add(t, priority)
         self.env_steps += len(t)
         if q_max is not None:
+            self.dqn.observe_selections(t, q_max, self.replay_rng)
+
+    def add_cell_transitions(self, t: Transitions, q_max: QMax = None) -> None:
+        """A robot cell's episode into the cell replay (uniform; never the curriculum's);
+        ``q_max``: the server's max Q at each of its selections (V' learns from them)."""
+        if self.cell_replay is None:
+            crop = self.spec.crop_size
+            held = (crop, crop) if self.cfg.k == 2 else None
+            d = self.cfg.dqn
+            self.cell_replay = ReplayBuffer(
+                d.buffer_size, self.spec.heightmap.shape, held, d.replay_maps
+            )
+        self.cell_replay.add(t)
+        self.cell_episodes += 1
+        self.cell_steps += len(t)
+        if q_max is not None and np.any(q_max):
             self.dqn.observe_selections(t, q_max, self.replay_rng)
 
     def add_episode(self, success: bool, watched: bool) -> StageSwitch | None:
@@ -254,15 +317,21 @@ class LearnerCore:
         d = self.cfg.dqn
         if self.demo_replay is not None and len(self.replay) > 0:
             return True
-        return len(self.replay) >= max(d.learning_starts, d.batch_size)
+        return self._rows() >= max(d.learning_starts, d.batch_size)
+
+    def _rows(self) -> int:
+        return len(self.replay) + (0 if self.cell_replay is None else len(self.cell_replay))
 
     def can_sample(self) -> bool:
-        """Replay holds a whole batch."""
-        return len(self.replay) >= self.cfg.dqn.batch_size
+        """Replay (sim and cell together) holds a whole batch."""
+        return self._rows() >= self.cfg.dqn.batch_size
 
-    def step(self) -> float:
-        """One update from replay (and the demonstrations); its loss."""
-        return self.dqn.learn(self.replay, self.replay_rng, self.demo_replay).loss
+    def step(self, cell_fraction: float = 0.0) -> float:
+        """One update from replay (the demonstrations, and ``cell_fraction`` of the batch
+        from the cell replay); its loss."""
+        return self.dqn.learn(
+            self.replay, self.replay_rng, self.demo_replay, self.cell_replay, cell_fraction
+        ).loss
 
     @property
     def updates(self) -> int:
@@ -356,3 +425,19 @@ class LearnerCore:
                 d.buffer_size, hm_shape, held, d.per_alpha, d.per_beta, d.per_eps, d.replay_maps
             )
         return ReplayBuffer(d.buffer_size, hm_shape, held, d.replay_maps)
+
+
+def init_checkpoint(ref: str, task: str) -> Path:
+    """The checkpoint ``--init-from`` names: a file, or a task whose policy ships."""
+    path = Path(ref)
+    if path.is_file():
+        return path
+    if ref in shipped_tasks():
+        if ref != task:
+            raise ValueError(
+                f"--init-from {ref}: the shipped {ref} policy cannot start a {task} run"
+            )
+        return shipped_policy(ref)
+    raise ValueError(
+        f"--init-from {ref!r}: no such checkpoint file, nor a task with a shipped policy"
+    )

@@ -11,8 +11,8 @@ import time
 from contextlib import AbstractContextManager
 from typing import Any
 
+from shared.wire import DemoRequest
 from workers.core import LearnerCore
-from workers.wire import DemoRequest
 
 QUIET_S = 30.0
 """A worker asked for demonstrations that sends nothing for this long is replaced."""

@@ -35,10 +35,10 @@ from tqdm import tqdm
 
 from shared import seeding
 from shared.net import free_port
+from shared.transport import TransportConfig
 from workers.config import ActorConfig, LearnerConfig, TrainResult
 from workers.learner import Learner
 from workers.signals import stop_on_signals
-from workers.transport import TransportConfig
 
 STOP_GRACE_S = 15.0
 """How long workers get to exit after the learner says stop (then SIGTERM, SIGKILL)."""

@@ -34,29 +34,29 @@ from safetensors.torch import save as save_safetensors
 from tqdm import tqdm
 
 from shared.learning.checkpoint import save_checkpoint
+from shared.transport import Keys, open_session
+from shared.wire import (
+    MAX_DEMOS,
+    ControlMeta,
+    TransitionsMsg,
+    UnknownVersion,
+    WireError,
+    decode_transitions,
+    encode_control,
+)
+from workers.cell_store import CellStore
 from workers.config import LearnerConfig, TrainResult
 from workers.core import LearnerCore
 from workers.dedup import StreamDedup
 from workers.demo_desk import DemoDesk
 from workers.evaluate import EvalResult
+from workers.gate import Gate
 from workers.learner_status import EpisodeLog, StatusWriter, new_stats
 from workers.rate_limit import RateLimitConfig, RateLimiter
 from workers.run_log import CHECKPOINT_FILE, RunLog, resume_state
 from workers.run_state import BackgroundSaver
 from workers.signals import stop_on_signals
-from workers.transport import Keys, open_session
-from workers.wire import (
-    MAX_DEMOS,
-    ControlMeta,
-    TransitionsMsg,
-    UnknownVersion,
-    WeightsMeta,
-    WireError,
-    decode_transitions,
-    encode_control,
-    encode_weights,
-    fits_model,
-)
+from workers.wire import WeightsMeta, encode_weights, fits_model
 
 ACK_EVERY_S = 0.02
 """Shortest interval between control messages sent to return credit after an insert."""
@@ -95,7 +95,39 @@ class Learner:
         self.stats: Counter[str] = new_stats()
         self.dedup = StreamDedup.from_json(own.get("inserted", {}))
         """Episodes seen (on arrival) and those the replay holds (saved with the state)."""
+        self.cells = CellStore(self.out)
+        """Accepted cell episodes, on disk before they are acknowledged: read back whole."""
+        if len(self.cells) and not tcfg.resume:
+            raise ValueError(
+                f"{self.out} holds {len(self.cells)} accepted cell episodes: --resume to go on "
+                "learning from them, or start afresh in another --out"
+            )
+        for stored in self.cells.stored():
+            m = stored.meta
+            self.core.add_cell_transitions(stored.transitions, stored.q_max)
+            self.dedup.arrived(m.worker_id, m.incarnation, m.seq)
+            self.dedup.inserted(m.worker_id, m.incarnation, m.seq)
+            self.limiter.inserted(m.steps)
+        if len(self.cells):
+            tqdm.write(f"restored {len(self.cells)} cell episodes", file=sys.stderr)
+        fly = cfg.flywheel
+        self.gate: Gate | None = None
+        """Sim validation before each push (``--gate-episodes``), or None."""
+        if fly.gate_episodes and cfg.publish is not None:
+            self.gate = Gate(self.core, fly.gate_episodes, fly.gate_margin, self.out)
+            ref = own.get("gate_reference")
+            if ref is None:
+                ref = self.gate.measure_reference(self.core)
+            self.gate.reference = float(ref)
+            tqdm.write(f"gate: the starting policy scores {ref:.3f} on its scenes", file=sys.stderr)
+        self._offered_at = int(own.get("offered_at", self.core.cell_episodes))
+        """Cell episodes accepted when a version was last offered to the server."""
         self._queue: queue.Queue[bytes] = queue.Queue(maxsize=cfg.queue_size)
+        self._cell_queue: queue.Queue[bytes] = queue.Queue(maxsize=cfg.queue_size)
+        """Cells' episodes: their own queue and ingest thread, so that they never wait
+        behind sim episodes the rate limiter holds back."""
+        self._books = threading.Lock()
+        """Around the arrival dedup, the acks and the episode log (two ingest threads)."""
         self._stop = threading.Event()
         self._interrupted = threading.Event()
         self._recent: deque[float] = deque(own.get("recent", ()), maxlen=100)
@@ -124,33 +156,43 @@ class Learner:
         self._control_pub = self.session.declare_publisher(self.keys.control)
         self._queryable = self.session.declare_queryable(self.keys.weights, self._on_query)
         self._sub = self.session.declare_subscriber(self.keys.all_transitions, self._on_sample)
-        self._ingest = threading.Thread(target=self._ingest_loop, name="ingest", daemon=True)
-        self._ingest.start()
+        self._cell_sub = self.session.declare_subscriber(self.keys.all_cells, self._on_cell)
+        self._ingests = [
+            threading.Thread(target=self._ingest_loop, args=(q,), name=name, daemon=True)
+            for q, name in ((self._queue, "ingest"), (self._cell_queue, "cell-ingest"))
+        ]
+        for t in self._ingests:
+            t.start()
         self._heartbeat = threading.Thread(target=self._control_loop, name="control", daemon=True)
         self._heartbeat.start()
 
     @property
     def episodes(self) -> int:
-        return self.core.episodes
+        """Episodes taken so far: the sim workers' training episodes and the cells'."""
+        return self.core.episodes + self.core.cell_episodes
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample, into: queue.Queue[bytes] | None = None) -> None:
         raw = sample.payload.to_bytes()
+        q = self._queue if into is None else into
         while not self._stop.is_set():
             try:
-                self._queue.put(raw, timeout=0.5)
+                q.put(raw, timeout=0.5)
                 return
             except queue.Full:
                 self.stats["backpressure_waits"] += 1
+
+    def _on_cell(self, sample: zenoh.Sample) -> None:
+        self._on_sample(sample, self._cell_queue)
 
     def _on_query(self, query: zenoh.Query) -> None:
         raw = self._weights_raw
         if raw is not None:
             query.reply(self.keys.weights, raw)
 
-    def _ingest_loop(self) -> None:
+    def _ingest_loop(self, q: queue.Queue[bytes]) -> None:
         while not self._stop.is_set():
             try:
-                raw = self._queue.get(timeout=0.1)
+                raw = q.get(timeout=0.1)
             except queue.Empty:
                 continue
             try:
@@ -181,23 +223,30 @@ class Learner:
             return False
         m = msg.meta
         self.demo_desk.heard(m.worker_id)
-        outcome = self._take(msg)
+        outcome = self._take(msg, raw)
         # Acknowledged once handled, not on arrival: an episode still waiting for room
         # when the learner dies must stay unacknowledged, so its worker sends it again.
-        prev = self._acks.get(m.worker_id)
-        if prev is None or prev[0] != m.incarnation or m.seq > prev[1]:
-            self._acks[m.worker_id] = (m.incarnation, m.seq)  # a resend never acks backwards
-        self._episodes_log.write(m, outcome, self.episodes, self.learner_id)
+        with self._books:
+            prev = self._acks.get(m.worker_id)
+            if prev is None or prev[0] != m.incarnation or m.seq > prev[1]:
+                self._acks[m.worker_id] = (m.incarnation, m.seq)  # never acks backwards
+            self._episodes_log.write(m, outcome, self.episodes, self.learner_id)
         return outcome == "accepted"
 
-    def _take(self, msg: TransitionsMsg) -> str:
+    def _take(self, msg: TransitionsMsg, raw: bytes) -> str:
         """Insert a decoded episode if it is new, due and fits; the :data:`STATS` name of
         what became of it, or 'stopped' when the run ended while it waited for room."""
         m = msg.meta
-        if not self.dedup.arrived(m.worker_id, m.incarnation, m.seq):
+        with self._books:
+            new = self.dedup.arrived(m.worker_id, m.incarnation, m.seq)
+        if not new:
             outcome = "duplicates"
-        elif self.episodes >= self.cfg.train.episodes:
+        elif self.episodes >= self.core.budget:
             outcome = "late"
+        elif m.source == "cell":
+            outcome = self._take_cell(msg, raw)
+            if outcome == "accepted":
+                return outcome
         elif m.stage != self.core.stage:
             outcome = "stale"
         elif not fits_model(msg, self.core.spec):
@@ -219,6 +268,21 @@ class Learner:
                     return "accepted"
         self.stats[outcome] += 1
         return outcome
+
+    def _take_cell(self, msg: TransitionsMsg, raw: bytes) -> str:
+        """A robot cell's episode into the cell store (on disk first: it is acknowledged
+        once this returns) and the cell replay: 'accepted' or 'malformed'."""
+        m = msg.meta
+        if not fits_model(msg, self.core.spec):
+            return "malformed"
+        with self.lock:
+            self.cells.add(raw, msg, self.core.updates)
+            self.core.add_cell_transitions(msg.transitions, msg.q_max)
+            self.dedup.inserted(m.worker_id, m.incarnation, m.seq)
+        self.limiter.inserted(m.steps)
+        self.stats["accepted"] += 1
+        self.stats["cell_episodes"] += 1
+        return "accepted"
 
     def _take_demo(self, msg: TransitionsMsg) -> str:
         """A demonstration we asked for into the core's demonstrations (no training
@@ -305,10 +369,14 @@ class Learner:
             greedy_every=core.watch.greedy_every,
             stop=stop,
             demos=None if stop else self.demo_desk.request(self.core, self.lock),
-            acks=dict(self._acks),
+            acks=self._acks_now(),
         )
         self._last_control = time.monotonic()
         self._control_pub.put(encode_control(meta))
+
+    def _acks_now(self) -> dict[str, tuple[int, int]]:
+        with self._books:
+            return dict(self._acks)
 
     def checkpoint(self, wait: bool = False) -> Path:
         """Write the policy checkpoint, then the run state in the background (``wait``:
@@ -325,33 +393,59 @@ class Learner:
                     "inserted": self.dedup.to_json(),
                     "losses": list(self._losses),
                     "recent": list(self._recent),
+                    "gate_reference": None if self.gate is None else self.gate.reference,
+                    "offered_at": self._offered_at,
                 },
             )
         self._saver.save(self.out, state, wait)
-        if self.cfg.publish is not None:
-            url, fn, token = self.cfg.publish
-            try:
-                fn(url, path, token)
-            except Exception as e:  # a policy server being down must not stop training
-                tqdm.write(f"publishing {path} to {url} failed: {e}")
+        if self.cfg.publish is not None and not self.cfg.flywheel.push_every_cells:
+            self.offer(path)
         return path
+
+    def offer(self, path: Path) -> bool:
+        """Push checkpoint ``path`` (the model as it is now) to the policy server, once it
+        passes the gate when there is one; whether it was pushed."""
+        assert self.cfg.publish is not None
+        decision = None
+        if self.gate is not None:
+            with self.lock:
+                decision = self.gate.check(self.core)
+            if not decision.passed:
+                self.gate.record(self.core, decision, pushed=False)
+                tqdm.write(
+                    f"gate: not pushed, {decision.candidate.success_rate:.3f} against "
+                    f"{decision.reference:.3f} - {self.gate.margin}",
+                    file=sys.stderr,
+                )
+                return False
+        url, fn, token = self.cfg.publish
+        pushed = False
+        try:
+            fn(url, path, token)
+            pushed = True
+        except Exception as e:  # a policy server being down must not stop training
+            tqdm.write(f"publishing {path} to {url} failed: {e}")
+        if self.gate is not None and decision is not None:
+            self.gate.record(self.core, decision, pushed)
+        return pushed
 
     def update(self) -> float | None:
         """One update when replay holds a batch; its loss (None: not yet)."""
         with self.lock:
             if not self.core.can_sample():
                 return None
-            loss = self.core.step()
+            loss = self.core.step(self.cfg.flywheel.cell_fraction)
         self.limiter.sampled(self.cfg.train.dqn.batch_size)
         self._losses.append(loss)
         return loss
 
     def run(self) -> TrainResult:
-        """Train until ``train.episodes`` episodes were accepted, then write the outputs."""
+        """Train until ``train.episodes`` more episodes were accepted (sim and cell), then
+        write the outputs."""
         tcfg, core = self.cfg.train, self.core
         self.publish_weights()
         bar = tqdm(
-            total=tcfg.episodes,
+            total=core.budget,
             initial=self.episodes,
             desc=f"learner {tcfg.task}",
             unit="ep",
@@ -360,11 +454,11 @@ class Learner:
         evals_done = self.episodes // tcfg.eval_every if tcfg.eval_every else 0
         self.status.start(core)
         try:
-            while self.episodes < tcfg.episodes and not self._interrupted.is_set():
+            while self.episodes < core.budget and not self._interrupted.is_set():
                 if self.log.solved(core.final_stage):
                     break
-                if not self._ingest.is_alive():
-                    raise RuntimeError("the ingest thread ended: nothing more can be learned")
+                if not all(t.is_alive() for t in self._ingests):
+                    raise RuntimeError("an ingest thread ended: nothing more can be learned")
                 if self._pretrain_due:
                     with self.lock:
                         core.pretrain_on_demos()
@@ -375,6 +469,7 @@ class Learner:
                         self.publish_weights()
                     if core.updates % self.cfg.checkpoint_every == 0:
                         self.checkpoint()
+                self._offer_due()
                 if tcfg.eval_every and self.episodes // tcfg.eval_every > evals_done:
                     evals_done = self.episodes // tcfg.eval_every
                     with self.lock:
@@ -401,6 +496,16 @@ class Learner:
         finally:
             bar.close()
 
+    def _offer_due(self) -> None:
+        """With ``push_every_cells``: a checkpoint offered to the server after every N
+        accepted cell episodes (an update past the last offer: a new version)."""
+        every = self.cfg.flywheel.push_every_cells
+        cells = self.core.cell_episodes
+        if not every or self.cfg.publish is None or cells - self._offered_at < every:
+            return
+        self._offered_at = cells
+        self.offer(self.checkpoint())
+
     def interrupt(self) -> None:
         """End :meth:`run` early, as its last episode would (safe from a signal handler)."""
         self._interrupted.set()
@@ -425,7 +530,8 @@ class Learner:
     def close(self) -> None:
         self._stop.set()
         self.limiter.close()
-        self._ingest.join(timeout=5)
+        for t in self._ingests:
+            t.join(timeout=5)
         self._heartbeat.join(timeout=5)
         self._saver.join()
         try:
@@ -434,6 +540,9 @@ class Learner:
             self._episodes_log.close()
             self.status.close()
             self.log.close()
+            self.cells.close()
+            if self.gate is not None:
+                self.gate.close()
 
 
 def run_learner(cfg: LearnerConfig) -> TrainResult:

@@ -1,11 +1,11 @@
-"""An actor's link to its learner: control in, versioned weights in (Acme's variable client).
+"""An actor's link to its learner: control in (``shared.control_link``), and versioned
+weights in (Acme's variable client).
 
-Control (task, options, stage, epsilon, gamma, acks) arrives on
-``deictic/<run>/control`` and weights with the model's description on
-``deictic/<run>/weights``, also asked for with a query when control says a newer
-version exists than the one held (after a restart). The Zenoh callbacks only keep
-the newest raw bytes; :meth:`LearnerLink.update` decodes them, between steps, so
-an episode never stalls on new weights.
+Weights arrive with the model's description on ``deictic/<run>/weights``, also
+asked for with a query when control says a newer version exists than the one
+held (after a restart). The Zenoh callback only keeps the newest raw bytes;
+:meth:`LearnerLink.update` decodes them, between steps, so an episode never
+stalls on new weights.
 """
 
 from __future__ import annotations
@@ -13,17 +13,17 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
 
 import torch
 import zenoh
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 
+from shared.control_link import ControlLink, FollowConfig
 from shared.learning.spec import Evaluator, evaluator, trainable
-from workers.config import FollowConfig
-from workers.transport import Keys
-from workers.wire import ControlMeta, WeightsMeta, WireError, decode_control, decode_weights
+from shared.transport import Keys
+from shared.wire import WireError
+from workers.wire import WeightsMeta, decode_weights
 
 
 class ModelCopy:
@@ -44,18 +44,7 @@ class ModelCopy:
         self.version = meta.version
 
 
-@dataclass
-class _Inbox:
-    """What the Zenoh callbacks leave for the acting loop: the latest of each, raw."""
-
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    control: bytes | None = None
-    weights: bytes | None = None
-    arrived: threading.Event = field(default_factory=threading.Event)
-    """Set by every callback: wakes an idle actor as soon as its learner speaks."""
-
-
-class LearnerLink:
+class LearnerLink(ControlLink):
     """The newest control and model from the learner, taken in by :meth:`update`."""
 
     def __init__(
@@ -66,34 +55,22 @@ class LearnerLink:
         device: torch.device,
         worker_id: str,
     ) -> None:
-        self.session, self.keys, self.follow, self.device = session, keys, follow, device
+        super().__init__(session, keys, follow)
+        self.device = device
         self.worker_id = worker_id
         """Named in the messages this link prints."""
-        self.control: ControlMeta | None = None
         self.model: ModelCopy | None = None
-        self.malformed = 0
-        """Control or weights messages that did not decode or load (dropped)."""
         self.weights_swaps = 0
-        self._inbox = _Inbox()
-        self._control_at = 0.0
+        self._weights_raw: bytes | None = None
+        self._weights_lock = threading.Lock()
         self._last_query = 0.0
-        self._subs = [
-            session.declare_subscriber(keys.control, self._on_control),
-            session.declare_subscriber(keys.weights, self._on_weights),
-        ]
-
-    # Zenoh callbacks: keep the newest raw bytes, nothing more.
-    def _on_control(self, sample: zenoh.Sample) -> None:
-        raw = sample.payload.to_bytes()
-        with self._inbox.lock:
-            self._inbox.control = raw
-        self._inbox.arrived.set()
+        self._subs.append(session.declare_subscriber(keys.weights, self._on_weights))
 
     def _on_weights(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
-        with self._inbox.lock:
-            self._inbox.weights = raw
-        self._inbox.arrived.set()
+        with self._weights_lock:
+            self._weights_raw = raw
+        self.arrived.set()
 
     def _on_reply(self, reply: zenoh.Reply) -> None:
         if reply.ok is not None:
@@ -102,15 +79,9 @@ class LearnerLink:
     def update(self) -> None:
         """Take in the newest control and weights (between steps); ask for weights while
         control says ours are stale."""
-        with self._inbox.lock:
-            control, weights = self._inbox.control, self._inbox.weights
-            self._inbox.control = self._inbox.weights = None
-        if control is not None:
-            try:
-                self.control = decode_control(control)
-                self._control_at = time.monotonic()
-            except WireError:
-                self.malformed += 1
+        super().update()
+        with self._weights_lock:
+            weights, self._weights_raw = self._weights_raw, None
         if weights is not None:
             try:
                 meta, blob = decode_weights(weights)
@@ -139,20 +110,3 @@ class LearnerLink:
             p.load(meta, blob)
             p.stage = meta.stage
         self.weights_swaps += 1
-
-    def learner_alive(self) -> bool:
-        """Control arrived within ``control_stale_s``: a learner is there to act for."""
-        return (
-            self.control is not None
-            and time.monotonic() - self._control_at <= self.follow.control_stale_s
-        )
-
-    def wait(self, timeout: float) -> None:
-        """Sleep until the learner next speaks, or ``timeout`` seconds, then take it in."""
-        self._inbox.arrived.clear()
-        self.update()
-        self._inbox.arrived.wait(timeout)
-
-    def stopped(self) -> bool:
-        """The learner said stop."""
-        return self.control is not None and self.control.stop

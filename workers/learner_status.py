@@ -13,9 +13,9 @@ from tqdm import tqdm
 
 from shared.procfs import resident_mb
 from shared.tables import CsvLog
+from shared.wire import TransitionsMeta
 from workers.core import LearnerCore
 from workers.evaluate import EvalResult
-from workers.wire import TransitionsMeta
 
 STATS = {
     "received": "messages taken off the receive queue",
@@ -26,6 +26,7 @@ STATS = {
     "stale": "episodes of another curriculum stage than the current one",
     "late": "episodes that arrived after the run had all it needed",
     "demos": "oracle demonstrations taken into the demonstrations' replay",
+    "cell_episodes": "robot cells' episodes taken into the cell store and cell replay",
     "backpressure_waits": "times the Zenoh callback waited for room in the queue",
     "ingest_errors": "unexpected exceptions while handling a message (logged; dropped)",
 }

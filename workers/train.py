@@ -114,14 +114,14 @@ def train(cfg: TrainConfig) -> TrainResult:
         recent: deque[float] = deque(maxlen=100)
         interrupted = False
         bar = tqdm(
-            total=cfg.episodes,
+            total=core.budget,
             initial=core.episodes,
             desc=f"{cfg.algo} {cfg.task}",
             disable=not cfg.progress,
             unit="ep",
         )
         try:
-            while core.episodes < cfg.episodes:
+            while core.episodes < core.budget:
                 if log.solved(core.final_stage):
                     bar.write(
                         f"solved: {cfg.stop_after} validation evaluations at the final stage"

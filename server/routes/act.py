@@ -14,6 +14,12 @@ outliers and flying pixels out, holes filled) before it is scored, as the
 simulator's stitched path cleans; without one, 0 reads as table and the map is
 scored as sent (docs/contracts.md, "Real-cell inputs").
 
+The request may report how the cell's previous episode ended (JSON ``outcome``;
+multipart field ``outcome`` and raw header ``Deictic-Outcome``, each the JSON of a
+``shared.api.OutcomeReport``). It is counted before the heightmap is scored, its
+result told in the answer's ``Deictic-Outcome-Result`` header; the canary's rollback
+that it may make due runs after the answer has gone (``ServerState.settle``).
+
 The body is parsed here, by hand, so that the encodings share one route and
 every refusal has its own kind; the computation is ``ServedModel.answer``. The
 answer is written with pydantic's own serializer (``model_dump_json``), once.
@@ -31,15 +37,17 @@ from anyio import CapacityLimiter
 from fastapi import APIRouter, Depends, Request, Response
 from numpy.typing import NDArray
 from pydantic import ValidationError
+from starlette.background import BackgroundTask
 from starlette.datastructures import UploadFile
 
-from server.deps import Actor, Decoding, Media, Serving, State
+from server.deps import Actor, Decoding, Media, PolicyName, Serving, State
 from server.errors import error_docs, validation_detail
 from server.openapi import ACT_BODY
 from server.scoring import ActInput, ServedModel
 from server.state_token import StateTokenCodec
 from shared.api import (
     MAX_SIDE,
+    OUTCOME_RESULT_HEADER,
     RAW_ITEM_BYTES,
     RAW_MEDIA,
     RAW_PREFIX,
@@ -48,6 +56,7 @@ from shared.api import (
     ActUploadFields,
     ApiError,
     HeightmapDecodeError,
+    OutcomeReport,
     decode_heightmap,
     decode_mask,
     decode_mask_upload,
@@ -72,7 +81,9 @@ def parse_json_act(body: bytes, expect: tuple[int, int]) -> ActInput:
     image = decode_heightmap(req.heightmap, expect)
     if req.valid is not None:
         image = clean_heightmap(image, decode_mask(req.valid, expect)).data
-    return ActInput(image, req.pixel_size, req.origin, req.holding, req.state_token, req.top_k)
+    return ActInput(
+        image, req.pixel_size, req.origin, req.holding, req.state_token, req.top_k, req.outcome
+    )
 
 
 def decode_upload(raw: bytes, expect: tuple[int, int]) -> NDArray[np.float32]:
@@ -131,7 +142,9 @@ async def parse_multipart_act(
     mask = await files["valid"].read() if "valid" in files else None
     image = await anyio.to_thread.run_sync(decode_upload_parts, raw, mask, expect, limiter=limiter)
     origin = (meta.origin_x, meta.origin_y)
-    return ActInput(image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k)
+    return ActInput(
+        image, meta.pixel_size, origin, meta.holding, meta.state_token, meta.top_k, meta.outcome
+    )
 
 
 class RawAct(NamedTuple):
@@ -156,9 +169,8 @@ class RawAct(NamedTuple):
                     "non_finite", f"heightmap holds {bad} NaN or infinite values"
                 )
         f = self.fields
-        return ActInput(
-            image, f.pixel_size, (f.origin_x, f.origin_y), f.holding, f.state_token, f.top_k
-        )
+        origin = (f.origin_x, f.origin_y)
+        return ActInput(image, f.pixel_size, origin, f.holding, f.state_token, f.top_k, f.outcome)
 
 
 def _raw_shape(text: str | None) -> tuple[int, int]:
@@ -212,11 +224,12 @@ def parse_raw_act(body: bytes, headers: Mapping[str, str], expect: tuple[int, in
 
 
 class ParsedAct(NamedTuple):
-    """A request's body, parsed (or, raw, checked and read in the answer's hop), and how
-    long that took."""
+    """A request's body, parsed (or, raw, checked and read in the answer's hop), how
+    long that took, and the outcome report it carries."""
 
     inp: ActInput | Callable[[], ActInput]
     parse_ms: float
+    outcome: OutcomeReport | None
 
 
 async def act_input(
@@ -230,19 +243,22 @@ async def act_input(
     expect = policy.heightmap.shape
     inp: ActInput | Callable[[], ActInput]
     if media == RAW_MEDIA:
-        inp = parse_raw_act(await request.body(), request.headers, expect).decode
+        raw = parse_raw_act(await request.body(), request.headers, expect)
+        inp, outcome = raw.decode, raw.fields.outcome
     elif media == "multipart/form-data":
         inp = await parse_multipart_act(request, expect, decoding)
+        outcome = inp.outcome
     elif media in ("application/json", ""):
         body = await request.body()
         if not body:
             raise ApiError("empty_body", "the request body is empty")
         inp = await anyio.to_thread.run_sync(parse_json_act, body, expect, limiter=decoding)
+        outcome = inp.outcome
     else:
         raise ApiError(
             "unsupported_media_type", f"send JSON, multipart or {RAW_MEDIA}, not {media}"
         )
-    return ParsedAct(inp, (time.perf_counter() - t0) * 1000.0)
+    return ParsedAct(inp, (time.perf_counter() - t0) * 1000.0, outcome)
 
 
 Parsed = Annotated[ParsedAct, Depends(act_input)]
@@ -267,11 +283,18 @@ Parsed = Annotated[ParsedAct, Depends(act_input)]
     dependencies=[Actor],
     response_model=ActResponse,
 )
-async def act(state: State, policy: Serving, body: Parsed) -> Response:
+async def act(state: State, name: PolicyName, policy: Serving, body: Parsed) -> Response:
+    headers: dict[str, str] = {}
+    settle = None
+    if body.outcome is not None:
+        headers[OUTCOME_RESULT_HEADER] = state.report(body.outcome, name)
+        settle = BackgroundTask(state.settle, name)
     timing: dict[str, float] = {}
     out = await anyio.to_thread.run_sync(decide, policy, body, state.codec, timing)
-    headers = {"Server-Timing": server_timing(timing)}
-    return Response(out.model_dump_json(), media_type="application/json", headers=headers)
+    headers["Server-Timing"] = server_timing(timing)
+    return Response(
+        out.model_dump_json(), media_type="application/json", headers=headers, background=settle
+    )
 
 
 def decide(

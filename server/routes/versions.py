@@ -25,11 +25,11 @@ router = APIRouter()
 
 @router.get(
     "/v1/policy",
-    summary="a policy's serving version and its metadata",
+    summary="a policy's serving version, its metadata and its versions' live records",
     responses=error_docs(404, 422, 503),
 )
 async def get_policy(state: State, name: PolicyName, policy: Serving) -> PolicyInfo:
-    return policy.info(state.store_of(name).history())
+    return state.store_of(name).info(policy)
 
 
 @router.get("/v1/policies", summary="every serving policy by name, and the default one")

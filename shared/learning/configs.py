@@ -99,7 +99,7 @@ class DQNConfig:
     """Precision replay stores heightmaps and held patches at: 'float32', or 'float16'
     for half the bytes (shared.learning.replay.MAP_PRECISIONS; docs/notebook/benchmarks.md has
     what it did to learning)."""
-    learning_starts: int = 100
+    learning_starts: int = setting(100, flag="--learning-starts", low=0)
     """Transitions collected before the first update (ours)."""
     target_update_every: int = 100
     """Updates between hard copies into the target network (ours)."""

@@ -119,6 +119,19 @@ class DQN:
             return q_next.gather(1, best).squeeze(1)
         return q_next.max(dim=1).values
 
+    def _max_next_live(self, s2: StateBatch, not_done: Tensor) -> Tensor:
+        """:meth:`_max_next` of the rows that bootstrap, 0 at terminal ones (whose target
+        is the reward alone): the same targets for a fraction of the passes over every
+        action when episodes are short."""
+        live = torch.nonzero(not_done > 0).squeeze(1)
+        v_next = torch.zeros_like(not_done)
+        if len(live) == len(not_done):
+            return self._max_next(s2)
+        if len(live):
+            held = None if s2.held is None else s2.held[live]
+            v_next[live] = self._max_next(StateBatch(s2.image[live], s2.hand[live], held))
+        return v_next
+
     def _states(self, b: Transitions, nxt: bool) -> StateBatch:
         image, hand, held = (
             (b.next_image, b.next_hand, b.next_held) if nxt else (b.image, b.hand, b.held)
@@ -150,7 +163,7 @@ class DQN:
             if self.value is not None:
                 v_next = self.value.value(s2.hand, s2.held)
             else:
-                v_next = self._max_next(s2)
+                v_next = self._max_next_live(s2, not_done)
             target = reward + self.cfg.gamma * not_done * v_next
         with timed("forward"):
             q = self.online.taken_q(s, actions)
@@ -182,29 +195,46 @@ class DQN:
         return large_margin_loss(self.online, states, actions[rows], self.cfg.demo.margin)
 
     def learn(
-        self, replay: ReplayBuffer, rng: np.random.Generator, demos: ReplayBuffer | None = None
+        self,
+        replay: ReplayBuffer,
+        rng: np.random.Generator,
+        demos: ReplayBuffer | None = None,
+        cell: ReplayBuffer | None = None,
+        cell_fraction: float = 0.0,
     ) -> UpdateResult:
         """One update on a batch from ``replay`` (and ``demo_batch`` rows of ``demos``).
 
         The one place prioritized replay is handled: importance weights from the
         sample, new priorities back into the buffer. Demonstrations are sampled
-        uniformly and never overwritten.
+        uniformly and never overwritten. ``cell``: a robot cell's transitions, sampled
+        uniformly for ``cell_fraction`` of the batch (all of it while ``replay`` is
+        empty: a learner with no sim workers), TD rows like replay's.
         """
         parts, weights, flags = [], [], []
+        n_cell = 0
+        if cell is not None and len(cell):
+            whole = self.cfg.batch_size
+            n_cell = whole if len(replay) == 0 else min(whole, round(whole * cell_fraction))
         with self.sections("sample"):
-            sample = replay.sample(self.cfg.batch_size, rng) if len(replay) else None
+            n_sim = self.cfg.batch_size - n_cell
+            sample = replay.sample(n_sim, rng) if len(replay) and n_sim > 0 else None
             if sample is not None:
                 parts.append(sample.batch)
                 n = len(sample.batch)
                 weights.append(np.ones(n, np.float32) if sample.weight is None else sample.weight)
                 flags.append(np.zeros(n, np.bool_))
+            if cell is not None and n_cell:
+                c = cell.sample(n_cell, rng).batch
+                parts.append(c)
+                weights.append(np.ones(len(c), np.float32))
+                flags.append(np.zeros(len(c), np.bool_))
             if demos is not None and len(demos):
                 d = demos.sample(self.cfg.demo.batch, rng).batch
                 parts.append(d)
                 weights.append(np.ones(len(d), np.float32))
                 flags.append(np.ones(len(d), np.bool_))
         if not parts:
-            raise ValueError("nothing to learn from: replay and demonstrations are empty")
+            raise ValueError("nothing to learn from: replay, cell and demonstrations are empty")
         batch = parts[0] if len(parts) == 1 else Transitions.concat(parts)
         plain = sample is not None and sample.weight is None and len(parts) == 1
         res = self.update(batch, None if plain else np.concatenate(weights), np.concatenate(flags))

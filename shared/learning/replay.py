@@ -5,7 +5,7 @@ deictic Q-functions can read them (paper §3.3: "we store the underlying
 transition ... in the standard way"). :class:`Transitions` is the one record
 of a transition: the fields are named here only, and the same columns travel
 from an episode (:meth:`Transitions.of_steps`) through the wire
-(``workers.wire``) into replay and out of it as a training batch.
+(``shared.wire``) into replay and out of it as a training batch.
 """
 
 from __future__ import annotations

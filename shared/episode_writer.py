@@ -1,6 +1,7 @@
-"""The actor's episode writer (Reverb's writer): credit, resends and the ledger.
+"""The episode writer (Reverb's writer): credit, resends, the ledger, and a spool.
 
-An actor hands it each finished episode; the writer publishes it as one
+An actor (a sim worker, or a robot cell) hands it each finished episode; the
+writer publishes it as one
 ``transitions`` message (worker id, a per-process incarnation, a sequence
 number), reliably and with blocking congestion control, once the learner has
 given credit for it, and keeps it until the learner acknowledges it:
@@ -16,6 +17,12 @@ given credit for it, and keeps it until the learner acknowledges it:
   subscriber to our key) an episode is held, not published into the void.
 - **The ledger.** One CSV row per published episode (:data:`LEDGER_FIELDS`): what
   an audit counts against the learner's ``episodes.csv`` (benchmarks/soak.py).
+- **The spool** (a robot cell's, ``shared.spool``). With one, an episode goes to
+  disk first (:meth:`EpisodeWriter.submit`, which never waits), is published by
+  :meth:`EpisodeWriter.pump` as credit allows, and leaves the disk only once a
+  learner acknowledged it; a restarted writer on the same spool resends what is
+  left under the same identity. The sim workers' episodes are cheap and live in
+  memory only (:meth:`EpisodeWriter.write`).
 """
 
 from __future__ import annotations
@@ -31,11 +38,19 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
+from shared.control_link import ControlLink
 from shared.episode import EpisodeSummary
 from shared.learning.replay import Transitions
+from shared.spool import Spool
 from shared.tables import CsvLog
-from workers.learner_link import LearnerLink
-from workers.wire import ControlMeta, TransitionsMeta, encode_transitions
+from shared.wire import (
+    ControlMeta,
+    Label,
+    Source,
+    TransitionsMeta,
+    decode_transitions,
+    encode_transitions,
+)
 
 UNACKED_MAX = 64
 """Published episodes kept for a resend until a learner acknowledges them (the flow
@@ -55,6 +70,38 @@ class PlayedEpisode:
     epsilon: float
     demo: int = -1
     """The index of the demonstration it is (-1: a training episode)."""
+    source: Source = "sim"
+    label: Label | None = None
+    """Where a cell episode's reward came from (``TransitionsMeta.label``)."""
+    served_version: str = ""
+    """The policy server's version that acted (a cell episode)."""
+
+
+def episode_message(
+    ids: tuple[str, int, int],
+    played: PlayedEpisode,
+    transitions: Transitions,
+    priority: NDArray[np.float32],
+    q_max: NDArray[np.float32] | None = None,
+) -> bytes:
+    """The transitions message of one episode; ``ids``: (worker id, incarnation, seq)."""
+    worker_id, incarnation, seq = ids
+    meta = TransitionsMeta(
+        worker_id=worker_id,
+        incarnation=incarnation,
+        seq=seq,
+        stage=played.stage,
+        weights_version=played.weights_version,
+        epsilon=played.epsilon,
+        episode_return=played.summary.reward,
+        success=played.summary.success,
+        steps=played.summary.steps,
+        demo=played.demo,
+        source=played.source,
+        label=played.label,
+        served_version=played.served_version,
+    )
+    return encode_transitions(meta, transitions, priority, q_max)
 
 
 class EpisodeWriter:
@@ -65,20 +112,26 @@ class EpisodeWriter:
         session: zenoh.Session,
         key: str,
         worker_id: str,
-        link: LearnerLink,
+        link: ControlLink,
         orphaned: Callable[[], bool],
         ledger: Path | None = None,
+        spool: Spool | None = None,
     ) -> None:
-        """``orphaned``: whether the actor's launcher is gone (stop waiting for credit)."""
+        """``orphaned``: whether the actor's launcher is gone (stop waiting for credit);
+        ``spool``: keep every episode on disk until acknowledged (its identity is ours)."""
         self.worker_id = worker_id
         self.link = link
         self.orphaned = orphaned
-        self.incarnation = random.SystemRandom().getrandbits(62)
-        self.seq = 0
+        self.spool = spool
+        fresh = random.SystemRandom().getrandbits(62)
+        self.incarnation = fresh if spool is None else spool.incarnation
+        self.seq = 0 if spool is None else spool.next_seq
         self.resent = 0
         self.credit_timeouts = 0
         self._unacked: dict[int, bytes] = {}
         """seq -> message of the published episodes no learner has acknowledged yet."""
+        self._queued: list[int] = [] if spool is None else spool.seqs()
+        """Spooled episodes not published by this writer yet (a restart's leftovers first)."""
         self._learner_id = ""
         self._base = 0
         self._lost_sight = False
@@ -103,6 +156,16 @@ class EpisodeWriter:
         """The actor saw no learner for a while: resend once one is back."""
         self._lost_sight = True
 
+    def _encode(
+        self,
+        played: PlayedEpisode,
+        transitions: Transitions,
+        priority: NDArray[np.float32],
+        q_max: NDArray[np.float32] | None,
+    ) -> bytes:
+        ids = (self.worker_id, self.incarnation, self.seq)
+        return episode_message(ids, played, transitions, priority, q_max)
+
     def write(
         self,
         played: PlayedEpisode,
@@ -112,30 +175,70 @@ class EpisodeWriter:
     ) -> bool:
         """Publish one episode once there is credit, keep it for a resend, log it; False
         when the run ended while it waited for a learner (it is not sent)."""
+        if self.spool is not None:
+            raise RuntimeError("a spooled writer takes episodes with submit()")
         if not self._await_credit():
             return False
-        meta = TransitionsMeta(
-            worker_id=self.worker_id,
-            incarnation=self.incarnation,
-            seq=self.seq,
-            stage=played.stage,
-            weights_version=played.weights_version,
-            epsilon=played.epsilon,
-            episode_return=played.summary.reward,
-            success=played.summary.success,
-            steps=played.summary.steps,
-            demo=played.demo,
-        )
-        raw = encode_transitions(meta, transitions, priority, q_max)
-        self.publisher.put(raw)
-        self._unacked[self.seq] = raw
-        while len(self._unacked) > UNACKED_MAX:
-            del self._unacked[next(iter(self._unacked))]
-        if self._ledger is not None:
-            row = (self.worker_id, self.incarnation, self.seq, meta.stage, meta.steps, time.time())
-            self._ledger.write(dict(zip(LEDGER_FIELDS, row, strict=True)))
+        raw = self._encode(played, transitions, priority, q_max)
+        self._publish(self.seq, raw, played.stage, played.summary.steps)
         self.seq += 1
         return True
+
+    def submit(
+        self,
+        played: PlayedEpisode,
+        transitions: Transitions,
+        priority: NDArray[np.float32],
+        q_max: NDArray[np.float32] | None = None,
+    ) -> int:
+        """Spool one episode (on disk before this returns) for :meth:`pump` to publish;
+        its seq. Never waits for a learner."""
+        if self.spool is None:
+            raise RuntimeError("submit() needs a spool; without one, write()")
+        seq = self.spool.reserve()
+        assert seq == self.seq
+        self.spool.put(seq, self._encode(played, transitions, priority, q_max))
+        self._queued.append(seq)
+        self.seq += 1
+        return seq
+
+    def pending(self) -> int:
+        """Episodes not yet acknowledged by a learner (spooled or in flight)."""
+        return len(self._queued) + len(self._unacked)
+
+    def pump(self) -> int:
+        """Publish spooled episodes as far as credit goes, without waiting; how many.
+
+        Keeps the in-flight ones in step with the learner first (acks drop them from
+        the spool; a new learner, or one back in sight, gets them again)."""
+        link = self.link
+        link.update()
+        c = link.control
+        if c is None or not link.learner_alive() or not self.heard():
+            self._lost_sight = self._lost_sight or bool(self._unacked)
+            return 0
+        self.follow(c)
+        sent = 0
+        while self._queued and self.spool is not None:
+            acked = max(self._acked(c), self._base - 1)
+            seq = self._queued[0]
+            if seq - acked > link.follow.window:
+                break
+            self._queued.pop(0)
+            raw = self.spool.read(seq)
+            meta = decode_transitions(raw).meta  # the ledger's stage and steps
+            self._publish(seq, raw, meta.stage, meta.steps)
+            sent += 1
+        return sent
+
+    def _publish(self, seq: int, raw: bytes, stage: int | None, steps: int) -> None:
+        self.publisher.put(raw)
+        self._unacked[seq] = raw
+        while len(self._unacked) > UNACKED_MAX and self.spool is None:
+            del self._unacked[next(iter(self._unacked))]
+        if self._ledger is not None:
+            row = (self.worker_id, self.incarnation, seq, stage, steps, time.time())
+            self._ledger.write(dict(zip(LEDGER_FIELDS, row, strict=True)))
 
     def _await_credit(self) -> bool:
         """Hold the next episode while ``window`` are in flight beyond the learner's ack,
@@ -182,10 +285,12 @@ class EpisodeWriter:
         acked = self._acked(c)
         for seq in [s for s in self._unacked if s <= acked]:
             del self._unacked[seq]
+            if self.spool is not None:
+                self.spool.drop(seq)
         new = c.learner_id != self._learner_id
         if new:
             self._learner_id = c.learner_id
-            self._base = min(self._unacked, default=self.seq)
+            self._base = min([*self._unacked, *self._queued], default=self.seq)
         if (new or self._lost_sight) and self._unacked:
             for raw in self._unacked.values():
                 self.publisher.put(raw)

@@ -13,8 +13,9 @@ own user/password authentication (``transport/auth/usrpwd``), TLS on ``tls/``
 endpoints with a root CA (mutual when both sides hold a certificate), and, on
 a router given a users file, access control with default deny
 (:func:`access_control`): users named as learners may publish weights and
-control and serve the weights query; every other user, a worker, may publish
-only transitions and only read weights and control. A session that fails to
+control and serve the weights query; users named as cells (robot cells) may
+publish their cell episodes and read control, nothing else; every other user,
+a worker, may publish only transitions and only read weights and control. A session that fails to
 authenticate is never admitted; its ``open`` retries like any connect.
 
 Keys (``<run>`` names one training run)::
@@ -22,6 +23,7 @@ Keys (``<run>`` names one training run)::
     deictic/<run>/transitions/<worker-id>   worker -> learner, one message per episode
     deictic/<run>/weights                   learner -> workers, every K updates; also a queryable
     deictic/<run>/control                   learner -> workers: task, stage, epsilon, stop
+    deictic/<run>/cell/<cell-id>            robot cell -> learner, one message per episode
 """
 
 from __future__ import annotations
@@ -55,7 +57,9 @@ class Security:
     access control, default deny."""
     learners: tuple[str, ...] = ("learner",)
     """Router: the users who may publish weights and control; every other user of
-    ``users_file`` is a worker."""
+    ``users_file`` (and not a cell) is a worker."""
+    cells: tuple[str, ...] = ("cell",)
+    """Router: the users who are robot cells: they publish cell episodes only."""
     tls_ca: Path | None = None
     """Root CA that the other side's certificate must chain to (``tls/`` endpoints)."""
     tls_cert: Path | None = None
@@ -131,8 +135,9 @@ class TransportConfig:
         for name in ("password_file", "users_file", "tls_ca", "tls_cert", "tls_key"):
             sec[name] = None if sec.get(name) is None else Path(sec[name])
         sec["zenoh_config"] = None if sec.get("zenoh_config") is None else Path(sec["zenoh_config"])
-        if "learners" in sec:
-            sec["learners"] = tuple(sec["learners"])
+        for name in ("learners", "cells"):
+            if name in sec:
+                sec[name] = tuple(sec[name])
         fields = {k: v for k, v in d.items() if k != "security"}
         for name in ("listen", "connect"):
             fields[name] = tuple(fields.get(name, ()))
@@ -200,13 +205,18 @@ def _secure(conf: zenoh.Config, cfg: TransportConfig) -> None:
         conf.insert_json5("transport/link/tls", json.dumps(tls))
     if sec.users_file is not None and cfg.mode == "router":
         learners = [u for u in sec.users() if u in sec.learners]
-        workers = [u for u in sec.users() if u not in sec.learners]
-        conf.insert_json5("access_control", json.dumps(access_control(learners, workers)))
+        cells = [u for u in sec.users() if u in sec.cells and u not in sec.learners]
+        workers = [u for u in sec.users() if u not in learners and u not in cells]
+        acl = access_control(learners, workers, cells)
+        conf.insert_json5("access_control", json.dumps(acl))
 
 
-def access_control(learners: list[str], workers: list[str]) -> dict[str, Any]:
+def access_control(
+    learners: list[str], workers: list[str], cells: list[str] | None = None
+) -> dict[str, Any]:
     """Zenoh ``access_control`` for a router: default deny; learners publish weights and
-    control and answer the weights query; workers publish transitions and read the rest.
+    control and answer the weights query; workers publish transitions and read the rest;
+    cells publish cell episodes and read control (for their acks), nothing else.
 
     Ingress is what a user's session may send the router; egress what the router may
     send it (declarations included, since a client only publishes where it was told a
@@ -216,12 +226,13 @@ def access_control(learners: list[str], workers: list[str]) -> dict[str, Any]:
         "transitions": "deictic/*/transitions/*",
         "weights": "deictic/*/weights",
         "control": "deictic/*/control",
+        "cells": "deictic/*/cell/*",
     }
     rules = [
         _rule("learner-send", "ingress", ["put"], [k["weights"], k["control"]]),
         _rule("learner-serve", "ingress", ["declare_queryable", "reply"], [k["weights"]]),
-        _rule("learner-listen", "ingress", ["declare_subscriber"], [k["transitions"]]),
-        _rule("learner-receive", "egress", ["put"], [k["transitions"]]),
+        _rule("learner-listen", "ingress", ["declare_subscriber"], [k["transitions"], k["cells"]]),
+        _rule("learner-receive", "egress", ["put"], [k["transitions"], k["cells"]]),
         _rule("learner-asked", "egress", ["query"], [k["weights"]]),
         # A learner that is a client of the router publishes only where it is told a
         # subscriber is: it must see the workers' subscriptions to weights and control.
@@ -232,9 +243,13 @@ def access_control(learners: list[str], workers: list[str]) -> dict[str, Any]:
         _rule("worker-receive", "egress", ["put"], [k["weights"], k["control"]]),
         _rule("worker-answered", "egress", ["reply", "declare_queryable"], [k["weights"]]),
         _rule("worker-heard", "egress", ["declare_subscriber"], [k["transitions"]]),
+        _rule("cell-send", "ingress", ["put"], [k["cells"]]),
+        _rule("cell-listen", "ingress", ["declare_subscriber"], [k["control"]]),
+        _rule("cell-receive", "egress", ["put"], [k["control"]]),
+        _rule("cell-heard", "egress", ["declare_subscriber"], [k["cells"]]),
     ]
     subjects, policies = [], []
-    for role, users in (("learner", learners), ("worker", workers)):
+    for role, users in (("learner", learners), ("worker", workers), ("cell", cells or [])):
         if users:
             subjects.append({"id": f"{role}s", "usernames": users})
             ids = [r["id"] for r in rules if r["id"].startswith(f"{role}-")]
@@ -287,6 +302,16 @@ class Keys:
     @property
     def all_transitions(self) -> str:
         return f"{self.prefix}/transitions/*"
+
+    def cell(self, cell_id: str) -> str:
+        """A robot cell's episodes (its own access-control role publishes here only)."""
+        if not _RUN.match(cell_id):
+            raise ValueError(f"cell id must match {_RUN.pattern}, got {cell_id!r}")
+        return f"{self.prefix}/cell/{cell_id}"
+
+    @property
+    def all_cells(self) -> str:
+        return f"{self.prefix}/cell/*"
 
     @property
     def weights(self) -> str:
