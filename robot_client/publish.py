@@ -131,13 +131,13 @@ class CellPublisher(PassiveObserver):
         t = Transitions.of_steps(steps)
         priority = np.ones(len(t), np.float32)
         q_max = np.asarray([_best_q(s) for s in steps], np.float32)
+        cell, inc = self.cfg.cell_id, self.spool.incarnation
         with self._lock:
-            if self.writer is not None:
-                self.writer.submit(played, t, priority, q_max)
-            else:  # to the spool; the writer takes it from there once it exists
-                seq = self.spool.reserve()
-                ids = (self.cfg.cell_id, self.spool.incarnation, seq)
-                self.spool.put(seq, episode_message(ids, played, t, priority, q_max))
+            seq = self.spool.append(
+                lambda s: episode_message((cell, inc, s), played, t, priority, q_max)
+            )
+            if self.writer is not None:  # else it reads the spool when it starts
+                self.writer.enqueue(seq)
             self.submitted += 1
 
     # ----- the drain -----

@@ -18,7 +18,7 @@ given credit for it, and keeps it until the learner acknowledges it:
 - **The ledger.** One CSV row per published episode (:data:`LEDGER_FIELDS`): what
   an audit counts against the learner's ``episodes.csv`` (benchmarks/soak.py).
 - **The spool** (a robot cell's, ``shared.spool``). With one, an episode goes to
-  disk first (:meth:`EpisodeWriter.submit`, which never waits), is published by
+  disk first (the actor's, ``Spool.append``, which never waits), is published by
   :meth:`EpisodeWriter.pump` as credit allows, and leaves the disk only once a
   learner acknowledged it; a restarted writer on the same spool resends what is
   left under the same identity. The sim workers' episodes are cheap and live in
@@ -156,16 +156,6 @@ class EpisodeWriter:
         """The actor saw no learner for a while: resend once one is back."""
         self._lost_sight = True
 
-    def _encode(
-        self,
-        played: PlayedEpisode,
-        transitions: Transitions,
-        priority: NDArray[np.float32],
-        q_max: NDArray[np.float32] | None,
-    ) -> bytes:
-        ids = (self.worker_id, self.incarnation, self.seq)
-        return episode_message(ids, played, transitions, priority, q_max)
-
     def write(
         self,
         played: PlayedEpisode,
@@ -176,31 +166,21 @@ class EpisodeWriter:
         """Publish one episode once there is credit, keep it for a resend, log it; False
         when the run ended while it waited for a learner (it is not sent)."""
         if self.spool is not None:
-            raise RuntimeError("a spooled writer takes episodes with submit()")
+            raise RuntimeError("a spooled writer takes spooled episodes with enqueue()")
         if not self._await_credit():
             return False
-        raw = self._encode(played, transitions, priority, q_max)
+        ids = (self.worker_id, self.incarnation, self.seq)
+        raw = episode_message(ids, played, transitions, priority, q_max)
         self._publish(self.seq, raw, played.stage, played.summary.steps)
         self.seq += 1
         return True
 
-    def submit(
-        self,
-        played: PlayedEpisode,
-        transitions: Transitions,
-        priority: NDArray[np.float32],
-        q_max: NDArray[np.float32] | None = None,
-    ) -> int:
-        """Spool one episode (on disk before this returns) for :meth:`pump` to publish;
-        its seq. Never waits for a learner."""
+    def enqueue(self, seq: int) -> None:
+        """Episode ``seq``, spooled since this writer started, for :meth:`pump` to publish."""
         if self.spool is None:
-            raise RuntimeError("submit() needs a spool; without one, write()")
-        seq = self.spool.reserve()
-        assert seq == self.seq
-        self.spool.put(seq, self._encode(played, transitions, priority, q_max))
+            raise RuntimeError("enqueue() is for a spooled writer; without one, write()")
         self._queued.append(seq)
-        self.seq += 1
-        return seq
+        self.seq = seq + 1
 
     def pending(self) -> int:
         """Episodes not yet acknowledged by a learner (spooled or in flight)."""

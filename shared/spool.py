@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import random
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 from shared.atomic import atomic_write
@@ -74,6 +75,12 @@ class Spool:
     def reserve(self) -> int:
         """The next sequence number (the caller encodes its episode with it, then :meth:`put`)."""
         return self.next_seq
+
+    def append(self, message: Callable[[int], bytes]) -> int:
+        """Keep the episode ``message(seq)`` encodes under the next seq; that seq."""
+        seq = self.reserve()
+        self.put(seq, message(seq))
+        return seq
 
     def put(self, seq: int, raw: bytes) -> None:
         """Keep episode ``seq`` on disk (before it is published); the next seq moves on."""
