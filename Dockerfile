@@ -14,6 +14,9 @@
 ARG BASE_IMAGE=python:3.11-slim
 
 FROM ${BASE_IMAGE} AS build
+# Marks the build stage's images, none of which a service runs, for removal after a
+# build (tests/compose_harness.py: under vfs each is a full copy of its file system).
+LABEL org.deictic.stage=build
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ARG WHEELHOUSE=compose/wheelhouse
 ARG PIP_INDEX_URL

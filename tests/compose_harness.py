@@ -254,9 +254,50 @@ def secrets(d: Path) -> dict[str, Path]:
     return files
 
 
+BUILD_STAGE_LABEL = "org.deictic.stage=build"
+"""The label the Dockerfile puts on its build stage's images (none of which a service
+runs), so that a test can remove them after the build."""
+
+
+def image_id(ref: str) -> str | None:
+    """``ref``'s image id, or None where the engine has no such image."""
+    out = run(["docker", "image", "inspect", "--format", "{{.Id}}", ref], check=False)
+    return out.strip() or None
+
+
+def reclaim_disk() -> None:
+    """Remove what earlier live runs left on this engine: their stopped or dead
+    containers (named ``deictic-live-*``). Under vfs each one holds a full copy of the
+    image's file system, and a CI host keeps its engine from run to run."""
+    stale = run(
+        ["docker", "ps", "-aq", "--filter", "name=deictic-live-", "--filter", "status=exited",
+         "--filter", "status=dead", "--filter", "status=created"],
+        check=False,
+    ).split()  # fmt: skip
+    if stale:
+        run(["docker", "rm", "-f", *stale], timeout=600, check=False)
+
+
+def need_disk(containers: int) -> None:
+    """Fail with the figures unless the engine's disk holds ``containers`` more copies
+    of the image and one spare (vfs copies the whole file system per container)."""
+    root = run(["docker", "info", "--format", "{{.DockerRootDir}}"]).strip() or "/"
+    size = int(run(["docker", "image", "inspect", "--format", "{{.Size}}", IMAGE]).strip())
+    free = shutil.disk_usage(root).free
+    if free < size * (containers + 1):
+        raise AssertionError(
+            f"{root} has {free / 2**30:.1f} GiB free; {containers} containers of {IMAGE} "
+            f"({size / 2**30:.2f} GiB each under vfs) and a spare need "
+            f"{size * (containers + 1) / 2**30:.1f} GiB"
+        )
+
+
 def build_image(timings: Timings) -> None:
     """The image, from the local wheelhouse (made first when missing, and again when
-    the project's requirements changed after it)."""
+    the project's requirements changed after it). The image it replaces and the build
+    stage's images are removed after, and earlier runs' stopped containers before: a
+    CI host's engine outlives the run, and under vfs every image layer is a full copy."""
+    reclaim_disk()
     wheels = ROOT / "compose" / "wheelhouse"
     made = wheels.stat().st_mtime if wheels.is_dir() else 0.0
     changed = any((ROOT / f).stat().st_mtime > made for f in ("pyproject.toml", "constraints.txt"))
@@ -265,6 +306,7 @@ def build_image(timings: Timings) -> None:
         wheels.touch()  # pip skips the wheels it has, and so may leave the folder as it was
     base = base_image()
     timings.mark(f"base image ({base})")
+    before = image_id(IMAGE)
     run(
         [
             "docker", "build", "--network", "host", "-t", IMAGE,
@@ -274,6 +316,13 @@ def build_image(timings: Timings) -> None:
         timeout=900,
         env={**os.environ, "DOCKER_BUILDKIT": "0"},
     )  # fmt: skip
+    if before is not None and before != image_id(IMAGE):
+        run(["docker", "rmi", before], timeout=600, check=False)  # and its untagged parents
+    run(
+        ["docker", "image", "prune", "-f", "--filter", f"label={BUILD_STAGE_LABEL}"],
+        timeout=600,
+        check=False,
+    )
     timings.mark("image build")
 
 
@@ -326,6 +375,7 @@ def compose_stack(
     env |= {"COMPOSE_HTTP_TIMEOUT": "600", "DOCKER_CLIENT_TIMEOUT": "600"}
     s = Stack(cli, files, f"deictic-live-{os.getpid()}", env, port, timings)
     try:
+        need_disk(3 + workers)
         s.up_at = time.monotonic()
         s.compose("up", "-d", "--no-build", "--scale", f"worker={workers}", timeout=600)
         wait_for("a healthy policy server", lambda: s.healthy("policy"), 420, 3)
@@ -504,6 +554,7 @@ def swarm_stack(
     s = SwarmStack(files, f"deictic-live-{os.getpid()}", env, port, timings)
     compose_files = [a for f in files for a in ("-c", str(f))]
     try:
+        need_disk(3 + workers + 1)  # and a rescheduled task's
         # No registry to ask for the image's digest: each node runs its local image.
         s.docker("stack", "deploy", "--resolve-image", "never", *compose_files, s.name)
         s.scale("worker", workers)

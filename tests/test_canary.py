@@ -14,7 +14,6 @@ import logging
 import math
 import random
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +35,7 @@ from shared.api import (
 )
 from shared.api_client import ApiClient, ApiClientConfig
 from shared.heightmap import Heightmap, centred_origin
+from shared.net import wait_for
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 PS = 0.005
@@ -400,11 +400,15 @@ def test_the_canary_rollback_fails_no_request_in_flight(ckpts: dict[str, Path]) 
         for t in threads:
             t.start()
         try:
+            # The clients are answered by the new version before the reports begin, and
+            # by the old one again after the rollback (however slow a loaded host is).
+            wait_for("a client answered by the new version", lambda: b in seen, 60, 0.05)
             for i in range(RULE.window):
                 cell.act(hm, False, None, outcome=report(b, f"b-{i}", False))
                 if cell.policy().version == a:
                     break
-            time.sleep(0.3)  # requests keep coming after the rollback
+            after = len(seen)
+            wait_for("a client answered after the rollback", lambda: a in seen[after:], 60, 0.05)
         finally:
             stop.set()
             for t in threads:
@@ -412,7 +416,7 @@ def test_the_canary_rollback_fails_no_request_in_flight(ckpts: dict[str, Path]) 
         info = cell.policy()
     assert info.version == a and info.canary_rollback is not None
     assert not failures, failures[:3]
-    assert {a, b} <= set(seen), set(seen)
+    assert b in seen and a in seen[after:], set(seen)
 
 
 def test_rollback_chance_is_the_rule_simulated() -> None:
