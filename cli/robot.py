@@ -106,9 +106,11 @@ def add_robot_parser(sub: Any) -> argparse.ArgumentParser:
     )
     pub.add_argument(
         "--label",
-        choices=("sim", "ask"),
-        help="where rewards come from: the twin's own check (sim, the default on "
-        "--backend sim) or an operator's keypress after each step (ask, the default on ur)",
+        choices=("sim", "ask", "depth"),
+        help="who judges each step's success: the twin's own check (sim, the default on "
+        "--backend sim), an operator's keypress (ask, the default on ur), or the task's "
+        "rule on the next heightmap (depth: stack-3, stack-4, cube-in-mug; "
+        "robot_client/depth_judge.py)",
     )
     pub.add_argument(
         "--drain-timeout",
@@ -169,7 +171,8 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         cal = SIM_CALIBRATION
     if not cal.is_file():
         raise UsageError(f"no such file: {cal}")
-    publish = _publish_config(a)
+    label = _label(a)
+    publish = _publish_config(a, label)
     return RobotRunConfig(
         a.server,
         a.backend,
@@ -186,25 +189,41 @@ def _config(a: argparse.Namespace) -> RobotRunConfig:
         gif=a.gif,
         gap=a.gap,
         publish=publish,
+        label=label,
     )
 
 
-def _publish_config(a: argparse.Namespace) -> Any:
-    """``--publish``'s settings, checked (None without it)."""
+def _label(a: argparse.Namespace) -> Any:
+    """``--label``, checked: who judges the episodes (``shared.wire.Label``)."""
+    label = a.label or ("sim" if a.backend == "sim" else "ask")
+    if label == "sim" and a.backend != "sim":
+        raise UsageError("--label sim is the twin's own check: --backend sim only")
+    if label == "ask" and a.backend == "sim":
+        raise UsageError(
+            "the twin judges its own episodes: --label sim or depth with --backend sim"
+        )
+    if label == "depth":
+        from robot_client.depth_judge import depth_rule
+
+        try:
+            depth_rule(a.task)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+        if a.distractors:
+            raise UsageError("--label depth judges the task's objects alone: no --distractors")
+    return "operator" if label == "ask" else label
+
+
+def _publish_config(a: argparse.Namespace, label: Any) -> Any:
+    """``--publish``'s settings, checked (None without it); ``label``: who judges."""
     if not a.publish:
-        for flag in ("spool", "label"):
-            if getattr(a, flag) is not None:
-                raise UsageError(f"--{flag} is a setting of --publish")
+        if a.spool is not None:
+            raise UsageError("--spool is a setting of --publish")
         return None
     from cli.distributed import security_from
     from robot_client.publish import PublishConfig
     from shared.transport import Keys
 
-    label = a.label or ("sim" if a.backend == "sim" else "ask")
-    if label == "sim" and a.backend != "sim":
-        raise UsageError("--label sim is the twin's own check: --backend sim only")
-    if label == "ask" and a.backend == "sim":
-        raise UsageError("the twin judges its own episodes: --label sim with --backend sim")
     try:
         Keys(a.run).cell(a.cell_id)
         security = security_from(a)
@@ -218,7 +237,7 @@ def _publish_config(a: argparse.Namespace) -> Any:
         spool=spool,
         run=a.run,
         cell_id=a.cell_id,
-        label="sim" if label == "sim" else "operator",
+        label=label,
         security=security,
         drain_timeout_s=a.drain_timeout,
     )

@@ -82,7 +82,15 @@ class Episodes(Protocol):
 
     def reset(self, seed: int | None) -> None: ...
 
-    def after_step(self, executed: bool) -> StepOutcome: ...
+    def started(self, hm: Heightmap) -> None:
+        """The episode's first heightmap (the scene as reset)."""
+
+    def after_step(
+        self, executed: bool, holding: bool, look: Callable[[], Heightmap]
+    ) -> StepOutcome:
+        """The step's outcome; ``holding`` says whether the fingers hold something now, and
+        ``look`` gives the heightmap after the step (taken once, and the loop's next)."""
+        ...
 
 
 class PolicyServer(Protocol):
@@ -295,7 +303,9 @@ class CellEnvironment:
         self.robot.open()
         self._grasp_theta = None
         self._steps = 0
-        return self._look(holding=False)
+        first = self._look(holding=False)
+        self.judge.started(first.heightmap)
+        return first
 
     def tool_poses(self, action: Action, holding: bool) -> tuple[ToolPose, ...]:
         """The TCP poses that execute ``action``, best first.
@@ -357,7 +367,14 @@ class CellEnvironment:
         executed = self.execute(action, current.hand > 0.5)
         holding = self.robot.holding()
         execute_s = time.perf_counter() - t0
-        outcome = self.judge.after_step(executed)
+        seen: list[Observation] = []
+
+        def look() -> Heightmap:
+            if not seen:
+                seen.append(self._look(holding))
+            return seen[0].heightmap
+
+        outcome = self.judge.after_step(executed, holding, look)
         self._steps += 1
         truncated = not outcome.done and self._steps >= self.max_steps
         info = {
@@ -367,7 +384,9 @@ class CellEnvironment:
             "execute_s": execute_s,
             "held": outcome.held,
         }
-        if outcome.done or truncated:
+        if seen:  # the judge looked already
+            nxt = seen[0]
+        elif outcome.done or truncated:
             # The episode is over: keep the last views rather than move the arm for new ones.
             nxt = Observation(current.heightmap, 1.0 if holding else 0.0)
         else:

@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from robot_client.publish import CellPublisher, PublishConfig
     from shared.api import ActResponse
     from shared.heightmap import Heightmap
+    from shared.wire import Label
 
 SIM_CALIBRATION = Path(__file__).with_name("calibration.sim.toml")
 
@@ -50,23 +51,34 @@ class RobotRunConfig:
     twin as the policy trained)."""
     publish: PublishConfig | None = None
     """Publish every episode to a learner (``--publish``: the cell as an actor)."""
+    label: Label = "sim"
+    """Who judges each step: the twin's own check (``sim``), the task's rule on the next
+    heightmap (``depth``, :mod:`robot_client.depth_judge`) or the operator."""
 
 
 class OperatorEpisodes:
     """At a real cell: the operator resets the scene and says whether an episode succeeded."""
 
-    def __init__(self, stdin: IO[str], stderr: IO[str]) -> None:
+    def __init__(self, stdin: IO[str], stderr: IO[str], judges: bool = True) -> None:
+        """``judges``: False where the cell judges from depth (:class:`DepthEpisodes`)
+        and the operator only resets the scene."""
         self.stdin = stdin
         self.stderr = stderr
+        self.judges = judges
 
     def reset(self, seed: int | None) -> None:
         self.stderr.write("reset the scene, then press Enter: ")
         self.stderr.flush()
         self.stdin.readline()
 
-    def after_step(self, executed: bool) -> Any:
+    def started(self, hm: Any) -> None:
+        pass
+
+    def after_step(self, executed: bool, holding: bool = False, look: Any = None) -> Any:
         from robot_client.loop import StepOutcome
 
+        if not self.judges:
+            return StepOutcome(0.0, False, False)
         self.stderr.write("solved? [y/N] ")
         self.stderr.flush()
         solved = self.stdin.readline().strip().lower().startswith("y")
@@ -163,7 +175,9 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
     built from the calibration and the task options, and the device and safety errors
     of the backends when a run must stop.
     """
-    from robot_client.loop import CellEnvironment, LoopConfig, run_loop
+    from robot_client.depth_judge import DepthEpisodes
+    from robot_client.loop import CellEnvironment, Episodes, LoopConfig, run_loop
+    from shared.api import LabelSource
     from shared.api_client import ApiClient, ApiClientConfig
 
     if cfg.backend != "sim" and cfg.gap != "none":
@@ -189,7 +203,10 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
                 write_cell(cfg.out, cfg, options)
             try:
                 max_steps = cfg.max_steps or cell.episodes.task.max_steps
-                env = CellEnvironment(cell.robot, cell.camera, cal, cell.episodes, max_steps)
+                episodes: Episodes = cell.episodes
+                if cfg.label == "depth":
+                    episodes = DepthEpisodes(cfg.task, cell.episodes)
+                env = CellEnvironment(cell.robot, cell.camera, cal, episodes, max_steps)
                 result = run_loop(
                     env, policy, LoopConfig(cfg.episodes, cfg.seed), on_step, observers, tracker
                 )
@@ -209,10 +226,14 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
                 camera = TableCamera(
                     cal.camera.intrinsics(), lambda: cal.camera_pose(robot.tcp_matrix())
                 )
-            judge = OperatorEpisodes(sys.stdin, sys.stderr)
+            operator = OperatorEpisodes(sys.stdin, sys.stderr, judges=cfg.label == "operator")
+            judge: Episodes = operator
+            if cfg.label == "depth":
+                judge = DepthEpisodes(cfg.task, operator)
+            source: LabelSource = "operator" if cfg.label == "operator" else "judge"
             try:
                 env = CellEnvironment(robot, camera, cal, judge, cfg.max_steps or 10)
-                loop = LoopConfig(cfg.episodes, cfg.seed, label_source="operator")
+                loop = LoopConfig(cfg.episodes, cfg.seed, label_source=source)
                 result = run_loop(env, policy, loop, on_step, observers, tracker)
             finally:
                 realsense.stop()

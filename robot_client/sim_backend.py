@@ -16,7 +16,7 @@ pybullet is imported only by :func:`make_sim_cell`'s modules, never by the UR pa
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
@@ -38,6 +38,7 @@ from robot_client.safety import MotionAborted
 from shared.camera import Intrinsics, Pose3
 
 if TYPE_CHECKING:
+    from shared.heightmap import Heightmap
     from shared.sim.gaps import Gap
     from shared.sim.sensor import SensorEpisode
     from shared.sim.ur5 import UR5Twin
@@ -189,7 +190,14 @@ class SimEpisodes:
         if self.gap is not None:
             self.gap.apply_dynamics(task.scene.client, task.bodies)
 
-    def after_step(self, executed: bool) -> StepOutcome:
+    def started(self, hm: Heightmap) -> None:
+        pass
+
+    def after_step(
+        self, executed: bool, holding: bool = False, look: Callable[[], Heightmap] | None = None
+    ) -> StepOutcome:
+        """Settles the scene, then the task's own test (the fingers' contacts say what
+        they hold; ``holding`` and ``look`` are not needed)."""
         task = self.task
         if executed:
             task.scene.settle(task.bodies, max_steps=240)

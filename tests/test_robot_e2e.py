@@ -111,6 +111,15 @@ def test_unreachable_server_stops_in_one_line() -> None:
             ["--backend", "sim", "--task", "block-align", "--calibration", "missing.toml"],
             "no such file: missing.toml",
         ),
+        (
+            ["--backend", "sim", "--task", "block-align", "--label", "depth"],
+            "block-align's success is not judged from depth",
+        ),
+        (
+            ["--backend", "sim", "--task", "stack-3", "--label", "depth", "--distractors", "2"],
+            "no --distractors",
+        ),
+        (["--backend", "sim", "--task", "stack-3", "--label", "ask"], "--label sim or depth"),
     ],
 )
 def test_bad_usage_exits_2(args: list[str], message: str) -> None:
