@@ -85,33 +85,7 @@ def test_the_gate_passes_the_starting_policy_and_stops_a_broken_one(tmp_path: Pa
     assert [r.split(",")[5:] for r in rows[1:]] == [["1", "1"], ["0", "0"]]
 
 
-def test_a_fine_tunes_cold_v_fits_the_policys_maxima_before_any_update(
-    tmp_path: Path,
-) -> None:
-    """The checkpoint carries no V': with V' targets, Q' waits until a fresh V' has fitted
-    a batch of the trained Q''s own maxima, then learns on targets near them."""
-    core = _core(tmp_path, dqn=DQNConfig(value_target=True, batch_size=4, learning_starts=0))
-    value = core.dqn.value
-    assert value is not None and not value.ready
-    task = make_task(TASK, **core.options)
-    try:
-        rec = StepRecorder()
-        tracker = HistoryTracker(2, task.crop_size)
-        run_episode(task, OraclePolicy(task, task.lattice), tracker, [rec], seed=5)
-    finally:
-        task.close()
-    t = Transitions.of_steps(rec.steps)
-    maxima = np.full(len(t), 0.8, np.float32)
-    core.add_cell_transitions(t, maxima)
-    if len(t) < 4:  # one short episode: a second gives V' its batch
-        assert not core.can_sample() and not core.ready_to_learn()
-        core.add_cell_transitions(t, maxima)
-    assert value.ready and value.warm_loss is not None and value.warm_loss < 1e-3
-    hand = torch.from_numpy(t.next_hand)
-    held = None if t.next_held is None else torch.from_numpy(t.next_held)
-    assert torch.allclose(value.value(hand, held), torch.tensor(0.8), atol=0.05)
-    assert core.can_sample() and np.isfinite(core.step())
-    state = core.state(replay_rows=0)
-    again = _core(tmp_path, dqn=DQNConfig(value_target=True, batch_size=4, learning_starts=0))
-    again.restore(state)
-    assert again.dqn.value is not None and again.dqn.value.ready
+def test_a_fine_tune_takes_max_q_targets_even_where_its_recipe_has_v(tmp_path: Path) -> None:
+    """The checkpoint carries no V': the run's own max Q' makes its targets."""
+    core = _core(tmp_path, dqn=DQNConfig(value_target=True))
+    assert core.dqn.value is None and not core.dqn.cfg.value_target

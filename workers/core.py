@@ -113,11 +113,11 @@ class LearnerCore:
         updates = 0
         if cfg.init_from:
             model, updates = self._init_from(init_checkpoint(cfg.init_from, cfg.task), saved)
-        # A checkpoint carries Q' but no V': a run from one starts V' cold, and holds Q'
-        # updates until V' has fitted the trained Q''s own maxima (docs/flywheel.md).
-        value = ValueNet(cfg.k, self.layout.crop_size, cfg.conv) if cfg.dqn.value_target else None
-        cold = self.parent is not None  # a saved state says whether V' warmed since
-        self.dqn = DQN(evaluator(model), cfg.dqn, self.device, value, updates, cold)
+        # A checkpoint carries no V', and one fresh on a cell's few hundred maxima took
+        # the fine-tuned policies apart (docs/flywheel.md): max Q' targets instead.
+        dqn_cfg = cfg.dqn if self.parent is None else replace(cfg.dqn, value_target=False)
+        value = ValueNet(cfg.k, self.layout.crop_size, cfg.conv) if dqn_cfg.value_target else None
+        self.dqn = DQN(evaluator(model), dqn_cfg, self.device, value, updates)
         self.replay: ReplayBuffer = self._new_replay()
         self.demo_replay: ReplayBuffer | None = None
         """Oracle demonstrations of the current stage (never overwritten), or None."""
@@ -315,8 +315,6 @@ class LearnerCore:
         """Replay holds enough transitions for the first update (with demonstrations,
         learning starts at once)."""
         d = self.cfg.dqn
-        if not self.dqn.targets_ready:
-            return False
         if self.demo_replay is not None and len(self.replay) > 0:
             return True
         return self._rows() >= max(d.learning_starts, d.batch_size)
@@ -325,9 +323,8 @@ class LearnerCore:
         return len(self.replay) + (0 if self.cell_replay is None else len(self.cell_replay))
 
     def can_sample(self) -> bool:
-        """Replay (sim and cell together) holds a whole batch, and the targets are ready
-        (a cold V' has fitted its first maxima)."""
-        return self.dqn.targets_ready and self._rows() >= self.cfg.dqn.batch_size
+        """Replay (sim and cell together) holds a whole batch."""
+        return self._rows() >= self.cfg.dqn.batch_size
 
     def step(self, cell_fraction: float = 0.0) -> float:
         """One update from replay (the demonstrations, and ``cell_fraction`` of the batch
@@ -385,7 +382,6 @@ class LearnerCore:
             "env_steps": self.env_steps,
             "demo_steps": self.demo_steps,
             "updates": self.dqn.updates,
-            "value_ready": self.dqn.targets_ready,
             "stage": self.stage,
             "options": self.options,
             "curriculum": None if self.curriculum is None else self.curriculum.state(),
@@ -415,8 +411,6 @@ class LearnerCore:
         self.env_steps = int(core["env_steps"])
         self.demo_steps = int(core.get("demo_steps", 0))
         self.dqn.updates = int(core["updates"])
-        if self.dqn.value is not None:
-            self.dqn.value.ready = bool(core.get("value_ready", True))
         if self.curriculum is not None and core.get("curriculum") is not None:
             self.curriculum.restore(core["curriculum"])
         self.explore_rng.bit_generator.state = core["rng"]["explore"]

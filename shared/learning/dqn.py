@@ -48,12 +48,9 @@ class DQN:
         device: torch.device,
         value: ValueNet | None = None,
         updates: int = 0,
-        value_cold: bool = False,
     ) -> None:
         """``value`` is V' (required when ``cfg.value_target``); ``updates`` the count
-        of gradient steps so far (a run that moves to a new lattice keeps counting);
-        ``value_cold``: V' is fresh beside a trained Q' (a run from a checkpoint) and
-        fits a batch of maxima before it gives targets (:class:`ValueLearner`)."""
+        of gradient steps so far (a run that moves to a new lattice keeps counting)."""
         self.cfg = cfg
         self.device = device
         self.online = model.to(device)
@@ -66,14 +63,7 @@ class DQN:
         if cfg.value_target:
             if value is None:
                 raise ValueError("value_target needs a V' network")
-            self.value = ValueLearner(
-                value, cfg.lr, cfg.value_buffer, cfg.batch_size, device, value_cold
-            )
-
-    @property
-    def targets_ready(self) -> bool:
-        """Whether an update may run: False only while a cold V' waits for its maxima."""
-        return self.value is None or self.value.ready
+            self.value = ValueLearner(value, cfg.lr, cfg.value_buffer, cfg.batch_size, device)
 
     @torch.no_grad()
     def q_values(self, states: StateBatch) -> Tensor:
@@ -106,7 +96,7 @@ class DQN:
         if self.value is None:
             return
         self.value.record(hand, held, q_max)
-        if self.value.ready and len(self.value) >= self.cfg.batch_size:
+        if len(self.value) >= self.cfg.batch_size:
             with self.sections("value"):
                 self.value.update(rng)
 

@@ -43,42 +43,20 @@ class ValueNet(nn.Module):
         return self.head(x).squeeze(1)
 
 
-WARM_STEPS = 500
-"""Regression steps of a cold V''s warm-up fit (:meth:`ValueLearner.record`)."""
-WARM_LR = 1e-3
-"""The warm-up fit's learning rate: a fresh V' reaches a trained Q''s maxima in a few
-hundred steps at it, where a fine-tuning's rate (1e-5 to 1e-4) would take thousands."""
-
-
 class ValueLearner:
     """V' with its own optimiser, trained at each action selection (§4).
 
     Each selection's max joins a short buffer of the most recent ones, and V'
     takes a step on a batch of them: Q' keeps changing, so old maxima are stale.
-
-    A ``cold`` V' (a run from a checkpoint, which carries Q' but no V') is not
-    :attr:`ready` until it has a batch of maxima: it then fits them alone
-    (``WARM_STEPS`` at ``WARM_LR``), so that Q''s first targets are those of the Q'
-    that was trained, not a fresh network's. The learner holds Q' updates until then.
     """
 
     def __init__(
-        self,
-        net: ValueNet,
-        lr: float,
-        capacity: int,
-        batch_size: int,
-        device: torch.device,
-        cold: bool = False,
+        self, net: ValueNet, lr: float, capacity: int, batch_size: int, device: torch.device
     ) -> None:
         self.net = net.to(device)
         self.device = device
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.batch_size = batch_size
-        self.ready = not cold
-        """Whether V' may give targets: always for a V' trained beside Q' from the start."""
-        self.warm_loss: float | None = None
-        """A cold V''s MSE after its warm-up fit (None before, and for one never cold)."""
         self._hand: deque[float] = deque(maxlen=capacity)
         self._held: deque[np.ndarray] = deque(maxlen=capacity)
         self._target: deque[float] = deque(maxlen=capacity)
@@ -91,26 +69,13 @@ class ValueLearner:
         self._hand.append(hand)
         self._held.append(np.zeros((0, 0), np.float32) if held is None else held)
         self._target.append(max_q)
-        if not self.ready and len(self) >= self.batch_size:
-            self._warm_up()
-
-    def _warm_up(self) -> None:
-        """Fit a cold V' to the maxima it holds, on an optimiser of its own; then ready."""
-        rng = np.random.default_rng(len(self))
-        train = torch.optim.Adam(self.net.parameters(), lr=WARM_LR)
-        for _ in range(WARM_STEPS):
-            self.warm_loss = self.update(rng, train)
-        self.ready = True
 
     @torch.no_grad()
     def value(self, hand: Tensor, held: Tensor | None) -> Tensor:
         return self.net(hand, held)
 
-    def update(
-        self, rng: np.random.Generator, optimizer: torch.optim.Optimizer | None = None
-    ) -> float:
-        """One regression step on a random batch of recorded maxima (with V''s own
-        optimiser unless given another); returns the MSE."""
+    def update(self, rng: np.random.Generator) -> float:
+        """One regression step on a random batch of recorded maxima; returns the MSE."""
         idx = rng.integers(0, len(self), size=self.batch_size)
         hand = torch.tensor([self._hand[i] for i in idx], dtype=torch.float32, device=self.device)
         held = None
@@ -120,8 +85,7 @@ class ValueLearner:
             [self._target[i] for i in idx], dtype=torch.float32, device=self.device
         )
         loss = nn.functional.mse_loss(self.net(hand, held), target)
-        opt = self.optimizer if optimizer is None else optimizer
-        opt.zero_grad(set_to_none=True)
+        self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        opt.step()
+        self.optimizer.step()
         return float(loss.item())
