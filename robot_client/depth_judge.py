@@ -14,8 +14,10 @@ blob's height is its :data:`TOP_QUANTILE` quantile (robust to a few bad pixels).
   never trained on are judged right.
 - **cube-in-mug** (:func:`cube_in_mug_solved`): the hand is empty, no blob as
   tall as half the cube stands anywhere but in the mug's (the largest blob's)
-  footprint, and the inside of the mug stands higher than it did by half the
-  cube: the cube went into the mug, not off the table.
+  footprint, and the inside of the mug (the :data:`INSIDE_QUANTILE` quantile of
+  what its wall encloses) stands higher than it did by half the cube: the cube went
+  into the mug, not off the table nor against its side. A cube covers a
+  quarter or so of the inside, so the quantile sees it where a median would not.
 
 Other tasks are not judged from depth: block-align's and peg-in-hole's success
 is a matter of millimetres and degrees that a stitched heightmap does not
@@ -41,6 +43,9 @@ MIN_AREA = 1e-4
 """Square metres (1 cm²) a blob must cover to count as an object."""
 TOP_QUANTILE = 0.95
 """The quantile of a blob's heights taken as its height."""
+INSIDE_QUANTILE = 0.9
+"""The quantile of the mug's inside taken as its height (a cube that covers a tenth
+of it shows)."""
 DEPTH_TASKS = ("stack-3", "stack-4", "cube-in-mug")
 """The tasks whose success :class:`DepthEpisodes` judges from depth."""
 
@@ -60,17 +65,20 @@ class Blob:
     """Its height (the :data:`TOP_QUANTILE` of its pixels), metres."""
 
 
-def label_components(mask: NDArray[np.bool_]) -> tuple[NDArray[np.int32], int]:
-    """8-connected components of ``mask``: labels 1..n (0 off the mask), and n."""
+def label_components(
+    mask: NDArray[np.bool_], diagonal: bool = True
+) -> tuple[NDArray[np.int32], int]:
+    """Connected components of ``mask`` (8-connected, or 4- without ``diagonal``):
+    labels 1..n (0 off the mask), and n."""
     h, w = mask.shape
     big = np.iinfo(np.int32).max
     labels = np.where(mask, np.arange(1, h * w + 1, dtype=np.int32).reshape(h, w), big)
+    around = [(dy, dx) for dy in (0, 1, 2) for dx in (0, 1, 2) if diagonal or 1 in (dy, dx)]
     while True:  # each pixel takes the least label around it, until none changes
         padded = np.pad(labels, 1, constant_values=big)
         least = labels.copy()
-        for dy in (0, 1, 2):
-            for dx in (0, 1, 2):
-                np.minimum(least, padded[dy : dy + h, dx : dx + w], out=least)
+        for dy, dx in around:
+            np.minimum(least, padded[dy : dy + h, dx : dx + w], out=least)
         least = np.where(mask, least, big)
         if np.array_equal(least, labels):
             break
@@ -106,13 +114,24 @@ def tower_solved(first: Heightmap, now: Heightmap, n: int, holding: bool) -> boo
     return tallest >= sum(heights) - min(heights) / 2
 
 
-def _inside(mug: NDArray[np.bool_], hm: Heightmap) -> NDArray[np.bool_]:
-    """The inner half (by radius) of the mug's footprint ``mug``."""
-    rows, cols = np.nonzero(mug)
-    cy, cx = rows.mean(), cols.mean()
-    radius = np.sqrt(mug.sum() / np.pi)
-    yy, xx = np.mgrid[: hm.shape[0], : hm.shape[1]]
-    return (yy - cy) ** 2 + (xx - cx) ** 2 <= (radius / 2) ** 2
+WALL_FRACTION = 0.8
+"""A mug's wall: the pixels of its blob at least this fraction of its height."""
+
+
+def _inside(mug: Blob, hm: Heightmap) -> NDArray[np.bool_]:
+    """The inside of the mug ``mug``: what its wall (its tall pixels) encloses, 4-connected.
+    A cube inside it is enclosed; one leaning on it from outside is not. Empty where the
+    wall does not close."""
+    wall = mug.mask & (hm.data >= WALL_FRACTION * mug.top)
+    rows, cols = np.nonzero(mug.mask)
+    r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
+    open_ = np.pad(~wall[r0:r1, c0:c1], 1, constant_values=True)
+    labels, _ = label_components(open_, diagonal=False)
+    outside = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    enclosed = open_ & ~np.isin(labels, outside)
+    inside = np.zeros(hm.shape, bool)
+    inside[r0:r1, c0:c1] = enclosed[1:-1, 1:-1]
+    return inside
 
 
 def cube_in_mug_solved(first: Heightmap, now: Heightmap, holding: bool) -> bool:
@@ -131,9 +150,12 @@ def cube_in_mug_solved(first: Heightmap, now: Heightmap, holding: bool) -> bool:
     mug, rest = found[0], found[1:]
     if any(b.top >= cube / 2 for b in rest):
         return False  # the cube (or something as tall) still stands outside the mug
-    floor_then = float(np.median(first.data[_inside(start[0].mask, first)]))
-    floor_now = float(np.median(now.data[_inside(mug.mask, now)]))
-    return floor_now >= floor_then + cube / 2
+    inside_then, inside_now = _inside(start[0], first), _inside(mug, now)
+    if not inside_then.any() or not inside_now.any():
+        return False  # no closed wall: the mug's inside cannot be told
+    then = float(np.quantile(first.data[inside_then], INSIDE_QUANTILE))
+    now_ = float(np.quantile(now.data[inside_now], INSIDE_QUANTILE))
+    return now_ >= then + cube / 2
 
 
 Rule = Callable[[Heightmap, Heightmap, bool], bool]

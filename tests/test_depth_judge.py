@@ -79,15 +79,20 @@ def test_a_cube_is_in_the_mug_only_when_it_stands_inside_it() -> None:
     mug(first, floor=0.009)
     square(first, 10, 10, CUBE)
     inside = table()
-    mug(inside, floor=0.009 + CUBE)
+    mug(inside, floor=0.009)
+    square(inside, 66, 64, 0.009 + CUBE, side=6)  # a third of the mug's inner half
     beside = table()
     mug(beside, floor=0.009)
     square(beside, 40, 10, CUBE)
+    leaning = table()  # against the mug's side, outside: one blob with the mug
+    mug(leaning, floor=0.009)
+    square(leaning, 67, 81, CUBE, side=6)
     gone = table()  # off the table, say: the mug's inside is as it was
     mug(gone, floor=0.009)
     assert cube_in_mug_solved(hm(first), hm(inside), False)
     assert not cube_in_mug_solved(hm(first), hm(inside), True)
     assert not cube_in_mug_solved(hm(first), hm(beside), False)
+    assert not cube_in_mug_solved(hm(first), hm(leaning), False)
     assert not cube_in_mug_solved(hm(first), hm(gone), False)
     with pytest.raises(DepthJudgeError, match="not a mug and a cube apart"):
         cube_in_mug_solved(hm(gone), hm(inside), False)
