@@ -174,6 +174,8 @@ class LoopResult:
     wall_s: float = 0.0
     publish: dict[str, object] | None = None
     """With ``--publish``: episodes submitted and those not yet acknowledged at the end."""
+    http_retries: int = 0
+    """Requests sent again on a fresh connection (``shared.api_client.ApiClient.retries``)."""
 
     @property
     def success_rate(self) -> float:
@@ -187,6 +189,7 @@ class LoopResult:
             "mean_steps": sum(e.steps for e in self.episodes) / max(1, n),
             "policy_versions": sorted({s.policy_version for s in self.steps}),
             "wall_s": round(self.wall_s, 2),
+            "http_retries": self.http_retries,
             **({} if self.publish is None else {"publish": self.publish}),
         }
 

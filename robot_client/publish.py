@@ -47,6 +47,10 @@ LEDGER = "ledger.csv"
 """The cell's ledger in its spool directory: one row per published episode."""
 
 
+DRAIN_JOIN_S = 30.0
+"""Seconds :meth:`CellPublisher.close` waits for the drain thread to stop."""
+
+
 @dataclass(frozen=True)
 class PublishConfig:
     """Where and as whom a cell publishes its episodes."""
@@ -188,10 +192,18 @@ class CellPublisher(PassiveObserver):
         while self.pending() and time.monotonic() < deadline:
             time.sleep(0.1)
         self._stop.set()
-        self._drain.join(timeout=5)
+        self._drain.join(timeout=DRAIN_JOIN_S)
+        if self._drain.is_alive():
+            print(f"cell publisher: the drain thread did not stop in {DRAIN_JOIN_S} s",
+                  file=sys.stderr)  # fmt: skip
         left = self.pending()
         if self.writer is not None:
             self.writer.close()
+        # Every zenoh object goes before the interpreter does: a callback that zenoh's
+        # threads release during finalisation aborts the process (rc -6 after a run
+        # whose episodes had all been played and published).
+        if self.link is not None:
+            self.link.close()
         if self.session is not None:
             self.session.close()
         if left:

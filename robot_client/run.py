@@ -245,6 +245,7 @@ def run_cell(cfg: RobotRunConfig, cal: Calibration) -> LoopResult:
             published = publisher.close()
     if publisher is not None:
         result.publish = published
+    result.http_retries = policy.retries
     return result
 
 

@@ -8,8 +8,12 @@ start of an episode), and the learner pushes each checkpoint with ``PUT
 atomically; a refused file leaves the serving policy as it was. A client
 talks to one of the server's named policies (``ApiClientConfig.policy``,
 sent as ``?policy=NAME``), or to its default one. Every call is
-one request with the configured timeout and no retry; a failure raises
-:class:`PolicyServerError`.
+one request with the configured timeout; a failure raises
+:class:`PolicyServerError`. The one retry: a kept-alive connection that the
+server closed as the request went out ("disconnected without sending a
+response": uvicorn drops idle connections after 5 s, and a cell's step takes
+longer) is tried once more on a fresh connection, and counted in
+:attr:`ApiClient.retries`.
 
 ``act`` sends the heightmap as a raw body (``application/octet-stream``: the
 H*W little-endian float32 values, the other fields in ``Deictic-*`` headers,
@@ -95,6 +99,8 @@ class ApiClient:
         self._which = {"policy": cfg.policy} if cfg.policy is not None else {}
         self._raw = cfg.raw_body
         """Whether ``act`` still sends raw bodies (off after a 415 from an older server)."""
+        self.retries = 0
+        """Requests sent again after the server closed their kept-alive connection."""
 
     def act(
         self,
@@ -193,7 +199,11 @@ class ApiClient:
         """One request; its 200 answer as ``model``, or PolicyServerError."""
         call = f"{method} {self._http.base_url.join(path)}"
         try:
-            r = self._http.request(method, path, **request)
+            try:
+                r = self._http.request(method, path, **request)
+            except httpx.RemoteProtocolError:  # closed under us: once more, on a new one
+                self.retries += 1
+                r = self._http.request(method, path, **request)
         except httpx.HTTPError as err:
             raise PolicyServerError(call, None, "unreachable", str(err)) from None
         if r.status_code != 200:

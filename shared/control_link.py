@@ -85,6 +85,13 @@ class ControlLink:
         self.update()
         self.arrived.wait(timeout)
 
+    def close(self) -> None:
+        """Undeclare the subscriber while the interpreter is whole: its callback is a
+        Python object that zenoh's own threads would otherwise drop at exit."""
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
+
     def stopped(self) -> bool:
         """The learner said stop."""
         return self.control is not None and self.control.stop
