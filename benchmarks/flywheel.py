@@ -93,6 +93,11 @@ def _args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=1e-4, help="the fine-tuning's learning rate")
     p.add_argument("--double", action="store_true", help="the fine-tuning's targets: double DQN")
     p.add_argument(
+        "--cell-demos",
+        action="store_true",
+        help="the cell's successful episodes are demonstrations too (DQfD's margin loss)",
+    )
+    p.add_argument(
         "--sim-workers",
         type=int,
         default=0,
@@ -180,6 +185,7 @@ class Learner:
         self.worker_procs: list[subprocess.Popen[bytes]] = []
         self.cmd += ["--gate-episodes", str(a.gate_episodes), "--gate-margin", str(a.gate_margin)]
         self.cmd += ["--double"] if a.double else []
+        self.cmd += ["--cell-demos"] if a.cell_demos else []
         self.proc: subprocess.Popen[bytes] | None = None
         self.starts = 0
 

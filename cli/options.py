@@ -231,6 +231,10 @@ def add_config_flags(p: argparse.ArgumentParser, cls: type) -> None:
     from shared.settings import own_flags
 
     for spec in own_flags(cls):
+        if spec.kind is bool:
+            action = argparse.BooleanOptionalAction
+            p.add_argument(str(spec.meta.flag), action=action, default=spec.default, help=spec.help)
+            continue
         kind = _argument_type(spec)
         p.add_argument(str(spec.meta.flag), type=kind, default=spec.default, help=spec.help)
 

@@ -13,6 +13,7 @@ from shared.episode import StepRecorder, run_episode
 from shared.learning.action_selection import OraclePolicy
 from shared.learning.checkpoint import read_checkpoint
 from shared.learning.configs import DQNConfig
+from shared.learning.qmodels import StateBatch
 from shared.learning.replay import Transitions
 from shared.learning.spec import trainable
 from shared.shipped_policies import shipped_policy
@@ -89,3 +90,41 @@ def test_a_fine_tune_takes_max_q_targets_even_where_its_recipe_has_v(tmp_path: P
     """The checkpoint carries no V': the run's own max Q' makes its targets."""
     core = _core(tmp_path, dqn=DQNConfig(value_target=True))
     assert core.dqn.value is None and not core.dqn.cfg.value_target
+
+
+def _demo_lead(core: LearnerCore, t: Transitions) -> float:
+    """How far the first step's taken action outscores every other action."""
+    with torch.no_grad():
+        s = core.dqn._states(t, False)
+        q = core.dqn.online.all_q(StateBatch(s.image[:1], s.hand[:1], _first(s.held)))[0]
+    a = int(t.action[0])
+    return float(q[a] - torch.cat([q[:a], q[a + 1 :]]).max())
+
+
+def _first(held: torch.Tensor | None) -> torch.Tensor | None:
+    return None if held is None else held[:1]
+
+
+def test_the_cells_successes_are_learned_as_demonstrations(tmp_path: Path) -> None:
+    """``--cell-demos``: a successful cell episode also joins the cell's demonstrations,
+    and the large-margin loss makes its actions outscore the rest; without it, the same
+    updates leave the lead where TD takes it."""
+    dqn = DQNConfig(batch_size=2, learning_starts=0, lr=1e-3)
+    task = make_task(TASK, **_core(tmp_path / "probe").options)
+    try:
+        rec = StepRecorder()
+        tracker = HistoryTracker(2, task.crop_size)
+        run_episode(task, OraclePolicy(task, task.lattice), tracker, [rec], seed=5)
+    finally:
+        task.close()
+    t = Transitions.of_steps(rec.steps)
+    leads = {}
+    for demo in (False, True):
+        core = _core(tmp_path / str(demo), dqn=dqn)
+        start = _demo_lead(core, t)
+        core.add_cell_transitions(t, demo=demo)
+        assert (core.cell_demos is not None) == demo and len(core.cell_replay or ()) == len(t)
+        for _ in range(100):
+            core.step()
+        leads[demo] = _demo_lead(core, t)
+    assert leads[True] > leads[False] + 0.1, (start, leads)

@@ -150,6 +150,11 @@ class FlywheelConfig:
     gate_margin: float = setting(0.05, flag="--gate-margin", low=0.0, high=1.0)
     """A version is pushed only when its gate success is at most this far below that of
     the policy the run started from."""
+    cell_demos: bool = setting(False, flag="--cell-demos")
+    """The cell's successful episodes are also demonstrations: each update adds
+    ``dqn.demo.batch`` of their transitions with DQfD's large-margin loss, so the actions
+    that worked on the cell outscore the rest (docs/flywheel.md). A run with oracle
+    demonstrations of its own (``demos``) keeps learning from those instead."""
 
 
 @dataclass(frozen=True)

@@ -128,6 +128,9 @@ class LearnerCore:
         started from a policy counts on from its checkpoint's."""
         self.cell_replay: ReplayBuffer | None = None
         """A robot cell's transitions (``add_cell_transitions``), or None before the first."""
+        self.cell_demos: ReplayBuffer | None = None
+        """The transitions of the cell's episodes added as demonstrations (its successes,
+        with ``FlywheelConfig.cell_demos``), or None before the first."""
         self.cell_episodes = 0
         self.cell_steps = 0
         self.env_steps = 0
@@ -249,21 +252,28 @@ class LearnerCore:
         if q_max is not None:
             self.dqn.observe_selections(t, q_max, self.replay_rng)
 
-    def add_cell_transitions(self, t: Transitions, q_max: QMax = None) -> None:
+    def add_cell_transitions(self, t: Transitions, q_max: QMax = None, demo: bool = False) -> None:
         """A robot cell's episode into the cell replay (uniform; never the curriculum's);
-        ``q_max``: the server's max Q at each of its selections (V' learns from them)."""
+        ``q_max``: the server's max Q at each of its selections (V' learns from them);
+        ``demo``: also into the cell's demonstrations (:meth:`step`)."""
         if self.cell_replay is None:
-            crop = self.spec.crop_size
-            held = (crop, crop) if self.cfg.k == 2 else None
-            d = self.cfg.dqn
-            self.cell_replay = ReplayBuffer(
-                d.buffer_size, self.spec.heightmap.shape, held, d.replay_maps
-            )
+            self.cell_replay = self._side_replay()
         self.cell_replay.add(t)
+        if demo:
+            if self.cell_demos is None:
+                self.cell_demos = self._side_replay()
+            self.cell_demos.add(t)
         self.cell_episodes += 1
         self.cell_steps += len(t)
         if q_max is not None and np.any(q_max):
             self.dqn.observe_selections(t, q_max, self.replay_rng)
+
+    def _side_replay(self) -> ReplayBuffer:
+        """An empty uniform replay of the run's capacity, for the cell's transitions."""
+        crop = self.spec.crop_size
+        held = (crop, crop) if self.cfg.k == 2 else None
+        d = self.cfg.dqn
+        return ReplayBuffer(d.buffer_size, self.spec.heightmap.shape, held, d.replay_maps)
 
     def add_episode(self, success: bool, watched: bool) -> StageSwitch | None:
         """A training episode ended (its transitions are in); the stage switch it made."""
@@ -328,9 +338,11 @@ class LearnerCore:
 
     def step(self, cell_fraction: float = 0.0) -> float:
         """One update from replay (the demonstrations, and ``cell_fraction`` of the batch
-        from the cell replay); its loss."""
+        from the cell replay); its loss. The demonstrations are the run's oracle ones, or
+        else the cell's (:meth:`add_cell_transitions`)."""
+        demos = self.demo_replay if self.demo_replay is not None else self.cell_demos
         return self.dqn.learn(
-            self.replay, self.replay_rng, self.demo_replay, self.cell_replay, cell_fraction
+            self.replay, self.replay_rng, demos, self.cell_replay, cell_fraction
         ).loss
 
     @property

@@ -104,7 +104,9 @@ class Learner:
             )
         for stored in self.cells.stored():
             m = stored.meta
-            self.core.add_cell_transitions(stored.transitions, stored.q_max)
+            self.core.add_cell_transitions(
+                stored.transitions, stored.q_max, cfg.flywheel.cell_demos and m.success
+            )
             self.dedup.arrived(m.worker_id, m.incarnation, m.seq)
             self.dedup.inserted(m.worker_id, m.incarnation, m.seq)
             self.limiter.inserted(m.steps)
@@ -277,7 +279,9 @@ class Learner:
             return "malformed"
         with self.lock:
             self.cells.add(raw, msg, self.core.updates)
-            self.core.add_cell_transitions(msg.transitions, msg.q_max)
+            self.core.add_cell_transitions(
+                msg.transitions, msg.q_max, self.cfg.flywheel.cell_demos and m.success
+            )
             self.dedup.inserted(m.worker_id, m.incarnation, m.seq)
         self.limiter.inserted(m.steps)
         self.stats["accepted"] += 1
