@@ -12,7 +12,7 @@ from shared.abstraction import HistoryTracker
 from shared.episode import StepRecorder, run_episode
 from shared.learning.action_selection import OraclePolicy
 from shared.learning.checkpoint import read_checkpoint
-from shared.learning.configs import DQNConfig
+from shared.learning.configs import DemoLoss, DQNConfig
 from shared.learning.qmodels import StateBatch
 from shared.learning.replay import Transitions
 from shared.learning.spec import trainable
@@ -105,26 +105,29 @@ def _first(held: torch.Tensor | None) -> torch.Tensor | None:
     return None if held is None else held[:1]
 
 
+@pytest.mark.slow
 def test_the_cells_successes_are_learned_as_demonstrations(tmp_path: Path) -> None:
     """``--cell-demos``: a successful cell episode also joins the cell's demonstrations,
-    and the large-margin loss makes its actions outscore the rest; without it, the same
-    updates leave the lead where TD takes it."""
-    dqn = DQNConfig(batch_size=2, learning_starts=0, lr=1e-3)
+    and the large-margin loss makes its actions outscore the rest. Two controls take
+    the same updates: no demonstrations, and the demonstrations' rows without the
+    margin loss (weight 0), so the lead is the loss's, not the extra rows'."""
     task = make_task(TASK, **_core(tmp_path / "probe").options)
     try:
         rec = StepRecorder()
         tracker = HistoryTracker(2, task.crop_size)
-        run_episode(task, OraclePolicy(task, task.lattice), tracker, [rec], seed=5)
+        result = run_episode(task, OraclePolicy(task, task.lattice), tracker, [rec], seed=5)
     finally:
         task.close()
+    assert result.success
     t = Transitions.of_steps(rec.steps)
     leads = {}
-    for demo in (False, True):
-        core = _core(tmp_path / str(demo), dqn=dqn)
+    for arm, demo, weight in (("none", False, 1.0), ("rows", True, 0.0), ("margin", True, 1.0)):
+        dqn = DQNConfig(batch_size=2, learning_starts=0, lr=1e-3, demo=DemoLoss(weight=weight))
+        core = _core(tmp_path / arm, dqn=dqn)
         start = _demo_lead(core, t)
         core.add_cell_transitions(t, demo=demo)
         assert (core.cell_demos is not None) == demo and len(core.cell_replay or ()) == len(t)
         for _ in range(100):
             core.step()
-        leads[demo] = _demo_lead(core, t)
-    assert leads[True] > leads[False] + 0.1, (start, leads)
+        leads[arm] = _demo_lead(core, t)
+    assert leads["margin"] > max(leads["none"], leads["rows"]) + 0.1, (start, leads)
