@@ -275,10 +275,24 @@ def run_robot(a: argparse.Namespace) -> int:
         # A refused or aborted motion, a gripper or camera fault, an unreachable server:
         # one line, exit 1, nothing moves further.
         print(f"deictic robot: stopped: {err}", file=sys.stderr)
-        return EXIT_STOPPED
+        return _leave(EXIT_STOPPED, cfg.publish is not None)
     if cfg.out is not None:
         write_outputs(cfg.out, result)
     print(
         json.dumps({"task": cfg.task, "backend": cfg.backend, "gap": cfg.gap, **result.summary()})
     )
-    return 0
+    return _leave(0, cfg.publish is not None)
+
+
+def _leave(code: int, published: bool) -> int:
+    """``code``; a run that published ends here, with its output flushed and without the
+    interpreter's finalisation. The publisher has closed its zenoh session, but zenoh's
+    own threads may still release Python objects a moment later; one that does so while
+    the interpreter finalises aborts the process (rc -6 with the summary line still
+    buffered: 1 of the 48 publishing runs of a benchmarks/flywheel.py measurement). Its
+    episodes are on disk in the spool and acknowledged, or stay there for the next run."""
+    if not published:
+        return code
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -73,6 +73,27 @@ def test_sim_client_solves_block_align_through_the_server(server: str, tmp_path:
     assert len(list(tmp_path.glob("episode*.gif"))) == EPISODES
 
 
+@pytest.mark.slow
+def test_a_publishing_run_with_no_learner_spools_its_episodes_and_exits_0(
+    server: str, tmp_path: Path
+) -> None:
+    """``--publish`` to an endpoint nobody listens on: the episodes stay in the spool, the
+    summary line says so, and the process ends 0 (it leaves without the interpreter's
+    finalisation, cli/robot.py's _leave), its drain thread still waiting for a router."""
+    spool = tmp_path / "spool"
+    p = robot(
+        "--server", server, "--backend", "sim", "--task", "block-align", "--episodes", "2",
+        "--publish", f"tcp/127.0.0.1:{free_port()}", "--spool", str(spool),
+        "--drain-timeout", "1",
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout.strip().splitlines()[-1])
+    assert summary["episodes"] == 2
+    assert summary["publish"] == {"submitted": 2, "unacknowledged": 2}
+    assert "2 episodes not acknowledged yet" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
 def test_unreachable_server_stops_in_one_line() -> None:
     p = robot(
         "--server",
