@@ -2,17 +2,19 @@
 
 Where a heightmap can tell whether an episode is solved, the cell needs neither
 the simulator's ground truth nor an operator's keypress. Both rules read the
-episode's first heightmap (the scene as reset) and the one after each step; the
+episode's first heightmap (the scene as reset) once, before the first pick, and
+stop the run there with :class:`DepthJudgeError` when the scene is not one they
+can judge; then they judge the heightmap after each step. the
 objects are the blobs standing more than :data:`OBJECT_Z` off the table, 8-connected,
 of at least :data:`MIN_AREA` (smaller ones are noise or flying pixels), and each
 blob's height is its :data:`TOP_QUANTILE` quantile (robust to a few bad pixels).
 
-- **stack-3, stack-4** (:func:`tower_solved`): the hand is empty and some blob
+- **stack-3, stack-4** (:func:`tower_judge`): the hand is empty and some blob
   stands at least the episode's cubes' heights together, less half the smallest:
   a tower of all n. One cube short is a whole cube lower. The cubes' heights are
   read off the first heightmap (every cube on the table), so sizes the policy
   never trained on are judged right.
-- **cube-in-mug** (:func:`cube_in_mug_solved`): the hand is empty, no blob as
+- **cube-in-mug** (:func:`cube_in_mug_judge`): the hand is empty, no blob as
   tall as half the cube stands anywhere but in the mug's (the largest blob's)
   footprint, and the inside of the mug (the :data:`INSIDE_QUANTILE` quantile of
   what its wall encloses) stands higher than it did by half the cube: the cube went
@@ -102,16 +104,34 @@ def blobs(hm: Heightmap) -> list[Blob]:
     return sorted(found, key=lambda b: -b.area)
 
 
-def tower_solved(first: Heightmap, now: Heightmap, n: int, holding: bool) -> bool:
-    """Whether ``now`` shows a tower of all ``n`` cubes that ``first`` shows apart."""
+Judge = Callable[[Heightmap, bool], bool]
+"""Whether a heightmap after a step (and whether the hand holds something) shows the
+episode solved."""
+Rule = Callable[[Heightmap], Judge]
+"""A task's depth rule: it reads an episode's first heightmap once (DepthJudgeError
+when that scene is not one it can judge) and answers the episode's judge."""
+
+
+def tower_judge(first: Heightmap, n: int) -> Judge:
+    """The judge of an episode whose first heightmap ``first`` shows ``n`` cubes apart:
+    solved when a tower of all ``n`` stands and the hand is empty."""
     cubes = blobs(first)
     if len(cubes) != n:
         raise DepthJudgeError(f"the first heightmap shows {len(cubes)} objects, not {n} cubes")
-    if holding:
-        return False
     heights = [c.top for c in cubes]
-    tallest = max((b.top for b in blobs(now)), default=0.0)
-    return tallest >= sum(heights) - min(heights) / 2
+    needed = sum(heights) - min(heights) / 2
+
+    def solved(now: Heightmap, holding: bool) -> bool:
+        if holding:
+            return False
+        return max((b.top for b in blobs(now)), default=0.0) >= needed
+
+    return solved
+
+
+def tower_solved(first: Heightmap, now: Heightmap, n: int, holding: bool) -> bool:
+    """Whether ``now`` shows a tower of all ``n`` cubes that ``first`` shows apart."""
+    return tower_judge(first, n)(now, holding)
 
 
 WALL_FRACTION = 0.8
@@ -134,40 +154,49 @@ def _inside(mug: Blob, hm: Heightmap) -> NDArray[np.bool_]:
     return inside
 
 
-def cube_in_mug_solved(first: Heightmap, now: Heightmap, holding: bool) -> bool:
-    """Whether the cube ``first`` shows beside the mug is in the mug in ``now``."""
+def cube_in_mug_judge(first: Heightmap) -> Judge:
+    """The judge of an episode whose first heightmap ``first`` shows a mug (the largest
+    blob) and a cube beside it: solved when the cube is in the mug, the hand empty."""
     start = blobs(first)
     if len(start) < 2:
         raise DepthJudgeError(
             f"the first heightmap shows {len(start)} objects, not a mug and a cube apart"
         )
     cube = start[1].top
-    if holding:
-        return False
-    found = blobs(now)
-    if not found:
-        return False
-    mug, rest = found[0], found[1:]
-    if any(b.top >= cube / 2 for b in rest):
-        return False  # the cube (or something as tall) still stands outside the mug
-    inside_then, inside_now = _inside(start[0], first), _inside(mug, now)
-    if not inside_then.any() or not inside_now.any():
-        return False  # no closed wall: the mug's inside cannot be told
-    then = float(np.quantile(first.data[inside_then], INSIDE_QUANTILE))
-    now_ = float(np.quantile(now.data[inside_now], INSIDE_QUANTILE))
-    return now_ >= then + cube / 2
+    inside_then = _inside(start[0], first)
+    then = (
+        float(np.quantile(first.data[inside_then], INSIDE_QUANTILE)) if inside_then.any() else None
+    )
+
+    def solved(now: Heightmap, holding: bool) -> bool:
+        if holding or then is None:
+            return False  # held; or no closed wall at the start: the inside cannot be told
+        found = blobs(now)
+        if not found:
+            return False
+        mug, rest = found[0], found[1:]
+        if any(b.top >= cube / 2 for b in rest):
+            return False  # the cube (or something as tall) still stands outside the mug
+        inside_now = _inside(mug, now)
+        if not inside_now.any():
+            return False  # no closed wall: the mug's inside cannot be told
+        return float(np.quantile(now.data[inside_now], INSIDE_QUANTILE)) >= then + cube / 2
+
+    return solved
 
 
-Rule = Callable[[Heightmap, Heightmap, bool], bool]
+def cube_in_mug_solved(first: Heightmap, now: Heightmap, holding: bool) -> bool:
+    """Whether the cube ``first`` shows beside the mug is in the mug in ``now``."""
+    return cube_in_mug_judge(first)(now, holding)
 
 
 def depth_rule(task: str) -> Rule:
     """The depth rule of ``task`` (ValueError, naming :data:`DEPTH_TASKS`, for others)."""
     if task in ("stack-3", "stack-4"):
         n = int(task.split("-")[1])
-        return lambda first, now, holding: tower_solved(first, now, n, holding)
+        return lambda first: tower_judge(first, n)
     if task == "cube-in-mug":
-        return cube_in_mug_solved
+        return cube_in_mug_judge
     raise ValueError(
         f"{task}'s success is not judged from depth; --label depth takes {', '.join(DEPTH_TASKS)}"
     )
@@ -182,20 +211,22 @@ class DepthEpisodes:
     def __init__(self, task: str, resets: Episodes) -> None:
         self.rule = depth_rule(task)
         self.resets = resets
-        self.first: Heightmap | None = None
+        self.judge: Judge | None = None
 
     def reset(self, seed: int | None) -> None:
         self.resets.reset(seed)
-        self.first = None
+        self.judge = None
 
     def started(self, hm: Heightmap) -> None:
-        self.first = hm
+        """Read the scene as reset, before the first pick: DepthJudgeError when it is not
+        one the rule can judge (the wrong objects, or some missing)."""
+        self.judge = self.rule(hm)
 
     def after_step(
         self, executed: bool, holding: bool, look: Callable[[], Heightmap]
     ) -> StepOutcome:
-        if self.first is None:
+        if self.judge is None:
             raise RuntimeError("after_step() before the episode's first heightmap")
         inner = self.resets.after_step(executed, holding, look)
-        solved = self.rule(self.first, look(), holding)
+        solved = self.judge(look(), holding)
         return StepOutcome(1.0 if solved else 0.0, solved, solved, inner.held)

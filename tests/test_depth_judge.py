@@ -175,3 +175,17 @@ def test_on_the_twin_depth_agrees_with_the_simulator_at_every_step(task: str, mi
     assert judged == truth.verdicts
     assert [e.success for e in out.episodes] == [not miss, not miss]
     assert len(judged) > 2  # unsolved steps were judged too
+
+
+def test_a_scene_the_rule_cannot_judge_stops_the_run_before_its_first_step() -> None:
+    """stack-4's rule on a stack-3 table: the episode's first look raises, at reset."""
+    cal = load_calibration(SIM)
+    cell = make_sim_cell("stack-3", cal)
+    try:
+        judge = DepthEpisodes("stack-4", cell.episodes)
+        env = CellEnvironment(cell.robot, cell.camera, cal, judge, 6)
+        with pytest.raises(DepthJudgeError, match="shows 3 objects, not 4 cubes"):
+            env.reset(seed=3)
+    finally:
+        cell.close()
+    assert judge.judge is None
