@@ -4,10 +4,10 @@ Where a heightmap can tell whether an episode is solved, the cell needs neither
 the simulator's ground truth nor an operator's keypress. Both rules read the
 episode's first heightmap (the scene as reset) once, before the first pick, and
 stop the run there with :class:`DepthJudgeError` when the scene is not one they
-can judge; then they judge the heightmap after each step. the
-objects are the blobs standing more than :data:`OBJECT_Z` off the table, 8-connected,
-of at least :data:`MIN_AREA` (smaller ones are noise or flying pixels), and each
-blob's height is its :data:`TOP_QUANTILE` quantile (robust to a few bad pixels).
+can judge; then they judge the heightmap after each step. The objects are the
+blobs standing more than :data:`OBJECT_Z` off the table, 8-connected, of at least
+:data:`MIN_AREA` (smaller ones are noise or flying pixels), and each blob's height
+is its :data:`TOP_QUANTILE` quantile (robust to a few bad pixels).
 
 - **stack-3, stack-4** (:func:`tower_judge`): the hand is empty and some blob
   stands at least the episode's cubes' heights together, less half the smallest:
