@@ -449,6 +449,7 @@ class RemotePolicy:
             index=c.index,
             q=c.q,
             info={"answer": answer, "choice": c, "rank": rank, "act_s": act_s},
+            offset=c.offset,
         )
 
     def after(self, step: Step) -> None:

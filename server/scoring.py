@@ -41,7 +41,7 @@ from shared.api import (
 )
 from shared.footprint import Footprint, held_below, pick_height, place_height
 from shared.heightmap import Heightmap
-from shared.lattice import Action, Lattice, index_to_action
+from shared.lattice import ON_LATTICE, Action, Lattice, index_to_action, pose_offset
 from shared.learning.checkpoint import (
     CheckpointError,
     CheckpointMeta,
@@ -333,6 +333,7 @@ class ServedModel:
             index=index,
             state_token=mint(after),
             refined=refined,
+            offset=pose_offset(self.lattice, index, a) if refined else ON_LATTICE,
         )
 
 

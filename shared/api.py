@@ -213,6 +213,12 @@ class ActionChoice(_Strict):
         description="the pose lies between lattice poses: the server's local search of Q' "
         "about lattice action index found it (docs/server.md, refinement)",
     )
+    offset: tuple[float, float, float] = Field(
+        default=(0.0, 0.0, 0.0),
+        description="(dx, dy, dtheta) in metres and radians from lattice action index's pose "
+        "to the pose that was scored (theta before it is folded into [0, pi)); zero unless "
+        "refined. A learner learns a cell's step at this pose (docs/server.md, refinement)",
+    )
 
 
 class ActResponse(ActionChoice):

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from shared.abstraction import AbstractState, HistoryTracker
-from shared.lattice import Action
+from shared.lattice import ON_LATTICE, Action, Offset
 from shared.profiling import OFF, Sections
 from shared.tasks.base import Observation, StepResult
 
@@ -49,6 +49,10 @@ class Decision:
     """Chosen by exploration rather than by the greedy policy."""
     info: Mapping[str, Any] = field(default_factory=dict)
     """Whatever else the policy wants its observers to see (e.g. the server's answer)."""
+    offset: Offset = ON_LATTICE
+    """Where ``action`` lies from the lattice pose of ``index`` (shared.lattice.pose_offset):
+    zero for a lattice action, else a pose between lattice poses that was executed
+    (a refined answer, an exploratory draw, an oracle's own pose) and is learned there."""
 
 
 class Policy(Protocol):

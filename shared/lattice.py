@@ -15,6 +15,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from shared.geometry import wrap_angle
+
 EFFECTORS: tuple[str, ...] = ("pick", "place")
 """The effector motions a_e, in index order."""
 
@@ -30,6 +32,13 @@ class Action(NamedTuple):
     """Height (m) at which to close or open. None: whoever executes the action derives it
     from the heightmap under the gripper's footprint (shared.footprint), as the simulated
     tasks do; the policy server fills it in for the robot client."""
+
+
+Offset = tuple[float, float, float]
+"""(dx, dy, dtheta): where an executed pose lies from the lattice pose of its action index,
+in workspace metres and radians."""
+ON_LATTICE: Offset = (0.0, 0.0, 0.0)
+"""The offset of an action executed at its lattice pose."""
 
 
 class LatticeIndex(NamedTuple):
@@ -199,6 +208,21 @@ def index_to_action(lattice: Lattice, index: int) -> Action:
     e, o, p = decompose(lattice, index)
     x, y = lattice.positions[o, p]
     return Action(lattice.effectors[e], float(x), float(y), float(lattice.thetas[o]))
+
+
+def pose_offset(lattice: Lattice, index: int, action: Action) -> Offset:
+    """Where ``action`` lies from lattice action ``index``'s pose; the turn is the short
+    way modulo pi (the jaws are symmetric), in [-pi / 2, pi / 2)."""
+    a = index_to_action(lattice, index)
+    turn = wrap_angle(action.theta - a.theta, math.pi)
+    return (action.x - a.x, action.y - a.y, turn)
+
+
+def moved_action(lattice: Lattice, index: int, offset: Offset) -> Action:
+    """Lattice action ``index`` moved by ``offset``: the pose it is executed at."""
+    a = index_to_action(lattice, index)
+    dx, dy, dtheta = offset
+    return Action(a.effector, a.x + dx, a.y + dy, a.theta + dtheta)
 
 
 def _angle_gap(a: float, b: float, period: float) -> float:

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from shared.learning.configs import RefineConfig
 from shared.learning.replay import Transitions
 
 WIRE_VERSION = 1
@@ -43,7 +44,7 @@ _T = TypeVar("_T")
 MAX_MESSAGE_BYTES = 256 * 2**20
 """Largest envelope a decoder reads (weights of the biggest model are a few MB)."""
 MAX_ARRAYS = 32
-"""Most arrays one message may carry (a k = 2 transitions message has 12)."""
+"""Most arrays one message may carry (a k = 2 transitions message has 13)."""
 MAX_NDIM = 8
 """Most dimensions one array may declare."""
 MAX_DIM = 2**31 - 1
@@ -136,6 +137,19 @@ class ControlMeta(WireMeta):
     acks: dict[str, tuple[int, int]] = Field(default_factory=dict)
     """worker id -> (incarnation, seq) of the last episode the learner took off its queue:
     a worker keeps at most a few episodes in flight beyond it (flow control)."""
+    refine: str = Field(default="off", max_length=32)
+    """Greedy actions searched between lattice poses and executed there: 'off' or CxOxT
+    (the run's ``TrainConfig.refine``)."""
+    explore_offsets: bool = False
+    """Exploratory actions executed between lattice poses (``TrainConfig.explore_offsets``)."""
+    exact_demos: bool = False
+    """Demonstrations at the oracle's own pose (``TrainConfig.exact_demos``)."""
+
+    @field_validator("refine")
+    @classmethod
+    def _refine_spelled(cls, v: str) -> str:
+        RefineConfig.parse(v)  # ValueError: pydantic's ValidationError, a WireError
+        return v
 
 
 @dataclass(frozen=True, eq=False)
@@ -316,8 +330,9 @@ def _decode_transitions(raw: bytes) -> TransitionsMsg:
         raise WireError(f"bad transitions: {e}") from None
     if len(t) != n or priority.shape != (n,) or q_max.shape != (n,):
         raise WireError(f"transitions arrays do not all have {n} steps")
-    if set(a) != set(t.arrays()):
-        raise WireError(f"transitions arrays {sorted(a)} are not {sorted(t.arrays())}")
+    unknown = set(a) - set(t.arrays())
+    if unknown:  # a left-out defaulted column (Transitions.DEFAULTED) reads as zeros
+        raise WireError(f"transitions arrays {sorted(unknown)} are not columns of a record")
     return TransitionsMsg(msg.meta, t, priority.astype(np.float32), q_max.astype(np.float32))
 
 

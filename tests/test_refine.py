@@ -139,6 +139,14 @@ def test_the_server_answers_the_refined_pose_first_and_the_lattice_after(
     assert 0 <= on["theta"] < math.pi
     assert [c["index"] for c in on["top_k"][1:]] == [c["index"] for c in off["top_k"][1:]]
     assert not any(c["refined"] for c in on["top_k"][1:])
+    # The offset a learner learns the step at: from the lattice pose to the scored one.
+    model, _ = load_model(ckpt)
+    a = index_to_action(model.lattice, on["index"])
+    dx, dy, dtheta = on["offset"]
+    assert (a.x + dx, a.y + dy) == pytest.approx((on["x"], on["y"]), abs=1e-9)
+    assert (a.theta + dtheta) % math.pi == pytest.approx(on["theta"], abs=1e-9)
+    assert abs(dtheta) <= math.pi / model.lattice.n_orientations / 2 + 1e-9
+    assert all(c["offset"] == [0.0, 0.0, 0.0] for c in off["top_k"] + on["top_k"][1:])
     h = Heightmap(hm, 0.005, ORIGIN)
     if on["action"] == "pick":
         assert on["z"] == pytest.approx(pick_height(h, on["x"], on["y"], on["theta"]))

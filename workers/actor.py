@@ -28,6 +28,7 @@ from shared.abstraction import HistoryTracker
 from shared.episode import PassiveObserver, Step, StepRecorder, StopEpisode, run_episode
 from shared.episode_writer import EpisodeWriter, PlayedEpisode
 from shared.learning.action_selection import OraclePolicy, QPolicy
+from shared.learning.configs import RefineConfig
 from shared.learning.device import resolve_device
 from shared.learning.replay import Transitions
 from shared.tasks import Task, make_task
@@ -169,7 +170,15 @@ class Actor:
         c, copy, task = self.link.control, self.link.model, self.task
         assert c is not None and copy is not None and task is not None
         eps = WatchRule(c.greedy_every).epsilon(self.episodes, c.epsilon)
-        policy = QPolicy(copy.model, copy.device, eps, self.rng, always_q=True)
+        policy = QPolicy(
+            copy.model,
+            copy.device,
+            eps,
+            self.rng,
+            always_q=True,
+            refine=RefineConfig.parse(c.refine),
+            explore_offsets=c.explore_offsets,
+        )
         episode = _Priorities(self.link, copy, policy, c.gamma)
         tracker = HistoryTracker(copy.spec.k, task.crop_size)
         start = seeding.episode_seed(self.cfg.seed, "train", self.episodes)
@@ -200,7 +209,7 @@ class Actor:
         assert c is not None and copy is not None and task is not None
         self._demos_played.add((c.learner_id, c.stage, index))
         recorder = StepRecorder()
-        policy = OraclePolicy(task, copy.spec.lattice)
+        policy = OraclePolicy(task, copy.spec.lattice, exact=c.exact_demos)
         tracker = HistoryTracker(copy.spec.k, task.crop_size)
         summary = run_episode(task, policy, tracker, (recorder,), seed=seed)
         if summary.stopped or not recorder.steps:

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from shared.control_link import FollowConfig
-from shared.learning.configs import ConvConfig, DQNConfig
+from shared.learning.configs import ConvConfig, DQNConfig, RefineConfig
 from shared.settings import run_field, setting
 from shared.transport import TransportConfig
 from workers.curriculum import CurriculumConfig
@@ -39,6 +39,12 @@ def _fovea(text: str) -> int:
     if v < 0 or v == 1:
         raise ValueError(f"expected 0 (off) or a spacing >= 2, got {v}")
     return v
+
+
+def _refine_spec(text: str) -> str:
+    """'off' or CxOxT (shared.learning.configs.RefineConfig.parse says what is wrong)."""
+    RefineConfig.parse(text)
+    return text
 
 
 @dataclass(frozen=True)
@@ -118,6 +124,18 @@ class TrainConfig:
     loss (0: none)."""
     demo_pretrain: int = setting(0, flag="--demo-pretrain", low=0)
     """Updates on the demonstrations alone before acting (DQfD's pre-training)."""
+    exact_demos: bool = setting(False, flag="--exact-demos")
+    """Demonstrations execute the oracle's own pose instead of the nearest lattice
+    action's, and are learned at that pose (``Decision.offset``): the precision a task
+    whose tolerance is finer than its lattice asks for (deictic only)."""
+    refine: str = setting("off", flag="--refine", parse=_refine_spec)
+    """Greedy actions of training and validation searched between lattice poses
+    (shared.learning.refine, ``CxOxT``), executed and learned where they were found;
+    'off': the lattice's (deictic only)."""
+    explore_offsets: bool = setting(False, flag="--explore-offsets")
+    """Exploratory actions executed at a pose drawn uniformly within half a lattice step
+    and half an orientation step of the drawn lattice action, and learned there, so
+    Q' sees the poses between the lattice's (deictic only)."""
     stop_after: int = setting(0, flag="--stop-after", low=0, resume=True)
     """Early stop: end once this many validation evaluations in a row at the final stage
     reach ``stop_success``; 0 runs the whole budget.

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from shared import seeding
 from shared.learning.action_selection import QPolicy
 from shared.learning.checkpoint import CheckpointError, CheckpointMeta, read_checkpoint
+from shared.learning.configs import RefineConfig
 from shared.learning.dense import dense_network
 from shared.learning.device import resolve_device
 from shared.learning.dqn import DQN, linear_epsilon
@@ -70,6 +71,13 @@ class LearnerCore:
         conv = replace(cfg.conv, symmetric=True) if cfg.symmetric else cfg.conv
         if cfg.fovea:
             conv = replace(conv, fovea=cfg.fovea)
+        off_lattice = [n for n in ("exact_demos", "explore_offsets") if getattr(cfg, n)]
+        if cfg.refine != "off":
+            off_lattice.append("refine")
+        if off_lattice and cfg.algo != "deictic":
+            raise ValueError(f"{', '.join(off_lattice)}: poses between the lattice's are deictic's")
+        self.refine = RefineConfig.parse(cfg.refine)
+        """Greedy actions searched between lattice poses (training and validation)."""
         if cfg.dense:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
                 raise ValueError("dense evaluation is for deictic Q' without the hierarchy")
@@ -236,10 +244,18 @@ class LearnerCore:
         """The online model, epsilon-greedy on this core's exploration stream (V' sees
         its selections)."""
         hook = self.dqn.selection_hook(self.replay_rng)
-        return QPolicy(self.dqn.online, self.device, epsilon, self.explore_rng, on_q=hook)
+        return QPolicy(
+            self.dqn.online,
+            self.device,
+            epsilon,
+            self.explore_rng,
+            on_q=hook,
+            refine=self.refine,
+            explore_offsets=self.cfg.explore_offsets,
+        )
 
     def greedy_policy(self) -> QPolicy:
-        return QPolicy(self.dqn.online, self.device)
+        return QPolicy(self.dqn.online, self.device, refine=self.refine)
 
     # ----- what adders hand in -----
     def add_transitions(

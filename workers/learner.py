@@ -374,6 +374,9 @@ class Learner:
             stop=stop,
             demos=None if stop else self.demo_desk.request(self.core, self.lock),
             acks=self._acks_now(),
+            refine=t.refine,
+            explore_offsets=t.explore_offsets,
+            exact_demos=t.exact_demos,
         )
         self._last_control = time.monotonic()
         self._control_pub.put(encode_control(meta))

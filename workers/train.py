@@ -56,7 +56,7 @@ def play_demos(core: LearnerCore, task: Task) -> None:
     """Play the stage's ``cfg.demos`` oracle episodes into the core, then pre-train."""
     if core.cfg.demos <= 0:
         return
-    policy = OraclePolicy(task, core.spec.lattice)
+    policy = OraclePolicy(task, core.spec.lattice, exact=core.cfg.exact_demos)
     tracker = HistoryTracker(core.cfg.k, task.crop_size)
     for index, seed in enumerate(core.demo_seeds()):
         recorder = StepRecorder()

@@ -16,7 +16,15 @@ import torch
 
 from shared.abstraction import AbstractState
 from shared.episode import Decision, Step
-from shared.lattice import Lattice, action_to_index, index_to_action
+from shared.lattice import (
+    ON_LATTICE,
+    Lattice,
+    Offset,
+    action_to_index,
+    index_to_action,
+    moved_action,
+    pose_offset,
+)
 from shared.learning.configs import RefineConfig
 from shared.learning.qmodels import StateBatch, state_batch
 from shared.learning.refine import refine
@@ -45,6 +53,7 @@ class QPolicy:
         always_q: bool = False,
         on_q: QHook | None = None,
         refine: RefineConfig | None = None,
+        explore_offsets: bool = False,
     ) -> None:
         if epsilon > 0 and rng is None:
             raise ValueError("exploration (epsilon > 0) needs an rng")
@@ -57,6 +66,9 @@ class QPolicy:
         self.refine = refine
         """Greedy choices searched about the best lattice actions (shared.learning.refine):
         what is executed off the lattice; None answers the lattice action."""
+        self.explore_offsets = explore_offsets
+        """Exploratory actions are executed at a pose drawn uniformly within half a lattice
+        step and half an orientation step of the drawn lattice action (:func:`jitter`)."""
 
     def begin(self, observation: Observation) -> None:
         return None
@@ -91,14 +103,28 @@ class QPolicy:
             index = int(q.argmax())
         value = None if q is None else float(q[index])
         info = {} if q is None else {"q_max": float(q.max())}
-        action = index_to_action(self.model.lattice, index)
+        lattice = self.model.lattice
+        action, offset = index_to_action(lattice, index), ON_LATTICE
+        if explore and self.explore_offsets:
+            assert self.rng is not None
+            offset = jitter(lattice, self.rng)
+            action = moved_action(lattice, index, offset)
         if self.refine is not None and not explore:
             assert q is not None
             found = refine(self.model, states, q, self.refine)
             if found is not None:
                 info["lattice_q"] = float(q[index])
                 action, index, value = found.action, found.index, found.value
-        return Decision(action, index, value, explore, info)
+                offset = pose_offset(lattice, index, action)
+        return Decision(action, index, value, explore, info, offset)
+
+
+def jitter(lattice: Lattice, rng: np.random.Generator) -> Offset:
+    """A uniform offset within half a lattice step (x and y) and half an orientation step."""
+    half = lattice.step / 2
+    turn = math.pi / lattice.n_orientations / 2
+    dx, dy = rng.uniform(-half, half, 2)
+    return (float(dx), float(dy), float(rng.uniform(-turn, turn)))
 
 
 class OraclePolicy:
@@ -106,12 +132,19 @@ class OraclePolicy:
 
     With ``lattice``, each oracle action is snapped to the nearest lattice action
     (same effector, nearest orientation modulo pi, then nearest position), which is
-    what is executed: the demonstrations a lattice policy can learn from.
+    what is executed: the demonstrations a lattice policy can learn from. With
+    ``exact`` as well, the oracle's own pose is executed (its turn taken the short way
+    from that lattice action's, the same grasp modulo pi), and the decision carries
+    where it lies from it (``Decision.offset``): demonstrations at the precision the
+    task asks for, learned at the pose they were made.
     """
 
-    def __init__(self, task: Task, lattice: Lattice | None = None) -> None:
+    def __init__(self, task: Task, lattice: Lattice | None = None, exact: bool = False) -> None:
+        if exact and lattice is None:
+            raise ValueError("an exact oracle needs the lattice its offsets are measured from")
         self.task = task
         self.lattice = lattice
+        self.exact = exact
 
     def begin(self, observation: Observation) -> None:
         return None
@@ -124,4 +157,7 @@ class OraclePolicy:
         if self.lattice is None:
             return Decision(action)
         index = action_to_index(self.lattice, action, tol=math.inf)
-        return Decision(index_to_action(self.lattice, index), index)
+        if not self.exact:
+            return Decision(index_to_action(self.lattice, index), index)
+        offset = pose_offset(self.lattice, index, action)
+        return Decision(moved_action(self.lattice, index, offset), index, offset=offset)

@@ -342,8 +342,8 @@ class DenseDeicticQ(nn.Module):
             height = height_keep(peak, self.q.min_patch_height, len(self.lattice.effectors))
         return both(height, self.q.hand_keep(hand))
 
-    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
-        return self.q.taken_q(states, actions)
+    def taken_q(self, states: StateBatch, actions: Tensor, offsets: Tensor | None = None) -> Tensor:
+        return self.q.taken_q(states, actions, offsets)
 
     def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
         return None

@@ -157,6 +157,8 @@ class DQN:
         timed = self.sections
         s, s2 = self._states(b, False), self._states(b, True)
         actions = torch.from_numpy(b.action).to(self.device)
+        # Rows executed between lattice poses are learned where they were executed.
+        offsets = torch.from_numpy(b.offset).to(self.device) if b.offset.any() else None
         reward = torch.from_numpy(b.reward).to(self.device)
         not_done = 1.0 - torch.from_numpy(b.terminated).to(self.device)
         with timed("target"), torch.no_grad():
@@ -166,7 +168,7 @@ class DQN:
                 v_next = self._max_next_live(s2, not_done)
             target = reward + self.cfg.gamma * not_done * v_next
         with timed("forward"):
-            q = self.online.taken_q(s, actions)
+            q = self.online.taken_q(s, actions, offsets)
             per_sample = nn.functional.smooth_l1_loss(q, target, reduction="none")
             aux = self.online.aux_loss(s, actions, target)  # Q1' of the hierarchy, if any
             if aux is not None:
@@ -175,7 +177,8 @@ class DQN:
                 per_sample = per_sample * torch.from_numpy(weight).to(self.device)
             loss = per_sample.mean()
             if demo is not None and demo.any() and self.cfg.demo.weight > 0:
-                loss = loss + self.cfg.demo.weight * self._margin_loss(s, actions, demo)
+                margin = self._margin_loss(s, actions, demo, offsets)
+                loss = loss + self.cfg.demo.weight * margin
         with timed("backward"):
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -188,11 +191,14 @@ class DQN:
         td = (target - q).detach().cpu().numpy().astype(np.float32)
         return UpdateResult(float(loss.item()), td)
 
-    def _margin_loss(self, s: StateBatch, actions: Tensor, demo: NDArray[np.bool_]) -> Tensor:
+    def _margin_loss(
+        self, s: StateBatch, actions: Tensor, demo: NDArray[np.bool_], offsets: Tensor | None
+    ) -> Tensor:
         rows = torch.from_numpy(np.flatnonzero(demo)).to(self.device)
         held = None if s.held is None else s.held[rows]
         states = StateBatch(s.image[rows], s.hand[rows], held)
-        return large_margin_loss(self.online, states, actions[rows], self.cfg.demo.margin)
+        moved = None if offsets is None else offsets[rows]
+        return large_margin_loss(self.online, states, actions[rows], self.cfg.demo.margin, moved)
 
     def learn(
         self,
@@ -245,10 +251,20 @@ class DQN:
 
 
 def large_margin_loss(
-    q: QFunction | DenseDeicticQ, states: StateBatch, actions: Tensor, margin: float
+    q: QFunction | DenseDeicticQ,
+    states: StateBatch,
+    actions: Tensor,
+    margin: float,
+    offsets: Tensor | None = None,
 ) -> Tensor:
     """DQfD's max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), l = ``margin`` off a_E, averaged
     over the rows whose demonstrated action ``actions`` the model's masks allow.
+
+    With ``offsets``, a_E is the pose the demonstration executed (its lattice action
+    moved by its row), and the max runs over the lattice and a_E itself: the demonstrated
+    pose is to outscore every other lattice action by the margin, and its own lattice
+    pose too; once it does, the loss is 0 (never below, which would reward raising Q at
+    a_E without bound).
 
     The max's gradient is that of its argmax alone, so the argmax is found without a
     graph (one pass over every action) and only Q at it and at a_E are computed with
@@ -266,4 +282,7 @@ def large_margin_loss(
     if not bool(ok.any()):
         return q_all.new_zeros(())
     l_best = off.gather(1, best.unsqueeze(1)).squeeze(1)
-    return (q.taken_q(states, best) + l_best - q.taken_q(states, a_e))[ok].mean()
+    gap = q.taken_q(states, best) + l_best - q.taken_q(states, a_e, offsets)
+    # The demonstrated pose is an action too (l = 0 there): at a lattice pose the gap is
+    # never negative; a moved pose that outscores every lattice action has no more to gain.
+    return gap.clamp(min=0.0)[ok].mean()

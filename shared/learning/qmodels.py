@@ -15,10 +15,12 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor, nn
 
 from shared.abstraction import AbstractState, lattice_taps
-from shared.heightmap import HeightmapContract
+from shared.geometry import crop_taps
+from shared.heightmap import HeightmapContract, world_to_pixel
 from shared.lattice import Lattice
 from shared.learning.configs import ConvConfig
 from shared.learning.networks import DeicticQNet, FlatDuelingQNet, fovea_source
@@ -100,8 +102,9 @@ class QModel(Protocol):
         """(B, lattice.size) Q-values of every action."""
         ...
 
-    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
-        """(B,) Q-values of the given action indices."""
+    def taken_q(self, states: StateBatch, actions: Tensor, offsets: Tensor | None = None) -> Tensor:
+        """(B,) Q-values of the given action indices, each at its lattice pose moved by its
+        row of ``offsets`` ((B, 3) dx, dy, dtheta: where it was executed) when given."""
         ...
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
@@ -134,7 +137,8 @@ class FlatQ(nn.Module):
         mask = self.action_mask(states)
         return q if mask is None else q.masked_fill(~mask, float("-inf"))
 
-    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
+    def taken_q(self, states: StateBatch, actions: Tensor, offsets: Tensor | None = None) -> Tensor:
+        """The flat head scores lattice indices only: ``offsets`` cannot move them."""
         return self.all_q(states).gather(1, actions.long().unsqueeze(1)).squeeze(1)
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
@@ -243,6 +247,39 @@ class DeicticQ(nn.Module):
             return read_taps(image, index, weight)
         return read_taps(image, index[poses], weight[poses], batched=True)
 
+    def patches_at(
+        self,
+        image: Tensor,
+        xy: NDArray[np.floating],
+        theta: NDArray[np.floating],
+        spacing: int = 1,
+        batched: bool = False,
+    ) -> Tensor:
+        """Crops of a (B, H, W) batch at workspace poses ``xy`` (N, 2), ``theta`` (N,):
+        every image at every pose (B, N, S, S), or with ``batched`` (N = B) image b at
+        pose b (B, S, S). A lattice pose gives the numbers :meth:`patches` gives."""
+        if spacing > 1:
+            image = fovea_source(image, spacing)
+        im = self.image
+        centers = world_to_pixel(np.asarray(xy, np.float64), im.origin, im.pixel_size)
+        taps = crop_taps(centers, np.asarray(theta, np.float64), self.crop_size, im.shape, spacing)
+        param = next(self.net.parameters())
+        index = torch.from_numpy(taps.pixel).to(param.device)
+        weight = torch.from_numpy(taps.weight).to(param.device, param.dtype)
+        return read_taps(image, index, weight, batched)
+
+    def moved_patches(
+        self, image: Tensor, poses: Tensor, offsets: Tensor, spacing: int = 1
+    ) -> Tensor:
+        """(B, S, S) crops of a (B, H, W) batch, row b at lattice pose ``poses[b]`` moved by
+        ``offsets[b]`` (dx, dy, dtheta)."""
+        lat = self.lattice
+        at = poses.cpu().numpy()
+        off = offsets.detach().cpu().numpy().astype(np.float64)
+        xy = lat.positions.reshape(-1, 2)[at] + off[:, :2]
+        theta = lat.thetas[at // lat.n_positions] + off[:, 2]
+        return self.patches_at(image, xy, theta, spacing, batched=True)
+
     def fovea_patches(self, image: Tensor, poses: Tensor | None = None) -> Tensor | None:
         """The foveated patches of :meth:`patches`' poses, or None without a fovea."""
         return self.patches(image, poses, self.fovea) if self.fovea else None
@@ -288,13 +325,19 @@ class DeicticQ(nn.Module):
             return None
         return hand_keep(hand, self.lattice.effectors, self.lattice.n_poses)
 
-    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
+    def taken_q(self, states: StateBatch, actions: Tensor, offsets: Tensor | None = None) -> Tensor:
         effector, pose = (
             torch.div(actions, self.lattice.n_poses, rounding_mode="floor"),
             (actions % self.lattice.n_poses),
         )
-        patch = self.patches(states.image, pose)
-        fovea = self.fovea_patches(states.image, pose)
+        if offsets is None or not bool(offsets.any()):
+            patch = self.patches(states.image, pose)
+            fovea = self.fovea_patches(states.image, pose)
+        else:
+            patch = self.moved_patches(states.image, pose, offsets)
+            fovea = (
+                self.moved_patches(states.image, pose, offsets, self.fovea) if self.fovea else None
+            )
         return self.net(patch, effector, states.hand, states.held, fovea)
 
 
@@ -359,8 +402,8 @@ class HierarchicalQ(nn.Module):
         mask = self.action_mask(states)
         return out if mask is None else out.masked_fill(~mask, float("-inf"))
 
-    def taken_q(self, states: StateBatch, actions: Tensor) -> Tensor:
-        return self.q2.taken_q(states, actions)
+    def taken_q(self, states: StateBatch, actions: Tensor, offsets: Tensor | None = None) -> Tensor:
+        return self.q2.taken_q(states, actions, offsets)
 
     def action_mask(self, states: StateBatch) -> Tensor | None:
         return self.q2.action_mask(states)

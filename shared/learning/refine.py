@@ -25,13 +25,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from shared.geometry import crop_taps
-from shared.heightmap import world_to_pixel
 from shared.lattice import Action, Lattice, index_to_action
 from shared.learning.configs import RefineConfig
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.networks import fovea_source
-from shared.learning.qmodels import DeicticQ, HierarchicalQ, StateBatch, read_taps
+from shared.learning.qmodels import DeicticQ, HierarchicalQ, StateBatch
 
 
 @dataclass(frozen=True)
@@ -89,22 +86,12 @@ def score_poses(
     """Q' of one state (batch of 1) at arbitrary poses: (N,) values."""
     if states.image.shape[0] != 1:
         raise ValueError("score_poses scores one state at a time")
-    im = q.image
-    centers = world_to_pixel(xy, im.origin, im.pixel_size)
-    param = next(q.net.parameters())
-
-    def crops(image: Tensor, spacing: int) -> Tensor:
-        taps = crop_taps(centers, theta, q.crop_size, im.shape, spacing)
-        index = torch.from_numpy(taps.pixel).to(param.device)
-        weight = torch.from_numpy(taps.weight).to(param.device, param.dtype)
-        return read_taps(image, index, weight)[0]  # (N, S, S)
-
     n = len(theta)
-    patch = crops(states.image, 1)
-    fovea = crops(fovea_source(states.image, q.fovea), q.fovea) if q.fovea else None
+    patch = q.patches_at(states.image, xy, theta)[0]  # (N, S, S)
+    fovea = q.patches_at(states.image, xy, theta, q.fovea)[0] if q.fovea else None
     hand = states.hand.expand(n)
     held = None if states.held is None else states.held.expand(n, *states.held.shape[1:])
-    eff = torch.from_numpy(effector).to(param.device)
+    eff = torch.from_numpy(effector).to(next(q.net.parameters()).device)
     return q.net(patch, eff, hand, held, fovea)
 
 

@@ -42,9 +42,23 @@ class Transitions:
     """(N, S, S) held patches of f_2(s_{t+1}) (k = 2), else None."""
     terminated: NDArray[np.float32]
     """(N,) 1.0 where s_{t+1} is terminal (no bootstrapping past it)."""
+    offset: NDArray[np.float32] = None  # type: ignore[assignment]  # zeros, post_init
+    """(N, 3) where a_t was executed from its lattice pose, (dx, dy, dtheta) in metres and
+    radians (``shared.episode.Decision.offset``); Q' is learned at that pose. Left out
+    (None): zeros, every row at its lattice pose."""
 
     OPTIONAL = ("held", "next_held")
     """Columns present together, only when k = 2."""
+    DEFAULTED = ("offset",)
+    """Columns a record may leave out, read as zeros: records made before executed
+    offsets were kept (every action at its lattice pose) stay readable."""
+
+    def __post_init__(self) -> None:
+        n = int(self.action.shape[0])
+        if self.offset is None:
+            object.__setattr__(self, "offset", np.zeros((n, 3), np.float32))
+        elif self.offset.shape != (n, 3):
+            raise ValueError(f"offset must be ({n}, 3), got {self.offset.shape}")
 
     @classmethod
     def columns(cls, held: bool) -> tuple[str, ...]:
@@ -65,8 +79,9 @@ class Transitions:
         held = all(k in arrays for k in cls.OPTIONAL)
         want = set(cls.columns(held))
         got = set(arrays) & {f.name for f in fields(cls)}
-        if got != want:
+        if got | (want & set(cls.DEFAULTED)) != want:
             raise ValueError(f"transition columns {sorted(got)} are not {sorted(want)}")
+        want &= got
         n = arrays["action"].shape[:1]
         if any(arrays[k].shape[:1] != n for k in want):
             raise ValueError("transition columns do not all have the same number of rows")
@@ -111,6 +126,7 @@ class Transitions:
             next_hand=col(lambda s: s.next_state.hand, np.float32),
             next_held=col(lambda s: s.next_state.held, np.float32) if held else None,
             terminated=col(lambda s: s.result.terminated, np.float32),
+            offset=col(lambda s: s.decision.offset, np.float32).reshape(-1, 3),
         )
 
 
@@ -150,15 +166,18 @@ class ReplayBuffer:
         self.capacity = capacity
         self.held = held_shape is not None
         self.maps = maps
-        shapes = {"image": image_shape, "next_image": image_shape}
+        shapes: dict[str, tuple[int, ...]] = {"image": image_shape, "next_image": image_shape}
         if held_shape is not None:
             shapes |= {"held": held_shape, "next_held": held_shape}
+
+        maps_of = set(shapes)
 
         def dtype(name: str) -> Any:
             if name == "action":
                 return np.int64
-            return MAP_PRECISIONS[maps] if name in shapes else np.float32
+            return MAP_PRECISIONS[maps] if name in maps_of else np.float32
 
+        shapes["offset"] = (3,)
         self._cols: dict[str, NDArray[Any]] = {
             name: np.zeros((capacity, *shapes.get(name, ())), dtype(name))
             for name in Transitions.columns(self.held)
@@ -192,10 +211,10 @@ class ReplayBuffer:
         not fit this buffer's columns and shapes)."""
         # The newest rows that fit, in slots 0, 1, ...: a smaller buffer keeps the newest.
         cols = {name: state[name][-self.capacity :] for name in self._cols if name in state}
-        if set(cols) != set(self._cols):
+        if set(cols) | set(Transitions.DEFAULTED) != set(self._cols):
             raise ValueError(f"replay state columns {sorted(state)} are not {sorted(self._cols)}")
         for name, col in self._cols.items():
-            if cols[name].shape[1:] != col.shape[1:]:
+            if name in cols and cols[name].shape[1:] != col.shape[1:]:
                 raise ValueError(
                     f"replay state {name}: rows {cols[name].shape[1:]}, want {col.shape[1:]}"
                 )
