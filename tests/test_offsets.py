@@ -26,7 +26,7 @@ from shared.learning.checkpoint import load_model
 from shared.learning.configs import DQNConfig, RefineConfig
 from shared.learning.dqn import DQN, large_margin_loss
 from shared.learning.qmodels import StateBatch
-from shared.learning.refine import deictic_of, score_poses
+from shared.learning.refine import candidate_poses, deictic_of, score_poses
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import evaluator
 from shared.tasks import make_task
@@ -220,3 +220,39 @@ def test_a_demonstration_between_lattice_poses_has_a_margin_loss_that_stops_at_z
     assert float(large_margin_loss(dqn.online, s, a_e, 0.8, off)) == 0.0
     assert moved >= lattice_best + 0.8 - 1e-4
     assert moved < lattice_best + 5.0  # not raised without bound
+
+
+def test_a_demonstration_between_lattice_poses_outscores_the_poses_about_it(ckpt: Path) -> None:
+    """With neighbours, the margin runs over the poses about the demonstrated one too, each
+    by the margin times its distance from it: Q' peaks at the pose itself."""
+    model, _ = load_model(ckpt)
+    s = StateBatch(torch.from_numpy(scene(3))[None], torch.zeros(1), None)
+    a_e = torch.tensor([9])
+    lat = model.lattice
+    off = torch.tensor([[lat.step / 4, -lat.step / 5, 0.1]])
+    dqn = DQN(model, DQNConfig(lr=3e-3), torch.device("cpu"))
+    q = deictic_of(dqn.online)
+    assert q is not None
+    for _ in range(300):
+        loss = large_margin_loss(dqn.online, s, a_e, 0.8, off, neighbours=3)
+        dqn.optimizer.zero_grad()
+        loss.backward()
+        dqn.optimizer.step()
+    grid = RefineConfig(candidates=1, offsets=5, turns=5)  # finer than the loss's 3 x 3 x 3
+    eff, xy, theta = candidate_poses(lat, [9], grid)
+    a = moved_action(lat, 9, tuple(off[0].tolist()))
+    values = score_poses(q, s, eff, xy, theta)
+    at_demo = float(score_poses(q, s, eff[:1], np.array([[a.x, a.y]]), np.array([a.theta]))[0])
+    assert at_demo >= float(values.max()) - 0.05
+    # The control: the lattice's actions alone leave the poses about it unordered.
+    plain, _ = load_model(ckpt)
+    dqn = DQN(plain, DQNConfig(lr=3e-3), torch.device("cpu"))
+    for _ in range(300):
+        loss = large_margin_loss(dqn.online, s, a_e, 0.8, off)
+        dqn.optimizer.zero_grad()
+        loss.backward()
+        dqn.optimizer.step()
+    q0 = deictic_of(dqn.online)
+    assert q0 is not None
+    at_demo0 = float(score_poses(q0, s, eff[:1], np.array([[a.x, a.y]]), np.array([a.theta]))[0])
+    assert float(score_poses(q0, s, eff, xy, theta).max()) > at_demo0 + 0.05

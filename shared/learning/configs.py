@@ -76,6 +76,16 @@ class DemoLoss:
     weight: float = setting(1.0, flag="--demo-weight", low=0.0)
     """The large-margin loss's weight (DQfD's lambda_2 = 1); 0 keeps demonstrations in
     replay without it."""
+    neighbours: int = setting(0, flag="--demo-neighbours", low=0)
+    """N (odd): a demonstration executed between lattice poses (``exact_demos``) is also
+    to outscore the N x N x N poses spanning half a lattice step and half an orientation
+    step about its lattice action, each by the margin times its distance from the
+    demonstrated pose in those half steps (at most 1), so Q' peaks at the pose itself;
+    0: the lattice's actions only (shared.learning.dqn.large_margin_loss)."""
+
+    def __post_init__(self) -> None:
+        if self.neighbours and self.neighbours % 2 == 0:
+            raise ValueError(f"demo neighbours is 0 or odd, got {self.neighbours}")
 
 
 @dataclass(frozen=True)

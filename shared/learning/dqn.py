@@ -7,6 +7,7 @@ runs over every lattice action of s', each seen through its own crop.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -15,9 +16,11 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from shared.learning.configs import DQNConfig
+from shared.lattice import index_to_action
+from shared.learning.configs import DQNConfig, RefineConfig
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, StateBatch
+from shared.learning.refine import candidate_poses, deictic_of, pose_values
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.value import ValueLearner, ValueNet
 from shared.profiling import OFF, Sections
@@ -198,7 +201,10 @@ class DQN:
         held = None if s.held is None else s.held[rows]
         states = StateBatch(s.image[rows], s.hand[rows], held)
         moved = None if offsets is None else offsets[rows]
-        return large_margin_loss(self.online, states, actions[rows], self.cfg.demo.margin, moved)
+        loss = self.cfg.demo
+        return large_margin_loss(
+            self.online, states, actions[rows], loss.margin, moved, loss.neighbours
+        )
 
     def learn(
         self,
@@ -256,6 +262,7 @@ def large_margin_loss(
     actions: Tensor,
     margin: float,
     offsets: Tensor | None = None,
+    neighbours: int = 0,
 ) -> Tensor:
     """DQfD's max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E), l = ``margin`` off a_E, averaged
     over the rows whose demonstrated action ``actions`` the model's masks allow.
@@ -264,7 +271,10 @@ def large_margin_loss(
     moved by its row), and the max runs over the lattice and a_E itself: the demonstrated
     pose is to outscore every other lattice action by the margin, and its own lattice
     pose too; once it does, the loss is 0 (never below, which would reward raising Q at
-    a_E without bound).
+    a_E without bound). With ``neighbours`` N as well, the max also runs over the N x N x N
+    poses about a_E's lattice action (:func:`neighbour_best`), each with l = ``margin``
+    times its distance from a_E in half steps (at most 1): a continuous pose's margin
+    grows with how far it is from the demonstrated one.
 
     The max's gradient is that of its argmax alone, so the argmax is found without a
     graph (one pass over every action) and only Q at it and at a_E are computed with
@@ -282,7 +292,48 @@ def large_margin_loss(
     if not bool(ok.any()):
         return q_all.new_zeros(())
     l_best = off.gather(1, best.unsqueeze(1)).squeeze(1)
-    gap = q.taken_q(states, best) + l_best - q.taken_q(states, a_e, offsets)
+    rival = q.taken_q(states, best) + l_best
+    if offsets is not None and neighbours > 0:
+        near = neighbour_best(q, states, a_e, offsets, margin, neighbours)
+        rival = rival if near is None else torch.maximum(rival, near)
+    gap = rival - q.taken_q(states, a_e, offsets)
     # The demonstrated pose is an action too (l = 0 there): at a lattice pose the gap is
     # never negative; a moved pose that outscores every lattice action has no more to gain.
     return gap.clamp(min=0.0)[ok].mean()
+
+
+def neighbour_best(
+    q: QFunction | DenseDeicticQ,
+    states: StateBatch,
+    actions: Tensor,
+    offsets: Tensor,
+    margin: float,
+    n: int,
+) -> Tensor | None:
+    """(B,) max_j [Q(s, p_j) + l_j] over the n x n x n poses p_j about each row's lattice
+    action (shared.learning.refine.candidate_poses), l_j = ``margin`` times p_j's distance
+    from the row's executed pose (its lattice pose moved by ``offsets``) in half lattice
+    steps and half orientation steps, the largest of the three, at most 1; None for a
+    model without a deictic Q'."""
+    deictic = deictic_of(q)
+    if deictic is None:
+        return None
+    lat = deictic.lattice
+    half, turn = lat.step / 2, math.pi / lat.n_orientations / 2
+    grid = RefineConfig(candidates=1, offsets=n, turns=n)
+    out = []
+    for r, index in enumerate(actions.tolist()):
+        effector, xy, theta = candidate_poses(lat, [int(index)], grid)
+        a = index_to_action(lat, int(index))
+        dx, dy, dtheta = offsets[r].tolist()
+        far = np.maximum.reduce([
+            np.abs(xy[:, 0] - (a.x + dx)) / half,
+            np.abs(xy[:, 1] - (a.y + dy)) / half,
+            np.abs(theta - (a.theta + dtheta)) / turn,
+        ])  # fmt: skip
+        held = None if states.held is None else states.held[r : r + 1]
+        one = StateBatch(states.image[r : r + 1], states.hand[r : r + 1], held)
+        values = pose_values(deictic, one, effector, xy, theta)
+        l_j = torch.from_numpy(margin * np.minimum(far, 1.0)).to(values)
+        out.append((values + l_j).max())
+    return torch.stack(out)

@@ -83,7 +83,14 @@ def candidate_poses(
 def score_poses(
     q: DeicticQ, states: StateBatch, effector: np.ndarray, xy: np.ndarray, theta: np.ndarray
 ) -> Tensor:
-    """Q' of one state (batch of 1) at arbitrary poses: (N,) values."""
+    """Q' of one state (batch of 1) at arbitrary poses: (N,) values, without a graph."""
+    return pose_values(q, states, effector, xy, theta)
+
+
+def pose_values(
+    q: DeicticQ, states: StateBatch, effector: np.ndarray, xy: np.ndarray, theta: np.ndarray
+) -> Tensor:
+    """:func:`score_poses` with the graph kept (a loss over poses between the lattice's)."""
     if states.image.shape[0] != 1:
         raise ValueError("score_poses scores one state at a time")
     n = len(theta)
