@@ -158,3 +158,29 @@ def test_a_demonstrated_action_the_masks_drop_adds_no_infinite_loss() -> None:
     after = list(dqn.online.parameters())
     assert all(torch.isfinite(p).all() for p in after)
     assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))
+
+
+def test_each_new_stage_pretrains_on_its_own_demonstrations_once(tmp_path: Path) -> None:
+    from workers.core import LearnerCore
+    from workers.train import open_task, play_demos
+
+    def updates_by_stage(stage_pretrain: int) -> list[int]:
+        over = {"demos": 2, "demo_pretrain": 3, "stage_pretrain": stage_pretrain}
+        cfg = replace(resolve("peg-in-hole", "deictic", over), out=tmp_path, progress=False)
+        core = LearnerCore(cfg)
+        seen = []
+        for stage in (1, 2):
+            if stage > 1:
+                core.advance(stage)
+            task = open_task(core)
+            try:
+                play_demos(core, task)
+                seen.append(core.dqn.updates)
+                play_demos(core, task)  # a resumed run plays them again: no more updates
+                seen.append(core.dqn.updates)
+            finally:
+                task.close()
+        return seen
+
+    assert updates_by_stage(4) == [3, 3, 7, 7]
+    assert updates_by_stage(0) == [3, 3, 3, 3]

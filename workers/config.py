@@ -124,6 +124,10 @@ class TrainConfig:
     loss (0: none)."""
     demo_pretrain: int = setting(0, flag="--demo-pretrain", low=0)
     """Updates on the demonstrations alone before acting (DQfD's pre-training)."""
+    stage_pretrain: int = setting(0, flag="--stage-pretrain", low=0)
+    """Updates on a new curriculum stage's demonstrations alone, once they are in and
+    before the stage's first episode (DQfD's pre-training at every stage); 0: at the
+    run's first stage only (``demo_pretrain``)."""
     exact_demos: bool = setting(False, flag="--exact-demos")
     """Demonstrations execute the oracle's own pose instead of the nearest lattice
     action's, and are learned at that pose (``Decision.offset``): the precision a task

@@ -131,6 +131,9 @@ class LearnerCore:
         """Oracle demonstrations of the current stage (never overwritten), or None."""
         self.demos_taken: set[int] = set()
         """Indices of this stage's demonstrations in ``demo_replay``."""
+        self.stage_pretrain_due = False
+        """The curriculum advanced and the new stage's ``cfg.stage_pretrain`` updates on
+        its demonstrations are still to come (:meth:`pretrain_on_demos`)."""
         self.episodes = 0 if self.parent is None else self.parent.episodes
         """Training episodes added (demonstrations are not training episodes); a run
         started from a policy counts on from its checkpoint's."""
@@ -221,6 +224,7 @@ class LearnerCore:
         self.replay = self._new_replay()
         self.demo_replay = None
         self.demos_taken = set()
+        self.stage_pretrain_due = True
 
     # ----- exploration and the watched episodes -----
     def epsilon(self, episode: int | None = None) -> float:
@@ -273,23 +277,24 @@ class LearnerCore:
         ``q_max``: the server's max Q at each of its selections (V' learns from them);
         ``demo``: also into the cell's demonstrations (:meth:`step`)."""
         if self.cell_replay is None:
-            self.cell_replay = self._side_replay()
+            self.cell_replay = self._uniform_replay(self.cfg.dqn.buffer_size)
         self.cell_replay.add(t)
         if demo:
             if self.cell_demos is None:
-                self.cell_demos = self._side_replay()
+                self.cell_demos = self._uniform_replay(self.cfg.dqn.buffer_size)
             self.cell_demos.add(t)
         self.cell_episodes += 1
         self.cell_steps += len(t)
         if q_max is not None and np.any(q_max):
             self.dqn.observe_selections(t, q_max, self.replay_rng)
 
-    def _side_replay(self) -> ReplayBuffer:
-        """An empty uniform replay of the run's capacity, for the cell's transitions."""
+    def _uniform_replay(self, capacity: int) -> ReplayBuffer:
+        """An empty uniform replay of ``capacity`` rows with this run's columns (the
+        demonstrations', the cell's)."""
         crop = self.spec.crop_size
         held = (crop, crop) if self.cfg.k == 2 else None
-        d = self.cfg.dqn
-        return ReplayBuffer(d.buffer_size, self.spec.heightmap.shape, held, d.replay_maps)
+        maps = self.cfg.dqn.replay_maps
+        return ReplayBuffer(capacity, self.spec.heightmap.shape, held, maps)
 
     def add_episode(self, success: bool, watched: bool) -> StageSwitch | None:
         """A training episode ended (its transitions are in); the stage switch it made."""
@@ -314,11 +319,7 @@ class LearnerCore:
         if index >= self.cfg.demos or index in self.demos_taken:
             return False
         if self.demo_replay is None:
-            crop = self.spec.crop_size
-            held = (crop, crop) if self.cfg.k == 2 else None
-            size = max(self.cfg.demos, 1) * self.layout.max_steps
-            maps = self.cfg.dqn.replay_maps
-            self.demo_replay = ReplayBuffer(size, self.spec.heightmap.shape, held, maps)
+            self.demo_replay = self._uniform_replay(max(self.cfg.demos, 1) * self.layout.max_steps)
         self.demo_replay.add(t)
         self.demos_taken.add(index)
         self.demo_steps += len(t)
@@ -329,11 +330,20 @@ class LearnerCore:
         return [i for i in range(self.cfg.demos) if i not in self.demos_taken]
 
     def pretrain_on_demos(self) -> None:
-        """``cfg.demo_pretrain`` updates on the demonstrations alone (DQfD's pre-training),
-        before the run's first update only: a resumed or advanced run has learned already."""
-        if self.demo_replay is None or self.dqn.updates > 0:
+        """``cfg.demo_pretrain`` updates on the demonstrations alone (DQfD's pre-training)
+        before the run's first update, and ``cfg.stage_pretrain`` on a stage's own once
+        the curriculum has advanced to it; none for a run resumed within a stage, which
+        has learned already."""
+        if self.demo_replay is None:
             return
-        for _ in range(self.cfg.demo_pretrain):
+        if self.dqn.updates == 0:
+            n = self.cfg.demo_pretrain
+        elif self.stage_pretrain_due:
+            n = self.cfg.stage_pretrain
+        else:
+            return
+        self.stage_pretrain_due = False
+        for _ in range(n):
             self.dqn.learn(self.replay, self.replay_rng, self.demo_replay)
 
     # ----- learning -----
@@ -452,7 +462,7 @@ class LearnerCore:
             return PrioritizedReplay(
                 d.buffer_size, hm_shape, held, d.per_alpha, d.per_beta, d.per_eps, d.replay_maps
             )
-        return ReplayBuffer(d.buffer_size, hm_shape, held, d.replay_maps)
+        return self._uniform_replay(d.buffer_size)
 
 
 def init_checkpoint(ref: str, task: str) -> Path:

@@ -38,6 +38,7 @@ from shared.transport import Keys, open_session
 from shared.wire import (
     MAX_DEMOS,
     ControlMeta,
+    TransitionsMeta,
     TransitionsMsg,
     UnknownVersion,
     WireError,
@@ -104,9 +105,7 @@ class Learner:
             )
         for stored in self.cells.stored():
             m = stored.meta
-            self.core.add_cell_transitions(
-                stored.transitions, stored.q_max, cfg.flywheel.cell_demos and m.success
-            )
+            self.core.add_cell_transitions(stored.transitions, stored.q_max, self._cell_demo(m))
             self.dedup.arrived(m.worker_id, m.incarnation, m.seq)
             self.dedup.inserted(m.worker_id, m.incarnation, m.seq)
             self.limiter.inserted(m.steps)
@@ -271,6 +270,11 @@ class Learner:
         self.stats[outcome] += 1
         return outcome
 
+    def _cell_demo(self, meta: TransitionsMeta) -> bool:
+        """Whether a cell episode is also a demonstration (``flywheel.cell_demos``: its
+        successes are)."""
+        return self.cfg.flywheel.cell_demos and meta.success
+
     def _take_cell(self, msg: TransitionsMsg, raw: bytes) -> str:
         """A robot cell's episode into the cell store (on disk first: it is acknowledged
         once this returns) and the cell replay: 'accepted' or 'malformed'."""
@@ -279,9 +283,7 @@ class Learner:
             return "malformed"
         with self.lock:
             self.cells.add(raw, msg, self.core.updates)
-            self.core.add_cell_transitions(
-                msg.transitions, msg.q_max, self.cfg.flywheel.cell_demos and m.success
-            )
+            self.core.add_cell_transitions(msg.transitions, msg.q_max, self._cell_demo(m))
             self.dedup.inserted(m.worker_id, m.incarnation, m.seq)
         self.limiter.inserted(m.steps)
         self.stats["accepted"] += 1
