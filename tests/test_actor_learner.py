@@ -115,6 +115,8 @@ def worker_publisher(port: int) -> tuple[zenoh.Session, zenoh.Publisher]:
 def test_receive_path_drops_and_counts_bad_messages(tmp_path: Path) -> None:
     port = free_port()
     lrn = learner(tmp_path, port)
+    settings = json.loads((tmp_path / "settings.json").read_text())
+    assert settings["flywheel"]["cell_fraction"] == lrn.cfg.flywheel.cell_fraction
     try:
         side = lrn.core.spec.heightmap.shape[0]
         client, pub = worker_publisher(port)

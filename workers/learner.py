@@ -26,6 +26,7 @@ import threading
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -78,7 +79,7 @@ class Learner:
         self.resumed = saved is not None
         self.core = LearnerCore(tcfg, saved)
         self.log = RunLog(tcfg, None if saved is None else saved.section("log"))
-        self.log.write_settings(self.core.options)
+        self.log.write_settings(self.core.options, {"flywheel": asdict(cfg.flywheel)})
         own = {} if saved is None else saved.section("learner")
         self.weights_version = int(own.get("weights_version", -1))
         self.replay_restored = self.core.replay_restored

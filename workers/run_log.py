@@ -80,8 +80,11 @@ class RunLog:
     def wall_s(self) -> float:
         return time.perf_counter() - self.t0
 
-    def write_settings(self, options: Mapping[str, Any]) -> None:
-        """settings.json: what this run resolved, so it can be audited and repeated."""
+    def write_settings(
+        self, options: Mapping[str, Any], extra: Mapping[str, Any] | None = None
+    ) -> None:
+        """settings.json: what this run resolved, so it can be audited and repeated;
+        ``extra``: the sections a caller adds (the learner's ``flywheel``)."""
         cfg = self.cfg
         doc = {
             "task": cfg.task,
@@ -91,6 +94,7 @@ class RunLog:
             "recipe": dict(cfg.recipe),
             "code_version": __version__,
             "code_hash": code_hash(),
+            **(extra or {}),
         }
         (self.out / "settings.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
 
