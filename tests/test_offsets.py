@@ -256,3 +256,28 @@ def test_a_demonstration_between_lattice_poses_outscores_the_poses_about_it(ckpt
     assert q0 is not None
     at_demo0 = float(score_poses(q0, s, eff[:1], np.array([[a.x, a.y]]), np.array([a.theta]))[0])
     assert float(score_poses(q0, s, eff, xy, theta).max()) > at_demo0 + 0.05
+
+
+def test_a_learner_takes_offsets_within_the_heightmap_and_a_quarter_turn_only(ckpt: Path) -> None:
+    from shared.wire import TransitionsMsg
+    from workers.wire import fits_model
+
+    _, meta = load_model(ckpt)
+    ones = np.ones(2, np.float32)
+
+    def fits(offset: list[float]) -> bool:
+        img = np.stack([scene(i) for i in range(2)])
+        zero = np.zeros(2, np.float32)
+        off = np.array([offset, [0.0, 0.0, 0.0]], np.float32)
+        t = Transitions(img, zero, None, np.arange(2), zero, img, zero, None, zero, off)
+        wire_meta = TransitionsMeta(
+            worker_id="w", incarnation=0, seq=0, weights_version=0, epsilon=0.0,
+            episode_return=0.0, success=False, steps=2,
+        )  # fmt: skip
+        return fits_model(TransitionsMsg(wire_meta, t, ones, ones), meta.spec)
+
+    assert fits([0.004, -0.003, 0.1])
+    assert not fits([float("nan"), 0.0, 0.0])
+    assert not fits([0.0, 0.0, float("inf")])
+    assert not fits([1e6, 0.0, 0.0])
+    assert not fits([0.0, 0.0, 4.0])

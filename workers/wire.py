@@ -50,14 +50,19 @@ def _decode_weights(raw: bytes) -> tuple[WeightsMeta, bytes]:
 
 def fits_model(msg: TransitionsMsg, spec: ModelSpec) -> bool:
     """Whether a decoded episode's arrays fit model ``spec``: heightmap and held-patch
-    shapes, action indices on its lattice, every number finite."""
+    shapes, action indices on its lattice, every number finite, each offset within the
+    heightmap's extent and a quarter turn (``shared.lattice.pose_offset``'s range)."""
     t = msg.transitions
     if t.image.shape[1:] != spec.heightmap.shape or (t.held is not None) != (spec.k == 2):
         return False
     if t.held is not None and t.held.shape[1:] != (spec.crop_size, spec.crop_size):
         return False
     n = spec.lattice.size
-    finite = (t.reward, t.image, t.next_image, t.hand, t.next_hand, msg.priority)
-    return bool(
-        np.all((t.action >= 0) & (t.action < n)) and all(np.isfinite(a).all() for a in finite)
+    finite = (t.reward, t.image, t.next_image, t.hand, t.next_hand, msg.priority, t.offset)
+    if not all(np.isfinite(a).all() for a in finite):
+        return False
+    extent = max(spec.heightmap.shape) * spec.heightmap.pixel_size
+    near = np.all(np.abs(t.offset[:, :2]) <= extent) and np.all(
+        np.abs(t.offset[:, 2]) <= np.pi / 2 + 1e-6
     )
+    return bool(np.all((t.action >= 0) & (t.action < n)) and near)
