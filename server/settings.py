@@ -96,8 +96,7 @@ class ServerSettings(BaseSettings):
     @field_validator("refine")
     @classmethod
     def _refine_spelled(cls, value: str) -> str:
-        RefineConfig.parse(value)  # ValueError says the form
-        return value
+        return RefineConfig.spelled(value)  # ValueError says the form
 
     def refine_config(self) -> RefineConfig | None:
         """The parsed ``refine``."""

@@ -102,6 +102,12 @@ class Lattice:
         d = d[d > 1e-12]
         return float(d.min()) if d.size else 0.0
 
+    @property
+    def half_cell(self) -> tuple[float, float]:
+        """(half a position step, half an orientation step): how far a pose can lie from
+        its nearest lattice pose, in metres and radians."""
+        return self.step / 2, math.pi / self.n_orientations / 2
+
     @classmethod
     def grid(
         cls,

@@ -148,8 +148,7 @@ class ControlMeta(WireMeta):
     @field_validator("refine")
     @classmethod
     def _refine_spelled(cls, v: str) -> str:
-        RefineConfig.parse(v)  # ValueError: pydantic's ValidationError, a WireError
-        return v
+        return RefineConfig.spelled(v)  # ValueError: pydantic's ValidationError, a WireError
 
 
 @dataclass(frozen=True, eq=False)

@@ -41,12 +41,6 @@ def _fovea(text: str) -> int:
     return v
 
 
-def _refine_spec(text: str) -> str:
-    """'off' or CxOxT (shared.learning.configs.RefineConfig.parse says what is wrong)."""
-    RefineConfig.parse(text)
-    return text
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run: what to learn, how, and where to write it."""
@@ -132,7 +126,7 @@ class TrainConfig:
     """Demonstrations execute the oracle's own pose instead of the nearest lattice
     action's, and are learned at that pose (``Decision.offset``): the precision a task
     whose tolerance is finer than its lattice asks for (deictic only)."""
-    refine: str = setting("off", flag="--refine", parse=_refine_spec)
+    refine: str = setting("off", flag="--refine", parse=RefineConfig.spelled)
     """Greedy actions of training and validation searched between lattice poses
     (shared.learning.refine, ``CxOxT``), executed and learned where they were found;
     'off': the lattice's (deictic only)."""

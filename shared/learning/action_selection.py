@@ -121,8 +121,7 @@ class QPolicy:
 
 def jitter(lattice: Lattice, rng: np.random.Generator) -> Offset:
     """A uniform offset within half a lattice step (x and y) and half an orientation step."""
-    half = lattice.step / 2
-    turn = math.pi / lattice.n_orientations / 2
+    half, turn = lattice.half_cell
     dx, dy = rng.uniform(-half, half, 2)
     return (float(dx), float(dy), float(rng.uniform(-turn, turn)))
 

@@ -174,6 +174,13 @@ class RefineConfig:
         c, o, t = (int(p) for p in parts)
         return cls(candidates=c, offsets=o, turns=t)
 
+    @classmethod
+    def spelled(cls, text: str) -> str:
+        """``text`` itself when :meth:`parse` reads it (ValueError naming the form
+        otherwise): the check of every setting that holds the spelling."""
+        cls.parse(text)
+        return text
+
     def spec(self) -> str:
         """The ``CxOxT`` spelling :meth:`parse` reads."""
         return f"{self.candidates}x{self.offsets}x{self.turns}"

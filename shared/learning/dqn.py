@@ -7,7 +7,6 @@ runs over every lattice action of s', each seen through its own crop.
 from __future__ import annotations
 
 import copy
-import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -16,7 +15,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
 
-from shared.lattice import index_to_action
+from shared.lattice import moved_action
 from shared.learning.configs import DQNConfig, RefineConfig
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.qmodels import QFunction, StateBatch
@@ -319,17 +318,16 @@ def neighbour_best(
     if deictic is None:
         return None
     lat = deictic.lattice
-    half, turn = lat.step / 2, math.pi / lat.n_orientations / 2
+    half, turn = lat.half_cell
     grid = RefineConfig(candidates=1, offsets=n, turns=n)
     out = []
     for r, index in enumerate(actions.tolist()):
         effector, xy, theta = candidate_poses(lat, [int(index)], grid)
-        a = index_to_action(lat, int(index))
-        dx, dy, dtheta = offsets[r].tolist()
+        a = moved_action(lat, int(index), tuple(offsets[r].tolist()))
         far = np.maximum.reduce([
-            np.abs(xy[:, 0] - (a.x + dx)) / half,
-            np.abs(xy[:, 1] - (a.y + dy)) / half,
-            np.abs(theta - (a.theta + dtheta)) / turn,
+            np.abs(xy[:, 0] - a.x) / half,
+            np.abs(xy[:, 1] - a.y) / half,
+            np.abs(theta - a.theta) / turn,
         ])  # fmt: skip
         held = None if states.held is None else states.held[r : r + 1]
         one = StateBatch(states.image[r : r + 1], states.hand[r : r + 1], held)

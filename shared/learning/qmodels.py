@@ -330,7 +330,7 @@ class DeicticQ(nn.Module):
             torch.div(actions, self.lattice.n_poses, rounding_mode="floor"),
             (actions % self.lattice.n_poses),
         )
-        if offsets is None or not bool(offsets.any()):
+        if offsets is None:
             patch = self.patches(states.image, pose)
             fovea = self.fovea_patches(states.image, pose)
         else:

@@ -18,7 +18,6 @@ What it costs is one forward pass over ``candidates * offsets**2 * turns`` patch
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,8 +64,7 @@ def candidate_poses(
     """(effector index (N,), xy (N, 2), theta (N,)) of the poses searched about each
     lattice action in ``indices``, candidate-major; each candidate's own pose is its
     block's centre."""
-    half_step = lattice.step / 2
-    half_turn = math.pi / lattice.n_orientations / 2
+    half_step, half_turn = lattice.half_cell
     d = _span(cfg.offsets, half_step)
     dx, dy, dt = np.meshgrid(d, d, _span(cfg.turns, half_turn), indexing="ij")
     dx, dy, dt = dx.ravel(), dy.ravel(), dt.ravel()
@@ -92,7 +90,7 @@ def pose_values(
 ) -> Tensor:
     """:func:`score_poses` with the graph kept (a loss over poses between the lattice's)."""
     if states.image.shape[0] != 1:
-        raise ValueError("score_poses scores one state at a time")
+        raise ValueError("pose_values scores one state at a time")
     n = len(theta)
     patch = q.patches_at(states.image, xy, theta)[0]  # (N, S, S)
     fovea = q.patches_at(states.image, xy, theta, q.fovea)[0] if q.fovea else None

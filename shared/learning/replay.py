@@ -169,15 +169,14 @@ class ReplayBuffer:
         shapes: dict[str, tuple[int, ...]] = {"image": image_shape, "next_image": image_shape}
         if held_shape is not None:
             shapes |= {"held": held_shape, "next_held": held_shape}
-
-        maps_of = set(shapes)
+        maps_of = set(shapes)  # the heightmaps and held patches, at ``maps`` precision
+        shapes["offset"] = (3,)
 
         def dtype(name: str) -> Any:
             if name == "action":
                 return np.int64
             return MAP_PRECISIONS[maps] if name in maps_of else np.float32
 
-        shapes["offset"] = (3,)
         self._cols: dict[str, NDArray[Any]] = {
             name: np.zeros((capacity, *shapes.get(name, ())), dtype(name))
             for name in Transitions.columns(self.held)
