@@ -170,13 +170,13 @@ class DenseDeicticQ(nn.Module):
 
     def _sampling_grid(self, side: int) -> Tensor:
         """The crops' own sample points (shared.geometry) of a ``side`` window about the
-        grid's centre, as one grid_sample grid for all orientations. Kept in float64 and
+        grid's centre, as a grid_sample grid per orientation. Kept in float64 and
         out of the module's buffers so that .float() cannot round it: float32 coordinates
         would move samples by up to 1e-5 px."""
         pts = sample_points(self._centers, self.lattice.thetas, side)  # (O, L, L, (row, col))
         h, w = (max(s - 1, 1) for s in self.image.shape)
         xy = np.stack([pts[..., 1] * (2 / w) - 1, pts[..., 0] * (2 / h) - 1], axis=-1)
-        return torch.from_numpy(xy.reshape(1, -1, side, 2))
+        return torch.from_numpy(xy.reshape(-1, side, side, 2))
 
     @staticmethod
     def applies(q: DeicticQ) -> bool:
@@ -224,6 +224,9 @@ class DenseDeicticQ(nn.Module):
 
         One bilinear grid_sample for every orientation, zero outside the image, with
         the same sample points and taps as the crops (shared.geometry), in float64.
+        grid_sample's CPU kernel shares its threads out by batch row, so one state's
+        orientations are rows of their own; a batch of states is a row per state,
+        its grid a view of the one grid (rows per orientation would copy it b times).
         """
         side = self.big_f if fovea else self.big
         grid = self._grids[fovea]
@@ -231,15 +234,14 @@ class DenseDeicticQ(nn.Module):
             grid = self._grids[fovea] = grid.to(image.device)
         if fovea:
             image = fovea_source(image, self.fovea)
-        b = image.shape[0]
-        x = F.grid_sample(
-            image.unsqueeze(1).double(),
-            grid.expand(b, -1, -1, -1),
-            mode="bilinear",
-            padding_mode="zeros",
-            align_corners=True,
-        )
-        return x.to(image.dtype).reshape(b, self.lattice.n_orientations, side, side)
+        b, o_n = image.shape[0], self.lattice.n_orientations
+        source = image.unsqueeze(1).double()
+        if b == 1:
+            source = source.expand(o_n, -1, -1, -1)
+        else:
+            grid = grid.reshape(1, -1, side, 2).expand(b, -1, -1, -1)
+        x = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        return x.to(image.dtype).reshape(b, o_n, side, side)
 
     def all_q(self, states: StateBatch) -> Tensor:
         b, o_n, n = states.image.shape[0], self.lattice.n_orientations, self.side
