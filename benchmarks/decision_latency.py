@@ -16,8 +16,8 @@ Freed memory is kept in the heap (``mallopt``): with glibc's defaults every
 crop-and-batch decision's buffers (over 32 MB) are mapped and unmapped again,
 and page faults, not arithmetic, would set the baseline's time.
 
-Dense timings come in ``--rounds`` rounds; the spread of the rounds' p50s is
-reported, since on a shared 2-vCPU machine one round can run at half speed.
+Dense timings come first, in ``--rounds`` rounds; the spread of the rounds' p50s
+is reported, since on a shared 2-vCPU machine one round can run at half speed.
 Writes ``decision_latency.csv`` and ``decision_latency.png`` under ``--out``;
 the last line printed is one JSON object. ``--sweep`` adds both paths' latency
 and the dense FLOP/s against the number of actions, 100 to 51,200
@@ -186,13 +186,10 @@ def measure(
         None,
     )
     with torch.inference_mode():
-        ref = q.all_q(state)
-        err = float(((dense.all_q(state) - ref).abs() / ref.abs().clamp_min(1e-9)).max().item())
-        d_rounds = [timings(dense.all_q, state, max(dense_reps // rounds, 1), sync)]
-        c_ms = timings(q.all_q, state, crop_reps, sync)
-        d_rounds += [
-            timings(dense.all_q, state, max(dense_reps // rounds, 1), sync)
-            for _ in range(rounds - 1)
+        # The dense pass first: after the crop path's buffers (hundreds of MB) the
+        # process runs it up to 1.5x slower, and a server never allocates those.
+        d_rounds = [
+            timings(dense.all_q, state, max(dense_reps // rounds, 1), sync) for _ in range(rounds)
         ]
         with FlopCounterMode(display=False) as fc:
             dense.all_q(state)
@@ -201,6 +198,9 @@ def measure(
             n for op, n in fc.get_flop_counts()["Global"].items() if "convolution" in str(op)
         )
         splits = time_split(dense.all_q, state, 50, conv_flops) if split else None
+        ref = q.all_q(state)
+        err = float(((dense.all_q(state) - ref).abs() / ref.abs().clamp_min(1e-9)).max().item())
+        c_ms = timings(q.all_q, state, crop_reps, sync)
         with FlopCounterMode(display=False) as fc:
             q.all_q(state)
         crop_flops = fc.get_total_flops()

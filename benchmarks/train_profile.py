@@ -11,12 +11,17 @@ default: 26,912 actions), fills replay past ``learning_starts``, then times
   optimizer, priorities)
 
 The baseline measured in the same run is the bare environment: the same task
-stepped by its oracle, no learning. Writes ``train_profile.csv`` and
+stepped by its oracle, no learning. ``--before TREE`` also profiles another
+source tree (a git worktree of an older commit) with its own copy of this
+script, first, in the same run: ``before_after.csv`` and ``before_after.png``
+put the two profiles side by side. Writes ``train_profile.csv`` and
 ``train_profile.png`` under ``--out``; the last line is one JSON object.
 
     python benchmarks/train_profile.py                      # block-align stage 8, 200 steps
     python benchmarks/train_profile.py --stage 5 --steps 100
     python benchmarks/train_profile.py --algo dqn --stage 2 --steps 100   # the flat arm
+    git worktree add --detach /tmp/before 4437eb9
+    python benchmarks/train_profile.py --before /tmp/before       # before and after
 """
 
 from __future__ import annotations
@@ -25,8 +30,11 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -62,6 +70,44 @@ def bare_env_steps_per_s(task_name: str, options: dict[str, object], steps: int)
         return n / (time.perf_counter() - t0)
     finally:
         task.close()
+
+
+def profile_in(tree: Path, a: argparse.Namespace) -> dict[str, Any]:
+    """The JSON line of ``tree``'s own train_profile.py, run with this run's settings."""
+    cmd = [sys.executable, str(tree / "benchmarks" / "train_profile.py"), "--task", a.task]
+    cmd += ["--stage", str(a.stage), "--steps", str(a.steps), "--threads", str(a.threads)]
+    cmd += ["--out", str((a.out / "before").resolve())]
+    env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
+    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def before_after(out: Path, before: dict[str, Any], after: dict[str, Any]) -> None:
+    """before_after.csv and .png: each section's ms per step in both trees."""
+    b, n = before["ms_per_step"], after["ms_per_step"]
+    names = [k for k in n if k in b] + [k for k in b if k not in n]
+    rows = [{"section": k, "before_ms": b.get(k), "after_ms": n.get(k)} for k in names]
+    rows.append(
+        {
+            "section": "env_steps_per_s",
+            "before_ms": before["env_steps_per_s"],
+            "after_ms": after["env_steps_per_s"],
+        }
+    )
+    write_csv(out / "before_after.csv", rows)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    ys = range(len(names))
+    ax.barh([y - 0.2 for y in ys], [float(b.get(k) or 0) for k in names], 0.4, label="before")
+    ax.barh([y + 0.2 for y in ys], [float(n.get(k) or 0) for k in names], 0.4, label="after")
+    ax.set_yticks(list(ys), names)
+    ax.invert_yaxis()
+    ax.set_xlabel("ms per training step")
+    ax.set_title(f"{before['env_steps_per_s']} steps/s before, {after['env_steps_per_s']} after")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "before_after.png", dpi=120)
 
 
 def rows_of(sections: Sections, steps: int, wall: float) -> list[dict[str, object]]:
@@ -100,8 +146,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--eps", type=float, default=0.5, help="exploration while timing")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/train_profile"))
+    ap.add_argument("--before", type=Path, help="another source tree to profile in the same run")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
+    before = profile_in(a.before, a) if a.before else None
     options: dict[str, object] = {"stage": a.stage}
     cfg = resolve(
         a.task,
@@ -140,24 +188,25 @@ def main() -> None:
     fig.tight_layout()
     fig.savefig(a.out / "train_profile.png", dpi=120)
     top = {str(r["section"]): r["ms_per_step"] for r in rows}
-    print(
-        json.dumps(
-            {
-                "task": a.task,
-                "algo": a.algo,
-                "stage": a.stage,
-                "actions": n_actions,
-                "steps": steps,
-                "env_steps_per_s": round(steps / wall, 2),
-                "updates_per_s": round(updates / wall, 2),
-                "bare_env_steps_per_s": round(baseline, 2),
-                "training_vs_bare_env": round((steps / wall) / baseline, 3),
-                "ms_per_step": top,
-                "threads": a.threads,
-                "machine": f"{platform.machine()} {os.cpu_count()} cpus",
-            }
-        )
-    )
+    result: dict[str, Any] = {
+        "task": a.task,
+        "algo": a.algo,
+        "stage": a.stage,
+        "actions": n_actions,
+        "steps": steps,
+        "env_steps_per_s": round(steps / wall, 2),
+        "updates_per_s": round(updates / wall, 2),
+        "bare_env_steps_per_s": round(baseline, 2),
+        "training_vs_bare_env": round((steps / wall) / baseline, 3),
+        "ms_per_step": top,
+        "threads": a.threads,
+        "machine": f"{platform.machine()} {os.cpu_count()} cpus",
+    }
+    if before is not None:
+        before_after(a.out, before, result)
+        result["before"] = {k: before[k] for k in ("env_steps_per_s", "ms_per_step")}
+        result["after_vs_before"] = round(steps / wall / float(before["env_steps_per_s"]), 2)
+    print(json.dumps(result))
 
 
 if __name__ == "__main__":
