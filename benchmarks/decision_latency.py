@@ -29,8 +29,6 @@ and the dense FLOP/s against the number of actions, 100 to 51,200
 from __future__ import annotations
 
 import argparse
-import ctypes
-import ctypes.util
 import json
 import platform
 import time
@@ -56,6 +54,7 @@ from shared.learning.dense import DenseDeicticQ, dense_network  # noqa: E402
 from shared.learning.device import resolve_device  # noqa: E402
 from shared.learning.networks import DeicticQNet  # noqa: E402
 from shared.learning.qmodels import DeicticQ, StateBatch  # noqa: E402
+from shared.procfs import keep_freed_memory  # noqa: E402
 from shared.tables import write_csv  # noqa: E402
 
 
@@ -100,19 +99,6 @@ def matmul_roofs(device: torch.device, n: int = 1024, reps: int = 10) -> dict[st
         w = b.reshape(n, n, 1, 1).contiguous(memory_format=torch.channels_last)
         roofs["onednn"] = _rate(lambda: F.conv2d(x, w), 2 * n**3, reps, sync)
     return roofs
-
-
-def keep_freed_memory() -> bool:
-    """Keep freed memory in glibc's heap instead of unmapping it; False off glibc."""
-    name = ctypes.util.find_library("c")
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError, TypeError):
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3
-    limit = 1 << 30
-    return bool(mallopt(m_mmap_threshold, limit)) and bool(mallopt(m_trim_threshold, limit))
 
 
 KINDS = (

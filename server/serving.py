@@ -46,6 +46,7 @@ from server.store import NoPreviousVersion, PolicyStore, StoreError, VersionDir
 from server.supervision import HealthMonitor
 from shared.api import POLICY_NAME, ApiError, OutcomeReport, PolicyInfo, PolicyList
 from shared.learning.device import resolve_device
+from shared.procfs import keep_freed_memory
 
 log = logging.getLogger("deictic.server")
 
@@ -368,6 +369,7 @@ def build_state(settings: ServerSettings, metrics: Metrics | None = None) -> Ser
     device = resolve_device(settings.device)
     if device.type == "cpu":
         torch.set_num_threads(settings.torch_threads)
+        keep_freed_memory()  # batched passes allocate past glibc's mmap threshold
     if settings.state_key is not None:
         key = settings.state_key.get_secret_value().encode()
     else:

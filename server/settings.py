@@ -63,10 +63,12 @@ class ServerSettings(BaseSettings):
     """Forward passes run at once (more only helps with spare cores or a GPU)."""
     max_batch: int = Field(2, ge=1)
     """Most concurrent /v1/act requests of one policy scored in one forward pass
-    (server.batching). 2 by default: on two CPU cores a dense pass of 2 states costs
-    0.78x a lone state's per state, of 4 1.5x and of 8 2.1x (benchmarks/server_latency.py,
-    docs/server.md), so pairs pay and larger batches lose; larger batches pay where a
-    pass's fixed cost dominates (a GPU). 1: no batching."""
+    (server.batching). 2 by default: on two CPU cores a dense pass is bound by memory
+    traffic, and per state a pass of 2 costs 0.99-1.1x a lone state's, of 4 1.1-1.2x
+    and of 8 1.2-1.25x (2026-12-24, heap kept: shared.procfs.keep_freed_memory; 1.5-2.2x
+    and 1.6-3.7x at 4 and 8 without, from page faults; docs/notebook/benchmarks.md), so
+    pairs cost about nothing and larger batches lose; they pay where a pass's fixed cost
+    dominates (a GPU). 1: no batching."""
     decode_concurrency: int = Field(2, ge=1)
     """Request bodies decoded at once in worker threads; more wait (hostile uploads
     cannot take every thread)."""

@@ -1,10 +1,35 @@
 """A process's memory, read from ``/proc`` (Linux): the one reader the learner, the
-benchmarks and the tests use."""
+benchmarks and the tests use; and how glibc's allocator keeps what the process frees."""
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 from pathlib import Path
+
+KEPT_HEAP_BYTES = 1 << 30
+"""Allocations below this come from the heap, and up to this much freed memory stays in it."""
+
+
+def keep_freed_memory(limit: int = KEPT_HEAP_BYTES) -> bool:
+    """Keep freed memory in glibc's heap instead of handing it back; False off glibc.
+
+    By default glibc maps every allocation over its mmap threshold (32 MB at most) and
+    unmaps it when freed, and trims the heap's free top, so a process that allocates
+    large tensors again and again page-faults its way through each one. A dense pass
+    of 8 states (block-align stage 8) took 65-106 ms that way and 33 ms with the heap
+    kept, and a crop-and-batch decision 830 ms against 210 ms (docs/notebook/benchmarks.md).
+    Allocations of a few tens of MB can still be mapped anew now and then.
+    The price: the process keeps its peak footprint, which ``VmHWM`` counts anyway.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        mallopt = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(mallopt(m_mmap_threshold, limit)) and bool(mallopt(m_trim_threshold, limit))
 
 
 def status_kb(pid: int, field: str) -> int | None:
