@@ -129,11 +129,6 @@ def tower_judge(first: Heightmap, n: int) -> Judge:
     return solved
 
 
-def tower_solved(first: Heightmap, now: Heightmap, n: int, holding: bool) -> bool:
-    """Whether ``now`` shows a tower of all ``n`` cubes that ``first`` shows apart."""
-    return tower_judge(first, n)(now, holding)
-
-
 WALL_FRACTION = 0.8
 """A mug's wall: the pixels of its blob at least this fraction of its height."""
 
@@ -183,11 +178,6 @@ def cube_in_mug_judge(first: Heightmap) -> Judge:
         return float(np.quantile(now.data[inside_now], INSIDE_QUANTILE)) >= then + cube / 2
 
     return solved
-
-
-def cube_in_mug_solved(first: Heightmap, now: Heightmap, holding: bool) -> bool:
-    """Whether the cube ``first`` shows beside the mug is in the mug in ``now``."""
-    return cube_in_mug_judge(first)(now, holding)
 
 
 def depth_rule(task: str) -> Rule:

@@ -12,10 +12,10 @@ from robot_client.calibration import load_calibration
 from robot_client.depth_judge import (
     DepthEpisodes,
     DepthJudgeError,
-    cube_in_mug_solved,
+    cube_in_mug_judge,
     depth_rule,
     label_components,
-    tower_solved,
+    tower_judge,
 )
 from robot_client.loop import CellEnvironment, LoopConfig, StepOutcome, run_loop
 from robot_client.sim_backend import SimEpisodes, make_sim_cell
@@ -66,12 +66,12 @@ def test_a_tower_is_solved_only_with_every_cube_and_an_empty_hand() -> None:
     square(two, 20, 65, CUBE)
     three = table()
     square(three, 20, 5, 3 * CUBE - 0.006)  # levels settle a little into each other
-    assert not tower_solved(hm(first), hm(first), 3, False)
-    assert not tower_solved(hm(first), hm(two), 3, False)
-    assert tower_solved(hm(first), hm(three), 3, False)
-    assert not tower_solved(hm(first), hm(three), 3, True)
+    assert not tower_judge(hm(first), 3)(hm(first), False)
+    assert not tower_judge(hm(first), 3)(hm(two), False)
+    assert tower_judge(hm(first), 3)(hm(three), False)
+    assert not tower_judge(hm(first), 3)(hm(three), True)
     with pytest.raises(DepthJudgeError, match="shows 3 objects, not 4 cubes"):
-        tower_solved(hm(first), hm(three), 4, False)
+        tower_judge(hm(first), 4)(hm(three), False)
 
 
 def test_a_cube_is_in_the_mug_only_when_it_stands_inside_it() -> None:
@@ -89,13 +89,13 @@ def test_a_cube_is_in_the_mug_only_when_it_stands_inside_it() -> None:
     square(leaning, 67, 81, CUBE, side=6)
     gone = table()  # off the table, say: the mug's inside is as it was
     mug(gone, floor=0.009)
-    assert cube_in_mug_solved(hm(first), hm(inside), False)
-    assert not cube_in_mug_solved(hm(first), hm(inside), True)
-    assert not cube_in_mug_solved(hm(first), hm(beside), False)
-    assert not cube_in_mug_solved(hm(first), hm(leaning), False)
-    assert not cube_in_mug_solved(hm(first), hm(gone), False)
+    assert cube_in_mug_judge(hm(first))(hm(inside), False)
+    assert not cube_in_mug_judge(hm(first))(hm(inside), True)
+    assert not cube_in_mug_judge(hm(first))(hm(beside), False)
+    assert not cube_in_mug_judge(hm(first))(hm(leaning), False)
+    assert not cube_in_mug_judge(hm(first))(hm(gone), False)
     with pytest.raises(DepthJudgeError, match="not a mug and a cube apart"):
-        cube_in_mug_solved(hm(gone), hm(inside), False)
+        cube_in_mug_judge(hm(gone))(hm(inside), False)
 
 
 def test_tasks_that_depth_cannot_judge_are_named() -> None:

@@ -305,8 +305,8 @@ class SimTask:
         """
         if not self.cfg.off_lattice:
             return x, y, yaw
-        half = self.lattice_step / 2
-        turn = math.pi / self.lattice.n_orientations / 2 if max_turn is None else max_turn
+        half, half_turn = self.lattice.half_cell
+        turn = half_turn if max_turn is None else max_turn
         dx, dy = rng.uniform(-half, half, 2)
         return x + float(dx), y + float(dy), yaw + float(rng.uniform(-turn, turn))
 
