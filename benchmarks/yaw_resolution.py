@@ -41,6 +41,7 @@ from run_dirs import saved_figure
 from shared.sim.scene import WorkspaceConfig
 from shared.tables import write_csv
 from shared.tasks import make_task
+from shared.tasks.peg_in_hole import PegInHole
 
 SIDE = 0.025
 """The nominal peg's side (shared.tasks.peg_in_hole.PegConfig.peg_side)."""
@@ -116,6 +117,7 @@ def scene_rows(pixel: float, scenes: int, seed: int, steps: int) -> list[dict[st
     """One row per scene at ``pixel`` metres per pixel."""
     ws = WorkspaceConfig(pixel_size=pixel)
     task = make_task("peg-in-hole", off_lattice=True, split="train", workspace=ws)
+    assert isinstance(task, PegInHole)
     rows = []
     try:
         for i in range(scenes):
