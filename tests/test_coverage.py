@@ -17,6 +17,7 @@ from shared.learning.networks import (
     DeicticQNet,
     FlatDuelingQNet,
     conv_trunk,
+    covering_size,
     seen_pixels,
 )
 from shared.learning.value import ValueNet
@@ -116,6 +117,21 @@ def test_seen_pixels_is_what_gradients_measure(side: int, valid: bool) -> None:
     np.testing.assert_array_equal(seen.numpy(), expect)
     if valid and side == 24:
         assert idx == list(range(17))
+
+
+@pytest.mark.parametrize("side", [44, 49, 50, 56])
+def test_a_strided_first_convolution_sees_what_the_arithmetic_says(side: int) -> None:
+    """ConvConfig.stem_stride: the first convolution at stride 2 with a 4 px kernel."""
+    cfg = ConvConfig(valid=True, stem_stride=2)
+    torch.manual_seed(side)
+    trunk = conv_trunk(1, cfg).double()
+    seen = _influence(lambda p: trunk(p.unsqueeze(1)), (side, side))
+    expect = np.zeros((side, side), bool)
+    idx = seen_pixels(side, cfg)
+    expect[np.ix_(idx, idx)] = True
+    np.testing.assert_array_equal(seen.numpy(), expect)
+    assert (len(idx) == side) == (side == 50)  # 50 -> 24 -> 8 -> 6 -> 2 tiles; the others not
+    assert covering_size(44, cfg) == 50
 
 
 def test_blind_networks_are_refused() -> None:

@@ -87,6 +87,39 @@ def test_foveated_dense_equals_crop_and_batch(
     assert rel <= 1e-5, rel
 
 
+@pytest.mark.parametrize(
+    "n,step,n_o,k,sym",
+    [
+        (6, 6, 4, 1, False),  # the stride divides the step: the first layer runs at stride 2
+        (5, 6, 3, 2, True),  # with the held patch and gripper symmetry
+        (5, 5, 2, 1, False),  # an odd step: every position, the later layers dilated
+    ],
+)
+def test_a_strided_first_convolution_stays_exact(
+    n: int, step: int, n_o: int, k: int, sym: bool
+) -> None:
+    """ConvConfig.stem_stride on a 2.5 mm heightmap: dense equals crop-and-batch."""
+    ps = 0.0025
+    grid = HeightmapContract((120, 120), ps, centred_origin((120, 120), ps))
+    torch.manual_seed(n + step)
+    cfg = ConvConfig(valid=True, stem_stride=2, symmetric=sym)
+    net = DeicticQNet(50, k, 2, cfg).double()
+    q = DeicticQ(net, Lattice.rotated_grid(n, n, step * ps, n_o), grid, 50).double()
+    dense = DenseDeicticQ(q).double()
+    g = torch.Generator().manual_seed(step)
+    held = torch.rand(2, 50, 50, generator=g, dtype=torch.float64) * 0.05 if k == 2 else None
+    states = StateBatch(
+        torch.rand(2, 120, 120, generator=g, dtype=torch.float64) * 0.08,
+        torch.tensor([0.0, 1.0], dtype=torch.float64),
+        held,
+    )
+    with torch.no_grad():
+        ref, got = q.all_q(states), dense.all_q(states)
+    assert got.shape == (2, 2 * n_o * n * n)
+    rel = ((got - ref).abs() / ref.abs().clamp_min(1e-12)).max().item()
+    assert rel <= 1e-5, rel
+
+
 def test_the_fovea_sees_what_the_patch_does_not() -> None:
     """A height change outside the patch but inside the foveated patch moves Q'."""
     q, dense = _models(5, 10, 2, 1, 26, seed=3, fovea=3)

@@ -94,6 +94,17 @@ class TrainConfig:
     """M >= 2: also a foveated patch, samples M px apart (M times the context); 0: off.
 
     Sets ``conv.fovea`` (shared.learning.networks)."""
+    stem_stride: int = setting(1, flag="--stem-stride", low=1)
+    """S >= 2: the first convolution at stride S with a wider kernel, for a heightmap S
+    times finer (``pixel_size``) at about today's cost; 1: as the paper.
+
+    Sets ``conv.stem_stride`` (shared.learning.networks)."""
+    pixel_size: float = setting(0.0, flag="--pixel-size", low=0.0)
+    """Metres per heightmap pixel of a simulated task; 0 keeps the task's (5 mm).
+
+    The task renders its heightmap at it, and its patch keeps its extent (the crop
+    side scaled); the checkpoint declares both, so evaluation and the server see
+    the same grid."""
     curriculum: CurriculumConfig | None = setting(None, switch="--curriculum")
     """Advance through the task's stages as each is solved (from ``stage``, default 1)."""
     randomize: Randomization = setting(default_factory=Randomization)

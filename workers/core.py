@@ -71,6 +71,8 @@ class LearnerCore:
         conv = replace(cfg.conv, symmetric=True) if cfg.symmetric else cfg.conv
         if cfg.fovea:
             conv = replace(conv, fovea=cfg.fovea)
+        if cfg.stem_stride > 1:
+            conv = replace(conv, stem_stride=cfg.stem_stride)
         off_lattice = [n for n in ("exact_demos", "explore_offsets") if getattr(cfg, n)]
         if cfg.refine != "off":
             off_lattice.append("refine")
@@ -82,6 +84,11 @@ class LearnerCore:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
                 raise ValueError("dense evaluation is for deictic Q' without the hierarchy")
             self.options["rotated_lattice"] = True
+        if cfg.pixel_size:
+            own = task_layout(cfg.task, **self.options)
+            scale = own.heightmap.pixel_size / cfg.pixel_size
+            self.options["pixel_size"] = cfg.pixel_size
+            self.options["crop_size"] = round(own.crop_size * scale)
         layout = task_layout(cfg.task, **self.options)
         if cfg.dense:
             conv, crop = dense_network(conv, layout.crop_size)

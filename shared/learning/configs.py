@@ -44,10 +44,23 @@ class ConvConfig:
     fovea: int = 0
     """m >= 2: Q' also sees a foveated patch, the same side with samples m px apart (see
     the module docstring); 0: the patch alone."""
+    stem_stride: int = 1
+    """s >= 2: the first convolution runs at stride s with a kernel of ``kernel + s - 1``,
+    so the trunk reads a patch at s times the resolution for about the cost of one at
+    today's (a finer heightmap: shared.learning.networks); 1: as the paper."""
 
     def __post_init__(self) -> None:
         if self.fovea == 1 or self.fovea < 0:
             raise ValueError(f"fovea is 0 (off) or a spacing >= 2, got {self.fovea}")
+        if self.stem_stride < 1:
+            raise ValueError(f"stem_stride is 1 (off) or a stride >= 2, got {self.stem_stride}")
+        if self.stem_stride > 1 and self.fovea:
+            raise ValueError("a strided first convolution with a foveated patch is not supported")
+
+    @property
+    def stem_kernel(self) -> int:
+        """Kernel side of the first convolution."""
+        return self.kernel + self.stem_stride - 1
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

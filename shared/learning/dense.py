@@ -6,8 +6,9 @@ pixels between positions, every crop of that orientation is a window of one
 image: the crop, taken at the centre with angle theta, large enough to hold
 all of them. So, once per orientation, we sample that rotated image (the same
 bilinear taps as the crops) and run the action-patch network as a fully
-convolutional network. Pooling keeps its stride while it divides the lattice
-step; after that it runs at stride 1 and later layers are dilated instead, so
+convolutional network. Pooling, and a strided first convolution
+(``ConvConfig.stem_stride``), keep their stride while it divides the lattice
+step; after that they run at stride 1 and later layers are dilated instead, so
 each output is exactly the patch network on one window. The fully connected
 layer becomes a (dilated) convolution over the last feature map, plus a
 per-state offset from the abstract state.
@@ -108,21 +109,30 @@ def dense_network(cfg: ConvConfig, crop_size: int) -> tuple[ConvConfig, int]:
     return valid, covering_size(crop_size, valid)
 
 
-def _conv(z: Tensor, weight: Tensor, bias: Tensor | None, dil: int) -> Tensor:
+def _conv(z: Tensor, weight: Tensor, bias: Tensor | None, dil: int, stride: int = 1) -> Tensor:
     """A valid convolution of an (N, C, H, W) map, channels-last in and out.
 
     With one input channel (the rotated heightmaps) oneDNN's direct convolution is
     several times slower than with a few: the k row shifts of the map become k
-    channels and the k x k kernel a 1 x k one over them, the same sums.
+    channels (every ``stride``-th row of each) and the k x k kernel a 1 x k one over
+    them, the same sums.
     """
     o, c, k, _ = weight.shape
+    step: int | tuple[int, int] = stride
     if c == 1 and dil == 1 and k > 1:
-        rows = z.shape[2] - k + 1
-        z = torch.stack([z[:, 0, i : i + rows] for i in range(k)], dim=-1).permute(0, 3, 1, 2)
+        rows = (z.shape[2] - k) // stride + 1
+        span = stride * (rows - 1) + 1
+        z = torch.stack([z[:, 0, i : i + span : stride] for i in range(k)], dim=-1)
+        z = z.permute(0, 3, 1, 2)
         weight = weight.permute(0, 2, 1, 3)  # (O, k rows as channels, 1, k)
+        step = (1, stride)
     cl = torch.channels_last
     return F.conv2d(
-        z.contiguous(memory_format=cl), weight.contiguous(memory_format=cl), bias, dilation=dil
+        z.contiguous(memory_format=cl),
+        weight.contiguous(memory_format=cl),
+        bias,
+        stride=step,
+        dilation=dil,
     )
 
 
@@ -204,7 +214,14 @@ class DenseDeicticQ(nn.Module):
         real = 1
         for m in trunk:
             if isinstance(m, nn.Conv2d):
-                plan.append(("conv", m, 0, 1, dil))
+                st = m.stride
+                s = int(st) if isinstance(st, int) else int(st[0])
+                if s == 1 or (dil == 1 and step % (real * s) == 0):
+                    plan.append(("conv", m, 0, s, dil))
+                    real *= s
+                else:  # every position, the later layers dilated to skip between windows
+                    plan.append(("conv", m, 0, 1, dil))
+                    dil *= s
             elif isinstance(m, nn.ReLU):
                 plan.append(("relu", m, 0, 1, 1))
             elif isinstance(m, nn.MaxPool2d):
@@ -301,7 +318,7 @@ class DenseDeicticQ(nn.Module):
         for kind, m, k, stride, dil in plan:
             if kind == "conv":
                 assert isinstance(m, nn.Conv2d)
-                z = _conv(z, m.weight * scale, m.bias, dil)
+                z = _conv(z, m.weight * scale, m.bias, dil, stride)
                 scale = 1.0
             elif kind == "relu":
                 relu_due = True  # max-pooling commutes with relu: pool first, on fewer pixels

@@ -40,6 +40,16 @@ resolution. It samples the heightmap after a centred max filter of side
 still shows. It has a trunk of its own (the same shape) whose features join the
 patch's before the fully connected layer; it half-turns with the patch under
 gripper symmetry; dense evaluation stays exact.
+
+Strided first convolution (``ConvConfig.stem_stride`` = s >= 2). On a heightmap
+s times finer (peg-in-hole's yaw is ambiguous by 4.4 degrees at 5 mm, 0.7 at 2.5:
+benchmarks/yaw_resolution.py), a patch of the same extent has s times the side,
+and the paper's trunk would cost s^2 times more at every layer. The first
+convolution then runs at stride s, its kernel widened to kernel + s - 1 so its
+windows overlap as a 3 x 3 one's do, and the rest of the trunk runs at today's
+resolution: the fine detail reaches the features through learned filters instead
+of being pooled away first. Valid patch sides follow from the same tiling rule
+(50 px at s = 2: 50 -> 24 -> 8 -> 6 -> 2).
 """
 
 from __future__ import annotations
@@ -63,12 +73,21 @@ def half_turn(patch: Tensor) -> Tensor:
     return patch.flip(-2, -1)
 
 
+def _conv_shapes(cfg: ConvConfig) -> list[tuple[int, int, int]]:
+    """(kernel, stride, padding) of each convolution of :func:`conv_trunk`: the first at
+    ``cfg.stem_stride`` with its wider kernel, the others at stride 1."""
+    out = []
+    for i in range(len(cfg.channels)):
+        k, s = (cfg.stem_kernel, cfg.stem_stride) if i == 0 else (cfg.kernel, 1)
+        out.append((k, s, 0 if cfg.valid else k // 2))
+    return out
+
+
 def _layers(cfg: ConvConfig) -> list[tuple[int, int, int, bool]]:
     """(kernel, stride, padding, ceil) of each spatial layer of :func:`conv_trunk`."""
-    pad = 0 if cfg.valid else cfg.kernel // 2
     out: list[tuple[int, int, int, bool]] = []
-    for _ in cfg.channels:
-        out += [(cfg.kernel, 1, pad, False), (cfg.pool, cfg.pool, 0, not cfg.valid)]
+    for k, s, pad in _conv_shapes(cfg):
+        out += [(k, s, pad, False), (cfg.pool, cfg.pool, 0, not cfg.valid)]
     return out
 
 
@@ -116,9 +135,9 @@ def conv_trunk(in_channels: int, cfg: ConvConfig) -> nn.Sequential:
     """conv -> relu -> pool, once per entry of ``cfg.channels``, then flatten."""
     layers: list[nn.Module] = []
     c = in_channels
-    for out in cfg.channels:
+    for out, (k, stride, pad) in zip(cfg.channels, _conv_shapes(cfg), strict=True):
         layers += [
-            nn.Conv2d(c, out, cfg.kernel, padding=0 if cfg.valid else cfg.kernel // 2),
+            nn.Conv2d(c, out, k, stride=stride, padding=pad),
             nn.ReLU(),
             nn.MaxPool2d(cfg.pool, stride=cfg.pool, ceil_mode=not cfg.valid),
         ]

@@ -64,6 +64,10 @@ class SimTaskConfig:
     """The table region the heightmap covers."""
     crop_size: int = 24
     """Deictic patch side in pixels (12 cm at 5 mm/px)."""
+    pixel_size: float = 0.0
+    """Metres per heightmap pixel, replacing the workspace's; 0 keeps it (5 mm). The
+    patch side is ``crop_size`` pixels whatever the pixel (training scales it:
+    ``deictic train --pixel-size``)."""
     lattice_margin: float = 0.04
     """Distance from the workspace edge to the outermost lattice positions."""
     positions: int = 29
@@ -218,6 +222,8 @@ class SimTask:
         return staged
 
     def __init__(self, cfg: SimTaskConfig) -> None:
+        if cfg.pixel_size:
+            cfg = replace(cfg, workspace=replace(cfg.workspace, pixel_size=cfg.pixel_size))
         self.cfg = cfg
         self.max_steps = cfg.max_steps
         self.crop_size = cfg.crop_size
