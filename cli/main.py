@@ -32,6 +32,7 @@ from cli.options import (
 from cli.robot import add_robot_parser, run_robot
 from cli.router import add_router_parser, cmd_router
 from cli.serve import add_serve_parser, run_serve
+from shared.procfs import keep_freed_memory
 from shared.tasks import TaskConfigError
 
 
@@ -109,6 +110,9 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``deictic`` console script."""
     args = build_parser().parse_args(argv)
+    # Dense passes, refinement and crop batches allocate tens of MB per decision; with
+    # glibc's defaults each is mapped anew (page faults: half an eval's CPU at 2.5 mm).
+    keep_freed_memory()
     try:
         return COMMANDS[args.command](args)
     except (UsageError, TaskConfigError) as err:

@@ -21,7 +21,11 @@ def keep_freed_memory(limit: int = KEPT_HEAP_BYTES) -> bool:
     of 8 states (block-align stage 8) took 65-106 ms that way and 33 ms with the heap
     kept, and a crop-and-batch decision 830 ms against 210 ms (docs/notebook/benchmarks.md).
     Allocations of a few tens of MB can still be mapped anew now and then.
-    The price: the process keeps its peak footprint, which ``VmHWM`` counts anyway.
+    An eval of peg-in-hole at 2.5 mm with refinement spent 12.1 s in the kernel that
+    way and 2.0 s with the heap kept (88.6 against 50.2 s of wall time, loaded machine).
+    Every ``deictic`` command calls it (cli.main), and so does the server's start
+    (server.serving.build_state, for launches outside the console script). The price:
+    the process keeps its peak footprint, which ``VmHWM`` counts anyway.
     """
     name = ctypes.util.find_library("c")
     try:
