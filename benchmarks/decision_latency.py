@@ -87,10 +87,11 @@ def _rate(fn: Callable[[], object], flops: float, reps: int, sync: Callable[[], 
     return flops * reps / best
 
 
-def matmul_roofs(device: torch.device, n: int = 1024, reps: int = 10) -> dict[str, float]:
+def matmul_roofs(
+    device: torch.device, sync: Callable[[], None], n: int = 1024, reps: int = 10
+) -> dict[str, float]:
     """Measured float32 (n, n) @ (n, n) FLOP/s: ``mm`` through torch.mm, and on CPU
     ``onednn`` through a 1 x 1 channels-last convolution (the same product)."""
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     a = torch.rand(n, n, device=device)
     b = torch.rand(n, n, device=device)
     roofs = {"mm": _rate(lambda: a @ b, 2 * n**3, reps, sync)}
@@ -260,7 +261,7 @@ def main() -> None:
     if m["time_split"]:
         write_csv(a.out / "time_split.csv", m["time_split"])
     swept = sweep(a, device, sync) if a.sweep else None
-    roofs = matmul_roofs(device)
+    roofs = matmul_roofs(device, sync)
     reps = [
         {"path": path, "rep": i, "ms": round(t, 3)}
         for path, ms in (("dense", d_ms), ("crop", c_ms))

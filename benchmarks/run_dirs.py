@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -55,10 +56,13 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def last_json(cmd: Sequence[str]) -> dict[str, object]:
+def last_json(cmd: Sequence[str], tree: Path | None = None) -> dict[str, Any]:
     """Run a ``deictic`` command and return the JSON object its last line prints;
-    RuntimeError with the end of its stderr when it fails."""
-    proc = subprocess.run(list(cmd), capture_output=True, text=True, check=False)
+    RuntimeError with the end of its stderr when it fails. With ``tree``, the command
+    runs in that source tree and imports the project from it (an older commit's
+    worktree, for a before-and-after in one run)."""
+    env = None if tree is None else {**os.environ, "PYTHONPATH": str(tree.resolve())}
+    proc = subprocess.run(list(cmd), cwd=tree, env=env, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
     return dict(json.loads(proc.stdout.strip().splitlines()[-1]))

@@ -30,7 +30,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,6 +39,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from run_dirs import last_json  # noqa: E402
 
 from shared.profiling import Sections  # noqa: E402
 from shared.tables import write_csv  # noqa: E402
@@ -76,12 +76,7 @@ def profile_in(tree: Path, a: argparse.Namespace) -> dict[str, Any]:
     """The JSON line of ``tree``'s own train_profile.py, run with this run's settings."""
     cmd = [sys.executable, str(tree / "benchmarks" / "train_profile.py"), "--task", a.task]
     cmd += ["--stage", str(a.stage), "--steps", str(a.steps), "--threads", str(a.threads)]
-    cmd += ["--out", str((a.out / "before").resolve())]
-    env = {**os.environ, "PYTHONPATH": str(tree.resolve())}
-    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True, check=False)
-    if proc.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} exited {proc.returncode}: {proc.stderr[-2000:]}")
-    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+    return last_json([*cmd, "--out", str((a.out / "before").resolve())], tree)
 
 
 def before_after(out: Path, before: dict[str, Any], after: dict[str, Any]) -> None:

@@ -41,11 +41,11 @@ from run_dirs import saved_figure
 from shared.sim.scene import WorkspaceConfig
 from shared.tables import write_csv
 from shared.tasks import make_task
-from shared.tasks.peg_in_hole import PegInHole
+from shared.tasks.peg_in_hole import PegInHole, PegInHoleConfig
 
-SIDE = 0.025
-"""The nominal peg's side (shared.tasks.peg_in_hole.PegConfig.peg_side)."""
-CLEARANCE = 0.004
+SIDE = PegInHoleConfig().peg_side
+"""The nominal peg's side."""
+CLEARANCE = PegInHoleConfig().clearance
 """Its hole's clearance, both sides together."""
 
 

@@ -136,6 +136,11 @@ def _conv(z: Tensor, weight: Tensor, bias: Tensor | None, dil: int, stride: int 
     )
 
 
+def _side(value: int | tuple[int, ...]) -> int:
+    """A square kernel's or stride's side, however torch holds it (int or tuple)."""
+    return int(value) if isinstance(value, int) else int(value[0])
+
+
 def _sliding_max(z: Tensor, k: int, dil: int) -> Tensor:
     """Stride-1 max-pooling of window k and dilation dil, one axis after the other."""
     for dim in (2, 3):
@@ -214,8 +219,7 @@ class DenseDeicticQ(nn.Module):
         real = 1
         for m in trunk:
             if isinstance(m, nn.Conv2d):
-                st = m.stride
-                s = int(st) if isinstance(st, int) else int(st[0])
+                s = _side(m.stride)
                 if s == 1 or (dil == 1 and step % (real * s) == 0):
                     plan.append(("conv", m, 0, s, dil))
                     real *= s
@@ -225,8 +229,7 @@ class DenseDeicticQ(nn.Module):
             elif isinstance(m, nn.ReLU):
                 plan.append(("relu", m, 0, 1, 1))
             elif isinstance(m, nn.MaxPool2d):
-                ks = m.kernel_size
-                k = int(ks) if isinstance(ks, int) else int(ks[0])
+                k = _side(m.kernel_size)
                 if dil == 1 and step % (real * k) == 0:
                     plan.append(("pool", m, k, k, 1))
                     real *= k
