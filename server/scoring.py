@@ -50,7 +50,7 @@ from shared.learning.checkpoint import (
 )
 from shared.learning.configs import RefineConfig
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, QFunction, StateBatch
+from shared.learning.qmodels import ALGOS, CellQ, DeicticQ, FlatQ, QFunction, StateBatch
 from shared.learning.refine import Refined, deictic_of, refine
 from shared.learning.spec import Evaluator, evaluation_name, evaluator
 
@@ -341,6 +341,9 @@ def _evaluation_note(model: Evaluator) -> str:
     """Why ``model`` scores its lattice the way it does (``GET /v1/policy``)."""
     if isinstance(model, DenseDeicticQ):
         return "exact dense evaluation over the whole lattice"
+    if isinstance(model, CellQ):
+        how = "exact dense" if isinstance(model.search, DenseDeicticQ) else "crop-and-batch"
+        return f"cell values ranking the lattice ({how}); Q' at the refined poses"
     if isinstance(model, FlatQ):
         return "flat DQN baseline: one forward pass over the whole image"
     if not isinstance(model, DeicticQ):

@@ -231,6 +231,15 @@ def moved_action(lattice: Lattice, index: int, offset: Offset) -> Action:
     return Action(a.effector, a.x + dx, a.y + dy, a.theta + dtheta)
 
 
+def relocate(old: Lattice, new: Lattice, index: int, offset: Offset) -> tuple[int, Offset]:
+    """Action ``index`` of lattice ``old``, executed at ``offset`` from its pose, as the
+    nearest action of lattice ``new`` and the offset from that one's pose: the same
+    executed pose, indexed on another lattice (a curriculum stage's)."""
+    pose = moved_action(old, index, offset)
+    nearest = action_to_index(new, pose, tol=math.inf)
+    return nearest, pose_offset(new, nearest, pose)
+
+
 def _angle_gap(a: float, b: float, period: float) -> float:
     d = (a - b) % period
     return min(d, period - d)

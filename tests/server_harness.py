@@ -47,6 +47,7 @@ def make_checkpoint(
     seed: int = 0,
     algo: str = "deictic",
     stage: int = 1,
+    cell_search: bool = False,
 ) -> Path:
     """A random-weight checkpoint on a block-align-like rotated lattice (stage 1 by default).
 
@@ -60,7 +61,7 @@ def make_checkpoint(
     lattice = Lattice.rotated_grid(positions, positions, step, orientations)
     cfg = ConvConfig(valid=valid)
     crop = covering_size(24, cfg)  # valid convolutions see 26 px whole, 24 px not
-    spec = ModelSpec(algo, lattice, image, crop, k, cfg)
+    spec = ModelSpec(algo, lattice, image, crop, k, cfg, cell_search=cell_search)
     model = spec.build()
     meta = CheckpointMeta(
         spec=spec,

@@ -3,16 +3,21 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from conftest import quick_run
 
+from shared.geometry import wrap_angle
+from shared.lattice import moved_action
 from shared.learning.qmodels import DeicticQ, FlatQ
+from shared.learning.replay import Transitions
 from workers.config import TrainConfig
 from workers.curriculum import Curriculum, CurriculumConfig
-from workers.train import open_task, play_episode, start, train
+from workers.train import open_task, play_demos, play_episode, start, train
 
 
 def test_advances_only_when_the_window_is_solved() -> None:
@@ -63,6 +68,53 @@ def test_stage_switch_moves_the_policy_to_the_next_lattice(tmp_path: Path, algo:
             assert kept and all(torch.equal(before[k], after[k]) for k in kept)
             assert after["net.advantage.weight"].shape[0] == 400
         play_episode(core, task, 1.0)  # acts and learns on the new lattice
+    finally:
+        task.close()
+        log.close()
+
+
+def test_a_kept_replay_crosses_the_stage_switch_at_its_executed_poses(tmp_path: Path) -> None:
+    cfg = quick_run(
+        tmp_path,
+        "block-align",
+        episodes=2,
+        demos=1,
+        curriculum=CurriculumConfig(keep_replay=True),
+        eval_episodes=1,
+        explore_offsets=True,
+    )
+    core, log = start(cfg)
+    task = open_task(core)
+    try:
+        play_episode(core, task, 1.0)
+        play_demos(core, task)
+        old_lattice = core.layout.lattice
+        rows = {
+            name: Transitions.from_arrays(r.state_dict())
+            for name, r in (("replay", core.replay), ("demos", core.demo_replay))
+            if r is not None
+        }
+        assert set(rows) == {"replay", "demos"} and len(rows["replay"]) > 0
+        assert np.any(rows["replay"].offset != 0)  # explored between the lattice's poses
+        core.advance(2)
+        for name, new in (("replay", core.replay), ("demos", core.demo_replay)):
+            before, after = rows[name], Transitions.from_arrays(new.state_dict())  # type: ignore[union-attr]
+            assert len(after) == len(before)
+            np.testing.assert_array_equal(after.image, before.image)
+            np.testing.assert_array_equal(after.reward, before.reward)
+            for i in range(len(before)):
+                was = moved_action(old_lattice, int(before.action[i]), tuple(before.offset[i]))
+                now = moved_action(
+                    core.layout.lattice, int(after.action[i]), tuple(after.offset[i])
+                )
+                assert now.effector == was.effector
+                assert (now.x, now.y) == pytest.approx((was.x, was.y), abs=1e-6)
+                assert wrap_angle(now.theta - was.theta, math.pi) == pytest.approx(0, abs=1e-6)
+                assert abs(after.offset[i, 0]) <= core.layout.lattice.step / 2 + 1e-6
+        assert core.demos_missing() == [0]  # the new stage's own are still to come
+        task.close()
+        task = open_task(core)
+        play_episode(core, task, 1.0)  # learns from both stages' rows on the new lattice
     finally:
         task.close()
         log.close()

@@ -17,6 +17,8 @@ from shared.lattice import (
     compose,
     decompose,
     index_to_action,
+    moved_action,
+    relocate,
 )
 
 
@@ -70,3 +72,21 @@ def test_per_orientation_positions_and_dict_round_trip() -> None:
     assert np.allclose(index_to_action(lat, 6)[1:3], pos[1, 2])
     with pytest.raises(ValueError):
         Lattice(pos, np.array([0.0]))
+
+
+@given(st.data())
+def test_relocate_keeps_the_executed_pose_and_lands_within_half_a_step(data: st.DataObject) -> None:
+    coarse = Lattice.grid(3, 3, 0.03, n_orientations=2)
+    fine = Lattice.grid(9, 9, 0.01, n_orientations=8)
+    index = data.draw(st.integers(0, coarse.size - 1))
+    half = 0.015
+    offset = tuple(data.draw(st.floats(-h, h)) for h in (half, half, math.pi / 4))
+    was = moved_action(coarse, index, offset)  # type: ignore[arg-type]
+    nearest, moved = relocate(coarse, fine, index, offset)  # type: ignore[arg-type]
+    now = moved_action(fine, nearest, moved)
+    assert now.effector == was.effector
+    assert (now.x, now.y) == pytest.approx((was.x, was.y), abs=1e-9)
+    assert math.cos(2 * (now.theta - was.theta)) == pytest.approx(1.0)  # the same modulo pi
+    assert max(abs(moved[0]), abs(moved[1])) <= 0.005 + 1e-9
+    assert abs(moved[2]) <= math.pi / 16 + 1e-9
+    assert relocate(coarse, coarse, index, (0.0, 0.0, 0.0)) == (index, (0.0, 0.0, 0.0))

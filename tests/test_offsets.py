@@ -26,7 +26,7 @@ from shared.learning.checkpoint import load_model
 from shared.learning.configs import DQNConfig, RefineConfig
 from shared.learning.dqn import DQN, large_margin_loss
 from shared.learning.qmodels import StateBatch
-from shared.learning.refine import candidate_poses, deictic_of, score_poses
+from shared.learning.refine import candidate_poses, deictic_of, refine, score_poses
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.spec import evaluator
 from shared.tasks import make_task
@@ -281,3 +281,28 @@ def test_a_learner_takes_offsets_within_the_heightmap_and_a_quarter_turn_only(ck
     assert not fits([0.0, 0.0, float("inf")])
     assert not fits([1e6, 0.0, 0.0])
     assert not fits([0.0, 0.0, 4.0])
+
+
+def test_with_refinement_every_selection_reports_the_refined_best_to_v_prime(ckpt: Path) -> None:
+    """V' and the priorities learn what a state is worth to the policy that acts in it: with
+    refinement, the best of the searched poses, explored selections included."""
+    model, _ = load_model(ckpt)
+    ev = evaluator(model).eval()
+    cfg = RefineConfig(2, 5, 3)
+    seen: list[float] = []
+    policy = QPolicy(ev, torch.device("cpu"), 0.5, np.random.default_rng(1), refine=cfg,
+                     on_q=lambda s, q_max: seen.append(q_max))  # fmt: skip
+    above, explored = 0, 0
+    for seed in range(8):
+        obs = Observation(Heightmap(scene(seed), 0.005, centred_origin((100, 100), 0.005)), 0.0)
+        s = StateBatch(torch.from_numpy(scene(seed))[None], torch.zeros(1), None)
+        with torch.no_grad():
+            q = ev.all_q(s)[0]
+        found = refine(ev, s, q, cfg)
+        assert found is not None
+        d = policy.select(obs, AbstractState(hand=0.0, held=None))
+        assert seen[-1] == pytest.approx(found.value)
+        assert d.info["q_max"] == pytest.approx(found.value)
+        above += found.value > float(q.max()) + 1e-6
+        explored += d.explored
+    assert len(seen) == 8 and above > 0 and 0 < explored < 8

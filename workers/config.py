@@ -80,6 +80,10 @@ class TrainConfig:
     """Q1'/Q2' hierarchy (§4): share of positions Q2' examines; 0 is off."""
     hand_mask: bool = setting(False, flag="--hand-mask")
     """Only picks with an empty hand and places holding (qmodels.hand_keep)."""
+    cell_search: bool = setting(False, flag="--cell-search")
+    """A cell value Q'_c of its own, trained on the targets of every action executed in
+    a lattice cell, ranks the lattice, and refinement (``refine``) then searches Q' about
+    its best: for a tolerance finer than the lattice (qmodels.CellQ)."""
     dense: bool = setting(False, flag="--dense")
     """Exact dense evaluation of every action (rotated lattice, valid convolutions).
 

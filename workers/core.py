@@ -26,6 +26,7 @@ import torch
 from numpy.typing import NDArray
 
 from shared import seeding
+from shared.lattice import Lattice, relocate
 from shared.learning.action_selection import QPolicy
 from shared.learning.checkpoint import CheckpointError, CheckpointMeta, read_checkpoint
 from shared.learning.configs import RefineConfig
@@ -49,6 +50,25 @@ QMax = NDArray[np.float32] | None
 DEMO_INDEX = 1 << 40
 """Demonstration episodes take training-stream seeds from this index on (training
 episodes count from 0, so the two never share a start state in practice)."""
+
+
+def _rows(replay: ReplayBuffer | None) -> Transitions | None:
+    """Every row of ``replay``, oldest first; None for none."""
+    if replay is None or len(replay) == 0:
+        return None
+    return Transitions.from_arrays(replay.state_dict())
+
+
+def _relocated(t: Transitions, old: Lattice, new: Lattice) -> Transitions:
+    """``t`` with each action re-indexed from lattice ``old`` onto ``new``, at the same
+    executed pose (``shared.lattice.relocate``)."""
+    moved = [
+        relocate(old, new, int(a), (float(dx), float(dy), float(dt)))
+        for a, (dx, dy, dt) in zip(t.action, t.offset, strict=True)
+    ]
+    action = np.asarray([m[0] for m in moved], np.int64)
+    offset = np.asarray([m[1] for m in moved], np.float32).reshape(-1, 3)
+    return replace(t, action=action, offset=offset)
 
 
 class LearnerCore:
@@ -79,6 +99,8 @@ class LearnerCore:
         if off_lattice and cfg.algo != "deictic":
             raise ValueError(f"{', '.join(off_lattice)}: poses between the lattice's are deictic's")
         self.refine = RefineConfig.parse(cfg.refine)
+        if cfg.cell_search and self.refine is None:
+            raise ValueError("--cell-search ranks cells for a refinement: give --refine too")
         """Greedy actions searched between lattice poses (training and validation)."""
         if cfg.dense:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
@@ -120,6 +142,7 @@ class LearnerCore:
             cfg.min_patch_height,
             cfg.hierarchy_eta,
             cfg.hand_mask,
+            cfg.cell_search,
         )
         """What the model is: the checkpoint and the weights messages carry it."""
         self.parent: CheckpointMeta | None = None
@@ -212,8 +235,13 @@ class LearnerCore:
         """Move to curriculum ``stage``: new lattice, same Q' weights, fresh replay
         (:meth:`add_episode` does when a stage is solved; a tool may force it).
 
-        Replay is emptied because stored action indices belong to the old lattice.
+        Stored action indices belong to the old lattice: replay is emptied, or with
+        ``curriculum.keep_replay`` its rows and the demonstrations are re-indexed onto
+        the new one.
         """
+        keep = self.curriculum is not None and self.curriculum.cfg.keep_replay
+        old_lattice = self.layout.lattice
+        carried = [_rows(r) if keep else None for r in (self.replay, self.demo_replay)]
         self.options["stage"] = stage
         self._stage_conditions()
         self.layout = task_layout(self.cfg.task, **self.options)
@@ -232,6 +260,15 @@ class LearnerCore:
         self.demo_replay = None
         self.demos_taken = set()
         self.stage_pretrain_due = True
+        kept, kept_demos = (
+            None if t is None else _relocated(t, old_lattice, self.layout.lattice) for t in carried
+        )
+        if kept is not None:
+            self.replay.add(kept)
+        if kept_demos is not None:
+            rows = len(kept_demos) + max(self.cfg.demos, 1) * self.layout.max_steps
+            self.demo_replay = self._uniform_replay(rows)
+            self.demo_replay.add(kept_demos)
 
     # ----- exploration and the watched episodes -----
     def epsilon(self, episode: int | None = None) -> float:

@@ -40,6 +40,12 @@ class CurriculumConfig:
     coarse stages need objects on their lattice: a step of several centimetres is far
     wider than a grasp tolerates."""
 
+    keep_replay: bool = setting(False, flag="--stage-keep-replay")
+    """A new stage's replay and demonstrations start with the old stage's, each
+    transition re-indexed onto the new lattice at the pose it was executed
+    (``shared.lattice.relocate``, ``Transitions.offset``); off: both start empty. Q' is
+    a function of the patch at a pose, so a transition means the same on any lattice."""
+
     def off_lattice(self, stage: int) -> bool:
         """Whether ``stage``'s objects spawn off the lattice."""
         return 0 < self.off_lattice_from <= stage

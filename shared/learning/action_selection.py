@@ -31,8 +31,10 @@ from shared.learning.refine import refine
 from shared.learning.spec import Evaluator
 from shared.tasks.base import Observation, Task
 
-QHook = Callable[[StateBatch, torch.Tensor], None]
-"""Sees the states and Q-values of every action selection where Q was computed."""
+QHook = Callable[[StateBatch, float], None]
+"""Sees the states and the best value of every action selection where Q was computed:
+the lattice's max, or with refinement the best of the poses searched (the value of
+the action a greedy policy executes there)."""
 
 
 class QPolicy:
@@ -84,12 +86,20 @@ class QPolicy:
     def select(self, observation: Observation, state: AbstractState) -> Decision:
         states = state_batch([observation], [state], self.device)
         explore = self.rng is not None and self.rng.random() < self.epsilon
-        q = None
+        q = found = q_best = None
         if self.always_q or not explore:
             with torch.no_grad():
                 q = self.model.all_q(states)[0]
+            # With refinement the greedy action is searched between the lattice's poses:
+            # its value, not the lattice's max, is what the state is worth to this policy
+            # (V' and the priorities learn it). Refine even when exploring, so that every
+            # reported max means the same; a Q' peak sharper than the lattice would
+            # otherwise drag V' and every target below what the policy achieves.
+            if self.refine is not None:
+                found = refine(self.model, states, q, self.refine)
+            q_best = float(q.max()) if found is None else found.value
             if self.on_q is not None:
-                self.on_q(states, q)  # may train (V'): outside no_grad
+                self.on_q(states, q_best)  # may train (V'): outside no_grad
         if explore:
             assert self.rng is not None
             with torch.no_grad():
@@ -102,20 +112,18 @@ class QPolicy:
             assert q is not None
             index = int(q.argmax())
         value = None if q is None else float(q[index])
-        info = {} if q is None else {"q_max": float(q.max())}
+        info = {} if q_best is None else {"q_max": q_best}
         lattice = self.model.lattice
         action, offset = index_to_action(lattice, index), ON_LATTICE
         if explore and self.explore_offsets:
             assert self.rng is not None
             offset = jitter(lattice, self.rng)
             action = moved_action(lattice, index, offset)
-        if self.refine is not None and not explore:
+        if found is not None and not explore:
             assert q is not None
-            found = refine(self.model, states, q, self.refine)
-            if found is not None:
-                info["lattice_q"] = float(q[index])
-                action, index, value = found.action, found.index, found.value
-                offset = pose_offset(lattice, index, action)
+            info["lattice_q"] = float(q[index])
+            action, index, value = found.action, found.index, found.value
+            offset = pose_offset(lattice, index, action)
         return Decision(action, index, value, explore, info, offset)
 
 

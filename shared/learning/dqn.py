@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from shared.lattice import moved_action
 from shared.learning.configs import DQNConfig, RefineConfig
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.qmodels import QFunction, StateBatch
+from shared.learning.qmodels import CellQ, QFunction, QModel, StateBatch
 from shared.learning.refine import candidate_poses, deictic_of, pose_values
 from shared.learning.replay import ReplayBuffer, Transitions
 from shared.learning.value import ValueLearner, ValueNet
@@ -74,18 +74,19 @@ class DQN:
 
     def selection_hook(
         self, rng: np.random.Generator
-    ) -> Callable[[StateBatch, Tensor], None] | None:
+    ) -> Callable[[StateBatch, float], None] | None:
         """What every action selection must report to the learner, or None.
 
-        With V' targets (§4), V' learns from the max of each selection's Q-values,
-        greedy or not: the hook records it and trains V' once it has a batch.
+        With V' targets (§4), V' learns from the max of each selection's Q-values
+        (``shared.learning.action_selection.QHook``), greedy or not: the hook records it
+        and trains V' once it has a batch.
         """
         if self.value is None:
             return None
 
-        def record(states: StateBatch, q: Tensor) -> None:
+        def record(states: StateBatch, q_max: float) -> None:
             held = None if states.held is None else states.held[0].cpu().numpy()
-            self.observe_selection(float(states.hand[0]), held, float(q.max()), rng)
+            self.observe_selection(float(states.hand[0]), held, q_max, rng)
 
         return record
 
@@ -201,9 +202,14 @@ class DQN:
         states = StateBatch(s.image[rows], s.hand[rows], held)
         moved = None if offsets is None else offsets[rows]
         loss = self.cfg.demo
-        return large_margin_loss(
+        margin = large_margin_loss(
             self.online, states, actions[rows], loss.margin, moved, loss.neighbours
         )
+        if isinstance(self.online, CellQ):  # the demonstrated cell above every other
+            margin = margin + large_margin_loss(
+                self.online.search, states, actions[rows], loss.margin
+            )
+        return margin
 
     def learn(
         self,
@@ -256,7 +262,7 @@ class DQN:
 
 
 def large_margin_loss(
-    q: QFunction | DenseDeicticQ,
+    q: QModel,
     states: StateBatch,
     actions: Tensor,
     margin: float,
@@ -302,7 +308,7 @@ def large_margin_loss(
 
 
 def neighbour_best(
-    q: QFunction | DenseDeicticQ,
+    q: QModel,
     states: StateBatch,
     actions: Tensor,
     offsets: Tensor,

@@ -417,7 +417,76 @@ class HierarchicalQ(nn.Module):
         return nn.functional.smooth_l1_loss(q1, target, reduction="none")
 
 
-QFunction = FlatQ | DeicticQ | HierarchicalQ
+class CellQ(nn.Module):
+    """Q' at exact poses, and a cell value Q'_c that guides the search for them (ours,
+    after §4's value hierarchy).
+
+    Where a task's tolerance is finer than its lattice, Q' learned at the executed poses
+    (``Transitions.offset``) grows a peak narrower than a lattice step. Its values at
+    the lattice poses then say nothing about the cells between: the lattice pose nearest
+    a hole is a place on its rim, worth less than one on the open table, and a search
+    about the lattice's best never reaches the hole (docs/notebook/benchmarks.md). Q'_c,
+    a network of its own, scores each lattice action with the targets of every action
+    executed in its cell (:meth:`aux_loss`): an average over the cell, as §4's Q1' is one
+    over orientations, smooth where Q' is sharp. :meth:`all_q` is Q'_c (what the lattice
+    pass, dense where it applies, ranks); :meth:`taken_q` and the refinement
+    (``shared.learning.refine``) read Q' at poses.
+    """
+
+    search: QModel
+    """What scores the lattice with Q'_c: the cell's Q' or its dense evaluation
+    (:meth:`search_with`)."""
+
+    def __init__(self, fine: DeicticQ, cell_net: DeicticQNet) -> None:
+        super().__init__()
+        self.fine = fine
+        self.cell = DeicticQ(
+            cell_net,
+            fine.lattice,
+            fine.image,
+            fine.crop_size,
+            fine.min_patch_height,
+            fine.hand_mask,
+        )
+        self.lattice = fine.lattice
+        self.image = fine.image
+        self.crop_size = fine.crop_size
+        self.search_with(self.cell)
+
+    def search_with(self, evaluator: QModel) -> None:
+        """Score the lattice with ``evaluator``, an exact evaluation of :attr:`cell` (the
+        dense one; ``shared.learning.spec.evaluator``). It is kept outside the module's
+        registry: the weights are the cell's, saved once."""
+        self.__dict__["search"] = evaluator
+
+    @property
+    def net(self) -> DeicticQNet:
+        return self.fine.net
+
+    def on_lattice(self, lattice: Lattice, image: HeightmapContract) -> CellQ:
+        return CellQ(self.fine.on_lattice(lattice, image), self.cell.net)
+
+    def all_q(self, states: StateBatch) -> Tensor:
+        """Q'_c of every lattice action (the fine Q''s masks)."""
+        return self.search.all_q(states)
+
+    def fine_all_q(self, states: StateBatch) -> Tensor:
+        """Q' itself at every lattice pose (crop and batch)."""
+        return self.fine.all_q(states)
+
+    def taken_q(self, states: StateBatch, actions: Tensor, offsets: Tensor | None = None) -> Tensor:
+        return self.fine.taken_q(states, actions, offsets)
+
+    def action_mask(self, states: StateBatch) -> Tensor | None:
+        return self.fine.action_mask(states)
+
+    def aux_loss(self, states: StateBatch, actions: Tensor, target: Tensor) -> Tensor | None:
+        """Q'_c at each row's lattice pose (its offset left out) regressed on its target."""
+        q_c = self.cell.taken_q(states, actions)
+        return nn.functional.smooth_l1_loss(q_c, target, reduction="none")
+
+
+QFunction = FlatQ | DeicticQ | HierarchicalQ | CellQ
 """Every Q-function a DQN, a policy or a checkpoint can hold."""
 
 
@@ -430,7 +499,7 @@ def retarget(model: QFunction, lattice: Lattice, image: HeightmapContract) -> QF
     """
     if model.lattice.same_as(lattice) and model.image == image:
         return model
-    if isinstance(model, DeicticQ | HierarchicalQ):
+    if isinstance(model, DeicticQ | HierarchicalQ | CellQ):
         if abs(model.image.pixel_size - image.pixel_size) > 1e-12:
             raise ContractError(
                 f"model pixel size {model.image.pixel_size} m differs from the input's "

@@ -27,7 +27,7 @@ from torch import Tensor
 from shared.lattice import Action, Lattice, index_to_action
 from shared.learning.configs import RefineConfig
 from shared.learning.dense import DenseDeicticQ
-from shared.learning.qmodels import DeicticQ, HierarchicalQ, StateBatch
+from shared.learning.qmodels import CellQ, DeicticQ, HierarchicalQ, StateBatch
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,8 @@ def deictic_of(model: object) -> DeicticQ | None:
         return model.q
     if isinstance(model, HierarchicalQ):
         return model.q2
+    if isinstance(model, CellQ):
+        return model.fine
     if isinstance(model, DeicticQ):
         return model
     return None

@@ -26,7 +26,7 @@ from shared.lattice import Lattice
 from shared.learning.configs import ConvConfig
 from shared.learning.dense import DenseDeicticQ
 from shared.learning.networks import DeicticQNet
-from shared.learning.qmodels import ALGOS, DeicticQ, FlatQ, HierarchicalQ, QFunction
+from shared.learning.qmodels import ALGOS, CellQ, DeicticQ, FlatQ, HierarchicalQ, QFunction
 
 Evaluator = QFunction | DenseDeicticQ
 """What scores every lattice action: a Q-function, or its exact dense evaluation."""
@@ -66,6 +66,9 @@ class ModelSpec:
     """Fraction of positions the Q1'/Q2' hierarchy examines (0: no hierarchy)."""
     hand_mask: bool = False
     """Only picks with an empty hand and places holding (qmodels.hand_keep)."""
+    cell_search: bool = False
+    """A cell value Q'_c of its own ranks the lattice, and Q' scores exact poses
+    (qmodels.CellQ)."""
 
     def check(self) -> None:
         """ValueError (one line) when the settings cannot make a model."""
@@ -85,6 +88,8 @@ class ModelSpec:
                 raise ValueError("a foveated patch is a deictic patch; the flat DQN has none")
             if self.network.symmetric:
                 raise ValueError("gripper symmetry turns deictic patches; the flat DQN has none")
+        if self.cell_search and (self.algo != "deictic" or self.hierarchy_eta > 0):
+            raise ValueError("the cell search is a deictic Q's, without the Q1'/Q2' hierarchy")
         if self.hierarchy_eta > 0 and self.network.fovea:
             raise ValueError("the Q1'/Q2' hierarchy does not take a foveated patch")
 
@@ -100,6 +105,7 @@ class ModelSpec:
             "min_patch_height": self.min_patch_height,
             "hierarchy_eta": self.hierarchy_eta,
             "hand_mask": self.hand_mask,
+            "cell_search": self.cell_search,
         }
 
     @classmethod
@@ -147,6 +153,8 @@ class ModelSpec:
         if self.hierarchy_eta > 0:
             q1 = DeicticQNet(self.crop_size, self.k, n_eff, self.network)
             return HierarchicalQ(q, q1, self.hierarchy_eta)
+        if self.cell_search:
+            return CellQ(q, DeicticQNet(self.crop_size, self.k, n_eff, self.network))
         return q
 
 
@@ -159,6 +167,8 @@ def evaluator(model: QFunction) -> Evaluator:
     """
     if isinstance(model, DeicticQ) and DenseDeicticQ.applies(model):
         return DenseDeicticQ(model)
+    if isinstance(model, CellQ) and DenseDeicticQ.applies(model.cell):
+        model.search_with(DenseDeicticQ(model.cell))
     return model
 
 
@@ -169,6 +179,8 @@ def trainable(model: Evaluator) -> QFunction:
 
 def evaluation_name(model: Evaluator) -> Literal["dense", "crop-and-batch", "flat"]:
     """'dense', 'crop-and-batch' or 'flat': how ``model`` scores its lattice."""
-    if isinstance(model, DenseDeicticQ):
+    if isinstance(model, DenseDeicticQ) or (
+        isinstance(model, CellQ) and isinstance(model.search, DenseDeicticQ)
+    ):
         return "dense"
     return "flat" if isinstance(model, FlatQ) else "crop-and-batch"
