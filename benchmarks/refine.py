@@ -14,6 +14,7 @@ interval, decision ms) and ``refine.png`` under ``--out``; the last stdout line
 is one JSON object of the headline figures.
 
     python benchmarks/refine.py --tasks peg-in-hole stack-4 --episodes 30 --out /tmp/refine
+    python benchmarks/refine.py --checkpoint RUN/best.safetensors --refine 3x9x5 5x9x5
 """
 
 from __future__ import annotations
@@ -35,10 +36,14 @@ WEAK_OFF_LATTICE = ("peg-in-hole", "stack-4", "cubes-in-row")
 """The tasks whose shipped policies lose most off the lattice (issue 31)."""
 
 
-def success(task: str, spec: str, episodes: int, seed: int) -> dict[str, Any]:
-    """``deictic eval``'s JSON for the shipped policy of ``task`` under ``--refine spec``."""
+def success(
+    task: str, spec: str, episodes: int, seed: int, checkpoint: Path | None = None
+) -> dict[str, Any]:
+    """``deictic eval``'s JSON for ``checkpoint`` (default: the shipped policy of
+    ``task``) under ``--refine spec``."""
+    policy = ["--task", task] if checkpoint is None else ["--checkpoint", str(checkpoint)]
     cmd = [
-        *deictic_cmd(), "eval", "--task", task, "--off-lattice", "--stream", "validation",
+        *deictic_cmd(), "eval", *policy, "--off-lattice", "--stream", "validation",
         "--episodes", str(episodes), "--seed", str(seed), "--threads", "1", "--refine", spec,
     ]  # fmt: skip
     t0 = time.perf_counter()
@@ -48,9 +53,12 @@ def success(task: str, spec: str, episodes: int, seed: int) -> dict[str, Any]:
     return got
 
 
-def decision_ms(name: str, specs: list[str], decisions: int) -> dict[str, float]:
-    """Median milliseconds of one greedy decision of the shipped policy under each spec,
-    interleaved on the same heightmaps (in process, one torch thread)."""
+def decision_ms(
+    name: str, specs: list[str], decisions: int, checkpoint: Path | None = None
+) -> dict[str, float]:
+    """Median milliseconds of one greedy decision of ``checkpoint`` (default: the shipped
+    policy) under each spec, interleaved on the same heightmaps (in process, one torch
+    thread)."""
     import statistics
 
     import torch
@@ -66,7 +74,7 @@ def decision_ms(name: str, specs: list[str], decisions: int) -> dict[str, float]
     from shared.tasks import make_task
 
     torch.set_num_threads(1)
-    model, meta = load_model(shipped_policy(name))
+    model, meta = load_model(checkpoint or shipped_policy(name))
     task = make_task(name, **{**meta.task_options, "off_lattice": True})  # as trained
     try:
         obs = [task.reset(seed=10_000 + i) for i in range(max(4, decisions // 4))]
@@ -117,19 +125,28 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=list(WEAK_OFF_LATTICE))
-    p.add_argument("--refine", default="3x5x5", help="the spec set against --refine off")
+    p.add_argument("--refine", nargs="+", default=["3x5x5"], help="specs set against off")
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        help="measure this policy (its own task) instead of the shipped ones of --tasks",
+    )
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--seed", type=int, default=5, help="root of the validation episode seeds")
     p.add_argument("--timing", type=int, default=20, help="decisions timed per spec")
     p.add_argument("--out", type=Path, default=Path("runs/bench/refine"))
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    specs = ["off", a.refine]
+    specs = ["off", *a.refine]
+    if a.checkpoint is not None:
+        from shared.learning.checkpoint import read_checkpoint
+
+        a.tasks = [read_checkpoint(a.checkpoint)[1].task]
     rows: list[dict[str, Any]] = []
     for task in a.tasks:
-        ms = decision_ms(task, specs, a.timing)
+        ms = decision_ms(task, specs, a.timing, a.checkpoint)
         for spec in specs:
-            got = success(task, spec, a.episodes, a.seed)
+            got = success(task, spec, a.episodes, a.seed, a.checkpoint)
             n = int(got["episodes"])
             k = round(got["success_rate"] * n)
             low, high = wilson(k, n)
@@ -144,14 +161,18 @@ def main(argv: list[str] | None = None) -> int:
     write_csv(a.out / "refine.csv", rows)
     plot(rows, a.out / "refine.png")
     head: dict[str, Any] = {"refine": a.refine, "episodes": a.episodes, "stream": "validation"}
+    if a.checkpoint is not None:
+        head["checkpoint"] = str(a.checkpoint)
     for task in a.tasks:
-        off, on = (next(r for r in rows if r["task"] == task and r["refine"] == s) for s in specs)
-        head[task] = {
-            "off": off["rate"],
-            "refined": on["rate"],
-            "gain_points": round(100 * (on["rate"] - off["rate"]), 1),
-            "decision_ms_ratio": round(on["decision_ms"] / off["decision_ms"], 2),
-        }
+        off, *ons = (next(r for r in rows if r["task"] == task and r["refine"] == s) for s in specs)
+        head[task] = {"off": off["rate"], "decision_ms_off": round(off["decision_ms"], 2)}
+        for on in ons:
+            head[task][on["refine"]] = {
+                "refined": on["rate"],
+                "gain_points": round(100 * (on["rate"] - off["rate"]), 1),
+                "decision_ms": round(on["decision_ms"], 2),
+                "decision_ms_ratio": round(on["decision_ms"] / off["decision_ms"], 2),
+            }
     print(json.dumps(head))
     return 0
 

@@ -106,14 +106,17 @@ class ReleaseTask:
 
 
 TASKS = {
-    "cubes-in-row": ReleaseTask(0.94, 0.97),
+    # Validation, 30 episodes off the lattice, the recipe's seed 0: 0.93 unrefined, 1.00 at
+    # 3x5x5 (benchmarks/robust_recipes.py, docs/notebook/benchmarks.md).
+    "cubes-in-row": ReleaseTask(0.94, 0.97, refine="3x5x5"),
     "stack-3": ReleaseTask(0.90, 0.97),
     "stack-4": ReleaseTask(0.84, 0.95),
     "stack-rect": ReleaseTask(0.80, 0.90, per_attempt=True),
     "cube-in-mug": ReleaseTask(0.94, 0.97),
-    # Validation, 30 episodes off the lattice, a recipe-trained seed: 0.07 unrefined,
-    # 0.30 at 3x5x5, 0.43 at 3x9x5, 0.47 at 5x9x5 (docs/notebook/benchmarks.md).
-    "peg-in-hole": ReleaseTask(0.90, 0.97, refine="5x9x5"),
+    # Validation, 50 scratch episodes off the lattice, the cell-search recipe's seeds 0 and
+    # 1: 0.92 and 0.96 at 3x9x5, 0.94 and 0.96 at 5x9x5 for twice the decision time
+    # (docs/notebook/benchmarks.md, "the cell search").
+    "peg-in-hole": ReleaseTask(0.90, 0.97, refine="3x9x5"),
     "block-align": ReleaseTask(0.95, 0.97),
 }
 

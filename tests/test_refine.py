@@ -171,3 +171,37 @@ def test_the_server_answers_the_refined_pose_first_and_the_lattice_after(
             for t in (out["theta"], out["theta"] - math.pi)
         ]
         assert any(np.allclose(hand.held, p, atol=1e-5) for p in near)
+
+
+@pytest.mark.parametrize("spacing", [1.0, 2.0])
+def test_many_poses_are_cropped_as_their_taps_read_them(spacing: float) -> None:
+    """Refinement's crops (one grid_sample) are the taps' to float64 round-off: inside,
+    across and outside the image's edge, on pixel centres and between them."""
+    from shared.geometry import crop_taps
+    from shared.learning.qmodels import read_taps, sample_crops
+
+    rng = np.random.default_rng(0)
+    img = torch.from_numpy(rng.uniform(0.0, 0.1, (2, 60, 70)))
+    centers = rng.uniform(-8.0, 78.0, (200, 2))
+    centers[:40] = np.round(centers[:40])
+    theta = rng.uniform(-4.0, 4.0, 200)
+    theta[:20] = 0.0
+    taps = crop_taps(centers, theta, 15, (60, 70), spacing)
+    want = read_taps(img, torch.from_numpy(taps.pixel), torch.from_numpy(taps.weight))
+    got = sample_crops(img, centers, theta, 15, spacing)
+    assert got.dtype == torch.float64 and got.shape == want.shape == (2, 200, 15, 15)
+    assert float((got - want).abs().max()) < 1e-9
+
+
+def test_one_held_patch_for_many_poses_scores_as_if_repeated(ckpt_k2: Path) -> None:
+    model, _ = load_model(ckpt_k2)
+    net = model.net
+    rng = np.random.default_rng(1)
+    side = model.crop_size
+    patch = torch.from_numpy(rng.uniform(0, 0.05, (7, side, side)).astype(np.float32))
+    held = torch.from_numpy(rng.uniform(0, 0.05, (1, side, side)).astype(np.float32))
+    hand = torch.ones(7)
+    with torch.no_grad():
+        once = net.all_effectors(patch, hand, held)
+        repeated = net.all_effectors(patch, hand, held.expand(7, -1, -1))
+    torch.testing.assert_close(once, repeated, rtol=1e-6, atol=1e-7)

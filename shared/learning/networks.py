@@ -210,19 +210,21 @@ class DeicticQNet(nn.Module):
         self.out = nn.Linear(cfg.hidden, n_effectors)
 
     def state_features(self, hand: Tensor, held: Tensor | None) -> Tensor:
-        """(B, F_state): the held patch's features (k = 2) and the gripper state."""
+        """(B, F_state): the held patch's features (k = 2) and the gripper state. One held
+        patch for B > 1 rows (one state's many poses) goes through its trunk once."""
         parts = [hand.unsqueeze(1)]
         if self.held_trunk is not None:
             if held is None:
                 raise ValueError("k = 2 needs the held-object patch")
-            parts.insert(0, self.held_trunk(held.unsqueeze(1) * self.cfg.height_scale))
+            feats = self.held_trunk(held.unsqueeze(1) * self.cfg.height_scale)
+            parts.insert(0, feats.expand(hand.shape[0], -1))
         return torch.cat(parts, dim=1)
 
     def all_effectors(
         self, patch: Tensor, hand: Tensor, held: Tensor | None, fovea: Tensor | None = None
     ) -> Tensor:
-        """(B, S, S) action patches, (B,) hand, (B, S, S) held, (B, S, S) foveated patches
-        (with ``cfg.fovea``) -> (B, n_effectors).
+        """(B, S, S) action patches, (B,) hand, (B, S, S) held (or (1, S, S): one for every
+        row), (B, S, S) foveated patches (with ``cfg.fovea``) -> (B, n_effectors).
 
         With ``cfg.symmetric``, the mean over the patch and its half turn (the held and
         foveated patches turned with it), both in one batch.
@@ -232,6 +234,10 @@ class DeicticQNet(nn.Module):
         if not self.cfg.symmetric:
             return self._all_effectors(patch, hand, held, fovea)
         b = patch.shape[0]
+        if held is not None and held.shape[0] == 1 < b:  # one state's poses: its held patch once
+            turned = half_turn(fovea) if fovea is not None else None
+            q = self._all_effectors(patch, hand, held, fovea)
+            return (q + self._all_effectors(half_turn(patch), hand, half_turn(held), turned)) / 2
         held2, fovea2 = (None if t is None else torch.cat([t, half_turn(t)]) for t in (held, fovea))
         q = self._all_effectors(torch.cat([patch, half_turn(patch)]), hand.repeat(2), held2, fovea2)
         return (q[:b] + q[b:]) / 2

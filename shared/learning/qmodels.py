@@ -17,9 +17,10 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 from shared.abstraction import AbstractState, lattice_taps
-from shared.geometry import crop_taps
+from shared.geometry import crop_taps, patch_offsets
 from shared.heightmap import HeightmapContract, world_to_pixel
 from shared.lattice import Lattice
 from shared.learning.configs import ConvConfig
@@ -43,6 +44,48 @@ class StateBatch(NamedTuple):
 POSE_TAPS_MAX = 4096
 """Up to this many poses per call, :meth:`DeicticQ.patches` builds their taps on the spot
 instead of the lattice's (whose cost is paid once, then kept)."""
+
+
+def sample_crops(
+    image: Tensor,
+    centers_rc: NDArray[np.floating],
+    thetas: NDArray[np.floating],
+    size: int,
+    spacing: float = 1.0,
+    dtype: torch.dtype | None = None,
+) -> Tensor:
+    """(B, N, S, S): every image of a (B, H, W) batch cropped at every pose, as
+    :func:`shared.geometry.crop_taps` describes them, by one bilinear ``grid_sample`` in
+    float64, zero outside the image. For the hundreds of poses found at run time
+    (refinement), where building taps in numpy cost more than the network that scores
+    the crops. The taps' numbers to 1e-9 of a height: the taps snap points within
+    ``SNAP`` px of a pixel centre onto it, and here such a point keeps that much of a
+    neighbour. ``dtype``: of the crops (default the image's).
+
+    Each pose's sample points are an affine map of the patch's offsets (u, v, 1), so
+    the grid_sample grid of every pose is one batched matmul."""
+    b, (h, w) = image.shape[0], image.shape[-2:]
+    kx, ky = 2 / max(w - 1, 1), 2 / max(h - 1, 1)  # pixels to grid_sample's [-1, 1]
+    uv = patch_offsets(size).reshape(-1, 2) * spacing
+    basis = torch.from_numpy(np.concatenate([uv, np.ones((len(uv), 1))], axis=1))
+    th = np.asarray(thetas, np.float64)
+    c, s_ = np.cos(th), np.sin(th)
+    rows, cols = np.asarray(centers_rc, np.float64).reshape(-1, 2).T
+    # x = kx (col + c u - s v) - 1 and y = ky (row - s u - c v) - 1, per pose.
+    affine = np.stack(
+        [np.stack([kx * c, -ky * s_], -1), np.stack([-kx * s_, -ky * c], -1),
+         np.stack([kx * cols - 1, ky * rows - 1], -1)],
+        axis=1,
+    )  # fmt: skip
+    n = len(th)
+    grid = (basis.to(image.device) @ torch.from_numpy(affine).to(image.device)).reshape(
+        1, n * size, size, 2
+    )
+    out = F.grid_sample(
+        image.unsqueeze(1).double(), grid.expand(b, -1, -1, -1), "bilinear", "zeros",
+        align_corners=True,
+    )  # fmt: skip
+    return out[:, 0].reshape(b, n, size, size).to(image.dtype if dtype is None else dtype)
 
 
 def read_taps(image: Tensor, index: Tensor, weight: Tensor, batched: bool = False) -> Tensor:
@@ -257,13 +300,21 @@ class DeicticQ(nn.Module):
     ) -> Tensor:
         """Crops of a (B, H, W) batch at workspace poses ``xy`` (N, 2), ``theta`` (N,):
         every image at every pose (B, N, S, S), or with ``batched`` (N = B) image b at
-        pose b (B, S, S). A lattice pose gives the numbers :meth:`patches` gives."""
+        pose b (B, S, S). Many poses of each image are read by :func:`sample_crops`;
+        batched ones by taps, so that a lattice pose gives the numbers :meth:`patches`
+        gives, bit for bit."""
         if spacing > 1:
             image = fovea_source(image, spacing)
         im = self.image
         centers = world_to_pixel(np.asarray(xy, np.float64), im.origin, im.pixel_size)
-        taps = crop_taps(centers, np.asarray(theta, np.float64), self.crop_size, im.shape, spacing)
+        theta = np.asarray(theta, np.float64)
         param = next(self.net.parameters())
+        if not batched:  # many poses of a state (refinement): one grid_sample
+            # A float64 Q' reads float64 crops, as from taps in its precision.
+            dtype = torch.promote_types(image.dtype, param.dtype)
+            return sample_crops(image, centers, theta, self.crop_size, spacing, dtype)
+        # A training batch's few moved poses: taps, the lattice's own numbers at offset 0.
+        taps = crop_taps(centers, theta, self.crop_size, im.shape, spacing)
         index = torch.from_numpy(taps.pixel).to(param.device)
         weight = torch.from_numpy(taps.weight).to(param.device, param.dtype)
         return read_taps(image, index, weight, batched)

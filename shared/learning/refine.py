@@ -97,7 +97,7 @@ def pose_values(
     patch = q.patches_at(states.image, xy, theta)[0]  # (N, S, S)
     fovea = q.patches_at(states.image, xy, theta, q.fovea)[0] if q.fovea else None
     hand = states.hand.expand(n)
-    held = None if states.held is None else states.held.expand(n, *states.held.shape[1:])
+    held = states.held  # one state's: its trunk runs once (networks.DeicticQNet.state_features)
     eff = torch.from_numpy(effector).to(next(q.net.parameters()).device)
     return q.net(patch, eff, hand, held, fovea)
 
