@@ -342,7 +342,7 @@ def _evaluation_note(model: Evaluator) -> str:
     if isinstance(model, DenseDeicticQ):
         return "exact dense evaluation over the whole lattice"
     if isinstance(model, CellQ):
-        how = "exact dense" if isinstance(model.search, DenseDeicticQ) else "crop-and-batch"
+        how = "exact dense" if evaluation_name(model) == "dense" else "crop-and-batch"
         return f"cell values ranking the lattice ({how}); Q' at the refined poses"
     if isinstance(model, FlatQ):
         return "flat DQN baseline: one forward pass over the whole image"

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from server_harness import make_checkpoint, serve
+from test_offsets import one_action_two_poses
 from test_refine import _body, scene
 
 from shared.learning.checkpoint import load_model, read_checkpoint, save_checkpoint
@@ -46,7 +47,7 @@ def test_the_lattice_pass_is_the_cell_value_dense_and_exact(ckpt: Path) -> None:
     assert evaluation_name(ev) == "dense"
     s = states(2)
     with torch.no_grad():
-        dense, crop, fine = ev.all_q(s), model.cell.all_q(s), model.fine_all_q(s)
+        dense, crop, fine = ev.all_q(s), model.cell.all_q(s), model.fine.all_q(s)
     torch.testing.assert_close(dense, crop, rtol=1e-5, atol=1e-6)
     assert (dense - fine).abs().max() > 1e-3  # two networks
     # Refinement and the executed pose read Q', not Q'_c.
@@ -86,21 +87,14 @@ def test_the_cell_learns_the_mean_of_its_cell_and_q_prime_each_pose(ckpt: Path) 
     each where it was executed, Q'_c the cell's mean at the lattice pose."""
     torch.manual_seed(0)
     model, _ = load_model(ckpt)
-    lat = model.lattice
-    img = np.repeat(scene(5)[None], 2, axis=0)
-    zero = np.zeros(2, np.float32)
-    third = lat.step / 3
-    off = np.array([[third, 0.0, 0.0], [-third, 0.0, 0.0]], np.float32)
-    index = np.array([12, 12], np.int64)
-    reward = np.array([1.0, 0.0], np.float32)
-    done = np.ones(2, np.float32)
     dqn = DQN(evaluator(model), DQNConfig(batch_size=2, lr=1e-3), torch.device("cpu"))
-    batch = Transitions(img, zero, None, index, reward, img, zero, None, done, off)
+    batch = one_action_two_poses(model.lattice.step)
     for _ in range(300):
         dqn.update(batch)
-    s = StateBatch(torch.from_numpy(img), torch.zeros(2), None)
+    s = StateBatch(torch.from_numpy(batch.image), torch.zeros(2), None)
+    index, off = torch.from_numpy(batch.action), torch.from_numpy(batch.offset)
     with torch.no_grad():
-        fine = dqn.online.taken_q(s, torch.from_numpy(index), torch.from_numpy(off))
+        fine = dqn.online.taken_q(s, index, off)
         cell = dqn.online.all_q(s)[0, 12]
     assert float(fine[0]) > 0.8 and float(fine[1]) < 0.2, fine
     assert float(cell) == pytest.approx(0.5, abs=0.15)

@@ -104,29 +104,37 @@ def test_q_at_a_moved_pose_is_q_of_the_crop_there(ckpt: Path) -> None:
         assert float(moved[b]) == pytest.approx(float(want[0]), rel=1e-5, abs=1e-6)
 
 
+def one_action_two_poses(step: float, offsets: np.ndarray | None = None) -> Transitions:
+    """Lattice action 12 executed a third of a ``step`` either side of its pose (or at
+    ``offsets``), on one scene, rewarded 1 and 0, both terminal."""
+    img = np.repeat(scene(5)[None], 2, axis=0)
+    zero = np.zeros(2, np.float32)
+    if offsets is None:
+        offsets = np.array([[step / 3, 0.0, 0.0], [-step / 3, 0.0, 0.0]], np.float32)
+    index = np.array([12, 12], np.int64)
+    reward = np.array([1.0, 0.0], np.float32)
+    done = np.ones(2, np.float32)
+    return Transitions(img, zero, None, index, reward, img, zero, None, done, offsets)
+
+
 def test_the_update_learns_q_where_the_action_was_executed(ckpt: Path) -> None:
     """One lattice action, two executed poses, two rewards: Q' tells them apart only
     because each row is cropped where it was executed (the control ignores offsets)."""
     model, _ = load_model(ckpt)
-    lat = model.lattice
-    img = np.repeat(scene(5)[None], 2, axis=0)
-    zero = np.zeros(2, np.float32)
-    step = lat.step
-    off = np.array([[step / 3, 0.0, 0.0], [-step / 3, 0.0, 0.0]], np.float32)
-    index = np.array([12, 12], np.int64)
-    reward = np.array([1.0, 0.0], np.float32)
-    done = np.ones(2, np.float32)
+    step = model.lattice.step
+    executed = one_action_two_poses(step)
+    off = executed.offset
 
     def trained(offsets: np.ndarray) -> tuple[float, float]:
         torch.manual_seed(0)
         m, _ = load_model(ckpt)
         dqn = DQN(m, DQNConfig(batch_size=2, lr=1e-3), torch.device("cpu"))
-        b = Transitions(img, zero, None, index, reward, img, zero, None, done, offsets)
+        b = one_action_two_poses(step, offsets)
         for _ in range(300):
             dqn.update(b)
-        s = StateBatch(torch.from_numpy(img), torch.zeros(2), None)
+        s = StateBatch(torch.from_numpy(b.image), torch.zeros(2), None)
         with torch.no_grad():
-            v = dqn.online.taken_q(s, torch.from_numpy(index), torch.from_numpy(off))
+            v = dqn.online.taken_q(s, torch.from_numpy(b.action), torch.from_numpy(off))
         return float(v[0]), float(v[1])
 
     good, bad = trained(off)

@@ -99,9 +99,9 @@ class LearnerCore:
         if off_lattice and cfg.algo != "deictic":
             raise ValueError(f"{', '.join(off_lattice)}: poses between the lattice's are deictic's")
         self.refine = RefineConfig.parse(cfg.refine)
+        """Greedy actions searched between lattice poses (training and validation)."""
         if cfg.cell_search and self.refine is None:
             raise ValueError("--cell-search ranks cells for a refinement: give --refine too")
-        """Greedy actions searched between lattice poses (training and validation)."""
         if cfg.dense:
             if cfg.algo != "deictic" or cfg.hierarchy_eta > 0:
                 raise ValueError("dense evaluation is for deictic Q' without the hierarchy")

@@ -521,10 +521,6 @@ class CellQ(nn.Module):
         """Q'_c of every lattice action (the fine Q''s masks)."""
         return self.search.all_q(states)
 
-    def fine_all_q(self, states: StateBatch) -> Tensor:
-        """Q' itself at every lattice pose (crop and batch)."""
-        return self.fine.all_q(states)
-
     def taken_q(self, states: StateBatch, actions: Tensor, offsets: Tensor | None = None) -> Tensor:
         return self.fine.taken_q(states, actions, offsets)
 
