@@ -157,8 +157,9 @@ def add_axis_options(p: argparse.ArgumentParser, who: str, default: str) -> None
     p.add_argument(
         "--objects",
         choices=OBJECT_SETS,
-        help=f"{who}: the split's own objects (nominal) or, unseen, objects from held-out "
-        f"generated families (docs/robustness.md); default {default}",
+        help=f"{who}: the split's own objects (nominal), a varied training family around "
+        f"them (varied; block-align) or, unseen, objects from held-out generated families "
+        f"(docs/robustness.md); default {default}",
     )
 
 
@@ -322,7 +323,7 @@ def train_config(a: argparse.Namespace) -> TrainConfig:
     }
     try:
         return resolve(a.task, a.algo, given, base, a.recipe)
-    except RecipeError as err:
+    except (RecipeError, ValueError) as err:  # a bad recipe, or settings that contradict
         raise UsageError(str(err)) from err
 
 

@@ -115,6 +115,26 @@ class EpisodeSummary:
     """Some step solved the task (:func:`is_success`)."""
     stopped: bool = False
     """An observer or the policy cut the episode short (:class:`StopEpisode`)."""
+    hits: int = 0
+    """Scored attempts that succeeded: its steps of the task's :func:`attempt_effector`
+    that were a success, or, for a task scored per episode, 1 if it was solved."""
+    attempts: int = 1
+    """Scored attempts: its steps of the task's attempt effector (stack-rect's places), or
+    1 for a task scored per episode."""
+    per_attempt: bool = False
+    """Its task scores attempts (:func:`attempt_effector`), not episodes."""
+
+    @property
+    def score(self) -> float:
+        """The episode's measure: hits per attempt (0 without an attempt)."""
+        return self.hits / self.attempts if self.attempts else 0.0
+
+
+def attempt_effector(env: object) -> str | None:
+    """The effector whose every step is one scored attempt of ``env``'s task
+    (``attempt_effector`` on the task: stack-rect's ``"place"``, the paper's stacking
+    attempts), or None for a task scored once per episode."""
+    return getattr(env, "attempt_effector", None)
 
 
 class StopEpisode(Exception):
@@ -165,6 +185,8 @@ def run_episode(
     for o in observers:
         o.first(obs)
     steps, total, solved = 0, 0.0, False
+    scored = attempt_effector(env)
+    hits = attempts = 0
     try:
         while max_steps is None or steps < max_steps:
             with sections("select"):
@@ -176,6 +198,9 @@ def run_episode(
             steps += 1
             total += result.reward
             solved = solved or is_success(result)
+            if decision.action.effector == scored:
+                attempts += 1
+                hits += is_success(result)
             policy.after(step)
             with sections("observers"):
                 for o in observers:
@@ -184,5 +209,9 @@ def run_episode(
                 break
             obs, state = result.observation, nxt
     except StopEpisode:
-        return EpisodeSummary(steps, total, solved, stopped=True)
-    return EpisodeSummary(steps, total, solved)
+        stopped = True
+    else:
+        stopped = False
+    if scored is None:
+        hits, attempts = int(solved), 1
+    return EpisodeSummary(steps, total, solved, stopped, hits, attempts, scored is not None)

@@ -95,6 +95,7 @@ def episode_message(
         epsilon=played.epsilon,
         episode_return=played.summary.reward,
         success=played.summary.success,
+        score=played.summary.score if played.summary.per_attempt else None,
         steps=played.summary.steps,
         demo=played.demo,
         source=played.source,

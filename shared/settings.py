@@ -149,12 +149,12 @@ class SettingSpec:
         if m.parse is not None:
             return m.parse(text)
         kind = _base(self.kind)
-        if kind is str or kind is Path:
-            return kind(text)
         if m.choices is not None:
             if text not in m.choices:
                 raise ValueError(f"expected one of {', '.join(m.choices)}, got {text!r}")
             return text
+        if kind is str or kind is Path:
+            return kind(text)
         cast: Callable[[str], Any] = int if kind is int else float
         what = _expected(cast, m.low, m.high)
         try:

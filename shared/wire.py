@@ -82,6 +82,10 @@ class TransitionsMeta(WireMeta):
     epsilon: float = Field(ge=0.0, le=1.0)
     episode_return: float
     success: bool
+    score: float | None = Field(default=None, ge=0.0, le=1.0)
+    """The episode's measure where its task scores attempts, not episodes: hits per
+    attempt (shared.episode.EpisodeSummary.score; stack-rect's stacks per place), which the
+    learner's curriculum counts; None: ``success`` is the measure."""
     steps: int = Field(ge=1)
     demo: int = Field(default=-1, ge=-1, le=MAX_DEMOS - 1)
     """Index of the oracle demonstration this episode is (a :class:`DemoRequest`'s), for

@@ -35,6 +35,16 @@ def test_advances_only_when_the_window_is_solved() -> None:
         Curriculum(4, 3, CurriculumConfig())
 
 
+def test_a_task_scored_per_attempt_advances_on_its_hits_per_attempt() -> None:
+    """stack-rect's episodes each made a stack, but at 3 stacks in 5 places the window's
+    measure is 0.6, not 1 (shared.episode.EpisodeSummary.score)."""
+    c = Curriculum(1, 2, CurriculumConfig(threshold=0.8, window=4))
+    assert all(c.record(i, 0.6) is None for i in range(1, 9))
+    assert c.record(9, 1.0) is None  # (3 * 0.6 + 1) / 4 = 0.7
+    switch = c.record(10, 1.0)
+    assert switch is not None and switch.window_success == pytest.approx(0.8)
+
+
 @pytest.mark.parametrize("algo", ["deictic", "dqn"])
 def test_stage_switch_moves_the_policy_to_the_next_lattice(tmp_path: Path, algo: str) -> None:
     cfg = quick_run(

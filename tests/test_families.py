@@ -208,6 +208,71 @@ def test_unseen_overrides_the_final_splits_own_family() -> None:
         assert not any(lo <= length / w <= hi for lo, hi in FINAL_RATIOS)
 
 
+# -- varied: the training family, clear of unseen and final ----------------------------
+
+
+def test_the_varied_family_misses_the_unseen_and_final_families() -> None:
+    # The final split's blocks differ from training's by their ratio (its sizes and heights
+    # include the training block's 25 mm): the varied family keeps to other ratios.
+    assert not overlap(fam.VARIED_ALIGN_RATIO, FINAL_RATIOS)
+    for ratios, shorts in fam.ALIGN_FAMILIES:
+        assert not overlap(fam.VARIED_ALIGN_RATIO, (ratios,))
+        assert not overlap((fam.VARIED_ALIGN_SHORT,), (shorts,))
+    assert not overlap(fam.VARIED_ALIGN_HEIGHT, fam.ALIGN_HEIGHT)
+    align = BlockAlignConfig()
+    assert inside(align.block[1] / align.block[0], fam.VARIED_ALIGN_RATIO)  # about training's
+    assert not overlap(fam.VARIED_CUBOID_ALONG, fam.CUBOID_ALONG)
+    assert not overlap(fam.VARIED_CUBOID_ASPECT, fam.CUBOID_ASPECT)
+    assert not overlap(fam.VARIED_CUBOID_HEIGHT, fam.CUBOID_HEIGHT)
+    cube = 0.04  # the cube tasks' training cube
+    assert inside(cube, fam.VARIED_CUBOID_ALONG) and inside(cube, fam.VARIED_CUBOID_HEIGHT)
+
+
+def test_varied_draws_lie_in_their_family_and_stay_apart_from_final() -> None:
+    blocks = layout("block-align", objects="varied")
+    disks = layout("block-align", stage=1, objects="varied")
+    cubes = layout("stack-4", objects="varied")
+    ratios = []
+    for rng in rngs():
+        for x, y, h in draws(cubes, rng):
+            assert inside(x, fam.VARIED_CUBOID_ALONG) and inside(h, fam.VARIED_CUBOID_HEIGHT)
+            assert inside(y / x, fam.VARIED_CUBOID_ASPECT)
+        ((w, length, h),) = draws(blocks, rng)
+        ratios.append(length / w)
+        assert inside(length / w, fam.VARIED_ALIGN_RATIO) and inside(h, fam.VARIED_ALIGN_HEIGHT)
+        assert fam.VARIED_ALIGN_SHORT[0] <= w <= fam.VARIED_ALIGN_SHORT[1]
+        assert length <= fam.VARIED_ALIGN_LONGEST + 1e-12
+        assert draws(disks, rng) == [
+            (BlockAlignConfig().disk_radius, BlockAlignConfig().disk_height)
+        ]
+    assert max(ratios) - min(ratios) > 0.4  # the family does vary
+    from shared.code_hash import code_hash
+
+    final = layout("block-align", split="final", release_key=code_hash(), objects="varied")
+    for rng in rngs(50):  # the final split keeps its own blocks under "varied"
+        ((w, length, _),) = draws(final, rng)
+        assert any(lo <= length / w <= hi for lo, hi in FINAL_RATIOS)
+
+
+@pytest.mark.parametrize("name", ["cube-in-mug", "peg-in-hole", "stack-rect"])
+def test_tasks_without_a_varied_family_refuse_it(name: str) -> None:
+    assert name not in fam.VARIED_TASKS
+    with pytest.raises((ValueError, TaskConfigError), match="no varied object family"):
+        make_task(name, physics=False, objects="varied")
+
+
+@pytest.mark.parametrize("name", ["block-align", "cubes-in-row", "stack-4"])
+def test_the_oracle_solves_varied_objects(name: str) -> None:
+    task = make_task(name, objects="varied", off_lattice=True)
+    try:
+        res = rollout(
+            OraclePolicy(task), task, HistoryTracker(2, task.crop_size), 10, 0, "validation"
+        )
+        assert res.success_rate >= 0.9
+    finally:
+        task.close()
+
+
 # -- jitter: within +-s, the grasped face within the jaws ----------------------------
 
 

@@ -10,7 +10,7 @@ import pytest
 from conftest import quick_run
 
 from cli.main import build_parser
-from cli.options import train_config
+from cli.options import UsageError, train_config
 from shared.learning.checkpoint import read_checkpoint
 from shared.tasks.sim_task import SimTask
 from workers.randomization import Randomization
@@ -22,6 +22,25 @@ def test_the_axes_become_task_options_and_the_defaults_none() -> None:
     assert Randomization().task_options() == {}
     dr = Randomization(distractors=2, size_jitter=0.15)
     assert dr.task_options() == {"distractors": 2, "size_jitter": 0.15}
+    assert Randomization(objects="varied").task_options() == {"objects": "varied"}
+
+
+NO_JITTER = ["--dr-size-jitter", "0"]
+
+
+def test_varied_objects_refuse_size_jitter_on_top() -> None:
+    with pytest.raises(ValueError, match="already varies the sizes"):
+        Randomization(objects="varied", size_jitter=0.1)
+    parser = build_parser()
+    a = parser.parse_args(["train", "--task", "block-align", "--dr-objects", "varied"])
+    assert train_config(a).randomize == Randomization(objects="varied")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train", "--task", "block-align", "--dr-objects", "unseen"])
+    a = parser.parse_args(["train", "--task", "stack-4", "--dr-objects", "varied"])
+    with pytest.raises(UsageError, match="already varies the sizes"):  # its recipe jitters
+        train_config(a)
+    a = parser.parse_args(["train", "--task", "stack-4", "--dr-objects", "varied"] + NO_JITTER)
+    assert train_config(a).randomize == Randomization(distractors=2, objects="varied")
 
 
 def test_a_recipe_setting_or_flag_turns_an_axis_on_with_its_source() -> None:

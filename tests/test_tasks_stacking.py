@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from shared.abstraction import HistoryTracker
+from shared.episode import Decision, run_episode
 from shared.learning.action_selection import OraclePolicy
 from shared.sim.scene import WorkspaceConfig
 from shared.tasks import cubes_in_row, stack_cubes, stack_rect
@@ -82,6 +83,47 @@ def test_stack_rect_oracle_stacks_with_every_pick_place(make: Callable[..., SimT
         assert res.truncated
         assert rewards == [0.0, 1.0] * 5 and successes == [r > 0 for r in rewards]
         assert len(task.objects) == 3  # five tops were taken away
+
+
+class EveryOtherPlaceAside:
+    """The oracle, but every second place goes to the table's far corner: no stack."""
+
+    def __init__(self, task: SimTask) -> None:
+        self.task, self.places = task, 0
+
+    def begin(self, observation: object) -> None:
+        self.places = 0
+
+    def select(self, observation: object, state: object) -> Decision:
+        a = self.task.oracle()
+        if a.effector == "place":
+            self.places += 1
+            if self.places % 2 == 0:
+                a = a._replace(x=0.17, y=0.17)
+        return Decision(a)
+
+    def after(self, step: object) -> None:
+        return None
+
+
+def test_stack_rect_is_scored_per_stacking_attempt(make: Callable[..., SimTask]) -> None:
+    """Validation, early stop and curriculum count stacks per place on stack-rect: an
+    episode that made any stack is not a success of 1 (issue 31.3)."""
+    task = make("stack-rect")
+    summary = run_episode(
+        task, EveryOtherPlaceAside(task), HistoryTracker(1, task.crop_size), seed=3
+    )
+    assert summary.per_attempt and summary.success
+    assert summary.attempts == 5 and summary.hits == summary.reward < 5  # one +1 a stack
+    assert summary.score == summary.hits / 5
+    res = rollout(EveryOtherPlaceAside(task), task, HistoryTracker(1, task.crop_size), 3, seed=3)
+    hits = [r.hits for r in res.records]
+    assert [r.attempts for r in res.records] == [5, 5, 5] and all(0 < h < 5 for h in hits)
+    assert res.success_rate == sum(hits) / 15  # pooled over the places of all episodes
+    assert all(r.success for r in res.records)  # "made a stack" would say 1.0
+    cubes = make("stack-3")  # scored per episode: one attempt, solved or not
+    summary = run_episode(cubes, OraclePolicy(cubes), HistoryTracker(1, cubes.crop_size), seed=1)
+    assert not summary.per_attempt and (summary.hits, summary.attempts) == (1, 1)
 
 
 # -- reward rules -----------------------------------------------------------------------

@@ -340,12 +340,14 @@ class LearnerCore:
         maps = self.cfg.dqn.replay_maps
         return ReplayBuffer(capacity, self.spec.heightmap.shape, held, maps)
 
-    def add_episode(self, success: bool, watched: bool) -> StageSwitch | None:
-        """A training episode ended (its transitions are in); the stage switch it made."""
+    def add_episode(self, score: float, watched: bool) -> StageSwitch | None:
+        """A training episode ended (its transitions are in) with ``score``, its measure
+        (1/0 for solved or not; hits per attempt where its task scores attempts,
+        shared.episode.EpisodeSummary.score); the stage switch it made."""
         self.episodes += 1
         if self.curriculum is None or not watched:
             return None
-        switch = self.curriculum.record(self.episodes, success)
+        switch = self.curriculum.record(self.episodes, score)
         if switch is not None:
             self.advance(switch.to_stage)
         return switch

@@ -3,7 +3,9 @@
 It watches the success of training episodes; when the success rate over the
 last ``window`` watched episodes of the current stage reaches ``threshold``
 (after at least ``window`` of them there), it moves to the next stage and logs
-the switch. The stage table itself is the task's (block-align: Table 1).
+the switch. The stage table itself is the task's (block-align: Table 1). A task
+scored per attempt (stack-rect: stacks per place, shared.episode.attempt_effector)
+counts each episode's hits per attempt instead of whether it was solved.
 
 By default it watches every ``greedy_every``-th training episode, which the
 trainer plays greedily (epsilon 0; stored and learned from like the others).
@@ -127,9 +129,10 @@ class Curriculum:
         self._recent = deque((float(x) for x in state["recent"]), maxlen=self.cfg.window)
         self.switches = [StageSwitch(**s) for s in state["switches"]]
 
-    def record(self, episode: int, success: bool) -> StageSwitch | None:
-        """Log one finished training episode; returns the switch if the stage changes."""
-        self._recent.append(float(success))
+    def record(self, episode: int, score: float) -> StageSwitch | None:
+        """Log one finished training episode's measure (1/0, or hits per attempt for a task
+        scored per attempt); returns the switch if the stage changes."""
+        self._recent.append(float(score))
         if self.stage >= self.last or len(self._recent) < self.cfg.window:
             return None
         rate = sum(self._recent) / len(self._recent)

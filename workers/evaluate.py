@@ -32,6 +32,10 @@ class EpisodeRecord:
     """The task's digest of its start scene ('' for tasks without one)."""
     success: bool
     steps: int
+    hits: int = 0
+    """Its scored attempts that succeeded (shared.episode.EpisodeSummary.hits)."""
+    attempts: int = 1
+    """Its scored attempts: 1, or a task's per-attempt count (stack-rect's places)."""
 
 
 @dataclass(frozen=True)
@@ -39,6 +43,8 @@ class EvalResult:
     """Greedy performance over a set of episodes."""
 
     success_rate: float
+    """Solved episodes per episode; for a task scored per attempt (stack-rect), succeeded
+    attempts per attempt over all the episodes (shared.episode.attempt_effector)."""
     mean_steps: float
     """Mean episode length over all episodes, successful or not."""
     episodes: int
@@ -89,8 +95,13 @@ def rollout(
         else:
             reset = seed if ep == 0 else None
         summary = run_episode(task, policy, tracker, (scene, *observers), seed=reset)
-        records.append(EpisodeRecord(reset, scene.hash, summary.success, summary.steps))
-    wins = sum(r.success for r in records)
-    low, high = wilson_interval(wins, episodes)
+        records.append(
+            EpisodeRecord(
+                reset, scene.hash, summary.success, summary.steps, summary.hits, summary.attempts
+            )
+        )
+    wins, tries = sum(r.hits for r in records), sum(r.attempts for r in records)
+    low, high = wilson_interval(wins, tries) if tries else (0.0, 1.0)
     steps = sum(r.steps for r in records)
-    return EvalResult(wins / episodes, steps / episodes, episodes, low, high, tuple(records))
+    rate = wins / tries if tries else 0.0
+    return EvalResult(rate, steps / episodes, episodes, low, high, tuple(records))

@@ -321,7 +321,8 @@ class Learner:
                 "stage": "" if m.stage is None else m.stage,
             }
         )
-        switch = core.add_episode(m.success, core.watch.counts(m.epsilon))
+        score = float(m.success) if m.score is None else m.score
+        switch = core.add_episode(score, core.watch.counts(m.epsilon))
         if switch is not None:
             tqdm.write(
                 f"stage {switch.from_stage} -> {switch.to_stage} after episode "

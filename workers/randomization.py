@@ -6,8 +6,9 @@ checkpoint all open the task with these options on top of the stage's
 (``LearnerCore.scene_options``), while the checkpoint declares the task without
 them, so evaluation and serving meet the nominal task unless told otherwise.
 
-It randomises only over the training objects (their sizes) and clutter; the
-held-out families of ``objects="unseen"`` and of the final split stay unseen.
+It randomises only over the training objects (their sizes, or the varied training
+family of ``shared.tasks.families``) and clutter; the held-out families of
+``objects="unseen"`` and of the final split stay unseen.
 Off by default: a recipe turns an axis on (``randomize.*``), with its source.
 """
 
@@ -35,6 +36,16 @@ class Randomization:
     size_jitter: float = setting(0.0, flag="--dr-size-jitter", low=0.0, high=MAX_SIZE_JITTER)
     """Every training object's size times a factor uniform in [1 - s, 1 + s]
     (``SimTaskConfig.size_jitter``), at most :data:`MAX_SIZE_JITTER`."""
+    objects: str = setting("nominal", flag="--dr-objects", choices=("nominal", "varied"))
+    """The training objects: the task's own, or its varied training family
+    (``SimTaskConfig.objects="varied"``; ``shared.tasks.families.VARIED_TASKS``)."""
+
+    def __post_init__(self) -> None:
+        if self.objects == "varied" and self.size_jitter:
+            raise ValueError(
+                "randomize.objects = 'varied' already varies the sizes: size jitter on top "
+                "would reach the unseen families' (docs/robustness.md)"
+            )
 
     def task_options(self) -> dict[str, Any]:
         """The task options of the axes turned on (none for the defaults)."""
@@ -43,4 +54,6 @@ class Randomization:
             out["distractors"] = self.distractors
         if self.size_jitter:
             out["size_jitter"] = self.size_jitter
+        if self.objects != "nominal":
+            out["objects"] = self.objects
         return out

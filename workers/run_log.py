@@ -37,8 +37,11 @@ from workers.run_state import RunState, has_run_state, load_run_state
 
 METRICS_FIELDS = ("episode", "reward", "success", "epsilon", "loss", "steps", "stage")
 EVAL_FIELDS = ("episode", "stage", "greedy_success", "mean_steps", "env_steps", "updates", "wall_s")
-EVAL_EPISODE_FIELDS = ("episode", "stage", "seed", "scene_hash", "success", "steps")
-"""eval_episodes.csv: every evaluation episode, for audits (which scenes, which result)."""
+EVAL_EPISODE_FIELDS = (
+    "episode", "stage", "seed", "scene_hash", "success", "steps", "hits", "attempts",
+)  # fmt: skip
+"""eval_episodes.csv: every evaluation episode, for audits (which scenes, which result;
+``hits``/``attempts``: its scored attempts, shared.episode.EpisodeSummary)."""
 STAGE_FIELDS = ("episode", "from_stage", "to_stage", "window_success")
 BEST_FILE = "best.safetensors"
 """The model of the best validation evaluation (:meth:`RunLog.evaluate`)."""

@@ -148,7 +148,7 @@ def train(cfg: TrainConfig) -> TrainResult:
                 )
                 if cfg.eval_every and (ep + 1) % cfg.eval_every == 0:
                     last_eval = log.evaluate(core, ep + 1)
-                switch = core.add_episode(solved, watched)
+                switch = core.add_episode(played.score, watched)
                 if switch is not None:
                     bar.write(
                         f"stage {switch.from_stage} -> {switch.to_stage} after episode "

@@ -45,6 +45,7 @@ from shared.tasks.families import (
     size_factor,
     unseen_align_block,
     unseen_disk,
+    varied_align_block,
     widest_grasp,
 )
 from shared.tasks.sim_task import SimTask, SimTaskConfig
@@ -164,7 +165,9 @@ class BlockAlign(SimTask):
     def draw_objects(self, rng: np.random.Generator) -> None:
         """Set this episode's :attr:`block` and :attr:`disk` (shared.tasks.families):
         ``objects="unseen"`` draws them from the unseen family whatever the split,
-        overriding the final split's :func:`final_block`; ``size_jitter`` scales both of
+        overriding the final split's :func:`final_block`; ``objects="varied"`` the varied
+        training family's blocks (disks stay the config's), except on split final, whose
+        blocks are its own; ``size_jitter`` scales both of
         the episode's objects by one factor (the alignment rule measures them as equal),
         the grasped side within the jaws' reach. Nominal draws only what it drew before."""
         c = self.bcfg
@@ -176,6 +179,8 @@ class BlockAlign(SimTask):
                 self.block = unseen_align_block(own)
         elif self.cfg.split == "final" and not self.disks:
             self.block = final_block(rng)
+        elif c.objects == "varied" and not self.disks:
+            self.block, self.disk = varied_align_block(own), (c.disk_radius, c.disk_height)
         else:
             self.block, self.disk = c.block, (c.disk_radius, c.disk_height)
         if c.size_jitter > 0:

@@ -27,7 +27,7 @@ choosing the plan with the fewest moves. A scene with no such plan is
 infeasible; reset records it in ``self.feasible`` (none occur at the default
 sizes: some anchor always has room on one side).
 
-Under ``objects="unseen"`` or ``size_jitter`` (shared.tasks.families,
+Under ``objects="unseen"``, ``"varied"`` or ``size_jitter`` (shared.tasks.families,
 docs/robustness.md) the cubes are cuboids of differing sizes: s above is then
 each neighbouring pair's mean side along the row, and the oracle's slots are
 their mean side + 8 mm apart, clear of each other's and any distractor's
@@ -49,7 +49,14 @@ from numpy.typing import NDArray
 
 from shared.lattice import Action
 from shared.tasks.curriculum import Stage, load_stages
-from shared.tasks.families import Box, jitter_box, object_stream, unseen_cuboid, widest_grasp
+from shared.tasks.families import (
+    Box,
+    jitter_box,
+    object_stream,
+    unseen_cuboid,
+    varied_cuboid,
+    widest_grasp,
+)
 from shared.tasks.sim_task import SimTask, SimTaskConfig
 
 STAGES: tuple[Stage, ...] = load_stages("cubes")
@@ -98,7 +105,8 @@ class CubeTask(SimTask):
         self.feasible = True
         self.sizes: dict[int, Box] = {}
         """Body id -> (side along x, side along y, height) of each cube this episode: the
-        config's cube, or a cuboid of the unseen family, times the size jitter."""
+        config's cube, or a cuboid of the varied or the unseen family, times the size
+        jitter."""
 
     def draw_sizes(self, rng: np.random.Generator) -> list[Box]:
         """This episode's cube sizes (``objects`` and ``size_jitter``: shared.tasks.families);
@@ -108,7 +116,12 @@ class CubeTask(SimTask):
         own = object_stream(rng, c.objects, c.size_jitter)
         sizes: list[Box] = []
         for _ in range(c.n_cubes):
-            box = unseen_cuboid(own) if c.objects == "unseen" else (c.cube,) * 3
+            if c.objects == "unseen":
+                box = unseen_cuboid(own)
+            elif c.objects == "varied":
+                box = varied_cuboid(own)
+            else:
+                box = (c.cube,) * 3
             sizes.append(jitter_box(own, box, c.size_jitter, widest, box[0]))
         return sizes
 

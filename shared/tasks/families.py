@@ -1,7 +1,8 @@
-"""Held-out object families and size jitter: the "unseen objects" and "size ±s" axes.
+"""Object families and size jitter: the "unseen objects" and "size ±s" axes, and the
+varied training family.
 
 Two robustness axes of issue 27 (docs/robustness.md, "Unseen objects" and "Size
-jitter"):
+jitter"), and one thing training may randomise over ("Varied objects"):
 
 - ``SimTaskConfig.objects == "unseen"``: each episode's task objects are drawn from
   a generated family whose parameters no split uses (not train, test, or final).
@@ -9,6 +10,10 @@ jitter"):
   final split's family, so "unseen" and "final" stay different conditions. A
   family is a union of intervals; :func:`draw` picks an interval uniformly, then
   a value uniformly inside it.
+- ``SimTaskConfig.objects == "varied"``: a training family around the task's
+  training object, for domain randomisation; each range misses the unseen family's
+  and the final split's, so a policy trained on it has still seen neither. Only the
+  tasks that define one take it (:data:`VARIED_TASKS`).
 - ``SimTaskConfig.size_jitter == s``: each object's size is multiplied by a factor
   drawn uniformly from [1 - s, 1 + s] (:func:`size_factor`), applied on top of
   whichever objects the episode drew, and clamped so that the face the jaws close
@@ -34,9 +39,12 @@ Ranges = tuple[tuple[float, float], ...]
 """A family's parameter: a union of closed intervals."""
 T = TypeVar("T")
 
-OBJECT_SETS = ("nominal", "unseen")
-"""``SimTaskConfig.objects``: the split's own objects, or the held-out families below
-(defined here, where the command line reads them without importing pybullet)."""
+OBJECT_SETS = ("nominal", "varied", "unseen")
+"""``SimTaskConfig.objects``: the split's own objects, the varied training family, or
+the held-out families below (defined here, where the command line reads them without
+importing pybullet)."""
+VARIED_TASKS = ("block-align", "cubes-in-row", "stack-3", "stack-4")
+"""The tasks with a varied training family; the others refuse ``objects="varied"``."""
 SIZE_JITTER_LIMIT = 0.5
 """``SimTaskConfig.size_jitter`` lies in [0, this): a factor stays above 1/2."""
 
@@ -53,6 +61,13 @@ CUBOID_HEIGHT: Ranges = ((0.028, 0.035), (0.045, 0.05))
 CUBOID_TALL_FOOT = 0.03
 """Only a cuboid whose narrower side is at least this may take the taller heights: a
 slender tall one, dropped on a tower, tips off it."""
+VARIED_CUBOID_ALONG: Ranges = ((0.035, 0.045),)
+"""The varied cube family's side along the jaw axis: about the training 40 mm, between
+the unseen 26-34 and 46-54 mm."""
+VARIED_CUBOID_ASPECT: Ranges = ((0.87, 1.15),)
+"""Its side across over the side along: about a cube's 1, inside the unseen 0.85-1.2 gap."""
+VARIED_CUBOID_HEIGHT: Ranges = ((0.036, 0.044),)
+"""Its height: about the training 40 mm, between the unseen 28-35 and 45-50 mm."""
 
 # -- stack-rect: training blocks have short sides 25-30 mm, long/short 1, 2, 3 or 4,
 # heights 25-30 mm --
@@ -104,6 +119,15 @@ squat blocks broader than any final block, or slender ones thinner than any."""
 ALIGN_HEIGHT: Ranges = ((0.014, 0.018), (0.037, 0.042))
 DISK_RADIUS: Ranges = ((0.014, 0.017), (0.024, 0.028))
 DISK_HEIGHT: Ranges = ((0.015, 0.02), (0.032, 0.038))
+VARIED_ALIGN_RATIO: Ranges = ((1.75, 2.35),)
+"""The varied block-align family's long over short side: about the training block's 2.0,
+clear of the final split's 1.3-1.7 and 2.4-3.0 and the unseen 1.1-1.25 and 3.2-3.8."""
+VARIED_ALIGN_SHORT = (0.02, 0.04)
+"""Its short side, before the long-side cap (the unseen family's are 15-19 and 41-48 mm)."""
+VARIED_ALIGN_LONGEST = 0.08
+"""Its longest long side: the final split's cap, inside the 12 cm patch."""
+VARIED_ALIGN_HEIGHT: Ranges = ((0.02, 0.035),)
+"""Its height (the unseen family's are 14-18 and 37-42 mm)."""
 
 
 def object_stream(rng: np.random.Generator, objects: str, jitter: float) -> np.random.Generator:
@@ -150,6 +174,12 @@ def unseen_cuboid(rng: np.random.Generator) -> Box:
     across = along * draw(rng, CUBOID_ASPECT)
     heights = CUBOID_HEIGHT if min(along, across) >= CUBOID_TALL_FOOT else CUBOID_HEIGHT[:1]
     return (along, across, draw(rng, heights))
+
+
+def varied_cuboid(rng: np.random.Generator) -> Box:
+    """A cuboid of the varied cube family (along the jaws, across, height), drawn apart."""
+    along = draw(rng, VARIED_CUBOID_ALONG)
+    return (along, along * draw(rng, VARIED_CUBOID_ASPECT), draw(rng, VARIED_CUBOID_HEIGHT))
 
 
 def unseen_rect_block(rng: np.random.Generator) -> Box:
@@ -224,6 +254,15 @@ def unseen_align_block(rng: np.random.Generator) -> Box:
     ratio, short = ALIGN_FAMILIES[int(rng.integers(len(ALIGN_FAMILIES)))]
     w = float(rng.uniform(*short))
     return (w, w * float(rng.uniform(*ratio)), draw(rng, ALIGN_HEIGHT))
+
+
+def varied_align_block(rng: np.random.Generator) -> Box:
+    """A block of the varied block-align family (short side, long side, height), both blocks
+    of an episode alike: any size in the ranges above, at ratios about the training one."""
+    ratio = draw(rng, VARIED_ALIGN_RATIO)
+    hi = min(VARIED_ALIGN_SHORT[1], VARIED_ALIGN_LONGEST / ratio)
+    short = float(rng.uniform(VARIED_ALIGN_SHORT[0], hi))
+    return (short, short * ratio, draw(rng, VARIED_ALIGN_HEIGHT))
 
 
 def unseen_disk(rng: np.random.Generator) -> tuple[float, float]:

@@ -41,7 +41,7 @@ from shared.sim.sensor import (
 from shared.sim.ur5 import UR5Twin
 from shared.tasks.base import SPLITS, Observation, StepResult, check_finite_action
 from shared.tasks.curriculum import Stage
-from shared.tasks.families import OBJECT_SETS, SIZE_JITTER_LIMIT
+from shared.tasks.families import OBJECT_SETS, SIZE_JITTER_LIMIT, VARIED_TASKS
 
 OBSERVATIONS = ("fast", "stitched")
 ON_TABLE = 0.005
@@ -101,9 +101,10 @@ class SimTaskConfig:
     of shapes and sizes that the gripper can grasp, carry, push and knock over
     (robustness axis, docs/robustness.md)."""
     objects: str = "nominal"
-    """'nominal' (the split's own objects) or 'unseen': each episode's objects drawn from
-    generated families with held-out parameters that no split trains on (robustness axis,
-    docs/robustness.md)."""
+    """'nominal' (the split's own objects), 'varied' (a training family around them, for
+    domain randomisation; the tasks of ``families.VARIED_TASKS``) or 'unseen': each
+    episode's objects drawn from generated families with held-out parameters that no split
+    trains on (robustness axis, docs/robustness.md)."""
     size_jitter: float = 0.0
     """Every object's size multiplied per episode by a factor drawn uniformly from
     [1 - size_jitter, 1 + size_jitter], within the gripper's reach (robustness axis;
@@ -222,6 +223,9 @@ class SimTask:
         return staged
 
     def __init__(self, cfg: SimTaskConfig) -> None:
+        if cfg.objects == "varied" and self.name not in VARIED_TASKS:
+            with_one = ", ".join(VARIED_TASKS)
+            raise ValueError(f"{self.name} has no varied object family; tasks with one: {with_one}")
         if cfg.pixel_size:
             cfg = replace(cfg, workspace=replace(cfg.workspace, pixel_size=cfg.pixel_size))
         self.cfg = cfg

@@ -86,6 +86,9 @@ class StackRect(SimTask):
     """Rectangular blocks to be stacked in pairs, the top one taken away each time."""
 
     name = "stack-rect"
+    attempt_effector = "place"
+    """Scored per stacking attempt, as the paper scores it (shared.episode.attempt_effector):
+    validation, early stop and curriculum count stacks per place, not episodes."""
     stages = STAGES
 
     def __init__(self, cfg: StackRectConfig | None = None) -> None:
