@@ -126,7 +126,10 @@ class EpisodeSummary:
 
     @property
     def score(self) -> float:
-        """The episode's measure: hits per attempt (0 without an attempt)."""
+        """The episode's measure: hits per attempt (0 without an attempt) where its task
+        scores attempts; else 1.0 or 0.0, solved or not."""
+        if not self.per_attempt:
+            return float(self.success)
         return self.hits / self.attempts if self.attempts else 0.0
 
 

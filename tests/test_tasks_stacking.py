@@ -124,6 +124,7 @@ def test_stack_rect_is_scored_per_stacking_attempt(make: Callable[..., SimTask])
     cubes = make("stack-3")  # scored per episode: one attempt, solved or not
     summary = run_episode(cubes, OraclePolicy(cubes), HistoryTracker(1, cubes.crop_size), seed=1)
     assert not summary.per_attempt and (summary.hits, summary.attempts) == (1, 1)
+    assert summary.score == 1.0
 
 
 # -- reward rules -----------------------------------------------------------------------
