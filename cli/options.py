@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 from shared.sim.sensor import SENSORS
 from shared.tasks import TASKS
-from shared.tasks.families import OBJECT_SETS, SIZE_JITTER_LIMIT
+from shared.tasks.families import OBJECT_SETS, SIZE_JITTER_LIMIT, VARIED_TASKS
 
 if TYPE_CHECKING:
     from workers.config import TrainConfig
@@ -158,8 +158,8 @@ def add_axis_options(p: argparse.ArgumentParser, who: str, default: str) -> None
         "--objects",
         choices=OBJECT_SETS,
         help=f"{who}: the split's own objects (nominal), a varied training family around "
-        f"them (varied; block-align) or, unseen, objects from held-out generated families "
-        f"(docs/robustness.md); default {default}",
+        f"them (varied; {', '.join(VARIED_TASKS)}) or, unseen, objects from held-out "
+        f"generated families (docs/robustness.md); default {default}",
     )
 
 

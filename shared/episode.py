@@ -190,6 +190,7 @@ def run_episode(
     steps, total, solved = 0, 0.0, False
     scored = attempt_effector(env)
     hits = attempts = 0
+    stopped = False
     try:
         while max_steps is None or steps < max_steps:
             with sections("select"):
@@ -213,8 +214,6 @@ def run_episode(
             obs, state = result.observation, nxt
     except StopEpisode:
         stopped = True
-    else:
-        stopped = False
     if scored is None:
         hits, attempts = int(solved), 1
     return EpisodeSummary(steps, total, solved, stopped, hits, attempts, scored is not None)

@@ -101,7 +101,7 @@ def rollout(
             )
         )
     wins, tries = sum(r.hits for r in records), sum(r.attempts for r in records)
-    low, high = wilson_interval(wins, tries) if tries else (0.0, 1.0)
+    low, high = wilson_interval(wins, tries)
     steps = sum(r.steps for r in records)
     rate = wins / tries if tries else 0.0
     return EvalResult(rate, steps / episodes, episodes, low, high, tuple(records))

@@ -172,17 +172,18 @@ class BlockAlign(SimTask):
         the grasped side within the jaws' reach. Nominal draws only what it drew before."""
         c = self.bcfg
         own = object_stream(rng, c.objects, c.size_jitter)
+        self.block, self.disk = c.block, (c.disk_radius, c.disk_height)
         if c.objects == "unseen":
             if self.disks:
                 self.disk = unseen_disk(own)
             else:
                 self.block = unseen_align_block(own)
-        elif self.cfg.split == "final" and not self.disks:
+        elif self.disks:
+            pass  # the disk stages: the config's disk, whatever the split
+        elif self.cfg.split == "final":
             self.block = final_block(rng)
-        elif c.objects == "varied" and not self.disks:
-            self.block, self.disk = varied_align_block(own), (c.disk_radius, c.disk_height)
-        else:
-            self.block, self.disk = c.block, (c.disk_radius, c.disk_height)
+        elif c.objects == "varied":
+            self.block = varied_align_block(own)
         if c.size_jitter > 0:
             widest = widest_grasp(c.gripper.jaws.stroke)
             if self.disks:
