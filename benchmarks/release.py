@@ -29,6 +29,14 @@ One command makes every figure of a release, in parts if need be:
     python benchmarks/release.py --tasks stack-3 --seeds 0 1 2 --episodes 200
     python benchmarks/release.py --smoke --out /tmp/release-smoke   # minutes, tiny budget
 
+``--kept`` prints, one per line, the files of the release folder to commit between
+parts (a release outlives a session, and the session's disk): the manifest and
+report, every run's summaries and checkpoints, each result's CSVs, and the resume
+state (``state.safetensors``, ``state_replay.npz``) of the trainings still unfinished,
+never a finished run's replay or a per-step picture. ``git add -f $(python
+benchmarks/release.py --out OUT --kept)``; the folder stays in
+``tests/test_repository.py``'s ``UNFINISHED_RUNS`` until the release ends.
+
 ``--ship`` writes each task's chosen seed (best on validation) to
 ``shared/shipped_policies`` with a card that names the release figure, and
 publishes the manifest and the report to ``docs/results/release/`` (the
@@ -480,6 +488,28 @@ def report(out: Path, doc: Mapping[str, Any], draws: int) -> dict[str, object]:
     return headline
 
 
+# -- between parts -------------------------------------------------------------------
+
+RESUME_FILES = ("state.safetensors", "state_replay.npz")
+"""A training's resume state (workers.run_state): kept only while the training is unfinished."""
+KEPT_SUFFIXES = (".json", ".csv", ".md", ".png", ".log", ".safetensors")
+
+
+def kept_paths(out: Path) -> list[Path]:
+    """The files of release folder ``out`` that a later part needs or the report reads
+    (module docstring, ``--kept``), in sorted order."""
+    kept = []
+    for p in sorted(out.rglob("*")):
+        if not p.is_file() or "heightmaps" in p.relative_to(out).parts or p.suffix == ".tmp":
+            continue
+        if p.name in RESUME_FILES:
+            if not (p.parent / "train.json").exists():  # the training goes on
+                kept.append(p)
+        elif p.suffix in KEPT_SUFFIXES:
+            kept.append(p)
+    return kept
+
+
 # -- shipping ------------------------------------------------------------------------
 
 
@@ -608,10 +638,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--ship", action="store_true", help="ship each task's chosen seed with its card"
     )
+    ap.add_argument(
+        "--kept", action="store_true", help="print the files to commit between parts, and stop"
+    )
     a = ap.parse_args(argv)
     part = part_of(a, MIN_EPISODES, "release")
     if part is None:
         return 2
+    if a.kept:
+        print("\n".join(str(p) for p in kept_paths(part.out)))
+        return 0
     if a.ship and a.smoke:
         print("release: a smoke run ships nothing", file=sys.stderr)
         return 2

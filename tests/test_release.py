@@ -269,3 +269,33 @@ def test_a_shipped_release_card_binds_and_a_disagreeing_manifest_is_caught(
     results["block-align/seed1/off_lattice"]["code_hash"] = "e" * 64  # re-measured elsewhere
     manifest.write_text(json.dumps(doc))
     assert any("code hash differs" in p for p in card_problems(shipped, root=tmp_path))
+
+
+def test_between_parts_only_an_unfinished_trainings_resume_state_is_kept(tmp_path: Path) -> None:
+    out = tmp_path / "release"
+    files = {
+        "manifest.json": "{}",
+        "runs/t/seed0/train.json": "{}",  # finished: its replay goes
+        "runs/t/seed0/state.safetensors": "x",
+        "runs/t/seed0/state_replay.npz": "x",
+        "runs/t/seed0/best.safetensors": "x",
+        "runs/t/seed0/metrics.csv": "a\n",
+        "runs/t/seed0/final_off_lattice/episodes.csv": "a\n",
+        "runs/t/seed0/final_off_lattice/heightmaps/episode000_step00.png": "x",
+        "runs/t/seed1/state.safetensors": "x",  # unfinished: its state stays
+        "runs/t/seed1/state_replay.npz": "x",
+        "runs/t/seed1/best.safetensors.tmp": "x",
+    }
+    for rel, text in files.items():
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        (out / rel).write_text(text)
+    kept = {p.relative_to(out).as_posix() for p in release.kept_paths(out)}
+    assert kept == {
+        "manifest.json",
+        "runs/t/seed0/train.json",
+        "runs/t/seed0/best.safetensors",
+        "runs/t/seed0/metrics.csv",
+        "runs/t/seed0/final_off_lattice/episodes.csv",
+        "runs/t/seed1/state.safetensors",
+        "runs/t/seed1/state_replay.npz",
+    }
