@@ -31,7 +31,8 @@ One command makes every figure of a release, in parts if need be:
 
 ``--kept`` prints, one per line, the files of the release folder to commit between
 parts (a release outlives a session, and the session's disk): the manifest and
-report, every run's summaries and checkpoints, each result's CSVs, and the resume
+report, every run's summaries and chosen checkpoint (``best.safetensors``; the last
+one, ``checkpoint.safetensors``, is left), each result's CSVs, and the resume
 state (``state.safetensors``, ``state_replay.npz``) of the trainings still unfinished,
 never a finished run's replay or a per-step picture. ``git add -f $(python
 benchmarks/release.py --out OUT --kept)``; the folder stays in
@@ -492,7 +493,8 @@ def report(out: Path, doc: Mapping[str, Any], draws: int) -> dict[str, object]:
 
 RESUME_FILES = ("state.safetensors", "state_replay.npz")
 """A training's resume state (workers.run_state): kept only while the training is unfinished."""
-KEPT_SUFFIXES = (".json", ".csv", ".md", ".png", ".log", ".safetensors")
+KEPT_SUFFIXES = (".json", ".csv", ".md", ".png", ".log")
+"""Summaries; of the checkpoints only the chosen one (``best.safetensors``) is kept."""
 
 
 def kept_paths(out: Path) -> list[Path]:
@@ -505,7 +507,7 @@ def kept_paths(out: Path) -> list[Path]:
         if p.name in RESUME_FILES:
             if not (p.parent / "train.json").exists():  # the training goes on
                 kept.append(p)
-        elif p.suffix in KEPT_SUFFIXES:
+        elif p.suffix in KEPT_SUFFIXES or p.name == "best.safetensors":
             kept.append(p)
     return kept
 

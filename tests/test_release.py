@@ -279,6 +279,7 @@ def test_between_parts_only_an_unfinished_trainings_resume_state_is_kept(tmp_pat
         "runs/t/seed0/state.safetensors": "x",
         "runs/t/seed0/state_replay.npz": "x",
         "runs/t/seed0/best.safetensors": "x",
+        "runs/t/seed0/checkpoint.safetensors": "x",  # the last, not the chosen one
         "runs/t/seed0/metrics.csv": "a\n",
         "runs/t/seed0/final_off_lattice/episodes.csv": "a\n",
         "runs/t/seed0/final_off_lattice/heightmaps/episode000_step00.png": "x",
