@@ -31,10 +31,10 @@ One command makes every figure of a release, in parts if need be:
 
 ``--kept`` prints, one per line, the files of the release folder to commit between
 parts (a release outlives a session, and the session's disk): the manifest and
-report, every run's summaries and chosen checkpoint (``best.safetensors``; the last
-one, ``checkpoint.safetensors``, is left), each result's CSVs, and the resume
-state (``state.safetensors``, ``state_replay.npz``) of the trainings still unfinished,
-never a finished run's replay or a per-step picture. ``git add -f $(python
+report, every run's summaries, ``train.log`` and chosen checkpoint (``best.safetensors``;
+the last one, ``checkpoint.safetensors``, and the servers' logs are left), each
+result's CSVs, and the resume state (``state.safetensors``, ``state_replay.npz``) of the
+trainings still unfinished, never a finished run's replay or a per-step picture. ``git add -f $(python
 benchmarks/release.py --out OUT --kept)``; the folder stays in
 ``tests/test_repository.py``'s ``UNFINISHED_RUNS`` until the release ends.
 
@@ -493,8 +493,11 @@ def report(out: Path, doc: Mapping[str, Any], draws: int) -> dict[str, object]:
 
 RESUME_FILES = ("state.safetensors", "state_replay.npz")
 """A training's resume state (workers.run_state): kept only while the training is unfinished."""
-KEPT_SUFFIXES = (".json", ".csv", ".md", ".png", ".log")
-"""Summaries; of the checkpoints only the chosen one (``best.safetensors``) is kept."""
+KEPT_SUFFIXES = (".json", ".csv", ".md", ".png")
+"""Summaries; of the checkpoints only the chosen one (``best.safetensors``), and of the
+logs only the training's (``train.log``: its stage switches; a server's access log is
+megabytes of request lines) are kept."""
+KEPT_NAMES = ("best.safetensors", "train.log")
 
 
 def kept_paths(out: Path) -> list[Path]:
@@ -507,7 +510,7 @@ def kept_paths(out: Path) -> list[Path]:
         if p.name in RESUME_FILES:
             if not (p.parent / "train.json").exists():  # the training goes on
                 kept.append(p)
-        elif p.suffix in KEPT_SUFFIXES or p.name == "best.safetensors":
+        elif p.suffix in KEPT_SUFFIXES or p.name in KEPT_NAMES:
             kept.append(p)
     return kept
 
