@@ -34,9 +34,9 @@ parts (a release outlives a session, and the session's disk): the manifest and
 report, every run's summaries, ``train.log`` and chosen checkpoint (``best.safetensors``;
 the last one, ``checkpoint.safetensors``, and the servers' logs are left), each
 result's CSVs, and the resume state (``state.safetensors``, ``state_replay.npz``) of the
-trainings still unfinished, never a finished run's replay or a per-step picture. ``git add -f $(python
-benchmarks/release.py --out OUT --kept)``; the folder stays in
-``tests/test_repository.py``'s ``UNFINISHED_RUNS`` until the release ends.
+trainings still unfinished, never a finished run's replay or a per-step picture. The
+folder stays in ``tests/test_repository.py``'s ``UNFINISHED_RUNS`` until the release
+ends; docs/evaluation.md gives the lines that commit a part.
 
 ``--ship`` writes each task's chosen seed (best on validation) to
 ``shared/shipped_policies`` with a card that names the release figure, and
@@ -70,6 +70,7 @@ from shared.net import free_port, wait_ready
 from shared.seeding import SPAN, STREAMS
 from shared.stats import SeedEpisodes, over_seeds, stack_rect_measures
 from shared.tables import read_csv, write_csv
+from workers.run_state import REPLAY_FILE, STATE_FILE
 
 FINAL_SEED = STREAMS.index("final") * SPAN
 """The final seed stream's first reset seed."""
@@ -491,8 +492,6 @@ def report(out: Path, doc: Mapping[str, Any], draws: int) -> dict[str, object]:
 
 # -- between parts -------------------------------------------------------------------
 
-RESUME_FILES = ("state.safetensors", "state_replay.npz")
-"""A training's resume state (workers.run_state): kept only while the training is unfinished."""
 KEPT_SUFFIXES = (".json", ".csv", ".md", ".png")
 """Summaries; of the checkpoints only the chosen one (``best.safetensors``), and of the
 logs only the training's (``train.log``: its stage switches; a server's access log is
@@ -507,7 +506,7 @@ def kept_paths(out: Path) -> list[Path]:
     for p in sorted(out.rglob("*")):
         if not p.is_file() or "heightmaps" in p.relative_to(out).parts or p.suffix == ".tmp":
             continue
-        if p.name in RESUME_FILES:
+        if p.name in (STATE_FILE, REPLAY_FILE):  # kept while the training is unfinished
             if not (p.parent / "train.json").exists():  # the training goes on
                 kept.append(p)
         elif p.suffix in KEPT_SUFFIXES or p.name in KEPT_NAMES:
