@@ -92,6 +92,10 @@ PROTOCOL = (
     "twin, stitched wrist views), split final, final seed stream, {condition}, {episodes} "
     "episodes per seed"
 )
+SIM_CALIBRATION = ROOT / "robot_client" / "calibration.sim.toml"
+"""The twin's calibration; its workspace's pixel size is 5 mm."""
+RUN_CALIBRATION = "calibration.toml"
+"""A run's twin calibration when its policy reads another pixel size (:func:`twin_calibration`)."""
 SMOKE_TRAIN = ("--episodes", "4", "--eval-every", "2", "--eval-episodes", "2", "--last-stage", "1")
 """Train flags of ``--smoke``: a few episodes of the first stage, to exercise every part."""
 
@@ -273,6 +277,32 @@ def train(task: str, seed: int, out: Path, manifest: Manifest, smoke: bool) -> d
     return entry
 
 
+def twin_calibration(run: Mapping[str, Any]) -> Path:
+    """The calibration ``deictic robot`` runs the twin with: the shipped sim calibration,
+    or, when the checkpoint's heightmap has another pixel size (peg-in-hole's 2.5 mm),
+    that file with its workspace's ``pixel_size`` set to the checkpoint's, written as
+    ``RUN_CALIBRATION`` in the run's folder (the twin stitches the heightmap at the
+    calibration's pixel size, and refuses one that is not its task's)."""
+    import tomllib
+
+    from shared.learning.checkpoint import read_checkpoint
+
+    pixel = float(read_checkpoint(str(run["checkpoint"]))[1].spec.heightmap.pixel_size)
+    text = SIM_CALIBRATION.read_text()
+    if abs(tomllib.loads(text)["workspace"]["pixel_size"] - pixel) < 1e-12:
+        return SIM_CALIBRATION
+    head, sep, rest = text.partition("[workspace]")
+    lines = rest.splitlines(keepends=True)
+    at = next(i for i, line in enumerate(lines) if line.startswith("pixel_size"))
+    lines[at] = f"pixel_size = {pixel!r}  # the checkpoint's (benchmarks/release.py)\n"
+    path = Path(str(run["dir"])) / RUN_CALIBRATION
+    made = head + sep + "".join(lines)
+    if tomllib.loads(made)["workspace"]["pixel_size"] != pixel:
+        raise RuntimeError(f"{path}: the workspace's pixel size did not take")
+    atomic_write(path, lambda tmp: Path(tmp).write_text(made))
+    return path
+
+
 def robot_commands(
     task: str,
     seed: int,
@@ -289,6 +319,7 @@ def robot_commands(
         *deictic_cmd(), "robot", "--server", url, "--backend", "sim", "--task", task,
         "--split", "final", "--episodes", str(episodes),
         "--seed", str(FINAL_SEED + seed * SEED_STRIDE), *flags, "--out", str(out),
+        "--calibration", str(twin_calibration(run)),
     ]  # fmt: skip
     return serve, robot
 
@@ -496,7 +527,7 @@ KEPT_SUFFIXES = (".json", ".csv", ".md", ".png")
 """Summaries; of the checkpoints only the chosen one (``best.safetensors``), and of the
 logs only the training's (``train.log``: its stage switches; a server's access log is
 megabytes of request lines) are kept."""
-KEPT_NAMES = ("best.safetensors", "train.log")
+KEPT_NAMES = ("best.safetensors", "train.log", RUN_CALIBRATION)
 
 
 def kept_paths(out: Path) -> list[Path]:
