@@ -11,7 +11,8 @@ One command makes every figure of a release, in parts if need be:
    --backend sim`` (UR5 twin, stitched wrist views) on the sealed ``final`` split,
    objects at continuous poses (``--off-lattice``, the release figure) and on
    lattice poses (``--no-off-lattice``, for comparison), ``--episodes`` (>= 200)
-   per seed and condition. Episode i of seed S resets with FINAL_SEED + S *
+   per seed and condition, the twin at the checkpoint's pixel size
+   (:func:`twin_calibration`). Episode i of seed S resets with FINAL_SEED + S *
    SEED_STRIDE + i, in the final seed stream. This script alone unseals the split:
    it hands ``deictic robot`` the release key, the code hash, in
    ``DEICTIC_RELEASE_KEY`` (docs/evaluation.md); every other command refuses it.

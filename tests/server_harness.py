@@ -48,11 +48,13 @@ def make_checkpoint(
     algo: str = "deictic",
     stage: int = 1,
     cell_search: bool = False,
+    pixel_size: float = PS,
 ) -> Path:
     """A random-weight checkpoint on a block-align-like rotated lattice (stage 1 by default).
 
     ``positions`` x ``positions`` spread over the image less 4 cm a side, on whole pixels.
     """
+    PS = pixel_size  # noqa: N806 (the module's pixel size, or the one asked for)
     torch.manual_seed(seed)
     shape = (side, side)
     image = HeightmapContract(shape, PS, centred_origin(shape, PS))

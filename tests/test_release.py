@@ -281,6 +281,7 @@ def test_between_parts_only_an_unfinished_trainings_resume_state_is_kept(tmp_pat
         "runs/t/seed0/best.safetensors": "x",
         "runs/t/seed0/checkpoint.safetensors": "x",  # the last, not the chosen one
         "runs/t/seed0/metrics.csv": "a\n",
+        "runs/t/seed0/calibration.toml": "x",  # the twin's, named by a result's command
         "runs/t/seed0/final_off_lattice/episodes.csv": "a\n",
         "runs/t/seed0/final_off_lattice/heightmaps/episode000_step00.png": "x",
         "runs/t/seed1/state.safetensors": "x",  # unfinished: its state stays
@@ -296,7 +297,33 @@ def test_between_parts_only_an_unfinished_trainings_resume_state_is_kept(tmp_pat
         "runs/t/seed0/train.json",
         "runs/t/seed0/best.safetensors",
         "runs/t/seed0/metrics.csv",
+        "runs/t/seed0/calibration.toml",
         "runs/t/seed0/final_off_lattice/episodes.csv",
         "runs/t/seed1/state.safetensors",
         "runs/t/seed1/state_replay.npz",
     }
+
+
+def test_the_twin_reads_the_heightmap_at_the_checkpoints_pixel_size(tmp_path: Path) -> None:
+    import tomllib
+
+    at_5mm = make_checkpoint(tmp_path / "a.safetensors")
+    assert (
+        release.twin_calibration({"checkpoint": at_5mm, "dir": tmp_path}) == release.SIM_CALIBRATION
+    )
+    fine = make_checkpoint(tmp_path / "b.safetensors", side=200, pixel_size=0.0025)
+    made = release.twin_calibration({"checkpoint": fine, "dir": tmp_path})
+    assert made == tmp_path / release.RUN_CALIBRATION
+    cal, sim = (tomllib.loads(p.read_text()) for p in (made, release.SIM_CALIBRATION))
+    assert cal["workspace"]["pixel_size"] == 0.0025
+    assert {**cal["workspace"], "pixel_size": 0.005} == sim["workspace"]
+    assert {k: v for k, v in cal.items() if k != "workspace"} == {
+        k: v for k, v in sim.items() if k != "workspace"
+    }
+    from robot_client.calibration import load_calibration
+
+    assert load_calibration(made).workspace.pixel_size == 0.0025
+    _, robot = release.robot_commands(
+        "peg-in-hole", 0, {"checkpoint": fine, "dir": tmp_path}, (), 200, 1, tmp_path
+    )
+    assert robot[robot.index("--calibration") + 1] == str(made)
