@@ -286,6 +286,7 @@ def twin_calibration(run: Mapping[str, Any]) -> Path:
     calibration's pixel size, and refuses one that is not its task's)."""
     import tomllib
 
+    from robot_client.calibration import parse_calibration
     from shared.learning.checkpoint import read_checkpoint
 
     pixel = float(read_checkpoint(str(run["checkpoint"]))[1].spec.heightmap.pixel_size)
@@ -298,7 +299,7 @@ def twin_calibration(run: Mapping[str, Any]) -> Path:
     lines[at] = f"pixel_size = {pixel!r}  # the checkpoint's (benchmarks/release.py)\n"
     path = Path(str(run["dir"])) / RUN_CALIBRATION
     made = head + sep + "".join(lines)
-    if tomllib.loads(made)["workspace"]["pixel_size"] != pixel:
+    if parse_calibration(tomllib.loads(made), str(path)).workspace.pixel_size != pixel:
         raise RuntimeError(f"{path}: the workspace's pixel size did not take")
     atomic_write(path, lambda tmp: Path(tmp).write_text(made))
     return path

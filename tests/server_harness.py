@@ -54,12 +54,11 @@ def make_checkpoint(
 
     ``positions`` x ``positions`` spread over the image less 4 cm a side, on whole pixels.
     """
-    PS = pixel_size  # noqa: N806 (the module's pixel size, or the one asked for)
     torch.manual_seed(seed)
     shape = (side, side)
-    image = HeightmapContract(shape, PS, centred_origin(shape, PS))
-    span = side * PS - 0.08
-    step = max(1, round(span / max(positions - 1, 1) / PS)) * PS
+    image = HeightmapContract(shape, pixel_size, centred_origin(shape, pixel_size))
+    span = side * pixel_size - 0.08
+    step = max(1, round(span / max(positions - 1, 1) / pixel_size)) * pixel_size
     lattice = Lattice.rotated_grid(positions, positions, step, orientations)
     cfg = ConvConfig(valid=valid)
     crop = covering_size(24, cfg)  # valid convolutions see 26 px whole, 24 px not
