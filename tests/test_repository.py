@@ -31,10 +31,10 @@ MAX_FILE_BYTES = 2 * MiB
 MAX_TREE_BYTES = 25 * MiB
 POLICY_DIRS = ("shared/shipped_policies/",)
 """Where the shipped checkpoints live."""
-UNFINISHED_RUNS: tuple[str, ...] = ("docs/results/release_runs",)
-"""Run folders (``docs/results/...``) whose resume state may be tracked while they run:
-the release begun on code 86f98a3ea2b7 (``benchmarks/release.py --out
-docs/results/release_runs``, docs/evaluation.md), which goes on in the next session."""
+UNFINISHED_RUNS: tuple[str, ...] = ()
+"""Run folders (``docs/results/...``) whose resume state may be tracked while they run
+(a release in parts, docs/evaluation.md); none now: the release on code 86f98a3ea2b7
+(``docs/results/release_runs``) was ended after its part 4 and slimmed."""
 RESUME_STATE = (
     "state.safetensors",
     "state_replay.npz",
